@@ -1,0 +1,23 @@
+# Top-level entry points.  `make demo` and `make test` set up everything they need.
+PY := .venv/bin/python
+BUILD := build
+
+.PHONY: setup firmware hil_sim demo test bench clean
+
+setup:
+	@bash scripts/setup.sh
+
+firmware: setup
+	@$(MAKE) --no-print-directory -C firmware BUILD=$(CURDIR)/$(BUILD)/firmware
+
+hil_sim: setup
+	@$(MAKE) --no-print-directory -C hil_sim BUILD=$(CURDIR)/$(BUILD)/hil_sim
+
+demo: firmware hil_sim
+	@$(PY) scripts/demo.py --out out/demo
+
+test: firmware hil_sim
+	@$(PY) -m pytest -q tests
+
+clean:
+	rm -rf $(BUILD) out
