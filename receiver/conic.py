@@ -1,0 +1,71 @@
+"""Image conics of circular lamps.
+
+A conic is a symmetric 3x3 matrix Q with p^T Q p = 0 for homogeneous pixel points
+p = (u, v, 1), (u, v) in pixels with (0, 0) at the centre of the top-left pixel.
+Camera frame: OpenCV's (x right, y down, z along the optical axis), metres.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+
+def intrinsic_matrix(focal_px: float, cx: float, cy: float, fy_over_fx: float = 1.0) -> np.ndarray:
+    """Pinhole K mapping camera-frame directions to homogeneous pixels (no skew)."""
+    return np.array([[focal_px, 0.0, cx], [0.0, focal_px * fy_over_fx, cy], [0.0, 0.0, 1.0]])
+
+
+def circle_cone(center_c: np.ndarray, normal_c: np.ndarray, radius_m: float) -> np.ndarray:
+    """Cone Q (camera frame) through the optical centre and a circle.
+
+    ``center_c`` (m) and unit ``normal_c`` are in the camera frame.  A direction x lies
+    on the cone when x^T Q x = 0: the ray hits the circle's plane at d*x/(n.x), d = n.C,
+    and |d*x - (n.x) C|^2 = r^2 (n.x)^2 there.
+    """
+    c = np.asarray(center_c, dtype=float)
+    n = np.asarray(normal_c, dtype=float)
+    n = n / np.linalg.norm(n)
+    d = n @ c
+    q = d * d * np.eye(3) - d * (np.outer(c, n) + np.outer(n, c)) + (c @ c - radius_m**2) * np.outer(n, n)
+    return q
+
+
+def circle_conic(center_c, normal_c, radius_m: float, K: np.ndarray) -> np.ndarray:
+    """Image conic (pixels) of a circle given in the camera frame, normalised to unit Frobenius norm."""
+    k_inv = np.linalg.inv(K)
+    q = k_inv.T @ circle_cone(center_c, normal_c, radius_m) @ k_inv
+    q = 0.5 * (q + q.T)
+    return q / np.linalg.norm(q)
+
+
+def conic_to_ellipse(q: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """(centre_px (2,), semi_axes_px (major, minor), angle_rad of the major axis from +u toward +v).
+
+    Raises ValueError if ``q`` is not a real ellipse.
+    """
+    q = 0.5 * (np.asarray(q, dtype=float) + np.asarray(q, dtype=float).T)
+    a2 = q[:2, :2]
+    if np.linalg.det(a2) <= 0:
+        raise ValueError("conic is not an ellipse")
+    centre = np.linalg.solve(a2, -q[:2, 2])
+    k = centre @ a2 @ centre + 2 * q[:2, 2] @ centre + q[2, 2]   # value at the centre
+    evals, evecs = np.linalg.eigh(a2 / -k)
+    if np.any(evals <= 0):
+        raise ValueError("conic is imaginary (no real points)")
+    axes = 1.0 / np.sqrt(evals)            # ascending eigenvalues -> major axis first
+    major = evecs[:, 0]
+    return centre, axes, float(np.arctan2(major[1], major[0]) % np.pi)
+
+
+def ellipse_to_conic(centre_px, semi_axes_px, angle_rad: float) -> np.ndarray:
+    """Inverse of ``conic_to_ellipse``, normalised to unit Frobenius norm."""
+    cu, cv = centre_px
+    a, b = semi_axes_px
+    c, s = np.cos(angle_rad), np.sin(angle_rad)
+    r = np.array([[c, -s], [s, c]])
+    a2 = r @ np.diag([1 / a**2, 1 / b**2]) @ r.T
+    ctr = np.array([cu, cv])
+    q = np.zeros((3, 3))
+    q[:2, :2] = a2
+    q[:2, 2] = q[2, :2] = -a2 @ ctr
+    q[2, 2] = ctr @ a2 @ ctr - 1
+    return q / np.linalg.norm(q)
