@@ -1,5 +1,8 @@
-"""The `vlp` command.  Each subcommand lives in its own module with
-``add_arguments(parser)`` and ``run(args) -> exit code``."""
+"""vlp: camera-based visible light positioning.
+
+Each subcommand lives in its own module with ``add_arguments(parser)`` and
+``run(args) -> exit code``.
+"""
 from __future__ import annotations
 
 import argparse
@@ -10,20 +13,25 @@ SUBCOMMANDS = {
     "waveform": ("receiver.cmd_waveform", "write a lamp's reference LED waveform as VCD"),
     "decode-waveform": ("receiver.cmd_decode_waveform", "decode a VCD through the rolling-shutter model"),
     "db": ("receiver.cmd_db", "import, export and list the lamp database"),
+    "simulate": ("receiver.cmd_simulate", "render a synthetic phone photo of blinking lamps with ground truth"),
 }
 
 
 def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
     parser = argparse.ArgumentParser(prog="vlp", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
+    # Only the chosen subcommand's module is imported: `vlp db` must not depend on
+    # the imaging stack, and a startup stays fast.
+    chosen = next((a for a in argv if not a.startswith("-")), None)
     modules = {}
     for name, (module_name, help_text) in SUBCOMMANDS.items():
-        module = importlib.import_module(module_name)
-        module.add_arguments(sub.add_parser(name, help=help_text, description=help_text))
-        modules[name] = module
+        subparser = sub.add_parser(name, help=help_text, description=help_text)
+        if name == chosen:
+            modules[name] = importlib.import_module(module_name)
+            modules[name].add_arguments(subparser)
     args = parser.parse_args(argv)
     return modules[args.command].run(args)
-
 
 if __name__ == "__main__":
     sys.exit(main())

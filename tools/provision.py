@@ -1,0 +1,534 @@
+"""Provision a lamp: write its ID over serial and record it in the lamp database.
+
+    python tools/provision.py --port /dev/ttyUSB0 info
+    python tools/provision.py --port socket://127.0.0.1:5000 get-id
+    python tools/provision.py --port /dev/ttyUSB0 set-id 17 --at 1.20,3.40,2.75 --label "hall 3"
+
+The serial protocol is docs/protocol.md §2 (framing in tools/framing.py).  ``--port`` is a
+device path or any pyserial URL (``socket://host:port``, ``rfc2217://``, ``loop://``).
+
+Opening an Arduino's USB serial port resets the board (DTR auto-reset), and its
+bootloader runs for a second or more, so the tool waits for the firmware's READY banner
+instead of sleeping; a board without auto-reset (or a TCP bridge that doesn't reset)
+sends no banner, and the tool then asks with INFO.  The tool never sets DTR/RTS itself:
+ptys refuse those ioctls and ``socket://`` ignores them.  (pyserial's ``socket://``
+open discards input that arrived before it returned, so a TCP bridge must send the
+banner after the connection is set up, as hil_sim's reset-on-connect does.)
+
+Every request is retried, with the reason printed, when the reply times out, arrives
+corrupted (bad CRC) or the lamp says our request arrived corrupted
+(ERR,CHECKSUM/FRAMING/TOOLONG); a refusal (ERR,RANGE/ARGS/UNKNOWN/EEPROM) is final.
+
+Order of ``set-id`` with ``--at``, so that a refused database write never leaves the lamp
+changed:
+
+1. check the arguments (exit 2) and open the database (exit 8);
+2. BEGIN IMMEDIATE: take the database's write lock, so no other provisioning station can
+   take this ID or position until we commit;
+3. check for a lamp with the same ID or within 1 cm: refuse (exit 7) before the lamp is
+   touched, unless --force;
+4. connect, SETID, read back with GETID (exit 3/4/5/6 roll the transaction back);
+5. write the row (provisioned_at, firmware version) and COMMIT.
+
+Only a failure of the COMMIT itself (e.g. a full disk) leaves a lamp that has its new ID
+but no row; the tool then says exactly that.  Without --at nothing is recorded, but an
+existing database is still checked for the ID (exit 7 unless --force).
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import re
+import sqlite3
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+if __package__ in (None, ""):
+    # Run as `python tools/provision.py`: make the repository importable.
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import serial  # noqa: E402
+
+from receiver import lampdb  # noqa: E402
+from tools.framing import ChecksumError, FrameError, frame, parse_fields, parse_line  # noqa: E402
+
+PROTOCOL_VERSION = 1
+DEFAULT_RADIUS_M = 0.0875           # 175 mm disc, the reference lamp
+POLL_S = 0.05                       # serial read granularity; deadlines are ours
+MAX_LINE_BYTES = 256                # longer runs without "\n" are noise, dropped
+
+EXIT_OK = 0
+EXIT_USAGE = 2
+EXIT_NO_DEVICE = 3
+EXIT_NO_RESPONSE = 4
+EXIT_DEVICE_ERROR = 5
+EXIT_VERIFY = 6
+EXIT_DB_CONFLICT = 7
+EXIT_DB_ERROR = 8
+EXIT_INTERRUPTED = 130
+
+EPILOG = """\
+exit codes:
+  0  success
+  2  usage error (bad arguments; nothing was sent)
+  3  cannot open the port (no such device, busy, no permission, connection refused)
+  4  no valid reply from the lamp after all retries (wrong port or baud rate, lamp not
+     powered, cable); after SETID the lamp's ID is then unknown: run get-id
+  5  the lamp refused the request (ERR,RANGE/ARGS/UNKNOWN/EEPROM) or speaks another
+     protocol version
+  6  verify failed: after SETID the lamp reports a different ID (database not written)
+  7  database conflict: the ID, or a lamp within 1 cm of the position, is already in the
+     database; the lamp was not changed (use --force to replace the old entry)
+  8  the database cannot be used (not a lamp database, newer schema, I/O error)
+130  interrupted
+"""
+
+# ERR codes that mean our request was damaged on the way: sending it again can work.
+TRANSIENT_ERRORS = {"CHECKSUM", "FRAMING", "TOOLONG"}
+ERROR_ADVICE = {
+    "RANGE": "the ID is outside 0..255",
+    "ARGS": "the lamp did not accept the arguments; its firmware may speak another protocol version",
+    "UNKNOWN": "the lamp does not know this command; its firmware may be older than this tool",
+    "EEPROM": "the new ID did not read back from EEPROM, the lamp kept its old ID; "
+              "try again, and replace the board if it keeps failing",
+}
+
+
+class ProvisionError(Exception):
+    """A failure with the exit code that describes it."""
+
+    def __init__(self, exit_code: int, message: str):
+        super().__init__(message)
+        self.exit_code = exit_code
+
+
+@dataclass
+class LampInfo:
+    """What the lamp said about itself, from its READY banner or an INFO reply."""
+
+    firmware: str
+    protocol: int
+    lamp_id: int | None
+    source: str                        # "READY" or "INFO"
+    fields: dict
+
+    @classmethod
+    def from_fields(cls, source: str, keyed: dict) -> "LampInfo":
+        try:
+            proto = int(keyed["proto"])
+            lamp_id = None if keyed["id"] == "none" else int(keyed["id"])
+            return cls(keyed["fw"], proto, lamp_id, source, keyed)
+        except (KeyError, ValueError) as e:
+            raise ProvisionError(EXIT_DEVICE_ERROR,
+                                 f"the lamp's {source} line lacks a valid {e} field: {keyed}") from None
+
+
+def _id_text(lamp_id: int | None) -> str:
+    return "none (unprovisioned)" if lamp_id is None else str(lamp_id)
+
+
+class LampLink:
+    """Framed request/reply over an open pyserial port, with retries.
+
+    ``timeout_s`` is how long one attempt waits for its reply; ``retries`` is how many
+    further attempts follow a failed one.
+    """
+
+    def __init__(self, ser, *, timeout_s: float, retries: int, log=None):
+        self.ser = ser
+        self.timeout_s = timeout_s
+        self.retries = retries
+        self.log = log or (lambda msg: print(msg, file=sys.stderr))
+        self._buf = bytearray()
+
+    def read_line(self, deadline: float) -> bytes | None:
+        """The next line (without ``\\r\\n``), or None if ``deadline`` (time.monotonic) passes."""
+        while True:
+            nl = self._buf.find(b"\n")
+            if nl >= 0:
+                line = bytes(self._buf[:nl]).rstrip(b"\r")
+                del self._buf[:nl + 1]
+                return line
+            if len(self._buf) > MAX_LINE_BYTES:
+                self._buf.clear()
+            if time.monotonic() >= deadline:
+                return None
+            self._buf += self.ser.read(max(1, self.ser.in_waiting))
+
+    def discard_input(self) -> None:
+        """Drop whatever the lamp sent so far (boot noise, a late reply to a retried request)."""
+        self.ser.reset_input_buffer()
+        self._buf.clear()
+
+    def wait_banner(self, timeout_s: float) -> LampInfo | None:
+        """The READY banner if one arrives within ``timeout_s``; other lines are boot noise."""
+        deadline = time.monotonic() + timeout_s
+        while (line := self.read_line(deadline)) is not None:
+            try:
+                kind, _, keyed = parse_fields(parse_line(line))
+            except FrameError:
+                continue               # bootloader output, or a banner damaged on the line
+            if kind == "READY":
+                return LampInfo.from_fields("READY", keyed)
+        return None
+
+    def request(self, body: str, want: str) -> tuple[list[str], dict]:
+        """Send ``body`` until a reply of kind ``want`` arrives; its (positional, keyed) fields.
+
+        Raises ProvisionError: EXIT_DEVICE_ERROR at once for a final ERR reply,
+        EXIT_NO_RESPONSE when every attempt failed.
+        """
+        command = body.split(",")[0]
+        attempts = 1 + self.retries
+        for attempt in range(1, attempts + 1):
+            reason = self._attempt(body, want)
+            if isinstance(reason, tuple):
+                return reason
+            if attempt < attempts:
+                self.log(f"{command}: attempt {attempt} of {attempts} failed: {reason}; retrying")
+        raise ProvisionError(EXIT_NO_RESPONSE,
+                             f"{command}: no valid reply after {attempts} attempt(s); last: {reason}. "
+                             f"Check --port, --baud ({self.ser.baudrate}), the cable and the lamp's power")
+
+    def _attempt(self, body: str, want: str):
+        """One try: the reply's fields, or a string saying why it failed."""
+        self.discard_input()
+        request = frame(body)
+        self.ser.write(request)
+        self.ser.flush()
+        deadline = time.monotonic() + self.timeout_s
+        while (line := self.read_line(deadline)) is not None:
+            if not line.strip() or line == request.rstrip(b"\n"):
+                continue               # blank, or our own request echoed (loop://, a terminal adapter)
+            try:
+                kind, positional, keyed = parse_fields(parse_line(line))
+            except ChecksumError as e:
+                return f"corrupted reply: {e}"
+            except FrameError as e:
+                if line.startswith(b"$"):
+                    return f"garbled reply: {e}"
+                continue               # not a protocol line at all (noise): keep listening
+            if kind == "ERR":
+                code = positional[0] if positional else "?"
+                if code in TRANSIENT_ERRORS:
+                    return f"the lamp received a corrupted request (ERR,{code})"
+                advice = ERROR_ADVICE.get(code, "unknown error code")
+                raise ProvisionError(EXIT_DEVICE_ERROR,
+                                     f"lamp refused {body!r} with ERR,{code}: {advice}")
+            if kind == "READY":
+                return "the lamp restarted (READY banner) before it answered"
+            if kind == want:
+                return positional, keyed
+            # Otherwise a stale reply to an earlier request: not ours, keep listening.
+        return f"no reply within {self.timeout_s:g} s"
+
+
+class Session:
+    """An open port to a lamp that has been heard from (banner or INFO)."""
+
+    def __init__(self, args, log):
+        self.log = log
+        self.port = args.port
+        try:
+            self.ser = serial.serial_for_url(args.port, baudrate=args.baud, timeout=POLL_S,
+                                             write_timeout=max(1.0, args.timeout))
+        except (serial.SerialException, ValueError, OSError) as e:
+            raise ProvisionError(EXIT_NO_DEVICE, f"cannot open {args.port}: {e}. {_port_hint(args.port)}") from None
+        self.link = LampLink(self.ser, timeout_s=args.timeout, retries=args.retries, log=log)
+        try:
+            self.info = self._hello(args.banner_timeout)
+        except BaseException:
+            self.ser.close()
+            raise
+
+    def _hello(self, banner_timeout_s: float) -> LampInfo:
+        info = self.link.wait_banner(banner_timeout_s) if banner_timeout_s > 0 else None
+        if info is None:
+            if banner_timeout_s > 0:
+                self.log(f"no READY banner within {banner_timeout_s:g} s "
+                         f"(board without auto-reset?); asking with INFO")
+            info = self.get_info()
+        if info.protocol != PROTOCOL_VERSION:
+            raise ProvisionError(EXIT_DEVICE_ERROR,
+                                 f"the lamp speaks protocol {info.protocol}, this tool speaks "
+                                 f"{PROTOCOL_VERSION}; use a matching tools/provision.py")
+        return info
+
+    def get_info(self) -> LampInfo:
+        _, keyed = self.link.request("INFO", "INFO")
+        return LampInfo.from_fields("INFO", keyed)
+
+    def get_id(self) -> int | None:
+        positional, _ = self.link.request("GETID", "ID")
+        return _parse_id(positional, "ID")
+
+    def set_id(self, lamp_id: int) -> None:
+        positional, _ = self.link.request(f"SETID,{lamp_id}", "OK")
+        if positional[:1] != ["SETID"] or _parse_id(positional[1:], "OK,SETID") != lamp_id:
+            raise ProvisionError(EXIT_VERIFY, f"SETID,{lamp_id} was answered with OK,{','.join(positional)}")
+
+    def close(self) -> None:
+        self.ser.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def _parse_id(fields: list[str], what: str) -> int | None:
+    if len(fields) != 1:
+        raise ProvisionError(EXIT_DEVICE_ERROR, f"malformed {what} reply: {fields}")
+    if fields[0] == "none":
+        return None
+    try:
+        return int(fields[0])
+    except ValueError:
+        raise ProvisionError(EXIT_DEVICE_ERROR, f"malformed {what} reply: {fields}") from None
+
+
+def _port_hint(port: str) -> str:
+    if port.startswith("socket://"):
+        return "Is the bridge (e.g. hil_sim) listening on that host and port?"
+    if "://" in port:
+        return "Check the URL (pyserial URL handlers: socket://, rfc2217://, loop://)."
+    return ("Check that the lamp is plugged in (ls /dev/serial/by-id/), that no other program "
+            "(serial monitor, avrdude) has the port open, and that you may use it "
+            "(member of the dialout group).")
+
+
+# -- commands -------------------------------------------------------------------------------
+
+def cmd_info(args, log) -> int:
+    with Session(args, log) as s:
+        info = s.get_info()
+        if s.info.source == "READY":
+            print(f"banner: firmware {s.info.firmware}, protocol {s.info.protocol}, "
+                  f"ID {_id_text(s.info.lamp_id)}")
+        print(f"firmware: {info.firmware}")
+        print(f"protocol: {info.protocol}")
+        print(f"id: {_id_text(info.lamp_id)}")
+        for key, value in info.fields.items():
+            if key not in ("fw", "proto", "id"):
+                print(f"{key}: {value}")
+    return EXIT_OK
+
+
+def cmd_get_id(args, log) -> int:
+    with Session(args, log) as s:
+        lamp_id = s.get_id()
+    print("none" if lamp_id is None else lamp_id)
+    return EXIT_OK
+
+
+def cmd_set_id(args, log) -> int:
+    """SETID, verify with GETID, record in the database; the order is in the module docstring."""
+    db_path = Path(args.db)
+    if args.at is None:
+        return _set_id_unrecorded(args, log, db_path)
+    lamp = lampdb.Lamp(args.id, args.at, args.radius, args.label)
+    programmed = False
+    with _open_db(db_path, create=True) as db:
+        try:
+            # The write lock is held while the lamp is programmed, so the conflict check
+            # still holds at COMMIT; any failure before COMMIT rolls back.
+            with db.transaction():
+                _refuse_conflicts(db.check_conflicts(lamp), args, db_path)
+                info = _program(args, log)
+                programmed = True
+                row = lampdb.Lamp(lamp.id, lamp.position_m, lamp.radius_m, lamp.label,
+                                  provisioned_at=lampdb.utc_now_iso(),
+                                  firmware_version=info.firmware)
+                replaced = db.add(row, force=args.force)
+        except (sqlite3.Error, lampdb.LampDBError) as e:
+            if programmed:
+                raise ProvisionError(
+                    EXIT_DB_ERROR, f"the lamp now has ID {args.id}, but recording it in {db_path} "
+                                   f"failed: {e}. Fix the database and run set-id again with --force") from None
+            raise ProvisionError(EXIT_DB_ERROR, f"database {db_path}: {e}; the lamp was not changed") from None
+    for old in replaced:
+        log(f"replaced database entry: lamp {old.id} at {lampdb.format_position(old.position_m)}"
+            + (f" ({old.label})" if old.label else ""))
+    print(f"recorded lamp {row.id} at {lampdb.format_position(row.position_m)}, radius "
+          f"{row.radius_m:g} m, in {db_path}")
+    return EXIT_OK
+
+
+def _set_id_unrecorded(args, log, db_path: Path) -> int:
+    """set-id without --at: no row to write, but an existing database is still asked
+    whether another lamp has this ID (no database is created)."""
+    if db_path.exists():
+        with _open_db(db_path, create=False) as db:
+            if args.id in db:
+                _refuse_conflicts([lampdb.Conflict(db.get(args.id), "id")], args, db_path)
+    _program(args, log)
+    log(f"note: not recorded in {db_path} (give --at X,Y,Z to record the lamp)")
+    return EXIT_OK
+
+
+def _open_db(db_path: Path, *, create: bool) -> lampdb.LampDB:
+    try:
+        return lampdb.LampDB(db_path, create=create)
+    except lampdb.LampDBError as e:
+        raise ProvisionError(EXIT_DB_ERROR, f"{e}; the lamp was not changed") from None
+
+
+def _refuse_conflicts(conflicts, args, db_path) -> None:
+    if conflicts and not args.force:
+        raise ProvisionError(EXIT_DB_CONFLICT,
+                             f"refusing: {'; '.join(c.describe() for c in conflicts)} in {db_path}. "
+                             f"The lamp was not changed. Use --force to replace the old entry")
+
+
+def _program(args, log) -> LampInfo:
+    """Connect, SETID, read back with GETID; returns what the lamp said at connect."""
+    with Session(args, log) as s:
+        log(f"lamp on {args.port}: firmware {s.info.firmware}, ID {_id_text(s.info.lamp_id)}")
+        s.set_id(args.id)
+        got = s.get_id()
+        if got != args.id:
+            raise ProvisionError(EXIT_VERIFY,
+                                 f"verify failed: after SETID,{args.id} the lamp reports ID "
+                                 f"{_id_text(got)}; nothing recorded")
+        print(f"lamp ID set to {args.id} and verified (was {_id_text(s.info.lamp_id)})")
+        return s.info
+
+
+# -- argument parsing ---------------------------------------------------------------------
+
+def _lamp_id(text: str) -> int:
+    try:
+        value = int(text, 10)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"lamp ID must be an integer 0..255, got {text!r}") from None
+    if not lampdb.ID_MIN <= value <= lampdb.ID_MAX:
+        raise argparse.ArgumentTypeError(f"lamp ID must be 0..255, got {value}")
+    return value
+
+
+def _position(text: str):
+    parts = text.split(",")
+    try:
+        xyz = [float(p) for p in parts]
+    except ValueError:
+        xyz = []
+    if len(xyz) != 3 or not all(math.isfinite(v) for v in xyz):
+        raise argparse.ArgumentTypeError(f"position must be X,Y,Z in metres, e.g. 1.2,3.4,2.75; got {text!r}")
+    return xyz
+
+
+def _positive(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"must be a positive number, got {text!r}")
+    return value
+
+
+def _positive_int(text: str) -> int:
+    if not text.isdigit() or int(text) == 0:
+        raise argparse.ArgumentTypeError(f"must be a whole number > 0, got {text!r}")
+    return int(text)
+
+
+def _non_negative_int(text: str) -> int:
+    if not text.isdigit():
+        raise argparse.ArgumentTypeError(f"must be a whole number >= 0, got {text!r}")
+    return int(text)
+
+
+def _non_negative(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not (math.isfinite(value) and value >= 0):
+        raise argparse.ArgumentTypeError(f"must be a number >= 0, got {text!r}")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="provision.py", description=__doc__.splitlines()[0], epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--port", "-p", required=True,
+                        help="serial device (/dev/ttyUSB0, COM3) or pyserial URL (socket://HOST:PORT)")
+    parser.add_argument("--baud", "-b", type=_positive_int, default=115200,
+                        help="baud rate (default %(default)s, what the firmware uses)")
+    parser.add_argument("--timeout", type=_positive, default=1.0, metavar="S",
+                        help="seconds to wait for each reply (default %(default)s)")
+    parser.add_argument("--retries", type=_non_negative_int, default=3, metavar="N",
+                        help="further attempts after a failed request (default %(default)s)")
+    parser.add_argument("--banner-timeout", type=_non_negative, default=3.0, metavar="S",
+                        help="seconds to wait for the READY banner after opening the port "
+                             "(board reset); 0 skips the wait (default %(default)s)")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    sub.add_parser("info", help="print the lamp's firmware, protocol and ID")
+    sub.add_parser("get-id", help="print the lamp's ID (or none)")
+    p = sub.add_parser("set-id", help="write the lamp's ID, verify it, record it in the database",
+                       epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("id", type=_lamp_id, metavar="ID", help="lamp ID, 0..255")
+    p.add_argument("--at", type=_position, metavar="X,Y,Z",
+                   help="lamp centre in metres, world frame (right-handed, z up); "
+                        "without it nothing is recorded")
+    p.add_argument("--radius", type=_positive, default=DEFAULT_RADIUS_M, metavar="R",
+                   help="lamp disc radius in metres (default %(default)s)")
+    p.add_argument("--label", default="", help="free text, e.g. the room")
+    p.add_argument("--db", default="lamps.db", metavar="PATH", help="lamp database (default %(default)s)")
+    p.add_argument("--force", action="store_true",
+                   help="replace a database entry with the same ID or within 1 cm")
+    return parser
+
+
+def _join_negative_at(argv: list[str]) -> list[str]:
+    """``--at -1.5,2,3`` -> ``--at=-1.5,2,3``: argparse would take -1.5,2,3 for an option."""
+    out = []
+    i = 0
+    while i < len(argv):
+        if argv[i] == "--at" and i + 1 < len(argv) and re.match(r"-[0-9.]", argv[i + 1]):
+            out.append(f"--at={argv[i + 1]}")
+            i += 2
+        else:
+            out.append(argv[i])
+            i += 1
+    return out
+
+
+COMMANDS = {"info": cmd_info, "get-id": cmd_get_id, "set-id": cmd_set_id}
+
+
+def main(argv=None) -> int:
+    """Run the tool; returns the exit code (see EPILOG)."""
+    parser = build_parser()
+    try:
+        args = parser.parse_args(_join_negative_at(sys.argv[1:] if argv is None else list(argv)))
+    except SystemExit as e:                 # --help (0) or a usage error (2)
+        return int(e.code or 0)
+
+    def log(msg: str) -> None:
+        print(msg, file=sys.stderr, flush=True)
+
+    try:
+        return COMMANDS[args.command](args, log)
+    except ProvisionError as e:
+        print(f"provision.py: error: {e}", file=sys.stderr)
+        return e.exit_code
+    except serial.SerialException as e:
+        # The port went away after it opened: unplugged, lamp lost power, bridge closed.
+        print(f"provision.py: error: lost the connection to {args.port}: {e}. Check the cable "
+              f"and the lamp's power; after set-id, run get-id to see which ID the lamp has",
+              file=sys.stderr)
+        return EXIT_NO_RESPONSE
+    except KeyboardInterrupt:
+        print("provision.py: interrupted (nothing recorded; if a SETID was on its way, "
+              "run get-id to see the lamp's ID)", file=sys.stderr)
+        return EXIT_INTERRUPTED
+
+
+if __name__ == "__main__":
+    sys.exit(main())
