@@ -1,0 +1,99 @@
+"""`vlp simulate`: render a synthetic phone photo of blinking lamps, with ground truth.
+
+    vlp simulate frame.jpg --pitch 30 --roll 10 --seed 1
+    vlp simulate frame.jpg --profile phone.json --focal-px 3100 --db lamps.db --position 0.3 0 0.5
+
+Writes the JPEG and ``<stem>.truth.json`` beside it (camera pose, focal length, each
+lamp's ID, clock phase t0 and exact image conic in pixels).  Without --lamp/--lamps/--db
+it renders the paper's two lamps: ID 17 at (0, 0, 2.5) m and ID 42 at (0.6, 0, 2.5) m.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+
+from . import simulate
+from .camera import ProfileError, default_profile, load_profile
+
+EXIT_OK = 0
+EXIT_WRITE = 1
+EXIT_BAD_INPUT = 3
+
+DEFAULT_LAMPS = [(17, (0.0, 0.0, 2.5)), (42, (0.6, 0.0, 2.5))]
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("out", metavar="OUT.jpg", help="image to write (JPEG; .png also works)")
+    parser.add_argument("--profile", metavar="PROFILE.json",
+                        help="camera profile (default: 4032x3024, row time 11 us, exposure 83 us)")
+    parser.add_argument("--focal-px", type=float, default=None,
+                        help="focal length in pixels (default: the profile's, else 3000)")
+    src = parser.add_mutually_exclusive_group()
+    src.add_argument("--lamp", nargs=4, action="append", metavar=("ID", "X", "Y", "Z"),
+                     help="a lamp: ID (0..255) and centre in metres, world frame; repeatable")
+    src.add_argument("--lamps", metavar="LAMPS.json",
+                     help='JSON list of {"id": .., "position_m": [x, y, z], "radius_m": ..}')
+    src.add_argument("--db", metavar="LAMPS.db", help="take every lamp from a lamp database")
+    parser.add_argument("--radius", type=float, default=simulate.LAMP_RADIUS_M,
+                        help="lamp radius in metres for --lamp (default: %(default)s)")
+    parser.add_argument("--position", nargs=3, type=float, default=(0.3, 0.0, 0.5),
+                        metavar=("X", "Y", "Z"), help="camera optical centre, metres (default: 0.3 0 0.5)")
+    parser.add_argument("--pitch", type=float, default=0.0, help="degrees (docs/conventions.md)")
+    parser.add_argument("--roll", type=float, default=0.0, help="degrees")
+    parser.add_argument("--azimuth", type=float, default=0.0, help="degrees")
+    parser.add_argument("--seed", type=int, default=0, help="random seed (clock phases, clutter, noise)")
+    parser.add_argument("--quality", type=int, default=90, help="JPEG quality (default: %(default)s)")
+    parser.add_argument("--gamma", type=float, default=1.0, help="display gamma of the output (default: linear)")
+    parser.add_argument("--no-clutter", action="store_true", help="no window or reflection")
+
+
+def _lamps(args):
+    if args.lamp:
+        out = []
+        for lamp_id, x, y, z in args.lamp:
+            try:
+                out.append(simulate.SimLamp(int(lamp_id), (float(x), float(y), float(z)), args.radius))
+            except ValueError:
+                raise ValueError(f"--lamp wants an integer ID and three numbers, got {lamp_id} {x} {y} {z}")
+        return out
+    if args.lamps:
+        with open(args.lamps) as fh:
+            return json.load(fh)
+    if args.db:
+        from .lampdb import LampDB
+        with LampDB(args.db, create=False) as db:
+            return db.all()
+    return DEFAULT_LAMPS
+
+
+def run(args) -> int:
+    try:
+        profile = load_profile(args.profile) if args.profile else default_profile()
+        focal = args.focal_px or profile.best_focal_px() or 3000.0
+        lamps = simulate.as_sim_lamps(_lamps(args))
+        if not 1 <= args.quality <= 100:
+            raise ValueError(f"--quality must be 1..100, got {args.quality}")
+    except (ProfileError, ValueError, OSError, KeyError, TypeError) as e:
+        print(f"vlp simulate: {e}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    opts = simulate.RenderOptions(jpeg_quality=args.quality, gamma=args.gamma, clutter=not args.no_clutter)
+    try:
+        truth = simulate.simulate_to_files(
+            args.out, lamps, profile, focal, args.position,
+            pitch=math.radians(args.pitch), roll=math.radians(args.roll),
+            azimuth=math.radians(args.azimuth), seed=args.seed, options=opts)
+    except OSError as e:
+        print(f"vlp simulate: {e}", file=sys.stderr)
+        return EXIT_WRITE
+    print(f"wrote {args.out} and {simulate.truth_path_for(args.out)}")
+    for lamp in truth["lamps"]:
+        if "ellipse" in lamp:
+            e = lamp["ellipse"]
+            print(f"  lamp {lamp['id']}: {lamp['in_frame']}, centre ({e['centre_px'][0]:.2f}, "
+                  f"{e['centre_px'][1]:.2f}) px, semi-axes {e['semi_axes_px'][0]:.2f} x "
+                  f"{e['semi_axes_px'][1]:.2f} px")
+        else:
+            print(f"  lamp {lamp['id']}: {lamp['in_frame']}")
+    return EXIT_OK

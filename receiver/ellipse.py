@@ -1,0 +1,423 @@
+"""Sub-pixel lamp outlines through rolling-shutter stripes, and the decoder's row profile.
+
+The stripes run along the readout lines, and every pixel of one line shares that line's
+exposure window, so along a line the lamp is just a bright chord whose brightness is
+scaled by the line's on-fraction.  Each *lit* line therefore crosses the outline at two
+sub-pixel points: where the line's values pass half-way between the local background
+and the local plateau just inside the edge (linear interpolation between the two pixel
+centres that bracket that level).  Dark and half-lit lines are skipped.  The points are
+then fitted with a Hartley-normalised Halir–Flusser direct ellipse fit.
+
+Why not contours: ``findContours`` returns centres of boundary pixels, which sit about
+half a pixel inside the half-level isophote and shrink both semi-axes by ~0.47 px; and a
+closed blob's outline follows the stripes, not the lamp.
+
+Coordinates: pixels, (0, 0) at the centre of the top-left pixel, u right, v down.
+Internally a region is handled in *readout coordinates* (line, across): for
+``readout_axis='rows'`` line = v and across = u; for ``'columns'`` line = u, across = v.
+Intensities are DN (0..255), linearised first if the JPEG carries a display gamma.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+from scipy.ndimage import maximum_filter1d
+
+from .conic import conic_to_ellipse, ellipse_to_conic
+
+_SWAP = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+
+
+class FitError(ValueError):
+    """Not enough good edge points to fit a lamp outline."""
+
+
+# ---------------------------------------------------------------- conic fitting
+
+def fit_ellipse_direct(points: np.ndarray) -> np.ndarray:
+    """Direct least-squares ellipse (Fitzgibbon 1999, Halir & Flusser 1998) through (N, 2) points.
+
+    Points are centred and scaled to RMS distance sqrt(2) first (Hartley), which keeps the
+    scatter matrices well conditioned for 100+ px ellipses.  Returns the conic (3x3) in the
+    points' coordinates, negative inside, unit Frobenius norm.  FitError if N < 6 or degenerate.
+    """
+    pts = np.asarray(points, dtype=float).reshape(-1, 2)
+    if len(pts) < 6:
+        raise FitError(f"need at least 6 edge points, got {len(pts)}")
+    mean = pts.mean(axis=0)
+    d = pts - mean
+    scale = np.sqrt(2.0) / np.sqrt((d ** 2).sum(axis=1).mean())
+    x, y = d[:, 0] * scale, d[:, 1] * scale
+    d1 = np.column_stack([x * x, x * y, y * y])
+    d2 = np.column_stack([x, y, np.ones_like(x)])
+    s1, s2, s3 = d1.T @ d1, d1.T @ d2, d2.T @ d2
+    try:
+        t = -np.linalg.solve(s3, s2.T)
+    except np.linalg.LinAlgError:
+        raise FitError("degenerate edge points") from None
+    m = s1 + s2 @ t
+    m = np.array([m[2] / 2, -m[1], m[0] / 2])         # C1^-1 M for the constraint 4ac - b^2 = 1
+    evals, evecs = np.linalg.eig(m)
+    evecs = np.real(evecs)
+    cond = 4 * evecs[0] * evecs[2] - evecs[1] ** 2
+    ok = np.flatnonzero(cond > 0)
+    if len(ok) == 0:
+        raise FitError("no ellipse fits the edge points")
+    a1 = evecs[:, ok[np.argmin(np.abs(np.real(evals[ok])))]]
+    a = np.concatenate([a1, t @ a1])
+    qn = np.array([[a[0], a[1] / 2, a[3] / 2], [a[1] / 2, a[2], a[4] / 2], [a[3] / 2, a[4] / 2, a[5]]])
+    tm = np.array([[scale, 0, -scale * mean[0]], [0, scale, -scale * mean[1]], [0, 0, 1]])
+    q = tm.T @ qn @ tm
+    return normalise_conic(q)
+
+
+def normalise_conic(q: np.ndarray) -> np.ndarray:
+    """``q`` symmetrised, scaled to unit Frobenius norm and signed negative inside."""
+    q = 0.5 * (q + q.T)
+    q = q / np.linalg.norm(q)
+    try:
+        centre = np.linalg.solve(q[:2, :2], -q[:2, 2])
+    except np.linalg.LinAlgError:
+        return q
+    p = np.array([centre[0], centre[1], 1.0])
+    return -q if p @ q @ p > 0 else q
+
+
+def sampson_distance(q: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """First-order geometric distance (pixels, signed: negative inside) of (N, 2) points to conic q."""
+    p = np.column_stack([np.asarray(points, float).reshape(-1, 2), np.ones(len(points))])
+    qp = p @ q
+    return np.einsum("ij,ij->i", qp, p) / (2 * np.hypot(qp[:, 0], qp[:, 1]))
+
+
+def _chord(q: np.ndarray, line: np.ndarray):
+    """Across-coordinates (lo, hi) where readout line y = ``line`` meets conic q
+    (in (across, line) coordinates); NaN where it misses."""
+    a = q[0, 0]
+    b = 2 * (q[0, 1] * line + q[0, 2])
+    c = q[1, 1] * line ** 2 + 2 * q[1, 2] * line + q[2, 2]
+    disc = b * b - 4 * a * c
+    root = np.sqrt(np.where(disc > 0, disc, np.nan))
+    lo, hi = (-b - root) / (2 * a), (-b + root) / (2 * a)
+    return np.minimum(lo, hi), np.maximum(lo, hi)
+
+
+def _line_extent(q: np.ndarray) -> tuple[float, float]:
+    """(min, max) line coordinate of the ellipse q (in (across, line) coordinates)."""
+    centre, axes, angle = conic_to_ellipse(q)
+    half = np.hypot(axes[0] * np.sin(angle), axes[1] * np.cos(angle))
+    return centre[1] - half, centre[1] + half
+
+
+# ---------------------------------------------------------------- edge points
+
+@dataclass
+class _Region:
+    """A lamp's search box in readout coordinates: a[line - l0, across - c0]."""
+
+    a: np.ndarray          # float32, lines x across
+    l0: int
+    c0: int
+
+
+def _region(gray: np.ndarray, bbox, readout_axis: str, gamma: float) -> _Region:
+    u0, v0, u1, v1 = bbox
+    roi = gray[v0:v1, u0:u1]
+    if gamma != 1.0:
+        lut = (255.0 * (np.arange(256) / 255.0) ** gamma).astype(np.float32)
+        a = lut[roi]
+    else:
+        a = roi.astype(np.float32)
+    if readout_axis == "rows":
+        return _Region(a, v0, u0)
+    return _Region(np.ascontiguousarray(a.T), u0, v0)
+
+
+def _gather(a: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """a[rows[:, None], cols] with columns clipped to the array (cols: (N, k))."""
+    return a[rows[:, None], np.clip(cols, 0, a.shape[1] - 1)]
+
+
+def _crossings(a, rows, guess, level, rising: bool, half_window: int) -> np.ndarray:
+    """Sub-pixel across-position (array index units) where each row's values pass ``level``
+    nearest to ``guess``: rising (dark -> bright, left edge) or falling (right edge)."""
+    base = np.floor(guess).astype(int) - half_window
+    cols = base[:, None] + np.arange(2 * half_window + 2)[None, :]
+    w = _gather(a, rows, cols)
+    lv = level[:, None]
+    hit = (w[:, :-1] < lv) & (w[:, 1:] >= lv) if rising else (w[:, :-1] >= lv) & (w[:, 1:] < lv)
+    dist = np.abs(np.arange(2 * half_window + 1)[None, :] + 0.5 - (guess - base)[:, None])
+    dist = np.where(hit, dist, np.inf)
+    k = np.argmin(dist, axis=1)
+    ok = np.isfinite(dist[np.arange(len(k)), k]) & (cols[:, 0] >= 0) & (cols[:, -1] < a.shape[1])
+    w0 = w[np.arange(len(k)), k]
+    w1 = w[np.arange(len(k)), k + 1]
+    x = base + k + (level - w0) / np.where(w1 != w0, w1 - w0, np.nan)
+    return np.where(ok, x, np.nan)
+
+
+def _side_levels(a, rows, x_edge, inward: int, near=3, far=9):
+    """Mean of a row's pixels ``near``..``far`` px from ``x_edge`` on the side ``inward``
+    (+1: toward larger index)."""
+    offs = np.arange(near, far + 1)
+    cols = np.round(x_edge)[:, None].astype(int) + inward * offs[None, :]
+    return _gather(a, rows, cols).mean(axis=1)
+
+
+@dataclass
+class EdgeStats:
+    lines_lit: int = 0
+    lines_total: int = 0
+    plateau_dn: float = float("nan")
+    background_dn: float = float("nan")
+    saturated_fraction: float = 0.0
+
+
+def _edge_pass(reg: _Region, q_local: np.ndarray | None, centre_local, blob_lines, *,
+               lit_fraction: float, min_contrast_dn: float, cap_fraction: float,
+               half_window: int, stats: EdgeStats, saturation_dn: float = 250.0) -> np.ndarray:
+    """Edge points (N, 2) as (across, line) array indices, from one pass over the region.
+
+    Without ``q_local`` (first pass) every row is searched outward from ``centre_local``;
+    with it, the previous fit predicts where each row's chord ends.
+    """
+    a = reg.a
+    nl, nc = a.shape
+    if q_local is None:
+        lmin, lmax = blob_lines
+        rows = np.arange(max(int(np.ceil(lmin)), 0), min(int(np.floor(lmax)) + 1, nl))
+        c = int(np.clip(round(centre_local[0]), 0, nc - 1))
+        bg = float(np.median(np.concatenate([a[:, :3].ravel(), a[:, -3:].ravel()])))
+        level_row = a[rows, max(c - 3, 0):c + 4].mean(axis=1)
+        h = 0.5 * (bg + level_row)
+        below = a[rows] < h[:, None]
+        idx = np.arange(nc)[None, :]
+        left = np.where(below & (idx < c), idx, -1).max(axis=1)          # last dark px left of c
+        right = np.where(below & (idx > c), idx, nc).min(axis=1)         # first dark px right of c
+        # A lamp cut by the frame border has only one side on some rows: keep either.
+        ok = ((left >= 0) | (right < nc)) & (level_row - bg > min_contrast_dn)
+        guess_l = np.where(left >= 0, left + 0.5, np.nan)
+        guess_r = np.where(right < nc, right - 0.5, np.nan)
+        rows, guess_l, guess_r = rows[ok], guess_l[ok], guess_r[ok]
+        interior = level_row[ok] - bg
+    else:
+        lmin, lmax = _line_extent(q_local)
+        mid, half = 0.5 * (lmin + lmax), 0.5 * (lmax - lmin) * cap_fraction
+        rows = np.arange(max(int(np.ceil(mid - half)), 0), min(int(np.floor(mid + half)) + 1, nl))
+        guess_l, guess_r = _chord(q_local, rows.astype(float))
+        ok = np.isfinite(guess_l) & (guess_r - guess_l > 8)
+        rows, guess_l, guess_r = rows[ok], guess_l[ok], guess_r[ok]
+        # Chord-interior level per row, from a cumulative sum (vectorised over rows).
+        cs = np.concatenate([np.zeros((nl, 1), np.float64), np.cumsum(a, axis=1, dtype=np.float64)], axis=1)
+        lo = np.clip(np.ceil(guess_l + 3).astype(int), 0, nc)
+        hi = np.clip(np.floor(guess_r - 3).astype(int) + 1, 0, nc)
+        n = np.maximum(hi - lo, 1)
+        bg_l = _side_levels(a, rows, guess_l, -1, 4, 10)
+        bg_r = _side_levels(a, rows, guess_r, +1, 4, 10)
+        interior = (cs[rows, hi] - cs[rows, lo]) / n - 0.5 * (bg_l + bg_r)
+    stats.lines_total = len(rows)
+    if len(rows) == 0:
+        return np.empty((0, 2))
+    # Lit rows: within lit_fraction of the brightest rows nearby (the envelope follows the
+    # diffuser falloff and the short chords near the caps).
+    env = maximum_filter1d(interior, size=61, mode="nearest")
+    lit = interior >= lit_fraction * env
+    rows, guess_l, guess_r = rows[lit], guess_l[lit], guess_r[lit]
+    stats.lines_lit = len(rows)
+    pts = []
+    plateaus, bgs = [], []
+    for guess, inward, rising in ((guess_l, +1, True), (guess_r, -1, False)):
+        # the background samples (4..10 px outside) must lie inside the region too
+        have = np.isfinite(guess) & (guess - 10 * inward >= 0) & (guess - 10 * inward <= nc - 1)
+        r, g = rows[have], guess[have]
+        plateau = _side_levels(a, r, g, inward)
+        bgl = _side_levels(a, r, g, -inward, 4, 10)
+        x = _crossings(a, r, g, 0.5 * (plateau + bgl), rising, half_window)
+        good = (plateau - bgl > min_contrast_dn) & np.isfinite(x)
+        pts.append(np.column_stack([x[good], r[good].astype(float)]))
+        plateaus.append(plateau[good])
+        bgs.append(bgl[good])
+    if len(np.concatenate(plateaus)):
+        stats.plateau_dn = float(np.median(np.concatenate(plateaus)))
+        stats.saturated_fraction = float(np.mean(np.concatenate(plateaus) >= saturation_dn))
+        stats.background_dn = float(np.median(np.concatenate(bgs)))
+    return np.concatenate(pts)
+
+
+# ---------------------------------------------------------------- public API
+
+@dataclass
+class EllipseFit:
+    """A lamp outline (pixels, (0, 0) at the centre of the top-left pixel).
+
+    ``conic``: 3x3, ideal (undistorted) pixels, negative inside, unit Frobenius norm.
+    ``centre_px``, ``semi_axes_px`` (major, minor), ``angle_rad`` (major axis from +u toward +v).
+    ``edge_points_px``: (N, 2) undistorted points the fit used.  ``rms_px``: RMS Sampson
+    distance of those points.  ``conic_image``: the same fit in the raw (distorted) image,
+    used to sample the lamp's pixels.  ``saturated``: the plateau next to the edge is
+    clipped, so the half-level and hence the outline are biased outward.
+    """
+
+    conic: np.ndarray
+    centre_px: np.ndarray
+    semi_axes_px: np.ndarray
+    angle_rad: float
+    edge_points_px: np.ndarray
+    rms_px: float
+    conic_image: np.ndarray
+    plateau_dn: float
+    background_dn: float
+    lines_lit: int
+    lines_total: int
+    saturated: bool
+    flags: frozenset = field(default_factory=frozenset)
+
+
+@dataclass
+class RowProfile:
+    """Mean lamp brightness per readout line, for ``decoder.decode_rows``.
+
+    ``profile[k]``: mean DN minus the local background over the lamp's pixels on readout
+    line ``first_line + k`` (inside the fitted outline shrunk by a few pixels);
+    ``weights[k]``: how many pixels that mean has.  Lines are in readout (time) order.
+    """
+
+    profile: np.ndarray
+    weights: np.ndarray
+    first_line: int
+    readout_axis: str
+    background_dn: float
+
+
+def _to_image(points_rc: np.ndarray, reg: _Region, readout_axis: str) -> np.ndarray:
+    """(across, line) region indices -> image (u, v)."""
+    across = points_rc[:, 0] + reg.c0
+    line = points_rc[:, 1] + reg.l0
+    return np.column_stack([across, line]) if readout_axis == "rows" else np.column_stack([line, across])
+
+
+def _conic_from_local(q_local: np.ndarray, reg: _Region, readout_axis: str) -> np.ndarray:
+    """Conic in region (across, line) index coordinates -> conic in image (u, v)."""
+    t_inv = np.array([[1.0, 0, -reg.c0], [0, 1.0, -reg.l0], [0, 0, 1.0]])
+    q = t_inv.T @ q_local @ t_inv
+    q = q if readout_axis == "rows" else _SWAP @ q @ _SWAP
+    return normalise_conic(q)
+
+
+def fit_lamp(gray: np.ndarray, blob, *, readout_axis: str = "rows", K: np.ndarray | None = None,
+             dist=None, gamma: float = 1.0, lit_fraction: float = 0.5,
+             min_contrast_dn: float = 20.0, cap_fraction: float = 0.93,
+             outlier_px: float = 1.0) -> EllipseFit:
+    """Sub-pixel outline of the lamp in ``blob`` on a uint8 grayscale frame.
+
+    ``blob``: a ``detect.Blob``, or anything with ``bbox`` (u0, v0, u1, v1; half-open, must
+    hold the whole lamp plus ~10 px), ``centre_px`` (within a few px) and ``semi_axes_px``.
+
+    ``K``/``dist``: intrinsics and OpenCV distortion (k1 k2 p1 p2 k3); with ``dist`` the edge
+    points are undistorted before the final fit.  ``gamma``: the JPEG's display gamma
+    (DN = 255 x^(1/gamma)), undone before taking half-levels.  ``lit_fraction``: lines
+    dimmer than this share of the nearby brightest lines are skipped.  ``cap_fraction``:
+    lines beyond this share of the half-height are skipped, where the outline runs
+    nearly along the line and a crossing is ill-defined.  ``outlier_px``: points farther
+    than max(outlier_px, 4 x robust sigma) from the first fit are dropped.
+    Raises FitError if too few points remain.
+    """
+    if readout_axis not in ("rows", "columns"):
+        raise ValueError(f"readout_axis must be 'rows' or 'columns', got {readout_axis!r}")
+    if dist is not None and K is None:
+        raise ValueError("undistorting edge points needs K (a focal length)")
+    reg = _region(gray, blob.bbox, readout_axis, gamma)
+    cu, cv = blob.centre_px
+    if readout_axis == "rows":
+        centre_local = (cu - reg.c0, cv - reg.l0)
+    else:
+        centre_local = (cv - reg.c0, cu - reg.l0)
+    half = max(blob.semi_axes_px) * 1.1
+    stats = EdgeStats()
+    # 250 DN in the JPEG, in the linearised units the region is in
+    saturation = 255.0 * (250.0 / 255.0) ** gamma
+    opts = dict(lit_fraction=lit_fraction, min_contrast_dn=min_contrast_dn,
+                cap_fraction=cap_fraction, stats=stats, saturation_dn=saturation)
+    pts = _edge_pass(reg, None, centre_local, (centre_local[1] - half, centre_local[1] + half),
+                     half_window=3, **opts)
+    pts = pts[np.all(np.isfinite(pts), axis=1)]
+    q = fit_ellipse_direct(pts)
+    for _ in range(2):                  # re-predict the chords from the fit, then clean up
+        pts = _edge_pass(reg, q, None, None, half_window=3, **opts)
+        q = fit_ellipse_direct(pts)
+        r = sampson_distance(q, pts)
+        sigma = 1.4826 * np.median(np.abs(r - np.median(r)))
+        keep = np.abs(r) <= max(outlier_px, 4 * sigma)
+        pts = pts[keep]
+        q = fit_ellipse_direct(pts)
+    q_image = _conic_from_local(q, reg, readout_axis)
+    pts_img = _to_image(pts, reg, readout_axis)
+    if dist is not None:
+        crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-10)
+        pts_ideal = cv2.undistortPointsIter(pts_img.reshape(-1, 1, 2), K, np.asarray(dist, float),
+                                            None, K, crit).reshape(-1, 2)
+        q_ideal = fit_ellipse_direct(pts_ideal)
+    else:
+        pts_ideal, q_ideal = pts_img, q_image
+    centre, axes, angle = conic_to_ellipse(q_ideal)
+    rms = float(np.sqrt(np.mean(sampson_distance(q_ideal, pts_ideal) ** 2)))
+    flags = set()
+    # Clipped plateaus put the half-level too low and blooming widens the lamp: the
+    # outline comes out too large (about +0.3 px at 1.5x full scale in simulation).
+    saturated = stats.saturated_fraction > 0.1
+    if saturated:
+        flags.add("saturated")
+    if getattr(blob, "partial", False):
+        flags.add("partial")
+    return EllipseFit(conic=q_ideal, centre_px=centre, semi_axes_px=axes, angle_rad=angle,
+                      edge_points_px=pts_ideal, rms_px=rms, conic_image=q_image,
+                      plateau_dn=stats.plateau_dn, background_dn=stats.background_dn,
+                      lines_lit=stats.lines_lit, lines_total=stats.lines_total,
+                      saturated=saturated, flags=frozenset(flags))
+
+
+def row_profile(gray: np.ndarray, fit: EllipseFit, *, readout_axis: str = "rows",
+                shrink_px: float = 3.0, gamma: float = 1.0,
+                background_dn: float | None = None) -> RowProfile:
+    """Per-readout-line mean brightness inside ``fit``'s outline (shrunk by ``shrink_px``).
+
+    Uses ``fit.conic_image`` (raw image coordinates), so it works with distortion.
+    The background (``fit.background_dn`` unless given) is subtracted.  Lines whose
+    shrunk chord holds no pixel centre (the very caps) are left out at both ends.
+    """
+    height, width = gray.shape
+    centre, axes, angle = conic_to_ellipse(fit.conic_image)
+    shrunk = np.maximum(axes - shrink_px, 1.0)
+    q = ellipse_to_conic(centre, shrunk, angle)
+    q_rc = q if readout_axis == "rows" else _SWAP @ q @ _SWAP
+    lo_line, hi_line = _line_extent(q_rc)
+    n_lines = height if readout_axis == "rows" else width
+    lines = np.arange(max(int(np.ceil(lo_line)), 0), min(int(np.floor(hi_line)) + 1, n_lines))
+    lo, hi = _chord(q_rc, lines.astype(float))
+    n_across = width if readout_axis == "rows" else height
+    c_lo = np.clip(np.ceil(np.nan_to_num(lo, nan=0.0)).astype(int), 0, n_across)
+    c_hi = np.clip(np.floor(np.nan_to_num(hi, nan=-1.0)).astype(int) + 1, 0, n_across)
+    valid = np.isfinite(lo) & (c_hi > c_lo)
+    if not np.any(valid):
+        raise FitError("the lamp's outline holds no pixels")
+    first, last = np.flatnonzero(valid)[[0, -1]]
+    lines, c_lo, c_hi = lines[first:last + 1], c_lo[first:last + 1], c_hi[first:last + 1]
+    a0, a1 = int(c_lo.min()), int(c_hi.max())
+    if readout_axis == "rows":
+        block = gray[lines[0]:lines[-1] + 1, a0:a1]
+    else:
+        block = gray[a0:a1, lines[0]:lines[-1] + 1].T
+    block = block.astype(np.float64)
+    if gamma != 1.0:
+        block = 255.0 * (block / 255.0) ** gamma
+    cs = np.concatenate([np.zeros((len(lines), 1)), np.cumsum(block, axis=1)], axis=1)
+    k = np.arange(len(lines))
+    n = np.maximum(c_hi - c_lo, 0)
+    sums = cs[k, np.clip(c_hi - a0, 0, a1 - a0)] - cs[k, np.clip(c_lo - a0, 0, a1 - a0)]
+    bg = fit.background_dn if background_dn is None else background_dn
+    prof = np.where(n > 0, sums / np.maximum(n, 1), 0.0) - (bg if np.isfinite(bg) else 0.0)
+    return RowProfile(profile=np.where(n > 0, prof, 0.0), weights=n.astype(float),
+                      first_line=int(lines[0]), readout_axis=readout_axis,
+                      background_dn=float(bg))

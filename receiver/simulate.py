@@ -1,0 +1,506 @@
+"""Synthetic phone photos of blinking ceiling lamps, with exact ground truth.
+
+What a frame is made of, in the order the light goes through it:
+
+1. each lamp is the exact perspective image of a disc (``conic.circle_conic``),
+   rendered as area coverage (supersampled only in a band around the outline),
+   times a diffuser falloff toward its rim;
+2. optics: a Gaussian PSF (lens blur plus the diffuser's soft edge) and a faint,
+   wide veiling glare around each lamp;
+3. the rolling shutter: every readout line of a lamp is scaled by the fraction of
+   that line's exposure during which the LED was on
+   (``rolling_shutter.row_on_fraction`` of ``protocol.waveform_edges``), with an
+   independent random clock phase per lamp.  The PSF comes before this step because
+   a row integrates the already blurred image, which is why stripes stay sharp
+   along the readout axis;
+4. the rest of the scene: ambient ceiling light with a gradient, and clutter that is
+   bright but not a lamp (a window with panes, a specular streak);
+5. the sensor and ISP: blooming (charge above full scale spills to neighbours), shot and
+   read noise, optional sharpening, clipping to 8 bits, an optional display gamma;
+6. JPEG encoding.
+
+Lens distortion (the profile's k1 k2 p1 p2 k3) moves the lamps: every (sub)sample of a
+lamp is mapped to its ideal position before the inside test, so the rendered outline is
+the distorted image of the circle while the truth keeps the ideal conic.  Clutter is
+drawn undistorted (it has no ground truth to keep consistent).
+
+Intensities are linear, 1.0 = full scale (255 DN).  Pixel (u, v) has (0, 0) at the
+centre of the top-left pixel.  All per-lamp work happens inside the lamp's bounding
+box; a 4032x3024 frame takes 0.3-1 s on a shared 2-core VM, mostly the full-frame noise.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from . import protocol
+from .attitude import euler_from_rotation, rotation_from_euler
+from .camera import CameraProfile, profile_to_dict
+from .conic import circle_conic, conic_to_ellipse
+from .rolling_shutter import row_on_fraction
+
+LAMP_RADIUS_M = 0.0875          # the Ø175 mm fixture
+DOWN = np.array([0.0, 0.0, -1.0])
+TRUTH_VERSION = 1
+
+
+@dataclass(frozen=True)
+class SimLamp:
+    """A lamp to render: ``lamp_id`` 0..255 or None (unprovisioned, idle pattern),
+    ``centre_m`` world position of the disc centre (m), ``radius_m`` (m)."""
+
+    lamp_id: int | None
+    centre_m: tuple[float, float, float]
+    radius_m: float = LAMP_RADIUS_M
+
+
+@dataclass(frozen=True)
+class Clutter:
+    """Something bright that is not a lamp.
+
+    ``kind``: "window" (a rotated rectangle split into panes by dark bars) or
+    "streak" (a thin, elongated specular reflection).  ``centre_px`` (u, v),
+    ``size_px`` (full width, full height before rotation), ``angle_rad`` from +u
+    toward +v, ``level`` linear brightness (1.0 = full scale; above 1 saturates).
+    """
+
+    kind: str
+    centre_px: tuple[float, float]
+    size_px: tuple[float, float]
+    angle_rad: float = 0.0
+    level: float = 0.9
+
+
+@dataclass(frozen=True)
+class RenderOptions:
+    """Knobs of the image model (linear units: 1.0 = full scale = 255 DN).
+
+    lamp_level: brightness of a lamp's centre while its LED is on.
+    falloff: relative brightness drop from the centre to the rim (diffuser).
+    psf_sigma_px: lens blur; edge_softness_px: extra blur of the diffuser's rim.
+    glare_fraction / glare_sigma_px: veiling glare, a wide faint halo.
+    bloom_fraction / bloom_sigma_px: share of the charge above full scale that spills.
+    ambient / ambient_gradient: ceiling background level and its relative tilt across the frame.
+    full_well_e / read_noise_e: electrons at full scale and read noise (shot noise follows).
+    gamma: output encoding DN = 255 * x**(1/gamma); 1.0 keeps the JPEG linear.
+    supersample: sub-samples per pixel side in the band around each outline.
+    clutter: add the default random clutter when no explicit list is given.
+    """
+
+    lamp_level: float = 0.78
+    falloff: float = 0.12
+    psf_sigma_px: float = 0.9
+    edge_softness_px: float = 0.4
+    glare_fraction: float = 0.01
+    glare_sigma_px: float = 12.0
+    bloom_fraction: float = 0.3
+    bloom_sigma_px: float = 2.0
+    ambient: float = 0.07
+    ambient_gradient: float = 0.3
+    full_well_e: float = 6000.0
+    read_noise_e: float = 3.0
+    gamma: float = 1.0
+    sharpen: float = 0.0
+    sharpen_sigma_px: float = 1.5
+    clock_error: float = 0.0
+    supersample: int = 12
+    jpeg_quality: int = 90
+    clutter: bool = True
+
+
+def as_sim_lamps(lamps) -> list[SimLamp]:
+    """Accept SimLamp, ``lampdb.Lamp`` (``id``, ``position_m``, ``radius_m``), dicts with
+    those keys (or ``centre_m``), or tuples ``(id, (x, y, z)[, radius_m])``."""
+    out = []
+    for lamp in lamps:
+        if isinstance(lamp, SimLamp):
+            out.append(lamp)
+        elif isinstance(lamp, dict):
+            centre = lamp.get("centre_m", lamp.get("position_m"))
+            if centre is None:
+                raise ValueError(f"lamp {lamp!r} has no centre_m/position_m")
+            out.append(SimLamp(lamp.get("id", lamp.get("lamp_id")), tuple(map(float, centre)),
+                               float(lamp.get("radius_m", LAMP_RADIUS_M))))
+        elif hasattr(lamp, "position_m"):
+            out.append(SimLamp(int(lamp.id), tuple(map(float, lamp.position_m)), float(lamp.radius_m)))
+        else:
+            lamp_id, centre, *rest = lamp
+            out.append(SimLamp(lamp_id, tuple(map(float, centre)), float(rest[0]) if rest else LAMP_RADIUS_M))
+    for lamp in out:
+        if lamp.lamp_id is not None and not 0 <= lamp.lamp_id < protocol.N_IDS:
+            raise ValueError(f"lamp ID must be 0..{protocol.N_IDS - 1} or None, got {lamp.lamp_id}")
+        if len(lamp.centre_m) != 3 or not lamp.radius_m > 0:
+            raise ValueError(f"bad lamp geometry: {lamp!r}")
+    return out
+
+
+# ---------------------------------------------------------------- geometry helpers
+
+def distort_points(pts_px: np.ndarray, K: np.ndarray, dist) -> np.ndarray:
+    """Ideal (undistorted) pixels -> distorted pixels with OpenCV's model. (N, 2)."""
+    pts = np.asarray(pts_px, dtype=float).reshape(-1, 2)
+    if dist is None:
+        return pts
+    xn = np.column_stack([(pts[:, 0] - K[0, 2]) / K[0, 0], (pts[:, 1] - K[1, 2]) / K[1, 1],
+                          np.ones(len(pts))])
+    out, _ = cv2.projectPoints(xn, np.zeros(3), np.zeros(3), K, np.asarray(dist, dtype=float))
+    return out.reshape(-1, 2)
+
+
+def undistort_points(pts_px: np.ndarray, K: np.ndarray, dist) -> np.ndarray:
+    """Distorted pixels -> ideal pixels (inverse of :func:`distort_points`). (N, 2)."""
+    pts = np.asarray(pts_px, dtype=float).reshape(-1, 2)
+    if dist is None:
+        return pts
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-10)
+    out = cv2.undistortPointsIter(pts.reshape(-1, 1, 2), K, np.asarray(dist, dtype=float),
+                                  None, K, crit)
+    return out.reshape(-1, 2)
+
+
+def ellipse_points(q: np.ndarray, n: int = 720) -> np.ndarray:
+    """``n`` points (N, 2) on the ellipse of conic ``q``, pixels."""
+    centre, axes, angle = conic_to_ellipse(q)
+    t = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    c, s = np.cos(angle), np.sin(angle)
+    x, y = axes[0] * np.cos(t), axes[1] * np.sin(t)
+    return np.column_stack([centre[0] + c * x - s * y, centre[1] + s * x + c * y])
+
+
+def _signed_conic(q: np.ndarray) -> np.ndarray:
+    """``q`` scaled so that it is -1 at the ellipse centre (negative inside, 0 on the outline)."""
+    centre, _, _ = conic_to_ellipse(q)
+    p = np.array([centre[0], centre[1], 1.0])
+    return q / -(p @ q @ p)
+
+
+def _conic_value(qs: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    return (qs[0, 0] * u * u + 2 * qs[0, 1] * u * v + qs[1, 1] * v * v
+            + 2 * qs[0, 2] * u + 2 * qs[1, 2] * v + qs[2, 2])
+
+
+def disc_coverage(qs: np.ndarray, u0: int, v0: int, w: int, h: int, K=None, dist=None,
+                  supersample: int = 12) -> tuple[np.ndarray, np.ndarray]:
+    """Area coverage (h, w) of the ellipse ``qs`` (from ``_signed_conic``) over the pixels
+    u0..u0+w-1, v0..v0+h-1, plus rho^2 = 1 + qs(p) (0 at the centre, 1 on the rim).
+
+    With ``dist``, the output pixels are distorted ones: each (sub)sample is mapped to
+    its ideal position before the inside test.
+    """
+    vv, uu = np.mgrid[v0:v0 + h, u0:u0 + w].astype(float)
+    if dist is not None:
+        ideal = undistort_points(np.column_stack([uu.ravel(), vv.ravel()]), K, dist)
+        iu, iv = ideal[:, 0].reshape(h, w), ideal[:, 1].reshape(h, w)
+    else:
+        iu, iv = uu, vv
+    f = _conic_value(qs, iu, iv)
+    gu = 2 * (qs[0, 0] * iu + qs[0, 1] * iv + qs[0, 2])
+    gv = 2 * (qs[0, 1] * iu + qs[1, 1] * iv + qs[1, 2])
+    dist_px = f / np.maximum(np.hypot(gu, gv), 1e-12)      # first-order signed distance
+    cover = (f < 0).astype(np.float32)
+    # Half a pixel diagonal is 0.71 px; 1.2 px leaves room for distortion and curvature.
+    band = np.abs(dist_px) < 1.2
+    if np.any(band):
+        s = supersample
+        off = (np.arange(s) + 0.5) / s - 0.5
+        ou, ov = np.meshgrid(off, off)
+        bu = uu[band][:, None] + ou.ravel()[None, :]
+        bv = vv[band][:, None] + ov.ravel()[None, :]
+        if dist is not None:
+            ideal = undistort_points(np.column_stack([bu.ravel(), bv.ravel()]), K, dist)
+            bu, bv = ideal[:, 0].reshape(bu.shape), ideal[:, 1].reshape(bv.shape)
+        cover[band] = (_conic_value(qs, bu, bv) < 0).mean(axis=1)
+    rho2 = np.clip(1.0 + f, 0.0, 1.0).astype(np.float32)
+    return cover, rho2
+
+
+def lamp_geometry(lamp: SimLamp, K: np.ndarray, position_m, R_world_from_camera) -> dict | None:
+    """Camera-frame centre/normal and the exact image conic of one lamp, or None if the
+    camera cannot see its face (behind the camera, seen edge-on or from above)."""
+    R = np.asarray(R_world_from_camera, dtype=float)
+    c_cam = R.T @ (np.asarray(lamp.centre_m, dtype=float) - np.asarray(position_m, dtype=float))
+    n_cam = R.T @ DOWN
+    if c_cam[2] <= 0 or n_cam @ c_cam >= 0:       # behind the camera, or its back faces us
+        return None
+    q = circle_conic(c_cam, n_cam, lamp.radius_m, K)
+    try:
+        centre, axes, angle = conic_to_ellipse(q)
+    except ValueError:                            # the disc crosses the vanishing line
+        return None
+    x = K @ c_cam
+    return {"c_cam": c_cam, "n_cam": n_cam, "conic": q, "centre": centre, "axes": axes,
+            "angle": angle, "projected_centre": x[:2] / x[2]}
+
+
+# ---------------------------------------------------------------- scene layers
+
+def _clip_box(u0, v0, u1, v1, width, height):
+    """Clip a half-open box [u0, u1) x [v0, v1) to the image; None if empty."""
+    u0, v0 = max(int(u0), 0), max(int(v0), 0)
+    u1, v1 = min(int(u1), width), min(int(v1), height)
+    return None if u0 >= u1 or v0 >= v1 else (u0, v0, u1, v1)
+
+
+def _line_fractions(lamp_id, t0_s: float, first_line: int, n_lines: int,
+                    profile: CameraProfile, chip_s: float = protocol.CHIP_S) -> np.ndarray:
+    """On-fraction of readout lines first_line..first_line+n_lines-1 of this lamp."""
+    t_start = t0_s + first_line * profile.row_time_s
+    t_end = t_start + n_lines * profile.row_time_s + profile.exposure_s
+    times, levels = protocol.waveform_edges(lamp_id, t_end + 2 * protocol.FRAME_S, chip_s)
+    return row_on_fraction(times, levels, t_start, profile.row_time_s, profile.exposure_s, n_lines)
+
+
+def _render_lamp(sig: np.ndarray, geom: dict, lamp: SimLamp, t0_s: float, profile: CameraProfile,
+                 K: np.ndarray, opts: RenderOptions, chip_s: float = protocol.CHIP_S) -> dict:
+    """Add one lamp into ``sig`` (linear, H x W) and return its ground-truth record."""
+    height, width = sig.shape
+    dist = profile.dist_coeffs()
+    outline = distort_points(ellipse_points(geom["conic"]), K, dist)
+    lo, hi = outline.min(axis=0), outline.max(axis=0)
+    in_frame = bool(lo[0] >= -0.5 and lo[1] >= -0.5 and hi[0] <= width - 0.5 and hi[1] <= height - 0.5)
+    sigma = float(np.hypot(opts.psf_sigma_px, opts.edge_softness_px))
+    pad = int(np.ceil(max(4 * sigma, 3 * opts.glare_sigma_px if opts.glare_fraction > 0 else 0))) + 2
+    box = _clip_box(np.floor(lo[0]) - pad, np.floor(lo[1]) - pad, np.ceil(hi[0]) + pad + 1,
+                    np.ceil(hi[1]) + pad + 1, width, height)
+    record = {"id": lamp.lamp_id, "centre_m": list(map(float, lamp.centre_m)), "radius_m": lamp.radius_m,
+              "t0_s": float(t0_s), "chip_s": float(chip_s), "conic_px": geom["conic"].tolist(),
+              "ellipse": {"centre_px": geom["centre"].tolist(), "semi_axes_px": geom["axes"].tolist(),
+                          "angle_rad": float(geom["angle"])},
+              "projected_centre_px": geom["projected_centre"].tolist(),
+              "centre_cam_m": geom["c_cam"].tolist(), "normal_cam": geom["n_cam"].tolist(),
+              "outline_bbox_px": [float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])],
+              "in_frame": "full" if in_frame else ("partial" if box is not None else "outside")}
+    if box is None:
+        return record
+    u0, v0, u1, v1 = box
+    qs = _signed_conic(geom["conic"])
+    cover, rho2 = disc_coverage(qs, u0, v0, u1 - u0, v1 - v0, K, dist, opts.supersample)
+    radiance = cover * (1.0 - opts.falloff * rho2) * np.float32(opts.lamp_level)
+    img = cv2.GaussianBlur(radiance, (0, 0), sigma, borderType=cv2.BORDER_CONSTANT)
+    if opts.glare_fraction > 0:
+        img += opts.glare_fraction * cv2.GaussianBlur(radiance, (0, 0), opts.glare_sigma_px,
+                                                      borderType=cv2.BORDER_CONSTANT)
+    if profile.readout_axis == "rows":
+        frac = _line_fractions(lamp.lamp_id, t0_s, v0, v1 - v0, profile, chip_s)
+        img *= frac.astype(np.float32)[:, None]
+    else:
+        frac = _line_fractions(lamp.lamp_id, t0_s, u0, u1 - u0, profile, chip_s)
+        img *= frac.astype(np.float32)[None, :]
+    sig[v0:v1, u0:u1] += img
+    record["render_box_px"] = [u0, v0, u1, v1]
+    return record
+
+
+def _random_clutter(rng: np.random.Generator, width: int, height: int, avoid: list) -> list[Clutter]:
+    """A window and a streak at random places that do not overlap the lamps' boxes."""
+    out = []
+    scale = min(width, height)
+    for kind in ("window", "streak"):
+        for _ in range(200):
+            if kind == "window":
+                size = (rng.uniform(0.18, 0.3) * scale, rng.uniform(0.12, 0.2) * scale)
+                level = rng.uniform(0.8, 1.3)
+            else:
+                size = (rng.uniform(0.2, 0.35) * scale, rng.uniform(0.012, 0.025) * scale)
+                level = rng.uniform(0.4, 0.8)
+            angle = rng.uniform(-0.4, 0.4)
+            r = 0.5 * np.hypot(*size) + 20
+            cu, cv_ = rng.uniform(r, width - r), rng.uniform(r, height - r)
+            box = (cu - r, cv_ - r, cu + r, cv_ + r)
+            if all(box[2] < a[0] or box[0] > a[2] or box[3] < a[1] or box[1] > a[3] for a in avoid):
+                out.append(Clutter(kind, (float(cu), float(cv_)), (float(size[0]), float(size[1])),
+                                   float(angle), float(level)))
+                avoid = avoid + [box]
+                break
+    return out
+
+
+def _render_clutter(sig: np.ndarray, item: Clutter, opts: RenderOptions) -> None:
+    """Add one clutter item into ``sig``; drawn with OpenCV at 1/16 px and blurred."""
+    height, width = sig.shape
+    w, h = item.size_px
+    r = 0.5 * np.hypot(w, h) + 4 * opts.psf_sigma_px + 4
+    box = _clip_box(item.centre_px[0] - r, item.centre_px[1] - r, item.centre_px[0] + r + 1,
+                    item.centre_px[1] + r + 1, width, height)
+    if box is None:
+        return
+    u0, v0, u1, v1 = box
+    mask = np.zeros((v1 - v0, u1 - u0), np.uint8)
+    shift = 4
+    c, s = np.cos(item.angle_rad), np.sin(item.angle_rad)
+
+    def poly(x0, y0, x1, y1):       # a rotated rectangle in item coordinates -> fixed-point pixels
+        pts = np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]], float)
+        uv = np.column_stack([item.centre_px[0] - u0 + c * pts[:, 0] - s * pts[:, 1],
+                              item.centre_px[1] - v0 + s * pts[:, 0] + c * pts[:, 1]])
+        return np.round(uv * (1 << shift)).astype(np.int32)
+
+    if item.kind == "window":
+        bar = 0.06 * min(w, h)      # mullions split the window into 2 x 2 panes
+        pw, ph = (w - 3 * bar) / 2, (h - 3 * bar) / 2
+        polys = [poly(-w / 2 + bar + i * (pw + bar), -h / 2 + bar + j * (ph + bar),
+                      -w / 2 + bar + i * (pw + bar) + pw, -h / 2 + bar + j * (ph + bar) + ph)
+                 for i in range(2) for j in range(2)]
+        cv2.fillPoly(mask, polys, 255, cv2.LINE_AA, shift)
+    elif item.kind == "streak":
+        centre = (int(round((item.centre_px[0] - u0) * (1 << shift))),
+                  int(round((item.centre_px[1] - v0) * (1 << shift))))
+        axes = (int(round(w / 2 * (1 << shift))), int(round(h / 2 * (1 << shift))))
+        cv2.ellipse(mask, centre, axes, np.degrees(item.angle_rad), 0, 360, 255, -1, cv2.LINE_AA, shift)
+    else:
+        raise ValueError(f"unknown clutter kind {item.kind!r}")
+    layer = mask.astype(np.float32) * np.float32(item.level / 255.0)
+    blur = opts.psf_sigma_px * (4.0 if item.kind == "streak" else 1.0)   # reflections are soft
+    sig[v0:v1, u0:u1] += cv2.GaussianBlur(layer, (0, 0), blur)
+
+
+def _ambient(width: int, height: int, opts: RenderOptions, rng: np.random.Generator) -> np.ndarray:
+    """Ceiling background: a level with a random linear gradient and a mild vignette."""
+    ang = rng.uniform(0, 2 * np.pi)
+    x = (np.arange(width, dtype=np.float32) - width / 2) / max(width, height)
+    y = (np.arange(height, dtype=np.float32) - height / 2) / max(width, height)
+    g = np.float32(opts.ambient_gradient)
+    col = 1 + g * np.cos(ang) * x - 0.5 * x * x
+    row = g * np.sin(ang) * y - 0.5 * y * y
+    out = row.astype(np.float32)[:, None] + col.astype(np.float32)[None, :]
+    out *= np.float32(opts.ambient)
+    return out
+
+
+def _sensor(sig: np.ndarray, opts: RenderOptions, rng: np.random.Generator) -> np.ndarray:
+    """Blooming, shot and read noise, clipping and 8-bit quantisation (in place on ``sig``)."""
+    if opts.bloom_fraction > 0:
+        excess = np.maximum(sig - np.float32(1.0), np.float32(0.0))
+        if np.any(excess):
+            # Spilled charge spreads a few pixels; the clipped core keeps the rest.
+            spill = cv2.GaussianBlur(excess, (0, 0), opts.bloom_sigma_px)
+            spill *= np.float32(opts.bloom_fraction)
+            sig += spill
+    # Shot + read noise, sigma = sqrt(electrons + read^2) / full_well.  This is the one
+    # full-frame step that costs, so it runs in place with OpenCV's (seeded) generator,
+    # about 5x faster than numpy's for 12 MP.
+    var = np.maximum(sig, np.float32(0))
+    var *= np.float32(1.0 / opts.full_well_e)
+    var += np.float32((opts.read_noise_e / opts.full_well_e) ** 2)
+    cv2.sqrt(var, dst=var)
+    noise = np.empty_like(sig)
+    cv2.setRNGSeed(int(rng.integers(0, 2**31 - 1)))
+    cv2.randn(noise, 0.0, 1.0)
+    noise *= var
+    sig += noise
+    if opts.sharpen > 0:
+        # The ISP sharpens the (noisy) raw image before encoding: an unsharp mask.
+        blurred = cv2.GaussianBlur(sig, (0, 0), opts.sharpen_sigma_px)
+        sig *= np.float32(1 + opts.sharpen)
+        blurred *= np.float32(opts.sharpen)
+        sig -= blurred
+    np.clip(sig, np.float32(0), np.float32(1), out=sig)
+    if opts.gamma != 1.0:
+        np.power(sig, np.float32(1.0 / opts.gamma), out=sig)
+    sig *= np.float32(255)
+    sig += np.float32(0.5)
+    return sig.astype(np.uint8)
+
+
+# ---------------------------------------------------------------- public API
+
+def render(lamps, profile: CameraProfile, focal_px: float, position_m, R_world_from_camera=None, *,
+           pitch: float = 0.0, roll: float = 0.0, azimuth: float = 0.0, seed: int = 0,
+           options: RenderOptions | None = None, clutter: list[Clutter] | None = None,
+           t0_s: list[float] | None = None) -> tuple[np.ndarray, dict]:
+    """Render one grayscale frame; returns (uint8 H x W image, ground-truth dict).
+
+    ``lamps``: see :func:`as_sim_lamps`.  ``position_m``: optical centre in the world (m).
+    Orientation: ``R_world_from_camera`` or, if None, (``pitch``, ``roll``, ``azimuth``) in rad
+    as in docs/conventions.md.  ``clutter``: explicit items, or None for random ones when
+    ``options.clutter``.  ``t0_s``: per lamp, the lamp-clock time (s, from the start of one
+    of its frames) at which readout line 0 starts exposing; random in [0, 1.5 ms) if None.
+    The conics in the truth are the *ideal* (undistorted) image conics in pixels.
+    """
+    opts = options or RenderOptions()
+    rng = np.random.default_rng(seed)
+    lamps = as_sim_lamps(lamps)
+    if R_world_from_camera is None:
+        R = rotation_from_euler(pitch, roll, azimuth)
+    else:
+        R = np.asarray(R_world_from_camera, dtype=float)
+        if not np.allclose(R @ R.T, np.eye(3), atol=1e-9) or np.linalg.det(R) < 0:
+            raise ValueError("R_world_from_camera must be a rotation matrix")
+    position_m = np.asarray(position_m, dtype=float)
+    K = profile.K(focal_px)
+    width, height = profile.width, profile.height
+    if t0_s is None:
+        t0_s = rng.uniform(0, protocol.FRAME_S, len(lamps))
+    elif len(t0_s) != len(lamps):
+        raise ValueError("t0_s needs one value per lamp")
+
+    chips = protocol.CHIP_S * (1 + rng.uniform(-opts.clock_error, opts.clock_error, len(lamps)))
+    sig = _ambient(width, height, opts, rng)
+    records, avoid = [], []
+    for lamp, t0, chip_s in zip(lamps, t0_s, chips):
+        geom = lamp_geometry(lamp, K, position_m, R)
+        if geom is None:
+            records.append({"id": lamp.lamp_id, "centre_m": list(map(float, lamp.centre_m)),
+                            "radius_m": lamp.radius_m, "t0_s": float(t0), "in_frame": "not_visible"})
+            continue
+        rec = _render_lamp(sig, geom, lamp, float(t0), profile, K, opts, float(chip_s))
+        records.append(rec)
+        avoid.append(rec["outline_bbox_px"])
+    if clutter is None:
+        clutter = _random_clutter(rng, width, height, avoid) if opts.clutter else []
+    for item in clutter:
+        _render_clutter(sig, item, opts)
+    image = _sensor(sig, opts, rng)
+
+    truth = {
+        "version": TRUTH_VERSION,
+        "width": width, "height": height,
+        "profile": profile_to_dict(profile),
+        "focal_px": float(focal_px), "K": K.tolist(),
+        "distortion": None if profile.distortion is None else list(profile.distortion),
+        "camera": {"position_m": position_m.tolist(), "R_world_from_camera": R.tolist(),
+                   "pitch_roll_azimuth_rad": euler_from_rotation(R).tolist()},
+        "seed": int(seed), "options": asdict(opts),
+        "lamps": records,
+        "clutter": [asdict(c) for c in clutter],
+    }
+    return image, truth
+
+
+def truth_path_for(image_path: str | Path) -> Path:
+    """Where the ground truth of ``image_path`` goes: ``<stem>.truth.json`` beside it."""
+    p = Path(image_path)
+    return p.with_name(p.stem + ".truth.json")
+
+
+def write_frame(image_path: str | Path, image: np.ndarray, truth: dict, quality: int = 90) -> Path:
+    """Write ``image`` as JPEG (or any format cv2 knows by the suffix) and its truth JSON."""
+    image_path = Path(image_path)
+    params = [cv2.IMWRITE_JPEG_QUALITY, int(quality)] if image_path.suffix.lower() in (".jpg", ".jpeg") else []
+    if not cv2.imwrite(str(image_path), image, params):
+        raise OSError(f"could not write image {image_path}")
+    truth = dict(truth, image=image_path.name, jpeg_quality=int(quality))
+    tp = truth_path_for(image_path)
+    tp.write_text(json.dumps(truth, indent=1) + "\n")
+    return tp
+
+
+def simulate_to_files(image_path: str | Path, lamps, profile: CameraProfile, focal_px: float,
+                      position_m, R_world_from_camera=None, **kwargs) -> dict:
+    """:func:`render` then :func:`write_frame`; returns the truth dict (as written)."""
+    image, truth = render(lamps, profile, focal_px, position_m, R_world_from_camera, **kwargs)
+    opts = kwargs.get("options") or RenderOptions()
+    tp = write_frame(image_path, image, truth, opts.jpeg_quality)
+    return json.loads(tp.read_text())
+
+
+def load_truth(path: str | Path) -> dict:
+    """Read a ground-truth JSON (give the image path or the .truth.json path)."""
+    p = Path(path)
+    if not p.name.endswith(".truth.json"):
+        p = truth_path_for(p)
+    return json.loads(p.read_text())
