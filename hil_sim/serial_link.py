@@ -1,0 +1,124 @@
+"""A minimal client of the lamp's serial protocol (docs/protocol.md §2), for the harness's
+own tests and tools.  Provisioning proper is tools/provision.py; this module exists so the
+simulator can be checked without depending on it.
+
+Lines are ``$BODY*CCCC\\n`` with CCCC = CRC-16/XMODEM of BODY (``binascii.crc_hqx(BODY, 0)``)
+as 4 uppercase hex digits.
+"""
+from __future__ import annotations
+
+import binascii
+import time
+
+import serial
+
+
+class ProtocolError(ValueError):
+    """A line from the lamp is not ``$BODY*CCCC`` with a matching CRC."""
+
+
+def frame(body: str | bytes) -> bytes:
+    """``'GETID'`` -> ``b'$GETID*XXXX\\n'``."""
+    raw = body.encode("ascii") if isinstance(body, str) else body
+    return b"$" + raw + b"*" + b"%04X" % binascii.crc_hqx(raw, 0) + b"\n"
+
+
+def parse(line: bytes) -> str:
+    """The BODY of one received line (with or without ``\\r\\n``); ProtocolError if bad."""
+    text = line.rstrip(b"\r\n")
+    if not text.startswith(b"$") or len(text) < 6 or text[-5:-4] != b"*":
+        raise ProtocolError(f"not a $BODY*CCCC line: {line!r}")
+    body, crc = text[1:-5], text[-4:]
+    try:
+        want = int(crc, 16)
+    except ValueError:
+        raise ProtocolError(f"CRC is not hex: {line!r}") from None
+    if binascii.crc_hqx(body, 0) != want:
+        raise ProtocolError(f"CRC mismatch: {line!r}")
+    return body.decode("ascii")
+
+
+def fields(body: str) -> dict[str, str]:
+    """``'READY,fw=1.0.0,proto=1,id=17'`` -> ``{'': 'READY', 'fw': '1.0.0', 'proto': '1', 'id': '17'}``."""
+    word, *items = body.split(",")
+    out = {"": word}
+    for item in items:
+        key, _, value = item.partition("=")
+        out[key] = value
+    return out
+
+
+class LampLink:
+    """One serial session (``url``: a device or ``socket://127.0.0.1:PORT``)."""
+
+    def __init__(self, url: str, timeout: float = 3.0):
+        self.timeout = timeout
+        self.port = serial.serial_for_url(url, baudrate=115200, timeout=0.05)
+        self._buf = b""
+        self.received: list[bytes] = []     # every complete line read, in order
+
+    def close(self) -> None:
+        self.port.close()
+
+    def __enter__(self) -> "LampLink":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def write(self, data: bytes) -> None:
+        self.port.write(data)
+
+    def read_line(self, timeout: float | None = None) -> bytes | None:
+        """The next complete line (with its ``\\n``), or None after ``timeout`` seconds."""
+        deadline = time.monotonic() + (self.timeout if timeout is None else timeout)
+        while b"\n" not in self._buf:
+            if time.monotonic() >= deadline:
+                return None
+            self._buf += self.port.read(256)
+        line, _, self._buf = self._buf.partition(b"\n")
+        line += b"\n"
+        self.received.append(line)
+        return line
+
+    def wait_for(self, word: str, timeout: float | None = None) -> str:
+        """Skip lines until one whose body starts with ``word`` (e.g. "READY"); its body."""
+        deadline = time.monotonic() + (self.timeout if timeout is None else timeout)
+        while True:
+            line = self.read_line(max(0.0, deadline - time.monotonic()))
+            if line is None:
+                raise TimeoutError(f"no {word} line from the lamp within the timeout")
+            try:
+                body = parse(line)
+            except ProtocolError:
+                continue
+            if body.split(",")[0] == word:
+                return body
+
+    def request(self, body: str, timeout: float | None = None) -> str:
+        """Send one request and return the body of the next valid reply line."""
+        self.write(frame(body))
+        deadline = time.monotonic() + (self.timeout if timeout is None else timeout)
+        while True:
+            line = self.read_line(max(0.0, deadline - time.monotonic()))
+            if line is None:
+                raise TimeoutError(f"no reply to {body!r}")
+            try:
+                reply = parse(line)
+            except ProtocolError:
+                continue
+            if reply.split(",")[0] != "READY":
+                return reply
+
+    def set_id(self, lamp_id: int) -> None:
+        """SETID and check the ``OK,SETID,<ID>`` reply."""
+        reply = self.request(f"SETID,{lamp_id}")
+        if reply != f"OK,SETID,{lamp_id}":
+            raise ProtocolError(f"SETID,{lamp_id} answered {reply!r}")
+
+    def get_id(self) -> int | None:
+        reply = self.request("GETID")
+        word, _, value = reply.partition(",")
+        if word != "ID":
+            raise ProtocolError(f"GETID answered {reply!r}")
+        return None if value == "none" else int(value)
