@@ -1,0 +1,47 @@
+"""Pitch, roll and azimuth of the camera (paper Eq. 19), see docs/conventions.md.
+
+R_camera_from_world = R_world_from_camera.T = Rz(azimuth) @ Ry(roll) @ Rx(pitch); all angles in
+rad, zero = camera looking straight up with image +u along world +x.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+
+def _rx(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
+def _ry(b: float) -> np.ndarray:
+    c, s = np.cos(b), np.sin(b)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def _rz(g: float) -> np.ndarray:
+    c, s = np.cos(g), np.sin(g)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def rotation_from_euler(pitch: float, roll: float, azimuth: float) -> np.ndarray:
+    """R_world_from_camera for (pitch, roll, azimuth) in rad."""
+    return (_rz(azimuth) @ _ry(roll) @ _rx(pitch)).T
+
+
+def euler_from_rotation(R_world_from_camera: np.ndarray) -> np.ndarray:
+    """(pitch, roll, azimuth) in rad from R_world_from_camera (inverse of rotation_from_euler)."""
+    r = np.asarray(R_world_from_camera, dtype=float).T      # R_camera_from_world = Rz Ry Rx
+    roll = -np.arcsin(np.clip(r[2, 0], -1.0, 1.0))
+    pitch = np.arctan2(r[2, 1], r[2, 2])
+    azimuth = np.arctan2(r[1, 0], r[0, 0])
+    return np.array([pitch, roll, azimuth])
+
+
+def tilt_from_rotation(R_world_from_camera: np.ndarray) -> float:
+    """Angle (rad) between the optical axis and world +z (0 = looking straight up)."""
+    return float(np.arccos(np.clip(np.asarray(R_world_from_camera)[2, 2], -1.0, 1.0)))
+
+
+def wrap_angle(a):
+    """Angle(s) wrapped to (-pi, pi], for comparing Euler angles."""
+    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi

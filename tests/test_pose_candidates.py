@@ -1,0 +1,53 @@
+"""Closed-form circle pose per conic (default and paper variants) on exact synthetic conics."""
+import numpy as np
+import pytest
+
+from receiver.pose_candidates import circle_candidates, normal_angle
+from receiver.pose_paper import _S, paper_candidates
+from receiver.pose_projection import sample_conic_points, sampson_distance_px
+from receiver.pose_synthetic import camera_for, random_scene
+
+
+def _truth(scene, lamp):
+    r_cw = scene.R_world_from_camera.T
+    return r_cw @ [0.0, 0.0, -1.0], r_cw @ (lamp.center_world_m - scene.position_m)
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_true_circle_is_one_of_the_two_candidates(seed):
+    scene = random_scene(np.random.default_rng(seed))
+    cam = camera_for(scene)
+    for lamp in scene.lamps:
+        n_true, c_true = _truth(scene, lamp)
+        for scale in (1.0, -3.0):       # any scale and sign of the conic
+            normals, centres = circle_candidates(scale * lamp.conic_px, scene.focal_px, cam.cx, cam.cy,
+                                                 lamp.radius_m)
+            err = [np.linalg.norm(normals[0, 0, j] - n_true) + np.linalg.norm(centres[0, 0, j] - c_true)
+                   for j in range(2)]
+            assert min(err) < 1e-9
+            assert max(err) > 1e-3          # the other candidate is a genuinely different circle
+            assert np.all(np.sum(normals[0, 0] * centres[0, 0], axis=1) < 0)    # normals face the camera
+        pn = [(_S @ n, _S @ c) for n, c in paper_candidates(lamp.conic_px, scene.focal_px, lamp.radius_m, cam)]
+        assert min(np.linalg.norm(n - n_true) + np.linalg.norm(c - c_true) for n, c in pn) < 1e-9
+
+
+def test_normals_agree_only_at_the_true_focal_length():
+    scene = random_scene(np.random.default_rng(42), tilt_range_rad=(0.5, 0.6))
+    cam = camera_for(scene)
+    f = scene.focal_px * np.array([0.9, 1.0, 1.1])
+    conics = np.array([l.conic_px for l in scene.lamps])
+    normals, _ = circle_candidates(conics, f, cam.cx, cam.cy, [l.radius_m for l in scene.lamps])
+    best = normal_angle(normals[0][:, :, None], normals[1][:, None, :]).reshape(3, 4).min(axis=1)
+    assert best[1] < 1e-9 and best[0] > 1e-3 and best[2] > 1e-3
+
+
+def test_sampson_distance_is_the_geometric_offset_for_small_errors():
+    scene = random_scene(np.random.default_rng(3))
+    q = scene.lamps[0].conic_px
+    pts = sample_conic_points(q, 50)
+    assert np.max(np.abs(sampson_distance_px(q, pts))) < 1e-9
+    centre = np.linalg.solve(q[:2, :2], -q[:2, 2])
+    outward = (pts - centre) / np.linalg.norm(pts - centre, axis=1, keepdims=True)
+    # Moving 0.5 px along the radial direction moves about 0.5 px * cos(angle to the normal).
+    d = np.abs(sampson_distance_px(q, pts + 0.5 * outward))
+    assert np.all((d > 0.3) & (d < 0.51))

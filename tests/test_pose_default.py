@@ -1,0 +1,203 @@
+"""The default solver: exact conics, fronto-parallel, database checks, noise vs covariance."""
+import numpy as np
+import pytest
+
+from receiver.attitude import euler_from_rotation, rotation_from_euler, wrap_angle
+from receiver.pose import CameraModel, LampObservation, solve_pose
+from receiver.pose_synthetic import camera_for, make_scene, random_scene, with_edge_points
+
+
+def _errors(result, scene):
+    e_pos = np.abs(result.position_m - scene.position_m)
+    e_ang = np.abs(wrap_angle(result.euler - euler_from_rotation(scene.R_world_from_camera)))
+    return e_pos, e_ang, abs(result.focal_px / scene.focal_px - 1.0)
+
+
+def _moved(lamps, index, centre):
+    return [LampObservation(l.lamp_id, l.conic_px, np.asarray(centre, float) if k == index else l.center_world_m,
+                            l.radius_m, l.edge_points_px) for k, l in enumerate(lamps)]
+
+
+@pytest.mark.parametrize("refine", [True, False])
+def test_exact_conics_recover_pose_and_focal_over_tilts(refine):
+    rng = np.random.default_rng(11)
+    tilts = []
+    for _ in range(25):
+        scene = random_scene(rng)
+        tilts.append(np.degrees(np.arccos(scene.R_world_from_camera[2, 2])))
+        r = solve_pose(scene.lamps, camera_for(scene), refine=refine)
+        e_pos, e_ang, e_f = _errors(r, scene)
+        assert r.status == "ok" and r.focal_source == "estimated"
+        assert e_pos.max() < 1e-6 and e_ang.max() < 1e-6 and e_f < 1e-6
+        assert r.lamp_distance_error_m < 1e-6 and r.normal_angle_rad < 1e-6
+        assert all(res.rms_px < 1e-3 for res in r.lamp_residuals)
+    assert min(tilts) < 15 and max(tilts) > 35          # the set spans the 5-45 deg range
+
+
+@pytest.mark.parametrize("tilt_deg", [5.0, 45.0])
+def test_exact_conics_at_the_tilt_limits(tilt_deg):
+    rng = np.random.default_rng(int(tilt_deg))
+    for _ in range(5):
+        scene = random_scene(rng, tilt_range_rad=(np.radians(tilt_deg - 0.01), np.radians(tilt_deg)))
+        r = solve_pose(scene.lamps, camera_for(scene))
+        e_pos, e_ang, e_f = _errors(r, scene)
+        assert r.status == "ok" and e_pos.max() < 1e-6 and e_ang.max() < 1e-6 and e_f < 1e-6
+
+
+def test_second_focal_solution_is_rejected_by_the_database():
+    # Lamps far off-axis (outside this image, but the conics are exact): the normals also agree
+    # at a second, wrong focal length; only the lamp distance tells the two apart.
+    R = rotation_from_euler(np.radians(27), np.radians(36), 0.4)
+    scene = make_scene([0.25, 0.2, 0.5], R, 2950.0)
+    r = solve_pose(scene.lamps, camera_for(scene))
+    e_pos, e_ang, e_f = _errors(r, scene)
+    assert r.status == "ok" and e_pos.max() < 1e-6 and e_ang.max() < 1e-6 and e_f < 1e-6
+
+
+def test_known_focal_length_is_used_as_is():
+    scene = random_scene(np.random.default_rng(5))
+    r = solve_pose(scene.lamps, camera_for(scene, focal_px=scene.focal_px))
+    e_pos, e_ang, _ = _errors(r, scene)
+    assert r.status == "ok" and r.focal_source == "known" and r.focal_px == scene.focal_px
+    assert e_pos.max() < 1e-6 and e_ang.max() < 1e-6 and r.focal_sigma_px == 0.0
+
+
+def test_non_square_pixels():
+    R = rotation_from_euler(0.3, -0.15, 2.0)
+    scene = make_scene([0.9, -0.4, 0.45], R, 3050.0, fy_over_fx=1.03)
+    r = solve_pose(scene.lamps, camera_for(scene))
+    e_pos, e_ang, e_f = _errors(r, scene)
+    assert r.status == "ok" and e_pos.max() < 1e-6 and e_ang.max() < 1e-6 and e_f < 1e-6
+
+
+def _fronto_scene():
+    return make_scene([0.2, 0.3, 0.5], rotation_from_euler(0.0, 0.0, 0.7), 3100.0)
+
+
+def test_fronto_parallel_without_focal_says_unobservable():
+    scene = _fronto_scene()
+    r = solve_pose(scene.lamps, camera_for(scene))
+    assert r.status == "focal_unobservable" and r.focal_source == "unobservable"
+    assert r.focal_sigma_px > 0.1 * r.focal_px
+    # The image is a scaled copy of the ceiling: horizontal position and attitude are still exact.
+    e_pos, e_ang, _ = _errors(r, scene)
+    assert e_pos[:2].max() < 1e-6 and e_ang.max() < 1e-6
+    assert r.position_sigma_m[2] > 0.1                  # and the height is reported as unknown
+
+
+def test_fronto_parallel_with_known_focal_is_exact():
+    scene = _fronto_scene()
+    r = solve_pose(scene.lamps, camera_for(scene, focal_px=3100.0, focal_px_prior=2900.0))
+    e_pos, e_ang, _ = _errors(r, scene)
+    assert r.status == "ok" and r.focal_source == "known" and e_pos.max() < 1e-6 and e_ang.max() < 1e-6
+
+
+@pytest.mark.parametrize("noise", [False, True])
+def test_fronto_parallel_with_prior_uses_it(noise):
+    scene = _fronto_scene()
+    lamps = with_edge_points(scene, np.random.default_rng(8), 200, 0.3) if noise else scene.lamps
+    prior = 3000.0                                      # 3 % off the true 3100 px
+    r = solve_pose(lamps, camera_for(scene, focal_px_prior=prior, focal_prior_sigma_rel=0.05))
+    assert r.status == "ok" and r.focal_source == "prior"
+    assert abs(r.focal_px - prior) < 0.01 * prior
+    e_pos, e_ang, _ = _errors(r, scene)
+    # Horizontal: a few mm, as the covariance says (f hardly matters for it here).
+    assert e_pos[:2].max() < 0.01 and np.all(e_pos[:2] < 4 * r.position_sigma_m[:2])
+    assert abs(r.position_m[2] - scene.position_m[2]) < 3 * r.position_sigma_m[2]
+    assert e_ang.max() < np.radians(0.2)
+
+
+def test_tilted_with_prior_trusts_the_data():
+    scene = make_scene([0.8, -0.6, 0.5], rotation_from_euler(0.35, 0.2, -1.0), 3200.0)
+    r = solve_pose(scene.lamps, camera_for(scene, focal_px_prior=3000.0))
+    e_pos, _, e_f = _errors(r, scene)
+    assert r.status == "ok" and r.focal_source == "estimated" and e_f < 1e-6 and e_pos.max() < 1e-6
+
+
+@pytest.mark.parametrize("prior_factor", [0.5, 1.6])
+def test_a_bad_prior_does_not_hurt_when_the_data_fix_f(prior_factor):
+    scene = make_scene([0.8, -0.6, 0.5], rotation_from_euler(0.35, 0.2, -1.0), 3200.0)
+    r = solve_pose(scene.lamps, camera_for(scene, focal_px_prior=prior_factor * 3200.0))
+    e_pos, _, e_f = _errors(r, scene)
+    assert r.status == "ok" and r.focal_source == "estimated" and e_f < 1e-6 and e_pos.max() < 1e-6
+
+
+@pytest.mark.parametrize("moved_to", [[0.75, 0.0, 2.5], [0.65, 0.0, 2.5], [1.2, 0.0, 2.5]])
+def test_wrong_lamp_position_gives_distance_mismatch(moved_to):
+    scene = make_scene([0.2, 0.3, 0.5], rotation_from_euler(0.3, -0.2, 0.7), 3100.0)
+    r = solve_pose(_moved(scene.lamps, 1, moved_to), camera_for(scene))
+    assert r.status == "lamp_distance_mismatch"
+    assert abs(r.lamp_distance_error_m - (np.linalg.norm(moved_to[:2]) - 0.6)) < 1e-6
+
+
+def test_swapped_ids_among_three_lamps_are_caught():
+    centres = [np.array([0.0, 0.0, 2.5]), np.array([0.6, 0.0, 2.5]), np.array([0.0, 0.6, 2.5])]
+    scene = make_scene([0.2, 0.3, 0.5], rotation_from_euler(0.3, -0.2, 0.7), 3100.0, centres_m=centres)
+    ok = solve_pose(scene.lamps, camera_for(scene))
+    assert ok.status == "ok" and np.abs(ok.position_m - scene.position_m).max() < 1e-6
+    # Lamps 2 and 3 swap database entries: every pair distance still matches (0.6, 0.6, 0.85 m),
+    # but no rotation maps the image onto the mirrored layout.
+    lamps = _moved(_moved(scene.lamps, 1, centres[2]), 2, centres[1])
+    r = solve_pose(lamps, camera_for(scene))
+    assert r.status == "residual_too_high"
+    # A third lamp moved 10 cm is caught by the distances.
+    r = solve_pose(_moved(scene.lamps, 2, [0.1, 0.6, 2.5]), camera_for(scene))
+    assert r.status == "lamp_distance_mismatch"
+
+
+def test_lamp_at_a_different_height_is_caught_by_the_residuals():
+    scene = make_scene([0.2, 0.3, 0.5], rotation_from_euler(0.3, -0.2, 0.7), 3100.0)
+    r = solve_pose(_moved(scene.lamps, 1, [0.6, 0.0, 2.6]), camera_for(scene))
+    assert r.status != "ok"
+
+
+def test_a_conic_that_is_not_an_ellipse_is_left_out():
+    centres = [np.array([0.0, 0.0, 2.5]), np.array([0.6, 0.0, 2.5]), np.array([0.0, 0.6, 2.5])]
+    scene = make_scene([0.2, 0.3, 0.5], rotation_from_euler(0.3, -0.2, 0.7), 3100.0, centres_m=centres)
+    hyperbola = np.diag([1.0, -1.0, 1.0])
+    lamps = [scene.lamps[0], LampObservation(9, hyperbola, np.array([1.0, 1.0, 2.5]), 0.0875)] + scene.lamps[1:]
+    r = solve_pose(lamps, camera_for(scene))
+    assert r.status == "ok" and 9 not in r.lamps_used
+    assert np.abs(r.position_m - scene.position_m).max() < 1e-6
+    assert solve_pose(lamps[:2], camera_for(scene)).status == "too_few_lamps"
+
+
+def test_too_few_lamps():
+    scene = random_scene(np.random.default_rng(1))
+    r = solve_pose(scene.lamps[:1], camera_for(scene))
+    assert r.status == "too_few_lamps" and np.all(np.isnan(r.position_m))
+
+
+def test_noisy_edge_points_errors_match_the_covariance():
+    rng = np.random.default_rng(2024)
+    z, pos_err = [], []
+    for _ in range(40):
+        scene = random_scene(rng, tilt_range_rad=(np.radians(10), np.radians(45)))
+        r = solve_pose(with_edge_points(scene, rng, 200, 0.3), camera_for(scene))
+        assert r.status == "ok" and r.focal_source == "estimated"
+        e_pos = r.position_m - scene.position_m
+        e_ang = wrap_angle(r.euler - euler_from_rotation(scene.R_world_from_camera))
+        z.append(np.r_[e_pos / r.position_sigma_m, e_ang / r.euler_sigma_rad,
+                       (r.focal_px - scene.focal_px) / r.focal_sigma_px])
+        pos_err.append(np.linalg.norm(e_pos))
+        # Residuals are the injected noise level.
+        assert all(0.2 < res.rms_px < 0.4 and res.source == "edge_points" for res in r.lamp_residuals)
+    rms_z = np.sqrt(np.mean(np.square(z), axis=0))
+    assert np.all((rms_z > 0.6) & (rms_z < 1.6)), rms_z
+    assert np.median(pos_err) < 0.02
+    # The covariance is a real covariance: symmetric, positive definite.
+    assert np.allclose(r.covariance, r.covariance.T) and np.all(np.linalg.eigvalsh(r.covariance) > 0)
+
+
+def test_camera_model_from_a_profile():
+    class Profile:                              # the fields of receiver.camera.CameraProfile
+        cx, cy, fy_over_fx, focal_px, focal_px_prior = 2015.5, 1511.5, 1.01, None, (3000.0, 90.0)
+    cam = CameraModel.from_profile(Profile())
+    assert (cam.cx, cam.cy, cam.fy_over_fx, cam.focal_px) == (2015.5, 1511.5, 1.01, None)
+    assert cam.focal_px_prior == 3000.0 and np.isclose(cam.focal_prior_sigma_rel, 0.03)
+
+
+def test_solver_name_is_checked():
+    scene = random_scene(np.random.default_rng(1))
+    with pytest.raises(ValueError):
+        solve_pose(scene.lamps, CameraModel(cx=0, cy=0), solver="nope")
