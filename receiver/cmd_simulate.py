@@ -47,6 +47,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quality", type=int, default=90, help="JPEG quality (default: %(default)s)")
     parser.add_argument("--gamma", type=float, default=1.0, help="display gamma of the output (default: linear)")
     parser.add_argument("--no-clutter", action="store_true", help="no window or reflection")
+    parser.add_argument("--vcd", action="append", default=[], metavar="ID=FILE.vcd",
+                        help="take lamp ID's stripes from a recorded LED waveform (e.g. from "
+                             "python -m hil_sim record) instead of the encoder; repeatable")
 
 
 def _lamps(args):
@@ -68,6 +71,18 @@ def _lamps(args):
     return DEFAULT_LAMPS
 
 
+def _recordings(specs: list[str]) -> dict:
+    """``["17=a.vcd", ...]`` -> {17: VcdTrace}."""
+    from .vcd import read_vcd
+    out = {}
+    for spec in specs:
+        lamp_id, sep, path = spec.partition("=")
+        if not sep or not lamp_id.strip().isdigit():
+            raise ValueError(f"--vcd wants ID=FILE.vcd, got {spec!r}")
+        out[int(lamp_id)] = read_vcd(path)
+    return out
+
+
 def run(args) -> int:
     try:
         profile = load_profile(args.profile) if args.profile else default_profile()
@@ -78,12 +93,21 @@ def run(args) -> int:
     except (ProfileError, ValueError, OSError, KeyError, TypeError) as e:
         print(f"vlp simulate: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    try:
+        recordings = _recordings(args.vcd)
+    except (ValueError, OSError) as e:
+        print(f"vlp simulate: {e}", file=sys.stderr)
+        return EXIT_BAD_INPUT
     opts = simulate.RenderOptions(jpeg_quality=args.quality, gamma=args.gamma, clutter=not args.no_clutter)
     try:
         truth = simulate.simulate_to_files(
             args.out, lamps, profile, focal, args.position,
             pitch=math.radians(args.pitch), roll=math.radians(args.roll),
-            azimuth=math.radians(args.azimuth), seed=args.seed, options=opts)
+            azimuth=math.radians(args.azimuth), seed=args.seed, options=opts,
+            recordings=recordings)
+    except ValueError as e:
+        print(f"vlp simulate: {e}", file=sys.stderr)
+        return EXIT_BAD_INPUT
     except OSError as e:
         print(f"vlp simulate: {e}", file=sys.stderr)
         return EXIT_WRITE

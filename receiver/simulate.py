@@ -246,16 +246,40 @@ def _clip_box(u0, v0, u1, v1, width, height):
 
 
 def _line_fractions(lamp_id, t0_s: float, first_line: int, n_lines: int,
-                    profile: CameraProfile, chip_s: float = protocol.CHIP_S) -> np.ndarray:
-    """On-fraction of readout lines first_line..first_line+n_lines-1 of this lamp."""
+                    profile: CameraProfile, chip_s: float = protocol.CHIP_S,
+                    waveform=None) -> np.ndarray:
+    """On-fraction of readout lines first_line..first_line+n_lines-1 of this lamp.
+
+    ``waveform``: a recorded drive (times_s, levels) to use instead of the encoder's;
+    ``t0_s`` is then a time in that recording.
+    """
     t_start = t0_s + first_line * profile.row_time_s
     t_end = t_start + n_lines * profile.row_time_s + profile.exposure_s
-    times, levels = protocol.waveform_edges(lamp_id, t_end + 2 * protocol.FRAME_S, chip_s)
+    if waveform is None:
+        times, levels = protocol.waveform_edges(lamp_id, t_end + 2 * protocol.FRAME_S, chip_s)
+    else:
+        times, levels = waveform
     return row_on_fraction(times, levels, t_start, profile.row_time_s, profile.exposure_s, n_lines)
 
 
+def _recording_t0(waveform, end_s: float, profile: CameraProfile, rng: np.random.Generator) -> float:
+    """A random time in a recording at which line 0 can start so the whole readout fits.
+
+    The first frame period after the first edge is skipped: the lamp is still booting.
+    """
+    lines = profile.height if profile.readout_axis == "rows" else profile.width
+    readout_s = lines * profile.row_time_s + profile.exposure_s
+    lo = float(waveform[0][1]) + protocol.FRAME_S if len(waveform[0]) > 1 else 0.0
+    hi = end_s - readout_s
+    if hi <= lo:
+        raise ValueError(f"the recording ({end_s * 1e3:.1f} ms) is shorter than one readout of this "
+                         f"camera ({readout_s * 1e3:.1f} ms) after the lamp's boot")
+    return float(rng.uniform(lo, hi))
+
+
 def _render_lamp(sig: np.ndarray, geom: dict, lamp: SimLamp, t0_s: float, profile: CameraProfile,
-                 K: np.ndarray, opts: RenderOptions, chip_s: float = protocol.CHIP_S) -> dict:
+                 K: np.ndarray, opts: RenderOptions, chip_s: float = protocol.CHIP_S,
+                 waveform=None) -> dict:
     """Add one lamp into ``sig`` (linear, H x W) and return its ground-truth record."""
     height, width = sig.shape
     dist = profile.dist_coeffs()
@@ -285,10 +309,10 @@ def _render_lamp(sig: np.ndarray, geom: dict, lamp: SimLamp, t0_s: float, profil
         img += opts.glare_fraction * cv2.GaussianBlur(radiance, (0, 0), opts.glare_sigma_px,
                                                       borderType=cv2.BORDER_CONSTANT)
     if profile.readout_axis == "rows":
-        frac = _line_fractions(lamp.lamp_id, t0_s, v0, v1 - v0, profile, chip_s)
+        frac = _line_fractions(lamp.lamp_id, t0_s, v0, v1 - v0, profile, chip_s, waveform)
         img *= frac.astype(np.float32)[:, None]
     else:
-        frac = _line_fractions(lamp.lamp_id, t0_s, u0, u1 - u0, profile, chip_s)
+        frac = _line_fractions(lamp.lamp_id, t0_s, u0, u1 - u0, profile, chip_s, waveform)
         img *= frac.astype(np.float32)[None, :]
     sig[v0:v1, u0:u1] += img
     record["render_box_px"] = [u0, v0, u1, v1]
@@ -411,7 +435,7 @@ def _sensor(sig: np.ndarray, opts: RenderOptions, rng: np.random.Generator) -> n
 def render(lamps, profile: CameraProfile, focal_px: float, position_m, R_world_from_camera=None, *,
            pitch: float = 0.0, roll: float = 0.0, azimuth: float = 0.0, seed: int = 0,
            options: RenderOptions | None = None, clutter: list[Clutter] | None = None,
-           t0_s: list[float] | None = None) -> tuple[np.ndarray, dict]:
+           t0_s: list[float] | None = None, recordings: dict | None = None) -> tuple[np.ndarray, dict]:
     """Render one grayscale frame; returns (uint8 H x W image, ground-truth dict).
 
     ``lamps``: see :func:`as_sim_lamps`.  ``position_m``: optical centre in the world (m).
@@ -419,6 +443,9 @@ def render(lamps, profile: CameraProfile, focal_px: float, position_m, R_world_f
     as in docs/conventions.md.  ``clutter``: explicit items, or None for random ones when
     ``options.clutter``.  ``t0_s``: per lamp, the lamp-clock time (s, from the start of one
     of its frames) at which readout line 0 starts exposing; random in [0, 1.5 ms) if None.
+    ``recordings``: lamp ID -> ``vcd.VcdTrace`` of a recorded LED drive (e.g. from hil_sim)
+    to use instead of the encoder for that lamp; line 0 then starts at a random time of
+    the recording, and the lamp-clock error option does not apply to it.
     The conics in the truth are the *ideal* (undistorted) image conics in pixels.
     """
     opts = options or RenderOptions()
@@ -447,7 +474,14 @@ def render(lamps, profile: CameraProfile, focal_px: float, position_m, R_world_f
             records.append({"id": lamp.lamp_id, "centre_m": list(map(float, lamp.centre_m)),
                             "radius_m": lamp.radius_m, "t0_s": float(t0), "in_frame": "not_visible"})
             continue
-        rec = _render_lamp(sig, geom, lamp, float(t0), profile, K, opts, float(chip_s))
+        trace = (recordings or {}).get(lamp.lamp_id)
+        waveform = None
+        if trace is not None:
+            waveform = trace.edges()
+            t0 = _recording_t0(waveform, trace.end_s, profile, rng)
+            chip_s = protocol.CHIP_S
+        rec = _render_lamp(sig, geom, lamp, float(t0), profile, K, opts, float(chip_s), waveform)
+        rec["waveform"] = "recording" if trace is not None else "encoder"
         records.append(rec)
         avoid.append(rec["outline_bbox_px"])
     if clutter is None:

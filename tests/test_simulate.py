@@ -255,3 +255,36 @@ def test_lamps_out_of_view_are_recorded_not_drawn():
     assert "conic_px" in truth["lamps"][1] and "conic_px" not in truth["lamps"][2]
     alone, _ = render(lamps[:1], prof, 300.0, (0, 0, 0.5), seed=0, options=FLAT, t0_s=[truth["lamps"][0]["t0_s"]])
     assert np.abs(img.astype(int) - alone).max() <= 1     # only noise-free rounding differs
+
+
+def test_stripes_from_a_recorded_vcd_decode_to_its_id(tmp_path):
+    """A lamp rendered from a recorded waveform (as hil_sim writes it: boot delay, then
+    frames) shows that waveform's ID, at a time inside the recording."""
+    from receiver.decoder import decode_rows
+    from receiver.measure import measure_lamps
+    from receiver.vcd import VcdTrace, read_vcd, write_vcd
+
+    boot_s = 0.0003
+    times, levels = protocol.waveform_edges(99, 0.06)
+    vcd = tmp_path / "lamp99.vcd"
+    write_vcd(vcd, np.concatenate(([0.0], times + boot_s)), np.concatenate(([0], levels)),
+              end_s=0.06 + boot_s)
+    trace = read_vcd(vcd)
+    profile = default_profile()
+    lamps = [SimLamp(99, (0.0, 0.0, 2.5)), SimLamp(42, (0.6, 0.0, 2.5))]
+    image, truth = render(lamps, profile, 3000.0, (0.3, 0.0, 0.5), seed=3,
+                          options=RenderOptions(clutter=False), recordings={99: trace})
+    rec = {lamp["id"]: lamp for lamp in truth["lamps"]}
+    assert rec[99]["waveform"] == "recording" and rec[42]["waveform"] == "encoder"
+    readout_s = profile.height * profile.row_time_s + profile.exposure_s
+    assert boot_s + protocol.FRAME_S <= rec[99]["t0_s"] <= trace.end_s - readout_s
+    decoded = set()
+    for m in measure_lamps(image, profile):
+        result = decode_rows(m.rows.profile, profile.row_time_s, profile.exposure_s,
+                             weights=m.rows.weights)
+        decoded.add(result.lamp_id)
+    assert decoded == {99, 42}
+
+    short = VcdTrace(trace.times_s, trace.levels, 0.01, "led")
+    with pytest.raises(ValueError, match="shorter than one readout"):
+        render(lamps, profile, 3000.0, (0.3, 0.0, 0.5), recordings={99: short})
