@@ -1,0 +1,130 @@
+"""`vlp locate`: camera position, attitude and focal length from photos of the lamps.
+
+    vlp locate frame.jpg --db lamps.db --camera phone.json
+    vlp locate a.jpg b.jpg --db lamps.db --camera phone.json --solver paper --annotate out/
+    vlp locate *.jpg --db lamps.db --camera phone.json --annotate 'out/{stem}.png'
+
+Prints one JSON object per image on its own line (JSON Lines for several images): status,
+message, position_m, R_world_from_camera, euler_deg {pitch, roll, azimuth}, focal_px,
+focal_source, sigma, every lamp blob found (ellipse, decode result or reason, whether used),
+the measured row time and timing_ms per stage.  Without a pose the lamps are still listed.
+
+--annotate: for one image a file name; for several a directory (``<stem>.png`` in it) or a
+pattern containing ``{stem}``.
+
+Exit codes: 0 every image located, 1 any not (its JSON says why), 2 usage, 3 bad --camera
+file, 5 an annotation could not be written, 8 bad --db file.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+EXIT_OK = 0
+EXIT_NOT_LOCATED = 1
+EXIT_USAGE = 2
+EXIT_BAD_CAMERA = 3
+EXIT_WRITE = 5
+EXIT_BAD_DB = 8          # as `vlp db`
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("images", nargs="+", metavar="IMAGE", help="photo(s) of the ceiling lamps (JPEG)")
+    parser.add_argument("--db", required=True, metavar="LAMPS.db", help="lamp database (vlp db import)")
+    parser.add_argument("--camera", required=True, metavar="CAMERA.json", help="camera profile JSON")
+    parser.add_argument("--solver", choices=("default", "paper"), default="default",
+                        help="pose solver (default: %(default)s)")
+    parser.add_argument("--focal-px", type=float, default=None,
+                        help="known focal length in pixels (overrides the profile)")
+    parser.add_argument("--gamma", type=float, default=1.0,
+                        help="display gamma of the JPEGs, undone before measuring (default: linear)")
+    parser.add_argument("--annotate", metavar="OUT.png",
+                        help="write an annotated PNG (several images: a directory or a pattern with {stem})")
+
+
+def annotate_path(pattern: str, image: str, n_images: int) -> Path:
+    """Where the annotation of ``image`` goes (see the module docstring)."""
+    stem = Path(image).stem
+    if "{stem}" in pattern:
+        return Path(pattern.replace("{stem}", stem))
+    p = Path(pattern)
+    if n_images > 1 or p.is_dir() or pattern.endswith(("/", "\\")):
+        return p / f"{stem}.png"
+    return p
+
+
+def _usage(message: str) -> int:
+    print(f"vlp locate: {message}", file=sys.stderr)
+    return EXIT_USAGE
+
+
+def run(args) -> int:
+    from .camera import ProfileError, load_profile
+    from .lampdb import LampDB, LampDBError
+
+    if args.focal_px is not None and not (math.isfinite(args.focal_px) and args.focal_px > 0):
+        return _usage(f"--focal-px must be a positive number of pixels, got {args.focal_px}")
+    if not (math.isfinite(args.gamma) and args.gamma > 0):
+        return _usage(f"--gamma must be positive, got {args.gamma}")
+    if args.annotate and len(args.images) > 1 and "{stem}" not in args.annotate:
+        target = Path(args.annotate)
+        if target.exists() and not target.is_dir():
+            return _usage(f"--annotate {args.annotate}: several images need a directory "
+                          "or a pattern with {stem}")
+        try:
+            target.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            print(f"vlp locate: --annotate {args.annotate}: {e.strerror or e}", file=sys.stderr)
+            return EXIT_WRITE
+    try:
+        profile = load_profile(args.camera)
+    except ProfileError as e:
+        print(f"vlp locate: bad --camera file: {e}", file=sys.stderr)
+        return EXIT_BAD_CAMERA
+    try:
+        db = LampDB(args.db, create=False)
+    except LampDBError as e:
+        print(f"vlp locate: bad --db file: {e}", file=sys.stderr)
+        return EXIT_BAD_DB
+
+    from .locate import STATUS_INTERNAL, Fix, locate
+
+    code = EXIT_OK
+    with db:
+        for image in args.images:
+            fix = None
+            try:
+                fix = locate(image, db, profile, solver=args.solver, focal_px=args.focal_px,
+                             gamma=args.gamma, keep_image=bool(args.annotate))
+                out = fix.to_json()
+                if args.annotate:
+                    out["annotation"], failed = _annotate(fix, annotate_path(args.annotate, image, len(args.images)))
+                    if failed:
+                        code = max(code, EXIT_WRITE)
+                line = json.dumps(out, allow_nan=False)      # strict JSON: NaN must not leak out
+                ok = fix.ok
+            except Exception as e:          # one bad image must not stop the others
+                line = json.dumps(Fix(status=STATUS_INTERNAL, message=f"{type(e).__name__}: {e}",
+                                      solver=args.solver, source=str(image)).to_json())
+                ok = False
+            finally:
+                if fix is not None:
+                    fix.gray = None         # 12 MP per image: don't keep it around
+            print(line, flush=True)
+            if not ok and code == EXIT_OK:
+                code = EXIT_NOT_LOCATED
+    return code
+
+
+def _annotate(fix, path: Path) -> tuple[dict, bool]:
+    """Write the annotated PNG; (JSON record, True if writing failed)."""
+    from .annotate import AnnotateError, annotate
+    if fix.gray is None:
+        return {"path": None, "error": "no image to draw on"}, False
+    try:
+        return {"path": str(annotate(fix.gray, fix, path)), "error": None}, False
+    except AnnotateError as e:
+        return {"path": None, "error": str(e)}, True

@@ -1,0 +1,445 @@
+"""One photo -> one position fix: the whole receiver pipeline behind one call.
+
+    from receiver.locate import locate
+    fix = locate("frame.jpg", "lamps.db", load_profile("phone.json"))       # or solver="paper"
+    if fix.status == "ok":
+        fix.position_m, fix.R_world_from_camera, fix.euler_deg, fix.focal_px
+    print(json.dumps(fix.to_json()))
+
+Stages, one direction only (each timed in ``fix.timing_ms``):
+
+    decode_jpeg   file -> uint8 grayscale (detect.load_image), checked against the profile size
+    detect        bright blobs; accepted lamp shapes, partial ones (cut by the border) included
+    ellipse       sub-pixel outline (ellipse.fit_lamp) and row profile (ellipse.row_profile)
+    decode_id     lamp ID per blob (decoder.decode_rows with the profile's row time and exposure)
+    lookup        IDs -> lamps in the database (unknown IDs are reported per lamp)
+    solve         lamps chosen for the solver -> pose.solve_pose; its status is the database check
+
+Lamps used: only whole lamps (a partial outline is an arc, its fit is not trusted) with an ID
+that decoded once in the frame and is in the database.  The paper solver gets the two nearest
+the principal point (as the paper does); the default solver gets all of them.
+
+Focal length given to the solver, first found: ``focal_px`` argument (known), the profile's
+``focal_px`` (known), the profile's ``focal_px_prior`` (prior), the JPEG's EXIF focal length
+(prior, receiver.exif), else nothing (the solver estimates it from the ellipses).
+``fix.focal_input`` says which; ``fix.focal_source`` is what the solver made of it
+("known", "estimated", "prior", "unobservable", "search").
+
+Bad input never raises: ``fix.status`` is "ok" or one of STATUSES (plus the solver's codes),
+``fix.message`` says why.  Only a bad database argument raises (lampdb.LampDBError): that is
+configuration, not a property of the photo.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .camera import CameraProfile
+from .conic import conic_to_ellipse
+from .decoder import DecodeResult, decode_rows
+from .detect import (Blob, EmptyImageError, ImageLoadError, ImageNotFoundError, TruncatedImageError,
+                     UnreadableImageError, detect_blobs, lamp_blobs, load_image)
+from .ellipse import EllipseFit, FitError, fit_lamp, row_profile
+from .lampdb import Lamp, LampDB, UnknownLampError
+from .pose import (STATUS_LAMP_DISTANCE_MISMATCH, STATUS_NO_SOLUTION, CameraModel, LampObservation, PoseResult,
+                   solve_pose)
+
+# Statuses of this module (the solver adds its own: receiver.pose STATUS_*).
+STATUS_OK = "ok"
+STATUS_IMAGE_NOT_FOUND = "image_not_found"
+STATUS_UNREADABLE = "unreadable_image"
+STATUS_TRUNCATED = "truncated_image"
+STATUS_EMPTY = "empty_image"
+STATUS_SIZE_MISMATCH = "image_size_mismatch"
+STATUS_NO_LAMPS = "no_lamps_found"
+STATUS_ONE_LAMP = "one_lamp_only"
+STATUS_PARTLY_OUTSIDE = "lamps_partly_outside"
+STATUS_UNKNOWN_IDS = "unknown_lamp_ids"
+STATUS_DECODE_FAILED = "decode_failed"
+STATUS_FIT_FAILED = "ellipse_fit_failed"
+STATUS_DUPLICATE_IDS = "duplicate_lamp_ids"
+STATUS_NEEDS_FOCAL = "focal_needed_for_distortion"
+STATUS_INTERNAL = "internal_error"
+STATUSES = (STATUS_OK, STATUS_IMAGE_NOT_FOUND, STATUS_UNREADABLE, STATUS_TRUNCATED, STATUS_EMPTY,
+            STATUS_SIZE_MISMATCH, STATUS_NO_LAMPS, STATUS_ONE_LAMP, STATUS_PARTLY_OUTSIDE,
+            STATUS_UNKNOWN_IDS, STATUS_DECODE_FAILED, STATUS_FIT_FAILED, STATUS_DUPLICATE_IDS,
+            STATUS_NEEDS_FOCAL, STATUS_INTERNAL)
+
+_LOAD_STATUS = ((EmptyImageError, STATUS_EMPTY), (TruncatedImageError, STATUS_TRUNCATED),
+                (ImageNotFoundError, STATUS_IMAGE_NOT_FOUND), (UnreadableImageError, STATUS_UNREADABLE))
+
+# The paper solver has no database check of its own (only its i.k test); locate applies one:
+# the solved distance of its two lamps against the database.  Looser than the default
+# solver's 3 % because the paper's focal search leaves f (and so the scale) a few % off;
+# a wrong or moved lamp at the paper's 0.6 m spacing is off by far more (20 cm = 33 %).
+PAPER_DISTANCE_TOL_REL = 0.10
+
+STAGES = ("decode_jpeg", "detect", "ellipse", "decode_id", "lookup", "solve", "total")
+
+
+@dataclass
+class LampReport:
+    """One lamp blob of the frame and what became of it (pixels, SI).
+
+    ``id``: decoded lamp ID or None; ``decode``: the decoder's result (None if not reached);
+    ``fit``: the outline (None if it failed, ``error`` says why); ``lamp``: the database entry
+    (None if not looked up or unknown); ``known``: True/False once looked up; ``used``: given to
+    the solver; ``note``: why a decoded, known lamp was not used; ``residual_px``: the solver's
+    RMS edge residual for this lamp.
+    """
+
+    blob: Blob
+    fit: EllipseFit | None = None
+    error: str | None = None
+    decode: DecodeResult | None = None
+    id: int | None = None
+    lamp: Lamp | None = None
+    known: bool | None = None
+    used: bool = False
+    note: str | None = None
+    residual_px: float = float("nan")
+
+    @property
+    def partial(self) -> bool:
+        return self.blob.partial
+
+    def image_ellipse(self):
+        """(centre (2,), semi-axes (2,), angle rad) of the outline as seen in the raw image
+        (the fit's distorted conic), else the blob's moment ellipse."""
+        if self.fit is not None:
+            return conic_to_ellipse(self.fit.conic_image)
+        return np.array(self.blob.centre_px), np.array(self.blob.semi_axes_px), self.blob.angle_rad
+
+    def to_json(self) -> dict:
+        d = {"id": self.id, "used": self.used, "partial": self.partial,
+             "flags": sorted(set(self.blob.flags) | (set(self.fit.flags) if self.fit else set())),
+             "blob": {"centre_px": _r(self.blob.centre_px, 2), "semi_axes_px": _r(self.blob.semi_axes_px, 2)}}
+        if self.fit is not None:
+            d["ellipse"] = {"centre_px": _r(self.fit.centre_px, 3), "semi_axes_px": _r(self.fit.semi_axes_px, 3),
+                            "angle_deg": _r(math.degrees(self.fit.angle_rad), 3),
+                            "fit_rms_px": _r(self.fit.rms_px, 3), "edge_points": int(len(self.fit.edge_points_px))}
+        else:
+            d["ellipse"] = None
+            d["fit_error"] = self.error
+        if self.decode is not None:
+            dec = self.decode
+            d["decode"] = {"reason": dec.reason, "row_time_us": _r(dec.row_time_s * 1e6, 4),
+                           "chip_rows": _r(dec.chip_rows, 3), "residual": _r(dec.residual, 4),
+                           "noise_ratio": _r(dec.noise_ratio, 3)}
+        else:
+            d["decode"] = None
+        d["in_database"] = self.known
+        d["position_m"] = None if self.lamp is None else _r(self.lamp.position_m, 4)
+        d["residual_px"] = _r(self.residual_px, 3)
+        if self.note:
+            d["note"] = self.note
+        return d
+
+
+@dataclass
+class Fix:
+    """The result of :func:`locate`.  Pose fields are NaN unless ``status == "ok"``; a
+    solver failure keeps its best guess in ``pose`` (diagnostics only, never a fix)."""
+
+    status: str
+    message: str = ""
+    solver: str = "default"
+    source: str = ""
+    image_size: tuple[int, int] | None = None          # (width, height) px
+    position_m: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
+    R_world_from_camera: np.ndarray = field(default_factory=lambda: np.full((3, 3), np.nan))
+    euler_rad: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))  # pitch, roll, azimuth
+    focal_px: float = float("nan")
+    focal_source: str = "none"
+    focal_input: dict = field(default_factory=lambda: {"kind": "none", "from": None})
+    sigma_position_m: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
+    sigma_euler_rad: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
+    sigma_focal_px: float = float("nan")
+    lamp_distance_error_m: float = float("nan")
+    lamps: list[LampReport] = field(default_factory=list)
+    row_time_s: float = float("nan")                    # measured (median over decoded lamps)
+    timing_ms: dict = field(default_factory=dict)
+    pose: PoseResult | None = None
+    gray: np.ndarray | None = field(default=None, repr=False)   # the frame, for receiver.annotate
+
+    @property
+    def ok(self) -> bool:
+        return self.status == STATUS_OK
+
+    @property
+    def euler_deg(self) -> dict:
+        p, r, a = np.degrees(self.euler_rad)
+        return {"pitch": float(p), "roll": float(r), "azimuth": float(a)}
+
+    def to_json(self) -> dict:
+        """Plain JSON types; metres, degrees, pixels, microseconds, milliseconds; NaN -> null."""
+        ok = self.ok
+        d = {"source": self.source, "status": self.status, "message": self.message, "solver": self.solver,
+             "image_size_px": None if self.image_size is None else list(self.image_size),
+             "position_m": _r(self.position_m, 5) if ok else None,
+             "R_world_from_camera": _r(self.R_world_from_camera, 7) if ok else None,
+             "euler_deg": {k: _r(v, 4) for k, v in self.euler_deg.items()} if ok else None,
+             "focal_px": _r(self.focal_px, 2) if ok else None,
+             "focal_source": self.focal_source, "focal_input": self.focal_input,
+             "sigma": {"position_m": _r(self.sigma_position_m, 5) if ok else None,
+                       "angles_deg": _r(np.degrees(self.sigma_euler_rad), 4) if ok else None,
+                       "focal_px": _r(self.sigma_focal_px, 2) if ok else None},
+             "lamp_distance_error_m": _r(self.lamp_distance_error_m, 4),
+             "row_time_us": _r(self.row_time_s * 1e6, 4),
+             "lamps": [lamp.to_json() for lamp in self.lamps],
+             "timing_ms": {k: _r(v, 2) for k, v in self.timing_ms.items()}}
+        if not ok and self.pose is not None and np.all(np.isfinite(self.pose.position_m)):
+            # What the solver found, so a rejected fix can be inspected; not a position.
+            d["rejected_pose"] = {"position_m": _r(self.pose.position_m, 4),
+                                  "euler_deg": _r(np.degrees(self.pose.euler), 3),
+                                  "focal_px": _r(self.pose.focal_px, 1)}
+        return d
+
+
+def _r(x, nd):
+    """Round for JSON; NaN/inf -> None; arrays -> (nested) lists."""
+    if isinstance(x, (np.ndarray, list, tuple)):
+        return [_r(v, nd) for v in x]
+    x = float(x)
+    return round(x, nd) if math.isfinite(x) else None
+
+
+# ---------------------------------------------------------------- focal input
+
+def exif_focal(path) -> tuple[float, float, str] | None:
+    """(focal px, sigma px, tag) from the JPEG's EXIF, or None (no file, no tags, no module)."""
+    try:
+        from . import exif
+    except ImportError:          # receiver/exif.py is optional
+        return None
+    try:
+        estimates = exif.focal_estimates(exif.read_jpeg_info(path))
+    except (OSError, ValueError):
+        return None
+    if not estimates:
+        return None
+    e = estimates[0]
+    return float(e.focal_px), float(e.sigma_px), e.source
+
+
+def focal_input(profile: CameraProfile, focal_px: float | None, path) -> tuple[CameraModel, dict]:
+    """The CameraModel for the solver and a record of where its focal length came from."""
+    base = CameraModel.from_profile(profile)
+    if focal_px is not None:
+        return (CameraModel(base.cx, base.cy, base.fy_over_fx, focal_px=float(focal_px)),
+                {"kind": "known", "from": "argument", "value_px": float(focal_px)})
+    if profile.focal_px is not None:
+        return base, {"kind": "known", "from": "profile.focal_px", "value_px": float(profile.focal_px)}
+    if profile.focal_px_prior is not None:
+        mean, sigma = profile.focal_px_prior
+        return base, {"kind": "prior", "from": "profile.focal_px_prior", "value_px": float(mean),
+                      "sigma_px": None if sigma is None else float(sigma)}
+    ex = exif_focal(path) if path is not None else None
+    if ex is not None:
+        f, sigma, tag = ex
+        return (CameraModel(base.cx, base.cy, base.fy_over_fx, focal_px_prior=f, focal_prior_sigma_rel=sigma / f),
+                {"kind": "prior", "from": f"exif:{tag}", "value_px": f, "sigma_px": sigma})
+    return base, {"kind": "none", "from": None}
+
+
+# ---------------------------------------------------------------- pipeline
+
+def _to_gray(image) -> np.ndarray:
+    a = np.asarray(image)
+    if a.dtype != np.uint8:
+        raise UnreadableImageError(f"image array must be uint8, got {a.dtype}")
+    if a.ndim == 3 and a.shape[2] in (3, 4):
+        return cv2.cvtColor(a, cv2.COLOR_BGR2GRAY if a.shape[2] == 3 else cv2.COLOR_BGRA2GRAY)
+    if a.ndim != 2 or a.size == 0:
+        raise UnreadableImageError(f"image array must be H x W (or H x W x 3), got shape {a.shape}")
+    return a
+
+
+def _median_row_time(reports: list[LampReport]) -> float:
+    """Row time measured by the decoder: decoded lamps, else any fit the decoder made."""
+    for pick in (lambda r: r.decode.ok, lambda r: True):
+        t = [r.decode.row_time_s for r in reports
+             if r.decode is not None and pick(r) and np.isfinite(r.decode.row_time_s)]
+        if t:
+            return float(np.median(t))
+    return float("nan")
+
+
+def _no_pose_status(reports: list[LampReport]) -> tuple[str, str]:
+    """Why fewer than two lamps could be used: the most specific reason."""
+    n = len(reports)
+    whole = [r for r in reports if not r.partial]
+    partial = [r for r in reports if r.partial]
+    if n == 0:
+        return STATUS_NO_LAMPS, "no lamp-shaped bright blob in the frame"
+    if n == 1:
+        return STATUS_ONE_LAMP, "only one lamp in the frame; a fix needs two"
+    if len(whole) < 2 and partial:
+        return STATUS_PARTLY_OUTSIDE, (f"{len(partial)} lamp(s) cut by the frame border, "
+                                       f"{len(whole)} whole; a fix needs two whole lamps")
+    unknown = sorted({r.id for r in whole if r.known is False})
+    if unknown:
+        return STATUS_UNKNOWN_IDS, f"lamp ID(s) {', '.join(map(str, unknown))} not in the database"
+    dup = [r for r in whole if r.note == "duplicate_id"]
+    if dup:
+        return STATUS_DUPLICATE_IDS, f"ID {dup[0].id} decoded on {len(dup)} lamps"
+    failed = [r for r in whole if r.fit is not None and r.id is None]
+    if failed:
+        reasons = sorted({r.decode.reason for r in failed if r.decode is not None})
+        return STATUS_DECODE_FAILED, f"{len(failed)} lamp ID(s) not decoded ({', '.join(reasons)})"
+    return STATUS_FIT_FAILED, "; ".join(r.error for r in whole if r.error) or "no lamp outline could be fitted"
+
+
+def _choose_lamps(candidates: list[LampReport], solver: str, profile: CameraProfile) -> list[LampReport]:
+    if solver != "paper":
+        return candidates
+    centre = np.array([profile.cx, profile.cy])
+    return sorted(candidates, key=lambda r: (float(np.linalg.norm(r.fit.centre_px - centre)), r.id))[:2]
+
+
+def locate(image, db, camera: CameraProfile, *, solver: str = "default", focal_px: float | None = None,
+           gamma: float = 1.0, keep_image: bool = False) -> Fix:
+    """Locate the camera from one photo (a path or a uint8 array, grayscale or BGR).
+
+    ``db``: a LampDB or the path of one (opened read-only-ish, closed again).
+    ``camera``: the phone's CameraProfile; the frame must be its size.
+    ``focal_px``: a known focal length (px) that overrides the profile.
+    ``gamma``: the JPEG's display gamma, undone before measuring (1: linear).
+    ``keep_image``: keep the decoded frame in ``fix.gray`` (for receiver.annotate).
+    """
+    if solver not in ("default", "paper"):
+        raise ValueError(f"unknown solver {solver!r} (use 'default' or 'paper')")
+    if isinstance(db, (str, Path)):
+        with LampDB(db, create=False) as opened:
+            return locate(image, opened, camera, solver=solver, focal_px=focal_px, gamma=gamma,
+                          keep_image=keep_image)
+    path = image if isinstance(image, (str, Path)) else None
+    fix = Fix(status=STATUS_OK, solver=solver, source=str(path) if path is not None else "<array>")
+    timing = fix.timing_ms
+    t_start = time.perf_counter()
+
+    def stage(name, t0):
+        timing[name] = 1e3 * (time.perf_counter() - t0)
+        return time.perf_counter()
+
+    def done(status, message):
+        fix.status, fix.message = status, message
+        fix.row_time_s = _median_row_time(fix.lamps)
+        timing["total"] = 1e3 * (time.perf_counter() - t_start)
+        return fix
+
+    # decode_jpeg
+    t = time.perf_counter()
+    try:
+        gray = load_image(path) if path is not None else _to_gray(image)
+    except ImageLoadError as e:
+        status = next((s for cls, s in _LOAD_STATUS if isinstance(e, cls)), STATUS_UNREADABLE)
+        stage("decode_jpeg", t)
+        return done(status, str(e))
+    t = stage("decode_jpeg", t)
+    if keep_image:
+        fix.gray = gray
+    fix.image_size = (int(gray.shape[1]), int(gray.shape[0]))
+    if gray.shape != (camera.height, camera.width):
+        turned = gray.shape == (camera.width, camera.height)
+        turned = " (rotated? the profile's readout axis must match)" if turned else ""
+        return done(STATUS_SIZE_MISMATCH, f"image is {gray.shape[1]}x{gray.shape[0]} px but the camera profile "
+                                          f"{camera.name!r} is {camera.width}x{camera.height} px{turned}")
+    model, fix.focal_input = focal_input(camera, focal_px, path)
+
+    # detect
+    blobs = lamp_blobs(detect_blobs(gray, readout_axis=camera.readout_axis), include_partial=True)
+    fix.lamps = [LampReport(b) for b in blobs]
+    t = stage("detect", t)
+
+    # ellipse (outline and row profile)
+    dist = camera.dist_coeffs()
+    K = None
+    if dist is not None:
+        f_guess = model.focal_px or model.focal_px_prior
+        if f_guess is None:
+            return done(STATUS_NEEDS_FOCAL, "the profile has lens distortion but no focal length "
+                                            "(focal_px, focal_px_prior or EXIF) to undistort with")
+        K = camera.K(f_guess)
+    rows = {}
+    for k, rep in enumerate(fix.lamps):
+        try:
+            rep.fit = fit_lamp(gray, rep.blob, readout_axis=camera.readout_axis, K=K, dist=dist, gamma=gamma)
+            rows[k] = row_profile(gray, rep.fit, readout_axis=camera.readout_axis, gamma=gamma)
+        except (FitError, ValueError, np.linalg.LinAlgError) as e:
+            rep.fit, rep.error = None, f"outline fit failed: {e}"
+    t = stage("ellipse", t)
+
+    # decode_id
+    for k, rp in rows.items():
+        rep = fix.lamps[k]
+        try:
+            rep.decode = decode_rows(rp.profile, camera.row_time_s, camera.exposure_s, weights=rp.weights)
+        except ValueError as e:          # a profile the decoder cannot take (e.g. non-finite rows)
+            rep.decode = DecodeResult(None, f"invalid_row_profile: {e}")
+        rep.id = rep.decode.lamp_id
+    t = stage("decode_id", t)
+
+    # lookup
+    ids = [r.id for r in fix.lamps if r.id is not None]
+    for rep in fix.lamps:
+        if rep.id is None:
+            continue
+        try:
+            rep.lamp, rep.known = db.get(rep.id), True
+        except UnknownLampError:
+            rep.known = False
+            continue
+        if ids.count(rep.id) > 1:
+            # Two blobs with one ID: a reflection or a misdecode; neither can be trusted.
+            rep.note = "duplicate_id"
+        elif rep.partial:
+            rep.note = "partial"
+    candidates = [r for r in fix.lamps if r.known and r.note is None]
+    t = stage("lookup", t)
+    if len(candidates) < 2:
+        return done(*_no_pose_status(fix.lamps))
+
+    # solve
+    chosen = _choose_lamps(candidates, solver, camera)
+    for rep in candidates:
+        if rep not in chosen:
+            rep.note = "not_chosen_by_paper_solver"
+    for rep in chosen:
+        rep.used = True
+    obs = [LampObservation(r.id, r.fit.conic, r.lamp.position_m, r.lamp.radius_m, r.fit.edge_points_px)
+           for r in chosen]
+    try:
+        result = solve_pose(obs, model, solver=solver)
+    except (ValueError, np.linalg.LinAlgError) as e:     # degenerate geometry the solver did not foresee
+        stage("solve", t)
+        return done(STATUS_NO_SOLUTION, f"pose solver failed: {e}")
+    stage("solve", t)
+    fix.pose = result
+    residuals = {res.lamp_id: res.rms_px for res in result.lamp_residuals}
+    for rep in fix.lamps:
+        if rep.id in residuals and rep.used:
+            rep.residual_px = float(residuals[rep.id])
+    fix.focal_source = result.focal_source
+    fix.lamp_distance_error_m = float(result.lamp_distance_error_m)
+    if solver == "paper" and result.status == STATUS_OK:
+        spacing = float(np.linalg.norm(chosen[1].lamp.position_m - chosen[0].lamp.position_m))
+        if not fix.lamp_distance_error_m <= PAPER_DISTANCE_TOL_REL * spacing:
+            result.status = STATUS_LAMP_DISTANCE_MISMATCH
+            result.message = (f"lamp-pair distance off by {fix.lamp_distance_error_m:.3f} m vs database "
+                              f"({spacing:.3f} m)")
+    if result.status == STATUS_OK:
+        fix.position_m = np.asarray(result.position_m, float)
+        fix.R_world_from_camera = np.asarray(result.R_world_from_camera, float)
+        fix.euler_rad = np.asarray(result.euler, float)
+        fix.focal_px = float(result.focal_px)
+        fix.sigma_position_m = np.asarray(result.position_sigma_m, float)
+        fix.sigma_euler_rad = np.asarray(result.euler_sigma_rad, float)
+        fix.sigma_focal_px = float(result.focal_sigma_px)
+    msg = result.message or (f"{len(chosen)} lamps: " + ", ".join(str(r.id) for r in chosen))
+    return done(result.status, msg)
