@@ -24,6 +24,8 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 from hil_sim.lamp import SimLamp, build
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -36,7 +38,7 @@ LAMP_ROWS = 260
 CAMERA = {"width": 4032, "height": 3024, "cx": 2015.5, "cy": 1511.5,
           "row_time_us": 11.0, "exposure_us": EXPOSURE_US, "readout_axis": "rows",
           "focal_px_prior": 3000.0}
-POSE = {"position": (0.45, 0.3, 0.5), "pitch": 12.0, "roll": -8.0, "azimuth": 30.0}
+POSE = {"position": (0.45, 0.3, 0.5), "pitch": -12.0, "roll": -6.0, "azimuth": 30.0}
 FOCAL_PX = 3150.0
 
 
@@ -129,11 +131,23 @@ def step_locate(db: Path, vcds: dict[int, Path], work: Path) -> None:
     run(cmd)
     print(f"truth: position {POSE['position']} m, pitch {POSE['pitch']} roll {POSE['roll']} "
           f"azimuth {POSE['azimuth']} deg, focal {FOCAL_PX} px (unknown to the solver)")
+    truth = np.array(POSE["position"])
     for solver in ("paper", "default"):
         annotated = work / f"ceiling_{solver}.png"
-        run([VENV_BIN / "vlp", "locate", image, "--db", db, "--camera", camera,
-             "--solver", solver, "--annotate", annotated])
-        print(f"annotated: {annotated.relative_to(ROOT)}")
+        proc = run([VENV_BIN / "vlp", "locate", image, "--db", db, "--camera", camera,
+                    "--solver", solver, "--annotate", annotated], quiet=True, check=False)
+        fix = json.loads(proc.stdout)
+        (work / f"ceiling_{solver}.json").write_text(json.dumps(fix, indent=2) + "\n")
+        if fix["status"] != "ok":
+            raise StepFailed(f"vlp locate --solver {solver}: {fix['status']}: {fix['message']}")
+        angles = fix["euler_deg"]
+        err_cm = 100 * np.linalg.norm(np.array(fix["position_m"]) - truth)
+        print(f"  {solver:7s} solver: {fix['status']}, position {fix['position_m']} m "
+              f"(error {err_cm:.2f} cm), pitch {angles['pitch']:.2f} roll {angles['roll']:.2f} "
+              f"azimuth {angles['azimuth']:.2f} deg, focal {fix['focal_px']:.1f} px "
+              f"({fix['focal_source']}), lamps {[lamp['id'] for lamp in fix['lamps']]}")
+        print(f"  full JSON: {(work / f'ceiling_{solver}.json').relative_to(ROOT)}, "
+              f"annotated image: {annotated.relative_to(ROOT)}")
 
 
 def main(argv=None) -> int:
