@@ -1,0 +1,137 @@
+"""`vlp decode-waveform`: decode a recorded (or reference) LED drive through the
+rolling-shutter model at random phases, and report the success rate."""
+from __future__ import annotations
+
+import argparse
+import time
+from collections import Counter
+
+import numpy as np
+
+from . import protocol
+from .decoder import decode_rows
+from .rolling_shutter import disc_columns, render_row_profile
+from .vcd import VcdError, read_vcd
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.epilog = ("Each trial renders the lamp image's row profile at a random start time within "
+                "the recording (shot and read noise, 8-bit pixels, a disc of --columns) and "
+                "decodes it with the row-time prior.  Exit status: 0 when the success rate is "
+                "at least --min-rate and no other ID was decoded, 1 otherwise, 2 on bad input.")
+    p.add_argument("vcd", help="VCD file with the LED drive (from `vlp waveform` or the harness)")
+    p.add_argument("--wire", default="led", help="name of the LED wire in the VCD (default led)")
+    p.add_argument("--row-time-us", type=float, required=True, help="true camera row time, us")
+    p.add_argument("--exposure-us", type=float, default=1e6 / 12000,
+                   help="exposure, us (default 1/12000 s = 83.3 us)")
+    p.add_argument("--rows", type=int, required=True, help="rows of the lamp image")
+    p.add_argument("--columns", type=float, default=None,
+                   help="width of the lamp image in columns at its widest row (default = rows)")
+    p.add_argument("--trials", type=int, default=100, help="random phases to decode (default 100)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--prior-error", type=float, default=0.0,
+                   help="the decoder's row-time prior is off by up to this fraction (uniform, "
+                        "true = prior * (1 + err)); default 0")
+    p.add_argument("--tolerance", type=float, default=0.2,
+                   help="row-time tolerance given to the decoder (default 0.2)")
+    p.add_argument("--gain-dn", type=float, default=180.0,
+                   help="lamp on minus off, DN (default 180)")
+    p.add_argument("--ambient-dn", type=float, default=20.0, help="background, DN (default 20)")
+    p.add_argument("--read-noise-dn", type=float, default=2.0, help="read noise, DN (default 2)")
+    p.add_argument("--electrons-per-dn", type=float, default=4.0,
+                   help="shot noise scale (default 4)")
+    p.add_argument("--start-us", type=float, default=0.0,
+                   help="ignore the recording before this time (e.g. the lamp's boot), us")
+    p.add_argument("--expect", default=None,
+                   help="expected ID (or 'none'): success = decoding exactly that; default: "
+                        "success = any ID, and all decodes must agree")
+    p.add_argument("--min-rate", type=float, default=0.9,
+                   help="exit 0 only when the success rate is at least this (default 0.9)")
+
+
+def run(args) -> int:
+    err = _check(args)
+    if err:
+        print(f"vlp decode-waveform: {err}")
+        return 2
+    try:
+        trace = read_vcd(args.vcd, args.wire)
+    except (OSError, VcdError) as exc:
+        print(f"vlp decode-waveform: {exc}")
+        return 2
+    row_s, exp_s = args.row_time_us * 1e-6, args.exposure_us * 1e-6
+    start = max(args.start_us * 1e-6, float(trace.times_s[0]))
+    last_t0 = trace.end_s - ((args.rows - 1) * row_s + exp_s)
+    if last_t0 < start:
+        print(f"vlp decode-waveform: the recording ({trace.end_s * 1e3:.3f} ms, from "
+              f"{start * 1e3:.3f} ms) is shorter than one image of the lamp "
+              f"({((args.rows - 1) * row_s + exp_s) * 1e3:.3f} ms)")
+        return 2
+    expect = None
+    if args.expect is not None and args.expect.lower() != "none":
+        expect = int(args.expect)
+    rng = np.random.default_rng(args.seed)
+    cols = disc_columns(args.rows, args.columns or args.rows)
+    ids, reasons, chip_rows = Counter(), Counter(), []
+    t_dec = 0.0
+    for _ in range(args.trials):
+        t0 = rng.uniform(start, last_t0)
+        y = render_row_profile(trace.times_s, trace.levels, t0, row_s, exp_s, args.rows,
+                               gain_dn=args.gain_dn, ambient_dn=args.ambient_dn, columns=cols,
+                               read_noise_dn=args.read_noise_dn,
+                               electrons_per_dn=args.electrons_per_dn, rng=rng)
+        prior = row_s / (1 + rng.uniform(-args.prior_error, args.prior_error))
+        t = time.perf_counter()
+        res = decode_rows(y, prior, exp_s, row_time_tolerance=args.tolerance, weights=cols)
+        t_dec += time.perf_counter() - t
+        ids[res.lamp_id] += 1
+        reasons[res.reason or "decoded"] += 1
+        if res.lamp_id is not None:
+            chip_rows.append(res.chip_rows)
+    decoded = {k: v for k, v in ids.items() if k is not None}
+    if args.expect is None:
+        success = sum(decoded.values())
+        agree = len(decoded) <= 1
+    else:
+        success = ids[expect]
+        agree = all(k == expect for k in decoded)
+    rate = success / args.trials
+    print(f"{args.vcd}: {args.trials} trials, row time {args.row_time_us:g} us, exposure "
+          f"{args.exposure_us:g} us, {args.rows} rows "
+          f"(window {((args.rows - 1) * row_s + exp_s) / protocol.FRAME_S:.2f} frames)")
+    for k, v in sorted(decoded.items()):
+        print(f"  id {k}: {v}")
+    for k, v in sorted(reasons.items()):
+        print(f"  {k}: {v}")
+    if chip_rows:
+        cr = np.asarray(chip_rows)
+        print(f"  chip length {np.median(cr):.4f} rows (row time "
+              f"{protocol.CHIP_S / np.median(cr) * 1e6:.4f} us "
+              f"if the lamp clock is exact), spread {np.std(cr):.2g} rows")
+    print(f"  mean decode time {1e3 * t_dec / args.trials:.1f} ms")
+    print(f"success rate {rate:.4f} ({success}/{args.trials})"
+          + ("" if agree else "; IDs disagree"))
+    return 0 if rate >= args.min_rate and agree else 1
+
+
+def _check(args) -> str | None:
+    if not args.row_time_us > 0:
+        return f"--row-time-us must be > 0, got {args.row_time_us}"
+    if not args.exposure_us > 0:
+        return f"--exposure-us must be > 0, got {args.exposure_us}"
+    if args.rows < 1:
+        return f"--rows must be >= 1, got {args.rows}"
+    if args.trials < 1:
+        return f"--trials must be >= 1, got {args.trials}"
+    if not 0 <= args.prior_error < 1 or not 0 <= args.tolerance < 1:
+        return "--prior-error and --tolerance must be in [0, 1)"
+    if args.columns is not None and args.columns < 1:
+        return f"--columns must be >= 1, got {args.columns}"
+    if args.expect is not None and args.expect.lower() != "none":
+        try:
+            v = int(args.expect)
+        except ValueError:
+            return f"--expect must be an ID 0..255 or 'none', got {args.expect!r}"
+        if not 0 <= v < protocol.N_IDS:
+            return f"--expect must be an ID 0..255 or 'none', got {v}"
+    return None
