@@ -142,7 +142,9 @@ def profile_from_dict(d: dict, source: str = "<profile>") -> CameraProfile:
         raise ProfileError(f"{source}: a camera profile must be a JSON object, got {type(d).__name__}")
     missing = [k for k in _REQUIRED if k not in d]
     if missing:
-        raise ProfileError(f"{source}: missing field(s) {', '.join(missing)}")
+        hint = (" (measure it from a photo of a lamp: vlp camera calibrate-rows IMAGE --camera "
+                "PROFILE --write)" if "row_time_us" in missing else "")
+        raise ProfileError(f"{source}: missing field(s) {', '.join(missing)}{hint}")
     unknown = sorted(set(d) - set(_REQUIRED) - set(_OPTIONAL))
     if unknown:
         raise ProfileError(f"{source}: unknown field(s) {', '.join(unknown)}")
