@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from receiver import protocol
+from receiver.cli import main as vlp_main
 from receiver.vcd import read_vcd
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -46,6 +47,17 @@ def test_record_two_lamps_at_once(tmp_path, firmware_build, hil_sim_build):
     with sqlite3.connect(tmp_path / "lamps.db") as db:
         rows = db.execute("SELECT id, x, y, z FROM lamps ORDER BY id").fetchall()
     assert rows == [(5, 1.0, 2.0, 3.0), (250, 4.0, 5.0, 3.0)]
+
+    # The camera sees each recording as its ID at every phone row time: a lamp 2 m away
+    # (260 rows), 83 us exposure, random phases, the row time known only to 20 %.
+    for lamp_id in (5, 250):
+        for row_time_us in (8, 11, 18, 22):
+            rc = vlp_main(["decode-waveform", str(tmp_path / f"lamp{lamp_id}.vcd"),
+                           "--row-time-us", str(row_time_us), "--exposure-us", "83",
+                           "--rows", "260", "--trials", "10", "--prior-error", "0.2",
+                           "--start-us", "1000", "--seed", str(row_time_us),
+                           "--expect", str(lamp_id), "--min-rate", "1.0"])
+            assert rc == 0, (lamp_id, row_time_us)
 
 
 def test_record_refuses_bad_arguments(tmp_path):
