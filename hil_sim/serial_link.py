@@ -2,40 +2,18 @@
 own tests and tools.  Provisioning proper is tools/provision.py; this module exists so the
 simulator can be checked without depending on it.
 
-Lines are ``$BODY*CCCC\\n`` with CCCC = CRC-16/XMODEM of BODY (``binascii.crc_hqx(BODY, 0)``)
-as 4 uppercase hex digits.
+The line framing (``$BODY*CCCC``, CRC-16/XMODEM) is tools/framing.py's, shared with the
+provisioning tool.
 """
 from __future__ import annotations
 
-import binascii
 import time
 
 import serial
 
-
-class ProtocolError(ValueError):
-    """A line from the lamp is not ``$BODY*CCCC`` with a matching CRC."""
-
-
-def frame(body: str | bytes) -> bytes:
-    """``'GETID'`` -> ``b'$GETID*XXXX\\n'``."""
-    raw = body.encode("ascii") if isinstance(body, str) else body
-    return b"$" + raw + b"*" + b"%04X" % binascii.crc_hqx(raw, 0) + b"\n"
-
-
-def parse(line: bytes) -> str:
-    """The BODY of one received line (with or without ``\\r\\n``); ProtocolError if bad."""
-    text = line.rstrip(b"\r\n")
-    if not text.startswith(b"$") or len(text) < 6 or text[-5:-4] != b"*":
-        raise ProtocolError(f"not a $BODY*CCCC line: {line!r}")
-    body, crc = text[1:-5], text[-4:]
-    try:
-        want = int(crc, 16)
-    except ValueError:
-        raise ProtocolError(f"CRC is not hex: {line!r}") from None
-    if binascii.crc_hqx(body, 0) != want:
-        raise ProtocolError(f"CRC mismatch: {line!r}")
-    return body.decode("ascii")
+from tools.framing import FrameError as ProtocolError  # noqa: F401  (re-exported for tests)
+from tools.framing import frame  # noqa: F401
+from tools.framing import parse_line as parse  # noqa: F401
 
 
 def fields(body: str) -> dict[str, str]:

@@ -26,6 +26,12 @@ def is_valid_setid(line: bytes) -> bool:
                 and binascii.crc_hqx(line[1:line.index(b"*")], 0) == int(m[2], 16))
 
 
+def good_crc(body: bytes) -> bytes:
+    """``body`` framed with its right CRC, even where the spec forbids such a body
+    (tools.framing.frame refuses those)."""
+    return b"$" + body + b"*" + b"%04X" % binascii.crc_hqx(body, 0) + b"\n"
+
+
 def bad_crc(body: bytes, rng) -> bytes:
     good = binascii.crc_hqx(body, 0)
     return b"$" + body + b"*" + b"%04X" % (good ^ rng.randrange(1, 0x10000)) + b"\n"
@@ -43,7 +49,7 @@ def malformed_inputs(rng: random.Random, count: int) -> list[bytes]:
         lambda: bad_crc(rng.choice([b"GETID", b"INFO"]), rng),
         lambda: b"$SETID,%d\n" % rng.randrange(256),                                  # no *
         lambda: b"$SETID,%d*%s\n" % (rng.randrange(256), rng.choice([b"12G4", b"123", b"12345", b"", b"zzzz"])),
-        lambda: frame(rng.choice(bad_args)),                                          # CRC fine, args not
+        lambda: good_crc(rng.choice(bad_args)),                                          # CRC fine, args not
         lambda: b"$" + bytes(rng.choices(b"SETID,0123456789", k=rng.randrange(41, 120))) + b"*0000\n",
         lambda: frame(b"SETID,%d" % rng.randrange(256))[:-1] + b"x" * rng.randrange(30, 60) + b"\n",
         lambda: bytes(rng.randrange(256) for _ in range(rng.randrange(1, 60))) + b"\n",  # binary
