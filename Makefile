@@ -19,5 +19,10 @@ demo: firmware hil_sim
 test: firmware hil_sim
 	@$(PY) -m pytest -q tests
 
+# Stage and solver timings on fixed inputs -> reports/bench.json.  The full experiments
+# (minutes to hours) are `vlp eval all --out reports/`.
+bench: setup
+	@$(PY) scripts/bench.py
+
 clean:
 	rm -rf $(BUILD) out

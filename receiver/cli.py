@@ -16,6 +16,7 @@ SUBCOMMANDS = {
     "simulate": ("receiver.cmd_simulate", "render a synthetic phone photo of blinking lamps with ground truth"),
     "camera": ("receiver.cmd_camera", "make a camera profile: init from EXIF/OpenCV, calibrate-rows"),
     "locate": ("receiver.cmd_locate", "camera position, attitude and focal length from photos of the lamps"),
+    "eval": ("receiver.cmd_eval", "re-run the paper's experiments on simulated frames, both solvers"),
 }
 
 

@@ -51,11 +51,14 @@ TRUTH_VERSION = 1
 @dataclass(frozen=True)
 class SimLamp:
     """A lamp to render: ``lamp_id`` 0..255 or None (unprovisioned, idle pattern),
-    ``centre_m`` world position of the disc centre (m), ``radius_m`` (m)."""
+    ``centre_m`` world position of the disc centre (m), ``radius_m`` (m), ``normal``
+    the world direction its face points to (None: straight down; a real fixture is
+    often tilted by a fraction of a degree, which the receiver does not know)."""
 
     lamp_id: int | None
     centre_m: tuple[float, float, float]
     radius_m: float = LAMP_RADIUS_M
+    normal: tuple[float, float, float] | None = None
 
 
 @dataclass(frozen=True)
@@ -223,7 +226,8 @@ def lamp_geometry(lamp: SimLamp, K: np.ndarray, position_m, R_world_from_camera)
     camera cannot see its face (behind the camera, seen edge-on or from above)."""
     R = np.asarray(R_world_from_camera, dtype=float)
     c_cam = R.T @ (np.asarray(lamp.centre_m, dtype=float) - np.asarray(position_m, dtype=float))
-    n_cam = R.T @ DOWN
+    normal = DOWN if lamp.normal is None else np.asarray(lamp.normal, dtype=float)
+    n_cam = R.T @ (normal / np.linalg.norm(normal))
     if c_cam[2] <= 0 or n_cam @ c_cam >= 0:       # behind the camera, or its back faces us
         return None
     q = circle_conic(c_cam, n_cam, lamp.radius_m, K)

@@ -1,0 +1,8 @@
+"""Experiments of the paper's Section IV, re-run on simulated frames with both solvers.
+
+One module per experiment, each with ``run(out_dir, *, quick, workers, seed) -> summary dict``;
+``common`` holds the shared scene, runner and statistics; ``summary`` writes the headline
+table of a reports directory.  Entry point: ``vlp eval EXPERIMENT --out reports/EXPERIMENT/``.
+"""
+
+EXPERIMENTS = ("static", "posture", "focal", "decode", "dynamic", "latency")

@@ -1,0 +1,160 @@
+"""A walker under ten lamps (Section IV-C/D, Figs. 7-8).
+
+Ten lamps in two rows (y = 0 and 1.2 m, x = 0..2.4 m every 0.6 m, ceiling 2.5 m).  The walker
+goes in a straight line along x between the rows with the phone at hand height (1.2 m) held
+face up, long side across the rows (azimuth 90 deg), with natural sway: a step-frequency bob and
+pitch wobble, a slower lateral sway and roll, small heading wiggle, plus jitter.  Per frame:
+the paper's method uses the two whole lamps nearest the image centre (so the group switches as
+the walker moves), ours uses every whole lamp in view, and "ours on the paper's two lamps" runs
+our solver on exactly the paper's pair, to separate the solver from the lamp choice; "ours +
+prior" adds a 5 % focal prior as a phone app would have from EXIF (the phone is nearly level, so
+the images alone hardly fix f).
+"""
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+
+from . import common as C
+
+NAME = "dynamic"
+CEILING_Z = 2.5
+ROW_Y = (0.0, 1.2)
+LAMP_X = (0.0, 0.6, 1.2, 1.8, 2.4)
+WALK_Y = 0.6
+HAND_Z = 1.2
+WALK_X = (-0.3, 2.7)
+STEP_M = 0.05
+STRIDE_M = 0.7                 # one step: bob and pitch wobble
+VARIANTS = (C.PAPER, C.OURS, "ours-2", C.OURS_PRIOR)
+
+
+def lamps() -> list[tuple[int, tuple[float, float, float]]]:
+    out = []
+    for r, y in enumerate(ROW_Y):
+        for k, x in enumerate(LAMP_X):
+            out.append((20 + 10 * r + k, (x, y, CEILING_Z)))
+    return out
+
+
+def make_jobs(scene: C.Scene, seed: int, quick: bool) -> list[C.FrameJob]:
+    rng = np.random.default_rng([seed, 5])
+    xs = np.arange(WALK_X[0], WALK_X[1] + 1e-9, STEP_M)
+    if quick:
+        xs = np.array([0.3, 1.5, 2.1])
+    f = C.draw_focal(rng, scene.realism)           # one phone for the whole walk
+    phase = rng.uniform(0, 2 * math.pi, 4)
+    jobs = []
+    for x in xs:
+        s = x - WALK_X[0]
+        y = WALK_Y + 0.03 * math.sin(2 * math.pi * s / (2 * STRIDE_M) + phase[0]) + rng.normal(0, 0.005)
+        z = HAND_Z + 0.02 * math.sin(2 * math.pi * s / STRIDE_M + phase[1]) + rng.normal(0, 0.003)
+        pitch = math.radians(4 * math.sin(2 * math.pi * s / STRIDE_M + phase[2]) + rng.normal(0, 1))
+        roll = math.radians(3 * math.sin(2 * math.pi * s / (2 * STRIDE_M) + phase[3]) + rng.normal(0, 1))
+        az = math.radians(90 + 2 * math.sin(2 * math.pi * s / (3 * STRIDE_M)) + rng.normal(0, 0.5))
+        idx = len(jobs)
+        jobs.append(C.FrameJob(idx, (float(x), float(y), float(z)), pitch, roll, az, f, C.frame_seed(seed, idx),
+                               C.draw_level(rng, scene.realism), {"x": float(x)}, keep_jpeg=idx == 0))
+    return jobs
+
+
+def _track_figure(path: Path, records, installation) -> None:
+    plt = C.plt()
+    fig, axes = plt.subplots(len(VARIANTS), 1, figsize=(10, 3.2 * len(VARIANTS)), sharex=True)
+    truth = np.array([r["truth"]["position_m"] for r in records])
+    lx = [lamp.position_m[0] for lamp in installation.db_lamps]
+    ly = [lamp.position_m[1] for lamp in installation.db_lamps]
+    for ax, name in zip(axes, VARIANTS):
+        est = np.array([r["variants"][name]["position_m"] for r in records], float)
+        ax.plot(lx, ly, "o", color="orange", ms=9, label="lamps")
+        for lamp in installation.db_lamps:
+            ax.annotate(str(lamp.id), lamp.position_m[:2], fontsize=7, ha="center", va="bottom",
+                        xytext=(0, 6), textcoords="offset points")
+        ax.plot(truth[:, 0], truth[:, 1], "b-", lw=1.5, label="actual")
+        ax.plot(est[:, 0], est[:, 1], "r.-", lw=0.8, ms=4, label="estimated")
+        e = [C.pose_errors(r, name)["e3d"] for r in records]
+        ax.set_title(f"{C.LABELS[name]}: median 3-D error {C.fmt(C.stats(e)['median'], 1, 100)} cm, "
+                     f"{sum(not r['variants'][name]['ok'] for r in records)} of {len(records)} frames without fix",
+                     fontsize=9)
+        ax.set_ylabel("y (m)")
+        ax.set_ylim(-0.4, 1.6)
+        ax.set_aspect("equal")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, loc="upper right", ncol=3)
+    axes[-1].set_xlabel("x (m)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _error_figure(path: Path, records) -> None:
+    plt = C.plt()
+    fig, ax = plt.subplots(figsize=(10, 4))
+    x = np.array([r["tags"]["x"] for r in records])
+    for name in VARIANTS:
+        e = np.array([C.pose_errors(r, name)["e3d"] for r in records]) * 100
+        ax.plot(x, e, ".-", label=C.LABELS[name])
+    groups = [tuple(sorted(r["variants"][C.PAPER]["used_ids"])) for r in records]
+    for k in range(1, len(groups)):
+        if groups[k] != groups[k - 1]:
+            ax.axvline(0.5 * (x[k] + x[k - 1]), color="0.6", lw=0.7, ls=":")
+    ax.set_yscale("log")
+    ax.set_xlabel("walker x (m); dotted: the paper's lamp pair switches")
+    ax.set_ylabel("3-D error (cm)")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def run(out: Path, *, quick: bool = False, workers: int = 2, seed: int = 0) -> dict:
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    realism = C.Realism()
+    scene = C.Scene(C.make_installation(lamps(), realism, seed), realism, variants=VARIANTS)
+    jobs = make_jobs(scene, seed, quick)
+    t0 = time.monotonic()
+    records = C.run_jobs(NAME, scene, jobs, workers)
+    elapsed = time.monotonic() - t0
+    C.sample_figure(out / "sample.png", records[0], "dynamic")
+    _track_figure(out / "track.png", records, scene.installation)
+    _error_figure(out / "error_along_track.png", records)
+    summaries = {}
+    for name in VARIANTS:
+        errs = [C.pose_errors(r, name) for r in records]
+        summaries[name] = {"e3d_m": C.stats([e["e3d"] for e in errs]), "eh_m": C.stats([e["eh"] for e in errs]),
+                           "abs_ez_m": C.stats([abs(e["ez"]) for e in errs]),
+                           "failed": sum(not e["ok"] for e in errs), "frames": len(errs),
+                           "n_lamps_used": C.stats([len(r["variants"][name]["used_ids"]) for r in records])}
+    groups = [tuple(sorted(r["variants"][C.PAPER]["used_ids"])) for r in records]
+    switches = sum(groups[k] != groups[k - 1] for k in range(1, len(groups)))
+    rows = [[C.LABELS[n], C.fmt(s["e3d_m"]["median"], 2, 100), C.fmt(s["e3d_m"]["mean"], 2, 100),
+             C.fmt(s["e3d_m"]["max"], 2, 100), C.fmt(s["eh_m"]["median"], 2, 100),
+             C.fmt(s["abs_ez_m"]["median"], 2, 100), C.fmt(s["n_lamps_used"]["mean"], 1),
+             f"{s['failed']}/{s['frames']}"] for n, s in summaries.items()]
+    params = {"lamps": f"10, rows y = {ROW_Y} m, x = {LAMP_X} m, z = {CEILING_Z} m",
+              "walk": f"x {WALK_X[0]}..{WALK_X[1]} m every {STEP_M} m at y = {WALK_Y} m" if not quick
+              else "3 frames (quick)",
+              "phone": f"hand height {HAND_Z} m, face up, azimuth 90° (long side across the rows), one focal "
+                       f"length for the walk ({jobs[0].focal_px:.0f} px, unknown to the solvers)",
+              "sway": "bob ±2 cm and pitch ±4° per 0.7 m step, lateral ±3 cm and roll ±3° per stride, "
+                      "heading ±2°, plus 1° / 5 mm jitter"}
+    text = C.report_header("A walker under ten lamps (Figs. 7-8)", NAME, seed, quick, params, scene,
+                           len(records), elapsed)
+    text += "\n".join([
+        "## Results", "",
+        C.md_table(["solver", "median 3-D (cm)", "mean 3-D", "max 3-D", "median horizontal", "median |dz|",
+                    "lamps used (mean)", "frames without fix"], rows), "",
+        f"The paper's lamp pair switched {switches} times along the walk.", "",
+        "![track](track.png)", "", "![error along the track](error_along_track.png)", "",
+        "Solver status over all frames:", "", C.status_table(records, VARIANTS), ""])
+    (out / "report.md").write_text(text)
+    js = {"experiment": NAME, "seed": seed, "quick": quick, "frames": len(records), "elapsed_s": elapsed,
+          "group_switches": switches, "solvers": summaries}
+    C.write_json(out / "summary.json", js)
+    C.write_json(out / "records.json", C.strip_records(records), indent=None)
+    return js

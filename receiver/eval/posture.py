@@ -1,0 +1,171 @@
+"""Orientation accuracy (Section IV-B2, Table II, Figs. 5-6).
+
+Pitch swept -45..45 deg with roll 0, then roll swept with pitch 0, each angle at several points
+(the camera 2 m below the ceiling, placed so its optical axis meets the ceiling near the lamps'
+midpoint, random azimuth).  Azimuth: pitch = roll = 10 deg at ten points, each with its own
+azimuth.  Errors are |estimate - truth| of the swept angle, wrapped to (-180, 180] deg.
+"""
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+
+from . import common as C
+from .static import CAMERA_Z, CEILING_Z, CENTRE_XY
+
+NAME = "posture"
+SWEEP_DEG = np.arange(-45, 46, 5)
+AIM_OFFSET_M = 0.3
+AZ_TILT_DEG = (10.0, 10.0)
+AZ_POINTS = 10
+
+
+def _place(rng, pitch, roll, az, realism, lamps, offset_m):
+    """A camera position 2 m below the ceiling whose axis meets it within ``offset_m`` of the
+    lamps' midpoint, with both lamps whole in view; None if no such place is found."""
+    axis = C.axis_from_angles(pitch, roll)
+    profile = realism.true_profile()
+    from ..attitude import rotation_from_euler
+    R = rotation_from_euler(pitch, roll, az)
+    for k in range(100):
+        off = rng.uniform(-1, 1, 2) * offset_m * (1 - k / 100)
+        aim = np.array([CENTRE_XY[0] + off[0], CENTRE_XY[1] + off[1], CEILING_Z])
+        pos = aim - axis * (CEILING_Z - CAMERA_Z) / axis[2]
+        if all(C.lamps_fully_in_view(lamps, profile, realism.focal_range_px[1], pos, R, margin_px=40)):
+            return tuple(map(float, pos))
+    return None
+
+
+def make_jobs(scene: C.Scene, seed: int, quick: bool) -> list[C.FrameJob]:
+    rng = np.random.default_rng([seed, 2])
+    realism, lamps = scene.realism, scene.installation.true_lamps
+    if quick:
+        sweep, n_points, n_images, az_points, az_images = np.array([-30, 30]), 1, 1, 1, 1
+    else:
+        sweep, n_points, n_images, az_points, az_images = SWEEP_DEG, 5, 2, AZ_POINTS, 5
+    jobs = []
+
+    def add(pos, pitch, roll, az, tags):
+        idx = len(jobs)
+        jobs.append(C.FrameJob(idx, pos, pitch, roll, az, C.draw_focal(rng, realism), C.frame_seed(seed, idx),
+                               C.draw_level(rng, realism), tags, keep_jpeg=idx == 0))
+
+    for axis_name in ("pitch", "roll"):
+        for angle_deg in sweep:
+            for p in range(n_points):
+                pitch = math.radians(angle_deg) if axis_name == "pitch" else 0.0
+                roll = math.radians(angle_deg) if axis_name == "roll" else 0.0
+                az = float(rng.uniform(-math.pi, math.pi))
+                pos = _place(rng, pitch, roll, az, realism, lamps, AIM_OFFSET_M)
+                if pos is None:
+                    raise RuntimeError(f"no place keeps both lamps in view at {axis_name} {angle_deg} deg")
+                for _ in range(n_images):
+                    add(pos, pitch, roll, az, {"sweep": axis_name, "angle_deg": float(angle_deg), "point": p})
+    azimuths = np.linspace(-180, 180, az_points, endpoint=False) + 18.0
+    for p, az_deg in enumerate(azimuths):
+        pitch, roll, az = math.radians(AZ_TILT_DEG[0]), math.radians(AZ_TILT_DEG[1]), math.radians(az_deg)
+        pos = _place(rng, pitch, roll, az, realism, lamps, 0.5)
+        if pos is None:
+            raise RuntimeError(f"no place keeps both lamps in view at azimuth {az_deg} deg")
+        for _ in range(az_images):
+            add(pos, pitch, roll, az, {"sweep": "azimuth", "angle_deg": float(az_deg), "point": p})
+    return jobs
+
+
+_KEY = {"pitch": "epitch", "roll": "eroll", "azimuth": "eaz"}
+
+
+def summarise(records, name) -> dict:
+    out = {}
+    for sweep, key in _KEY.items():
+        recs = [r for r in records if r["tags"]["sweep"] == sweep]
+        errs = [(r["tags"]["angle_deg"], C.pose_errors(r, name)) for r in recs]
+        per_angle = {}
+        for a, e in errs:
+            per_angle.setdefault(a, []).append(math.degrees(e[key]) if e["ok"] else float("nan"))
+        out[sweep] = {"overall_deg": C.stats([math.degrees(e[key]) for _, e in errs]),
+                      "per_angle": {a: C.stats(v) for a, v in sorted(per_angle.items())},
+                      "frames": len(recs), "failed": sum(not e["ok"] for _, e in errs),
+                      "all_deg": [math.degrees(e[key]) for _, e in errs]}
+    allrecs = [C.pose_errors(r, name) for r in records]
+    out["all_frames_deg"] = {k: C.stats([math.degrees(e[_KEY[k]]) for e in allrecs]) for k in _KEY}
+    return out
+
+
+def _sweep_figure(path: Path, summaries: dict) -> None:
+    plt = C.plt()
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4))
+    for ax, sweep in zip(axes, _KEY):
+        for name, s in summaries.items():
+            pa = s[sweep]["per_angle"]
+            a = np.array(list(pa.keys()), float)
+            m = np.array([v["mean"] for v in pa.values()])
+            lo = np.array([v["min"] for v in pa.values()])
+            hi = np.array([v["max"] for v in pa.values()])
+            ax.errorbar(a, m, yerr=[np.clip(m - lo, 0, None), np.clip(hi - m, 0, None)], fmt="o-", capsize=3, label=C.LABELS.get(name, name), ms=4)
+        ax.set_xlabel(f"true {sweep} (deg)" + (" at pitch = roll = 10°" if sweep == "azimuth" else ""))
+        ax.set_ylabel(f"|{sweep} error| (deg): mean, min-max")
+        ax.set_yscale("log")
+        ax.grid(alpha=0.3, which="both")
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def run(out: Path, *, quick: bool = False, workers: int = 2, seed: int = 0) -> dict:
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    realism = C.Realism()
+    scene = C.Scene(C.make_installation(C.PAPER_LAMPS, realism, seed), realism)
+    jobs = make_jobs(scene, seed, quick)
+    t0 = time.monotonic()
+    records = C.run_jobs(NAME, scene, jobs, workers)
+    elapsed = time.monotonic() - t0
+    C.sample_figure(out / "sample.png", records[0], "posture")
+    summaries = {name: summarise(records, name) for name in scene.variants}
+    _sweep_figure(out / "angle_errors.png", summaries)
+    C.cdf_figure(out / "cdf.png", {f"{C.LABELS[n]}, {sw}": s[sw]["all_deg"] for n, s in summaries.items()
+                                   for sw in _KEY}, "|angle error| (deg)", "CDF of orientation errors (Figs. 5b, 6b)")
+    rows = []
+    for name, s in summaries.items():
+        for sweep in _KEY:
+            o = s[sweep]["overall_deg"]
+            rows.append([C.LABELS[name], sweep, C.fmt(o["mean"], 3), C.fmt(o["min"], 3), C.fmt(o["max"], 3),
+                         C.fmt(o["std"], 3), C.fmt(o["median"], 3), f"{s[sweep]['failed']}/{s[sweep]['frames']}"])
+    for sweep, vals in zip(_KEY, ([1.58, 0.04, 3.29, 0.70], [0.89, 0.07, 4.16, 0.78], [0.67, 0.03, 1.70, 0.52])):
+        rows.append(["paper, published (Table II)", sweep] + [f"{v:.2f}" for v in vals] + ["", ""])
+    rows.append(["target", "each", "≤ 0.3", "", "", "", "", ""])
+    table = C.md_table(["solver", "angle", "mean (°)", "min", "max", "std", "median", "failed"], rows)
+    per_angle_rows = []
+    for sweep in _KEY:
+        angles = list(next(iter(summaries.values()))[sweep]["per_angle"].keys())
+        for a in angles:
+            per_angle_rows.append([sweep, f"{a:.0f}"] + [C.fmt(s[sweep]["per_angle"][a]["mean"], 3)
+                                                         for s in summaries.values()])
+    params = {"sweep": f"{list(SWEEP_DEG) if not quick else [-30, 30]} deg, pitch (roll 0) then roll (pitch 0)",
+              "points per angle": 1 if quick else 5, "frames per point": 1 if quick else 2,
+              "azimuth": f"pitch = roll = 10°, {1 if quick else AZ_POINTS} points, one azimuth each, "
+                         f"{1 if quick else 5} frames per point",
+              "placement": f"2 m below the ceiling, optical axis meets it within {AIM_OFFSET_M} m of the midpoint"}
+    text = C.report_header("Orientation accuracy (Table II, Figs. 5-6)", NAME, seed, quick, params, scene,
+                           len(records), elapsed)
+    text += "\n".join(["## Results", "", "Absolute error of the swept angle over all its frames:", "", table, "",
+                       "![angle errors](angle_errors.png)", "", "![CDF](cdf.png)", "",
+                       "Solver status over all frames:", "", C.status_table(records, scene.variants), "",
+                       "Mean error per angle (°):", "",
+                       C.md_table(["sweep", "angle (°)"] + [C.LABELS[n] for n in summaries], per_angle_rows), "",
+                       "All three angles over every frame (mean °): " + "; ".join(
+                           f"{C.LABELS[n]}: " + ", ".join(f"{k} {C.fmt(v['mean'], 3)}"
+                                                          for k, v in s["all_frames_deg"].items())
+                           for n, s in summaries.items()), ""])
+    (out / "report.md").write_text(text)
+    summary = {"experiment": NAME, "seed": seed, "quick": quick, "frames": len(records), "elapsed_s": elapsed,
+               "solvers": {n: {sw: {k: v for k, v in s[sw].items() if k != "all_deg"} for sw in _KEY}
+                           | {"all_frames_deg": s["all_frames_deg"]} for n, s in summaries.items()}}
+    C.write_json(out / "summary.json", summary)
+    C.write_json(out / "records.json", C.strip_records(records), indent=None)
+    return summary

@@ -1,0 +1,87 @@
+#!/usr/bin/env python3
+"""`make bench`: time the receiver's stages and the two pose solvers on fixed inputs.
+
+    .venv/bin/python scripts/bench.py                 # ~1 min: 3 frames x 30 runs, 200 solver calls
+    .venv/bin/python scripts/bench.py --quick         # seconds (used by the tests)
+
+Inputs are fixed (seed 0 by default): 12 MP frames rendered with the realism of
+receiver/eval (docs/simulation.md), 2 m below the lamps, tilted 10-30 deg.  Everything runs in
+this process on one thread.  Prints per stage the median of each solver's runs and the ratio
+ours / paper method measured in the same run, and writes the numbers to reports/bench.json.
+"""
+from __future__ import annotations
+
+import os
+
+# One core: keep BLAS and OpenCV from spreading over the machine (must precede the imports).
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+import cv2  # noqa: E402
+import numpy as np  # noqa: E402
+
+from receiver.eval import common as C  # noqa: E402
+from receiver.eval import latency  # noqa: E402
+
+TARGETS_MS = {"pipeline": 25.0, "solver_alone": 2.0}
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="tiny run (1 frame, 3 runs, 10 solver calls)")
+    parser.add_argument("--runs", type=int, default=None, help="pipeline runs (default 30, quick 3)")
+    parser.add_argument("--solver-calls", type=int, default=None, help="solver-only calls (default 200, quick 10)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", default=str(ROOT / "reports" / "bench.json"), help="JSON to write")
+    args = parser.parse_args(argv)
+    runs = args.runs or (3 if args.quick else 30)
+    calls = args.solver_calls or (10 if args.quick else 200)
+    n_frames = 1 if args.quick else 3
+    cv2.setNumThreads(1)
+
+    t0 = time.monotonic()
+    scene, frames = latency.make_frames(args.seed, n_frames)
+    timing = latency.time_pipeline(scene, frames, runs, progress=False)
+    solver_only = latency.time_solvers(scene, frames, calls)
+    elapsed = time.monotonic() - t0
+
+    rows = []
+    result = {"seed": args.seed, "runs": runs, "frames": n_frames, "solver_calls": calls,
+              "host": C.host_note(), "threads": 1, "stages_ms": {}, "elapsed_s": elapsed}
+    stages = list(latency.STAGES) + ["solver_alone"]
+    for stage in stages:
+        if stage == "solver_alone":
+            p, o = float(np.median(solver_only[C.PAPER])), float(np.median(solver_only[C.OURS]))
+        else:
+            p, o = float(np.nanmedian(timing[C.PAPER][stage])), float(np.nanmedian(timing[C.OURS][stage]))
+        ratio = o / p if p > 0 else float("nan")
+        target = TARGETS_MS.get(stage)
+        result["stages_ms"][stage] = {"paper_median": p, "ours_median": o, "ours_over_paper": ratio,
+                                      "target_ms": target, "ours_meets_target": None if target is None else o <= target}
+        rows.append((stage, p, o, ratio, "" if target is None else f"<= {target:g}"))
+    result["status"] = {n: {s: rec["status"].count(s) for s in set(rec["status"])} for n, rec in timing.items()}
+
+    print(f"bench: {runs} runs over {n_frames} fixed 12 MP frames, {calls} solver-only calls, seed {args.seed}, "
+          f"one thread ({elapsed:.1f} s)")
+    print(f"{'stage':<14}{'paper med ms':>14}{'ours med ms':>14}{'ours/paper':>12}  target")
+    for stage, p, o, ratio, target in rows:
+        print(f"{stage:<14}{p:>14.3f}{o:>14.3f}{ratio:>12.3f}  {target}")
+    print("status: " + "; ".join(f"{n}: {d}" for n, d in result["status"].items()))
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=1) + "\n")
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,225 @@
+"""Smoke runs of every `vlp eval` experiment (--quick), the bench, the CLI, and the pieces of
+the evaluation that could silently lie: the paper's per-point averaging, the Wilson interval,
+the crop rendering used by the decode experiment, the lamp tilt option of the simulator."""
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from receiver import simulate
+from receiver.attitude import rotation_from_euler
+from receiver.cli import main
+from receiver.eval import common as C
+from receiver.eval import decode, focal, static
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+@pytest.fixture(scope="module")
+def reports(tmp_path_factory):
+    """Every experiment once, quick, through the CLI, into one reports directory."""
+    out = tmp_path_factory.mktemp("reports")
+    codes = {}
+    for name in ("static", "posture", "focal", "decode", "dynamic", "latency"):
+        codes[name] = main(["eval", name, "--out", str(out / name), "--quick", "--workers", "2", "--seed", "3"])
+    return out, codes
+
+
+def _png_ok(path: Path) -> bool:
+    img = cv2.imread(str(path))
+    return img is not None and img.shape[0] > 100 and img.shape[1] > 100 and img.std() > 1
+
+
+def _summary(out: Path, name: str) -> dict:
+    return json.loads((out / name / "summary.json").read_text())
+
+
+@pytest.mark.parametrize("name,pngs", [
+    ("static", ["sample.png", "error_map.png", "cdf.png", "horizontal.png"]),
+    ("posture", ["sample.png", "angle_errors.png", "cdf.png"]),
+    ("focal", ["sample.png", "focal_vs_tilt.png", "lamp_tilt_ablation.png"]),
+    ("decode", ["sample.png", "decode_accuracy.png"]),
+    ("dynamic", ["sample.png", "track.png", "error_along_track.png"]),
+    ("latency", ["sample.png", "latency.png"]),
+])
+def test_experiment_outputs(reports, name, pngs):
+    out, codes = reports
+    assert codes[name] == 0
+    for png in pngs:
+        assert _png_ok(out / name / png), png
+    text = (out / name / "report.md").read_text()
+    assert "--seed 3" in text and "Quick run" in text
+    if name != "decode":
+        assert "paper method" in text and "ours" in text
+    assert "Realism" in text and "k1 k2 p1 p2 k3" in text
+
+
+def _consistent(stats: dict, frames: int, failed: int) -> None:
+    assert stats["n"] + failed == frames
+    if stats["n"]:
+        assert 0 <= stats["min"] <= stats["median"] <= stats["max"] < 5.0
+
+
+def test_static_numbers(reports):
+    out, _ = reports
+    s = _summary(out, "static")
+    assert s["frames"] == 3
+    finite = 0
+    for name in (C.PAPER, C.OURS):
+        v = s["solvers"][name]
+        _consistent(v["frame_e3d_m"], 3, v["failed_frames"])
+        finite += v["frame_e3d_m"]["n"]
+        assert len(s["points"][name]) == 3
+    assert finite > 0          # at least one solver produced a fix on the quick grid
+    records = json.loads((out / "static" / "records.json").read_text())
+    assert all(set(r["variants"]) == {C.PAPER, C.OURS, C.OURS_PRIOR} for r in records)
+    # The paper's method always returns a pose; its frame errors are real numbers.
+    assert s["solvers"][C.PAPER]["frame_e3d_m"]["n"] >= 1
+
+
+def test_posture_focal_dynamic_numbers(reports):
+    out, _ = reports
+    p = _summary(out, "posture")
+    for name in (C.PAPER, C.OURS):
+        for sweep in ("pitch", "roll", "azimuth"):
+            v = p["solvers"][name][sweep]
+            o = v["overall_deg"]
+            assert o["n"] + v["failed"] == v["frames"] > 0
+            if o["n"]:
+                assert 0 <= o["mean"] < 180
+    f = _summary(out, "focal")
+    assert set(f["solvers"]) == {C.PAPER, C.OURS, C.OURS_PRIOR}
+    assert set(f["ablation"]) == {f"{label}|{n}" for label in list(focal.ABLATIONS) + [focal.MAIN_LABEL]
+                                  for n in (C.PAPER, C.OURS)}
+    d = _summary(out, "dynamic")
+    assert d["frames"] == 3 and set(d["solvers"]) == {C.PAPER, C.OURS, "ours-2", C.OURS_PRIOR}
+    for v in d["solvers"].values():
+        _consistent(v["e3d_m"], 3, v["failed"])
+
+
+def test_decode_numbers(reports):
+    out, _ = reports
+    s = _summary(out, "decode")
+    o = s["overall"]
+    assert o["frames"] == 12                      # 6 points x 2 frames
+    assert 0 <= o["ci95"][0] <= o["rate"] <= o["ci95"][1] <= 1
+    assert s["full_frame_check"]["frames"] == 1
+    records = json.loads((out / "decode" / "records.json").read_text())
+    assert all(len(r["lamps"]) == 2 for r in records)     # both lamps whole in every crop
+
+
+def test_latency_numbers(reports):
+    out, _ = reports
+    s = _summary(out, "latency")
+    for name in (C.PAPER, C.OURS):
+        m = s["median_ms"][name]
+        assert all(np.isfinite(m[k]) and m[k] > 0 for k in ("decode_jpeg", "detect", "ellipse", "decode_id", "solve"))
+        assert m["pipeline"] >= m["detect"] + m["ellipse"]
+        assert s["solver_only_ms"][name]["n"] >= 20
+
+
+def test_readme_headline_table(reports):
+    out, _ = reports
+    readme = (out / "README.md").read_text()
+    assert "7.91" in readme and "16.08" in readme and "1.58" in readme and "182" in readme
+    assert "(quick)" in readme
+    for name in ("static", "posture", "focal", "decode", "dynamic", "latency"):
+        assert f"({name}/report.md)" in readme
+    assert main(["eval", "summary", "--out", str(out)]) == 0
+
+
+def test_cli_exit_codes(tmp_path):
+    with pytest.raises(SystemExit) as e:
+        main(["eval", "nosuch", "--out", str(tmp_path)])
+    assert e.value.code == 2
+    with pytest.raises(SystemExit) as e:
+        main(["eval", "static"])                            # --out is required
+    assert e.value.code == 2
+    assert main(["eval", "static", "--out", str(tmp_path / "x"), "--workers", "0"]) == 3
+    a_file = tmp_path / "file"
+    a_file.write_text("")
+    assert main(["eval", "static", "--out", str(a_file), "--quick"]) == 3
+    assert not (tmp_path / "x").exists()
+
+
+def test_bench_quick(tmp_path):
+    out = tmp_path / "bench.json"
+    r = subprocess.run([sys.executable, str(ROOT / "scripts" / "bench.py"), "--quick", "--out", str(out)],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert "ours/paper" in r.stdout
+    data = json.loads(out.read_text())
+    for stage in ("detect", "solve", "pipeline", "solver_alone"):
+        st = data["stages_ms"][stage]
+        assert st["paper_median"] > 0 and st["ours_median"] > 0
+        assert st["ours_over_paper"] == pytest.approx(st["ours_median"] / st["paper_median"])
+
+
+# ---------------------------------------------------------------- the pieces
+
+
+def _rec(point, truth, est, ok=True):
+    return {"tags": {"point": point}, "truth": {"position_m": truth, "euler_rad": [0, 0, 0], "focal_px": 3000.0},
+            "variants": {"x": {"ok": ok, "position_m": est, "euler_rad": [0, 0, 0], "focal_px": 3000.0}}}
+
+
+def test_per_point_error_is_the_error_of_the_mean_position():
+    # Two fixes 10 cm either side of the truth average to the truth (the paper's averaging),
+    # while each frame is 10 cm off; a failed frame is left out of the mean.
+    recs = [_rec(0, [0, 0, 0], [0.1, 0, 0]), _rec(0, [0, 0, 0], [-0.1, 0, 0]),
+            _rec(0, [0, 0, 0], [float("nan")] * 3, ok=False), _rec(1, [1, 0, 0], [1, 0, 0.05])]
+    pts = static.per_point(recs, "x")
+    assert pts[0]["e3d"] == pytest.approx(0.0, abs=1e-12)
+    assert pts[0]["n_ok"] == 2 and pts[0]["n"] == 3
+    assert pts[0]["frame_e3d_median"] == pytest.approx(0.1)
+    assert pts[1]["e3d"] == pytest.approx(0.05) and pts[1]["ez"] == pytest.approx(0.05)
+
+
+def test_wilson_interval():
+    lo, hi = C.wilson(100, 100)
+    assert hi == pytest.approx(1.0) and lo == pytest.approx(0.963, abs=1e-3)     # 3.84 / (100 + 3.84)
+    lo, hi = C.wilson(50, 100)
+    assert lo == pytest.approx(0.404, abs=1e-3) and hi == pytest.approx(0.596, abs=1e-3)
+
+
+def test_crop_profile_sees_the_same_rays():
+    """The decode experiment's window is the same camera: every lamp outline lands at the full
+    frame's pixels minus the window offset, lens distortion included."""
+    realism = C.Realism()
+    inst = C.make_installation(C.PAPER_LAMPS, realism, 0)
+    R = rotation_from_euler(math.radians(25), math.radians(-10), 0.7)
+    pos = (0.3, -0.9, 0.75)
+    assert all(C.lamps_fully_in_view(inst.true_lamps, realism.true_profile(), 3100.0, pos, R))
+    full = realism.true_profile()
+    box = decode.crop_window(realism, inst.true_lamps, 3100.0, pos, R)
+    crop = decode._crop_profile(full, box)
+    for lamp in inst.true_lamps:
+        outlines = []
+        for prof in (full, crop):
+            K = prof.K(3100.0)
+            g = simulate.lamp_geometry(lamp, K, pos, R)
+            outlines.append(simulate.distort_points(simulate.ellipse_points(g["conic"], 36), K, prof.dist_coeffs()))
+        np.testing.assert_allclose(outlines[1] + [box[0], box[1]], outlines[0], atol=1e-6)
+        assert (outlines[1] >= 0).all() and (outlines[1][:, 0] < crop.width).all()
+
+
+def test_installation_tilts_lamps_and_offsets_the_database():
+    realism = C.Realism()
+    inst = C.make_installation(C.PAPER_LAMPS, realism, 5)
+    for x in inst.summary():
+        assert 0 < x["tilt_deg"] <= realism.lamp_tilt_max_deg + 1e-9
+        assert 0 < x["db_error_mm"] < 8 * 1e3 * realism.db_sigma_m
+    # The tilt reaches the image: a tilted lamp's conic differs from the level one's.
+    lamp = inst.true_lamps[0]
+    level = simulate.SimLamp(lamp.lamp_id, lamp.centre_m, lamp.radius_m)
+    K = realism.true_profile().K(3000.0)
+    q_t = simulate.lamp_geometry(lamp, K, (0.3, 0.0, 0.5), np.eye(3))["axes"]
+    q_l = simulate.lamp_geometry(level, K, (0.3, 0.0, 0.5), np.eye(3))["axes"]
+    assert abs(q_t[0] - q_l[0]) + abs(q_t[1] - q_l[1]) > 1e-3
