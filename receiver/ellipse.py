@@ -4,9 +4,14 @@ The stripes run along the readout lines, and every pixel of one line shares that
 exposure window, so along a line the lamp is just a bright chord whose brightness is
 scaled by the line's on-fraction.  Each *lit* line therefore crosses the outline at two
 sub-pixel points: where the line's values pass half-way between the local background
-and the local plateau just inside the edge (linear interpolation between the two pixel
-centres that bracket that level).  Dark and half-lit lines are skipped.  The points are
-then fitted with a Hartley-normalised Halir–Flusser direct ellipse fit.
+and the lamp's level at its rim (linear interpolation between the two pixel centres that
+bracket that level).  Both levels are sampled on the line at fixed distances from the edge
+*along the outline's normal* (4..10 px outside, 3..9 px inside), and both are extrapolated
+to the edge with slopes measured on the lamp itself (inside: the diffuser's falloff toward
+its rim; outside: the veiling glare).  Otherwise the points near the caps (where the outline
+runs obliquely to the lines) come out too far out and all points too far in, a shape and
+size bias of 0.02-0.04 px that dominated the pose error (scripts/calibrate_sigma.py).  Dark and half-lit lines are skipped.  The points
+are then fitted with a Hartley-normalised Halir–Flusser direct ellipse fit.
 
 Why not contours: ``findContours`` returns centres of boundary pixels, which sit about
 half a pixel inside the half-level isophote and shrink both semi-axes by ~0.47 px; and a
@@ -158,12 +163,42 @@ def _crossings(a, rows, guess, level, rising: bool, half_window: int) -> np.ndar
     return np.where(ok, x, np.nan)
 
 
-def _side_levels(a, rows, x_edge, inward: int, near=3, far=9):
-    """Mean of a row's pixels ``near``..``far`` px from ``x_edge`` on the side ``inward``
-    (+1: toward larger index)."""
-    offs = np.arange(near, far + 1)
-    cols = np.round(x_edge)[:, None].astype(int) + inward * offs[None, :]
-    return _gather(a, rows, cols).mean(axis=1)
+def _side_samples(a, rows, x_edge, inward: int, near=3, far=9, stretch=None):
+    """A row's pixels (N, far - near + 1) at ``near``..``far`` px *normal* distance from the
+    outline at ``x_edge`` on the side ``inward`` (+1: toward larger index).
+
+    ``stretch`` (N,): row distance per unit of normal distance, 1 / |n_across| of the outline's
+    unit normal.  Where the outline runs obliquely to the row (toward the caps), a sample 3 px
+    along the row is much less than 3 px from the edge and still inside the blur; counting the
+    offsets along the normal keeps every row's levels at the same distance from the edge.
+    """
+    offs = np.arange(near, far + 1, dtype=float)
+    s = np.ones(len(rows)) if stretch is None else stretch
+    cols = np.round(x_edge[:, None] + inward * offs[None, :] * s[:, None]).astype(int)
+    return _gather(a, rows, cols)
+
+
+def _side_levels(a, rows, x_edge, inward: int, near=3, far=9, stretch=None):
+    """Mean of :func:`_side_samples`."""
+    return _side_samples(a, rows, x_edge, inward, near, far, stretch).mean(axis=1)
+
+
+def _outline_normal(q_local: np.ndarray, x: np.ndarray, rows: np.ndarray, max_stretch: float = 3.0):
+    """(stretch, rho2_gradient) of the ellipse q_local at points (x, rows) near its outline.
+
+    ``stretch``: 1 / |n_across| of the unit normal, clipped to ``max_stretch`` (the lines the fit
+    keeps, within cap_fraction 0.93 of the half-height, need <= ~2.7).  ``rho2_gradient`` (1/px):
+    |grad rho^2| with rho^2 = 0 at the centre and 1 on the outline (the conic scaled to -1 at its
+    centre, + 1): how fast the disc's normalised radius changes per px of normal distance there.
+    """
+    centre = np.linalg.solve(q_local[:2, :2], -q_local[:2, 2])
+    c = np.array([centre[0], centre[1], 1.0])
+    qs = q_local / -(c @ q_local @ c)
+    p = np.column_stack([x, rows, np.ones(len(x))])
+    g = 2.0 * (p @ qs)[:, :2]
+    norm = np.maximum(np.hypot(g[:, 0], g[:, 1]), 1e-300)
+    stretch = np.minimum(norm / np.maximum(np.abs(g[:, 0]), 1e-300), max_stretch)
+    return stretch, norm
 
 
 @dataclass
@@ -226,16 +261,58 @@ def _edge_pass(reg: _Region, q_local: np.ndarray | None, centre_local, blob_line
     lit = interior >= lit_fraction * env
     rows, guess_l, guess_r = rows[lit], guess_l[lit], guess_r[lit]
     stats.lines_lit = len(rows)
+    sides = []
+    for guess, inward, rising in ((guess_l, +1, True), (guess_r, -1, False)):
+        if q_local is None:
+            stretch, grad = np.ones(len(rows)), np.zeros(len(rows))
+            room = np.zeros(len(rows))
+        else:
+            stretch, grad = _outline_normal(q_local, np.nan_to_num(guess), rows.astype(float))
+            room = 0.5 * (guess_r - guess_l)              # half the chord (px along the line)
+        # the background samples (4..10 px outside along the normal) must lie inside the region too
+        far_bg = guess - 10 * inward * stretch
+        have = np.isfinite(guess) & (far_bg >= 0) & (far_bg <= nc - 1)
+        r, g, st = rows[have], guess[have], stretch[have]
+        inner = _side_samples(a, r, g, inward, 3, 15, st)         # normal distance 3..15 px inside
+        outer = _side_samples(a, r, g, -inward, 4, 16, st)        # normal distance 4..16 px outside
+        # lines whose long windows (for the slopes below) stay inside the chord and the region
+        far_out = g - 16 * inward * st
+        long_ok = (15 * st < room[have]) & (far_out >= 0) & (far_out <= nc - 1)
+        sides.append((r, g, inner, outer, grad[have], long_ok, inward, rising))
+    # The plateau 3..9 px inside (6 px on average) is not the level at the rim: a diffuser is
+    # dimmer toward its rim, which put the half-level too high and every point ~0.02 px inside
+    # the outline (simulation: 12 % centre-to-rim falloff).  Model: plateau - background
+    # = rim level x (1 + k (rho^2 at the rim - rho^2)), i.e. a relative slope k |grad rho^2| per px
+    # of normal distance, with one k per lamp (the stripes scale a line, not the shape of its
+    # profile; |grad rho^2| carries the ellipse's changing scale around the outline).  k is the
+    # median over lines of each line's least-squares slope over 3..15 px: the long lever keeps
+    # its noise, which moves all of a lamp's points together, well below the edge noise
+    # (~0.001 px against ~0.003 px for the mean of 200 points).  The background 4..10 px
+    # outside is likewise extrapolated to the edge with one slope per lamp relative to the
+    # contrast (veiling glare is part of the lamp's light, so the stripes scale it too); at
+    # 5 % glare it otherwise moves the points ~0.01 px outward.
+    t = np.arange(3, 16, dtype=float) - 9.0
+    ks, kbs = [], []
+    for _, _, ins, out, gr, long_ok, _, _ in sides:
+        contrast = ins[:, :7].mean(axis=1) - out[:, :7].mean(axis=1)
+        use = long_ok & (contrast > min_contrast_dn) & (gr > 0)
+        slope = (ins[use] - ins[use].mean(axis=1, keepdims=True)) @ t / (t @ t)   # DN per px inward
+        ks.append(slope / (contrast[use] * gr[use]))
+        slope_out = (out[use] - out[use].mean(axis=1, keepdims=True)) @ t / (t @ t)   # DN per px outward
+        kbs.append(slope_out / contrast[use])
+    ks, kbs = np.concatenate(ks), np.concatenate(kbs)
+    k = float(np.clip(np.median(ks), -1.0, 1.0)) if len(ks) >= 10 else 0.0
+    kb = float(np.clip(np.median(kbs), -0.05, 0.05)) if len(kbs) >= 10 else 0.0
     pts = []
     plateaus, bgs = [], []
-    for guess, inward, rising in ((guess_l, +1, True), (guess_r, -1, False)):
-        # the background samples (4..10 px outside) must lie inside the region too
-        have = np.isfinite(guess) & (guess - 10 * inward >= 0) & (guess - 10 * inward <= nc - 1)
-        r, g = rows[have], guess[have]
-        plateau = _side_levels(a, r, g, inward)
-        bgl = _side_levels(a, r, g, -inward, 4, 10)
-        x = _crossings(a, r, g, 0.5 * (plateau + bgl), rising, half_window)
-        good = (plateau - bgl > min_contrast_dn) & np.isfinite(x)
+    for r, g, inner, outer, gr, _, inward, rising in sides:
+        plateau = inner[:, :7].mean(axis=1)
+        bgl = outer[:, :7].mean(axis=1)
+        contrast = plateau - bgl
+        rim = plateau - 6.0 * k * gr * contrast       # extrapolated to normal distance 0
+        bg0 = bgl - 7.0 * kb * contrast
+        x = _crossings(a, r, g, 0.5 * (rim + bg0), rising, half_window)
+        good = (contrast > min_contrast_dn) & np.isfinite(x)
         pts.append(np.column_stack([x[good], r[good].astype(float)]))
         plateaus.append(plateau[good])
         bgs.append(bgl[good])

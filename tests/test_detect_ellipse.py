@@ -15,7 +15,8 @@ from receiver.decoder import decode_rows
 from receiver.detect import (EmptyImageError, ImageLoadError, ImageNotFoundError, TruncatedImageError,
                              UnreadableImageError, detect_blobs, lamp_blobs, load_image)
 from receiver.measure import measure_lamps
-from receiver.ellipse import FitError, fit_ellipse_direct, fit_lamp, row_profile, sampson_distance
+from receiver.ellipse import (FitError, fit_ellipse_direct, fit_lamp, normalise_conic, row_profile,
+                              sampson_distance)
 from receiver.protocol import waveform_edges
 from receiver.rolling_shutter import row_on_fraction
 from receiver.simulate import RenderOptions, render, write_frame
@@ -164,6 +165,19 @@ def test_ellipse_matches_exact_conic(frames, name):
         pts = centre + np.column_stack([axes[0] * np.cos(t) * c - axes[1] * np.sin(t) * s,
                                         axes[0] * np.cos(t) * s + axes[1] * np.sin(t) * c])
         assert np.max(np.abs(sampson_distance(fit.conic, pts))) < 0.2
+
+
+@pytest.mark.parametrize("name", [n for n in FRAMES if FRAMES[n][5] == 1.0])
+def test_edge_points_are_unbiased(frames, name):
+    """The edge points lie on the exact outline on average: mean signed distance (px, + outside)
+    below 0.008 px per lamp (measured <= 0.005).  Taking the plateau along the row (not the
+    normal) and 3..9 px inside (not at the rim) made it -0.01..-0.02 px: the whole outline shrank,
+    and more at the sides than near the caps, which biased the focal length and height."""
+    fr = frames[name]
+    for fit in fr["fits"]:
+        exact = np.array(_truth_for(fr["truth"], fit.centre_px)["conic_px"])
+        d = sampson_distance(normalise_conic(exact), fit.edge_points_px)
+        assert abs(np.mean(d)) < 0.008, np.mean(d)
 
 
 def test_undistortion_and_linearisation_matter(frames):

@@ -201,3 +201,52 @@ def test_solver_name_is_checked():
     scene = random_scene(np.random.default_rng(1))
     with pytest.raises(ValueError):
         solve_pose(scene.lamps, CameraModel(cx=0, cy=0), solver="nope")
+
+
+def test_sigmas_are_honest_on_simulated_jpegs():
+    """On rendered 12 MP JPEGs (the paper's pair 2 m above, f unknown) the reported sigmas match
+    the actual errors: RMS error / sigma near 1 per component over a fixed set of frames
+    (measured 0.95 overall).  Before the outline fit sampled its levels along the edge normal and
+    extrapolated them to the edge, a shape and size bias of 0.02-0.04 px made it 2.4
+    (scripts/calibrate_sigma.py: 2-3.5 per component over 36 frames)."""
+    import cv2
+
+    from receiver.camera import default_profile
+    from receiver.measure import measure_lamps
+    from receiver.simulate import SimLamp, lamp_geometry, render
+
+    prof = default_profile()
+    lamps = [SimLamp(17, (0.0, 0.0, 2.5)), SimLamp(42, (0.6, 0.0, 2.5))]
+    rng = np.random.default_rng(3)
+    z, pos_err = [], []
+    while len(z) < 10:
+        f = rng.uniform(2800.0, 3300.0)
+        pos = np.array([rng.uniform(-1.2, 1.8), rng.uniform(-1.5, 1.5), 0.5])
+        angles = np.r_[np.radians(rng.uniform(-45.0, 45.0, 2)), rng.uniform(-np.pi, np.pi)]
+        R = rotation_from_euler(*angles)
+        geo = [lamp_geometry(lamp, prof.K(f), pos, R) for lamp in lamps]
+        # both lamps whole in the frame, 20 px from the border
+        if any(g is None or not (max(g["axes"]) + 20 < g["centre"][0] < prof.width - max(g["axes"]) - 20
+                                 and max(g["axes"]) + 20 < g["centre"][1] < prof.height - max(g["axes"]) - 20)
+               for g in geo):
+            continue
+        img, _ = render(lamps, prof, f, pos, R, seed=int(rng.integers(0, 2 ** 31 - 1)))
+        gray = cv2.imdecode(cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 90])[1], cv2.IMREAD_GRAYSCALE)
+        fits = [m.fit for m in measure_lamps(gray, prof)]
+        obs = []
+        for lamp, g in zip(lamps, geo):        # match by image centre: the ID decoder is not under test
+            fit = min(fits, key=lambda fit: np.linalg.norm(fit.centre_px - g["centre"]))
+            obs.append(LampObservation(lamp.lamp_id, fit.conic, np.array(lamp.centre_m), lamp.radius_m,
+                                       fit.edge_points_px))
+        r = solve_pose(obs, CameraModel.from_profile(prof))
+        assert r.status == "ok" and r.focal_source == "estimated"
+        e_ang = wrap_angle(r.euler - angles)
+        z.append(np.r_[(r.position_m - pos) / r.position_sigma_m, e_ang / r.euler_sigma_rad,
+                       (r.focal_px - f) / r.focal_sigma_px])
+        pos_err.append(np.linalg.norm(r.position_m - pos))
+    z = np.array(z)
+    rms_all = np.sqrt(np.mean(z ** 2))
+    rms_z = np.sqrt(np.mean(z ** 2, axis=0))
+    assert 0.5 < rms_all < 2.0, rms_z
+    assert np.all(rms_z < 2.5), rms_z                  # x, y, z, pitch, roll, azimuth, f
+    assert np.median(pos_err) < 0.003                  # m; ~1 mm measured
