@@ -303,7 +303,7 @@ def _choose_lamps(candidates: list[LampReport], solver: str, profile: CameraProf
 
 
 def locate(image, db, camera: CameraProfile, *, solver: str = "default", focal_px: float | None = None,
-           gamma: float = 1.0, keep_image: bool = False) -> Fix:
+           gamma: float = 1.0, keep_image: bool = False, solver_options: dict | None = None) -> Fix:
     """Locate the camera from one photo (a path or a uint8 array, grayscale or BGR).
 
     ``db``: a LampDB or the path of one (opened read-only-ish, closed again).
@@ -311,13 +311,15 @@ def locate(image, db, camera: CameraProfile, *, solver: str = "default", focal_p
     ``focal_px``: a known focal length (px) that overrides the profile.
     ``gamma``: the JPEG's display gamma, undone before measuring (1: linear).
     ``keep_image``: keep the decoded frame in ``fix.gray`` (for receiver.annotate).
+    ``solver_options``: passed to pose.solve_pose (e.g. ``{"installation": InstallationPrior.exact()}``
+    for the default solver).
     """
     if solver not in ("default", "paper"):
         raise ValueError(f"unknown solver {solver!r} (use 'default' or 'paper')")
     if isinstance(db, (str, Path)):
         with LampDB(db, create=False) as opened:
             return locate(image, opened, camera, solver=solver, focal_px=focal_px, gamma=gamma,
-                          keep_image=keep_image)
+                          keep_image=keep_image, solver_options=solver_options)
     path = image if isinstance(image, (str, Path)) else None
     fix = Fix(status=STATUS_OK, solver=solver, source=str(path) if path is not None else "<array>")
     timing = fix.timing_ms
@@ -415,7 +417,7 @@ def locate(image, db, camera: CameraProfile, *, solver: str = "default", focal_p
     obs = [LampObservation(r.id, r.fit.conic, r.lamp.position_m, r.lamp.radius_m, r.fit.edge_points_px)
            for r in chosen]
     try:
-        result = solve_pose(obs, model, solver=solver)
+        result = solve_pose(obs, model, solver=solver, **(solver_options or {}))
     except (ValueError, np.linalg.LinAlgError) as e:     # degenerate geometry the solver did not foresee
         stage("solve", t)
         return done(STATUS_NO_SOLUTION, f"pose solver failed: {e}")

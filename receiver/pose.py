@@ -20,8 +20,18 @@ API (frames and angles: docs/conventions.md)::
         result.focal_px, result.focal_source
 
 Inputs per lamp: the image conic (3x3, pixels, any scale), optional sub-pixel edge points (N x 2
-pixels, undistorted), the lamp's world centre (3,) and radius (m), its ID. All lamps are assumed
-horizontal and facing down (world -z).
+pixels, undistorted), the lamp's world centre (3,) and radius (m), its ID. Nominally every lamp is
+horizontal and facing down (world -z) at its database centre.
+
+Installation prior (``solve_pose(..., installation=InstallationPrior(...))``, default solver): the
+database centres are a survey, not the truth, and fixtures hang a little tilted. The default
+solver treats each lamp's centre offset (3, m, world frame) and tilt (2, rad: its normal is
+(t_x, t_y, -1) normalised) as nuisance parameters with zero-mean Gaussian priors of
+``position_sigma_m`` per axis (default 3 mm) and ``tilt_sigma_rad`` per component (default 0.5 deg),
+estimated jointly with the pose (MAP); the reported covariance is marginalised over them.
+``InstallationPrior.exact()`` (both 0) treats the database as exact. Its checks ("residual_too_high",
+"lamp_distance_mismatch") are tests against this modelled uncertainty at a false-alarm rate
+``false_alarm`` (default 1e-4 per test).
 
 Output ``PoseResult``: see the dataclass. ``status`` is "ok" or one of the codes below; a
 non-"ok" result still carries the best pose found (for diagnostics) but must not be used as a fix.
@@ -62,6 +72,22 @@ class LampObservation:
 
 
 @dataclass(frozen=True)
+class InstallationPrior:
+    """How far the lamps may be from the database: zero-mean Gaussian, 1-sigma per component."""
+    position_sigma_m: float = 0.003                     # per axis, world frame, m (tape-measure survey)
+    tilt_sigma_rad: float = float(np.radians(0.5))      # per component of the normal's tilt, rad
+
+    @classmethod
+    def exact(cls) -> "InstallationPrior":
+        """The database is the truth and every lamp faces exactly down."""
+        return cls(0.0, 0.0)
+
+    @property
+    def is_exact(self) -> bool:
+        return self.position_sigma_m <= 0.0 and self.tilt_sigma_rad <= 0.0
+
+
+@dataclass(frozen=True)
 class CameraModel:
     """What is known of the camera. Focal lengths in pixels along u."""
     cx: float
@@ -96,6 +122,10 @@ class LampResidual:
     max_px: float
     n_points: int
     source: str             # "edge_points" or "conic" (points sampled on the input conic)
+    # Normalised innovation of the lamp (default solver): its share of the MAP cost beyond its own
+    # ellipse fit, (excess Sampson residuals / edge sigma)^2 + (installation offsets / prior sigma)^2;
+    # about chi-square with 5 degrees of freedom (or fewer) when the lamp is where the prior says.
+    nis: float = float("nan")
 
 
 @dataclass

@@ -11,15 +11,27 @@ Steps (frames: docs/conventions.md):
 2. Closed-form pose: the lamp centres in the camera frame and the shared normal are aligned with
    the database centres and world -z (weighted Kabsch), giving R_world_from_camera and position_m.
 3. Database check: every solved lamp-pair distance against the database (a wrong ID or a moved
-   lamp changes it) -> "lamp_distance_mismatch".
-4. Joint least squares over (position, rotation, log f) on the Sampson distances of the edge points
-   of all lamps to their projected circles (points sampled on the input conics when no edge points
-   are given), with a covariance s^2 (J^T J)^-1. When the data do not fix f (near fronto-parallel:
-   the image is then a scaled copy of the ceiling), the covariance says so; f then comes from
-   CameraModel.focal_px_prior as a MAP prior (focal_source "prior"), or, with nothing given, the
-   result says "focal_unobservable" (horizontal position is still well determined).
-5. Per-lamp residuals -> "residual_too_high". Two coplanar circles can admit a second focal
-   solution; the database distances pick between minima, and two that both pass -> "ambiguous".
+   lamp changes it) -> "lamp_distance_mismatch". The tolerance is the modelled uncertainty of the
+   difference: survey error of both lamps (sqrt(2) sigma_position along the pair), the closed
+   form's distance change with f times the f uncertainty that the lamps' tilt prior leaves
+   (sqrt(2) sigma_tilt / slope of the normal angle in log f), and a small image-measurement term
+   (``distance_sigma_rel``); the test is two-sided normal at ``false_alarm``.
+4. Joint MAP least squares over (position, rotation, log f) and, per lamp, its installation
+   offsets (centre 3, tilt 2; Gaussian priors from ``installation``, receiver.pose.InstallationPrior)
+   on the Sampson distances of the edge points of all lamps to their projected circles (points
+   sampled on the input conic when no edge points are given); with f estimated, a short
+   parabolic search on the profile cost over log f first (f, height and the lamp tilts form a
+   long curved valley that Gauss-Newton steps cannot follow). The edge noise sigma comes from
+   each lamp's points against its own ellipse (independent of the pose); the covariance is
+   (J^T J)^-1 of the whitened system, marginalised over the installation offsets. When the data do
+   not fix f (near fronto-parallel: the image is then a scaled copy of the ceiling), the covariance
+   says so; f then comes from CameraModel.focal_px_prior as a MAP prior term (focal_source
+   "prior"), or, with nothing given, the result says "focal_unobservable" (horizontal position is
+   still well determined).
+5. Per-lamp normalised innovation (LampResidual.nis: excess residuals and installation offsets in
+   units of their sigmas) against the chi-square (5 dof) quantile at ``false_alarm`` ->
+   "residual_too_high". Two coplanar circles can admit a second focal solution; the database
+   distances pick between minima, and two that both pass -> "ambiguous".
 """
 from __future__ import annotations
 
@@ -27,15 +39,21 @@ import time
 
 import numpy as np
 from scipy.spatial.transform import Rotation
+from scipy.special import chdtri, ndtri
 
 from receiver.attitude import euler_from_rotation
 from receiver.pose import (FOCAL_ESTIMATED, FOCAL_KNOWN, FOCAL_PRIOR, FOCAL_UNOBSERVABLE, STATUS_AMBIGUOUS,
                            STATUS_FOCAL_UNOBSERVABLE, STATUS_LAMP_DISTANCE_MISMATCH, STATUS_NO_SOLUTION,
                            STATUS_OK, STATUS_RESIDUAL_TOO_HIGH, STATUS_TOO_FEW_LAMPS, CameraModel,
-                           LampObservation, LampResidual, PoseResult, failed_result, usable_lamps)
+                           InstallationPrior, LampObservation, LampResidual, PoseResult, failed_result, usable_lamps)
 from receiver.pose_candidates import circle_candidates, normal_angle
-from receiver.pose_refine import PoseModel, covariance, refine as refine_lsq
-from receiver.pose_projection import LAMP_NORMAL_WORLD, ellipse_perimeter_px, sample_conic_points
+from receiver.pose_refine import N_LAMP, N_POSE, PoseModel, covariance, refine as refine_lsq
+from receiver.pose_projection import LAMP_NORMAL_WORLD, ellipse_perimeter_px, sample_conic_points, sampson_distance_px
+
+# Relative sigma of f, marginalised over the installation, above which f is not an estimate
+# at all (the images' own limit is ``focal_unobservable_rel``): with lamps tilted by a fraction
+# of a degree a camera within ~5 deg of level leaves f free by tens of percent.
+_UNOBSERVABLE_MARGINAL = 0.4
 
 # Pairings of candidate normals: (candidate of lamp a, candidate of lamp b).
 _PAIRINGS = ((0, 0), (0, 1), (1, 0), (1, 1))
@@ -151,16 +169,24 @@ def _euler_jacobian(R0: np.ndarray) -> np.ndarray:
 
 def solve_pose_default(lamps: list[LampObservation], camera: CameraModel, refine: bool = True,
                        max_points_per_lamp: int = 200, n_conic_points: int = 48,
-                       assumed_edge_sigma_px: float = 0.3, distance_tol_rel: float = 0.03,
-                       residual_max_px: float = 1.0, focal_unobservable_rel: float = 0.1,
+                       assumed_edge_sigma_px: float = 0.3,
+                       installation: InstallationPrior | None = None, false_alarm: float = 1e-4,
+                       distance_sigma_rel: float = 0.005, focal_unobservable_rel: float = 0.1,
                        ambiguity_angle_rad: float = 1e-3, grid_points: int = 64,
                        secondary_max_rad: float = 0.2) -> PoseResult:
     """Pose from two or more identified lamps (see the module docstring).
 
     ``assumed_edge_sigma_px``: edge noise assumed for the covariance when only conics are given.
-    ``distance_tol_rel``: allowed relative error of solved lamp-pair distances vs the database.
-    ``residual_max_px``: allowed RMS Sampson distance of a lamp's points to its projected circle.
-    ``focal_unobservable_rel``: relative sigma of f above which f counts as not determined.
+    ``installation``: prior on the lamps' survey error and tilt (None: InstallationPrior()).
+    ``false_alarm``: probability that one check (one lamp pair's distance, one lamp's residual
+    test) rejects a frame whose lamps are as the installation prior says.
+    ``distance_sigma_rel``: 1-sigma relative error of a closed-form lamp-pair distance from the
+    image measurement alone (ellipse fit, residual distortion).
+    ``focal_unobservable_rel``: relative sigma of f from the images alone (installation as in the
+    database) above which f counts as not determined; f also counts as not determined when the
+    pair's normals never agree in the search range, or when its sigma marginalised over the
+    installation exceeds _UNOBSERVABLE_MARGINAL.
+    ``refine=False``: closed form only; the per-lamp innovation test (it needs the fit) is skipped.
     ``ambiguity_angle_rad``: a second focal minimum whose normal angle is below twice the best one
     plus this, with lamp distances that also match the database, makes the result "ambiguous".
     ``grid_points``, ``secondary_max_rad``: focal grid size; grid minima with a larger angle than
@@ -168,6 +194,8 @@ def solve_pose_default(lamps: list[LampObservation], camera: CameraModel, refine
     """
     t0 = time.perf_counter()
     timing = {}
+    installation = InstallationPrior() if installation is None else installation
+    checks = _Checks(installation, false_alarm, distance_sigma_rel, camera.focal_px is not None)
     lamps = usable_lamps(lamps)
     if len(lamps) < 2:
         return failed_result(STATUS_TOO_FEW_LAMPS, "default", "need two or more lamps", t0)
@@ -179,6 +207,7 @@ def solve_pose_default(lamps: list[LampObservation], camera: CameraModel, refine
 
     # 1. Focal length.
     ambiguous = False
+    pinned = False
     if camera.focal_px is not None:
         f_hat = float(camera.focal_px)
         pairing = int(np.argmin(search.angles(f_hat)[0]))
@@ -213,10 +242,12 @@ def solve_pose_default(lamps: list[LampObservation], camera: CameraModel, refine
         # Two coplanar circles can have a second exact focal solution. Among the minima where
         # the normals agree, the database distances choose; two that both pass are ambiguous.
         # A minimum pinned at the end of the search range is not a solution, only a slope.
-        interior = [m for m in found if log_lo + 1e-6 < np.log(m[1]) < log_hi - 1e-6] or found
+        interior = [m for m in found if log_lo + 1e-6 < np.log(m[1]) < log_hi - 1e-6]
+        pinned = not interior           # the normals never agree: f is not found by the pair
+        interior = interior or found
         plausible = [m for m in interior if m[0] < 2 * interior[0][0] + ambiguity_angle_rad]
         consistent = [m for m in plausible
-                      if _distances_consistent(lamps, camera, m[1], ia, ib, m[2], distance_tol_rel)]
+                      if not checks.distances(lamps, camera, m[1], ia, ib, m[2], search)[1]]
         angle, f_hat, pairing = consistent[0] if consistent else interior[0]
         ambiguous = any(abs(np.log(m[1] / f_hat)) > 0.02 for m in consistent)
     timing["search"] = time.perf_counter() - t0
@@ -227,7 +258,7 @@ def solve_pose_default(lamps: list[LampObservation], camera: CameraModel, refine
 
     # 3. Database check on the closed-form lamp geometry.
     dist_err = _max_distance_error(centres, centres_w)
-    dist_bad = _distance_mismatch(centres, centres_w, distance_tol_rel)
+    _, dist_bad, dist_z = checks.distances(lamps, camera, f_hat, ia, ib, pairing, search)
 
     result = PoseResult(status=STATUS_OK, solver="default", position_m=position, R_world_from_camera=R,
                         euler=euler_from_rotation(R), focal_px=f_hat,
@@ -238,7 +269,7 @@ def solve_pose_default(lamps: list[LampObservation], camera: CameraModel, refine
     t1 = time.perf_counter()
     if refine:
         _refine(result, lamps, camera, (ia, ib), max_points_per_lamp, n_conic_points,
-                assumed_edge_sigma_px, focal_unobservable_rel)
+                assumed_edge_sigma_px, focal_unobservable_rel, installation, pinned)
     else:
         result.lamp_residuals = _lamp_residuals(lamps, camera, result, max_points_per_lamp, n_conic_points)
     timing["refine"] = time.perf_counter() - t1
@@ -246,11 +277,13 @@ def solve_pose_default(lamps: list[LampObservation], camera: CameraModel, refine
     # 5. Status, most severe first.
     if dist_bad:
         result.status = STATUS_LAMP_DISTANCE_MISMATCH
-        result.message = f"lamp-pair distance off by {dist_err:.3f} m vs database"
-    elif any(r.rms_px > residual_max_px for r in result.lamp_residuals):
-        worst = max(result.lamp_residuals, key=lambda r: r.rms_px)
+        result.message = (f"lamp-pair distance off by {dist_err:.3f} m vs database "
+                          f"({dist_z:.1f} sigma of the modelled uncertainty)")
+    elif refine and any(r.nis > checks.nis_max for r in result.lamp_residuals):
+        worst = max(result.lamp_residuals, key=lambda r: r.nis)
         result.status = STATUS_RESIDUAL_TOO_HIGH
-        result.message = f"lamp {worst.lamp_id}: RMS residual {worst.rms_px:.2f} px"
+        result.message = (f"lamp {worst.lamp_id}: normalised innovation {worst.nis:.1f} > {checks.nis_max:.1f} "
+                          f"(RMS residual {worst.rms_px:.2f} px)")
     elif ambiguous and result.focal_source == FOCAL_ESTIMATED:
         # (A second focal minimum only matters when the data choose f.)
         result.status = STATUS_AMBIGUOUS
@@ -306,14 +339,52 @@ def _max_distance_error(centres_c, centres_w) -> float:
     return float(np.max(np.abs(_pair_distances(centres_c) - _pair_distances(centres_w))))
 
 
-def _distance_mismatch(centres_c, centres_w, tol_rel) -> bool:
-    dc, dw = _pair_distances(centres_c), _pair_distances(centres_w)
-    return bool(np.any(np.abs(dc - dw) > tol_rel * dw))
+class _Checks:
+    """The statistical database checks (module docstring, steps 3 and 5)."""
+
+    def __init__(self, installation: InstallationPrior, false_alarm: float, distance_sigma_rel: float,
+                 focal_known: bool):
+        self.inst = installation
+        self.sigma_rel = distance_sigma_rel
+        self.focal_known = focal_known
+        self.z_max = float(-ndtri(false_alarm / 2.0))         # two-sided normal quantile, per lamp pair
+        self.nis_max = float(chdtri(N_LAMP, false_alarm))     # chi-square (5 dof) quantile, per lamp
+
+    def distances(self, lamps, camera, f, ia, ib, pairing, search):
+        """(camera-frame centres (n, 3) at f, any pair distance off?, largest |error| / sigma)."""
+        _, centres = _closed_form(lamps, camera, f, ia, ib, pairing)
+        dw = _pair_distances(np.array([l.center_world_m for l in lamps], float))
+        dc = _pair_distances(centres)
+        var = 2.0 * self.inst.position_sigma_m ** 2 + (self.sigma_rel * dw) ** 2
+        if not self.focal_known and self.inst.tilt_sigma_rad > 0:
+            # f comes from the angle between the pair's normals: near its minimum the squared
+            # angle is a^2 + k^2 (log f - x*)^2, so lamp tilts of sigma_t each move log f by
+            # sqrt(2) sigma_t / k, and the closed-form distances move with it.
+            h = 1e-3
+            y = search.angles(f * np.exp([-h, 0.0, h]))[:, pairing] ** 2
+            k = np.sqrt(max(0.5 * (y[0] - 2.0 * y[1] + y[2]) / h ** 2, 1e-12))
+            sigma_logf = np.sqrt(2.0) * self.inst.tilt_sigma_rad / k
+            d_lo = _pair_distances(_closed_form(lamps, camera, f * np.exp(-h), ia, ib, pairing)[1])
+            d_hi = _pair_distances(_closed_form(lamps, camera, f * np.exp(h), ia, ib, pairing)[1])
+            var = var + ((d_hi - d_lo) / (2.0 * h) * sigma_logf) ** 2
+        z = np.abs(dc - dw) / np.sqrt(var)
+        return centres, bool(np.any(z > self.z_max)), float(np.max(z))
 
 
-def _distances_consistent(lamps, camera, f, ia, ib, pairing, tol_rel) -> bool:
-    _, centres = _closed_form(lamps, camera, f, ia, ib, pairing)
-    return not _distance_mismatch(centres, np.array([l.center_world_m for l in lamps], float), tol_rel)
+def _edge_sigma2(lamps, points, sources, assumed_sigma) -> float:
+    """Edge noise variance (px^2) from each lamp's points against its own input conic: a
+    5-parameter ellipse per lamp, independent of the pose, so model errors of the pose cannot
+    inflate it. Exact conics (points sampled on them) carry no noise estimate: assumed_sigma."""
+    if all(s == "conic" for s in sources):
+        return assumed_sigma ** 2
+    ssr, n = 0.0, 0
+    for lamp, pts, src in zip(lamps, points, sources):
+        if src == "edge_points":
+            d = sampson_distance_px(np.asarray(lamp.conic_px, float), pts)
+            ssr += float(d @ d)
+            n += len(d) - 5
+    # Floor: noise-free synthetic points would make the whitening (and the covariance) degenerate.
+    return max(ssr / max(n, 1), 1e-4)
 
 
 def _lamp_residuals(lamps, camera, result, max_points, n_conic_points) -> list[LampResidual]:
@@ -328,53 +399,82 @@ def _lamp_residuals(lamps, camera, result, max_points, n_conic_points) -> list[L
 
 
 def _refine(result: PoseResult, lamps, camera: CameraModel, pair, max_points, n_conic_points,
-            assumed_sigma, unobservable_rel) -> None:
-    """Joint least squares, covariance and focal-source policy; updates ``result`` in place."""
+            assumed_sigma, unobservable_rel, installation: InstallationPrior, pinned: bool = False) -> None:
+    """Joint MAP least squares, covariance, focal-source policy and per-lamp innovations;
+    updates ``result`` in place."""
     data = [_data_points(l, max_points, n_conic_points) for l in lamps]
     points = [p for p, _ in data]
     sources = [s for _, s in data]
-    n_meas = sum(len(p) for p in points)
+    m = len(lamps)
     conic_only = all(s == "conic" for s in sources)
     # Conic-sampled points stand for the whole perimeter (one point per pixel) in the covariance.
-    weight = n_meas / sum(ellipse_perimeter_px(l.conic_px) for l in lamps) if conic_only else 1.0
+    weight = sum(len(p) for p in points) / sum(ellipse_perimeter_px(l.conic_px) for l in lamps) if conic_only else 1.0
+    s2 = _edge_sigma2(lamps, points, sources, assumed_sigma)
+    data_sigma = np.sqrt(s2 * weight)           # px per (effective) point
     known = camera.focal_px is not None
+    nuisance = not installation.is_exact
     model = PoseModel([l.center_world_m for l in lamps], [l.radius_m for l in lamps], points,
-                      camera.cx, camera.cy, camera.fy_over_fx, result.R_world_from_camera)
-    x0 = np.r_[result.position_m, np.zeros(3), np.log(result.focal_px)]
-    free = np.array([True] * 6 + [not known])
-    sol = refine_lsq(model, x0, free)
-    n_par = int(free.sum())
-    ssr = float(np.sum(np.concatenate(sol.lamp_residuals) ** 2))
-    s2 = ssr / max(n_meas - n_par, 1)
-    if conic_only:
-        s2 = max(s2, assumed_sigma ** 2)        # exact conics carry no noise estimate
-    cov = covariance(sol.jac, s2) * weight
+                      camera.cx, camera.cy, camera.fy_over_fx, result.R_world_from_camera, nuisance=nuisance)
+    n_par = model.n_params
+    # Priors: installation offsets zero-mean; a zero sigma pins the offset (the parameter is held).
+    prior_mean = np.zeros(n_par)
+    prior_sigma = np.full(n_par, np.inf)
+    free = np.zeros(n_par, bool)
+    free[:6] = True
+    free[6] = not known
+    if nuisance:
+        lamp_sigma = np.r_[[installation.position_sigma_m] * 3, [installation.tilt_sigma_rad] * 2]
+        prior_sigma[N_POSE:] = np.tile(lamp_sigma, m)
+        free[N_POSE:] = np.tile(lamp_sigma > 0, m)
+    x0 = np.zeros(n_par)
+    x0[:N_POSE] = np.r_[result.position_m, np.zeros(3), np.log(result.focal_px)]
+    # With the installation and f free, this first fit only has to find the valley (the focal
+    # policy and the profile search below take over from there): a few iterations suffice.
+    sol = refine_lsq(model, x0, free, data_sigma, prior_mean, prior_sigma,
+                     max_iterations=8 if nuisance and not known else 20)
+    cov = covariance(np.vstack([sol.jac, sol.jac_prior]), 1.0)
     focal_source = FOCAL_KNOWN if known else FOCAL_ESTIMATED
+    free_idx = np.flatnonzero(free)
 
     if not known:
-        sigma_logf = float(np.sqrt(cov[6, 6]))
+        sigma_logf = float(np.sqrt(cov[6, 6]))      # marginalised over the installation offsets
+        # What the images alone say (installation as in the database): "unobservable" is a
+        # property of the geometry (near fronto-parallel), not of the installation's tolerance,
+        # which only widens the reported sigma.
+        pose_cols = free_idx < N_POSE
+        sigma_logf_images = float(np.sqrt(covariance(sol.jac[:, pose_cols], 1.0)[6, 6]))
         prior = camera.focal_px_prior
-        if prior and sigma_logf > camera.focal_prior_sigma_rel:
-            # The data fix f worse than the prior does: MAP with the prior on log f, restarted
+        if prior and (sigma_logf > camera.focal_prior_sigma_rel or pinned):
+            # The data fix f worse than the prior does (or the pair's normals found no f at all): MAP with the prior on log f, restarted
             # from the closed form at the prior so a wandering f (the degenerate direction:
             # f and height trade off) does not leak into the rest of the pose.
             R_p, pos_p, _ = _closed_form_pose(lamps, camera, prior, *pair)
             rotvec = Rotation.from_matrix(R_p @ result.R_world_from_camera.T).as_rotvec()
-            x0p = np.r_[pos_p, rotvec, np.log(prior)]
-            # Data residuals are in px with variance s2 * weight (per effective point), the prior
-            # in units of its sigma: scale the prior so that both enter as whitened residuals.
-            data_sigma = np.sqrt(s2 * weight)
-            sol = refine_lsq(model, x0p, free, np.log(prior), camera.focal_prior_sigma_rel / data_sigma)
-            prior_row = np.zeros((1, 7))
-            prior_row[0, 6] = 1.0 / camera.focal_prior_sigma_rel
-            cov = covariance(np.vstack([sol.jac / data_sigma, prior_row]), 1.0)
+            x0p = x0.copy()
+            x0p[:N_POSE] = np.r_[pos_p, rotvec, np.log(prior)]
+            prior_mean[6] = np.log(prior)
+            prior_sigma[6] = camera.focal_prior_sigma_rel
+            sol = refine_lsq(model, x0p, free, data_sigma, prior_mean, prior_sigma)
+            cov = covariance(np.vstack([sol.jac, sol.jac_prior]), 1.0)
             focal_source = FOCAL_PRIOR
-        elif sigma_logf > unobservable_rel:
+        elif pinned or sigma_logf_images > unobservable_rel or sigma_logf > _UNOBSERVABLE_MARGINAL:
             # Nothing fixes f: hold it at the search value so that it cannot wander along the
             # degenerate direction and drag the horizontal position with it. The covariance stays
             # that of the free fit, which is the honest uncertainty (huge in f and height).
-            sol = refine_lsq(model, x0, np.array([True] * 6 + [False]))
+            held = free.copy()
+            held[6] = False
+            sol = refine_lsq(model, x0, held, data_sigma, prior_mean, prior_sigma)
             focal_source = FOCAL_UNOBSERVABLE
+
+    if focal_source == FOCAL_ESTIMATED and nuisance:
+        # With the installation free, f lies along a long, curved valley (f, height and the lamp
+        # tilts trade off) that Gauss-Newton steps cannot follow when the edges are precise;
+        # at a fixed f the rest converges in a few steps. So: a short parabolic search on the
+        # profile cost over log f, then the full fit from the best point for the covariance.
+        # (With a focal prior in use the prior term keeps f near it; no search needed there.)
+        sol = _profile_focal(model, lamps, camera, pair, result.R_world_from_camera, free, data_sigma,
+                             prior_mean, prior_sigma, sol, float(np.clip(sigma_logf, 0.005, 0.1)))
+        cov = covariance(np.vstack([sol.jac, sol.jac_prior]), 1.0)
 
     x = sol.x
     R = model.rotations(x[None])[0]
@@ -382,17 +482,80 @@ def _refine(result: PoseResult, lamps, camera: CameraModel, pair, max_points, n_
     result.position_m, result.R_world_from_camera, result.focal_px = x[:3].copy(), R, f
     result.euler = euler_from_rotation(R)
     result.focal_source = focal_source
-    # Covariance of (position, euler, focal_px) from that of the free parameters.
+    # Covariance of (position, euler, focal_px) from that of the free parameters: the pose block
+    # of the joint inverse, i.e. marginalised over the installation offsets.
+    pose_free = free_idx < N_POSE
+    cov_pose = cov[np.ix_(pose_free, pose_free)]
     t = np.zeros((7, 7))
     t[:3, :3] = np.eye(3)
     t[3:6, 3:6] = _euler_jacobian(R)
     t[6, 6] = f
-    t = t[:, free]
-    full = t @ cov @ t.T
+    t = t[:, free_idx[pose_free]]
+    full = t @ cov_pose @ t.T
     result.covariance = full
     result.position_sigma_m = np.sqrt(np.diag(full)[:3])
     result.euler_sigma_rad = np.sqrt(np.diag(full)[3:6])
     result.focal_sigma_px = float(np.sqrt(full[6, 6]))
-    result.lamp_residuals = [
-        LampResidual(l.lamp_id, float(np.sqrt(np.mean(r * r))), float(np.abs(r).max()), len(r), s)
-        for l, r, s in zip(lamps, sol.lamp_residuals, sources)]
+    # Per-lamp normalised innovation: the lamp's share of the MAP cost beyond its own ellipse
+    # (the part no pose could remove), whitened residuals plus its offsets in prior sigmas.
+    result.lamp_residuals = []
+    for k, (l, r, s) in enumerate(zip(lamps, sol.lamp_residuals, sources)):
+        own = sampson_distance_px(np.asarray(l.conic_px, float), points[k]) if s == "edge_points" else np.zeros(1)
+        excess = max(float(r @ r) - float(own @ own), 0.0) / data_sigma ** 2
+        offsets = sol.prior_residuals[N_POSE + N_LAMP * k:N_POSE + N_LAMP * (k + 1)] if nuisance else np.zeros(1)
+        result.lamp_residuals.append(LampResidual(l.lamp_id, float(np.sqrt(np.mean(r * r))), float(np.abs(r).max()),
+                                                  len(r), s, nis=excess + float(offsets @ offsets)))
+
+
+def _profile_focal(model, lamps, camera, pair, R0, free, data_sigma, prior_mean, prior_sigma, sol, h,
+                   rounds: int = 4):
+    """Minimise the MAP cost over log f by successive parabolas on its profile (everything else
+    refitted at each fixed f, started from the closed form there), from the joint solution
+    ``sol`` with first step ``h`` (log f). Returns the full joint fit from the best point found;
+    ``sol`` itself is kept when nothing is better (exact data: the closed form is already exact)."""
+    held = free.copy()
+    held[6] = False
+    tried = {float(sol.x[6]): sol}
+
+    def at(logf):
+        f = float(np.exp(logf))
+        R_f, pos_f, _ = _closed_form_pose(lamps, camera, f, *pair)
+        # Pose from the closed form at this f (its f-dependence is what GN cannot follow), the
+        # installation offsets from the best fit so far (they change little with f).
+        x0 = tried[min(tried, key=lambda k: tried[k].cost)].x.copy()
+        x0[:N_POSE] = np.r_[pos_f, Rotation.from_matrix(R_f @ R0.T).as_rotvec(), logf]
+        tried[logf] = refine_lsq(model, x0, held, data_sigma, prior_mean, prior_sigma, max_iterations=8)
+
+    c = float(sol.x[6])
+    at(c - h)
+    at(c + h)
+    for _ in range(rounds):
+        pts = sorted(tried, key=lambda k: tried[k].cost)[:3]
+        xs = np.array(pts)
+        ys = np.array([tried[k].cost for k in pts])
+        try:
+            a2, a1, _ = np.polyfit(xs, ys, 2)
+        except (np.linalg.LinAlgError, ValueError):
+            break
+        best = pts[0]
+        span = np.ptp(xs)
+        # Not convex there, or the vertex would jump far: step downhill by the current span.
+        v = -a1 / (2 * a2) if a2 > 0 else best + (span if best == xs.max() else -span)
+        # Within a factor 2 of the start: beyond that the search has left the valley it was in.
+        v = float(np.clip(v, max(best - 2 * span, c - 0.7), min(best + 2 * span, c + 0.7)))
+        if min(abs(v - k) for k in tried) < 1e-3:         # 0.1 % of f: far below its sigma
+            break
+        at(v)
+    best = min(tried, key=lambda k: tried[k].cost)
+    if tried[best] is sol:
+        return sol
+    x0 = tried[best].x
+    final = refine_lsq(model, x0, free, data_sigma, prior_mean, prior_sigma)
+    return final if final.cost <= tried[best].cost else _with_jacobian(model, tried[best], free, data_sigma,
+                                                                        prior_mean, prior_sigma)
+
+
+def _with_jacobian(model, sol, free, data_sigma, prior_mean, prior_sigma):
+    """``sol`` with its Jacobian over all ``free`` parameters (a fixed-f fit lacks the f column)."""
+    out = refine_lsq(model, sol.x, free, data_sigma, prior_mean, prior_sigma, max_iterations=0)
+    return out

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from receiver.attitude import euler_from_rotation, rotation_from_euler, wrap_angle
-from receiver.pose import CameraModel, LampObservation, solve_pose
+from receiver.pose import CameraModel, InstallationPrior, LampObservation, solve_pose
 from receiver.pose_synthetic import camera_for, make_scene, random_scene, with_edge_points
 
 
@@ -173,7 +173,10 @@ def test_noisy_edge_points_errors_match_the_covariance():
     z, pos_err = [], []
     for _ in range(40):
         scene = random_scene(rng, tilt_range_rad=(np.radians(10), np.radians(45)))
-        r = solve_pose(with_edge_points(scene, rng, 200, 0.3), camera_for(scene))
+        # The synthetic lamps are exactly where the database says: tell the solver so, and its
+        # covariance is the image noise alone (the default prior would add mm and 0.5 deg).
+        r = solve_pose(with_edge_points(scene, rng, 200, 0.3), camera_for(scene),
+                       installation=InstallationPrior.exact())
         assert r.status == "ok" and r.focal_source == "estimated"
         e_pos = r.position_m - scene.position_m
         e_ang = wrap_angle(r.euler - euler_from_rotation(scene.R_world_from_camera))
@@ -238,7 +241,8 @@ def test_sigmas_are_honest_on_simulated_jpegs():
             fit = min(fits, key=lambda fit: np.linalg.norm(fit.centre_px - g["centre"]))
             obs.append(LampObservation(lamp.lamp_id, fit.conic, np.array(lamp.centre_m), lamp.radius_m,
                                        fit.edge_points_px))
-        r = solve_pose(obs, CameraModel.from_profile(prof))
+        # Level lamps at their database places (SimLamp defaults): an exact installation.
+        r = solve_pose(obs, CameraModel.from_profile(prof), installation=InstallationPrior.exact())
         assert r.status == "ok" and r.focal_source == "estimated"
         e_ang = wrap_angle(r.euler - angles)
         z.append(np.r_[(r.position_m - pos) / r.position_sigma_m, e_ang / r.euler_sigma_rad,

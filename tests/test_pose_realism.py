@@ -1,0 +1,44 @@
+"""The default solver under the project's realism (docs/simulation.md): lamps tilted by up to 1 deg
+and a database off by a few mm, on rendered 12 MP JPEGs through the whole pipeline (locate).
+
+Each frame gets its own installation draw: the installation prior (receiver.pose.InstallationPrior,
+3 mm per axis, 0.5 deg per tilt component) is a statement about installations in general, so the
+sigmas are checked over several of them, not over many frames of one (whose errors share one draw).
+"""
+import cv2
+import numpy as np
+
+from receiver.attitude import wrap_angle
+from receiver.eval import common as C
+from receiver.eval import focal
+from receiver.locate import locate
+
+
+def test_realistic_installation_gives_fixes_with_honest_sigmas():
+    realism = C.Realism()
+    z, n_ok, n = [], 0, 0
+    for s in range(12):
+        inst = C.make_installation(C.PAPER_LAMPS, realism, 100 + s)
+        jobs = focal.make_jobs(realism, inst.true_lamps, 100 + s, quick=False)
+        job = jobs[16 + 8 * (s % 6)]                  # camera tilted 10, 15, ..., 35 deg, 2 m below
+        jpeg, _ = C.render_jpeg(C.Scene(inst, realism), job)
+        gray = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_GRAYSCALE)
+        fix = locate(gray, C.MemoryDB(inst.db_lamps), realism.receiver_profile())
+        n += 1
+        if fix.status != "ok":
+            continue
+        n_ok += 1
+        err = np.r_[fix.position_m - np.asarray(job.position_m),
+                    wrap_angle(fix.euler_rad - np.array([job.pitch, job.roll, job.azimuth])),
+                    fix.focal_px - job.focal_px]
+        sigma = np.r_[fix.sigma_position_m, fix.sigma_euler_rad, fix.sigma_focal_px]
+        z.append(err / sigma)
+    # Measured: 12 of 12 frames with a fix (the fixed 1 px / 3 % gates refused about a third).
+    assert n_ok >= 10, f"{n_ok}/{n} frames with a fix"
+    z = np.array(z)
+    rms_all = np.sqrt(np.mean(z ** 2))
+    rms_z = np.sqrt(np.mean(z ** 2, axis=0))        # x, y, z, pitch, roll, azimuth, f
+    # Measured 1.35 overall, 1.2-1.45 per component (the database-as-truth solver gave 9-70 on
+    # scripts/realism_check.py's frames).
+    assert 0.5 < rms_all < 2.5, rms_z
+    assert np.all(rms_z < 2.5), rms_z
