@@ -436,6 +436,13 @@ def plt():
     return pyplot
 
 
+def save_figure(fig, path: Path, dpi: int = 110) -> None:
+    """Lay out, write as PNG and free a figure."""
+    fig.tight_layout()
+    fig.savefig(path, dpi=dpi)
+    plt().close(fig)
+
+
 def cdf_figure(path: Path, series: dict, xlabel: str, title: str) -> None:
     """Empirical CDFs of several error samples on one axis."""
     p = plt()
@@ -450,9 +457,7 @@ def cdf_figure(path: Path, series: dict, xlabel: str, title: str) -> None:
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     ax.set_title(title, fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    p.close(fig)
+    save_figure(fig, path)
 
 
 def sample_figure(path: Path, rec: dict, title: str) -> None:
@@ -473,9 +478,7 @@ def sample_figure(path: Path, rec: dict, title: str) -> None:
         axes[1].set_title(f"lamp {lamps[0]['id']}, full resolution (JPEG q{truth['options']['jpeg_quality']})",
                           fontsize=9)
         axes[0].add_patch(p.Rectangle((u0, v0), u1 - u0, v1 - v0, fill=False, ec="r", lw=1))
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    p.close(fig)
+    save_figure(fig, path, dpi=100)
 
 
 # ---------------------------------------------------------------- report files

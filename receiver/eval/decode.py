@@ -171,9 +171,7 @@ def _figure(path: Path, summary: dict) -> None:
         ax.set_ylim(min(90, np.nanmin(lo) - 2) if len(lo) else 90, 100.5)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7, loc="lower left")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    C.save_figure(fig, path)
 
 
 def _sample(path: Path, rec: dict) -> None:
@@ -189,9 +187,7 @@ def _sample(path: Path, rec: dict) -> None:
     h = min(400, gray.shape[0])
     axes[1].imshow(gray[:h, : min(600, gray.shape[1])], cmap="gray", vmin=0, vmax=255, interpolation="nearest")
     axes[1].set_title("top-left of the window, full resolution", fontsize=9)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    C.save_figure(fig, path, dpi=100)
 
 
 def run(out: Path, *, quick: bool = False, workers: int = 2, seed: int = 0) -> dict:

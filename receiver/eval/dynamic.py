@@ -85,9 +85,7 @@ def _track_figure(path: Path, records, installation) -> None:
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7, loc="upper right", ncol=3)
     axes[-1].set_xlabel("x (m)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    C.save_figure(fig, path)
 
 
 def _error_figure(path: Path, records) -> None:
@@ -106,9 +104,7 @@ def _error_figure(path: Path, records) -> None:
     ax.set_ylabel("3-D error (cm)")
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    C.save_figure(fig, path)
 
 
 def run(out: Path, *, quick: bool = False, workers: int = 2, seed: int = 0) -> dict:

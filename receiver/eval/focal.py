@@ -123,9 +123,7 @@ def _figure(path: Path, summaries: dict, records) -> None:
     ax.set_ylabel("median |i·k|")
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    C.save_figure(fig, path)
 
 
 def _ablation_figure(path: Path, ablation: dict) -> None:
@@ -142,9 +140,7 @@ def _ablation_figure(path: Path, ablation: dict) -> None:
     ax.set_ylabel("median |f error| (%)")
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    C.save_figure(fig, path)
 
 
 def run(out: Path, *, quick: bool = False, workers: int = 2, seed: int = 0) -> dict:

@@ -114,9 +114,7 @@ def _figure(path: Path, timing: dict) -> None:
     ax.set_xticks(x, [C.LABELS[n] for n in timing], fontsize=8)
     ax.set_ylabel("median per stage (ms)")
     ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    C.save_figure(fig, path)
 
 
 def stage_table(timing: dict) -> tuple[str, dict]:

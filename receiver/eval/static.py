@@ -141,9 +141,7 @@ def _scatter_figure(path: Path, summaries: dict) -> None:
         ax.set_aspect("equal")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    C.save_figure(fig, path)
 
 
 def run(out: Path, *, quick: bool = False, workers: int = 2, seed: int = 0) -> dict:
