@@ -3,12 +3,8 @@
 
     .venv/bin/python scripts/bench_decode.py --trials 200 --false-trials 20000 --seed 1
 
-Envelope (each trial draws uniformly): camera-to-ceiling height 1-2 m, tilt 0-40 deg, focal
-length 2800-3300 px (lamp image rows = f D cos^2(tilt) / h, columns = f D cos(tilt) / h, D =
-0.175 m), exposure 1/12000 s or 50 or 20 us, lamp clock +-0.5 %, row-time prior off by up to
-+-20 %, lamp gain 60-200 DN over 5-60 DN ambient, the image up to
-30 % brighter in the middle and +-10 % from side to side, read noise 1-4 DN, 2-4 e-/DN, 8-bit
-quantised, random lamp ID and phase.  Trials whose window is shorter than a frame are
+Scenes are drawn from the design envelope in receiver/decode_envelope.py (random lamp ID
+and phase, 8-bit quantised).  Trials whose window is shorter than a frame are
 counted separately (no decoder can succeed there).  False decodes: random chip patterns
 (repeating 30-chip words, DC-balanced or not, and non-repeating chips), the idle square wave,
 and flat light with noise, rendered through the same model.
@@ -24,65 +20,9 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from receiver import decoder, protocol, rolling_shutter as rs  # noqa: E402
-
-ROW_TIMES_S = (8e-6, 11e-6, 18e-6, 22e-6)
-EXPOSURES_S = (1 / 12000, 50e-6, 20e-6)
-
-
-def draw_scene(rng, row_time_s, height_m=None, tilt_deg=None, exposure_s=None):
-    """Random scene parameters inside the envelope (keyword arguments pin some of them)."""
-    h = rng.uniform(1.0, 2.0) if height_m is None else height_m
-    tilt = np.deg2rad(rng.uniform(0.0, 40.0) if tilt_deg is None else tilt_deg)
-    rows, cols = rs.lamp_image_extent(h, tilt, rng.uniform(2800, 3300))
-    return dict(row_time_s=row_time_s, n_rows=int(round(rows)), width_px=cols,
-                exposure_s=rng.choice(EXPOSURES_S) if exposure_s is None else exposure_s,
-                clock=rng.uniform(-0.005, 0.005), prior=rng.uniform(-0.2, 0.2),
-                gain_dn=rng.uniform(60, 200), ambient_dn=rng.uniform(5, 60),
-                read_noise_dn=rng.uniform(1, 4), electrons_per_dn=rng.uniform(2, 4),
-                # gain across the image: centre up to 30 % brighter, +-10 % tilt
-                envelope_curve=rng.uniform(0, 0.3), envelope_slope=rng.uniform(-0.1, 0.1))
-
-
-def envelope(scene):
-    """Per-row gain factor: the lamp image brighter in the middle and a little on one side."""
-    x = np.linspace(-1, 1, scene["n_rows"])
-    return (1 + scene["envelope_curve"] * (1 - x * x)) * (1 + scene["envelope_slope"] * x)
-
-
-def render(rng, scene, chips=None, lamp_id=None, flat=False):
-    """Profile and weights for a scene; the lamp sends ``lamp_id``'s frame, or ``chips``
-    (repeated), or constant light at the mean level (``flat``)."""
-    chip_s = protocol.CHIP_S * (1 + scene["clock"])
-    dur = scene["n_rows"] * scene["row_time_s"] + scene["exposure_s"]
-    t0 = rng.uniform(0, 2 * protocol.FRAME_S)
-    n_chips = int(np.ceil((t0 + dur) / chip_s)) + 2
-    if flat:
-        times, levels = np.array([0.0]), np.array([1])
-        gain = scene["gain_dn"] / 2
-    else:
-        pattern = protocol.frame_chips(lamp_id) if chips is None else np.asarray(chips)
-        times, levels = rs.edges_from_chips(np.resize(pattern, n_chips), chip_s)
-        gain = scene["gain_dn"]
-    cols = rs.disc_columns(scene["n_rows"], scene["width_px"])
-    y = rs.render_row_profile(times, levels, t0, scene["row_time_s"], scene["exposure_s"],
-                              scene["n_rows"], gain_dn=gain, ambient_dn=scene["ambient_dn"],
-                              columns=cols, envelope=envelope(scene),
-                              electrons_per_dn=scene["electrons_per_dn"],
-                              read_noise_dn=scene["read_noise_dn"], rng=rng)
-    return y, cols
-
-
-def decode(scene, y, cols):
-    # The true row time is within +-20 % of the prior: true = prior * (1 + error).
-    return decoder.decode_rows(y, scene["row_time_s"] / (1 + scene["prior"]),
-                               scene["exposure_s"], weights=cols)
-
-
-def window_holds_frame(scene):
-    return (scene["n_rows"] - 1) * scene["row_time_s"] + scene["exposure_s"] >= \
-        protocol.FRAME_S * (1 + scene["clock"]) + decoder.COVER_GUARD_CHIPS * protocol.CHIP_S
-
+from receiver import decoder, protocol  # noqa: E402
+from receiver.decode_envelope import (ROW_TIMES_S, decode, draw_scene,  # noqa: E402
+                                     holds_frame, render)
 
 def decode_rates(rng, trials, **pin):
     print(f"decode rate, {trials} trials per row time, envelope pins: {pin or 'none'}")
@@ -94,11 +34,11 @@ def decode_rates(rng, trials, **pin):
         for _ in range(trials):
             scene = draw_scene(rng, rt, **pin)
             lamp = int(rng.integers(protocol.N_IDS))
-            y, cols = render(rng, scene, lamp_id=lamp)
+            y, cols, _ = render(rng, scene, lamp_id=lamp)
             t = time.perf_counter()
             res = decode(scene, y, cols)
             ms.append(1e3 * (time.perf_counter() - t))
-            if not window_holds_frame(scene):
+            if not holds_frame(scene):
                 wrong += res.lamp_id is not None and res.lamp_id != lamp
                 continue
             reach += 1
@@ -131,7 +71,7 @@ def edge_rates(rng, trials):
                 scene = draw_scene(rng, rt, exposure_s=1 / 12000)
                 scene.update(n_rows=n_min + x, width_px=1.3 * (n_min + x))
                 lamp = int(rng.integers(protocol.N_IDS))
-                res = decode(scene, *render(rng, scene, lamp_id=lamp))
+                res = decode(scene, *render(rng, scene, lamp_id=lamp)[:2])
                 ok += res.lamp_id == lamp
                 wrong += res.lamp_id is not None and res.lamp_id != lamp
             cells.append(f"{ok / trials:.2f}" + (f" ({wrong} wrong)" if wrong else ""))
@@ -155,7 +95,7 @@ def snr_rates(rng, trials):
                 scene.update(width_px=20.0, gain_dn=g, ambient_dn=40.0, read_noise_dn=4.0,
                              electrons_per_dn=2.0)
                 lamp = int(rng.integers(protocol.N_IDS))
-                res = decode(scene, *render(rng, scene, lamp_id=lamp))
+                res = decode(scene, *render(rng, scene, lamp_id=lamp)[:2])
                 ok += res.lamp_id == lamp
                 wrong += res.lamp_id is not None and res.lamp_id != lamp
             cells.append(f"{ok / trials:.2f}" + (f" ({wrong} wrong)" if wrong else ""))
@@ -179,7 +119,7 @@ def false_rates(rng, trials, kinds=FALSE_KINDS):
                 chips = np.array(protocol.IDLE_CHIPS)
             else:
                 chips = None
-            y, cols = render(rng, scene, chips=chips, flat=kind == "flat")
+            y, cols, _ = render(rng, scene, chips=chips, flat=kind == "flat")
             res = decode(scene, y, cols)
             # A random word that happens to be a valid frame is a correct decode, not a
             # false one: count only IDs the lamp did not send.

@@ -4,7 +4,8 @@ Envelope (docs/protocol.md section 4): row time 8/11/18/22 us known to +-20 %, e
 1/12000 s or shorter, lamp image rows from camera-to-ceiling 1-2 m and tilt 0-40 deg
 (rows = f D cos^2(tilt) / h, f 2800-3300 px, D = 0.175 m), lamp clock +-0.5 %, shot and read
 noise, 8-bit quantisation.  Trial counts are modest so the file runs in well under a minute;
-`scripts/bench_decode.py` measures the same rates with many more trials.
+`scripts/bench_decode.py` measures the same rates with many more trials; both draw their
+scenes from receiver/decode_envelope.py.
 """
 from __future__ import annotations
 
@@ -14,59 +15,11 @@ import numpy as np
 import pytest
 
 from receiver import cli, protocol as P, rolling_shutter as rs
+from receiver.decode_envelope import EXPOSURES_S as EXPOSURES
+from receiver.decode_envelope import ROW_TIMES_S as ROW_TIMES
+from receiver.decode_envelope import decode, holds_frame, render
+from receiver.decode_envelope import draw_scene as scene
 from receiver.decoder import REASONS, decode_rows
-
-ROW_TIMES = (8e-6, 11e-6, 18e-6, 22e-6)
-EXPOSURES = (1 / 12000, 50e-6, 20e-6)
-
-
-# ----------------------------------------------------------------------------- helpers
-
-def scene(rng, row_time_s, *, height_m=None, tilt_deg=None, exposure_s=None):
-    h = rng.uniform(1.0, 2.0) if height_m is None else height_m
-    tilt = np.deg2rad(rng.uniform(0, 40) if tilt_deg is None else tilt_deg)
-    rows, cols = rs.lamp_image_extent(h, tilt, rng.uniform(2800, 3300))
-    return dict(row_time_s=row_time_s, n_rows=int(round(rows)), width_px=cols,
-                exposure_s=EXPOSURES[rng.integers(3)] if exposure_s is None else exposure_s,
-                clock=rng.uniform(-0.005, 0.005), prior=rng.uniform(-0.2, 0.2),
-                gain_dn=rng.uniform(60, 200), ambient_dn=rng.uniform(5, 60),
-                read_noise_dn=rng.uniform(1, 4), electrons_per_dn=rng.uniform(2, 4),
-                # gain across the image: centre up to 30 % brighter, +-10 % tilt
-                envelope_curve=rng.uniform(0, 0.3), envelope_slope=rng.uniform(-0.1, 0.1))
-
-
-def envelope(sc):
-    """Per-row gain factor: the lamp image brighter in the middle and a little on one side."""
-    x = np.linspace(-1, 1, sc["n_rows"])
-    return (1 + sc["envelope_curve"] * (1 - x * x)) * (1 + sc["envelope_slope"] * x)
-
-
-def render(rng, sc, *, lamp_id=None, chips=None, flat=False):
-    """(profile, columns, t0_s) of a lamp sending lamp_id's frame or ``chips`` repeated."""
-    chip_s = P.CHIP_S * (1 + sc["clock"])
-    t0 = rng.uniform(0, 2 * P.FRAME_S)
-    n = int(np.ceil((t0 + sc["n_rows"] * sc["row_time_s"] + sc["exposure_s"]) / chip_s)) + 2
-    if flat:
-        times, levels, gain = np.array([0.0]), np.array([1]), sc["gain_dn"] / 2
-    else:
-        pattern = P.frame_chips(lamp_id) if chips is None else np.asarray(chips)
-        (times, levels), gain = rs.edges_from_chips(np.resize(pattern, n), chip_s), sc["gain_dn"]
-    cols = rs.disc_columns(sc["n_rows"], sc["width_px"])
-    y = rs.render_row_profile(times, levels, t0, sc["row_time_s"], sc["exposure_s"], sc["n_rows"],
-                              gain_dn=gain, ambient_dn=sc["ambient_dn"], columns=cols,
-                              envelope=envelope(sc), electrons_per_dn=sc["electrons_per_dn"],
-                              read_noise_dn=sc["read_noise_dn"], rng=rng)
-    return y, cols, t0
-
-
-def decode(sc, y, cols):
-    # The true row time is within +-20 % of the prior.
-    return decode_rows(y, sc["row_time_s"] / (1 + sc["prior"]), sc["exposure_s"], weights=cols)
-
-
-def holds_frame(sc):
-    window = (sc["n_rows"] - 1) * sc["row_time_s"] + sc["exposure_s"]
-    return window >= P.FRAME_S * (1 + sc["clock"]) + 0.5 * P.CHIP_S
 
 
 # ------------------------------------------------------------------- rolling-shutter model
