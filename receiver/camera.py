@@ -11,19 +11,36 @@ A profile file looks like::
       "row_time_us": 11.0,
       "exposure_us": 83.0,
       "readout_axis": "rows",
+      "readout_reversed": false,
+      "gamma": 1.0,
       "focal_px": 3000.0,
       "focal_px_prior": {"mean": 3000.0, "sigma": 90.0}
     }
+
+The profile describes the *stored* raster of the camera's files: ``detect.load_image``
+ignores the EXIF orientation tag (a phone stores the sensor's raster and only tags how it
+was held), so one profile serves portrait and landscape photos alike, width/height/cx/cy
+and the focal lengths are in stored pixels, and a pose computed with it is in the
+sensor's camera frame whatever the tag says (docs/conventions.md).
 
 Units: pixels for width/height/cx/cy/focal (pixel (0, 0) is the centre of the
 top-left pixel, so the centre of a W-wide image is (W - 1) / 2), microseconds in
 the file and seconds in the :class:`CameraProfile` fields.  ``distortion`` is
 OpenCV's (k1, k2, p1, p2, k3) on normalised coordinates.  ``readout_axis`` says
-which image lines the rolling shutter reads one after the other:
+which stored lines the rolling shutter reads one after the other:
 
-* ``"rows"``: image row v starts exposing at t0 + v * row_time (stripes run along u);
-* ``"columns"``: the image was saved rotated, so image column u starts exposing at
-  t0 + u * row_time (stripes run along v).
+* ``"rows"`` (a phone's own files): stored row v starts exposing at t0 + v * row_time
+  (stripes run along u);
+* ``"columns"``: the pixels were turned by 90 degrees when saved (by software that then
+  dropped the orientation tag), so column u starts exposing at t0 + u * row_time
+  (stripes run along v).
+
+``readout_reversed`` (optional, default false): the readout runs toward decreasing line
+index, line k starting at t0 + (n_lines - 1 - k) * row_time, as in pixels turned by 180
+degrees, or by 90 degrees clockwise, when saved.  ``vlp camera calibrate-rows`` detects it.
+
+``gamma`` (optional, default 1.0 = linear): the display gamma of the camera's JPEGs
+(DN = 255 * x**(1/gamma)), undone before measuring; a command's ``--gamma`` overrides it.
 
 ``focal_px`` is a calibrated focal length (fx, pixels) if one is known;
 ``focal_px_prior`` is a looser prior (e.g. from EXIF), a number or
@@ -42,7 +59,8 @@ from .conic import intrinsic_matrix
 
 READOUT_AXES = ("rows", "columns")
 _REQUIRED = ("width", "height", "cx", "cy", "row_time_us", "exposure_us")
-_OPTIONAL = ("name", "fy_over_fx", "distortion", "readout_axis", "focal_px", "focal_px_prior")
+_OPTIONAL = ("name", "fy_over_fx", "distortion", "readout_axis", "readout_reversed", "gamma",
+             "focal_px", "focal_px_prior")
 
 
 class ProfileError(ValueError):
@@ -53,8 +71,11 @@ class ProfileError(ValueError):
 class CameraProfile:
     """One camera mode (resolution, readout timing, intrinsics), SI units.
 
+    All pixel quantities refer to the stored raster (see the module docstring).
     ``row_time_s``: delay between the exposure starts of consecutive readout lines (s).
     ``exposure_s``: exposure time of each line (s).
+    ``readout_reversed``: the readout runs toward decreasing line index.
+    ``gamma``: display gamma of the JPEGs (1.0: linear).
     ``distortion``: (k1, k2, p1, p2, k3) or None for an ideal pinhole.
     ``focal_px_prior``: (mean_px, sigma_px) or None; sigma may be None if unknown.
     """
@@ -66,6 +87,8 @@ class CameraProfile:
     row_time_s: float
     exposure_s: float
     readout_axis: str = "rows"
+    readout_reversed: bool = False
+    gamma: float = 1.0
     fy_over_fx: float = 1.0
     distortion: tuple[float, ...] | None = None
     focal_px: float | None = None
@@ -79,6 +102,11 @@ class CameraProfile:
     def n_lines(self) -> int:
         """Number of readout lines (rows, or columns for ``readout_axis='columns'``)."""
         return self.height if self.readout_axis == "rows" else self.width
+
+    def in_time_order(self, per_line: np.ndarray) -> np.ndarray:
+        """Values per readout line, given in increasing line index, in exposure order
+        (reversed for ``readout_reversed``), as ``decoder.decode_rows`` wants them."""
+        return per_line[::-1] if self.readout_reversed else per_line
 
     def best_focal_px(self) -> float | None:
         """The calibrated focal length if known, else the prior's mean, else None."""
@@ -122,6 +150,12 @@ def validate_profile(p: CameraProfile) -> None:
     _positive("fy_over_fx", p.fy_over_fx)
     if p.readout_axis not in READOUT_AXES:
         raise ProfileError(f"readout_axis must be one of {READOUT_AXES}, got {p.readout_axis!r}")
+    if not isinstance(p.readout_reversed, (bool, np.bool_)):
+        raise ProfileError(f"readout_reversed must be true or false, got {p.readout_reversed!r}")
+    if isinstance(p.gamma, bool) or not isinstance(p.gamma, (int, float, np.integer, np.floating)) \
+            or not math.isfinite(p.gamma) or p.gamma <= 0:
+        raise ProfileError(f"gamma (the JPEGs' display gamma, 1.0 = linear) must be a positive "
+                           f"number, got {p.gamma!r}")
     if p.distortion is not None:
         d = p.distortion
         if len(d) != 5 or not all(isinstance(x, (int, float, np.integer, np.floating))
@@ -171,7 +205,9 @@ def profile_from_dict(d: dict, source: str = "<profile>") -> CameraProfile:
         return CameraProfile(
             width=d["width"], height=d["height"], cx=d["cx"], cy=d["cy"],
             row_time_s=us("row_time_us"), exposure_s=us("exposure_us"),
-            readout_axis=d.get("readout_axis", "rows"), fy_over_fx=d.get("fy_over_fx", 1.0),
+            readout_axis=d.get("readout_axis", "rows"),
+            readout_reversed=d.get("readout_reversed", False), gamma=d.get("gamma", 1.0),
+            fy_over_fx=d.get("fy_over_fx", 1.0),
             distortion=dist, focal_px=d.get("focal_px"), focal_px_prior=prior,
             name=str(d.get("name", "")))
     except ProfileError as e:
@@ -183,7 +219,8 @@ def profile_to_dict(p: CameraProfile) -> dict:
     d = {"name": p.name, "width": int(p.width), "height": int(p.height),
          "cx": float(p.cx), "cy": float(p.cy), "fy_over_fx": float(p.fy_over_fx),
          "row_time_us": p.row_time_s * 1e6, "exposure_us": p.exposure_s * 1e6,
-         "readout_axis": p.readout_axis}
+         "readout_axis": p.readout_axis, "readout_reversed": bool(p.readout_reversed),
+         "gamma": float(p.gamma)}
     if p.distortion is not None:
         d["distortion"] = [float(x) for x in p.distortion]
     if p.focal_px is not None:

@@ -1,6 +1,6 @@
 """`vlp camera`: make a camera profile without a lab.
 
-    vlp camera init phone.json --from-image IMG_0001.jpg [--row-time-us 11] [--readout-axis rows]
+    vlp camera init phone.json --from-image IMG_0001.jpg [--row-time-us 11] [--gamma 2.2]
     vlp camera init phone.json --from-opencv calibration.yml [--from-image IMG_0001.jpg]
     vlp camera calibrate-rows IMG_0001.jpg IMG_0002.jpg --camera phone.json --write
 
@@ -10,6 +10,11 @@ distortion).  It leaves ``row_time_us`` out unless ``--row-time-us`` is given: s
 profile is only a starting point for ``calibrate-rows``, which measures the row time from
 photos of any blinking lamp.
 
+Both work in the photo's stored raster, as ``vlp locate`` does: the EXIF orientation tag
+only says how the phone was held, the sensor reads the stored rows whatever it says, so
+the profile's size, principal point and focal prior are the stored ones and its readout
+axis is ``rows`` for a phone's own files (camera.py, docs/conventions.md).
+
 How the row time is measured.  The lamps repeat a 30-chip frame of 50 us chips, i.e. every
 1.5 ms exactly (to the lamp's clock tolerance), so the stripe pattern along the readout
 lines repeats every 1.5 ms / row_time lines.  For each lamp (``measure.measure_lamps``):
@@ -17,9 +22,11 @@ lines repeats every 1.5 ms / row_time lines.  For each lamp (``measure.measure_l
 1. the normalised autocorrelation of its row profile gives the frame period in lines
    (the smallest strong peak inside the search range, refined to 1e-4 line);
 2. the decoder (``decoder.decode_rows``) runs with that period as a tight prior (then,
-   if that fails, over the whole search range, and on the reversed profile for images
-   whose readout runs backwards); when the ID decodes, its fitted chip length
-   (``chip_rows``, a fit of the whole stripe pattern) gives the row time;
+   if that fails, over the whole search range), in the profile's readout direction and
+   then in the other one (no frame read backwards is a valid frame, so a decode also
+   tells the direction: ``--write`` corrects ``readout_reversed`` when every decoded lamp
+   says it is wrong); when the ID decodes, its fitted chip length (``chip_rows``, a fit of
+   the whole stripe pattern) gives the row time;
 3. otherwise the autocorrelation period does, but only when it is conclusive on its own
    (a strong correlation over most of a second frame, see :func:`lamp_row_time`);
 4. the estimates are combined over lamps and images by their median (:func:`combine`).
@@ -102,8 +109,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--row-time-us", type=float, help="row (line) time in us, if known")
     p.add_argument("--exposure-us", type=float, help="exposure time in us (default: EXIF ExposureTime)")
     p.add_argument("--readout-axis", choices=READOUT_AXES,
-                   help="lines the rolling shutter reads in turn (default: rows, or columns when "
-                        "the EXIF orientation turns the image by 90 degrees)")
+                   help="stored lines the rolling shutter reads in turn (default: rows, as a phone "
+                        "stores them whatever its EXIF orientation; columns only for pixels turned "
+                        "by 90 degrees when saved)")
+    p.add_argument("--gamma", type=float,
+                   help="display gamma of the camera's JPEGs (default: none written, i.e. 1 = linear)")
     p.add_argument("--focal-px", type=float, help="calibrated focal length in px (overrides)")
     p.add_argument("--name", help="profile name (default: EXIF make/model and size)")
     p.add_argument("--force", action="store_true", help="overwrite OUT.json if it exists")
@@ -117,8 +127,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     c.add_argument("--search-us", nargs=2, type=float, metavar=("LO", "HI"),
                    help="row-time search range in us (default: the profile's row time +-30 %%, "
                         "or 5..40 us when it has none)")
-    c.add_argument("--gamma", type=float, default=1.0,
-                   help="display gamma of the JPEGs, undone before decoding (default: 1, linear)")
+    c.add_argument("--gamma", type=float, default=None,
+                   help="display gamma of the JPEGs, undone before decoding (default: the "
+                        "profile's gamma, else 1 = linear)")
     c.add_argument("--clock-tolerance", type=float, default=0.005,
                    help="lamp clock tolerance (fraction, uniform) added to the uncertainty "
                         "(default: 0.005, a ceramic resonator; 0 for crystals)")
@@ -136,11 +147,10 @@ def _err(msg: str) -> None:
 
 @dataclass
 class ImageFacts:
-    """What ``init`` takes from a photo: display size and EXIF-derived values."""
+    """What ``init`` takes from a photo: stored size (px) and EXIF-derived values."""
 
     width: int
     height: int
-    orientation: int
     exposure_us: float | None
     focal: list                 # exif.FocalEstimate, best first
     make_model: str
@@ -148,7 +158,8 @@ class ImageFacts:
 
 
 def image_facts(path: str | Path) -> ImageFacts:
-    """Size (after EXIF orientation, as ``detect.load_image`` decodes it) and EXIF values."""
+    """Stored size (as ``detect.load_image`` decodes it, whatever the EXIF orientation) and
+    EXIF values (focal estimates along the stored u axis)."""
     try:
         info = read_jpeg_info(path)
     except FileNotFoundError as e:
@@ -161,15 +172,16 @@ def image_facts(path: str | Path) -> ImageFacts:
     elif not info.has_exif:
         notes.append(f"warning: {path}: no EXIF data; using the image size only "
                      f"(no focal length prior, no exposure time)")
-    width, height = info.display_size
+    width, height = info.width, info.height
     if info.orientation != 1:
-        notes.append(f"EXIF orientation {info.orientation}: stored {info.width}x{info.height}, "
-                     f"decoded (and profiled) as {width}x{height}")
+        notes.append(f"EXIF orientation {info.orientation} (how the phone was held) is ignored: the "
+                     f"profile describes the stored {width}x{height} raster, as the sensor reads it, "
+                     f"and serves photos held any way")
     exposure = info.exif.get("ExposureTime")
     exposure_us = exposure * 1e6 if isinstance(exposure, float) and math.isfinite(exposure) \
         and exposure > 0 else None
     make = " ".join(str(info.exif[k]) for k in ("Make", "Model") if info.exif.get(k))
-    return ImageFacts(width, height, info.orientation, exposure_us, focal_estimates(info), make, notes)
+    return ImageFacts(width, height, exposure_us, focal_estimates(info), make, notes)
 
 
 def load_opencv_calibration(path: str | Path) -> dict:
@@ -278,7 +290,7 @@ def _fs_int(fs, name):
 def build_init_profile(*, image: str | None = None, opencv: str | None = None,
                        row_time_us: float | None = None, exposure_us: float | None = None,
                        readout_axis: str | None = None, focal_px: float | None = None,
-                       name: str | None = None) -> tuple[dict, list[str]]:
+                       gamma: float | None = None, name: str | None = None) -> tuple[dict, list[str]]:
     """The profile dict (JSON form, us) ``init`` writes, and lines describing its sources.
 
     ``row_time_us``/``exposure_us`` are left out of the dict when unknown: such a profile
@@ -300,6 +312,12 @@ def build_init_profile(*, image: str | None = None, opencv: str | None = None,
             if not facts:
                 raise CameraToolError(f"{opencv}: no image_width/image_height; add --from-image "
                                       f"with a photo of the calibrated mode")
+        elif facts and (cw, ch) == (facts.height, facts.width):
+            # cv2.imread applies the EXIF orientation, so a calibration from portrait photos
+            # is in the displayed raster, not the stored one the receiver uses.
+            raise CameraToolError(f"{opencv} was calibrated at {cw}x{ch} px, the transpose of the "
+                                  f"stored {facts.width}x{facts.height} px raster of {image}: "
+                                  f"calibrate on images read with cv2.IMREAD_IGNORE_ORIENTATION")
         elif facts and (cw, ch) != (facts.width, facts.height):
             raise CameraToolError(f"{opencv} was calibrated at {cw}x{ch} px but {image} is "
                                   f"{facts.width}x{facts.height} px: not the same camera mode")
@@ -349,14 +367,12 @@ def build_init_profile(*, image: str | None = None, opencv: str | None = None,
     else:
         lines.append("no row time yet: run `vlp camera calibrate-rows IMAGES --camera OUT.json --write`")
     if readout_axis is None:
-        # A sensor reads its stored rows in turn; OpenCV turns a 90-degree orientation into
-        # columns of the decoded image.
-        readout_axis = "columns" if facts and facts.orientation >= 5 else "rows"
-        lines.append(f"readout axis {readout_axis} (default{' from the EXIF orientation' if facts and facts.orientation >= 5 else ''})")
+        readout_axis = "rows"
+        lines.append("readout axis rows (default: the sensor reads the stored rows)")
     d["readout_axis"] = readout_axis
-    if facts and facts.orientation in (3, 4, 6, 7):
-        lines.append(f"note: EXIF orientation {facts.orientation} reverses the readout direction "
-                     f"in the decoded image (time runs toward -{'v' if facts.orientation < 5 else 'u'})")
+    if gamma is not None:
+        d["gamma"] = float(gamma)
+        lines.append(f"gamma {gamma} from --gamma")
     d["name"] = name if name is not None else " ".join(
         x for x in ((facts.make_model if facts else ""), f"{width}x{height}") if x)
     # Check everything but the timings with the profile's own validation.
@@ -366,12 +382,12 @@ def build_init_profile(*, image: str | None = None, opencv: str | None = None,
     except ProfileError as e:
         raise CameraToolError(str(e)) from None
     order = ("name", "width", "height", "cx", "cy", "fy_over_fx", "distortion", "row_time_us",
-             "exposure_us", "readout_axis", "focal_px", "focal_px_prior")
+             "exposure_us", "readout_axis", "gamma", "focal_px", "focal_px_prior")
     return {k: d[k] for k in order if k in d}, lines
 
 
 def run_init(args) -> int:
-    for opt in ("row_time_us", "exposure_us", "focal_px"):
+    for opt in ("row_time_us", "exposure_us", "focal_px", "gamma"):
         v = getattr(args, opt)
         if v is not None and not (math.isfinite(v) and v > 0):
             _err(f"--{opt.replace('_', '-')} must be a positive number, got {v}")
@@ -384,7 +400,7 @@ def run_init(args) -> int:
         d, lines = build_init_profile(image=args.from_image, opencv=args.from_opencv,
                                       row_time_us=args.row_time_us, exposure_us=args.exposure_us,
                                       readout_axis=args.readout_axis, focal_px=args.focal_px,
-                                      name=args.name)
+                                      gamma=args.gamma, name=args.name)
     except CameraToolError as e:
         _err(str(e))
         return EXIT_BAD_INPUT
@@ -518,6 +534,8 @@ class LampRowTime:
     ``row_time_s``: nan when there is none (``reason`` says why).  ``method``: "decoded"
     (decoder's chip length, ID in ``lamp_id``) or "autocorrelation".  ``period_lines``:
     the frame period the estimate corresponds to.  ``centre_px``: the lamp in the image.
+    ``readout_reversed``: for a decode, whether time ran toward decreasing line index
+    (None without a decode: the autocorrelation does not tell the direction).
     """
 
     centre_px: tuple[float, float]
@@ -528,16 +546,17 @@ class LampRowTime:
     lamp_id: int | None = None
     corr: float = float("nan")
     reason: str | None = None
-    reversed: bool = False
+    readout_reversed: bool | None = None
 
 
 def lamp_row_time(rows, exposure_s: float | None, search_s: tuple[float, float],
-                  centre_px=(float("nan"), float("nan"))) -> LampRowTime:
+                  centre_px=(float("nan"), float("nan")), readout_reversed: bool = False) -> LampRowTime:
     """Row time of one lamp from its ``ellipse.RowProfile`` (see the module docstring).
 
     ``search_s``: (lo, hi) row-time range in s.  ``exposure_s``: None skips the decoder.
     The decoder runs first with the autocorrelation period as a tight prior, then over the
-    whole range; its validity checks (a valid frame, a residual at the noise level) make a
+    whole range, each time in the profile's readout direction (``readout_reversed``) first
+    and then in the other one; its validity checks (a valid frame, a residual at the noise level) make a
     decode trustworthy even when the lamp covers barely one frame.  The autocorrelation
     alone is trusted only when the frame lag overlaps FALLBACK_OVERLAP_CHIPS chips with a
     strong correlation: a whole frame cannot match itself at another cyclic shift, but a
@@ -556,8 +575,9 @@ def lamp_row_time(rows, exposure_s: float | None, search_s: tuple[float, float],
         if math.isfinite(per.period_lines):
             priors.insert(0, (protocol.FRAME_S / per.period_lines, DECODE_TOLERANCE))
         for prior, tol in priors:
-            # The decoded image may run backwards in time (EXIF orientation 3 or 6): try both.
-            for reverse in (False, True):
+            # The other direction finds a profile whose readout_reversed is wrong (pixels
+            # turned when saved); a frame read backwards never decodes as a valid frame.
+            for reverse in (readout_reversed, not readout_reversed):
                 yy, ww = (y[::-1], w[::-1]) if reverse else (y, w)
                 r = decode_rows(yy, prior, exposure_s, row_time_tolerance=tol, weights=ww)
                 if r.ok:
@@ -590,8 +610,9 @@ class ImageRowTimes:
 
 
 def image_row_times(path: str | Path, profile: CameraProfile, exposure_s: float | None,
-                    search_s: tuple[float, float], gamma: float = 1.0) -> ImageRowTimes:
-    """Row-time estimates of every lamp in one photo (errors become ``error``)."""
+                    search_s: tuple[float, float], gamma: float | None = None) -> ImageRowTimes:
+    """Row-time estimates of every lamp in one photo, in its stored raster (errors become
+    ``error``).  ``gamma``: the JPEG's display gamma (default: the profile's)."""
     from .detect import ImageLoadError, load_image
     from .measure import measure_lamps
 
@@ -601,7 +622,9 @@ def image_row_times(path: str | Path, profile: CameraProfile, exposure_s: float 
         return ImageRowTimes(str(path), [], str(e))
     if gray.shape != (profile.height, profile.width):
         h, w = gray.shape
-        hint = " (rotated: check the EXIF orientation)" if (w, h) == (profile.height, profile.width) else ""
+        hint = (" (its transpose: vlp reads the stored raster, ignoring the EXIF orientation; "
+                "make the profile with `vlp camera init --from-image`)"
+                if (w, h) == (profile.height, profile.width) else "")
         return ImageRowTimes(str(path), [], f"{path}: image is {w}x{h} px but the profile is "
                                             f"{profile.width}x{profile.height}{hint}")
     out = []
@@ -610,7 +633,7 @@ def image_row_times(path: str | Path, profile: CameraProfile, exposure_s: float 
         if m.rows is None:
             out.append(LampRowTime(c, 0, float("nan"), None, float("nan"), reason=m.error))
             continue
-        out.append(lamp_row_time(m.rows, exposure_s, search_s, c))
+        out.append(lamp_row_time(m.rows, exposure_s, search_s, c, profile.readout_reversed))
     result = ImageRowTimes(str(path), out)
     if not any(math.isfinite(x.row_time_s) for x in out):
         other = "columns" if profile.readout_axis == "rows" else "rows"
@@ -720,13 +743,18 @@ def search_range(d: dict, search_us, tolerance: float = DEFAULT_TOLERANCE) -> tu
     return WIDE_ROW_TIME_S
 
 
-def _describe(e: LampRowTime) -> str:
+def _backwards(axis: str) -> str:
+    """How a readout toward decreasing line index reads in the image."""
+    return f"time runs toward -{'v' if axis == 'rows' else 'u'}"
+
+
+def _describe(e: LampRowTime, axis: str) -> str:
     where = f"lamp at ({e.centre_px[0]:.0f}, {e.centre_px[1]:.0f}) px"
     if not math.isfinite(e.row_time_s):
         return f"  {where}: no estimate ({e.reason})"
     if e.method == "decoded":
         how = (f"decoded ID {e.lamp_id}, frame = {e.period_lines:.2f} lines"
-               + (", read backwards" if e.reversed else ""))
+               + (f", read backwards ({_backwards(axis)})" if e.readout_reversed else ""))
     else:
         how = (f"stripe autocorrelation {e.corr:.2f}, frame = {e.period_lines:.2f} lines"
                + (f"; {e.reason}" if e.reason else ""))
@@ -738,7 +766,7 @@ def run_calibrate_rows(args) -> int:
     try:
         d, profile = _load_profile_dict(path)
         search = search_range(d, args.search_us)
-        if not (math.isfinite(args.gamma) and args.gamma > 0):
+        if args.gamma is not None and not (math.isfinite(args.gamma) and args.gamma > 0):
             raise CameraToolError(f"--gamma must be positive, got {args.gamma}")
         if not 0 <= args.clock_tolerance < 0.1:
             raise CameraToolError(f"--clock-tolerance is a fraction 0..0.1, got {args.clock_tolerance}")
@@ -747,14 +775,17 @@ def run_calibrate_rows(args) -> int:
         return EXIT_BAD_INPUT
     exposure_s = d["exposure_us"] * 1e-6 if "exposure_us" in d else None
     prior = f"{d['row_time_us']} us in the profile" if "row_time_us" in d else "none in the profile"
+    gamma = profile.gamma if args.gamma is None else args.gamma
+    direction = f", reversed ({_backwards(profile.readout_axis)})" if profile.readout_reversed else ""
     print(f"searching row times {search[0] * 1e6:.2f}..{search[1] * 1e6:.2f} us (prior: {prior}), "
-          f"readout axis {profile.readout_axis}")
+          f"readout axis {profile.readout_axis}{direction}, gamma {gamma:g} "
+          f"({'--gamma' if args.gamma is not None else 'profile'})")
     if exposure_s is None:
         print("warning: the profile has no exposure_us: IDs are not decoded, only the stripe "
               "autocorrelation is used", file=sys.stderr)
     estimates, bad_input = [], False
     for img in args.images:
-        res = image_row_times(img, profile, exposure_s, search, args.gamma)
+        res = image_row_times(img, profile, exposure_s, search, gamma)
         if res.error:
             _err(res.error)
             bad_input = True
@@ -762,7 +793,7 @@ def run_calibrate_rows(args) -> int:
         got = [e for e in res.lamps if math.isfinite(e.row_time_s)]
         print(f"{img}: {len(res.lamps)} lamp(s), {len(got)} with a row time")
         for e in res.lamps:
-            print(_describe(e))
+            print(_describe(e, profile.readout_axis))
         if res.hint:
             print(f"  hint: {res.hint}")
         estimates += got
@@ -786,12 +817,26 @@ def run_calibrate_rows(args) -> int:
               f"same camera mode?", file=sys.stderr)
     if "row_time_us" in d:
         print(f"profile had {d['row_time_us']} us ({summary.row_time_s * us / d['row_time_us'] - 1:+.2%})")
+    # Decodes tell the readout direction (a frame read backwards is never valid).
+    directions = {e.readout_reversed for e in estimates if e.method == "decoded"}
+    reversed_found = None
+    if len(directions) > 1:
+        print("warning: the decoded lamps disagree on the readout direction; readout_reversed "
+              "is left as it is", file=sys.stderr)
+    elif directions and directions != {profile.readout_reversed}:
+        reversed_found = directions.pop()
+        print(f"the decoded lamps say readout_reversed = {json.dumps(reversed_found)} (the "
+              f"profile has {json.dumps(profile.readout_reversed)}; --write corrects it)")
     if args.write:
         d["row_time_us"] = round(summary.row_time_s * us, 4)
+        if reversed_found is not None:
+            d["readout_reversed"] = reversed_found
         try:
             path.write_text(json.dumps(d, indent=2) + "\n")
         except OSError as e:
             _err(f"could not write {path}: {e}")
             return EXIT_WRITE
-        print(f"wrote row_time_us = {d['row_time_us']} into {path}")
+        print(f"wrote row_time_us = {d['row_time_us']}"
+              + ("" if reversed_found is None else f", readout_reversed = {json.dumps(reversed_found)}")
+              + f" into {path}")
     return EXIT_BAD_INPUT if bad_input else EXIT_OK

@@ -9,8 +9,14 @@ message, position_m, R_world_from_camera, euler_deg {pitch, roll, azimuth}, foca
 focal_source, sigma, every lamp blob found (ellipse, decode result or reason, whether used),
 the measured row time and timing_ms per stage.  Without a pose the lamps are still listed.
 
+Pixels, the pose and the annotation are in the photo's stored raster (the sensor's), which
+is what the camera profile describes: the EXIF orientation tag is ignored, so portrait and
+landscape photos of one phone use one profile and the pose is in the sensor's camera frame
+(docs/conventions.md).  A viewer that applies the tag shows the photo turned relative to
+the annotation.
+
 --annotate: for one image a file name; for several a directory (``<stem>.png`` in it) or a
-pattern containing ``{stem}``.
+pattern containing ``{stem}``.  --gamma overrides the profile's ``gamma``.
 
 Exit codes: 0 every image located, 1 any not (its JSON says why), 2 usage, 3 bad --camera
 file, 5 an annotation could not be written, 8 bad --db file.
@@ -39,8 +45,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="pose solver (default: %(default)s)")
     parser.add_argument("--focal-px", type=float, default=None,
                         help="known focal length in pixels (overrides the profile)")
-    parser.add_argument("--gamma", type=float, default=1.0,
-                        help="display gamma of the JPEGs, undone before measuring (default: linear)")
+    parser.add_argument("--gamma", type=float, default=None,
+                        help="display gamma of the JPEGs, undone before measuring (default: the "
+                             "profile's gamma, else 1 = linear)")
     parser.add_argument("--annotate", metavar="OUT.png",
                         help="write an annotated PNG (several images: a directory or a pattern with {stem})")
 
@@ -67,7 +74,7 @@ def run(args) -> int:
 
     if args.focal_px is not None and not (math.isfinite(args.focal_px) and args.focal_px > 0):
         return _usage(f"--focal-px must be a positive number of pixels, got {args.focal_px}")
-    if not (math.isfinite(args.gamma) and args.gamma > 0):
+    if args.gamma is not None and not (math.isfinite(args.gamma) and args.gamma > 0):
         return _usage(f"--gamma must be positive, got {args.gamma}")
     if args.annotate and len(args.images) > 1 and "{stem}" not in args.annotate:
         target = Path(args.annotate)

@@ -59,7 +59,11 @@ def _jpeg_truncated(data: bytes) -> bool:
 
 
 def load_image(path: str | Path) -> np.ndarray:
-    """Read an image file as a uint8 grayscale array (H x W).
+    """Read an image file as a uint8 grayscale array (H x W) in its stored raster.
+
+    The EXIF orientation tag is not applied: a phone stores the sensor's raster and only
+    tags how it was held, and the rolling shutter reads the sensor's rows, so the stored
+    raster is the one a camera profile describes (docs/conventions.md).
 
     Raises ImageNotFoundError, EmptyImageError, TruncatedImageError (JPEG without its
     end marker, PNG without IEND) or UnreadableImageError; all are ImageLoadError.
@@ -74,7 +78,8 @@ def load_image(path: str | Path) -> np.ndarray:
         raise TruncatedImageError(f"{path}: JPEG is truncated ({len(data)} bytes, no end-of-image marker)")
     if data[:8] == b"\x89PNG\r\n\x1a\n" and b"IEND" not in data[-12:]:
         raise TruncatedImageError(f"{path}: PNG is truncated ({len(data)} bytes, no IEND chunk)")
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_GRAYSCALE)
+    img = cv2.imdecode(np.frombuffer(data, np.uint8),
+                       cv2.IMREAD_GRAYSCALE | cv2.IMREAD_IGNORE_ORIENTATION)
     if img is None or img.size == 0:
         raise UnreadableImageError(f"{path}: not a readable image ({len(data)} bytes, "
                                    f"starts with {data[:4].hex(' ')})")

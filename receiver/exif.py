@@ -13,9 +13,10 @@ Nothing here decodes pixels: a truncated scan is the image loader's business
 not a usable JPEG) or :class:`ExifError` (the JPEG is fine but its EXIF block is not; the
 size can still be used).
 
-Orientation: ``JpegInfo.width``/``height`` are the *stored* raster; ``display_size`` swaps
-them for EXIF orientations 5..8 (rotated by 90 degrees), which is what OpenCV's decoder
-returns because it applies the orientation tag.
+Orientation: ``JpegInfo.width``/``height`` are the *stored* raster, which is the one the
+receiver decodes (``detect.load_image`` ignores the orientation tag) and the one a camera
+profile describes; focal estimates are along its u axis.  ``JpegInfo.orientation`` only says
+how the phone was held (docs/conventions.md).
 """
 from __future__ import annotations
 
@@ -85,19 +86,10 @@ class JpegInfo:
 
     @property
     def orientation(self) -> int:
-        """EXIF orientation 1..8 (1 when absent or out of range)."""
+        """EXIF orientation 1..8 (1 when absent or out of range): how a viewer turns the
+        stored raster for display (5..8 turn it by 90 degrees).  The receiver ignores it."""
         o = self.exif.get("Orientation", 1)
         return o if isinstance(o, int) and 1 <= o <= 8 else 1
-
-    @property
-    def rotated(self) -> bool:
-        """True if the orientation turns the stored raster by 90 degrees (5..8)."""
-        return self.orientation >= 5
-
-    @property
-    def display_size(self) -> tuple[int, int]:
-        """(width, height) after applying the orientation, as OpenCV decodes the file."""
-        return (self.height, self.width) if self.rotated else (self.width, self.height)
 
 
 def read_jpeg_info(path: str | Path) -> JpegInfo:
@@ -238,7 +230,7 @@ def _value(raw: bytes, bo: str, typ: int, code: str, n: int):
 
 @dataclass(frozen=True)
 class FocalEstimate:
-    """A focal length in pixels along image u (after orientation), and where it came from.
+    """A focal length in pixels along the stored raster's u axis, and where it came from.
 
     ``source``: "FocalLength+FocalPlaneXResolution" or "FocalLengthIn35mmFilm".
     ``sigma_px``: a one-sigma allowance for how loose that source is (see
@@ -266,20 +258,19 @@ def focal_from_35mm(f35_mm: float, width: int, height: int) -> float:
 
 
 def focal_estimates(info: JpegInfo) -> list[FocalEstimate]:
-    """Every focal length (px, along the displayed u axis) the EXIF tags allow, best first.
+    """Every focal length (px, along the stored raster's u axis) the EXIF tags allow, best first.
 
-    FocalLength x FocalPlane{X,Y}Resolution comes first when present: it is the lens's focal
-    length over the actual pixel pitch.  The resolution refers to the image as recorded
-    (PixelXDimension), so it is scaled if the JPEG was resized since; for a rotated
-    orientation the displayed u axis is the stored y axis.
+    FocalLength x FocalPlaneXResolution comes first when present: it is the lens's focal
+    length over the actual pixel pitch along the stored rows.  The resolution refers to the
+    image as recorded (PixelXDimension, the stored width whatever the orientation tag says),
+    so it is scaled if the JPEG was resized since.
     """
     ex = info.exif
     out = []
-    w, h = info.display_size
+    w, h = info.width, info.height
     f_mm = ex.get("FocalLength")
     unit = RESOLUTION_UNIT_MM.get(ex.get("FocalPlaneResolutionUnit", 2))
-    res_key = "FocalPlaneYResolution" if info.rotated else "FocalPlaneXResolution"
-    res = ex.get(res_key, ex.get("FocalPlaneXResolution"))
+    res = ex.get("FocalPlaneXResolution")
     if _good(f_mm) and _good(res) and unit is not None:
         px_per_mm = res / unit
         scale = 1.0

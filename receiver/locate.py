@@ -8,12 +8,17 @@
 
 Stages, one direction only (each timed in ``fix.timing_ms``):
 
-    decode_jpeg   file -> uint8 grayscale (detect.load_image), checked against the profile size
+    decode_jpeg   file -> uint8 grayscale in the stored raster (detect.load_image ignores the
+                  EXIF orientation tag), checked against the profile size
     detect        bright blobs; accepted lamp shapes, partial ones (cut by the border) included
     ellipse       sub-pixel outline (ellipse.fit_lamp) and row profile (ellipse.row_profile)
-    decode_id     lamp ID per blob (decoder.decode_rows with the profile's row time and exposure)
+    decode_id     lamp ID per blob (decoder.decode_rows with the profile's row time, exposure
+                  and readout direction)
     lookup        IDs -> lamps in the database (unknown IDs are reported per lamp)
     solve         lamps chosen for the solver -> pose.solve_pose; its status is the database check
+
+Pixels and the pose refer to the stored raster: the pose is in the sensor's camera frame
+whatever the EXIF orientation tag says (docs/conventions.md).
 
 Lamps used: only whole lamps (a partial outline is an arc, its fit is not trusted) with an ID
 that decoded once in the frame and is in the database.  The paper solver gets the two nearest
@@ -303,13 +308,14 @@ def _choose_lamps(candidates: list[LampReport], solver: str, profile: CameraProf
 
 
 def locate(image, db, camera: CameraProfile, *, solver: str = "default", focal_px: float | None = None,
-           gamma: float = 1.0, keep_image: bool = False, solver_options: dict | None = None) -> Fix:
+           gamma: float | None = None, keep_image: bool = False, solver_options: dict | None = None) -> Fix:
     """Locate the camera from one photo (a path or a uint8 array, grayscale or BGR).
 
     ``db``: a LampDB or the path of one (opened read-only-ish, closed again).
-    ``camera``: the phone's CameraProfile; the frame must be its size.
+    ``camera``: the phone's CameraProfile; the frame (stored raster) must be its size.
     ``focal_px``: a known focal length (px) that overrides the profile.
-    ``gamma``: the JPEG's display gamma, undone before measuring (1: linear).
+    ``gamma``: the JPEG's display gamma, undone before measuring (1: linear; default: the
+    profile's ``gamma``).
     ``keep_image``: keep the decoded frame in ``fix.gray`` (for receiver.annotate).
     ``solver_options``: passed to pose.solve_pose (e.g. ``{"installation": InstallationPrior.exact()}``
     for the default solver).
@@ -320,6 +326,7 @@ def locate(image, db, camera: CameraProfile, *, solver: str = "default", focal_p
         with LampDB(db, create=False) as opened:
             return locate(image, opened, camera, solver=solver, focal_px=focal_px, gamma=gamma,
                           keep_image=keep_image, solver_options=solver_options)
+    gamma = camera.gamma if gamma is None else gamma
     path = image if isinstance(image, (str, Path)) else None
     fix = Fix(status=STATUS_OK, solver=solver, source=str(path) if path is not None else "<array>")
     timing = fix.timing_ms
@@ -349,7 +356,8 @@ def locate(image, db, camera: CameraProfile, *, solver: str = "default", focal_p
     fix.image_size = (int(gray.shape[1]), int(gray.shape[0]))
     if gray.shape != (camera.height, camera.width):
         turned = gray.shape == (camera.width, camera.height)
-        turned = " (rotated? the profile's readout axis must match)" if turned else ""
+        turned = (" (its transpose: vlp reads the stored raster, ignoring the EXIF orientation; "
+                  "make the profile from a photo with `vlp camera init --from-image`)" if turned else "")
         return done(STATUS_SIZE_MISMATCH, f"image is {gray.shape[1]}x{gray.shape[0]} px but the camera profile "
                                           f"{camera.name!r} is {camera.width}x{camera.height} px{turned}")
     model, fix.focal_input = focal_input(camera, focal_px, path)
@@ -381,7 +389,8 @@ def locate(image, db, camera: CameraProfile, *, solver: str = "default", focal_p
     for k, rp in rows.items():
         rep = fix.lamps[k]
         try:
-            rep.decode = decode_rows(rp.profile, camera.row_time_s, camera.exposure_s, weights=rp.weights)
+            rep.decode = decode_rows(camera.in_time_order(rp.profile), camera.row_time_s, camera.exposure_s,
+                                     weights=camera.in_time_order(rp.weights))
         except ValueError as e:          # a profile the decoder cannot take (e.g. non-finite rows)
             rep.decode = DecodeResult(None, f"invalid_row_profile: {e}")
         rep.id = rep.decode.lamp_id

@@ -3,8 +3,9 @@
     gray = detect.load_image("frame.jpg")
     for m in measure_lamps(gray, profile, focal_px=3000.0):
         m.fit.conic           # ideal (undistorted) image conic, pixels -> pose solver
-        m.rows.profile        # -> decoder.decode_rows(m.rows.profile, profile.row_time_s,
-                              #        profile.exposure_s, weights=m.rows.weights)
+        m.rows.profile        # -> decoder.decode_rows(profile.in_time_order(m.rows.profile),
+                              #        profile.row_time_s, profile.exposure_s,
+                              #        weights=profile.in_time_order(m.rows.weights))
 """
 from __future__ import annotations
 
@@ -28,17 +29,20 @@ class LampMeasurement:
 
 
 def measure_lamps(gray: np.ndarray, profile: CameraProfile, focal_px: float | None = None, *,
-                  gamma: float = 1.0, include_partial: bool = False,
+                  gamma: float | None = None, include_partial: bool = False,
                   scale: int = 4) -> list[LampMeasurement]:
     """Detect lamps in a uint8 grayscale frame and measure each accepted one.
 
     ``focal_px`` (default: the profile's) is only needed to undistort edge points when the
-    profile has distortion.  Partial lamps (touching the border) are measured only with
+    profile has distortion.  ``gamma``: the JPEG's display gamma (default: the profile's).
+    Row profiles are in increasing line index (``profile.in_time_order`` puts them in
+    exposure order).  Partial lamps (touching the border) are measured only with
     ``include_partial``; their outline is an arc and their fit is flagged "partial".
     """
     if gray.shape != (profile.height, profile.width):
         raise ValueError(f"image is {gray.shape[1]}x{gray.shape[0]} but the camera profile "
                          f"{profile.name!r} is {profile.width}x{profile.height}")
+    gamma = profile.gamma if gamma is None else gamma
     dist = profile.dist_coeffs()
     K = profile.K(focal_px) if dist is not None else None
     out = []

@@ -47,7 +47,8 @@ from receiver.pose import (FOCAL_ESTIMATED, FOCAL_KNOWN, FOCAL_PRIOR, FOCAL_UNOB
                            STATUS_OK, STATUS_RESIDUAL_TOO_HIGH, STATUS_TOO_FEW_LAMPS, CameraModel,
                            InstallationPrior, LampObservation, LampResidual, PoseResult, failed_result, usable_lamps)
 from receiver.pose_candidates import circle_candidates, normal_angle
-from receiver.pose_refine import N_LAMP, N_POSE, PoseModel, covariance, refine as refine_lsq
+from receiver.pose_refine import (CONVERGED_CHI2, N_LAMP, N_POSE, EllipseSummaryModel, PoseModel, converged_chi2,
+                                  covariance, refine as refine_lsq)
 from receiver.pose_projection import LAMP_NORMAL_WORLD, ellipse_perimeter_px, sample_conic_points, sampson_distance_px
 
 # Relative sigma of f, marginalised over the installation, above which f is not an estimate
@@ -65,31 +66,92 @@ def _pair_angles(normals_a, normals_b) -> np.ndarray:
     return normal_angle(normals_a[:, :, None, :], normals_b[:, None, :, :]).reshape(-1, 4)
 
 
-class _FocalSearch:
-    """Angle between the two lamps' normals as a function of f (camera frame)."""
+class _ClosedForm:
+    """The closed form of one frame's lamps at any focal length (camera frame), cached per f
+    (the focal search, the database checks and the profile fit ask for the same f repeatedly).
+    ``pair``: the indices of the two lamps whose normals fix f."""
 
-    def __init__(self, lamp_a: LampObservation, lamp_b: LampObservation, camera: CameraModel):
-        self.conics = np.array([lamp_a.conic_px, lamp_b.conic_px], dtype=float)
-        self.radii = np.array([lamp_a.radius_m, lamp_b.radius_m])
-        self.cam = camera
+    def __init__(self, lamps: list[LampObservation], camera: CameraModel, pair: tuple[int, int]):
+        self.lamps, self.cam, self.pair = lamps, camera, pair
+        self.conics = np.array([l.conic_px for l in lamps], dtype=float)
+        self.radii = np.array([l.radius_m for l in lamps], dtype=float)
+        self.centres_w = np.array([l.center_world_m for l in lamps], dtype=float)
+        self._candidates, self._poses = {}, {}
 
-    def angles(self, f) -> np.ndarray:
-        c = self.cam
-        normals, _ = circle_candidates(self.conics, f, c.cx, c.cy, self.radii, c.fy_over_fx, normals_only=True)
+    def pair_angles(self, f) -> np.ndarray:
+        """Angles (n, 4) between the pair's candidate normals at focal lengths f (n,), in the
+        order of _PAIRINGS (vectorised, not cached: for the grid)."""
+        c, pair = self.cam, list(self.pair)
+        normals, _ = circle_candidates(self.conics[pair], f, c.cx, c.cy, self.radii[pair], c.fy_over_fx,
+                                       normals_only=True)
         return _pair_angles(normals[0], normals[1])
+
+    def prepare(self, fs) -> None:
+        """Compute the candidates at several focal lengths in one vectorised pass."""
+        missing = [f for f in map(float, fs) if f not in self._candidates]
+        if missing:
+            c = self.cam
+            normals, centres = circle_candidates(self.conics, np.array(missing), c.cx, c.cy, self.radii,
+                                                 c.fy_over_fx)
+            for k, f in enumerate(missing):
+                self._candidates[f] = (normals[:, k], centres[:, k])
+
+    def candidates(self, f: float):
+        """Every lamp's two candidate (normals (m, 2, 3), centres (m, 2, 3)) at focal length f."""
+        self.prepare([f])
+        return self._candidates[float(f)]
+
+    def angles(self, f: float) -> np.ndarray:
+        """Angles (4,) between the pair's candidate normals at one focal length f."""
+        normals, _ = self.candidates(f)
+        ia, ib = self.pair
+        return _pair_angles(normals[ia][None], normals[ib][None])[0]
+
+    def lamps_at(self, f: float, pairing: int):
+        """Camera-frame normals (m, 3) and centres (m, 3) of all lamps at focal length f: the
+        pair uses ``pairing``; every other lamp the candidate whose normal is closest to the
+        pair's."""
+        normals_all, centres_all = self.candidates(f)
+        ia, ib = self.pair
+        i, j = _PAIRINGS[pairing]
+        n_pair = normals_all[ia, i] + normals_all[ib, j]
+        n_pair /= np.linalg.norm(n_pair)
+        pick = np.argmax(normals_all @ n_pair, axis=1)
+        pick[ia], pick[ib] = i, j
+        rows = np.arange(len(self.lamps))
+        return normals_all[rows, pick], centres_all[rows, pick]
+
+    def pose(self, f: float, pairing: int | None = None):
+        """(R_world_from_camera, position_m (world), lamp centres (m, 3, camera frame)) at focal
+        length f; ``pairing`` None picks the best-agreeing candidate normals."""
+        f = float(f)
+        if pairing is None:
+            pairing = int(np.argmin(self.angles(f)))
+        if (f, pairing) not in self._poses:
+            normals, centres = self.lamps_at(f, pairing)
+            normal_c = normals.mean(axis=0)
+            normal_c /= np.linalg.norm(normal_c)
+            ia, ib = self.pair
+            baseline = np.linalg.norm(self.centres_w[ib] - self.centres_w[ia])
+            R = _kabsch_world_from_camera(centres, self.centres_w, normal_c, normal_weight=baseline ** 2)
+            position = (self.centres_w - centres @ R.T).mean(axis=0)
+            self._poses[f, pairing] = (R, position, centres)
+        return self._poses[f, pairing]
 
     def sq_angle(self, logf: np.ndarray) -> np.ndarray:
         """Squared best-pairing normal angle at focal lengths exp(logf). The minimum over the
         pairings does not depend on how eigh labels the two candidates (the label can swap
         between neighbouring f), and the squared angle is smooth and quadratic at its minimum."""
-        return self.angles(np.exp(logf)).min(axis=1) ** 2
+        return self.pair_angles(np.exp(logf)).min(axis=1) ** 2
 
-    def minimise(self, logf: float, step: float, logf_lo: float, logf_hi: float, first=None) -> float:
+    def minimise(self, logf: float, step: float, logf_lo: float, logf_hi: float, first=None,
+                 tol: float = 1e-8) -> float:
         """Successive parabolic interpolation of sq_angle in log f from a grid minimum ``logf``
         with grid spacing ``step``; stays in [logf_lo, logf_hi]. Near the minimum sq_angle is
         a^2 + k^2 (log f - x*)^2 (a = residual angle from noise), so each parabola lands almost
         exactly on x*: a few batched evaluations instead of Brent's ~25 scalar ones.
-        ``first``: sq_angle at (logf - step, logf, logf + step) if already known (the grid)."""
+        ``first``: sq_angle at (logf - step, logf, logf + step) if already known (the grid).
+        ``tol``: the step (log f) that ends the search."""
         x, h = logf, step
         for it in range(30):
             if it == 0 and first is not None:
@@ -104,11 +166,11 @@ class _FocalSearch:
             else:
                 dx = float(np.clip(0.5 * h * (y0 - y2) / curv, -h, h))
             x = float(np.clip(x + dx, logf_lo, logf_hi))
-            if abs(dx) < 1e-9:
+            if abs(dx) < tol:
                 break
             # Clipped step: the minimum is farther, widen; otherwise tighten around it (the
             # parabola gets exact as h shrinks).
-            h = min(3.0 * h, step) if abs(dx) >= h else max(2.0 * abs(dx), 1e-10)
+            h = min(3.0 * h, step) if abs(dx) >= h else max(2.0 * abs(dx), tol)
         return x
 
 
@@ -203,15 +265,15 @@ def solve_pose_default(lamps: list[LampObservation], camera: CameraModel, refine
         ia, ib = _select_pair(lamps)
     except np.linalg.LinAlgError:
         return failed_result(STATUS_NO_SOLUTION, "default", "a conic is degenerate", t0)
-    search = _FocalSearch(lamps[ia], lamps[ib], camera)
+    closed = _ClosedForm(lamps, camera, (ia, ib))
 
     # 1. Focal length.
     ambiguous = False
     pinned = False
     if camera.focal_px is not None:
         f_hat = float(camera.focal_px)
-        pairing = int(np.argmin(search.angles(f_hat)[0]))
-        angle = float(search.angles(f_hat)[0, pairing])
+        pairing = int(np.argmin(closed.angles(f_hat)))
+        angle = float(closed.angles(f_hat)[pairing])
     else:
         # A decade around the prior (or the image width): fields of view from about 150 to 20 deg
         # without a prior; a rough prior only centres the range, it must not exclude the truth.
@@ -219,7 +281,7 @@ def solve_pose_default(lamps: list[LampObservation], camera: CameraModel, refine
         lo, hi = 0.3, 3.0
         grid = f_ref * np.geomspace(lo, hi, grid_points)
         with np.errstate(invalid="ignore"):
-            ang = search.angles(grid)
+            ang = closed.pair_angles(grid)
         ang = np.where(np.isfinite(ang), ang, np.inf)
         best = ang.min(axis=1)
         minima = _local_minima(best)
@@ -235,8 +297,8 @@ def solve_pose_default(lamps: list[LampObservation], camera: CameraModel, refine
                   if k == 0 or (0 < m < grid_points - 1 and best[m] < secondary_max_rad)]
         for m in minima:
             first = (best[m - 1] ** 2, best[m] ** 2, best[m + 1] ** 2) if 0 < m < grid_points - 1 else None
-            logf = search.minimise(np.log(grid[m]), step, log_lo, log_hi, first)
-            a_m = search.angles(np.exp(logf))[0]
+            logf = closed.minimise(np.log(grid[m]), step, log_lo, log_hi, first)
+            a_m = closed.angles(np.exp(logf))
             found.append((float(a_m.min()), float(np.exp(logf)), int(np.argmin(a_m))))
         found.sort()
         # Two coplanar circles can have a second exact focal solution. Among the minima where
@@ -247,18 +309,17 @@ def solve_pose_default(lamps: list[LampObservation], camera: CameraModel, refine
         interior = interior or found
         plausible = [m for m in interior if m[0] < 2 * interior[0][0] + ambiguity_angle_rad]
         consistent = [m for m in plausible
-                      if not checks.distances(lamps, camera, m[1], ia, ib, m[2], search)[1]]
+                      if not checks.distances(closed, m[1], m[2])[0]]
         angle, f_hat, pairing = consistent[0] if consistent else interior[0]
         ambiguous = any(abs(np.log(m[1] / f_hat)) > 0.02 for m in consistent)
     timing["search"] = time.perf_counter() - t0
 
     # 2. Closed form at f_hat: centres of all lamps, the normal shared by the pair.
-    R, position, centres = _closed_form_pose(lamps, camera, f_hat, ia, ib, pairing)
-    centres_w = np.array([l.center_world_m for l in lamps], dtype=float)
+    R, position, centres = closed.pose(f_hat, pairing)
 
     # 3. Database check on the closed-form lamp geometry.
-    dist_err = _max_distance_error(centres, centres_w)
-    _, dist_bad, dist_z = checks.distances(lamps, camera, f_hat, ia, ib, pairing, search)
+    dist_err = _max_distance_error(centres, closed.centres_w)
+    dist_bad, dist_z = checks.distances(closed, f_hat, pairing)
 
     result = PoseResult(status=STATUS_OK, solver="default", position_m=position, R_world_from_camera=R,
                         euler=euler_from_rotation(R), focal_px=f_hat,
@@ -268,7 +329,7 @@ def solve_pose_default(lamps: list[LampObservation], camera: CameraModel, refine
     # 4. Joint refinement.
     t1 = time.perf_counter()
     if refine:
-        _refine(result, lamps, camera, (ia, ib), max_points_per_lamp, n_conic_points,
+        _refine(result, closed, max_points_per_lamp, n_conic_points,
                 assumed_edge_sigma_px, focal_unobservable_rel, installation, pinned)
     else:
         result.lamp_residuals = _lamp_residuals(lamps, camera, result, max_points_per_lamp, n_conic_points)
@@ -296,39 +357,6 @@ def solve_pose_default(lamps: list[LampObservation], camera: CameraModel, refine
     return result
 
 
-def _closed_form(lamps, camera, f, ia, ib, pairing):
-    """Camera-frame normals (n, 3) and centres (n, 3) of all lamps at focal length f: the pair uses
-    ``pairing``; every other lamp the candidate whose normal is closest to the pair's."""
-    normals_all, centres_all = circle_candidates(np.array([l.conic_px for l in lamps], dtype=float), f,
-                                                 camera.cx, camera.cy, [l.radius_m for l in lamps],
-                                                 camera.fy_over_fx)
-    cands = [(normals_all[k], centres_all[k]) for k in range(len(lamps))]
-    i, j = _PAIRINGS[pairing]
-    n_pair = cands[ia][0][0, i] + cands[ib][0][0, j]
-    n_pair /= np.linalg.norm(n_pair)
-    normals, centres = [], []
-    for k, (ns, cs) in enumerate(cands):
-        pick = i if k == ia else j if k == ib else int(np.argmax(ns[0] @ n_pair))
-        normals.append(ns[0, pick])
-        centres.append(cs[0, pick])
-    return np.array(normals), np.array(centres)
-
-
-def _closed_form_pose(lamps, camera, f, ia, ib, pairing=None):
-    """(R_world_from_camera, position_m (world), lamp centres (n, 3, camera frame)) from the closed
-    form at focal length f; ``pairing`` None picks the best-agreeing candidate normals."""
-    if pairing is None:
-        pairing = int(np.argmin(_FocalSearch(lamps[ia], lamps[ib], camera).angles(f)[0]))
-    normals, centres = _closed_form(lamps, camera, f, ia, ib, pairing)
-    normal_c = normals.mean(axis=0)
-    normal_c /= np.linalg.norm(normal_c)
-    centres_w = np.array([l.center_world_m for l in lamps], dtype=float)
-    baseline = np.linalg.norm(centres_w[ib] - centres_w[ia])
-    R = _kabsch_world_from_camera(centres, centres_w, normal_c, normal_weight=baseline ** 2)
-    position = (centres_w - centres @ R.T).mean(axis=0)
-    return R, position, centres
-
-
 def _pair_distances(centres):
     """Distances of all lamp pairs i < j, (n (n - 1) / 2,)."""
     n = len(centres)
@@ -349,38 +377,45 @@ class _Checks:
         self.focal_known = focal_known
         self.z_max = float(-ndtri(false_alarm / 2.0))         # two-sided normal quantile, per lamp pair
         self.nis_max = float(chdtri(N_LAMP, false_alarm))     # chi-square (5 dof) quantile, per lamp
+        self._distances = {}
 
-    def distances(self, lamps, camera, f, ia, ib, pairing, search):
-        """(camera-frame centres (n, 3) at f, any pair distance off?, largest |error| / sigma)."""
-        _, centres = _closed_form(lamps, camera, f, ia, ib, pairing)
-        dw = _pair_distances(np.array([l.center_world_m for l in lamps], float))
-        dc = _pair_distances(centres)
+    def distances(self, closed: _ClosedForm, f: float, pairing: int):
+        """(any lamp-pair distance at f off the database?, largest |error| / sigma)."""
+        if (f, pairing) not in self._distances:
+            self._distances[f, pairing] = self._distance_test(closed, f, pairing)
+        return self._distances[f, pairing]
+
+    def _distance_test(self, closed: _ClosedForm, f: float, pairing: int):
+        dw = _pair_distances(closed.centres_w)
+        dc = _pair_distances(closed.lamps_at(f, pairing)[1])
         var = 2.0 * self.inst.position_sigma_m ** 2 + (self.sigma_rel * dw) ** 2
         if not self.focal_known and self.inst.tilt_sigma_rad > 0:
             # f comes from the angle between the pair's normals: near its minimum the squared
             # angle is a^2 + k^2 (log f - x*)^2, so lamp tilts of sigma_t each move log f by
             # sqrt(2) sigma_t / k, and the closed-form distances move with it.
             h = 1e-3
-            y = search.angles(f * np.exp([-h, 0.0, h]))[:, pairing] ** 2
+            f_lo, f_hi = f * np.exp(-h), f * np.exp(h)
+            closed.prepare([f_lo, f_hi])
+            y = np.array([closed.angles(f_lo)[pairing], closed.angles(f)[pairing], closed.angles(f_hi)[pairing]]) ** 2
             k = np.sqrt(max(0.5 * (y[0] - 2.0 * y[1] + y[2]) / h ** 2, 1e-12))
             sigma_logf = np.sqrt(2.0) * self.inst.tilt_sigma_rad / k
-            d_lo = _pair_distances(_closed_form(lamps, camera, f * np.exp(-h), ia, ib, pairing)[1])
-            d_hi = _pair_distances(_closed_form(lamps, camera, f * np.exp(h), ia, ib, pairing)[1])
+            d_lo = _pair_distances(closed.lamps_at(f_lo, pairing)[1])
+            d_hi = _pair_distances(closed.lamps_at(f_hi, pairing)[1])
             var = var + ((d_hi - d_lo) / (2.0 * h) * sigma_logf) ** 2
         z = np.abs(dc - dw) / np.sqrt(var)
-        return centres, bool(np.any(z > self.z_max)), float(np.max(z))
+        return bool(np.any(z > self.z_max)), float(np.max(z))
 
 
-def _edge_sigma2(lamps, points, sources, assumed_sigma) -> float:
-    """Edge noise variance (px^2) from each lamp's points against its own input conic: a
-    5-parameter ellipse per lamp, independent of the pose, so model errors of the pose cannot
-    inflate it. Exact conics (points sampled on them) carry no noise estimate: assumed_sigma."""
+def _edge_sigma2(own_residuals, sources, assumed_sigma) -> float:
+    """Edge noise variance (px^2) from each lamp's points against its own best-fit ellipse
+    (``own_residuals``, px): 5 parameters per lamp, independent of the pose, so model errors of
+    the pose cannot inflate it. Exact conics (points sampled on them) carry no noise estimate:
+    assumed_sigma."""
     if all(s == "conic" for s in sources):
         return assumed_sigma ** 2
     ssr, n = 0.0, 0
-    for lamp, pts, src in zip(lamps, points, sources):
+    for d, src in zip(own_residuals, sources):
         if src == "edge_points":
-            d = sampson_distance_px(np.asarray(lamp.conic_px, float), pts)
             ssr += float(d @ d)
             n += len(d) - 5
     # Floor: noise-free synthetic points would make the whitening (and the covariance) degenerate.
@@ -398,10 +433,11 @@ def _lamp_residuals(lamps, camera, result, max_points, n_conic_points) -> list[L
             for l, d, (_, src) in zip(lamps, pieces, data)]
 
 
-def _refine(result: PoseResult, lamps, camera: CameraModel, pair, max_points, n_conic_points,
+def _refine(result: PoseResult, closed: _ClosedForm, max_points, n_conic_points,
             assumed_sigma, unobservable_rel, installation: InstallationPrior, pinned: bool = False) -> None:
     """Joint MAP least squares, covariance, focal-source policy and per-lamp innovations;
     updates ``result`` in place."""
+    lamps, camera = closed.lamps, closed.cam
     data = [_data_points(l, max_points, n_conic_points) for l in lamps]
     points = [p for p, _ in data]
     sources = [s for _, s in data]
@@ -409,12 +445,13 @@ def _refine(result: PoseResult, lamps, camera: CameraModel, pair, max_points, n_
     conic_only = all(s == "conic" for s in sources)
     # Conic-sampled points stand for the whole perimeter (one point per pixel) in the covariance.
     weight = sum(len(p) for p in points) / sum(ellipse_perimeter_px(l.conic_px) for l in lamps) if conic_only else 1.0
-    s2 = _edge_sigma2(lamps, points, sources, assumed_sigma)
-    data_sigma = np.sqrt(s2 * weight)           # px per (effective) point
     known = camera.focal_px is not None
     nuisance = not installation.is_exact
-    model = PoseModel([l.center_world_m for l in lamps], [l.radius_m for l in lamps], points,
-                      camera.cx, camera.cy, camera.fy_over_fx, result.R_world_from_camera, nuisance=nuisance)
+    model = EllipseSummaryModel([l.center_world_m for l in lamps], [l.radius_m for l in lamps], points,
+                                [l.conic_px for l in lamps], camera.cx, camera.cy, camera.fy_over_fx,
+                                result.R_world_from_camera, nuisance=nuisance)
+    s2 = _edge_sigma2(model.own_residuals, sources, assumed_sigma)
+    data_sigma = np.sqrt(s2 * weight)           # px per (effective) point
     n_par = model.n_params
     # Priors: installation offsets zero-mean; a zero sigma pins the offset (the parameter is held).
     prior_mean = np.zeros(n_par)
@@ -426,17 +463,17 @@ def _refine(result: PoseResult, lamps, camera: CameraModel, pair, max_points, n_
         lamp_sigma = np.r_[[installation.position_sigma_m] * 3, [installation.tilt_sigma_rad] * 2]
         prior_sigma[N_POSE:] = np.tile(lamp_sigma, m)
         free[N_POSE:] = np.tile(lamp_sigma > 0, m)
-    x0 = np.zeros(n_par)
-    x0[:N_POSE] = np.r_[result.position_m, np.zeros(3), np.log(result.focal_px)]
-    # With the installation and f free, this first fit only has to find the valley (the focal
-    # policy and the profile search below take over from there): a few iterations suffice.
-    sol = refine_lsq(model, x0, free, data_sigma, prior_mean, prior_sigma,
-                     max_iterations=8 if nuisance and not known else 20)
-    cov = covariance(np.vstack([sol.jac, sol.jac_prior]), 1.0)
     focal_source = FOCAL_KNOWN if known else FOCAL_ESTIMATED
     free_idx = np.flatnonzero(free)
-
-    if not known:
+    profile = _FocalProfile(model, closed, result.R_world_from_camera, free, data_sigma, prior_mean, prior_sigma)
+    if known:
+        x0 = np.zeros(n_par)
+        x0[:N_POSE] = np.r_[result.position_m, np.zeros(3), np.log(result.focal_px)]
+        sol = refine_lsq(model, x0, free, data_sigma, prior_mean, prior_sigma)
+    else:
+        # The fit at the search's f gives the covariance that decides how f is to be found.
+        sol = profile.at(np.log(result.focal_px))
+        cov = covariance(np.vstack([sol.jac, sol.jac_prior]), 1.0)
         sigma_logf = float(np.sqrt(cov[6, 6]))      # marginalised over the installation offsets
         # What the images alone say (installation as in the database): "unobservable" is a
         # property of the geometry (near fronto-parallel), not of the installation's tolerance,
@@ -445,36 +482,22 @@ def _refine(result: PoseResult, lamps, camera: CameraModel, pair, max_points, n_
         sigma_logf_images = float(np.sqrt(covariance(sol.jac[:, pose_cols], 1.0)[6, 6]))
         prior = camera.focal_px_prior
         if prior and (sigma_logf > camera.focal_prior_sigma_rel or pinned):
-            # The data fix f worse than the prior does (or the pair's normals found no f at all): MAP with the prior on log f, restarted
-            # from the closed form at the prior so a wandering f (the degenerate direction:
-            # f and height trade off) does not leak into the rest of the pose.
-            R_p, pos_p, _ = _closed_form_pose(lamps, camera, prior, *pair)
-            rotvec = Rotation.from_matrix(R_p @ result.R_world_from_camera.T).as_rotvec()
-            x0p = x0.copy()
-            x0p[:N_POSE] = np.r_[pos_p, rotvec, np.log(prior)]
+            # The data fix f worse than the prior does (or the pair's normals found no f at
+            # all): MAP with the prior on log f, from the closed form at the prior.
             prior_mean[6] = np.log(prior)
             prior_sigma[6] = camera.focal_prior_sigma_rel
-            sol = refine_lsq(model, x0p, free, data_sigma, prior_mean, prior_sigma)
-            cov = covariance(np.vstack([sol.jac, sol.jac_prior]), 1.0)
+            profile = _FocalProfile(model, closed, result.R_world_from_camera, free, data_sigma,
+                                    prior_mean, prior_sigma)
+            sol = profile.minimise(profile.at(np.log(prior)))
             focal_source = FOCAL_PRIOR
         elif pinned or sigma_logf_images > unobservable_rel or sigma_logf > _UNOBSERVABLE_MARGINAL:
-            # Nothing fixes f: hold it at the search value so that it cannot wander along the
-            # degenerate direction and drag the horizontal position with it. The covariance stays
-            # that of the free fit, which is the honest uncertainty (huge in f and height).
-            held = free.copy()
-            held[6] = False
-            sol = refine_lsq(model, x0, held, data_sigma, prior_mean, prior_sigma)
+            # Nothing fixes f: keep it at the search value so that it cannot wander along the
+            # degenerate direction and drag the horizontal position with it. The covariance is
+            # that of f free, which is the honest uncertainty (huge in f and height).
             focal_source = FOCAL_UNOBSERVABLE
-
-    if focal_source == FOCAL_ESTIMATED and nuisance:
-        # With the installation free, f lies along a long, curved valley (f, height and the lamp
-        # tilts trade off) that Gauss-Newton steps cannot follow when the edges are precise;
-        # at a fixed f the rest converges in a few steps. So: a short parabolic search on the
-        # profile cost over log f, then the full fit from the best point for the covariance.
-        # (With a focal prior in use the prior term keeps f near it; no search needed there.)
-        sol = _profile_focal(model, lamps, camera, pair, result.R_world_from_camera, free, data_sigma,
-                             prior_mean, prior_sigma, sol, float(np.clip(sigma_logf, 0.005, 0.1)))
-        cov = covariance(np.vstack([sol.jac, sol.jac_prior]), 1.0)
+        else:
+            sol = profile.minimise(sol)
+    cov = covariance(np.vstack([sol.jac, sol.jac_prior]), 1.0)
 
     x = sol.x
     R = model.rotations(x[None])[0]
@@ -497,65 +520,86 @@ def _refine(result: PoseResult, lamps, camera: CameraModel, pair, max_points, n_
     result.euler_sigma_rad = np.sqrt(np.diag(full)[3:6])
     result.focal_sigma_px = float(np.sqrt(full[6, 6]))
     # Per-lamp normalised innovation: the lamp's share of the MAP cost beyond its own ellipse
-    # (the part no pose could remove), whitened residuals plus its offsets in prior sigmas.
+    # (the part no pose could remove: the summary residuals), plus its offsets in prior sigmas.
     result.lamp_residuals = []
-    for k, (l, r, s) in enumerate(zip(lamps, sol.lamp_residuals, sources)):
-        own = sampson_distance_px(np.asarray(l.conic_px, float), points[k]) if s == "edge_points" else np.zeros(1)
-        excess = max(float(r @ r) - float(own @ own), 0.0) / data_sigma ** 2
+    for k, (l, d, r, s) in enumerate(zip(lamps, model.point_residuals(x), sol.lamp_residuals, sources)):
         offsets = sol.prior_residuals[N_POSE + N_LAMP * k:N_POSE + N_LAMP * (k + 1)] if nuisance else np.zeros(1)
-        result.lamp_residuals.append(LampResidual(l.lamp_id, float(np.sqrt(np.mean(r * r))), float(np.abs(r).max()),
-                                                  len(r), s, nis=excess + float(offsets @ offsets)))
+        nis = float(r @ r) / data_sigma ** 2 + float(offsets @ offsets)
+        result.lamp_residuals.append(LampResidual(l.lamp_id, float(np.sqrt(np.mean(d * d))), float(np.abs(d).max()),
+                                                  len(d), s, nis=nis))
 
 
-def _profile_focal(model, lamps, camera, pair, R0, free, data_sigma, prior_mean, prior_sigma, sol, h,
-                   rounds: int = 4):
-    """Minimise the MAP cost over log f by successive parabolas on its profile (everything else
-    refitted at each fixed f, started from the closed form there), from the joint solution
-    ``sol`` with first step ``h`` (log f). Returns the full joint fit from the best point found;
-    ``sol`` itself is kept when nothing is better (exact data: the closed form is already exact)."""
-    held = free.copy()
-    held[6] = False
-    tried = {float(sol.x[6]): sol}
+class _FocalProfile:
+    """The MAP cost minimised over everything but log f, as a function of log f.
 
-    def at(logf):
-        f = float(np.exp(logf))
-        R_f, pos_f, _ = _closed_form_pose(lamps, camera, f, *pair)
-        # Pose from the closed form at this f (its f-dependence is what GN cannot follow), the
-        # installation offsets from the best fit so far (they change little with f).
-        x0 = tried[min(tried, key=lambda k: tried[k].cost)].x.copy()
-        x0[:N_POSE] = np.r_[pos_f, Rotation.from_matrix(R_f @ R0.T).as_rotvec(), logf]
-        tried[logf] = refine_lsq(model, x0, held, data_sigma, prior_mean, prior_sigma, max_iterations=8)
+    f, height and the lamps' tilts form a long curved valley that Gauss-Newton steps on all
+    parameters follow only slowly. The closed form traces the valley's curve: at a new f the fit
+    starts from the last fit moved by the closed form's change between the two focal lengths, and
+    the rest converges in a few steps. The profile's slope and curvature come from the part of
+    the f column of the Jacobian that the other parameters cannot absorb; Newton then secant
+    steps on log f converge in a few fits.
+    """
 
-    c = float(sol.x[6])
-    at(c - h)
-    at(c + h)
-    for _ in range(rounds):
-        pts = sorted(tried, key=lambda k: tried[k].cost)[:3]
-        xs = np.array(pts)
-        ys = np.array([tried[k].cost for k in pts])
-        try:
-            a2, a1, _ = np.polyfit(xs, ys, 2)
-        except (np.linalg.LinAlgError, ValueError):
-            break
-        best = pts[0]
-        span = np.ptp(xs)
-        # Not convex there, or the vertex would jump far: step downhill by the current span.
-        v = -a1 / (2 * a2) if a2 > 0 else best + (span if best == xs.max() else -span)
-        # Within a factor 2 of the start: beyond that the search has left the valley it was in.
-        v = float(np.clip(v, max(best - 2 * span, c - 0.7), min(best + 2 * span, c + 0.7)))
-        if min(abs(v - k) for k in tried) < 1e-3:         # 0.1 % of f: far below its sigma
-            break
-        at(v)
-    best = min(tried, key=lambda k: tried[k].cost)
-    if tried[best] is sol:
+    def __init__(self, model, closed: _ClosedForm, R0, free, data_sigma, prior_mean, prior_sigma):
+        self.model, self.closed, self.R0 = model, closed, R0
+        self.free, self.data_sigma, self.prior_mean, self.prior_sigma = free, data_sigma, prior_mean, prior_sigma
+        self.hold = np.zeros_like(free)
+        self.hold[6] = True
+        self.col_f = int(np.searchsorted(np.flatnonzero(free), 6))
+
+    def _closed_form(self, logf: float):
+        R_f, pos_f, _ = self.closed.pose(np.exp(logf))
+        return R_f, pos_f
+
+    def at(self, logf: float, base=None):
+        """Fit at f = exp(logf) (a RefineResult with the f column), started from the closed form
+        there, or from the fit ``base`` moved by the closed form's change from base's f."""
+        R_f, pos_f = self._closed_form(logf)
+        if base is None:
+            x0 = np.zeros(self.model.n_params)
+            R_start, pos_start = R_f, pos_f
+        else:
+            x0 = base.x.copy()
+            R_b, pos_b = self._closed_form(float(base.x[6]))
+            R_start = R_f @ R_b.T @ self.model.rotations(base.x[None])[0]
+            pos_start = base.x[:3] + pos_f - pos_b
+        x0[:N_POSE] = np.r_[pos_start, Rotation.from_matrix(R_start @ self.R0.T).as_rotvec(), logf]
+        return refine_lsq(self.model, x0, self.free, self.data_sigma, self.prior_mean, self.prior_sigma,
+                          max_iterations=8, hold=self.hold)
+
+    def derivatives(self, sol) -> tuple[float, float]:
+        """(slope, Gauss-Newton curvature) of the profile cost in log f at the fixed-f fit ``sol``."""
+        jj = np.vstack([sol.jac, sol.jac_prior])
+        jf = jj[:, self.col_f]
+        jx = np.delete(jj, self.col_f, axis=1)
+        # The part of the f column that the other parameters cannot absorb: its squared norm is
+        # the Schur complement, its dot product with the residuals the profile's slope (also
+        # where the fixed-f fit stopped short of its own minimum).
+        jf_own = jf - jx @ np.linalg.lstsq(jx, jf, rcond=None)[0]
+        return 2.0 * float(jf_own @ sol.whitened), 2.0 * float(jf_own @ jf_own)
+
+    def minimise(self, sol, max_fits: int = 8, max_step: float = 0.1, tol_sigma: float = 0.01):
+        """Minimise the profile from the fixed-f fit ``sol``: a Newton step, then secant steps
+        (the Gauss-Newton curvature underestimates the valley's), each clipped to ``max_step``
+        (log f) and halved while it does not decrease the cost; stops when the step is below
+        ``tol_sigma`` of the profile's own sigma of log f (less for exact data, as in
+        pose_refine.converged_chi2)."""
+        slope, curvature = self.derivatives(sol)
+        prev = None
+        for _ in range(max_fits):
+            if prev is not None and (prev[1] - slope) * (prev[0] - sol.x[6]) > 0:
+                curvature = (prev[1] - slope) / (prev[0] - sol.x[6])
+            if curvature <= 0:
+                break
+            step = float(np.clip(-slope / curvature, -max_step, max_step))
+            scale = np.sqrt(converged_chi2(sol.cost) / CONVERGED_CHI2)
+            if abs(step) < max(tol_sigma * scale * np.sqrt(2.0 / curvature), 1e-12):
+                break
+            trial = self.at(float(sol.x[6]) + step, sol)
+            if trial.cost < sol.cost:
+                prev = (float(sol.x[6]), slope)
+                sol = trial
+                slope, curvature = self.derivatives(sol)
+            else:
+                curvature *= 2.0                # halves the next step
         return sol
-    x0 = tried[best].x
-    final = refine_lsq(model, x0, free, data_sigma, prior_mean, prior_sigma)
-    return final if final.cost <= tried[best].cost else _with_jacobian(model, tried[best], free, data_sigma,
-                                                                        prior_mean, prior_sigma)
-
-
-def _with_jacobian(model, sol, free, data_sigma, prior_mean, prior_sigma):
-    """``sol`` with its Jacobian over all ``free`` parameters (a fixed-f fit lacks the f column)."""
-    out = refine_lsq(model, sol.x, free, data_sigma, prior_mean, prior_sigma, max_iterations=0)
-    return out

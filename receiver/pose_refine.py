@@ -17,13 +17,23 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 # Difference steps: position (m), rotation vector (rad), log f; per lamp dc (m), t (rad).
 _STEPS_POSE = np.array([1e-6, 1e-6, 1e-6, 1e-7, 1e-7, 1e-7, 1e-7])
 _STEPS_LAMP = np.array([1e-6, 1e-6, 1e-6, 1e-7, 1e-7])
 N_POSE = 7          # pose + log f parameters
 N_LAMP = 5          # installation parameters per lamp
+# Converged when a step promises to reduce the whitened cost by less than CONVERGED_CHI2: no
+# parameter then moves by more than ~0.03 of its standard error. A cost below EXACT_COST (real
+# data have a chi-square near their degrees of freedom) means exact data: the threshold then
+# shrinks with the cost, so that they converge to rounding level.
+CONVERGED_CHI2 = 1e-3
+EXACT_COST = 1e-2
+
+
+def converged_chi2(cost: float) -> float:
+    """The decrease of the whitened cost below which a fit of that cost counts as converged."""
+    return CONVERGED_CHI2 * min(1.0, cost / EXACT_COST)
 
 
 @dataclass
@@ -35,6 +45,22 @@ class RefineResult:
     prior_residuals: np.ndarray   # (n_params,) (x - mean) / sigma, 0 where there is no prior
     iterations: int
     cost: float = 0.0             # sum of squared whitened data and prior residuals at x
+    whitened: np.ndarray | None = None   # (n_residuals + n_prior,) whitened residuals at x
+
+
+def rotvec_matrices(w: np.ndarray) -> np.ndarray:
+    """Rotation matrices (P, 3, 3) of rotation vectors w (P, 3) (rad), by Rodrigues' formula
+    (scipy's Rotation costs more in call overhead than the whole formula for a few vectors)."""
+    theta = np.sqrt(np.sum(w * w, axis=1))[:, None, None]
+    k = np.zeros((len(w), 3, 3))
+    k[:, 0, 1], k[:, 0, 2], k[:, 1, 2] = -w[:, 2], w[:, 1], -w[:, 0]
+    k -= k.transpose(0, 2, 1)
+    small = theta < 1e-4
+    # Series for small angles: sin(t)/t and (1 - cos(t))/t^2 without cancellation.
+    t = np.where(small, 1.0, theta)
+    a = np.where(small, 1.0 - theta ** 2 / 6.0, np.sin(t) / t)
+    b = np.where(small, 0.5 - theta ** 2 / 24.0, (1.0 - np.cos(t)) / t ** 2)
+    return np.eye(3) + a * k + b * (k @ k)
 
 
 class PoseModel:
@@ -56,10 +82,11 @@ class PoseModel:
         self.n_lamps = len(self.centres_w)
         self.n_params = N_POSE + (N_LAMP * self.n_lamps if nuisance else 0)
         self.steps = np.r_[_STEPS_POSE, np.tile(_STEPS_LAMP, self.n_lamps if nuisance else 0)]
+        self._columns = {}
 
     def rotations(self, xs: np.ndarray) -> np.ndarray:
         """R_world_from_camera (P, 3, 3) for parameter vectors xs (P, n_params)."""
-        return Rotation.from_rotvec(xs[:, 3:6]).as_matrix() @ self.R0
+        return rotvec_matrices(xs[:, 3:6]) @ self.R0
 
     def lamps_world(self, xs: np.ndarray):
         """Lamp centres (P, m, 3) and emitting normals (P, m, 3), world frame, for xs (P, n)."""
@@ -95,18 +122,16 @@ class PoseModel:
         kinv[:, 2, 2] = 1.0
         return kinv.transpose(0, 2, 1)[:, None] @ q @ kinv[:, None]
 
-    def _sampson(self, conic_k: np.ndarray, k: int) -> np.ndarray:
-        """Sampson distances (P, N_k) of lamp k's points to conics (P, 3, 3)."""
-        pk = self.points_h[k]
-        cp = pk[None] @ conic_k                                               # (P, N_k, 3), symmetric
-        alg = np.sum(cp * pk[None], axis=2)
-        return alg / (2.0 * np.sqrt(cp[..., 0] ** 2 + cp[..., 1] ** 2))
+    def lamp_residuals(self, conic_k: np.ndarray, k: int) -> np.ndarray:
+        """Residuals (P, N_k) of lamp k's data for its predicted conics (P, 3, 3): here the
+        Sampson distances (px) of its edge points."""
+        return sampson_batch(conic_k, self.points_h[k])
 
     def residuals(self, xs: np.ndarray) -> np.ndarray:
-        """Sampson distances (P, N) in pixels for parameter vectors xs (P, n_params)."""
+        """Residuals (P, N) (px) of all lamps for parameter vectors xs (P, n_params)."""
         xs = np.atleast_2d(xs)
         conic = self.conics(xs)
-        return np.concatenate([self._sampson(conic[:, k], k) for k in range(self.n_lamps)], axis=1)
+        return np.concatenate([self.lamp_residuals(conic[:, k], k) for k in range(self.n_lamps)], axis=1)
 
     def jacobian(self, x: np.ndarray, free_idx: np.ndarray):
         """Residuals (N,) at x and their forward-difference Jacobian (N, len(free_idx)). (The
@@ -116,30 +141,133 @@ class PoseModel:
         xs = np.repeat(x[None], len(free_idx) + 1, axis=0)
         xs[1 + np.arange(len(free_idx)), free_idx] += steps
         conic = self.conics(xs)                                   # cheap: (P, m) 3x3 matrices
-        owner = np.where(free_idx < N_POSE, -1, (free_idx - N_POSE) // N_LAMP)   # lamp of a column
         r0, jac = [], np.zeros((sum(self.sizes), len(free_idx)))
         start = 0
-        for k in range(self.n_lamps):
-            cols = np.flatnonzero((owner == -1) | (owner == k))  # the other lamps' nuisance: zero
-            rs = self._sampson(conic[np.r_[0, 1 + cols], k], k)
+        for k, cols in enumerate(self._lamp_columns(free_idx)):
+            rs = self.lamp_residuals(conic[np.r_[0, 1 + cols], k], k)
             r0.append(rs[0])
             jac[start:start + self.sizes[k], cols] = ((rs[1:] - rs[0]) / steps[cols, None]).T
             start += self.sizes[k]
         return np.concatenate(r0), jac
+
+    def _lamp_columns(self, free_idx: np.ndarray) -> list:
+        """Per lamp, the Jacobian columns (indices into free_idx) that can touch its residuals:
+        the pose and its own nuisance (the other lamps' columns are zero)."""
+        key = free_idx.tobytes()
+        if key not in self._columns:
+            owner = np.where(free_idx < N_POSE, -1, (free_idx - N_POSE) // N_LAMP)   # lamp of a column
+            self._columns[key] = [np.flatnonzero((owner == -1) | (owner == k)) for k in range(self.n_lamps)]
+        return self._columns[key]
 
     def split(self, r: np.ndarray) -> list:
         """Per-lamp pieces of a residual vector (N,)."""
         return np.split(r, np.cumsum(self.sizes)[:-1])
 
 
+
+def sampson_batch(conics: np.ndarray, points_h: np.ndarray) -> np.ndarray:
+    """Sampson distances (P, N) (px) of homogeneous pixel points (N, 3) to conics (P, 3, 3)."""
+    cp = points_h[None] @ conics                                      # (P, N, 3), conics symmetric
+    alg = np.sum(cp * points_h[None], axis=2)
+    return alg / (2.0 * np.sqrt(cp[..., 0] ** 2 + cp[..., 1] ** 2))
+
+
+def ellipse_coordinates(conics: np.ndarray) -> np.ndarray:
+    """Ellipse coordinates (..., 5) of ellipse conics (..., 3, 3) (pixels, any scale or sign):
+    the centre (u, v) (px) and the entries (m11, m12, m22) (px^2) of the shape matrix M with
+    (p - centre)^T M^-1 (p - centre) = 1 on the ellipse (M's eigenvalues are the squared
+    semi-axes). Smooth everywhere, unlike (axes, angle), whose angle is undefined for a circle."""
+    a11, a12, a22 = conics[..., 0, 0], conics[..., 0, 1], conics[..., 1, 1]
+    b1, b2, f = conics[..., 0, 2], conics[..., 1, 2], conics[..., 2, 2]
+    det = a11 * a22 - a12 * a12
+    cu = (a12 * b2 - a22 * b1) / det
+    cv = (a12 * b1 - a11 * b2) / det
+    k = -(cu * b1 + cv * b2) - f                   # conic value at the centre, negated
+    return np.stack([cu, cv, k * a22 / det, -k * a12 / det, k * a11 / det], axis=-1)
+
+
+def conics_from_coordinates(g: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`ellipse_coordinates`: conics (..., 3, 3) for coordinates (..., 5)."""
+    cu, cv, m11, m12, m22 = np.moveaxis(g, -1, 0)
+    det = m11 * m22 - m12 * m12
+    a11, a12, a22 = m22 / det, -m12 / det, m11 / det
+    b1, b2 = -(a11 * cu + a12 * cv), -(a12 * cu + a22 * cv)
+    f = -(b1 * cu + b2 * cv) - 1.0
+    return np.stack([np.stack([a11, a12, b1], -1), np.stack([a12, a22, b2], -1),
+                     np.stack([b1, b2, f], -1)], -2)
+
+
+def summarise_edge_points(points_px: np.ndarray, conic_px: np.ndarray, iterations: int = 1):
+    """The Sampson least-squares ellipse of edge points and its information matrix.
+
+    Returns (g (5,) ellipse coordinates of the best-fit ellipse, ``iterations`` Gauss-Newton
+    steps from ``conic_px``; R (5, 5) upper triangular with R^T R = J^T J, J the Jacobian of the
+    points' Sampson distances (px) in g; own (N,) the distances at g). Near g the points' sum of
+    squared distances to any ellipse g' is |own|^2 + |R (g' - g)|^2 to second order. (One step
+    from a direct ellipse fit is enough: the quadratic model around the start already has its
+    minimum there.)
+    """
+    u, v = points_px[:, 0], points_px[:, 1]
+    # Algebraic distance p^T C p = design @ (C00, C01, C11, C02, C12, C22).
+    design = np.column_stack([u * u, 2 * u * v, v * v, 2 * u, 2 * v, np.ones(len(u))])
+    rows, cols = [0, 0, 1, 0, 1, 2], [0, 1, 1, 2, 2, 2]
+    g = ellipse_coordinates(np.asarray(conic_px, float))
+    # Difference steps ~1e-6 of the ellipse's size: far below the noise, far above rounding.
+    size = 0.5 * (g[2] + g[4])           # mean squared semi-axis, px^2
+    steps = 1e-6 * np.r_[np.sqrt(size), np.sqrt(size), size, size, size]
+    for it in range(iterations + 1):
+        c6 = conics_from_coordinates(np.vstack([g, g + np.diag(steps)]))[:, rows, cols]
+        grad = 2.0 * np.hypot(c6[0, 0] * u + c6[0, 1] * v + c6[0, 3], c6[0, 1] * u + c6[0, 2] * v + c6[0, 4])
+        own = design @ c6[0] / grad
+        # The distance's gradient in g: that of the algebraic distance over |grad| (the change
+        # of |grad| itself multiplies the algebraic distance, ~0 on the edge).
+        jac = design @ ((c6[1:] - c6[0]) / steps[:, None]).T / grad[:, None]
+        if it == iterations:
+            break
+        q, r = np.linalg.qr(jac)
+        g = g - np.linalg.solve(r, q.T @ own)
+    return g, np.linalg.qr(jac)[1], own
+
+
+class EllipseSummaryModel(PoseModel):
+    """A PoseModel whose data are each lamp's best-fit ellipse instead of its edge points.
+
+    Each lamp's edge points are replaced by their Sampson least-squares ellipse g_k and its
+    information R_k (:func:`summarise_edge_points`); the residuals of lamp k are
+    R_k (g(x) - g_k) (5 numbers, px-like units), whose squared norm equals the change of the
+    points' squared Sampson distances to second order. So the fit has the same minimum and the
+    same covariance as over the points, at a cost that does not grow with their number.
+    ``conics_px``: each lamp's fitted conic (the starting point of its ellipse fit).
+    """
+
+    def __init__(self, centres_w, radii, points, conics_px, cx, cy, fy_over_fx, R0, nuisance: bool = False):
+        super().__init__(centres_w, radii, points, cx, cy, fy_over_fx, R0, nuisance=nuisance)
+        summaries = [summarise_edge_points(p, q) for p, q in zip(points, conics_px)]
+        self.ellipses = np.array([g for g, _, _ in summaries])
+        self.info = [r for _, r, _ in summaries]
+        self.own_residuals = [own for _, _, own in summaries]
+        self.point_sizes = self.sizes
+        self.sizes = [5] * self.n_lamps
+
+    def lamp_residuals(self, conic_k: np.ndarray, k: int) -> np.ndarray:
+        return (ellipse_coordinates(conic_k) - self.ellipses[k]) @ self.info[k].T
+
+    def point_residuals(self, x: np.ndarray) -> list:
+        """Per lamp, the Sampson distances (px) of its edge points at parameters x (n_params,)."""
+        conic = self.conics(np.atleast_2d(x))
+        return [sampson_batch(conic[:, k], self.points_h[k])[0] for k in range(self.n_lamps)]
+
+
 def refine(model: PoseModel, x0: np.ndarray, free: np.ndarray, data_sigma: float = 1.0,
            prior_mean: np.ndarray | None = None, prior_sigma: np.ndarray | None = None,
-           max_iterations: int = 20) -> RefineResult:
+           max_iterations: int = 20, hold: np.ndarray | None = None) -> RefineResult:
     """Levenberg-Marquardt from x0 (n_params,) over the parameters where ``free`` is True.
 
     Minimises sum((r_data / data_sigma)^2) + sum(((x - prior_mean) / prior_sigma)^2) over the
     free parameters with a finite ``prior_sigma`` (np.inf: no prior on that parameter):
     the MAP estimate for Gaussian edge noise of ``data_sigma`` px and Gaussian priors.
+    ``hold``: free parameters kept at x0 (their Jacobian columns are still returned, so a
+    caller can take derivatives of the minimised cost along them: a profile).
     """
     free_idx = np.flatnonzero(free)
     n = model.n_params
@@ -148,6 +276,8 @@ def refine(model: PoseModel, x0: np.ndarray, free: np.ndarray, data_sigma: float
     has_prior = free_idx[np.isfinite(sig[free_idx])]
     jac_prior = np.zeros((len(has_prior), len(free_idx)))
     jac_prior[np.arange(len(has_prior)), np.searchsorted(free_idx, has_prior)] = 1.0 / sig[has_prior]
+    moving = np.ones(len(free_idx), bool) if hold is None else ~np.asarray(hold, bool)[free_idx]
+    step_idx = free_idx[moving]
 
     def evaluate(x):
         r, jac = model.jacobian(x, free_idx)
@@ -160,17 +290,20 @@ def refine(model: PoseModel, x0: np.ndarray, free: np.ndarray, data_sigma: float
     lam = 1e-6          # start near Gauss-Newton: the closed form is already close
     it = 0
     for it in range(1, max_iterations + 1):
-        a = jj.T @ jj
-        g = jj.T @ rr
+        jm = jj[:, moving]
+        a = jm.T @ jm
+        g = jm.T @ rr
         diag = np.maximum(np.diag(a), 1e-12 * max(np.diag(a).max(), 1e-300))
         accepted = False
         for _ in range(8):
             step = np.linalg.solve(a + lam * np.diag(diag), -g)
-            predicted = cost - np.sum((rr + jj @ step) ** 2)
-            if predicted <= 1e-12 * cost:
-                break                       # the linear model promises nothing: converged
+            predicted = cost - np.sum((rr + jm @ step) ** 2)
+            # The linear model promises nothing that matters: converged without paying for
+            # another evaluation.
+            if predicted <= converged_chi2(cost):
+                break
             x_new = x.copy()
-            x_new[free_idx] += step
+            x_new[step_idx] += step
             # A wild trial step (f overflowing, a lamp behind the camera) gives a non-finite
             # cost: rejected like any other step that does not decrease it.
             with np.errstate(over="ignore", divide="ignore", invalid="ignore"):
@@ -189,20 +322,13 @@ def refine(model: PoseModel, x0: np.ndarray, free: np.ndarray, data_sigma: float
         # valley that f, height and the lamps' tilts form, so every other trial was rejected.
         rho = decrease / predicted
         lam = max(lam * max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3), 1e-9)
-        # Converged when the step is a tiny fraction of each parameter's standard error
-        # (sqrt(s^2 / (J^T J)_ii) with s^2 ~ cost / n), or the cost stops moving.
-        scale = np.sqrt(np.maximum(np.diag(a), 1e-300) * len(rr) / max(cost, 1e-300))
-        if decrease <= 1e-12 * cost or np.max(np.abs(step) * scale) < 1e-4:
-            break
-        if decrease < 1e-6:
-            break                           # whitened cost: a chi-square change of 1e-6 is nothing
         if cost < 1e-20 * len(rr):
             break                           # exact data: RMS residual below 1e-10 px
     n_data = len(r)
     prior_res = np.zeros(n)
     prior_res[has_prior] = (x[has_prior] - mean[has_prior]) / sig[has_prior]
     return RefineResult(x=x, jac=jj[:n_data], jac_prior=jj[n_data:], lamp_residuals=model.split(r),
-                        prior_residuals=prior_res, iterations=it, cost=float(cost))
+                        prior_residuals=prior_res, iterations=it, cost=float(cost), whitened=rr)
 
 
 def covariance(jac: np.ndarray, s2: float) -> np.ndarray:

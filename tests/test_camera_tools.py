@@ -154,26 +154,34 @@ def test_init_focal_plane_inch_unit(tmp_path, capsys):
     assert json.loads((tmp_path / "p.json").read_text())["focal_px_prior"]["mean"] == pytest.approx(2500.0)
 
 
-def test_init_rotated_orientation_matches_the_decoded_image(tmp_path, capsys):
-    img = write_jpeg(tmp_path / "a.jpg", gray(400, 300), dict(PHONE, Orientation=6))
-    rc, out, _ = run_cli(capsys, "init", tmp_path / "p.json", "--from-image", img)
-    assert rc == 0
+@pytest.mark.parametrize("orientation", [3, 6, 8])
+def test_init_on_a_tagged_photo_profiles_the_stored_raster(tmp_path, capsys, orientation):
+    # Non-square focal-plane resolutions tell which axis the focal prior is measured along.
+    tags = dict(PHONE, Orientation=orientation, FocalLength=4.0, FocalPlaneXResolution=1000.0,
+                FocalPlaneYResolution=800.0, FocalPlaneResolutionUnit=4)
+    img = write_jpeg(tmp_path / "a.jpg", gray(400, 300), tags)
+    rotated = cv2.imdecode(np.frombuffer(img.read_bytes(), np.uint8), cv2.IMREAD_GRAYSCALE)
+    assert rotated.shape == ((400, 300) if orientation >= 5 else (300, 400))   # the tag is live
+    assert load_image(img).shape == (300, 400)                                  # the receiver ignores it
+    rc, out, err = run_cli(capsys, "init", tmp_path / "p.json", "--from-image", img)
+    assert rc == 0, err
     d = json.loads((tmp_path / "p.json").read_text())
-    assert load_image(img).shape == (400, 300)          # OpenCV applies the orientation
-    assert (d["width"], d["height"], d["cx"], d["cy"]) == (300, 400, 149.5, 199.5)
-    assert d["readout_axis"] == "columns"               # stored rows are decoded columns
-    assert "orientation 6" in out and "reverses the readout direction" in out
+    assert (d["width"], d["height"], d["cx"], d["cy"]) == (400, 300, 199.5, 149.5)
+    assert d["readout_axis"] == "rows" and "readout_reversed" not in d
+    assert d["focal_px_prior"]["mean"] == pytest.approx(4.0 * 1000.0)          # stored u: X resolution
+    assert d["name"] == "Acme Phone 7 400x300"
+    assert f"EXIF orientation {orientation} (how the phone was held) is ignored" in out
 
 
 def test_init_options_override(tmp_path, capsys):
     img = write_jpeg(tmp_path / "a.jpg", gray(), dict(PHONE, Orientation=6))
     rc, _, err = run_cli(capsys, "init", tmp_path / "p.json", "--from-image", img,
-                         "--readout-axis", "rows", "--row-time-us", 12.5, "--exposure-us", 100,
-                         "--focal-px", 310, "--name", "bench")
+                         "--readout-axis", "columns", "--row-time-us", 12.5, "--exposure-us", 100,
+                         "--focal-px", 310, "--gamma", 2.2, "--name", "bench")
     assert rc == 0, err
     p = load_profile(tmp_path / "p.json")               # complete: loads as is
-    assert (p.readout_axis, p.row_time_s, p.exposure_s, p.focal_px, p.name) == \
-        ("rows", pytest.approx(12.5e-6), pytest.approx(100e-6), 310.0, "bench")
+    assert (p.readout_axis, p.row_time_s, p.exposure_s, p.focal_px, p.gamma, p.name) == \
+        ("columns", pytest.approx(12.5e-6), pytest.approx(100e-6), 310.0, 2.2, "bench")
 
 
 def test_init_without_exif_uses_the_size_only(tmp_path, capsys):
@@ -227,6 +235,9 @@ def test_init_usage_errors(tmp_path, capsys):
     assert rc == 3 and "needs --from-image and/or --from-opencv" in err
     rc, _, err = run_cli(capsys, "init", tmp_path / "p.json", "--from-image", img, "--row-time-us", -3)
     assert rc == 3 and "--row-time-us must be a positive number" in err
+    rc, _, err = run_cli(capsys, "init", tmp_path / "p.json", "--from-image", img, "--gamma", 0)
+    assert rc == 3 and "--gamma must be a positive number" in err
+    assert not (tmp_path / "p.json").exists()
     (tmp_path / "p.json").write_text("{}")
     rc, _, err = run_cli(capsys, "init", tmp_path / "p.json", "--from-image", img)
     assert rc == 3 and "exists; pass --force" in err
@@ -293,6 +304,7 @@ def test_init_from_opencv_plus_image_takes_exposure_from_exif(tmp_path, capsys):
     ("nosize", "no image_width/image_height"),
     ("garbage", "not a readable OpenCV FileStorage"),
     ("skew", "skew"),
+    ("transposed", "the transpose of the stored 4032x3024 px raster"),
 ])
 def test_init_from_opencv_errors(tmp_path, capsys, case, message):
     path = tmp_path / "calib.yml"
@@ -304,6 +316,10 @@ def test_init_from_opencv_errors(tmp_path, capsys, case, message):
         extra = ["--from-image", write_jpeg(tmp_path / "a.jpg", gray(400, 300), PHONE)]
     elif case == "nosize":
         write_opencv(path, size=None)
+    elif case == "transposed":
+        # calibrated on portrait photos decoded with the orientation applied
+        write_opencv(path, size=(3024, 4032))
+        extra = ["--from-image", write_jpeg(tmp_path / "a.jpg", gray(4032, 3024), dict(PHONE, Orientation=6))]
     elif case == "garbage":
         path.write_text("%YAML:1.0\ncamera_matrix: [1, 2\n")
     else:
@@ -385,19 +401,72 @@ def test_calibrate_rows_write_keeps_the_other_fields(tmp_path, capsys, frames):
     assert cam2.read_text() == text
 
 
-def test_calibrate_rows_reads_a_frame_that_runs_backwards(tmp_path, capsys, frames):
-    # EXIF orientation 3 (or 6) makes the decoded image's readout run toward -v (-u):
-    # flipped rows, the frame seen backwards.  The row time is the same.
+@pytest.mark.parametrize("orientation", [3, 6])
+def test_calibrate_rows_on_a_tagged_photo_reads_the_stored_rows(tmp_path, capsys, frames, orientation):
+    # The same stored pixels tagged "held upside down" / "held in portrait": the sensor still
+    # read the stored rows top to bottom, so init + calibrate-rows need no reversal and no
+    # rotated profile.
     _, img = frames[11]
-    flipped = tmp_path / "flipped.jpg"
-    cv2.imwrite(str(flipped), cv2.flip(load_image(img), 0), [cv2.IMWRITE_JPEG_QUALITY, 95])
-    cam = init_profile(tmp_path / "cam.json", row_time_us=None, exposure_us=83.0)
-    data = json.loads(cam.read_text())
-    cam.write_text(json.dumps(dict(data, row_time_us=None)))     # null = unknown, accepted
-    rc, out, err = run_cli(capsys, "calibrate-rows", flipped, "--camera", cam)
+    data = img.read_bytes()
+    tagged = tmp_path / "tagged.jpg"
+    tagged.write_bytes(data[:2] + exif_app1(dict(PHONE, Orientation=orientation,
+                                                 ExposureTime=Fraction(83, 1_000_000))) + data[2:])
+    cam = tmp_path / "cam.json"
+    assert run_cli(capsys, "init", cam, "--from-image", tagged)[0] == 0
+    rc, out, err = run_cli(capsys, "calibrate-rows", tagged, "--camera", cam, "--write")
     assert rc == 0, err
-    assert out.count("read backwards") == 3
-    assert float(out.split("row_time_us = ")[1].split()[0]) == pytest.approx(11.0, rel=DECODED_TOL)
+    assert out.count("decoded ID") == 3 and "read backwards" not in out
+    d = json.loads(cam.read_text())
+    assert (d["width"], d["height"], d["readout_axis"]) == (W, H, "rows")
+    assert d["row_time_us"] == pytest.approx(11.0, rel=DECODED_TOL) and "readout_reversed" not in d
+
+
+@pytest.mark.parametrize("turn, axis, backwards", [
+    (cv2.ROTATE_180, "rows", True),                     # stored row 0 -> the bottom row
+    (cv2.ROTATE_90_CLOCKWISE, "columns", True),         # -> the last column
+    (cv2.ROTATE_90_COUNTERCLOCKWISE, "columns", False),  # -> the first column
+], ids=["180", "90cw", "90ccw"])
+def test_calibrate_rows_detects_and_writes_the_readout_direction(tmp_path, capsys, frames, turn, axis,
+                                                                 backwards):
+    # Pixels turned when saved, without a tag: the readout can run toward decreasing line index.
+    _, img = frames[11]
+    pixels = cv2.rotate(load_image(img), turn)
+    turned = tmp_path / "turned.jpg"
+    cv2.imwrite(str(turned), pixels, [cv2.IMWRITE_JPEG_QUALITY, 95])
+    h, w = pixels.shape
+    cam = init_profile(tmp_path / "cam.json", axis, width=w, height=h, cx=(w - 1) / 2, cy=(h - 1) / 2)
+    cam.write_text(json.dumps(dict(json.loads(cam.read_text()), row_time_us=None)))   # null = unknown
+    rc, out, err = run_cli(capsys, "calibrate-rows", turned, "--camera", cam, "--write")
+    assert rc == 0, err
+    toward = "-v" if axis == "rows" else "-u"
+    assert out.count(f"read backwards (time runs toward {toward})") == (3 if backwards else 0)
+    assert ("readout_reversed = true" in out) is backwards
+    d = json.loads(cam.read_text())
+    assert d["row_time_us"] == pytest.approx(11.0, rel=DECODED_TOL)
+    assert d.get("readout_reversed", False) is backwards
+    assert load_profile(cam).readout_reversed is backwards
+    # The written profile is right: a second run proposes no change.
+    rc, out, _ = run_cli(capsys, "calibrate-rows", turned, "--camera", cam)
+    assert rc == 0 and "--write corrects it" not in out
+
+
+def test_calibrate_rows_takes_the_gamma_from_the_profile(tmp_path, capsys):
+    img = tmp_path / "gamma.jpg"
+    sim_frame(img, 11.0, seed=3, options=RenderOptions(gamma=2.2))
+    linear = init_profile(tmp_path / "linear.json", row_time_us=11.0)
+    encoded = init_profile(tmp_path / "encoded.json", row_time_us=11.0, gamma=2.2)
+    runs = {}
+    for name, cam, flag in [("profile", encoded, []), ("flag", linear, ["--gamma", 2.2]),
+                            ("override", encoded, ["--gamma", 1]), ("linear", linear, [])]:
+        out = run_cli(capsys, "calibrate-rows", img, "--camera", cam, *flag)[1]
+        header, *rest = out.splitlines()
+        runs[name] = header, [ln for ln in rest if "lamp at" in ln]
+    assert "gamma 2.2 (profile)" in runs["profile"][0] and "gamma 1 (--gamma)" in runs["override"][0]
+    assert len(runs["profile"][1]) == 3
+    # Per-lamp results depend on the gamma in effect only: profile = flag, override = linear.
+    assert runs["profile"][1] == runs["flag"][1] and runs["override"][1] == runs["linear"][1]
+    assert runs["profile"][1] != runs["linear"][1]
+    assert all("decoded ID" in ln for ln in runs["profile"][1])
 
 
 def test_calibrate_rows_combines_images_and_lamps():
@@ -488,6 +557,14 @@ def test_calibrate_rows_errors(tmp_path, capsys, frames):
     assert json.loads(cam.read_text())["row_time_us"] == pytest.approx(8.0, rel=DECODED_TOL)
     rc, _, err = run_cli(capsys, "calibrate-rows", img8, "--camera", cam, "--search-us", 20, 10)
     assert rc == 3 and "--search-us wants 0 < LO < HI" in err
+    rc, _, err = run_cli(capsys, "calibrate-rows", img8, "--camera", cam, "--gamma", -2)
+    assert rc == 3 and "--gamma must be positive" in err
+    for field, value, message in [("gamma", 0, "gamma (the JPEGs' display gamma, 1.0 = linear) must be "
+                                                  "a positive number, got 0"),
+                                  ("readout_reversed", "yes", "readout_reversed must be true or false")]:
+        bad = init_profile(tmp_path / f"bad_{field}.json", **{field: value})
+        rc, _, err = run_cli(capsys, "calibrate-rows", img8, "--camera", bad)
+        assert rc == 3 and f"bad_{field}.json: {message}" in err, err
 
 
 def test_read_jpeg_info_of_a_simulated_frame(frames):

@@ -20,9 +20,10 @@ from receiver.attitude import rotation_from_euler
 from receiver.camera import default_profile, profile_to_dict, save_profile
 from receiver.cli import SUBCOMMANDS
 from receiver.cli import main as cli_main
+from receiver.detect import load_image
 from receiver.lampdb import Lamp, LampDB
 from receiver.locate import STAGES, locate
-from receiver.simulate import SimLamp, lamp_geometry, simulate_to_files
+from receiver.simulate import RenderOptions, SimLamp, lamp_geometry, simulate_to_files
 
 PROFILE = default_profile()            # 4032 x 3024, 11 us / 83 us, no focal length
 PAPER_LAMPS = [SimLamp(17, (0.0, 0.0, 2.5)), SimLamp(42, (0.6, 0.0, 2.5))]
@@ -408,14 +409,21 @@ def test_annotation_scales_with_the_image(good_frame, db_path):
     assert changed_big / big.shape[0] / big.shape[1] > 0.25 * changed_small / small.shape[0] / small.shape[1]
 
 
-def _with_exif_35mm(jpeg: bytes, f35_mm: int) -> bytes:
-    """``jpeg`` with a minimal EXIF block (little-endian TIFF: IFD0 -> Exif IFD holding only
-    FocalLengthIn35mmFilm) inserted after the SOI marker."""
+def _with_exif(jpeg: bytes, *, orientation: int | None = None, f35_mm: int | None = None) -> bytes:
+    """``jpeg`` with a minimal EXIF block inserted after the SOI marker (little-endian TIFF:
+    IFD0 with the Orientation tag and/or a pointer to an Exif IFD holding only
+    FocalLengthIn35mmFilm)."""
     import struct
-    exif_ifd_offset = 8 + 2 + 12 + 4
-    tiff = (b"II*\x00" + struct.pack("<I", 8)
-            + struct.pack("<H", 1) + struct.pack("<HHII", 0x8769, 4, 1, exif_ifd_offset) + struct.pack("<I", 0)
-            + struct.pack("<H", 1) + struct.pack("<HHIHH", 0xA405, 3, 1, f35_mm, 0) + struct.pack("<I", 0))
+    n0 = (orientation is not None) + (f35_mm is not None)
+    exif_ifd_offset = 8 + 2 + 12 * n0 + 4
+    ifd0 = struct.pack("<H", n0)
+    if orientation is not None:
+        ifd0 += struct.pack("<HHIHH", 0x0112, 3, 1, orientation, 0)
+    if f35_mm is not None:
+        ifd0 += struct.pack("<HHII", 0x8769, 4, 1, exif_ifd_offset)
+    tiff = b"II*\x00" + struct.pack("<I", 8) + ifd0 + struct.pack("<I", 0)
+    if f35_mm is not None:
+        tiff += struct.pack("<H", 1) + struct.pack("<HHIHH", 0xA405, 3, 1, f35_mm, 0) + struct.pack("<I", 0)
     payload = b"Exif\x00\x00" + tiff
     return jpeg[:2] + b"\xff\xe1" + struct.pack(">H", len(payload) + 2) + payload + jpeg[2:]
 
@@ -424,7 +432,7 @@ def test_exif_focal_length_is_the_last_fallback(fronto_frame, db_path, tmp_path)
     path, truth = fronto_frame
     f35 = round(3050.0 / math.hypot(4032, 3024) * math.hypot(36, 24))      # 26 mm: 0.7 % off
     tagged = tmp_path / "exif.jpg"
-    tagged.write_bytes(_with_exif_35mm(open(path, "rb").read(), f35))
+    tagged.write_bytes(_with_exif(open(path, "rb").read(), f35_mm=f35))
     fix = locate(tagged, db_path, PROFILE)
     assert fix.focal_input["kind"] == "prior" and fix.focal_input["from"] == "exif:FocalLengthIn35mmFilm"
     assert fix.status == "ok" and fix.focal_source == "prior"
@@ -433,3 +441,97 @@ def test_exif_focal_length_is_the_last_fallback(fronto_frame, db_path, tmp_path)
     # A profile prior wins over EXIF.
     profile = dataclasses.replace(PROFILE, focal_px_prior=(3050.0, 30.0))
     assert locate(tagged, db_path, profile).focal_input["from"] == "profile.focal_px_prior"
+
+
+# ---------------------------------------------------------------- stored raster, readout direction, gamma
+
+def _same_fix(a: dict, b: dict) -> bool:
+    """Two fixes (JSON form) agree exactly, apart from the file name and the timings."""
+    drop = ("source", "timing_ms", "annotation")
+    return {k: v for k, v in a.items() if k not in drop} == {k: v for k, v in b.items() if k not in drop}
+
+
+@pytest.mark.parametrize("orientation", [3, 6, 8])
+def test_exif_orientation_tag_changes_nothing(good_frame, db_path, camera_json, tmp_path, capsys, orientation):
+    # A portrait or upside-down shot of one phone: the same stored raster (the sensor's), only
+    # the tag differs.  One profile serves both, and the pose is in the sensor's camera frame.
+    path, truth = good_frame
+    tagged = tmp_path / f"tagged{orientation}.jpg"
+    tagged.write_bytes(_with_exif(open(path, "rb").read(), orientation=orientation))
+    shown = cv2.imread(str(tagged), cv2.IMREAD_GRAYSCALE)          # a viewer applies the tag
+    stored = load_image(tagged)
+    assert stored.shape == (3024, 4032)
+    assert shown.shape != stored.shape or not np.array_equal(shown, stored)
+    fix = locate(tagged, db_path, PROFILE)
+    assert fix.status == "ok" and fix.image_size == (4032, 3024), fix.message
+    assert _same_fix(fix.to_json(), locate(path, db_path, PROFILE).to_json())
+    assert pose_errors(fix, truth)[0] < 0.05
+    # The annotation is drawn on the stored raster, where the JSON's pixel coordinates are.
+    png = tmp_path / "annotated.png"
+    code, (out,) = _cli(capsys, tagged, "--db", db_path, "--camera", camera_json, "--annotate", png)
+    assert code == 0 and _same_fix(out, fix.to_json())
+    assert cv2.imread(str(png)).shape == (3024, 4032, 3)
+
+
+def test_a_profile_of_the_displayed_raster_is_a_size_mismatch(good_frame, db_path, tmp_path):
+    # What `vlp camera init` used to write for a portrait photo: the displayed size.
+    path, _ = good_frame
+    tagged = tmp_path / "portrait.jpg"
+    tagged.write_bytes(_with_exif(open(path, "rb").read(), orientation=6))
+    fix = locate(tagged, db_path, default_profile(3024, 4032, readout_axis="columns"))
+    assert fix.status == "image_size_mismatch"
+    assert "its transpose: vlp reads the stored raster, ignoring the EXIF orientation" in fix.message
+
+
+def test_readout_reversed_profile_for_pixels_turned_when_saved(good_frame, db_path, tmp_path):
+    # Software turned the pixels by 180 deg and dropped the tag.  That is the camera turned by
+    # 180 deg about its optical axis (the principal point is the image centre) with a readout
+    # running bottom to top.
+    path, truth = good_frame
+    turned = tmp_path / "turned.jpg"
+    cv2.imwrite(str(turned), cv2.rotate(load_image(path), cv2.ROTATE_180), [cv2.IMWRITE_JPEG_QUALITY, 95])
+    fix = locate(turned, db_path, dataclasses.replace(PROFILE, readout_reversed=True))
+    assert fix.status == "ok" and sorted(r.id for r in fix.lamps if r.used) == [17, 42], fix.message
+    R_turned = np.array(truth["camera"]["R_world_from_camera"]) @ np.diag([-1.0, -1.0, 1.0])
+    turned_truth = {**truth, "camera": {**truth["camera"], "R_world_from_camera": R_turned.tolist()}}
+    position_error, angle_error, _ = pose_errors(fix, turned_truth)
+    assert position_error < 0.02 and angle_error < 0.2
+    # A forward profile sees every frame backwards: no ID decodes.
+    assert locate(turned, db_path, PROFILE).status == "decode_failed"
+
+
+@pytest.fixture(scope="module")
+def gamma_frame(tmp_path_factory):
+    """A frame whose JPEG carries a display gamma of 2.2."""
+    path = tmp_path_factory.mktemp("gamma") / "gamma.jpg"
+    simulate_to_files(path, PAPER_LAMPS, PROFILE, 3000.0, (0.2, 0.1, 0.5), pitch=math.radians(8),
+                      roll=math.radians(-6), azimuth=0.3, seed=41, options=RenderOptions(gamma=2.2))
+    return str(path)
+
+
+def test_profile_gamma_is_used_unless_the_argument_overrides_it(gamma_frame, db_path):
+    encoded = dataclasses.replace(PROFILE, gamma=2.2)
+    by_profile = locate(gamma_frame, db_path, encoded)
+    assert by_profile.status == "ok", by_profile.message
+    assert all(r.decode.residual < 0.01 for r in by_profile.lamps)      # linearised: clean decodes
+    assert _same_fix(by_profile.to_json(), locate(gamma_frame, db_path, PROFILE, gamma=2.2).to_json())
+    linear = locate(gamma_frame, db_path, PROFILE).to_json()
+    assert _same_fix(locate(gamma_frame, db_path, encoded, gamma=1.0).to_json(), linear)
+    assert not _same_fix(by_profile.to_json(), linear)
+
+
+def test_cli_gamma_from_the_profile_file(gamma_frame, db_path, camera_json, tmp_path, capsys):
+    encoded = tmp_path / "encoded.json"
+    save_profile(dataclasses.replace(PROFILE, gamma=2.2), encoded)
+    runs = {}
+    for name, camera, flag in [("profile", encoded, []), ("flag", camera_json, ["--gamma", 2.2]),
+                               ("override", encoded, ["--gamma", 1]), ("linear", camera_json, [])]:
+        runs[name] = _cli(capsys, gamma_frame, "--db", db_path, "--camera", camera, *flag)[1][0]
+    assert runs["profile"]["status"] == "ok"
+    assert _same_fix(runs["profile"], runs["flag"]) and _same_fix(runs["override"], runs["linear"])
+    assert not _same_fix(runs["profile"], runs["linear"])
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({**profile_to_dict(PROFILE), "gamma": -1}))
+    assert cli_main(["locate", gamma_frame, "--db", db_path, "--camera", str(bad)]) == 3
+    assert "gamma (the JPEGs' display gamma, 1.0 = linear) must be a positive number, got -1" \
+        in capsys.readouterr().err
