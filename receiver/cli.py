@@ -14,7 +14,7 @@ SUBCOMMANDS = {
     "decode-waveform": ("receiver.cmd_decode_waveform", "decode a VCD through the rolling-shutter model"),
     "db": ("receiver.cmd_db", "import, export and list the lamp database"),
     "simulate": ("receiver.cmd_simulate", "render a synthetic phone photo of blinking lamps with ground truth"),
-    "camera": ("receiver.cmd_camera", "make a camera profile: init from EXIF/OpenCV, calibrate-rows"),
+    "camera": ("receiver.cmd_camera", "make a camera profile: init from EXIF/OpenCV, calibrate-rows, calibrate-focal"),
     "locate": ("receiver.cmd_locate", "camera position, attitude and focal length from photos of the lamps"),
     "eval": ("receiver.cmd_eval", "re-run the paper's experiments on simulated frames, both solvers"),
 }

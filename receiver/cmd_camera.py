@@ -3,6 +3,7 @@
     vlp camera init phone.json --from-image IMG_0001.jpg [--row-time-us 11] [--gamma 2.2]
     vlp camera init phone.json --from-opencv calibration.yml [--from-image IMG_0001.jpg]
     vlp camera calibrate-rows IMG_0001.jpg IMG_0002.jpg --camera phone.json --write
+    vlp camera calibrate-focal IMG_01.jpg ... IMG_12.jpg --camera phone.json --db lamps.db --write
 
 ``init`` writes a profile from a photo's size and EXIF (focal length prior, exposure time)
 and/or from OpenCV's camera calibration output (focal length, principal point,
@@ -134,10 +135,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="lamp clock tolerance (fraction, uniform) added to the uncertainty "
                         "(default: 0.005, a ceramic resonator; 0 for crystals)")
 
+    from .cmd_calibrate_focal import add_parser as add_calibrate_focal
+    add_calibrate_focal(sub)
+
 
 def run(args) -> int:
     if args.camera_command == "init":
         return run_init(args)
+    if args.camera_command == "calibrate-focal":
+        from .cmd_calibrate_focal import run as run_calibrate_focal
+        return run_calibrate_focal(args)
     return run_calibrate_rows(args)
 
 

@@ -47,9 +47,9 @@ from receiver.pose import (FOCAL_ESTIMATED, FOCAL_KNOWN, FOCAL_PRIOR, FOCAL_UNOB
                            STATUS_OK, STATUS_RESIDUAL_TOO_HIGH, STATUS_TOO_FEW_LAMPS, CameraModel,
                            InstallationPrior, LampObservation, LampResidual, PoseResult, failed_result, usable_lamps)
 from receiver.pose_candidates import circle_candidates, normal_angle
-from receiver.pose_refine import (CONVERGED_CHI2, N_LAMP, N_POSE, EllipseSummaryModel, PoseModel, converged_chi2,
-                                  covariance, refine as refine_lsq)
-from receiver.pose_projection import LAMP_NORMAL_WORLD, ellipse_perimeter_px, sample_conic_points, sampson_distance_px
+from receiver.pose_refine import (N_LAMP, N_POSE, EllipseSummaryModel, FocalProfile, PoseModel, covariance,
+                                  refine as refine_lsq)
+from receiver.pose_projection import LAMP_NORMAL_WORLD, ellipse_perimeter_px, sample_conic_points
 
 # Relative sigma of f, marginalised over the installation, above which f is not an estimate
 # at all (the images' own limit is ``focal_unobservable_rel``): with lamps tilted by a fraction
@@ -66,7 +66,7 @@ def _pair_angles(normals_a, normals_b) -> np.ndarray:
     return normal_angle(normals_a[:, :, None, :], normals_b[:, None, :, :]).reshape(-1, 4)
 
 
-class _ClosedForm:
+class ClosedForm:
     """The closed form of one frame's lamps at any focal length (camera frame), cached per f
     (the focal search, the database checks and the profile fit ask for the same f repeatedly).
     ``pair``: the indices of the two lamps whose normals fix f."""
@@ -192,7 +192,7 @@ def _kabsch_world_from_camera(centres_c: np.ndarray, centres_w: np.ndarray, norm
     return vt.T @ np.diag([1.0, 1.0, d]) @ u.T
 
 
-def _select_pair(lamps: list[LampObservation]) -> tuple[int, int]:
+def select_pair(lamps: list[LampObservation]) -> tuple[int, int]:
     """Indices of the two lamps farthest apart in the image (best-conditioned closed form)."""
     centres = []
     for lamp in lamps:
@@ -204,7 +204,7 @@ def _select_pair(lamps: list[LampObservation]) -> tuple[int, int]:
     return (int(min(i, j)), int(max(i, j)))
 
 
-def _data_points(lamp: LampObservation, max_points: int, n_conic_points: int):
+def lamp_data_points(lamp: LampObservation, max_points: int, n_conic_points: int):
     """(points (N, 2) px, source) used in the refinement of one lamp. Edge points are subsampled
     evenly; without edge points, points are sampled on the input conic (source "conic"; the
     covariance then counts them as one edge point per pixel of perimeter)."""
@@ -262,10 +262,10 @@ def solve_pose_default(lamps: list[LampObservation], camera: CameraModel, refine
     if len(lamps) < 2:
         return failed_result(STATUS_TOO_FEW_LAMPS, "default", "need two or more lamps", t0)
     try:
-        ia, ib = _select_pair(lamps)
+        ia, ib = select_pair(lamps)
     except np.linalg.LinAlgError:
         return failed_result(STATUS_NO_SOLUTION, "default", "a conic is degenerate", t0)
-    closed = _ClosedForm(lamps, camera, (ia, ib))
+    closed = ClosedForm(lamps, camera, (ia, ib))
 
     # 1. Focal length.
     ambiguous = False
@@ -379,13 +379,13 @@ class _Checks:
         self.nis_max = float(chdtri(N_LAMP, false_alarm))     # chi-square (5 dof) quantile, per lamp
         self._distances = {}
 
-    def distances(self, closed: _ClosedForm, f: float, pairing: int):
+    def distances(self, closed: ClosedForm, f: float, pairing: int):
         """(any lamp-pair distance at f off the database?, largest |error| / sigma)."""
         if (f, pairing) not in self._distances:
             self._distances[f, pairing] = self._distance_test(closed, f, pairing)
         return self._distances[f, pairing]
 
-    def _distance_test(self, closed: _ClosedForm, f: float, pairing: int):
+    def _distance_test(self, closed: ClosedForm, f: float, pairing: int):
         dw = _pair_distances(closed.centres_w)
         dc = _pair_distances(closed.lamps_at(f, pairing)[1])
         var = 2.0 * self.inst.position_sigma_m ** 2 + (self.sigma_rel * dw) ** 2
@@ -406,7 +406,7 @@ class _Checks:
         return bool(np.any(z > self.z_max)), float(np.max(z))
 
 
-def _edge_sigma2(own_residuals, sources, assumed_sigma) -> float:
+def edge_noise_variance(own_residuals, sources, assumed_sigma) -> float:
     """Edge noise variance (px^2) from each lamp's points against its own best-fit ellipse
     (``own_residuals``, px): 5 parameters per lamp, independent of the pose, so model errors of
     the pose cannot inflate it. Exact conics (points sampled on them) carry no noise estimate:
@@ -424,7 +424,7 @@ def _edge_sigma2(own_residuals, sources, assumed_sigma) -> float:
 
 def _lamp_residuals(lamps, camera, result, max_points, n_conic_points) -> list[LampResidual]:
     """Per-lamp Sampson residuals (px) of the lamp's points for the pose in ``result``."""
-    data = [_data_points(l, max_points, n_conic_points) for l in lamps]
+    data = [lamp_data_points(l, max_points, n_conic_points) for l in lamps]
     model = PoseModel([l.center_world_m for l in lamps], [l.radius_m for l in lamps], [p for p, _ in data],
                       camera.cx, camera.cy, camera.fy_over_fx, result.R_world_from_camera)
     x = np.r_[result.position_m, np.zeros(3), np.log(result.focal_px)]
@@ -433,12 +433,12 @@ def _lamp_residuals(lamps, camera, result, max_points, n_conic_points) -> list[L
             for l, d, (_, src) in zip(lamps, pieces, data)]
 
 
-def _refine(result: PoseResult, closed: _ClosedForm, max_points, n_conic_points,
+def _refine(result: PoseResult, closed: ClosedForm, max_points, n_conic_points,
             assumed_sigma, unobservable_rel, installation: InstallationPrior, pinned: bool = False) -> None:
     """Joint MAP least squares, covariance, focal-source policy and per-lamp innovations;
     updates ``result`` in place."""
     lamps, camera = closed.lamps, closed.cam
-    data = [_data_points(l, max_points, n_conic_points) for l in lamps]
+    data = [lamp_data_points(l, max_points, n_conic_points) for l in lamps]
     points = [p for p, _ in data]
     sources = [s for _, s in data]
     m = len(lamps)
@@ -450,7 +450,7 @@ def _refine(result: PoseResult, closed: _ClosedForm, max_points, n_conic_points,
     model = EllipseSummaryModel([l.center_world_m for l in lamps], [l.radius_m for l in lamps], points,
                                 [l.conic_px for l in lamps], camera.cx, camera.cy, camera.fy_over_fx,
                                 result.R_world_from_camera, nuisance=nuisance)
-    s2 = _edge_sigma2(model.own_residuals, sources, assumed_sigma)
+    s2 = edge_noise_variance(model.own_residuals, sources, assumed_sigma)
     data_sigma = np.sqrt(s2 * weight)           # px per (effective) point
     n_par = model.n_params
     # Priors: installation offsets zero-mean; a zero sigma pins the offset (the parameter is held).
@@ -465,7 +465,8 @@ def _refine(result: PoseResult, closed: _ClosedForm, max_points, n_conic_points,
         free[N_POSE:] = np.tile(lamp_sigma > 0, m)
     focal_source = FOCAL_KNOWN if known else FOCAL_ESTIMATED
     free_idx = np.flatnonzero(free)
-    profile = _FocalProfile(model, closed, result.R_world_from_camera, free, data_sigma, prior_mean, prior_sigma)
+    start = _ClosedFormStart(model, closed)
+    profile = FocalProfile(model, start, free, data_sigma, prior_mean, prior_sigma)
     if known:
         x0 = np.zeros(n_par)
         x0[:N_POSE] = np.r_[result.position_m, np.zeros(3), np.log(result.focal_px)]
@@ -486,8 +487,7 @@ def _refine(result: PoseResult, closed: _ClosedForm, max_points, n_conic_points,
             # all): MAP with the prior on log f, from the closed form at the prior.
             prior_mean[6] = np.log(prior)
             prior_sigma[6] = camera.focal_prior_sigma_rel
-            profile = _FocalProfile(model, closed, result.R_world_from_camera, free, data_sigma,
-                                    prior_mean, prior_sigma)
+            profile = FocalProfile(model, start, free, data_sigma, prior_mean, prior_sigma)
             sol = profile.minimise(profile.at(np.log(prior)))
             focal_source = FOCAL_PRIOR
         elif pinned or sigma_logf_images > unobservable_rel or sigma_logf > _UNOBSERVABLE_MARGINAL:
@@ -529,77 +529,31 @@ def _refine(result: PoseResult, closed: _ClosedForm, max_points, n_conic_points,
                                                   len(d), s, nis=nis))
 
 
-class _FocalProfile:
-    """The MAP cost minimised over everything but log f, as a function of log f.
+def closed_form_start(closed: ClosedForm, R0: np.ndarray, logf: float, base=None) -> np.ndarray:
+    """(position_m (world), rotation vector (world side of R0)) (6,) to start a fit at log f from.
 
-    f, height and the lamps' tilts form a long curved valley that Gauss-Newton steps on all
-    parameters follow only slowly. The closed form traces the valley's curve: at a new f the fit
-    starts from the last fit moved by the closed form's change between the two focal lengths, and
-    the rest converges in a few steps. The profile's slope and curvature come from the part of
-    the f column of the Jacobian that the other parameters cannot absorb; Newton then secant
-    steps on log f converge in a few fits.
+    f, height and the lamps' tilts form a long curved valley that the closed form traces, so the
+    start is the closed form at f, or ``base`` = (log f, position_m, R_world_from_camera) of a fit
+    at another f moved by the closed form's change between the two focal lengths.
     """
+    R_f, pos_f, _ = closed.pose(np.exp(logf))
+    if base is not None:
+        logf_b, pos_fit, R_fit = base
+        R_b, pos_b, _ = closed.pose(np.exp(logf_b))
+        R_f, pos_f = R_f @ R_b.T @ R_fit, pos_fit + pos_f - pos_b
+    return np.r_[pos_f, Rotation.from_matrix(R_f @ R0.T).as_rotvec()]
 
-    def __init__(self, model, closed: _ClosedForm, R0, free, data_sigma, prior_mean, prior_sigma):
-        self.model, self.closed, self.R0 = model, closed, R0
-        self.free, self.data_sigma, self.prior_mean, self.prior_sigma = free, data_sigma, prior_mean, prior_sigma
-        self.hold = np.zeros_like(free)
-        self.hold[6] = True
-        self.col_f = int(np.searchsorted(np.flatnonzero(free), 6))
 
-    def _closed_form(self, logf: float):
-        R_f, pos_f, _ = self.closed.pose(np.exp(logf))
-        return R_f, pos_f
+class _ClosedFormStart:
+    """Starting points of one frame's fixed-f fits (pose_refine.FocalProfile): closed_form_start,
+    with the installation offsets of the base fit."""
 
-    def at(self, logf: float, base=None):
-        """Fit at f = exp(logf) (a RefineResult with the f column), started from the closed form
-        there, or from the fit ``base`` moved by the closed form's change from base's f."""
-        R_f, pos_f = self._closed_form(logf)
-        if base is None:
-            x0 = np.zeros(self.model.n_params)
-            R_start, pos_start = R_f, pos_f
-        else:
-            x0 = base.x.copy()
-            R_b, pos_b = self._closed_form(float(base.x[6]))
-            R_start = R_f @ R_b.T @ self.model.rotations(base.x[None])[0]
-            pos_start = base.x[:3] + pos_f - pos_b
-        x0[:N_POSE] = np.r_[pos_start, Rotation.from_matrix(R_start @ self.R0.T).as_rotvec(), logf]
-        return refine_lsq(self.model, x0, self.free, self.data_sigma, self.prior_mean, self.prior_sigma,
-                          max_iterations=8, hold=self.hold)
+    def __init__(self, model: PoseModel, closed: ClosedForm):
+        self.model, self.closed = model, closed
 
-    def derivatives(self, sol) -> tuple[float, float]:
-        """(slope, Gauss-Newton curvature) of the profile cost in log f at the fixed-f fit ``sol``."""
-        jj = np.vstack([sol.jac, sol.jac_prior])
-        jf = jj[:, self.col_f]
-        jx = np.delete(jj, self.col_f, axis=1)
-        # The part of the f column that the other parameters cannot absorb: its squared norm is
-        # the Schur complement, its dot product with the residuals the profile's slope (also
-        # where the fixed-f fit stopped short of its own minimum).
-        jf_own = jf - jx @ np.linalg.lstsq(jx, jf, rcond=None)[0]
-        return 2.0 * float(jf_own @ sol.whitened), 2.0 * float(jf_own @ jf_own)
-
-    def minimise(self, sol, max_fits: int = 8, max_step: float = 0.1, tol_sigma: float = 0.01):
-        """Minimise the profile from the fixed-f fit ``sol``: a Newton step, then secant steps
-        (the Gauss-Newton curvature underestimates the valley's), each clipped to ``max_step``
-        (log f) and halved while it does not decrease the cost; stops when the step is below
-        ``tol_sigma`` of the profile's own sigma of log f (less for exact data, as in
-        pose_refine.converged_chi2)."""
-        slope, curvature = self.derivatives(sol)
-        prev = None
-        for _ in range(max_fits):
-            if prev is not None and (prev[1] - slope) * (prev[0] - sol.x[6]) > 0:
-                curvature = (prev[1] - slope) / (prev[0] - sol.x[6])
-            if curvature <= 0:
-                break
-            step = float(np.clip(-slope / curvature, -max_step, max_step))
-            scale = np.sqrt(converged_chi2(sol.cost) / CONVERGED_CHI2)
-            if abs(step) < max(tol_sigma * scale * np.sqrt(2.0 / curvature), 1e-12):
-                break
-            trial = self.at(float(sol.x[6]) + step, sol)
-            if trial.cost < sol.cost:
-                prev = (float(sol.x[6]), slope)
-                sol = trial
-                slope, curvature = self.derivatives(sol)
-            else:
-                curvature *= 2.0                # halves the next step
-        return sol
+    def __call__(self, logf: float, base=None) -> np.ndarray:
+        x0 = np.zeros(self.model.n_params) if base is None else base.x.copy()
+        fit = None if base is None else (base.x[6], base.x[:3], self.model.rotations(base.x[None])[0])
+        x0[:6] = closed_form_start(self.closed, self.model.R0, logf, fit)
+        x0[6] = logf
+        return x0

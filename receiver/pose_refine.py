@@ -331,6 +331,71 @@ def refine(model: PoseModel, x0: np.ndarray, free: np.ndarray, data_sigma: float
                         prior_residuals=prior_res, iterations=it, cost=float(cost), whitened=rr)
 
 
+class FocalProfile:
+    """The MAP cost minimised over everything but log f, as a function of log f.
+
+    When f, height and the lamps' tilts form a long curved valley, Gauss-Newton steps on all
+    parameters follow it only slowly, while at a fixed f the rest is well conditioned. So: fits at
+    fixed f, each from ``start(logf, base)`` (a parameter vector at log f, from the fit ``base``
+    at another f or from scratch when None), and Newton then secant steps on log f, whose slope
+    and curvature come from the part of the f column of the Jacobian that the other parameters
+    cannot absorb. ``i_f``: index of log f in the parameter vector.
+    """
+
+    def __init__(self, model, start, free, data_sigma, prior_mean, prior_sigma, i_f: int = 6,
+                 max_iterations: int = 8):
+        self.model, self.start = model, start
+        self.free, self.data_sigma, self.prior_mean, self.prior_sigma = free, data_sigma, prior_mean, prior_sigma
+        self.i_f, self.max_iterations = i_f, max_iterations
+        self.hold = np.zeros_like(free)
+        self.hold[i_f] = True
+        self.col_f = int(np.searchsorted(np.flatnonzero(free), i_f))
+
+    def at(self, logf: float, base: RefineResult | None = None) -> RefineResult:
+        """The fit at f = exp(logf), with the f column in its Jacobian."""
+        return refine(self.model, self.start(logf, base), self.free, self.data_sigma, self.prior_mean,
+                      self.prior_sigma, max_iterations=self.max_iterations, hold=self.hold)
+
+    def derivatives(self, sol: RefineResult) -> tuple[float, float]:
+        """(slope, Gauss-Newton curvature) of the profile cost in log f at the fixed-f fit ``sol``."""
+        jj = np.vstack([sol.jac, sol.jac_prior])
+        jf = jj[:, self.col_f]
+        jx = np.delete(jj, self.col_f, axis=1)
+        # The part of the f column that the other parameters cannot absorb: its squared norm is
+        # the Schur complement, its dot product with the residuals the profile's slope (also
+        # where the fixed-f fit stopped short of its own minimum).
+        jf_own = jf - jx @ np.linalg.lstsq(jx, jf, rcond=None)[0]
+        return 2.0 * float(jf_own @ sol.whitened), 2.0 * float(jf_own @ jf_own)
+
+    def minimise(self, sol: RefineResult, max_fits: int = 8, max_step: float = 0.1,
+                 tol_sigma: float = 0.01) -> RefineResult:
+        """Minimise the profile from the fixed-f fit ``sol``: a Newton step, then secant steps
+        (the Gauss-Newton curvature underestimates a curved valley's), each clipped to
+        ``max_step`` (log f) and halved while it does not decrease the cost; stops when the step
+        is below ``tol_sigma`` of the profile's own sigma of log f (less for exact data, as in
+        :func:`converged_chi2`)."""
+        slope, curvature = self.derivatives(sol)
+        prev = None
+        for _ in range(max_fits):
+            logf = float(sol.x[self.i_f])
+            if prev is not None and (prev[1] - slope) * (prev[0] - logf) > 0:
+                curvature = (prev[1] - slope) / (prev[0] - logf)
+            if curvature <= 0:
+                break
+            step = float(np.clip(-slope / curvature, -max_step, max_step))
+            scale = np.sqrt(converged_chi2(sol.cost) / CONVERGED_CHI2)
+            if abs(step) < max(tol_sigma * scale * np.sqrt(2.0 / curvature), 1e-12):
+                break
+            trial = self.at(logf + step, sol)
+            if trial.cost < sol.cost:
+                prev = (logf, slope)
+                sol = trial
+                slope, curvature = self.derivatives(sol)
+            else:
+                curvature *= 2.0                # halves the next step
+        return sol
+
+
 def covariance(jac: np.ndarray, s2: float) -> np.ndarray:
     """s^2 (J^T J)^-1; directions the data do not constrain get a huge variance, not a tiny one."""
     w, v = np.linalg.eigh(jac.T @ jac)

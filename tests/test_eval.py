@@ -1,6 +1,7 @@
 """Smoke runs of every `vlp eval` experiment (--quick), the bench, the CLI, and the pieces of
 the evaluation that could silently lie: the paper's per-point averaging, the Wilson interval,
-the crop rendering used by the decode experiment, the lamp tilt option of the simulator."""
+the crop rendering used by the decode experiment, the lamp tilt option of the simulator, and the
+Cramér-Rao bound against a Monte Carlo of the estimator it bounds."""
 from __future__ import annotations
 
 import json
@@ -12,12 +13,13 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from receiver import simulate
 from receiver.attitude import rotation_from_euler
 from receiver.cli import main
 from receiver.eval import common as C
-from receiver.eval import decode, focal, static
+from receiver.eval import bound, decode, focal, static
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -27,7 +29,7 @@ def reports(tmp_path_factory):
     """Every experiment once, quick, through the CLI, into one reports directory."""
     out = tmp_path_factory.mktemp("reports")
     codes = {}
-    for name in ("static", "posture", "focal", "decode", "dynamic", "latency"):
+    for name in ("static", "posture", "focal", "decode", "dynamic", "latency", "calibrated"):
         codes[name] = main(["eval", name, "--out", str(out / name), "--quick", "--workers", "2", "--seed", "3"])
     return out, codes
 
@@ -48,6 +50,7 @@ def _summary(out: Path, name: str) -> dict:
     ("decode", ["sample.png", "decode_accuracy.png"]),
     ("dynamic", ["sample.png", "track.png", "error_along_track.png"]),
     ("latency", ["sample.png", "latency.png"]),
+    ("calibrated", ["sample.png", "error_map.png", "cdf.png"]),
 ])
 def test_experiment_outputs(reports, name, pngs):
     out, codes = reports
@@ -56,7 +59,7 @@ def test_experiment_outputs(reports, name, pngs):
         assert _png_ok(out / name / png), png
     text = (out / name / "report.md").read_text()
     assert "--seed 3" in text and "Quick run" in text
-    if name != "decode":
+    if name not in ("decode", "calibrated"):
         assert "paper method" in text and "ours" in text
     assert "Realism" in text and "k1 k2 p1 p2 k3" in text
 
@@ -130,7 +133,7 @@ def test_readme_headline_table(reports):
     readme = (out / "README.md").read_text()
     assert "7.91" in readme and "16.08" in readme and "1.58" in readme and "182" in readme
     assert "(quick)" in readme
-    for name in ("static", "posture", "focal", "decode", "dynamic", "latency"):
+    for name in ("static", "posture", "focal", "decode", "dynamic", "latency", "calibrated"):
         assert f"({name}/report.md)" in readme
     assert main(["eval", "summary", "--out", str(out)]) == 0
 
@@ -223,3 +226,84 @@ def test_installation_tilts_lamps_and_offsets_the_database():
     q_t = simulate.lamp_geometry(lamp, K, (0.3, 0.0, 0.5), np.eye(3))["axes"]
     q_l = simulate.lamp_geometry(level, K, (0.3, 0.0, 0.5), np.eye(3))["axes"]
     assert abs(q_t[0] - q_l[0]) + abs(q_t[1] - q_l[1]) > 1e-3
+
+
+# ---------------------------------------------------------------- the Cramér-Rao bound
+
+def test_bound_quick_writes_report_and_figures(tmp_path):
+    assert main(["eval", "bound", "--out", str(tmp_path / "bound"), "--quick", "--workers", "1"]) == 0
+    out = tmp_path / "bound"
+    text = (out / "report.md").read_text()
+    assert "Quick run" in text and "--seed 0" in text and "What would reach each target" in text
+    for png in ("bound_vs_tilt.png", "bound_map.png"):
+        assert _png_ok(out / png), png
+    s = json.loads((out / "summary.json").read_text())
+    assert 0.01 < s["edge_noise"]["sigma_px"] < 0.5 and 0.2 < s["edge_noise"]["lit_share"] < 1.0
+    st = s["realistic"]["static"]
+    assert len(st["points"]) == 3 and st["point_e3d_m"]["n"] >= 1     # a level point may have no fix
+
+
+def _bound_frames(n):
+    """``n`` static-grid poses tilted by more than 15 deg (f well observed), their information."""
+    realism = C.Realism()
+    scene = C.Scene(C.make_installation(C.PAPER_LAMPS, realism, 0), realism)
+    poses = [bound._pose(j) for j in static.make_jobs(scene, 0, quick=False)[::30]]
+    poses = [p for p in poses if math.hypot(p.euler_rad[0], p.euler_rad[1]) > math.radians(15)][:n]
+    lamps = [(c, simulate.LAMP_RADIUS_M) for _, c in C.PAPER_LAMPS]
+    return realism, poses, [bound.frame_information((p, lamps, realism)) for p in poses]
+
+
+def test_bound_matches_least_squares_scatter_and_grows_with_tilt_prior():
+    """Edge noise alone (lamps level, database exact): the bound on log f must equal the scatter
+    of a Gauss-Newton fit on noisy edge points (a wrong Jacobian or weight shows here); with the
+    tilt prior it must grow monotonically, far above the edge-noise limit at the simulated tilt."""
+    realism, poses, infos = _bound_frames(4)
+    sigma = 0.05
+    F, _ = bound.assemble(infos[:1], 2, 1.0 / sigma ** 2)
+    sd_bound = math.sqrt(bound.frame_bounds(F, bound.Setting(2, 0.0, 0.0, None))[0, 6, 6])
+    pose, prof = poses[0], realism.true_profile()
+    R0 = rotation_from_euler(*pose.euler_rad)
+    K = prof.K(pose.focal_px)
+    truth = []
+    for _, c in C.PAPER_LAMPS:
+        c = np.asarray(c, float)
+        q = simulate.lamp_geometry(simulate.SimLamp(0, tuple(c)), K, pose.position_m, R0)["conic"]
+        pts = bound.row_crossings(q)
+        grad = np.column_stack([pts, np.ones(len(pts))]) @ q[:, :2]
+        truth.append((c, pts, grad / np.linalg.norm(grad, axis=1, keepdims=True)))
+    rng = np.random.default_rng(4)
+    logf = []
+    for _ in range(40):
+        data = [(c, pts + sigma * rng.standard_normal(len(pts))[:, None] * n) for c, pts, n in truth]
+        pos, R, f = np.asarray(pose.position_m, float), R0, pose.focal_px
+        for _ in range(3):                   # Gauss-Newton over the 7 pose parameters
+            th = np.r_[pos, np.zeros(3), math.log(f), np.zeros(5)]
+            r = np.concatenate([bound.lamp_residuals_px(th, R, c, simulate.LAMP_RADIUS_M, prof.cx, prof.cy, p)
+                                for c, p in data])
+            J = np.vstack([bound.lamp_jacobian(R, pos, f, c, simulate.LAMP_RADIUS_M, prof.cx, prof.cy, p)[:, :7]
+                           for c, p in data])
+            step = np.linalg.lstsq(J, -r, rcond=None)[0]
+            pos = pos + step[:3]
+            R = Rotation.from_rotvec(step[3:6]).as_matrix() @ R     # world-side, as the bound's
+            f = f * math.exp(step[6])
+        logf.append(math.log(f / pose.focal_px))
+    assert 0.7 < np.std(logf) / sd_bound < 1.3
+    # The tilt prior: monotone growth, and at the simulated tilt far above the edge-noise limit.
+    F, _ = bound.assemble(infos, 2, 0.5 / sigma ** 2)
+    sd = [np.sqrt(bound.frame_bounds(F, bound.Setting(2, math.radians(t), 0.003, None))[:, 6, 6])
+          for t in bound.TILT_SWEEP_DEG]
+    assert all((b >= a * (1 - 1e-9)).all() for a, b in zip(sd, sd[1:]))
+    limit = np.sqrt(bound.frame_bounds(F, bound.Setting(2, 0.0, 0.0, None))[:, 6, 6])
+    assert (sd[3] > 10 * limit).all()
+
+
+def test_calibrated_numbers(reports):
+    out, _ = reports
+    s = _summary(out, "calibrated")
+    assert s["focal"]["photos"] >= 3 and s["focal"]["sigma_px"] > 0
+    # Four quick photos already put f within a percent (single photos: several percent).
+    assert abs(s["focal"]["calibrated_px"] / s["focal"]["true_px"] - 1) < 0.01
+    records = json.loads((out / "calibrated" / "records.json").read_text())
+    assert all(set(r["variants"]) == {C.OURS, C.OURS_CALIBRATED} for r in records)
+    assert all(r["variants"][C.OURS_CALIBRATED]["focal_source"] == "known"
+               for r in records if r["variants"][C.OURS_CALIBRATED]["ok"])

@@ -5,4 +5,5 @@ One module per experiment, each with ``run(out_dir, *, quick, workers, seed) -> 
 table of a reports directory.  Entry point: ``vlp eval EXPERIMENT --out reports/EXPERIMENT/``.
 """
 
-EXPERIMENTS = ("static", "posture", "focal", "decode", "dynamic", "latency")
+# "bound" last: it compares its Cramér–Rao bound with the numbers the others measured.
+EXPERIMENTS = ("static", "posture", "focal", "decode", "dynamic", "latency", "calibrated", "bound")

@@ -19,14 +19,14 @@ import multiprocessing
 import os
 import sys
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import cv2
 import numpy as np
 
 from .. import simulate
-from ..attitude import euler_from_rotation, rotation_from_euler, tilt_from_rotation, wrap_angle
+from ..attitude import rotation_from_euler, tilt_from_rotation, wrap_angle
 from ..camera import CameraProfile, default_profile
 from ..lampdb import Lamp, UnknownLampError
 
@@ -36,8 +36,9 @@ PAPER_LAMPS = [(17, (0.0, 0.0, 2.5)), (42, (0.6, 0.0, 2.5))]     # Table I, metr
 PAPER = "paper"
 OURS = "ours"
 OURS_PRIOR = "ours+prior"
+OURS_CALIBRATED = "ours+calibrated"
 LABELS = {PAPER: "paper method (reimplemented)", OURS: "ours", OURS_PRIOR: "ours + 5 % focal prior",
-          "ours-2": "ours on the paper's two lamps"}
+          OURS_CALIBRATED: "ours, f calibrated from photos", "ours-2": "ours on the paper's two lamps"}
 
 
 @dataclass(frozen=True)
@@ -183,6 +184,7 @@ class Scene:
     realism: Realism
     variants: tuple[str, ...] = (PAPER, OURS)
     prior_sigma_rel: float = 0.05                    # OURS_PRIOR: 1-sigma of the focal prior
+    calibrated_focal_px: float | None = None         # OURS_CALIBRATED: vlp camera calibrate-focal's f
     clutter: bool = True
 
 
@@ -283,6 +285,8 @@ def run_frame(args) -> dict:
             mean = job.focal_px * (1 + scene.prior_sigma_rel * rng.standard_normal())
             prof = scene.realism.receiver_profile((float(mean), float(mean * scene.prior_sigma_rel)))
             fixes[name] = locate(gray, db, prof, solver="default")
+        elif name == OURS_CALIBRATED:
+            fixes[name] = locate(gray, db, replace(profile, focal_px=scene.calibrated_focal_px), solver="default")
         else:
             fixes[name] = locate(gray, db, profile, solver="paper" if name == PAPER else "default")
         rec["variants"][name] = _fix_record(fixes[name], job.focal_px, profile)
@@ -530,10 +534,14 @@ def report_header(title: str, experiment: str, seed: int, quick: bool, params: d
     lines = [f"# {title}", "",
              f"Reproduce: `{cmd}`  ({n_frames} frames, {elapsed_s:.0f} s wall on {host_note()}).",
              "" if not quick else "**Quick run (smoke test size): the numbers below are not the experiment.**", "",
-             "Both solvers run on the very same JPEG frames: **paper** = the published method "
-             "(receiver/pose_paper.py: two lamps nearest the image centre, f by simulated annealing of "
-             "(N1·N2-1)², accepted when |i·k| < 0.2), **ours** = receiver/pose_default.py on every whole lamp. "
-             "Neither is told the focal length; neither knows the lens distortion, the lamp tilts or the survey error.",
+             ("Both solvers run on the very same JPEG frames: **paper** = the published method "
+              "(receiver/pose_paper.py: two lamps nearest the image centre, f by simulated annealing of "
+              "(N1·N2-1)², accepted when |i·k| < 0.2), **ours** = receiver/pose_default.py on every whole lamp. "
+              "Neither is told the focal length; neither knows the lens distortion, the lamp tilts or the survey error."
+              if PAPER in scene.variants else
+              "Solvers, all on the very same JPEG frames: " + ", ".join(LABELS[v] for v in scene.variants)
+              + " (receiver/pose_default.py on every whole lamp). None knows the lens distortion, the lamp "
+              "tilts or the survey error."),
              "", "## Parameters", "",
              md_table(["parameter", "value"], [[k, v] for k, v in params.items()] + [["seed", seed]]), "",
              "## Realism (docs/simulation.md)", "", realism_table(scene.realism, scene.installation), "",

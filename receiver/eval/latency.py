@@ -9,7 +9,6 @@ Also used by scripts/bench.py.
 """
 from __future__ import annotations
 
-import math
 import time
 from pathlib import Path
 

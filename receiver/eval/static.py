@@ -99,7 +99,7 @@ def summarise(records: list[dict], name: str) -> dict:
             "points_without_fix": sum(p["n_ok"] == 0 for p in pts)}
 
 
-def _map_figure(path: Path, summaries: dict) -> None:
+def map_figure(path: Path, summaries: dict) -> None:
     plt = C.plt()
     fig, axes = plt.subplots(1, len(summaries), figsize=(5.6 * len(summaries), 4.6), layout="constrained")
     for ax, (name, s) in zip(np.atleast_1d(axes), summaries.items()):
@@ -157,7 +157,7 @@ def run(out: Path, *, quick: bool = False, workers: int = 2, seed: int = 0) -> d
     elapsed = time.monotonic() - t0
     C.sample_figure(out / "sample.png", records[0], "static")
     summaries = {name: summarise(records, name) for name in scene.variants}
-    _map_figure(out / "error_map.png", summaries)
+    map_figure(out / "error_map.png", summaries)
     _scatter_figure(out / "horizontal.png", summaries)
     C.cdf_figure(out / "cdf.png", {f"{C.LABELS[n]}, per point": [p["e3d"] * 100 for p in s["points"]]
                                    for n, s in summaries.items()}

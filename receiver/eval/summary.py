@@ -6,7 +6,7 @@ import json
 from pathlib import Path
 
 from . import EXPERIMENTS
-from .common import OURS, OURS_PRIOR, PAPER, fmt, md_table
+from .common import OURS, OURS_CALIBRATED, OURS_PRIOR, PAPER, fmt, md_table
 
 
 def _load(reports: Path, name: str) -> dict | None:
@@ -47,6 +47,16 @@ def headline_rows(reports: Path) -> list[list[str]]:
                      f"{_get(s, 'solvers', OURS, 'points_without_fix')}/{n_pts}",
                      f"{_get(s, 'solvers', PAPER, 'failed_frames')}/{s.get('frames')}; "
                      f"{_get(s, 'solvers', PAPER, 'points_without_fix')}/{n_pts}", "n/a", ""])
+    s = _load(reports, "calibrated")
+    if s:
+        q = " (quick)" if s.get("quick") else ""
+        rows.append([f"static, one phone with f calibrated from {s['focal']['photos']} photos: mean / max 3-D "
+                     f"error per point (cm){q}",
+                     fmt(_get(s, "solvers", OURS_CALIBRATED, "point_e3d_m", "mean"), 2, 100) + " / "
+                     + fmt(_get(s, "solvers", OURS_CALIBRATED, "point_e3d_m", "max"), 2, 100), "-", "-", "≤ 2 / ≤ 6"])
+        rows.append([f"calibrated: f error after `vlp camera calibrate-focal` (%){q}",
+                     fmt(abs(_get(s, "focal", "calibrated_px") / _get(s, "focal", "true_px") - 1), 2, 100),
+                     "-", "-", "≤ 0.5"])
     s = _load(reports, "posture")
     if s:
         q = " (quick)" if s.get("quick") else ""
@@ -106,6 +116,7 @@ def write_readme(reports: Path) -> Path:
         md_table(["metric", "ours", "paper method (measured here)", "paper (published)", "target"], rows)
         if rows else "No experiment has been run yet.", "",
         "Reports: " + ", ".join(f"[{n}]({n}/report.md)" for n in present), "",
+        *_bound(reports),
         *_limits(reports)])
     path = reports / "README.md"
     path.write_text(text)
@@ -116,9 +127,11 @@ def _limits(reports: Path) -> list[str]:
     """What bounds the numbers: the focal experiment's ablation, if it has been run."""
     s = _load(reports, "focal")
     lines = ["## What limits the numbers", "",
-             "- **Focal length, hence distance.** Two lamps fix f only through the angle between their "
-             "two reconstructed normals; a fixture tilted by a fraction of a degree moves f by percents, and "
-             "every percent of f is a percent of the camera-to-ceiling distance (2 cm at 2 m).",
+             "- **Focal length, hence distance.** With a survey of a few mm, two lamps fix f practically only "
+             "through the angle between their two reconstructed normals; a fixture tilted by a fraction of a degree moves f by percents, and "
+             "every percent of f is a percent of the camera-to-ceiling distance (2 cm at 2 m). The lamps' "
+             "surveyed positions would fix f as well, but only surveyed (and declared) well below 1 mm "
+             "(bound/report.md, survey table).",
              "- **Azimuth.** With two lamps the heading is the direction between their surveyed centres: "
              "a few mm of survey error over the 0.6 m baseline is ~0.5° (atan(5 mm / 0.6 m)), whatever the solver.",
              "- **Pitch and roll.** The ceiling's normal is the lamps' normal; a lamp tilted by up to 1° "
@@ -139,3 +152,33 @@ def _limits(reports: Path) -> list[str]:
                   "(focal experiment" + (", quick" if s.get("quick") else "") + "):", "",
                   md_table(["rendered with", "ours", "paper method"], rows), ""]
     return lines
+
+
+def _bound(reports: Path) -> list[str]:
+    """The Cramér–Rao bound experiment's headline: what no solver can beat as simulated."""
+    s = _load(reports, "bound")
+    if not s:
+        return []
+    q = " (quick)" if s.get("quick") else ""
+    cmp, real, this = s.get("compared", {}), s.get("realistic", {}), s.get("this_installation", {})
+    meas = s.get("measured", {})
+    rows = [["static: mean 3-D error per point (cm)", fmt(_get(cmp, "per_photo", "mean"), 2, 100),
+             fmt(_get(cmp, "any", "mean"), 2, 100), fmt(_get(cmp, "this_installation", "mean"), 2, 100),
+             fmt(_get(meas, "static", "mean"), 2, 100), "≤ 2"],
+            ["static: max 3-D error per point (cm)", fmt(_get(cmp, "per_photo", "max"), 2, 100),
+             fmt(_get(cmp, "any", "max"), 2, 100), fmt(_get(cmp, "this_installation", "max"), 2, 100),
+             fmt(_get(meas, "static", "max"), 2, 100), "≤ 6"]]
+    for k in ("pitch", "roll", "azimuth"):
+        rows.append([f"posture: mean {k} error (°)", fmt(_get(real, "posture_mean_abs_deg", k), 3), "",
+                     fmt(_get(this, "posture_mean_abs_deg", k), 3), fmt(_get(meas, "posture", k), 3), "≤ 0.3"])
+    rows.append(["focal: median abs f error, tilt > 10° (%)", fmt(_get(real, "focal_median_abs_f_tilt_gt_10"), 2, 100),
+                 "", fmt(_get(this, "focal_median_abs_f_tilt_gt_10"), 2, 100), fmt(_get(meas, "focal", "ours"), 2, 100),
+                 "≤ 0.5"])
+    return ["## The Cramér–Rao bound" + q, "",
+            f"What no solver can beat on these photos as simulated ({real.get('setting', '')}; edge noise "
+            f"{fmt(_get(s, 'edge_noise', 'sigma_px'), 3)} px as measured), averaged over installations; "
+            "\"this installation\": an efficient solver on the lamps this seed drew. Sweeps over the tilt "
+            "survey, a focal prior and a third lamp, and which of them reach each target: "
+            "[bound/report.md](bound/report.md).", "",
+            md_table(["metric", "bound per photo (as averaged by the experiment)", "bound, any estimator of a point's "
+                      "photos", "efficient solver, this installation", "ours", "target"], rows), ""]
