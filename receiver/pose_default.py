@@ -169,8 +169,9 @@ class ClosedForm:
             if abs(dx) < tol:
                 break
             # Clipped step: the minimum is farther, widen; otherwise tighten around it (the
-            # parabola gets exact as h shrinks).
-            h = min(3.0 * h, step) if abs(dx) >= h else max(2.0 * abs(dx), tol)
+            # parabola gets exact as h shrinks), but not below 5 % of h: a wide parabola's vertex
+            # can be off by a few %, and a bracket that misses the minimum costs a widening.
+            h = min(3.0 * h, step) if abs(dx) >= h else max(2.0 * abs(dx), 0.05 * h, tol)
         return x
 
 
@@ -291,13 +292,16 @@ def solve_pose_default(lamps: list[LampObservation], camera: CameraModel, refine
         step = np.log(hi / lo) / (grid_points - 1)
         log_lo, log_hi = np.log(grid[0]), np.log(grid[-1])
         found = []
+        # The refinement moves f by far more than 1e-6 (log f); only the closed form alone needs
+        # the search to rounding level.
+        search_tol = 1e-6 if refine else 1e-8
         # Secondary minima are refined only if they could be a second solution: interior and
         # within a few grid steps' worth of angle of agreeing (steep cases change ~2 deg/step).
         minima = [m for k, m in enumerate(minima)
                   if k == 0 or (0 < m < grid_points - 1 and best[m] < secondary_max_rad)]
         for m in minima:
             first = (best[m - 1] ** 2, best[m] ** 2, best[m + 1] ** 2) if 0 < m < grid_points - 1 else None
-            logf = closed.minimise(np.log(grid[m]), step, log_lo, log_hi, first)
+            logf = closed.minimise(np.log(grid[m]), step, log_lo, log_hi, first, tol=search_tol)
             a_m = closed.angles(np.exp(logf))
             found.append((float(a_m.min()), float(np.exp(logf)), int(np.argmin(a_m))))
         found.sort()

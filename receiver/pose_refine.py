@@ -197,36 +197,31 @@ def conics_from_coordinates(g: np.ndarray) -> np.ndarray:
                      np.stack([b1, b2, f], -1)], -2)
 
 
-def summarise_edge_points(points_px: np.ndarray, conic_px: np.ndarray, iterations: int = 1):
+def summarise_edge_points(points_px: np.ndarray, conic_px: np.ndarray):
     """The Sampson least-squares ellipse of edge points and its information matrix.
 
-    Returns (g (5,) ellipse coordinates of the best-fit ellipse, ``iterations`` Gauss-Newton
-    steps from ``conic_px``; R (5, 5) upper triangular with R^T R = J^T J, J the Jacobian of the
-    points' Sampson distances (px) in g; own (N,) the distances at g). Near g the points' sum of
-    squared distances to any ellipse g' is |own|^2 + |R (g' - g)|^2 to second order. (One step
-    from a direct ellipse fit is enough: the quadratic model around the start already has its
-    minimum there.)
+    Returns (g (5,) ellipse coordinates of the best-fit ellipse; R (5, 5) upper triangular with
+    R^T R = J^T J, J the Jacobian of the points' Sampson distances (px) in g; own (N,) the
+    distances at g). Near g the points' sum of squared distances to any ellipse g' is
+    |own|^2 + |R (g' - g)|^2 to second order. One Gauss-Newton step from ``conic_px`` (a direct
+    ellipse fit) is the minimum of that quadratic model, and its residuals are the model's.
     """
     u, v = points_px[:, 0], points_px[:, 1]
     # Algebraic distance p^T C p = design @ (C00, C01, C11, C02, C12, C22).
     design = np.column_stack([u * u, 2 * u * v, v * v, 2 * u, 2 * v, np.ones(len(u))])
-    rows, cols = [0, 0, 1, 0, 1, 2], [0, 1, 1, 2, 2, 2]
     g = ellipse_coordinates(np.asarray(conic_px, float))
     # Difference steps ~1e-6 of the ellipse's size: far below the noise, far above rounding.
     size = 0.5 * (g[2] + g[4])           # mean squared semi-axis, px^2
     steps = 1e-6 * np.r_[np.sqrt(size), np.sqrt(size), size, size, size]
-    for it in range(iterations + 1):
-        c6 = conics_from_coordinates(np.vstack([g, g + np.diag(steps)]))[:, rows, cols]
-        grad = 2.0 * np.hypot(c6[0, 0] * u + c6[0, 1] * v + c6[0, 3], c6[0, 1] * u + c6[0, 2] * v + c6[0, 4])
-        own = design @ c6[0] / grad
-        # The distance's gradient in g: that of the algebraic distance over |grad| (the change
-        # of |grad| itself multiplies the algebraic distance, ~0 on the edge).
-        jac = design @ ((c6[1:] - c6[0]) / steps[:, None]).T / grad[:, None]
-        if it == iterations:
-            break
-        q, r = np.linalg.qr(jac)
-        g = g - np.linalg.solve(r, q.T @ own)
-    return g, np.linalg.qr(jac)[1], own
+    c6 = conics_from_coordinates(np.vstack([g, g + np.diag(steps)]))[:, [0, 0, 1, 0, 1, 2], [0, 1, 1, 2, 2, 2]]
+    grad = 2.0 * np.hypot(c6[0, 0] * u + c6[0, 1] * v + c6[0, 3], c6[0, 1] * u + c6[0, 2] * v + c6[0, 4])
+    own = design @ c6[0] / grad
+    # The distance's gradient in g: that of the algebraic distance over |grad| (the change of
+    # |grad| itself multiplies the algebraic distance, ~0 on the edge).
+    jac = design @ ((c6[1:] - c6[0]) / steps[:, None]).T / grad[:, None]
+    q, r = np.linalg.qr(jac)
+    step = -np.linalg.solve(r, q.T @ own)
+    return g + step, r, own + jac @ step
 
 
 class EllipseSummaryModel(PoseModel):
