@@ -18,7 +18,10 @@ slice x (the 15 highest levels are "on": every valid frame holds exactly 15 on c
 y ~ gain * H s + offset with the sliced chips and keep the hypothesis with the lowest
 residual whose chips are a valid frame (``protocol.decode_cyclic``).  A coarse grid runs on a
 sub-window of about 45 chips; the best candidates are refined on the full window and the
-winner by a continuous fit of (chip_rows, psi).
+winner by a continuous fit of (chip_rows, psi).  The grid first spans only a few percent
+around a chip length the profile suggests (where it repeats itself one frame later, or the
+row time another lamp of the same frame decoded with) and the prior's whole range only if
+that finds no decode.
 
 Rejection.  The window must hold one frame.  The final fit lets the stripe amplitude and the
 background vary slowly along the rows (polynomials of degree ``envelope_order``), and its
@@ -35,7 +38,7 @@ out saturated rows (weight 0).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -56,8 +59,11 @@ STAGE1_PHASES = 3                 # sub-chip phases per chip in the coarse grid
 N_VALID_CANDIDATES = 3           # best valid coarse fits refined
 N_BEST_CANDIDATES = 2            # best coarse fits overall refined (and re-sliced)
 CLOCK_TOLERANCE = 0.005           # lamp oscillator +-0.5 %
+NARROW_TOLERANCE = 2 * CLOCK_TOLERANCE   # narrow searches: an estimate off by two lamps' clocks
 SEARCH_MARGIN = 0.02              # extra relative margin on the chip-length search range
 MIN_SNR = 2.0                     # fitted stripe power / residual power below this: no stripes
+MIN_PERIOD_CORR = 0.5             # frame-lag correlation a chip-length estimate needs
+PERIOD_PEAK_FRACTION = 0.9        # ... and shorter lags must stay below this share of it
 
 
 @dataclass(frozen=True)
@@ -124,22 +130,61 @@ def _lookup(words: np.ndarray):
     return valid, _VALID_INFO[pos, 0], _VALID_INFO[pos, 1]
 
 
-def _sampling(rows, c, psi, i_ref, e):
-    """Sparse boxcar-sampling matrices for hypotheses (c, psi): chip indices and weights.
+def _cyclic_id(s):
+    """(ID, rotation) as ``protocol.decode_cyclic`` gives for the 30 chips ``s``, or None;
+    from the table of valid words, without trying the 30 rotations."""
+    valid, lamp_id, rot = _lookup(np.asarray([np.asarray(s, dtype=np.int64) @ _BITS]))
+    return (int(lamp_id[0]), int(rot[0])) if valid[0] else None
 
-    Returns (K, V), each of shape (n_hyp, n_rows, J): row i of hypothesis h overlaps chip
-    K[h, i, m] (mod 30) for a fraction V[h, i, m] of its exposure.
+
+def _sampling(rows, c, psi, i_ref, e):
+    """Sparse boxcar-sampling matrices for hypotheses (c, psi): first chip and weights.
+
+    Returns (K0, V): row i of hypothesis h starts exposing in chip K0[h, i] (0..29) and
+    overlaps chip K0[h, i] + m (mod 30) for a fraction V[m, h, i] of its exposure,
+    m = 0..J-1; K0 is (n_hyp, n_rows), V is (J, n_hyp, n_rows).
     """
     u = psi[:, None] + (rows[None, :] - i_ref) / c[:, None]
     j0 = np.floor(u)
+    f = u - j0                                     # start within its chip, [0, 1)
     J = int(np.ceil(e)) + 1
-    K = np.empty(u.shape + (J,), dtype=np.int64)
-    V = np.empty(u.shape + (J,))
-    for m in range(J):
-        j = j0 + m
-        V[..., m] = np.clip(np.minimum(u + e, j + 1) - np.maximum(u, j), 0.0, None) / e
-        K[..., m] = np.mod(j, N).astype(np.int64)
-    return K, V
+    V = np.empty((J,) + u.shape)
+    np.minimum(1.0 - f, e, out=V[0])
+    for m in range(1, J):
+        np.clip(f + (e - m), 0.0, 1.0, out=V[m])
+    V /= e
+    return np.mod(j0, N).astype(np.int64), V
+
+
+def _normal_equations(K0, V, w, y):
+    """(A, b) of the weighted free fit y ~ H x for every hypothesis of ``_sampling``:
+    A = H^T W H (n_hyp, 30, 30) and b = H^T W y (n_hyp, 30).
+
+    Each row touches J consecutive chips, so A is cyclic banded: its diagonals A[k, k+d],
+    d < J, are sums over the pairs (m, m + d) of chips a row touches.  The sums are binned by
+    chip K0 + m without the wrap-around (one index array per m, not per term), into whole
+    frames of 30 bins per hypothesis, which are then folded onto chips 0..29.
+    """
+    J, n_hyp = V.shape[:2]
+    n_frames = (N + J - 2) // N + 1                # chips K0 + m <= 29 + J - 1
+    idx = (K0 + (n_frames * N) * np.arange(n_hyp)[:, None]).ravel()
+    chip_idx = [idx + m for m in range(J)]
+    size = n_frames * N * n_hyp
+
+    def binned(terms):
+        """sum over (m, weights) of the weights binned by chip K0 + m (mod 30), (n_hyp, N)."""
+        out = sum(np.bincount(chip_idx[m], weights=wt.ravel(), minlength=size) for m, wt in terms)
+        return out.reshape(n_hyp, n_frames, N).sum(axis=1)
+
+    wv = V * w
+    A = np.zeros((n_hyp, N, N))
+    k = np.arange(N)
+    for d in range(J):
+        diag = binned((m, wv[m] * V[m + d]) for m in range(J - d))
+        A[:, k, (k + d) % N] += diag
+        if d:
+            A[:, (k + d) % N, k] += diag
+    return A, binned((m, wv[m] * y) for m in range(J))
 
 
 def _evaluate(y, w, rows, c, psi, i_ref, e):
@@ -147,37 +192,37 @@ def _evaluate(y, w, rows, c, psi, i_ref, e):
 
     Returns a dict of per-hypothesis arrays: r_free, r_bin, gain, offset, s (n_hyp, 30),
     valid, lamp_id, rotation.
+
+    Everything after the normal equations works on them alone, not on the rows: the
+    residual of a fit x is y'Wy - 2 x.b + x'Ax, and the binary refit's sums are
+    H^T W 1 (= A 1, since each row of H sums to 1), b and A evaluated at the sliced chips.
+    y is centred first (a constant is a shift of all chip levels), which keeps those
+    differences of large sums accurate.
     """
-    n_hyp, n_rows = len(c), len(rows)
-    K, V = _sampling(rows, c, psi, i_ref, e)
-    J = K.shape[-1]
-    hh = np.arange(n_hyp)[:, None, None]
-    # Normal equations A x = b.  Each row touches J consecutive chips, so A is cyclic
-    # banded: accumulate its diagonals A[k, k+d], d < J, and mirror them.
-    wv = w[None, :, None] * V
-    A = np.zeros((n_hyp, N, N))
-    k = np.arange(N)
-    for d in range(J):
-        diag = np.bincount((hh[..., :J - d] * N + K[..., :J - d]).ravel(),
-                           weights=(wv[..., :J - d] * V[..., d:]).ravel(),
-                           minlength=n_hyp * N).reshape(n_hyp, N)
-        A[:, k, (k + d) % N] += diag
-        if d:
-            A[:, (k + d) % N, k] += diag
-    b = np.bincount((hh * N + K).ravel(), weights=(wv * y[None, :, None]).ravel(),
-                    minlength=n_hyp * N).reshape(n_hyp, N)
+    sw = w.sum()
+    ym = (w * y).sum() / sw
+    yc = y - ym
+    syy = (w * yc * yc).sum()
+    A, b = _normal_equations(*_sampling(rows, c, psi, i_ref, e), w, yc)
     # A tiny ridge keeps chips that no row sees (shouldn't happen) from blowing up.
-    ridge = 1e-9 * np.trace(A, axis1=1, axis2=2)[:, None, None] / N
-    x = np.linalg.solve(A + ridge * np.eye(N), b[..., None])[..., 0]
-    flatK = K.reshape(n_hyp, -1)
-    fit = (np.take_along_axis(x, flatK, axis=1).reshape(n_hyp, n_rows, J) * V).sum(-1)
-    r_free = ((y[None, :] - fit) ** 2 * w[None, :]).sum(1)
+    k = np.arange(N)
+    A_ridge = A.copy()
+    A_ridge[:, k, k] += 1e-9 * np.trace(A, axis1=1, axis2=2)[:, None] / N
+    x = np.linalg.solve(A_ridge, b[..., None])[..., 0]
+    r_free = np.maximum(syy - 2 * (x * b).sum(1) + ((A @ x[..., None])[..., 0] * x).sum(1), 0.0)
     # Slice: the 15 highest free levels are the on chips.
-    s = np.zeros((n_hyp, N), dtype=np.int64)
+    s = np.zeros(x.shape)
     top = np.argpartition(-x, N_ON - 1, axis=1)[:, :N_ON]
-    np.put_along_axis(s, top, 1, axis=1)
-    z = (np.take_along_axis(s, flatK, axis=1).reshape(n_hyp, n_rows, J) * V).sum(-1)
-    gain, offset, r_bin = _linfit(y, w, z)
+    np.put_along_axis(s, top, 1.0, axis=1)
+    # Binary refit y ~ gain * H s + offset (as _linfit, from the sums).
+    As = (A @ s[..., None])[..., 0]
+    zm = As.sum(1) / sw                    # sum_k (A 1)_k s_k, A symmetric
+    szz = (As * s).sum(1) - sw * zm * zm
+    szy = (b * s).sum(1)
+    gain = np.maximum(np.where(szz > 0, szy / np.where(szz > 0, szz, 1.0), 0.0), 0.0)
+    offset = ym - gain * zm
+    r_bin = np.maximum(syy - gain * szy, 0.0)
+    s = s.astype(np.int64)
     valid, lamp_id, rot = _lookup(s @ _BITS)
     valid &= gain > 0
     return dict(r_free=r_free, r_bin=r_bin, gain=gain, offset=offset, s=s, valid=valid,
@@ -200,9 +245,15 @@ def _linfit(y, w, z):
     return gain, offset, r_bin
 
 
-def _binary_profile(s, rows, c, psi, i_ref, e):
-    """Noiseless boxcar samples of the cyclic chips ``s`` for one hypothesis."""
-    cs = np.concatenate(([0.0], np.cumsum(s, dtype=float)))
+def _chip_integrals(s):
+    """Running sums of the cyclic chips ``s``: cs[k] = s[0] + ... + s[k-1], k = 0..30."""
+    return np.concatenate(([0.0], np.cumsum(s, dtype=float)))
+
+
+def _binary_profile(s, rows, c, psi, i_ref, e, cs=None):
+    """Noiseless boxcar samples of the cyclic chips ``s`` for one hypothesis; ``cs``: their
+    ``_chip_integrals`` when already at hand."""
+    cs = _chip_integrals(s) if cs is None else cs
 
     def integral(u):
         q, r = np.divmod(u, N)
@@ -216,6 +267,20 @@ def _binary_profile(s, rows, c, psi, i_ref, e):
 def _chip_at(s, u):
     """Value of the cyclic chips ``s`` at chip positions ``u``."""
     return s[np.mod(np.floor(u), N).astype(int)]
+
+
+def _lstsq(X, t):
+    """Coefficients of the least-squares fit X coef ~ t for a tall, narrow X: the normal
+    equations of X with its columns scaled to unit norm, which keeps them well conditioned
+    here (half the time of np.linalg.lstsq on these 200 x 8 systems, same result to ~1e-14);
+    lstsq where they are singular."""
+    norm = np.sqrt(np.einsum("ij,ij->j", X, X))
+    norm = np.where(norm > 0, norm, 1.0)
+    Xs = X / norm
+    try:
+        return np.linalg.solve(Xs.T @ Xs, Xs.T @ t) / norm
+    except np.linalg.LinAlgError:
+        return np.linalg.lstsq(X, t, rcond=None)[0]
 
 
 def _envelope_basis(rows, order):
@@ -236,18 +301,19 @@ def _refine(y, w, rows, s, c, psi, i_ref, e, order=0, iterations=8):
     Returns (c, psi, gain per row, offset per row, residual sum).
     """
     s = np.asarray(s, dtype=float)
+    cs = _chip_integrals(s)
     di = rows - i_ref
     P = _envelope_basis(rows, order)
     sw = np.sqrt(w)
     n_p = P.shape[1]
 
     def fit(c, psi):
-        z = _binary_profile(s, rows, c, psi, i_ref, e)
+        z = _binary_profile(s, rows, c, psi, i_ref, e, cs)
         if order == 0:
             g, b, r = _linfit(y, w, z)
             return z, np.full_like(z, g), np.full_like(z, b), float(g), float(r)
         X = np.concatenate([z[:, None] * P, P], axis=1) * sw[:, None]
-        coef, *_ = np.linalg.lstsq(X, y * sw, rcond=None)
+        coef = _lstsq(X, y * sw)
         gi = P @ coef[:n_p]
         r = float(np.sum((y * sw - X @ coef) ** 2))
         return z, gi, P @ coef[n_p:], float(np.average(gi, weights=w)), r
@@ -259,7 +325,7 @@ def _refine(y, w, rows, s, c, psi, i_ref, e, order=0, iterations=8):
         u = psi + di / c
         dz = gi * (_chip_at(s, u + e) - _chip_at(s, u)) / e
         X = np.concatenate([z[:, None] * P, P, (-dz * di / c ** 2)[:, None], dz[:, None]], axis=1)
-        coef = np.linalg.lstsq(X * sw[:, None], y * sw, rcond=None)[0]
+        coef = _lstsq(X * sw[:, None], y * sw)
         dc, dpsi = coef[-2], coef[-1]
         # Keep steps inside the region where the linearisation holds (about a tenth of a
         # chip of drift anywhere in the window).
@@ -278,6 +344,47 @@ def _refine(y, w, rows, s, c, psi, i_ref, e, order=0, iterations=8):
     return c, psi, gi, bi, r
 
 
+def _frame_period_chip_rows(y, rows, c_min, c_max, min_overlap_chips=4.0):
+    """Chip length (rows, c_min..c_max) at which the profile repeats itself one frame
+    (30 chips) later, or None: rows not contiguous, too little more than a frame to tell,
+    no clear repeat, or a repeat at a shorter lag as well (the idle pattern's 1 0 1 0).
+
+    The score of a lag is the correlation of the profile with itself that many rows later
+    (over their overlap, so that the slow envelope matters little).  The best lag in the
+    range must score MIN_PERIOD_CORR, and no lag below the range (past the first zero
+    crossing) PERIOD_PEAK_FRACTION of it: a frame matches itself shifted by 10 or 15 chips
+    by at most ~0.6 (receiver/cmd_camera.py).  The peak is interpolated to a fraction of a
+    row.  On the design envelope it is within 0.1 % of the true chip length when the lamp
+    image holds 1.2 frames or more.
+    """
+    n = len(y)
+    if rows[-1] - rows[0] != n - 1:
+        return None
+    lags = np.arange(1, min(int(np.ceil(N * c_max)) + 1, n - 1))
+    frame = (lags >= N * c_min) & (n - lags >= min_overlap_chips * c_max)
+    if np.count_nonzero(frame) < 3:
+        return None
+    cs = np.concatenate(([0.0], np.cumsum(y)))
+    cs2 = np.concatenate(([0.0], np.cumsum(y * y)))
+    m = n - lags                                        # overlap: y[:m] against y[lag:]
+    sa, sb = cs[m], cs[n] - cs[lags]
+    var_a = np.maximum(cs2[m] - sa * sa / m, 1e-300)
+    var_b = np.maximum(cs2[n] - cs2[lags] - sb * sb / m, 1e-300)
+    cross = np.correlate(y, y, "full")[n - 1 + lags]    # sum_i y[i] y[i + lag]
+    corr = (cross - sa * sb / m) / np.sqrt(var_a * var_b)
+    k = int(np.flatnonzero(frame)[np.argmax(corr[frame])])
+    decorrelated = np.flatnonzero(corr < 0)
+    inside = 0 < k < len(lags) - 1 and frame[k - 1]     # a peak, not the range's end
+    if not inside or corr[k] < MIN_PERIOD_CORR or not decorrelated.size:
+        return None
+    shorter = corr[decorrelated[0]:np.flatnonzero(frame)[0]]
+    if shorter.size and shorter.max() >= PERIOD_PEAK_FRACTION * corr[k]:
+        return None
+    curvature = corr[k - 1] - 2 * corr[k] + corr[k + 1]
+    shift = 0.5 * (corr[k - 1] - corr[k + 1]) / curvature if curvature < 0 else 0.0
+    return (lags[k] + shift) / N
+
+
 def _geomgrid(lo, hi, rel_step):
     n = max(1, int(np.ceil(np.log(hi / lo) / np.log1p(rel_step))))
     return lo * (hi / lo) ** (np.arange(n + 1) / n)
@@ -286,7 +393,7 @@ def _geomgrid(lo, hi, rel_step):
 def decode_rows(profile, row_time_s: float, exposure_s: float, *,
                 row_time_tolerance: float = 0.2, weights=None, noise_factor: float = 3.0,
                 model_floor: float = 0.03, max_residual: float = 0.25,
-                envelope_order: int = 2) -> DecodeResult:
+                envelope_order: int = 2, frame_row_time_s: float | None = None) -> DecodeResult:
     """Decode a lamp ID from a row profile.
 
     Parameters
@@ -308,6 +415,11 @@ def decode_rows(profile, row_time_s: float, exposure_s: float, *,
         Degree of the polynomials (in the row index) that model the stripe amplitude and the
         background in the final fit: 0 = constant gain and offset; the default 2 absorbs a
         lamp image that is brighter in the middle, vignetting and ambient gradients.
+    frame_row_time_s : float, optional
+        The row time another lamp of the same frame decoded with (its ``row_time_s``).  Only
+        the lamps' clocks set the two apart, so it is searched first, within
+        ``NARROW_TOLERANCE`` (about a sixth of the hypotheses of the default +-20 % prior);
+        the prior's whole range is searched only if that finds no decode.
 
     Returns
     -------
@@ -322,6 +434,8 @@ def decode_rows(profile, row_time_s: float, exposure_s: float, *,
         raise ValueError(f"exposure_s must be a positive time in s, got {exposure_s}")
     if not 0 <= row_time_tolerance < 1:
         raise ValueError(f"row_time_tolerance must be in [0, 1), got {row_time_tolerance}")
+    if frame_row_time_s is not None and not (np.isfinite(frame_row_time_s) and frame_row_time_s > 0):
+        raise ValueError(f"frame_row_time_s must be a positive time in s, got {frame_row_time_s}")
     if not (isinstance(envelope_order, (int, np.integer)) and 0 <= envelope_order <= 4):
         raise ValueError(f"envelope_order must be an integer 0..4, got {envelope_order!r}")
     w = np.ones_like(y) if weights is None else np.asarray(weights, dtype=float)
@@ -351,6 +465,34 @@ def decode_rows(profile, row_time_s: float, exposure_s: float, *,
     if np.ptp(y) <= 1e-12 * max(1.0, np.abs(y).max()):
         return DecodeResult(None, "no_stripes")
 
+    # Narrow searches first, each a sixth of the prior's hypotheses or less: around the row time
+    # another lamp of the frame measured, and around the chip length at which the profile
+    # repeats itself.  They stay inside the prior's range and accept only what the full search
+    # would (a valid frame fitted as well as the noise allows); when they find nothing, the
+    # whole range is searched, so no decode is lost.
+    estimates = [] if frame_row_time_s is None else [protocol.CHIP_S / frame_row_time_s]
+    estimates += [c for c in [_frame_period_chip_rows(y, rows, c_min, c_max)] if c is not None]
+    accept = dict(noise_factor=noise_factor, model_floor=model_floor, max_residual=max_residual,
+                  envelope_order=envelope_order)
+    n_hyp = 0
+    for c0 in estimates:
+        lo = max(c_min, c0 * (1 - CLOCK_TOLERANCE - SEARCH_MARGIN) / (1 + NARROW_TOLERANCE))
+        hi = min(c_max, c0 * (1 + CLOCK_TOLERANCE + SEARCH_MARGIN) / (1 - NARROW_TOLERANCE))
+        if lo < hi:
+            near = _search(y, w, rows, e, lo, hi, **accept)
+            if near.ok:
+                return replace(near, n_hypotheses=near.n_hypotheses + n_hyp)
+            n_hyp += near.n_hypotheses
+    full = _search(y, w, rows, e, c_min, c_max, **accept)
+    return replace(full, n_hypotheses=full.n_hypotheses + n_hyp)
+
+
+def _search(y, w, rows, e, c_min, c_max, *, noise_factor, model_floor, max_residual,
+            envelope_order) -> DecodeResult:
+    """The search (module docstring) over chip lengths c_min..c_max rows, for decode_rows's
+    checked profile: values ``y`` and weights ``w`` (mean 1) of ``rows``; ``e``: exposure
+    in chips."""
+    span = rows[-1] - rows[0]
     # Stage 1: coarse grid on the heaviest sub-window of about STAGE1_CHIPS chips.
     sub_len = int(np.ceil((STAGE1_CHIPS - e) * c_max))
     if span <= sub_len:
@@ -421,12 +563,12 @@ def decode_rows(profile, row_time_s: float, exposure_s: float, *,
     stripe_var = np.average((z_best - np.average(z_best, weights=w)) ** 2, weights=w)
     if not stripe_var > MIN_SNR * r / dof_bin:
         return DecodeResult(None, "no_stripes", n_hypotheses=n_hyp)
-    valid_final = [f for f in final if protocol.decode_cyclic(f[5]) is not None]
+    valid_final = [f for f in final if _cyclic_id(f[5]) is not None]
     if not valid_final:
         return DecodeResult(None, "no_valid_frame", **_fields(r, c_f, psi_f, gain, offset, s,
                                                                 i_ref, noise_rel, dof_bin, n_hyp))
     r, c_f, psi_f, gain, offset, s = min(valid_final, key=lambda f: f[0])
-    lamp_id, rot = protocol.decode_cyclic(s)
+    lamp_id, rot = _cyclic_id(s)
     # The raw free fits (stage 1, no envelope) are a reference too, in this candidate's units.
     noise_rel = min(noise_rel, noise_var / gain ** 2)
     fields = _fields(r, c_f, psi_f, gain, offset, s, i_ref, noise_rel, dof_bin, n_hyp, rot)

@@ -1,7 +1,7 @@
 """Loading photos and finding lamp blobs in them.
 
-Detection runs on a reduced copy of the frame (1/``scale`` per side, ``cv2.INTER_AREA``,
-so 1/16 of the pixels by default): threshold above the background, a morphological
+Detection runs on a reduced copy of the frame (1/``scale`` per side, area averages, so 1/16
+of the pixels by default): threshold above the background, a morphological
 close along the readout axis that bridges the dark rolling-shutter stripes, then
 connected components.  Each component becomes a :class:`Blob` with a full-resolution
 box for the sub-pixel work in ``receiver.ellipse``.  Components that cannot be lamps
@@ -128,9 +128,21 @@ class Blob:
 
 
 def reduce_image(gray: np.ndarray, scale: int) -> np.ndarray:
-    """Area-average ``gray`` by an integer ``scale`` per side (ragged edge pixels dropped)."""
+    """Area-average ``gray`` by an integer ``scale`` per side (ragged edge pixels dropped).
+
+    Factors of 2 are taken one halving at a time: OpenCV's INTER_AREA has a fast path for
+    exactly 2x that makes two halvings ~3x cheaper than one 4x step on a 12 MP frame.  Each
+    step rounds to whole DN, so at the default scale a reduced pixel can be up to 1 DN off the
+    exact mean (+0.2 DN on average), nothing against the 25 DN detection threshold.
+    """
     h, w = gray.shape[0] // scale * scale, gray.shape[1] // scale * scale
-    return cv2.resize(gray[:h, :w], (w // scale, h // scale), interpolation=cv2.INTER_AREA)
+    small = gray[:h, :w]
+    while scale % 2 == 0:
+        small = cv2.resize(small, (small.shape[1] // 2, small.shape[0] // 2), interpolation=cv2.INTER_AREA)
+        scale //= 2
+    if scale > 1:
+        small = cv2.resize(small, (small.shape[1] // scale, small.shape[0] // scale), interpolation=cv2.INTER_AREA)
+    return small
 
 
 def background_threshold(small: np.ndarray, min_contrast_dn: float = 25.0,
@@ -142,7 +154,8 @@ def background_threshold(small: np.ndarray, min_contrast_dn: float = 25.0,
     noisier.  It deliberately ignores how bright the brightest thing is: a saturated
     window must not lift the threshold above a dim lamp's half-lit rows.
     """
-    hist = np.bincount(small.ravel(), minlength=256)
+    # calcHist: half the time of np.bincount, which first widens every pixel to int64
+    hist = cv2.calcHist([small], [0], None, [256], [0, 256]).ravel().astype(np.int64)
     cum = hist.cumsum()
     n = cum[-1]
     bg = float(np.searchsorted(cum, 0.5 * n))
@@ -184,8 +197,8 @@ def _moment_ellipse(mask: np.ndarray):
     evals = np.maximum(evals, 1e-6)
     a, b = 2 * np.sqrt(evals[1]), 2 * np.sqrt(evals[0])    # uniform ellipse: var = a^2/4
     angle = float(np.arctan2(evecs[1, 1], evecs[0, 1]) % np.pi)
-    yy, xx = np.mgrid[0:mask.shape[0], 0:mask.shape[1]]
-    dx, dy = xx - cx, yy - cy
+    dx = np.arange(mask.shape[1]) - cx                # broadcast as rows x columns below
+    dy = np.arange(mask.shape[0])[:, None] - cy
     c, s = np.cos(angle), np.sin(angle)
     inside = ((c * dx + s * dy) / a) ** 2 + ((-s * dx + c * dy) / b) ** 2 <= 1
     region = mask > 0
@@ -228,7 +241,8 @@ def detect_blobs(gray: np.ndarray, *, scale: int = 4, readout_axis: str = "rows"
     k = int(np.ceil(max_gap_px / scale)) + 2
     kernel = cv2.getStructuringElement(cv2.MORPH_RECT, (1, k) if readout_axis == "rows" else (k, 1))
     mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, kernel)
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    # Grana's block-based algorithm: same labels as the default, 2.5x faster on one thread.
+    n, labels, stats, _ = cv2.connectedComponentsWithStatsWithAlgorithm(mask, 8, cv2.CV_32S, cv2.CCL_BBDT)
     hs, ws = small.shape
     min_area_small = np.pi * (min_radius_px / scale) ** 2
     blobs = []

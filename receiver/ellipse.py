@@ -55,9 +55,9 @@ def fit_ellipse_direct(points: np.ndarray) -> np.ndarray:
     d = pts - mean
     scale = np.sqrt(2.0) / np.sqrt((d ** 2).sum(axis=1).mean())
     x, y = d[:, 0] * scale, d[:, 1] * scale
-    d1 = np.column_stack([x * x, x * y, y * y])
-    d2 = np.column_stack([x, y, np.ones_like(x)])
-    s1, s2, s3 = d1.T @ d1, d1.T @ d2, d2.T @ d2
+    design = np.column_stack([x * x, x * y, y * y, x, y, np.ones_like(x)])
+    scatter = design.T @ design                        # the quadratic and linear blocks at once
+    s1, s2, s3 = scatter[:3, :3], scatter[:3, 3:], scatter[3:, 3:]
     try:
         t = -np.linalg.solve(s3, s2.T)
     except np.linalg.LinAlgError:
@@ -120,11 +120,15 @@ def _line_extent(q: np.ndarray) -> tuple[float, float]:
 
 @dataclass
 class _Region:
-    """A lamp's search box in readout coordinates: a[line - l0, across - c0]."""
+    """A lamp's search box in readout coordinates: a[line - l0, across - c0].
+
+    ``integral``: cv2.integral of ``a`` (lines + 1, across + 1), float64, for chord sums.
+    """
 
     a: np.ndarray          # float32, lines x across
     l0: int
     c0: int
+    integral: np.ndarray
 
 
 def _region(gray: np.ndarray, bbox, readout_axis: str, gamma: float) -> _Region:
@@ -136,8 +140,15 @@ def _region(gray: np.ndarray, bbox, readout_axis: str, gamma: float) -> _Region:
     else:
         a = roi.astype(np.float32)
     if readout_axis == "rows":
-        return _Region(a, v0, u0)
-    return _Region(np.ascontiguousarray(a.T), u0, v0)
+        l0, c0 = v0, u0
+    else:
+        a, l0, c0 = np.ascontiguousarray(a.T), u0, v0
+    return _Region(a, l0, c0, cv2.integral(a, sdepth=cv2.CV_64F))
+
+
+def _chord_sums(integral: np.ndarray, rows: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Sum of each row's values over across-indices lo..hi-1, from the region's integral."""
+    return integral[rows + 1, hi] - integral[rows, hi] - integral[rows + 1, lo] + integral[rows, lo]
 
 
 def _gather(a: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
@@ -145,42 +156,48 @@ def _gather(a: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
     return a[rows[:, None], np.clip(cols, 0, a.shape[1] - 1)]
 
 
-def _crossings(a, rows, guess, level, rising: bool, half_window: int) -> np.ndarray:
+def _crossings(a, rows, guess, level, rising: np.ndarray, half_window: int) -> np.ndarray:
     """Sub-pixel across-position (array index units) where each row's values pass ``level``
-    nearest to ``guess``: rising (dark -> bright, left edge) or falling (right edge)."""
+    nearest to ``guess``: rising (dark -> bright, left edge) where ``rising`` (N,) is True,
+    else falling (right edge)."""
     base = np.floor(guess).astype(int) - half_window
     cols = base[:, None] + np.arange(2 * half_window + 2)[None, :]
     w = _gather(a, rows, cols)
     lv = level[:, None]
-    hit = (w[:, :-1] < lv) & (w[:, 1:] >= lv) if rising else (w[:, :-1] >= lv) & (w[:, 1:] < lv)
+    w0, w1 = w[:, :-1], w[:, 1:]
+    hit = np.where(rising[:, None], (w0 < lv) & (w1 >= lv), (w0 >= lv) & (w1 < lv))
     dist = np.abs(np.arange(2 * half_window + 1)[None, :] + 0.5 - (guess - base)[:, None])
     dist = np.where(hit, dist, np.inf)
     k = np.argmin(dist, axis=1)
-    ok = np.isfinite(dist[np.arange(len(k)), k]) & (cols[:, 0] >= 0) & (cols[:, -1] < a.shape[1])
-    w0 = w[np.arange(len(k)), k]
-    w1 = w[np.arange(len(k)), k + 1]
+    n = np.arange(len(k))
+    ok = np.isfinite(dist[n, k]) & (cols[:, 0] >= 0) & (cols[:, -1] < a.shape[1])
+    w0, w1 = w[n, k], w[n, k + 1]
     x = base + k + (level - w0) / np.where(w1 != w0, w1 - w0, np.nan)
     return np.where(ok, x, np.nan)
 
 
-def _side_samples(a, rows, x_edge, inward: int, near=3, far=9, stretch=None):
-    """A row's pixels (N, far - near + 1) at ``near``..``far`` px *normal* distance from the
-    outline at ``x_edge`` on the side ``inward`` (+1: toward larger index).
+def _side_samples(a, rows, x_edge, inward, offsets, stretch=None):
+    """Each row's pixels (N, len(offsets)) at ``offsets`` px *normal* distance from the outline
+    at ``x_edge``, counted toward ``inward`` (scalar or (N,), +1: toward larger index; negative
+    offsets lie on the other side).
 
     ``stretch`` (N,): row distance per unit of normal distance, 1 / |n_across| of the outline's
     unit normal.  Where the outline runs obliquely to the row (toward the caps), a sample 3 px
     along the row is much less than 3 px from the edge and still inside the blur; counting the
     offsets along the normal keeps every row's levels at the same distance from the edge.
     """
-    offs = np.arange(near, far + 1, dtype=float)
     s = np.ones(len(rows)) if stretch is None else stretch
-    cols = np.round(x_edge[:, None] + inward * offs[None, :] * s[:, None]).astype(int)
+    step = (np.broadcast_to(inward, s.shape) * s)[:, None]
+    cols = np.round(x_edge[:, None] + step * np.asarray(offsets, dtype=float)[None, :]).astype(int)
     return _gather(a, rows, cols)
 
 
-def _side_levels(a, rows, x_edge, inward: int, near=3, far=9, stretch=None):
-    """Mean of :func:`_side_samples`."""
-    return _side_samples(a, rows, x_edge, inward, near, far, stretch).mean(axis=1)
+def _first_true(mask: np.ndarray) -> np.ndarray:
+    """Index of the first True in each row of a 2-D bool array, -1 where there is none."""
+    if mask.shape[1] == 0:
+        return np.full(mask.shape[0], -1)
+    k = mask.argmax(axis=1)
+    return np.where(mask[np.arange(len(k)), k], k, -1)
 
 
 def _outline_normal(q_local: np.ndarray, x: np.ndarray, rows: np.ndarray, max_stretch: float = 3.0):
@@ -210,48 +227,72 @@ class EdgeStats:
     saturated_fraction: float = 0.0
 
 
+# Normal distances (px) of the samples beside an edge: the plateau and the inner slope 3..15
+# inside, the background and its slope 4..16 outside (negative: away from the lamp).
+_INNER = np.arange(3, 16)
+_OUTER = np.arange(4, 17)
+_SIDE_OFFSETS = np.concatenate([_INNER, -_OUTER])
+
+
+def _first_pass_chords(reg: _Region, centre_local, blob_lines, min_contrast_dn: float):
+    """(rows, guess_l, guess_r, interior) without an outline: each row searched outward from
+    ``centre_local`` for the first pixel below half-way between the background (the region's
+    border columns) and the row's level at the centre.  A lamp cut by the frame border has
+    only one side on some rows: a missing side is NaN."""
+    a = reg.a
+    nl, nc = a.shape
+    lmin, lmax = blob_lines
+    rows = np.arange(max(int(np.ceil(lmin)), 0), min(int(np.floor(lmax)) + 1, nl))
+    c = int(np.clip(round(centre_local[0]), 0, nc - 1))
+    bg = float(np.median(np.concatenate([a[:, :3].ravel(), a[:, -3:].ravel()])))
+    level_row = a[rows, max(c - 3, 0):c + 4].mean(axis=1)
+    below = a[rows] < 0.5 * (bg + level_row)[:, None]
+    k_left = _first_true(below[:, :c][:, ::-1])
+    k_right = _first_true(below[:, c + 1:])
+    left = np.where(k_left >= 0, c - 1 - k_left, -1)               # last dark px left of c
+    right = np.where(k_right >= 0, c + 1 + k_right, nc)             # first dark px right of c
+    ok = ((left >= 0) | (right < nc)) & (level_row - bg > min_contrast_dn)
+    guess_l = np.where(left >= 0, left + 0.5, np.nan)
+    guess_r = np.where(right < nc, right - 0.5, np.nan)
+    return rows[ok], guess_l[ok], guess_r[ok], level_row[ok] - bg
+
+
+def _predicted_chords(reg: _Region, q_local: np.ndarray, cap_fraction: float):
+    """(rows, guess_l, guess_r, interior) where the previous fit ``q_local`` predicts each
+    row's chord ends; ``interior``: the chord's mean level 3 px in from its ends minus the
+    background 4..10 px outside."""
+    a = reg.a
+    nl, nc = a.shape
+    lmin, lmax = _line_extent(q_local)
+    mid, half = 0.5 * (lmin + lmax), 0.5 * (lmax - lmin) * cap_fraction
+    rows = np.arange(max(int(np.ceil(mid - half)), 0), min(int(np.floor(mid + half)) + 1, nl))
+    guess_l, guess_r = _chord(q_local, rows.astype(float))
+    ok = np.isfinite(guess_l) & (guess_r - guess_l > 8)
+    rows, guess_l, guess_r = rows[ok], guess_l[ok], guess_r[ok]
+    lo = np.clip(np.ceil(guess_l + 3).astype(int), 0, nc)
+    hi = np.clip(np.floor(guess_r - 3).astype(int) + 1, 0, nc)
+    n = np.maximum(hi - lo, 1)
+    bg = _side_samples(a, np.concatenate([rows, rows]), np.concatenate([guess_l, guess_r]),
+                       np.repeat([1.0, -1.0], len(rows)), -np.arange(4, 11)).mean(axis=1)
+    bg_mean = 0.5 * (bg[:len(rows)] + bg[len(rows):])
+    return rows, guess_l, guess_r, _chord_sums(reg.integral, rows, lo, hi) / n - bg_mean
+
+
 def _edge_pass(reg: _Region, q_local: np.ndarray | None, centre_local, blob_lines, *,
                lit_fraction: float, min_contrast_dn: float, cap_fraction: float,
                half_window: int, stats: EdgeStats, saturation_dn: float = 250.0) -> np.ndarray:
     """Edge points (N, 2) as (across, line) array indices, from one pass over the region.
 
     Without ``q_local`` (first pass) every row is searched outward from ``centre_local``;
-    with it, the previous fit predicts where each row's chord ends.
+    with it, the previous fit predicts where each row's chord ends.  Both ends of all rows
+    are handled as one batch: the left ends (rising, inward +1), then the right ends.
     """
     a = reg.a
-    nl, nc = a.shape
+    nc = a.shape[1]
     if q_local is None:
-        lmin, lmax = blob_lines
-        rows = np.arange(max(int(np.ceil(lmin)), 0), min(int(np.floor(lmax)) + 1, nl))
-        c = int(np.clip(round(centre_local[0]), 0, nc - 1))
-        bg = float(np.median(np.concatenate([a[:, :3].ravel(), a[:, -3:].ravel()])))
-        level_row = a[rows, max(c - 3, 0):c + 4].mean(axis=1)
-        h = 0.5 * (bg + level_row)
-        below = a[rows] < h[:, None]
-        idx = np.arange(nc)[None, :]
-        left = np.where(below & (idx < c), idx, -1).max(axis=1)          # last dark px left of c
-        right = np.where(below & (idx > c), idx, nc).min(axis=1)         # first dark px right of c
-        # A lamp cut by the frame border has only one side on some rows: keep either.
-        ok = ((left >= 0) | (right < nc)) & (level_row - bg > min_contrast_dn)
-        guess_l = np.where(left >= 0, left + 0.5, np.nan)
-        guess_r = np.where(right < nc, right - 0.5, np.nan)
-        rows, guess_l, guess_r = rows[ok], guess_l[ok], guess_r[ok]
-        interior = level_row[ok] - bg
+        rows, guess_l, guess_r, interior = _first_pass_chords(reg, centre_local, blob_lines, min_contrast_dn)
     else:
-        lmin, lmax = _line_extent(q_local)
-        mid, half = 0.5 * (lmin + lmax), 0.5 * (lmax - lmin) * cap_fraction
-        rows = np.arange(max(int(np.ceil(mid - half)), 0), min(int(np.floor(mid + half)) + 1, nl))
-        guess_l, guess_r = _chord(q_local, rows.astype(float))
-        ok = np.isfinite(guess_l) & (guess_r - guess_l > 8)
-        rows, guess_l, guess_r = rows[ok], guess_l[ok], guess_r[ok]
-        # Chord-interior level per row, from a cumulative sum (vectorised over rows).
-        cs = np.concatenate([np.zeros((nl, 1), np.float64), np.cumsum(a, axis=1, dtype=np.float64)], axis=1)
-        lo = np.clip(np.ceil(guess_l + 3).astype(int), 0, nc)
-        hi = np.clip(np.floor(guess_r - 3).astype(int) + 1, 0, nc)
-        n = np.maximum(hi - lo, 1)
-        bg_l = _side_levels(a, rows, guess_l, -1, 4, 10)
-        bg_r = _side_levels(a, rows, guess_r, +1, 4, 10)
-        interior = (cs[rows, hi] - cs[rows, lo]) / n - 0.5 * (bg_l + bg_r)
+        rows, guess_l, guess_r, interior = _predicted_chords(reg, q_local, cap_fraction)
     stats.lines_total = len(rows)
     if len(rows) == 0:
         return np.empty((0, 2))
@@ -261,24 +302,24 @@ def _edge_pass(reg: _Region, q_local: np.ndarray | None, centre_local, blob_line
     lit = interior >= lit_fraction * env
     rows, guess_l, guess_r = rows[lit], guess_l[lit], guess_r[lit]
     stats.lines_lit = len(rows)
-    sides = []
-    for guess, inward, rising in ((guess_l, +1, True), (guess_r, -1, False)):
-        if q_local is None:
-            stretch, grad = np.ones(len(rows)), np.zeros(len(rows))
-            room = np.zeros(len(rows))
-        else:
-            stretch, grad = _outline_normal(q_local, np.nan_to_num(guess), rows.astype(float))
-            room = 0.5 * (guess_r - guess_l)              # half the chord (px along the line)
-        # the background samples (4..10 px outside along the normal) must lie inside the region too
-        far_bg = guess - 10 * inward * stretch
-        have = np.isfinite(guess) & (far_bg >= 0) & (far_bg <= nc - 1)
-        r, g, st = rows[have], guess[have], stretch[have]
-        inner = _side_samples(a, r, g, inward, 3, 15, st)         # normal distance 3..15 px inside
-        outer = _side_samples(a, r, g, -inward, 4, 16, st)        # normal distance 4..16 px outside
-        # lines whose long windows (for the slopes below) stay inside the chord and the region
-        far_out = g - 16 * inward * st
-        long_ok = (15 * st < room[have]) & (far_out >= 0) & (far_out <= nc - 1)
-        sides.append((r, g, inner, outer, grad[have], long_ok, inward, rising))
+    rows2 = np.concatenate([rows, rows])
+    guess = np.concatenate([guess_l, guess_r])
+    inward = np.repeat([1.0, -1.0], len(rows))
+    if q_local is None:
+        stretch, grad, room = np.ones(len(guess)), np.zeros(len(guess)), np.zeros(len(guess))
+    else:
+        stretch, grad = _outline_normal(q_local, np.nan_to_num(guess), rows2.astype(float))
+        room = np.tile(0.5 * (guess_r - guess_l), 2)          # half the chord (px along the line)
+    # the background samples (4..10 px outside along the normal) must lie inside the region too
+    far_bg = guess - 10 * inward * stretch
+    have = np.isfinite(guess) & (far_bg >= 0) & (far_bg <= nc - 1)
+    r, g, st, inw, gr = rows2[have], guess[have], stretch[have], inward[have], grad[have]
+    samples = _side_samples(a, r, g, inw, _SIDE_OFFSETS, st)
+    inner = samples[:, :len(_INNER)]                  # normal distance 3..15 px inside
+    outer = samples[:, len(_INNER):]                  # normal distance 4..16 px outside
+    plateau = inner[:, :7].mean(axis=1)
+    bgl = outer[:, :7].mean(axis=1)
+    contrast = plateau - bgl
     # The plateau 3..9 px inside (6 px on average) is not the level at the rim: a diffuser is
     # dimmer toward its rim, which put the half-level too high and every point ~0.02 px inside
     # the outline (simulation: 12 % centre-to-rim falloff).  Model: plateau - background
@@ -291,36 +332,26 @@ def _edge_pass(reg: _Region, q_local: np.ndarray | None, centre_local, blob_line
     # outside is likewise extrapolated to the edge with one slope per lamp relative to the
     # contrast (veiling glare is part of the lamp's light, so the stripes scale it too); at
     # 5 % glare it otherwise moves the points ~0.01 px outward.
+    # Lines whose long windows (for the slopes) stay inside the chord and the region:
+    far_out = g - 16 * inw * st
+    long_ok = (15 * st < room[have]) & (far_out >= 0) & (far_out <= nc - 1)
+    use = long_ok & (contrast > min_contrast_dn) & (gr > 0)
     t = np.arange(3, 16, dtype=float) - 9.0
-    ks, kbs = [], []
-    for _, _, ins, out, gr, long_ok, _, _ in sides:
-        contrast = ins[:, :7].mean(axis=1) - out[:, :7].mean(axis=1)
-        use = long_ok & (contrast > min_contrast_dn) & (gr > 0)
-        slope = (ins[use] - ins[use].mean(axis=1, keepdims=True)) @ t / (t @ t)   # DN per px inward
-        ks.append(slope / (contrast[use] * gr[use]))
-        slope_out = (out[use] - out[use].mean(axis=1, keepdims=True)) @ t / (t @ t)   # DN per px outward
-        kbs.append(slope_out / contrast[use])
-    ks, kbs = np.concatenate(ks), np.concatenate(kbs)
+    slope = (inner[use] - inner[use].mean(axis=1, keepdims=True)) @ t / (t @ t)   # DN per px inward
+    ks = slope / (contrast[use] * gr[use])
+    slope_out = (outer[use] - outer[use].mean(axis=1, keepdims=True)) @ t / (t @ t)   # DN per px outward
+    kbs = slope_out / contrast[use]
     k = float(np.clip(np.median(ks), -1.0, 1.0)) if len(ks) >= 10 else 0.0
     kb = float(np.clip(np.median(kbs), -0.05, 0.05)) if len(kbs) >= 10 else 0.0
-    pts = []
-    plateaus, bgs = [], []
-    for r, g, inner, outer, gr, _, inward, rising in sides:
-        plateau = inner[:, :7].mean(axis=1)
-        bgl = outer[:, :7].mean(axis=1)
-        contrast = plateau - bgl
-        rim = plateau - 6.0 * k * gr * contrast       # extrapolated to normal distance 0
-        bg0 = bgl - 7.0 * kb * contrast
-        x = _crossings(a, r, g, 0.5 * (rim + bg0), rising, half_window)
-        good = (contrast > min_contrast_dn) & np.isfinite(x)
-        pts.append(np.column_stack([x[good], r[good].astype(float)]))
-        plateaus.append(plateau[good])
-        bgs.append(bgl[good])
-    if len(np.concatenate(plateaus)):
-        stats.plateau_dn = float(np.median(np.concatenate(plateaus)))
-        stats.saturated_fraction = float(np.mean(np.concatenate(plateaus) >= saturation_dn))
-        stats.background_dn = float(np.median(np.concatenate(bgs)))
-    return np.concatenate(pts)
+    rim = plateau - 6.0 * k * gr * contrast       # extrapolated to normal distance 0
+    bg0 = bgl - 7.0 * kb * contrast
+    x = _crossings(a, r, g, 0.5 * (rim + bg0), inw > 0, half_window)
+    good = (contrast > min_contrast_dn) & np.isfinite(x)
+    if np.any(good):
+        stats.plateau_dn = float(np.median(plateau[good]))
+        stats.saturated_fraction = float(np.mean(plateau[good] >= saturation_dn))
+        stats.background_dn = float(np.median(bgl[good]))
+    return np.column_stack([x[good], r[good].astype(float)])
 
 
 # ---------------------------------------------------------------- public API
@@ -358,7 +389,8 @@ class RowProfile:
 
     ``profile[k]``: mean DN minus the local background over the lamp's pixels on readout
     line ``first_line + k`` (inside the fitted outline shrunk by a few pixels);
-    ``weights[k]``: how many pixels that mean has.  Lines are in readout (time) order.
+    ``weights[k]``: how many pixels that mean has.  Lines are in increasing line index (time order
+    unless the profile has ``readout_reversed``: CameraProfile.in_time_order).
     """
 
     profile: np.ndarray
@@ -485,14 +517,12 @@ def row_profile(gray: np.ndarray, fit: EllipseFit, *, readout_axis: str = "rows"
     if readout_axis == "rows":
         block = gray[lines[0]:lines[-1] + 1, a0:a1]
     else:
-        block = gray[a0:a1, lines[0]:lines[-1] + 1].T
-    block = block.astype(np.float64)
+        block = np.ascontiguousarray(gray[a0:a1, lines[0]:lines[-1] + 1].T)
     if gamma != 1.0:
-        block = 255.0 * (block / 255.0) ** gamma
-    cs = np.concatenate([np.zeros((len(lines), 1)), np.cumsum(block, axis=1)], axis=1)
-    k = np.arange(len(lines))
+        block = (255.0 * (np.arange(256) / 255.0) ** gamma)[block]      # linear light, as in _region
     n = np.maximum(c_hi - c_lo, 0)
-    sums = cs[k, np.clip(c_hi - a0, 0, a1 - a0)] - cs[k, np.clip(c_lo - a0, 0, a1 - a0)]
+    sums = _chord_sums(cv2.integral(block, sdepth=cv2.CV_64F), np.arange(len(lines)),
+                       np.clip(c_lo - a0, 0, a1 - a0), np.clip(c_hi - a0, 0, a1 - a0))
     bg = fit.background_dn if background_dn is None else background_dn
     prof = np.where(n > 0, sums / np.maximum(n, 1), 0.0) - (bg if np.isfinite(bg) else 0.0)
     return RowProfile(profile=np.where(n > 0, prof, 0.0), weights=n.astype(float),

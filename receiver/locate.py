@@ -385,15 +385,18 @@ def locate(image, db, camera: CameraProfile, *, solver: str = "default", focal_p
             rep.fit, rep.error = None, f"outline fit failed: {e}"
     t = stage("ellipse", t)
 
-    # decode_id
+    # decode_id (the first lamp decoded measures the frame's row time, a tight prior for the rest)
+    frame_row_time = None
     for k, rp in rows.items():
         rep = fix.lamps[k]
         try:
             rep.decode = decode_rows(camera.in_time_order(rp.profile), camera.row_time_s, camera.exposure_s,
-                                     weights=camera.in_time_order(rp.weights))
+                                     weights=camera.in_time_order(rp.weights), frame_row_time_s=frame_row_time)
         except ValueError as e:          # a profile the decoder cannot take (e.g. non-finite rows)
             rep.decode = DecodeResult(None, f"invalid_row_profile: {e}")
         rep.id = rep.decode.lamp_id
+        if frame_row_time is None and rep.decode.ok:
+            frame_row_time = rep.decode.row_time_s
     t = stage("decode_id", t)
 
     # lookup

@@ -184,6 +184,30 @@ def test_weights_exclude_bad_rows():
         decode_rows(bad, 11e-6, sc["exposure_s"], weights=cols)
 
 
+def test_narrow_searches_find_the_same_decode():
+    # Before the prior's +-20 % the decoder searches a few percent around the chip length at
+    # which the profile repeats itself, or around a row time another lamp of the frame
+    # decoded with: the same decode from a fraction of the hypotheses.  Where neither helps
+    # (a gap in the rows stops the period estimate; a hint 15 % off) the full range decodes.
+    rng = np.random.default_rng(15)
+    sc = scene(rng, 11e-6, height_m=1.5, tilt_deg=10, exposure_s=1 / 12000)
+    sc.update(prior=0.0)
+    y, cols, _ = render(rng, sc, lamp_id=99)
+    w = cols.astype(float)
+    gap = w.copy()
+    gap[50:53] = 0
+    rt, ex = sc["row_time_s"], sc["exposure_s"]
+    full = decode_rows(y, rt, ex, weights=gap)
+    near = decode_rows(y, rt, ex, weights=w)
+    hinted = decode_rows(y, rt, ex, weights=gap, frame_row_time_s=rt * 1.004)
+    wrong = decode_rows(y, rt, ex, weights=gap, frame_row_time_s=rt * 1.15)
+    for res in (full, near, hinted, wrong):
+        assert res.lamp_id == 99
+        assert res.chip_rows == pytest.approx(P.CHIP_S * (1 + sc["clock"]) / rt, rel=2e-4)
+    assert near.n_hypotheses < full.n_hypotheses / 4 and hinted.n_hypotheses < full.n_hypotheses / 4
+    assert wrong.n_hypotheses > full.n_hypotheses
+
+
 def test_noise_limit():
     # A lamp image 20 columns wide with weak stripes (per-row SNR = gain / row noise): at SNR
     # ~14 it decodes; at SNR ~2 it must be rejected, never misread (bench: the cliff is at
@@ -247,6 +271,7 @@ def test_reason_codes():
     (dict(row_time_tolerance=1.0), "tolerance"),
     (dict(weights=np.ones(5)), "shape"),
     (dict(weights=-np.ones(300)), ">= 0"),
+    (dict(frame_row_time_s=0.0), "frame_row_time_s"),
 ])
 def test_bad_input(kwargs, message):
     args = dict(profile=np.zeros(300), row_time_s=11e-6, exposure_s=1 / 12000)

@@ -13,7 +13,7 @@ from receiver.camera import default_profile
 from receiver.conic import conic_to_ellipse, ellipse_to_conic
 from receiver.decoder import decode_rows
 from receiver.detect import (EmptyImageError, ImageLoadError, ImageNotFoundError, TruncatedImageError,
-                             UnreadableImageError, detect_blobs, lamp_blobs, load_image)
+                             UnreadableImageError, detect_blobs, lamp_blobs, load_image, reduce_image)
 from receiver.measure import measure_lamps
 from receiver.ellipse import (FitError, fit_ellipse_direct, fit_lamp, normalise_conic, row_profile,
                               sampson_distance)
@@ -95,6 +95,19 @@ def test_both_lamps_detected_and_clutter_rejected(frames, name):
                 < 0.5 * max(c["size_px"])]
         assert near and not any(b.accepted for b in near)
         assert all(b.flags & {"not_elliptical", "elongated"} for b in near)
+
+
+def test_reduced_image_is_the_block_mean():
+    # Detection's reduced frame: factors of 2 by successive halvings, the rest in one step,
+    # each rounding to whole DN; at most two steps are within 1 DN of each block's exact mean
+    # (ragged edge pixels dropped).
+    gray = np.random.default_rng(3).integers(0, 256, (303, 410), dtype=np.uint8)
+    for scale in (2, 3, 4, 6):
+        small = reduce_image(gray, scale)
+        h, w = 303 // scale, 410 // scale
+        exact = gray[:h * scale, :w * scale].reshape(h, scale, w, scale).mean(axis=(1, 3))
+        assert small.shape == (h, w) and small.dtype == np.uint8
+        assert np.abs(small - exact).max() <= 1.0
 
 
 def test_partial_lamp_is_flagged(tmp_path):
