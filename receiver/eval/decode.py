@@ -36,7 +36,7 @@ NAME = "decode"
 HEIGHTS_M = np.arange(1.0, 2.51, 0.25)
 ANGLES_DEG = np.arange(-40, 41, 10)
 TILT_HEIGHT_M = 1.75
-IMAGES_PER_POINT = 200             # the paper used 500; the Wilson interval shows what 200 leave open
+IMAGES_PER_POINT = 500             # as the paper did; the Wilson interval shows what they leave open
 CHECK_FULL_FRAMES = 20
 CROP_MARGIN_PX = 48
 
