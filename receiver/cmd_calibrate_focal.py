@@ -47,7 +47,7 @@ def run(args) -> int:
     from .lampdb import LampDB, LampDBError
     from .locate import (STATUS_EMPTY, STATUS_IMAGE_NOT_FOUND, STATUS_SIZE_MISMATCH, STATUS_TRUNCATED,
                          STATUS_UNREADABLE, locate)
-    from .pose import CameraModel, LampObservation
+    from .pose import CameraModel
 
     if args.gamma is not None and not (math.isfinite(args.gamma) and args.gamma > 0):
         _err(f"--gamma must be positive, got {args.gamma}")
@@ -81,8 +81,7 @@ def run(args) -> int:
                 continue
             single = f"{fix.focal_px:.1f} px" if fix.focal_px else "none"
             print(f"{img}: lamps {', '.join(str(r.id) for r in used)}; this photo alone: f {single} ({fix.status})")
-            frames.append([LampObservation(r.id, r.fit.conic, r.lamp.position_m, r.lamp.radius_m,
-                                           r.fit.edge_points_px) for r in used])
+            frames.append([r.observation() for r in used])
     try:
         cal = calibrate_focal(frames, CameraModel.from_profile(profile))
     except CalibrationError as e:

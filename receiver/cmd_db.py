@@ -24,7 +24,9 @@ EXIT_DB = 8
 EPILOG = f"""\
 CSV columns (header row required, any order): {",".join(lampdb.CSV_REQUIRED)}, in metres
 (world frame, right-handed, z up; radius of the lamp disc), and optionally
-{",".join(lampdb.CSV_OPTIONAL)}.
+{",".join(lampdb.CSV_OPTIONAL)} (survey_sigma_m: 1-sigma per axis of the position, m;
+tilt_sigma_deg: 1-sigma per component of the fixture's tilt from level; empty: the receiver's
+defaults, 3 mm and 0.5 deg).
 Import is all or nothing: every bad row is reported with its line number and the
 database is left unchanged.  A lamp ID that is already in the database, or a position
 within {lampdb.POSITION_TOLERANCE_M * 100:g} cm of another lamp, is refused unless --force, which replaces those lamps.
@@ -136,11 +138,13 @@ def _list(args) -> int:
     if not lamps:
         print(f"no lamps in {args.db}")
         return EXIT_OK
-    print(f"{'id':>3}  {'x/m':>8} {'y/m':>8} {'z/m':>8}  {'radius/m':>8}  "
+    print(f"{'id':>3}  {'x/m':>8} {'y/m':>8} {'z/m':>8}  {'radius/m':>8}  {'survey/mm':>9} {'tilt/deg':>8}  "
           f"{'provisioned_at':<20}  {'fw':<8}  label")
     for lamp in lamps:
         x, y, z = lamp.position_m
-        print(f"{lamp.id:>3}  {x:8.3f} {y:8.3f} {z:8.3f}  {lamp.radius_m:8.4f}  "
+        survey = "-" if lamp.survey_sigma_m is None else f"{lamp.survey_sigma_m * 1e3:.2f}"
+        tilt = "-" if lamp.tilt_sigma_deg is None else f"{lamp.tilt_sigma_deg:.3f}"
+        print(f"{lamp.id:>3}  {x:8.3f} {y:8.3f} {z:8.3f}  {lamp.radius_m:8.4f}  {survey:>9} {tilt:>8}  "
               f"{lamp.provisioned_at or '-':<20}  {lamp.firmware_version or '-':<8}  {lamp.label}")
     print(f"{len(lamps)} lamp(s) in {args.db}")
     return EXIT_OK

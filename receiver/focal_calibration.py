@@ -136,7 +136,8 @@ def calibrate_focal(frames: list[list[LampObservation]], camera: CameraModel,
     if f0 is None:
         raise CalibrationError("no photo determines f on its own and there is no focal prior to start from")
 
-    ids = sorted({l.lamp_id for lamps, _ in kept for l in lamps}, key=str)
+    by_id = {l.lamp_id: l for lamps, _ in kept for l in lamps}
+    ids = sorted(by_id, key=str)
     slot = {i: j for j, i in enumerate(ids)}
     models, slots, sigmas, closed = [], [], [], []
     for lamps, res in kept:
@@ -155,8 +156,9 @@ def calibrate_focal(frames: list[list[LampObservation]], camera: CameraModel,
     free = np.ones(model.n_params, bool)
     prior_mean = np.zeros(model.n_params)
     prior_sigma = np.full(model.n_params, np.inf)
-    lamp_sigma = np.r_[[installation.position_sigma_m] * 3, [installation.tilt_sigma_rad] * 2]
-    for j in range(len(ids)):
+    for j, lamp_id in enumerate(ids):
+        survey, tilt = installation.for_lamp(by_id[lamp_id])
+        lamp_sigma = np.r_[[survey] * 3, [tilt] * 2]
         prior_sigma[model.lamp_block(j)] = lamp_sigma
         free[model.lamp_block(j)] = lamp_sigma > 0
     profile = FocalProfile(model, _Start(model, closed), free, 1.0, prior_mean, prior_sigma, i_f=0,

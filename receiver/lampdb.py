@@ -2,7 +2,13 @@
 
 One SQLite file, one schema, written by ``tools/provision.py`` and ``vlp db import``
 and read by the receiver.  Positions are in metres in the world frame (right-handed,
-z up); every lamp is a disc of ``radius_m`` metres facing down.
+z up); every lamp is a disc of ``radius_m`` metres facing down.  Optionally, per lamp, how
+well that is known: ``survey_sigma_m`` (1 sigma per axis of the position) and
+``tilt_sigma_deg`` (1 sigma per component of the face's tilt from level, degrees as a
+surveyor writes it; the receiver converts); None means the
+receiver's default (receiver.pose.InstallationPrior: a tape-measure survey, fixtures within
+about a degree).  A spirit level or laser survey that did better should say so: with two
+lamps the focal length, and so the height, is only as good as the lamps' tilt is known.
 
     with LampDB("lamps.db") as db:
         lamp = db.get(17)              # UnknownLampError (a KeyError) if not there
@@ -21,7 +27,8 @@ Every write is one ``BEGIN IMMEDIATE`` transaction, so several provisioning stat
 can share a file: WAL journalling lets readers run during a write, and the busy
 timeout makes a second writer wait instead of failing.  The schema version is
 ``PRAGMA user_version``; a file from a newer vlp is refused with ``SchemaError``
-rather than misread.
+rather than misread, and a version 1 file (no uncertainty columns) is upgraded in place
+on opening.
 """
 from __future__ import annotations
 
@@ -38,7 +45,7 @@ from typing import Iterable, Iterator, TextIO
 
 import numpy as np
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 ID_MIN, ID_MAX = 0, 255
 POSITION_TOLERANCE_M = 0.01
 # Long enough for another station to finish a provisioning run (a few seconds of
@@ -46,7 +53,7 @@ POSITION_TOLERANCE_M = 0.01
 BUSY_TIMEOUT_S = 30.0
 
 CSV_REQUIRED = ("id", "x", "y", "z", "radius")
-CSV_OPTIONAL = ("label", "provisioned_at", "firmware_version")
+CSV_OPTIONAL = ("label", "provisioned_at", "firmware_version", "survey_sigma_m", "tilt_sigma_deg")
 CSV_COLUMNS = CSV_REQUIRED + CSV_OPTIONAL
 
 _SCHEMA = f"""
@@ -58,9 +65,16 @@ CREATE TABLE lamps (
     radius_m         REAL NOT NULL CHECK (radius_m > 0),
     label            TEXT NOT NULL DEFAULT '',
     provisioned_at   TEXT,           -- UTC ISO 8601; NULL if never provisioned by tools/provision.py
-    firmware_version TEXT            -- as the lamp reported it, e.g. 1.0.0
+    firmware_version TEXT,           -- as the lamp reported it, e.g. 1.0.0
+    {{uncertainty}}
 );
 """
+# Added in version 2; NULL: the receiver's default installation prior.
+_UNCERTAINTY_COLUMNS = (
+    "survey_sigma_m REAL CHECK (survey_sigma_m IS NULL OR survey_sigma_m >= 0)",   # per axis, m
+    "tilt_sigma_deg REAL CHECK (tilt_sigma_deg IS NULL OR tilt_sigma_deg >= 0)",   # per component
+)
+_SCHEMA = _SCHEMA.replace("{uncertainty}", ",\n    ".join(_UNCERTAINTY_COLUMNS))
 
 
 class LampDBError(Exception):
@@ -140,6 +154,8 @@ class Lamp:
     label: str = ""
     provisioned_at: str | None = None
     firmware_version: str | None = None
+    survey_sigma_m: float | None = None      # 1 sigma per axis of position_m; None: default
+    tilt_sigma_deg: float | None = None      # 1 sigma per tilt component, degrees; None: default
 
     def __post_init__(self):
         pos = np.array(self.position_m, dtype=float).reshape(-1)
@@ -151,6 +167,10 @@ class Lamp:
         # Labels are one line of text; outer whitespace is never meaningful (and a CSV
         # reader strips it), so it is dropped here and the CSV round trip is exact.
         object.__setattr__(self, "label", (self.label or "").strip())
+        for name in ("survey_sigma_m", "tilt_sigma_deg"):
+            v = getattr(self, name)
+            if v is not None and not isinstance(v, bool) and isinstance(v, (int, float, np.integer, np.floating)):
+                object.__setattr__(self, name, float(v))
         validate(self)
 
     def __eq__(self, other) -> bool:
@@ -159,12 +179,14 @@ class Lamp:
         return (self.id == other.id and np.array_equal(self.position_m, other.position_m)
                 and self.radius_m == other.radius_m and self.label == other.label
                 and self.provisioned_at == other.provisioned_at
-                and self.firmware_version == other.firmware_version)
+                and self.firmware_version == other.firmware_version
+                and self.survey_sigma_m == other.survey_sigma_m and self.tilt_sigma_deg == other.tilt_sigma_deg)
 
     def __repr__(self) -> str:
         return (f"Lamp(id={self.id}, position_m={self.position_m.tolist()}, radius_m={self.radius_m}, "
                 f"label={self.label!r}, provisioned_at={self.provisioned_at!r}, "
-                f"firmware_version={self.firmware_version!r})")
+                f"firmware_version={self.firmware_version!r}, survey_sigma_m={self.survey_sigma_m!r}, "
+                f"tilt_sigma_deg={self.tilt_sigma_deg!r})")
 
 
 def validate(lamp: Lamp) -> None:
@@ -179,6 +201,10 @@ def validate(lamp: Lamp) -> None:
         raise ValueError(f"radius must be a positive number of metres, got {lamp.radius_m!r}")
     if not isinstance(lamp.label, str) or any(ord(c) < 0x20 or ord(c) == 0x7F for c in lamp.label):
         raise ValueError(f"label must be one line of text without control characters, got {lamp.label!r}")
+    for name, unit in (("survey_sigma_m", "metres"), ("tilt_sigma_deg", "degrees")):
+        v = getattr(lamp, name)
+        if v is not None and not (isinstance(v, float) and math.isfinite(v) and v >= 0):
+            raise ValueError(f"{name} must be empty or a non-negative number of {unit}, got {v!r}")
     if lamp.provisioned_at is not None:
         try:
             when = datetime.fromisoformat(lamp.provisioned_at)
@@ -200,12 +226,13 @@ def find_conflicts(lamp: Lamp, others: Iterable[Lamp]) -> list[Conflict]:
     return out
 
 
-_COLUMNS = "id, x, y, z, radius_m, label, provisioned_at, firmware_version"
+_COLUMNS = "id, x, y, z, radius_m, label, provisioned_at, firmware_version, survey_sigma_m, tilt_sigma_deg"
 
 
 def _row_to_lamp(row) -> Lamp:
     return Lamp(id=row[0], position_m=(row[1], row[2], row[3]), radius_m=row[4],
-                label=row[5], provisioned_at=row[6], firmware_version=row[7])
+                label=row[5], provisioned_at=row[6], firmware_version=row[7], survey_sigma_m=row[8],
+                tilt_sigma_deg=row[9])
 
 
 class LampDB:
@@ -255,6 +282,13 @@ class LampDB:
                     c.execute(_SCHEMA)   # not executescript: it would COMMIT
                     c.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
                     version = SCHEMA_VERSION
+        if version == 1:
+            with self._write() as c:
+                if c.execute("PRAGMA user_version").fetchone()[0] == 1:   # not upgraded meanwhile
+                    for column in _UNCERTAINTY_COLUMNS:
+                        c.execute(f"ALTER TABLE lamps ADD COLUMN {column}")
+                    c.execute("PRAGMA user_version = 2")
+            version = 2
         if version > SCHEMA_VERSION:
             raise SchemaError(
                 f"{self.path} has lamp database schema version {version}, but this vlp only "
@@ -357,9 +391,9 @@ class LampDB:
     def _insert(self, lamp: Lamp) -> None:
         x, y, z = (float(v) for v in lamp.position_m)
         self._conn.execute(
-            f"INSERT INTO lamps ({_COLUMNS}) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+            f"INSERT INTO lamps ({_COLUMNS}) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
             (int(lamp.id), x, y, z, lamp.radius_m, lamp.label, lamp.provisioned_at,
-             lamp.firmware_version))
+             lamp.firmware_version, lamp.survey_sigma_m, lamp.tilt_sigma_deg))
 
     def remove(self, lamp_id: int) -> Lamp:
         """Delete one lamp and return it; UnknownLampError if it isn't there."""
@@ -426,7 +460,9 @@ def write_csv(lamps: Iterable[Lamp], out: TextIO) -> None:
     for lamp in lamps:
         # repr() of a float is the shortest text that reads back to the same float.
         w.writerow([lamp.id, *(repr(float(v)) for v in lamp.position_m), repr(lamp.radius_m),
-                    lamp.label, lamp.provisioned_at or "", lamp.firmware_version or ""])
+                    lamp.label, lamp.provisioned_at or "", lamp.firmware_version or "",
+                    "" if lamp.survey_sigma_m is None else repr(lamp.survey_sigma_m),
+                    "" if lamp.tilt_sigma_deg is None else repr(lamp.tilt_sigma_deg)])
 
 
 def read_source(source) -> tuple[str, str]:
@@ -453,6 +489,10 @@ def _number(text: str, what: str) -> float:
     if not math.isfinite(v):
         raise ValueError(f"{what} {text!r} is not a finite number")
     return v
+
+
+def _optional_number(text: str | None, what: str) -> float | None:
+    return None if not text else _number(text, what)
 
 
 def parse_csv(text: str, name: str = "<csv>") -> list[tuple[int, Lamp]]:
@@ -499,7 +539,9 @@ def parse_csv(text: str, name: str = "<csv>") -> list[tuple[int, Lamp]]:
                         radius_m=_number(f["radius"], "radius"),
                         label=f.get("label", ""),
                         provisioned_at=f.get("provisioned_at") or None,
-                        firmware_version=f.get("firmware_version") or None)
+                        firmware_version=f.get("firmware_version") or None,
+                        survey_sigma_m=_optional_number(f.get("survey_sigma_m"), "survey_sigma_m"),
+                        tilt_sigma_deg=_optional_number(f.get("tilt_sigma_deg"), "tilt_sigma_deg"))
         except ValueError as e:
             errors.append((line, str(e)))
             continue

@@ -113,6 +113,14 @@ class LampReport:
     def partial(self) -> bool:
         return self.blob.partial
 
+    def observation(self) -> LampObservation:
+        """What the pose solver takes of a fitted, identified, known lamp (with the database's
+        survey and tilt uncertainty of that lamp, where it has them)."""
+        tilt = self.lamp.tilt_sigma_deg
+        return LampObservation(self.id, self.fit.conic, self.lamp.position_m, self.lamp.radius_m,
+                               self.fit.edge_points_px, survey_sigma_m=self.lamp.survey_sigma_m,
+                               tilt_sigma_rad=None if tilt is None else math.radians(tilt))
+
     def image_ellipse(self):
         """(centre (2,), semi-axes (2,), angle rad) of the outline as seen in the raw image
         (the fit's distorted conic), else the blob's moment ellipse."""
@@ -426,8 +434,7 @@ def locate(image, db, camera: CameraProfile, *, solver: str = "default", focal_p
             rep.note = "not_chosen_by_paper_solver"
     for rep in chosen:
         rep.used = True
-    obs = [LampObservation(r.id, r.fit.conic, r.lamp.position_m, r.lamp.radius_m, r.fit.edge_points_px)
-           for r in chosen]
+    obs = [r.observation() for r in chosen]
     try:
         result = solve_pose(obs, model, solver=solver, **(solver_options or {}))
     except (ValueError, np.linalg.LinAlgError) as e:     # degenerate geometry the solver did not foresee

@@ -69,6 +69,8 @@ class LampObservation:
     center_world_m: np.ndarray                # (3,) lamp centre, world frame, m
     radius_m: float                           # lamp radius, m
     edge_points_px: np.ndarray | None = None  # (N, 2) undistorted edge points, pixels
+    survey_sigma_m: float | None = None       # this lamp's InstallationPrior.position_sigma_m, if known
+    tilt_sigma_rad: float | None = None       # this lamp's InstallationPrior.tilt_sigma_rad, if known
 
 
 @dataclass(frozen=True)
@@ -85,6 +87,12 @@ class InstallationPrior:
     @property
     def is_exact(self) -> bool:
         return self.position_sigma_m <= 0.0 and self.tilt_sigma_rad <= 0.0
+
+    def for_lamp(self, lamp: "LampObservation") -> tuple[float, float]:
+        """(position sigma m, tilt sigma rad) of one lamp: its own (from the lamp database)
+        where known, this prior's otherwise."""
+        return (self.position_sigma_m if lamp.survey_sigma_m is None else float(lamp.survey_sigma_m),
+                self.tilt_sigma_rad if lamp.tilt_sigma_rad is None else float(lamp.tilt_sigma_rad))
 
 
 @dataclass(frozen=True)

@@ -12,10 +12,11 @@ Steps (frames: docs/conventions.md):
    the database centres and world -z (weighted Kabsch), giving R_world_from_camera and position_m.
 3. Database check: every solved lamp-pair distance against the database (a wrong ID or a moved
    lamp changes it) -> "lamp_distance_mismatch". The tolerance is the modelled uncertainty of the
-   difference: survey error of both lamps (sqrt(2) sigma_position along the pair), the closed
-   form's distance change with f times the f uncertainty that the lamps' tilt prior leaves
-   (sqrt(2) sigma_tilt / slope of the normal angle in log f), and a small image-measurement term
-   (``distance_sigma_rel``); the test is two-sided normal at ``false_alarm``.
+   difference: survey error of both lamps, the closed form's distance change with f times the f
+   uncertainty that the lamps' tilt priors leave (their root-sum-square over the slope of the
+   normal angle in log f), and a small image-measurement term (``distance_sigma_rel``); the
+   test is two-sided normal at ``false_alarm``. Each lamp's survey and tilt sigmas are its own
+   where the lamp database has them (InstallationPrior.for_lamp).
 4. Joint MAP least squares over (position, rotation, log f) and, per lamp, its installation
    offsets (centre 3, tilt 2; Gaussian priors from ``installation``, receiver.pose.InstallationPrior)
    on the Sampson distances of the edge points of all lamps to their projected circles (points
@@ -367,6 +368,12 @@ def _pair_distances(centres):
     return np.array([np.sqrt(np.sum((centres[i] - centres[j]) ** 2)) for i in range(n) for j in range(i + 1, n)])
 
 
+def _pair_sums(values):
+    """values[i] + values[j] for all lamp pairs i < j, in the order of _pair_distances."""
+    n = len(values)
+    return np.array([values[i] + values[j] for i in range(n) for j in range(i + 1, n)])
+
+
 def _max_distance_error(centres_c, centres_w) -> float:
     return float(np.max(np.abs(_pair_distances(centres_c) - _pair_distances(centres_w))))
 
@@ -392,17 +399,19 @@ class _Checks:
     def _distance_test(self, closed: ClosedForm, f: float, pairing: int):
         dw = _pair_distances(closed.centres_w)
         dc = _pair_distances(closed.lamps_at(f, pairing)[1])
-        var = 2.0 * self.inst.position_sigma_m ** 2 + (self.sigma_rel * dw) ** 2
-        if not self.focal_known and self.inst.tilt_sigma_rad > 0:
+        sigma = np.array([self.inst.for_lamp(l) for l in closed.lamps])        # (m, 2): survey, tilt
+        var = _pair_sums(sigma[:, 0] ** 2) + (self.sigma_rel * dw) ** 2
+        tilt_sigma = np.sqrt(np.sum(sigma[list(closed.pair), 1] ** 2))       # of the pair's difference
+        if not self.focal_known and tilt_sigma > 0:
             # f comes from the angle between the pair's normals: near its minimum the squared
-            # angle is a^2 + k^2 (log f - x*)^2, so lamp tilts of sigma_t each move log f by
-            # sqrt(2) sigma_t / k, and the closed-form distances move with it.
+            # angle is a^2 + k^2 (log f - x*)^2, so the lamps' tilts move log f by
+            # sqrt(sigma_ta^2 + sigma_tb^2) / k, and the closed-form distances move with it.
             h = 1e-3
             f_lo, f_hi = f * np.exp(-h), f * np.exp(h)
             closed.prepare([f_lo, f_hi])
             y = np.array([closed.angles(f_lo)[pairing], closed.angles(f)[pairing], closed.angles(f_hi)[pairing]]) ** 2
             k = np.sqrt(max(0.5 * (y[0] - 2.0 * y[1] + y[2]) / h ** 2, 1e-12))
-            sigma_logf = np.sqrt(2.0) * self.inst.tilt_sigma_rad / k
+            sigma_logf = tilt_sigma / k
             d_lo = _pair_distances(closed.lamps_at(f_lo, pairing)[1])
             d_hi = _pair_distances(closed.lamps_at(f_hi, pairing)[1])
             var = var + ((d_hi - d_lo) / (2.0 * h) * sigma_logf) ** 2
@@ -445,12 +454,12 @@ def _refine(result: PoseResult, closed: ClosedForm, max_points, n_conic_points,
     data = [lamp_data_points(l, max_points, n_conic_points) for l in lamps]
     points = [p for p, _ in data]
     sources = [s for _, s in data]
-    m = len(lamps)
     conic_only = all(s == "conic" for s in sources)
     # Conic-sampled points stand for the whole perimeter (one point per pixel) in the covariance.
     weight = sum(len(p) for p in points) / sum(ellipse_perimeter_px(l.conic_px) for l in lamps) if conic_only else 1.0
     known = camera.focal_px is not None
-    nuisance = not installation.is_exact
+    lamp_sigmas = np.array([installation.for_lamp(l) for l in lamps])          # (m, 2)
+    nuisance = bool(np.any(lamp_sigmas > 0))
     model = EllipseSummaryModel([l.center_world_m for l in lamps], [l.radius_m for l in lamps], points,
                                 [l.conic_px for l in lamps], camera.cx, camera.cy, camera.fy_over_fx,
                                 result.R_world_from_camera, nuisance=nuisance)
@@ -464,9 +473,9 @@ def _refine(result: PoseResult, closed: ClosedForm, max_points, n_conic_points,
     free[:6] = True
     free[6] = not known
     if nuisance:
-        lamp_sigma = np.r_[[installation.position_sigma_m] * 3, [installation.tilt_sigma_rad] * 2]
-        prior_sigma[N_POSE:] = np.tile(lamp_sigma, m)
-        free[N_POSE:] = np.tile(lamp_sigma > 0, m)
+        lamp_sigma = np.repeat(lamp_sigmas, [3, 2], axis=1).ravel()          # (dc 3, t 2) per lamp
+        prior_sigma[N_POSE:] = lamp_sigma
+        free[N_POSE:] = lamp_sigma > 0
     focal_source = FOCAL_KNOWN if known else FOCAL_ESTIMATED
     free_idx = np.flatnonzero(free)
     start = _ClosedFormStart(model, closed)

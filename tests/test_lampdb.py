@@ -40,15 +40,42 @@ def test_new_file_gets_schema_version_and_wal(tmp_path):
         assert c.execute("PRAGMA user_version").fetchone()[0] == lampdb.SCHEMA_VERSION
         assert c.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
         cols = [r[1] for r in c.execute("PRAGMA table_info(lamps)")]
-    assert cols == ["id", "x", "y", "z", "radius_m", "label", "provisioned_at", "firmware_version"]
+    assert cols == ["id", "x", "y", "z", "radius_m", "label", "provisioned_at", "firmware_version",
+                    "survey_sigma_m", "tilt_sigma_deg"]
+
+
+def test_version_1_file_is_upgraded_in_place_keeping_its_lamps(tmp_path):
+    path = tmp_path / "v1.db"
+    with sqlite3.connect(path) as c:          # a file written by the first release
+        c.execute("""CREATE TABLE lamps (id INTEGER PRIMARY KEY CHECK (id BETWEEN 0 AND 255),
+                     x REAL NOT NULL, y REAL NOT NULL, z REAL NOT NULL,
+                     radius_m REAL NOT NULL CHECK (radius_m > 0), label TEXT NOT NULL DEFAULT '',
+                     provisioned_at TEXT, firmware_version TEXT)""")
+        c.execute("INSERT INTO lamps VALUES (17, 0, 0, 2.5, 0.0875, 'hall', NULL, '1.0.0')")
+        c.execute("PRAGMA user_version = 1")
+    with LampDB(path) as db:
+        lamp = db.get(17)
+        assert lamp.firmware_version == "1.0.0" and lamp.survey_sigma_m is None and lamp.tilt_sigma_deg is None
+        db.add(Lamp(42, [0.6, 0, 2.5], 0.0875, survey_sigma_m=0.001, tilt_sigma_deg=0.1))
+    with sqlite3.connect(path) as c:
+        assert c.execute("PRAGMA user_version").fetchone()[0] == lampdb.SCHEMA_VERSION
+    with LampDB(path) as db:
+        assert db.get(42).survey_sigma_m == 0.001 and db.get(42).tilt_sigma_deg == 0.1
+
+
+def test_installation_uncertainty_is_validated():
+    with pytest.raises(ValueError, match="survey_sigma_m must be empty or a non-negative number of metres"):
+        Lamp(1, [0, 0, 3], 0.1, survey_sigma_m=-0.001)
+    with pytest.raises(ValueError, match="tilt_sigma_deg must be empty or a non-negative number of degrees"):
+        Lamp(1, [0, 0, 3], 0.1, tilt_sigma_deg=float("nan"))
 
 
 def test_newer_schema_is_refused_with_clear_message(tmp_path):
     path = tmp_path / "lamps.db"
     LampDB(path).close()
     with sqlite3.connect(path) as c:
-        c.execute("PRAGMA user_version = 2")
-    with pytest.raises(SchemaError, match="schema version 2.*only knows version 1.*upgrade vlp"):
+        c.execute("PRAGMA user_version = 3")
+    with pytest.raises(SchemaError, match="schema version 3.*only knows version 2.*upgrade vlp"):
         LampDB(path)
 
 
@@ -208,7 +235,9 @@ lamp_lists = st.lists(
               id=st.integers(0, 255),
               position_m=st.lists(st.floats(-100, 100, allow_nan=False), min_size=3, max_size=3),
               radius_m=st.floats(1e-4, 10, exclude_min=True),
-              label=st.text(st.characters(blacklist_categories=("Cc", "Cs")), max_size=20)),
+              label=st.text(st.characters(blacklist_categories=("Cc", "Cs")), max_size=20),
+              survey_sigma_m=st.none() | st.floats(0, 0.1),
+              tilt_sigma_deg=st.none() | st.floats(0, 5)),
     max_size=12, unique_by=lambda l: l.id)
 
 
@@ -320,7 +349,7 @@ def test_vlp_db_import_list_export(capsys, tmp_path):
     assert "  1     0.000    0.000    2.500" in out.splitlines()[1]
     code, out, _ = vlp(capsys, "db", "export", "--db", dbp)
     assert code == 0 and out.splitlines()[0] == ",".join(lampdb.CSV_COLUMNS)
-    assert out.splitlines()[1] == "1,0.0,0.0,2.5,0.0875,hall,,"
+    assert out.splitlines()[1] == "1,0.0,0.0,2.5,0.0875,hall,,,,"
     code, _, err = vlp(capsys, "db", "export", str(tmp_path / "o.csv"), "--db", dbp)
     assert code == 0
     code, out, _ = vlp(capsys, "db", "import", str(tmp_path / "o.csv"), "--db", str(tmp_path / "copy.db"))
@@ -353,3 +382,19 @@ def test_vlp_db_errors_have_meaningful_exit_codes(capsys, tmp_path):
     old.write_text("precious")
     code, _, _ = vlp(capsys, "db", "export", str(old), "--db", dbp)
     assert code == 8 and old.read_text() == "precious"   # a failed export keeps the old file
+
+
+def test_csv_with_installation_uncertainty(db, tmp_path, capsys):
+    csv_path = write(tmp_path / "surveyed.csv", """
+        id,x,y,z,radius,survey_sigma_m,tilt_sigma_deg
+        3,1.0,2.0,2.8,0.0875,0.0005,0.05
+        4,2.0,2.0,2.8,0.0875,,
+    """)
+    db.import_csv(csv_path)
+    assert (db.get(3).survey_sigma_m, db.get(3).tilt_sigma_deg) == (0.0005, 0.05)
+    assert (db.get(4).survey_sigma_m, db.get(4).tilt_sigma_deg) == (None, None)
+    bad = write(tmp_path / "bad.csv", "id,x,y,z,radius,tilt_sigma_deg\n5,0,0,3,0.1,-1\n")
+    with pytest.raises(CSVError, match=r"bad.csv:2: tilt_sigma_deg must be empty or a non-negative"):
+        db.import_csv(bad)
+    code, out, _ = vlp(capsys, "db", "list", "--db", str(db.path))
+    assert code == 0 and "0.50    0.050" in out

@@ -249,6 +249,20 @@ def test_moved_lamp_in_database_is_an_error_not_a_fix(good_frame, tmp_path, solv
     assert out["lamp_distance_error_m"] > 0.1
 
 
+def test_surveyed_lamps_in_the_database_narrow_the_focal_sigma(good_frame, db_path, tmp_path):
+    """The simulated lamps hang level at their database positions; a database that says so
+    (survey 0.5 mm, tilt 0.02 deg) must reach the solver and tighten f, still covering the truth."""
+    path, truth = good_frame
+    surveyed = tmp_path / "surveyed.db"
+    with LampDB(surveyed) as db:
+        for lamp_id, pos in [(17, (0.0, 0.0, 2.5)), (42, (0.6, 0.0, 2.5))]:
+            db.add(Lamp(lamp_id, pos, 0.0875, survey_sigma_m=0.0005, tilt_sigma_deg=0.02))
+    default, tight = locate(path, db_path, PROFILE), locate(path, str(surveyed), PROFILE)
+    assert default.ok and tight.ok
+    assert tight.sigma_focal_px < 0.3 * default.sigma_focal_px
+    assert abs(tight.focal_px - truth["focal_px"]) < 4 * tight.sigma_focal_px
+
+
 def test_swapped_ids_among_three_lamps_are_an_error(tmp_path):
     # (With exactly two equal lamps a swap is a 180 deg turn of the room: undetectable.)
     lamps = [SimLamp(17, (0.0, 0.0, 2.5)), SimLamp(42, (0.6, 0.0, 2.5)), SimLamp(77, (0.0, 0.45, 2.5))]

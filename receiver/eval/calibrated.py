@@ -47,13 +47,11 @@ def calibration_jobs(scene: C.Scene, focal_px: float, seed: int, n: int) -> list
 def observe(args) -> list:
     """Worker: render one calibration photo and return its identified lamps (LampObservation)."""
     from ..locate import locate
-    from ..pose import LampObservation
     scene, job = args
     jpeg, _ = C.render_jpeg(scene, job)
     gray = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_GRAYSCALE)
     fix = locate(gray, C.MemoryDB(scene.installation.db_lamps), scene.realism.receiver_profile())
-    return [LampObservation(r.id, r.fit.conic, r.lamp.position_m, r.lamp.radius_m, r.fit.edge_points_px)
-            for r in fix.lamps if r.used]
+    return [r.observation() for r in fix.lamps if r.used]
 
 
 def run(out: Path, *, quick: bool = False, workers: int = 2, seed: int = 0) -> dict:

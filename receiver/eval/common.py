@@ -262,7 +262,7 @@ def _decode_record(fix, truth) -> list[dict]:
 def run_frame(args) -> dict:
     """Worker: render one frame, locate it with every variant of the scene.  A plain dict."""
     from ..locate import locate
-    from ..pose import CameraModel, LampObservation, solve_pose
+    from ..pose import CameraModel, solve_pose
     scene, job = args
     jpeg, truth = render_jpeg(scene, job)
     gray = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_GRAYSCALE)
@@ -295,8 +295,7 @@ def run_frame(args) -> dict:
         used = [r for r in fixes[PAPER].lamps if r.used]
         t0 = time.perf_counter()
         if len(used) == 2:
-            obs = [LampObservation(r.id, r.fit.conic, r.lamp.position_m, r.lamp.radius_m, r.fit.edge_points_px)
-                   for r in used]
+            obs = [r.observation() for r in used]
             res = solve_pose(obs, CameraModel.from_profile(profile), solver="default")
             ok = res.status == "ok"
             rec["variants"]["ours-2"] = {

@@ -70,12 +70,11 @@ def time_pipeline(scene: C.Scene, frames: list[dict], runs: int, progress: bool 
 def time_solvers(scene: C.Scene, frames: list[dict], runs: int) -> dict:
     """The solvers alone on fixed observations (the fits of the first frame), ms per call."""
     from ..locate import locate
-    from ..pose import CameraModel, LampObservation, solve_pose
+    from ..pose import CameraModel, solve_pose
     gray = cv2.imdecode(np.frombuffer(frames[0]["jpeg"], np.uint8), cv2.IMREAD_GRAYSCALE)
     profile = scene.realism.receiver_profile()
     fix = locate(gray, C.MemoryDB(scene.installation.db_lamps), profile)
-    obs = [LampObservation(r.id, r.fit.conic, r.lamp.position_m, r.lamp.radius_m, r.fit.edge_points_px)
-           for r in fix.lamps if r.lamp is not None and r.fit is not None and not r.partial]
+    obs = [r.observation() for r in fix.lamps if r.lamp is not None and r.fit is not None and not r.partial]
     cam = CameraModel.from_profile(profile)
     out = {}
     for name, solver in ((C.PAPER, "paper"), (C.OURS, "default")):
