@@ -20,9 +20,13 @@ Steps (frames: docs/conventions.md):
 4. Joint MAP least squares over (position, rotation, log f) and, per lamp, its installation
    offsets (centre 3, tilt 2; Gaussian priors from ``installation``, receiver.pose.InstallationPrior)
    on the Sampson distances of the edge points of all lamps to their projected circles (points
-   sampled on the input conic when no edge points are given); with f estimated, a short
-   parabolic search on the profile cost over log f first (f, height and the lamp tilts form a
-   long curved valley that Gauss-Newton steps cannot follow). The edge noise sigma comes from
+   sampled on the input conic when no edge points are given), each lamp's points summarised by
+   their best-fit ellipse and its information matrix (pose_refine.EllipseSummaryModel: the same
+   minimum and covariance to second order, at a cost independent of the number of points). With
+   f estimated, f is found on the profile cost (pose_refine.FocalProfile: fixed-f fits started
+   along the closed form's curve, Newton then secant steps in log f), because f, height and the
+   lamp tilts form a long curved valley that Gauss-Newton steps on all parameters follow only
+   slowly. The edge noise sigma comes from
    each lamp's points against its own ellipse (independent of the pose); the covariance is
    (J^T J)^-1 of the whitened system, marginalised over the installation offsets. When the data do
    not fix f (near fronto-parallel: the image is then a scaled copy of the ceiling), the covariance

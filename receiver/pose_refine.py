@@ -5,12 +5,14 @@ log focal_px) and, with ``nuisance=True``, per lamp k five installation paramete
 (dc_k (3, m, world frame): the lamp centre is database + dc_k; t_k (2, rad): the lamp's normal is
 (t_x, t_y, -1) / |(t_x, t_y, -1)|, i.e. tilted from world -z by about |t| toward +x / +y).
 Data residuals: Sampson (first-order geometric) distances, in pixels, of each lamp's edge points
-to the image conic of that lamp predicted by x. ``refine`` minimises the whitened data residuals
+to the image conic of that lamp predicted by x (PoseModel), or the same to second order from
+five numbers per lamp, its points' best-fit ellipse and information matrix
+(EllipseSummaryModel, what the solvers use). ``refine`` minimises the whitened data residuals
 plus Gaussian prior terms (x - prior_mean) / prior_sigma: a MAP least squares when priors are
 given. Levenberg-Marquardt with a forward-difference Jacobian; all parameter vectors of one
-Jacobian are evaluated in one vectorised pass, and a lamp's own nuisance parameters are only
-evaluated on that lamp's points (they touch nothing else), which keeps the cost at a few
-hundred microseconds per iteration in numpy.
+Jacobian are evaluated in one vectorised pass, and a lamp's own nuisance parameters only on
+that lamp's residuals (they touch nothing else). ``FocalProfile`` minimises over log f by fits
+at fixed f, for the curved valley that f, height and the lamps' tilts form.
 """
 from __future__ import annotations
 
