@@ -79,8 +79,8 @@ def run(args) -> int:
             if len(used) < 2:
                 print(f"{img}: left out ({fix.status}: {fix.message})")
                 continue
-            single = f"{fix.focal_px:.1f} px" if fix.focal_px else "none"
-            print(f"{img}: lamps {', '.join(str(r.id) for r in used)}; this photo alone: f {single} ({fix.status})")
+            single = f"{fix.focal_px:.1f} px ({fix.focal_source})" if fix.ok else f"none ({fix.status})"
+            print(f"{img}: lamps {', '.join(str(r.id) for r in used)}; this photo alone: f {single}")
             frames.append([r.observation() for r in used])
     try:
         cal = calibrate_focal(frames, CameraModel.from_profile(profile))
@@ -88,7 +88,7 @@ def run(args) -> int:
         _err(f"{e} (photograph two or more lamps from different places, tilted 10 deg or more)")
         return EXIT_BAD_INPUT if bad_input else EXIT_TOO_FEW
     singles = [f for f in cal.single_frame_focal_px if math.isfinite(f)]
-    spread = (f"; single photos {min(singles):.1f}..{max(singles):.1f} px" if singles else "")
+    spread = (f"; photos that fix f alone: {min(singles):.1f}..{max(singles):.1f} px" if singles else "")
     print(f"focal_px = {cal.focal_px:.2f} +- {cal.focal_sigma_px:.2f} (1 sigma) from {cal.frames_used} photos{spread}")
     for lamp_id, tilt in cal.lamp_tilt_rad.items():
         print(f"  lamp {lamp_id}: tilt {math.degrees(math.hypot(*tilt)):.2f} deg toward "

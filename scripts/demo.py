@@ -11,6 +11,8 @@
    decodes each recording through the rolling-shutter camera model at several row times.
 5. `vlp simulate` renders a phone photo of the two lamps from the recorded waveforms and
    `vlp locate` computes the camera's pose and focal length from it, with an annotated image.
+6. `vlp camera calibrate-focal` fits the phone's focal length once to a few more photos and
+   writes it into the profile; `vlp locate` then uses it.
 
 Every step prints the command a user would type.  Exit status 0 when every step worked.
 """
@@ -40,6 +42,11 @@ CAMERA = {"width": 4032, "height": 3024, "cx": 2015.5, "cy": 1511.5,
           "focal_px_prior": 3000.0}
 POSE = {"position": (0.45, 0.3, 0.5), "pitch": -12.0, "roll": -6.0, "azimuth": 30.0}
 FOCAL_PX = 3150.0
+# Calibration photos of the same phone, aimed at the lamps from around the room:
+# (position m, pitch, roll, azimuth deg).
+CALIBRATION_POSES = [((-0.6, -0.5, 0.5), 14.0, -24.7, 0.0), ((1.2, 0.6, 0.6), -16.1, 24.5, 60.0),
+                     ((-0.4, 0.8, 0.4), -20.9, -17.3, -40.0), ((1.1, -0.7, 0.5), 19.3, 20.7, 120.0),
+                     ((0.3, -0.9, 0.7), 26.6, 0.0, 200.0)]
 
 
 class StepFailed(RuntimeError):
@@ -117,37 +124,59 @@ def step_record(lamps: list[SimLamp], work: Path, seconds: float) -> dict[int, P
     return vcds
 
 
-def step_locate(db: Path, vcds: dict[int, Path], work: Path) -> None:
+def simulate_photo(image: Path, camera: Path, db: Path, vcds: dict[int, Path], position, pitch, roll,
+                   azimuth, seed: int, quiet: bool = False) -> None:
+    cmd = [VENV_BIN / "vlp", "simulate", image, "--profile", camera, "--db", db,
+           "--focal-px", str(FOCAL_PX), "--position", *map(str, position),
+           "--pitch", str(pitch), "--roll", str(roll), "--azimuth", str(azimuth), "--seed", str(seed)]
+    for lamp_id, vcd in vcds.items():
+        cmd += ["--vcd", f"{lamp_id}={vcd}"]
+    run(cmd, quiet=quiet)
+
+
+def locate_and_report(image: Path, db: Path, camera: Path, solver: str, name: str, work: Path) -> None:
+    annotated = work / f"{name}.png"
+    proc = run([VENV_BIN / "vlp", "locate", image, "--db", db, "--camera", camera,
+                "--solver", solver, "--annotate", annotated], quiet=True, check=False)
+    fix = json.loads(proc.stdout)
+    (work / f"{name}.json").write_text(json.dumps(fix, indent=2) + "\n")
+    if fix["status"] != "ok":
+        raise StepFailed(f"vlp locate --solver {solver}: {fix['status']}: {fix['message']}")
+    angles = fix["euler_deg"]
+    err_cm = 100 * np.linalg.norm(np.array(fix["position_m"]) - np.array(POSE["position"]))
+    print(f"  {solver:7s} solver: {fix['status']}, position {fix['position_m']} m "
+          f"(error {err_cm:.2f} cm), pitch {angles['pitch']:.2f} roll {angles['roll']:.2f} "
+          f"azimuth {angles['azimuth']:.2f} deg, focal {fix['focal_px']:.1f} px "
+          f"({fix['focal_source']}), lamps {[lamp['id'] for lamp in fix['lamps']]}")
+    print(f"  full JSON: {(work / f'{name}.json').relative_to(ROOT)}, "
+          f"annotated image: {annotated.relative_to(ROOT)}")
+
+
+def step_locate(db: Path, vcds: dict[int, Path], work: Path) -> Path:
     banner("5. a phone photo of both lamps -> 6-DoF pose and focal length")
     camera = work / "camera.json"
     camera.write_text(json.dumps(CAMERA, indent=2) + "\n")
     image = work / "ceiling.jpg"
-    cmd = [VENV_BIN / "vlp", "simulate", image, "--profile", camera, "--db", db,
-           "--focal-px", str(FOCAL_PX), "--position", *map(str, POSE["position"]),
-           "--pitch", str(POSE["pitch"]), "--roll", str(POSE["roll"]),
-           "--azimuth", str(POSE["azimuth"]), "--seed", "7"]
-    for lamp_id, vcd in vcds.items():
-        cmd += ["--vcd", f"{lamp_id}={vcd}"]
-    run(cmd)
+    simulate_photo(image, camera, db, vcds, POSE["position"], POSE["pitch"], POSE["roll"], POSE["azimuth"], 7)
     print(f"truth: position {POSE['position']} m, pitch {POSE['pitch']} roll {POSE['roll']} "
           f"azimuth {POSE['azimuth']} deg, focal {FOCAL_PX} px (unknown to the solver)")
-    truth = np.array(POSE["position"])
     for solver in ("paper", "default"):
-        annotated = work / f"ceiling_{solver}.png"
-        proc = run([VENV_BIN / "vlp", "locate", image, "--db", db, "--camera", camera,
-                    "--solver", solver, "--annotate", annotated], quiet=True, check=False)
-        fix = json.loads(proc.stdout)
-        (work / f"ceiling_{solver}.json").write_text(json.dumps(fix, indent=2) + "\n")
-        if fix["status"] != "ok":
-            raise StepFailed(f"vlp locate --solver {solver}: {fix['status']}: {fix['message']}")
-        angles = fix["euler_deg"]
-        err_cm = 100 * np.linalg.norm(np.array(fix["position_m"]) - truth)
-        print(f"  {solver:7s} solver: {fix['status']}, position {fix['position_m']} m "
-              f"(error {err_cm:.2f} cm), pitch {angles['pitch']:.2f} roll {angles['roll']:.2f} "
-              f"azimuth {angles['azimuth']:.2f} deg, focal {fix['focal_px']:.1f} px "
-              f"({fix['focal_source']}), lamps {[lamp['id'] for lamp in fix['lamps']]}")
-        print(f"  full JSON: {(work / f'ceiling_{solver}.json').relative_to(ROOT)}, "
-              f"annotated image: {annotated.relative_to(ROOT)}")
+        locate_and_report(image, db, camera, solver, f"ceiling_{solver}", work)
+    return image
+
+
+def step_calibrate_focal(db: Path, vcds: dict[int, Path], work: Path, image: Path) -> None:
+    banner("6. the phone's focal length, once, from a few photos -> every fix uses it")
+    camera = work / "camera.json"
+    calibrated = work / "camera_calibrated.json"
+    calibrated.write_text(camera.read_text())
+    photos = []
+    for k, (position, pitch, roll, azimuth) in enumerate(CALIBRATION_POSES):
+        photos.append(work / f"calibration_{k}.jpg")
+        simulate_photo(photos[-1], camera, db, vcds, position, pitch, roll, azimuth, 20 + k, quiet=True)
+    print(f"rendered {len(photos)} calibration photos (out/demo/calibration_*.jpg), focal {FOCAL_PX} px")
+    run([VENV_BIN / "vlp", "camera", "calibrate-focal", *photos, "--camera", calibrated, "--db", db, "--write"])
+    locate_and_report(image, db, calibrated, "default", "ceiling_calibrated", work)
 
 
 def main(argv=None) -> int:
@@ -165,7 +194,8 @@ def main(argv=None) -> int:
         lamps = step_flash(fw, work)
         step_provision(lamps, work / "lamps.db")
         vcds = step_record(lamps, work, args.seconds)
-        step_locate(work / "lamps.db", vcds, work)
+        image = step_locate(work / "lamps.db", vcds, work)
+        step_calibrate_focal(work / "lamps.db", vcds, work, image)
     except StepFailed as exc:
         print(f"\ndemo FAILED: {exc}", file=sys.stderr)
         return 1

@@ -113,8 +113,8 @@ def test_cli_writes_a_focal_length_better_than_any_single_photo(photos, capsys):
     out = capsys.readouterr().out
     assert code == 0, out
     written = json.loads((d / "phone.json").read_text())["focal_px"]
-    singles = [float(line.split("f ")[1].split(" px")[0]) for line in out.splitlines() if "this photo alone: f " in line
-               and "f none" not in line]
+    singles = [float(line.split("alone: f ")[1].split(" px")[0]) for line in out.splitlines()
+               if "this photo alone: f " in line and "f none" not in line]
     assert len(singles) >= 4
     assert abs(written / F_TRUE - 1) < 0.004
     assert abs(written - F_TRUE) < np.median(np.abs(np.array(singles) - F_TRUE))
