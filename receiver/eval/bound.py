@@ -684,9 +684,9 @@ def run(out: Path, *, quick: bool = False, workers: int = 2, seed: int = 0) -> d
                              "focal_frames_refused": real["focal"]["frames_refused"]},
                "edge_noise_limit": _strip(limit),
                "sweep": [{"setting": st.label(), "n_lamps": st.n_lamps, "focal_prior": label, "tilt_sd_deg": t,
-                          **_strip(b)} for st, label, t, b in sweep],
+                          **_brief(b)} for st, label, t, b in sweep],
                "fine": {f"{m}|{label}": rows for (m, label), rows in fine.items()},
-               "survey": [{"setting": st.label(), **_strip(b)} for st, _, b in survey],
+               "survey": [{"setting": st.label(), **_brief(b)} for st, _, b in survey],
                "points_with_fix": with_fix.tolist(),
                "compared": {key: C.stats([p[field] for p, w in zip(pts, with_fix) if w])
                             for key, pts, field in (("any", real["static"]["points"], "e3d_any"),
@@ -734,6 +734,12 @@ def _fine_row(tilt_deg: float, b: dict) -> dict:
 def _strip(b: dict) -> dict:
     """A setting's summary without the per-frame arrays."""
     return {k: v for k, v in b.items() if k not in ("cov", "keep", "sd_euler_rad")}
+
+
+def _brief(b: dict) -> dict:
+    """A sweep setting's summary: also without the per-point rows (only the realistic setting's
+    are kept, for its map)."""
+    return {k: v for k, v in _strip(b).items() if k != "points"}
 
 
 def _posture_means(poses, keep: np.ndarray, abs_err: np.ndarray) -> dict:
