@@ -53,13 +53,16 @@ from receiver.pose import (FOCAL_ESTIMATED, FOCAL_KNOWN, FOCAL_PRIOR, FOCAL_UNOB
                            InstallationPrior, LampObservation, LampResidual, PoseResult, failed_result, usable_lamps)
 from receiver.pose_candidates import circle_candidates, normal_angle
 from receiver.pose_refine import (N_LAMP, N_POSE, EllipseSummaryModel, FocalProfile, PoseModel, covariance,
-                                  refine as refine_lsq)
+                                  refine as refine_lsq, rotvec_matrices)
 from receiver.pose_projection import LAMP_NORMAL_WORLD, ellipse_perimeter_px, sample_conic_points
 
 # Relative sigma of f, marginalised over the installation, above which f is not an estimate
 # at all (the images' own limit is ``focal_unobservable_rel``): with lamps tilted by a fraction
 # of a degree a camera within ~5 deg of level leaves f free by tens of percent.
 _UNOBSERVABLE_MARGINAL = 0.4
+
+# Step in log f of the distance test's derivatives (_Checks).
+_DISTANCE_STEP = 1e-3
 
 # Pairings of candidate normals: (candidate of lamp a, candidate of lamp b).
 _PAIRINGS = ((0, 0), (0, 1), (1, 0), (1, 1))
@@ -91,20 +94,25 @@ class ClosedForm:
                                        normals_only=True)
         return _pair_angles(normals[0], normals[1])
 
+    @staticmethod
+    def _key(f) -> float:
+        """Cache key of a focal length: to a micro-pixel, so that exp(log(f)) finds f again."""
+        return round(float(f), 6)
+
     def prepare(self, fs) -> None:
         """Compute the candidates at several focal lengths in one vectorised pass."""
-        missing = [f for f in map(float, fs) if f not in self._candidates]
+        missing = {self._key(f): float(f) for f in fs if self._key(f) not in self._candidates}
         if missing:
             c = self.cam
-            normals, centres = circle_candidates(self.conics, np.array(missing), c.cx, c.cy, self.radii,
-                                                 c.fy_over_fx)
-            for k, f in enumerate(missing):
-                self._candidates[f] = (normals[:, k], centres[:, k])
+            normals, centres = circle_candidates(self.conics, np.array(list(missing.values())), c.cx, c.cy,
+                                                 self.radii, c.fy_over_fx)
+            for k, key in enumerate(missing):
+                self._candidates[key] = (normals[:, k], centres[:, k])
 
     def candidates(self, f: float):
         """Every lamp's two candidate (normals (m, 2, 3), centres (m, 2, 3)) at focal length f."""
         self.prepare([f])
-        return self._candidates[float(f)]
+        return self._candidates[self._key(f)]
 
     def angles(self, f: float) -> np.ndarray:
         """Angles (4,) between the pair's candidate normals at one focal length f."""
@@ -129,10 +137,10 @@ class ClosedForm:
     def pose(self, f: float, pairing: int | None = None):
         """(R_world_from_camera, position_m (world), lamp centres (m, 3, camera frame)) at focal
         length f; ``pairing`` None picks the best-agreeing candidate normals."""
-        f = float(f)
         if pairing is None:
             pairing = int(np.argmin(self.angles(f)))
-        if (f, pairing) not in self._poses:
+        key = (self._key(f), pairing)
+        if key not in self._poses:
             normals, centres = self.lamps_at(f, pairing)
             normal_c = normals.mean(axis=0)
             normal_c /= np.linalg.norm(normal_c)
@@ -140,8 +148,8 @@ class ClosedForm:
             baseline = np.linalg.norm(self.centres_w[ib] - self.centres_w[ia])
             R = _kabsch_world_from_camera(centres, self.centres_w, normal_c, normal_weight=baseline ** 2)
             position = (self.centres_w - centres @ R.T).mean(axis=0)
-            self._poses[f, pairing] = (R, position, centres)
-        return self._poses[f, pairing]
+            self._poses[key] = (R, position, centres)
+        return self._poses[key]
 
     def sq_angle(self, logf: np.ndarray) -> np.ndarray:
         """Squared best-pairing normal angle at focal lengths exp(logf). The minimum over the
@@ -225,14 +233,9 @@ def lamp_data_points(lamp: LampObservation, max_points: int, n_conic_points: int
 def _euler_jacobian(R0: np.ndarray) -> np.ndarray:
     """d(pitch, roll, azimuth) / d(rotation vector applied on the world side of R0), 3x3."""
     e0 = euler_from_rotation(R0)
-    jac = np.empty((3, 3))
     h = 1e-7
-    for k in range(3):
-        dv = np.zeros(3)
-        dv[k] = h
-        e = euler_from_rotation(Rotation.from_rotvec(dv).as_matrix() @ R0)
-        jac[:, k] = (np.angle(np.exp(1j * (e - e0)))) / h
-    return jac
+    turned = rotvec_matrices(h * np.eye(3)) @ R0
+    return np.column_stack([np.angle(np.exp(1j * (euler_from_rotation(R) - e0))) / h for R in turned])
 
 
 def solve_pose_default(lamps: list[LampObservation], camera: CameraModel, refine: bool = True,
@@ -307,6 +310,7 @@ def solve_pose_default(lamps: list[LampObservation], camera: CameraModel, refine
         for m in minima:
             first = (best[m - 1] ** 2, best[m] ** 2, best[m + 1] ** 2) if 0 < m < grid_points - 1 else None
             logf = closed.minimise(np.log(grid[m]), step, log_lo, log_hi, first, tol=search_tol)
+            closed.prepare(np.exp(logf + np.array([0.0, -_DISTANCE_STEP, _DISTANCE_STEP])))   # + the distance test's
             a_m = closed.angles(np.exp(logf))
             found.append((float(a_m.min()), float(np.exp(logf)), int(np.argmin(a_m))))
         found.sort()
@@ -410,7 +414,7 @@ class _Checks:
             # f comes from the angle between the pair's normals: near its minimum the squared
             # angle is a^2 + k^2 (log f - x*)^2, so the lamps' tilts move log f by
             # sqrt(sigma_ta^2 + sigma_tb^2) / k, and the closed-form distances move with it.
-            h = 1e-3
+            h = _DISTANCE_STEP
             f_lo, f_hi = f * np.exp(-h), f * np.exp(h)
             closed.prepare([f_lo, f_hi])
             y = np.array([closed.angles(f_lo)[pairing], closed.angles(f)[pairing], closed.angles(f_hi)[pairing]]) ** 2
