@@ -131,7 +131,9 @@ def _limits(reports: Path) -> list[str]:
              "through the angle between their two reconstructed normals; a fixture tilted by a fraction of a degree moves f by percents, and "
              "every percent of f is a percent of the camera-to-ceiling distance (2 cm at 2 m). The lamps' "
              "surveyed positions would fix f as well, but only surveyed (and declared) well below 1 mm "
-             "(bound/report.md, survey table).",
+             "(bound/report.md, survey table). A phone's f is a constant of the phone, though: "
+             "`vlp camera calibrate-focal` fits it once to a handful of photos together with the lamps' "
+             "tilts (which the photos share), and every fix after that uses it (calibrated/report.md).",
              "- **Azimuth.** With two lamps the heading is the direction between their surveyed centres: "
              "a few mm of survey error over the 0.6 m baseline is ~0.5° (atan(5 mm / 0.6 m)), whatever the solver.",
              "- **Pitch and roll.** The ceiling's normal is the lamps' normal; a lamp tilted by up to 1° "
