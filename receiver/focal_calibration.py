@@ -163,7 +163,11 @@ def calibrate_focal(frames: list[list[LampObservation]], camera: CameraModel,
         free[model.lamp_block(j)] = lamp_sigma > 0
     profile = FocalProfile(model, _Start(model, closed), free, 1.0, prior_mean, prior_sigma, i_f=0,
                            max_iterations=12)
-    sol = profile.minimise(profile.at(np.log(f0)))
+    # Within a factor 3 of the single photos' median (as the single-photo search range).
+    sol, at_bound = profile.minimise(profile.at(np.log(f0)), (np.log(f0 / 3), np.log(3 * f0)))
+    if at_bound:
+        raise CalibrationError("the photos do not fix f (its profile falls toward the end of the range): "
+                               "take them tilted 10 deg or more, from different places")
     cov = covariance(np.vstack([sol.jac, sol.jac_prior]), 1.0)
     f = float(np.exp(sol.x[0]))
     out = FocalCalibration(focal_px=f, focal_sigma_px=f * float(np.sqrt(cov[0, 0])), frames_used=len(kept),

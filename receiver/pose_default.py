@@ -343,7 +343,8 @@ def solve_pose_default(lamps: list[LampObservation], camera: CameraModel, refine
     t1 = time.perf_counter()
     if refine:
         _refine(result, closed, max_points_per_lamp, n_conic_points,
-                assumed_edge_sigma_px, focal_unobservable_rel, installation, pinned)
+                assumed_edge_sigma_px, focal_unobservable_rel, installation, pinned,
+                None if camera.focal_px is not None else (log_lo, log_hi))
     else:
         result.lamp_residuals = _lamp_residuals(lamps, camera, result, max_points_per_lamp, n_conic_points)
     timing["refine"] = time.perf_counter() - t1
@@ -455,9 +456,10 @@ def _lamp_residuals(lamps, camera, result, max_points, n_conic_points) -> list[L
 
 
 def _refine(result: PoseResult, closed: ClosedForm, max_points, n_conic_points,
-            assumed_sigma, unobservable_rel, installation: InstallationPrior, pinned: bool = False) -> None:
+            assumed_sigma, unobservable_rel, installation: InstallationPrior, pinned: bool = False,
+            logf_bounds: tuple[float, float] | None = None) -> None:
     """Joint MAP least squares, covariance, focal-source policy and per-lamp innovations;
-    updates ``result`` in place."""
+    updates ``result`` in place. ``logf_bounds``: the focal search's range (log f)."""
     lamps, camera = closed.lamps, closed.cam
     data = [lamp_data_points(l, max_points, n_conic_points) for l in lamps]
     points = [p for p, _ in data]
@@ -485,6 +487,7 @@ def _refine(result: PoseResult, closed: ClosedForm, max_points, n_conic_points,
         prior_sigma[N_POSE:] = lamp_sigma
         free[N_POSE:] = lamp_sigma > 0
     focal_source = FOCAL_KNOWN if known else FOCAL_ESTIMATED
+    tested = None               # the fit the per-lamp test judges, if not the one reported
     free_idx = np.flatnonzero(free)
     start = _ClosedFormStart(model, closed)
     profile = FocalProfile(model, start, free, data_sigma, prior_mean, prior_sigma)
@@ -509,7 +512,7 @@ def _refine(result: PoseResult, closed: ClosedForm, max_points, n_conic_points,
             prior_mean[6] = np.log(prior)
             prior_sigma[6] = camera.focal_prior_sigma_rel
             profile = FocalProfile(model, start, free, data_sigma, prior_mean, prior_sigma)
-            sol = profile.minimise(profile.at(np.log(prior)))
+            sol, _ = profile.minimise(profile.at(np.log(prior)), logf_bounds)
             focal_source = FOCAL_PRIOR
         elif pinned or sigma_logf_images > unobservable_rel or sigma_logf > _UNOBSERVABLE_MARGINAL:
             # Nothing fixes f: keep it at the search value so that it cannot wander along the
@@ -517,7 +520,16 @@ def _refine(result: PoseResult, closed: ClosedForm, max_points, n_conic_points,
             # that of f free, which is the honest uncertainty (huge in f and height).
             focal_source = FOCAL_UNOBSERVABLE
         else:
-            sol = profile.minimise(sol)
+            # Near level the profile can keep falling toward the end of the search range (a
+            # wider field of view with the camera closer, the lamps' tilts paying for it): the
+            # data then do not find f, whatever the first covariance said.
+            fitted, at_bound = profile.minimise(sol, logf_bounds)
+            if at_bound:
+                # The pose is reported at the search's f; the lamps are judged at the best f
+                # found (holding a wrong f must not look like a moved lamp).
+                focal_source, tested = FOCAL_UNOBSERVABLE, fitted
+            else:
+                sol = fitted
     cov = covariance(np.vstack([sol.jac, sol.jac_prior]), 1.0)
 
     x = sol.x
@@ -543,8 +555,9 @@ def _refine(result: PoseResult, closed: ClosedForm, max_points, n_conic_points,
     # Per-lamp normalised innovation: the lamp's share of the MAP cost beyond its own ellipse
     # (the part no pose could remove: the summary residuals), plus its offsets in prior sigmas.
     result.lamp_residuals = []
-    for k, (l, d, r, s) in enumerate(zip(lamps, model.point_residuals(x), sol.lamp_residuals, sources)):
-        offsets = sol.prior_residuals[N_POSE + N_LAMP * k:N_POSE + N_LAMP * (k + 1)] if nuisance else np.zeros(1)
+    tested = sol if tested is None else tested
+    for k, (l, d, r, s) in enumerate(zip(lamps, model.point_residuals(x), tested.lamp_residuals, sources)):
+        offsets = tested.prior_residuals[N_POSE + N_LAMP * k:N_POSE + N_LAMP * (k + 1)] if nuisance else np.zeros(1)
         nis = float(r @ r) / data_sigma ** 2 + float(offsets @ offsets)
         result.lamp_residuals.append(LampResidual(l.lamp_id, float(np.sqrt(np.mean(d * d))), float(np.abs(d).max()),
                                                   len(d), s, nis=nis))

@@ -364,22 +364,25 @@ class FocalProfile:
         jf_own = jf - jx @ np.linalg.lstsq(jx, jf, rcond=None)[0]
         return 2.0 * float(jf_own @ sol.whitened), 2.0 * float(jf_own @ jf_own)
 
-    def minimise(self, sol: RefineResult, max_fits: int = 8, max_step: float = 0.1,
-                 tol_sigma: float = 0.01) -> RefineResult:
-        """Minimise the profile from the fixed-f fit ``sol``: a Newton step, then secant steps
-        (the Gauss-Newton curvature underestimates a curved valley's), each clipped to
-        ``max_step`` (log f) and halved while it does not decrease the cost; stops when the step
-        is below ``tol_sigma`` of the profile's own sigma of log f (less for exact data, as in
-        :func:`converged_chi2`)."""
+    def minimise(self, sol: RefineResult, bounds: tuple[float, float] = (-np.inf, np.inf),
+                 max_fits: int = 12, max_step: float = 0.1, tol_sigma: float = 0.01) -> tuple[RefineResult, bool]:
+        """Minimise the profile from the fixed-f fit ``sol`` within ``bounds`` (log f): a Newton
+        step, then secant steps (the Gauss-Newton curvature underestimates a curved valley's),
+        each clipped to a trust step (``max_step`` (log f), doubled after every clipped step that
+        paid off, up to 1) and halved while it does not decrease the cost; stops when the step is
+        below ``tol_sigma`` of the profile's own sigma of log f (less for exact data, as in
+        :func:`converged_chi2`). Returns (the best fit, whether the minimum lies at a bound: the
+        profile only falls toward it, i.e. the data do not find f there)."""
         slope, curvature = self.derivatives(sol)
-        prev = None
+        prev, trust = None, max_step
         for _ in range(max_fits):
             logf = float(sol.x[self.i_f])
             if prev is not None and (prev[1] - slope) * (prev[0] - logf) > 0:
                 curvature = (prev[1] - slope) / (prev[0] - logf)
             if curvature <= 0:
                 break
-            step = float(np.clip(-slope / curvature, -max_step, max_step))
+            wanted = -slope / curvature
+            step = float(np.clip(np.clip(wanted, -trust, trust), bounds[0] - logf, bounds[1] - logf))
             scale = np.sqrt(converged_chi2(sol.cost) / CONVERGED_CHI2)
             if abs(step) < max(tol_sigma * scale * np.sqrt(2.0 / curvature), 1e-12):
                 break
@@ -388,9 +391,13 @@ class FocalProfile:
                 prev = (logf, slope)
                 sol = trial
                 slope, curvature = self.derivatives(sol)
+                if abs(wanted) > trust:
+                    trust = min(2.0 * trust, 1.0)
             else:
                 curvature *= 2.0                # halves the next step
-        return sol
+        logf = float(sol.x[self.i_f])
+        at_bound = (logf - bounds[0] < 1e-9 and slope > 0) or (bounds[1] - logf < 1e-9 and slope < 0)
+        return sol, at_bound
 
 
 def covariance(jac: np.ndarray, s2: float) -> np.ndarray:
