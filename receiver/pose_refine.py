@@ -369,7 +369,7 @@ class FocalProfile:
         """Minimise the profile from the fixed-f fit ``sol`` within ``bounds`` (log f): a Newton
         step, then secant steps (the Gauss-Newton curvature underestimates a curved valley's),
         each clipped to a trust step (``max_step`` (log f), doubled after every clipped step that
-        paid off, up to 1) and halved while it does not decrease the cost; stops when the step is
+        paid off, up to 1, halved after every step that did not); stops when the step is
         below ``tol_sigma`` of the profile's own sigma of log f (less for exact data, as in
         :func:`converged_chi2`). Returns (the best fit, whether the minimum lies at a bound: the
         profile only falls toward it, i.e. the data do not find f there)."""
@@ -394,7 +394,7 @@ class FocalProfile:
                 if abs(wanted) > trust:
                     trust = min(2.0 * trust, 1.0)
             else:
-                curvature *= 2.0                # halves the next step
+                trust = 0.5 * abs(step)         # halves the next step
         logf = float(sol.x[self.i_f])
         at_bound = (logf - bounds[0] < 1e-9 and slope > 0) or (bounds[1] - logf < 1e-9 and slope < 0)
         return sol, at_bound
