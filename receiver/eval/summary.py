@@ -83,11 +83,13 @@ def headline_rows(reports: Path) -> list[list[str]]:
     s = _load(reports, "dynamic")
     if s:
         q = " (quick)" if s.get("quick") else ""
-        rows.append([f"dynamic: median 3-D error along the walk (cm){q}",
-                     fmt(_get(s, "solvers", OURS, "e3d_m", "median"), 2, 100),
-                     fmt(_get(s, "solvers", PAPER, "e3d_m", "median"), 2, 100), "\"roughly close\"", ""])
-        rows.append([f"dynamic: median 3-D error, ours + 5 % focal prior (cm){q}",
-                     fmt(_get(s, "solvers", OURS_PRIOR, "e3d_m", "median"), 2, 100), "-", "-", ""])
+        def walk(name):
+            """Median error (cm) and on how many of the walk's frames (near level: f often unobservable)."""
+            return (fmt(_get(s, "solvers", name, "e3d_m", "median"), 2, 100)
+                    + f" ({_get(s, 'solvers', name, 'e3d_m', 'n')}/{_get(s, 'solvers', name, 'frames')} frames)")
+        rows.append([f"dynamic: median 3-D error along the walk (cm){q}", walk(OURS), walk(PAPER),
+                     "\"roughly close\"", ""])
+        rows.append([f"dynamic: median 3-D error, ours + 5 % focal prior (cm){q}", walk(OURS_PRIOR), "-", "-", ""])
     s = _load(reports, "latency")
     if s:
         q = " (quick)" if s.get("quick") else ""
