@@ -102,7 +102,7 @@ def test_posture_focal_dynamic_numbers(reports):
     assert set(f["ablation"]) == {f"{label}|{n}" for label in list(focal.ABLATIONS) + [focal.MAIN_LABEL]
                                   for n in (C.PAPER, C.OURS)}
     d = _summary(out, "dynamic")
-    assert d["frames"] == 3 and set(d["solvers"]) == {C.PAPER, C.OURS, "ours-2", C.OURS_PRIOR}
+    assert d["frames"] == 3 and set(d["solvers"]) == {C.PAPER, C.OURS, "ours-2", C.OURS_PRIOR, C.OURS_CALIBRATED}
     for v in d["solvers"].values():
         _consistent(v["e3d_m"], 3, v["failed"])
 

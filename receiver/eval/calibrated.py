@@ -26,16 +26,22 @@ N_CALIBRATION = 12
 IMAGES_PER_ORIENTATION = 2           # of static's 10 (the point means need few frames here)
 
 
-def calibration_jobs(scene: C.Scene, focal_px: float, seed: int, n: int) -> list[C.FrameJob]:
-    """Photos of the lamps from random places in the static area, camera tilted 10-45 deg."""
+def calibration_jobs(scene: C.Scene, focal_px: float, seed: int, n: int, pairs=None, spread_m: float = 1.5,
+                     camera_z_m: float = static.CAMERA_Z) -> list[C.FrameJob]:
+    """Photos aimed at a pair of neighbouring lamps (``pairs``: index pairs into the installation;
+    default: its two lamps) from random places within ``spread_m`` of the pair's midpoint,
+    camera about ``camera_z_m`` high and tilted 10-45 deg."""
     rng = np.random.default_rng([seed, 23])
     profile = scene.realism.true_profile()
-    target = (static.CENTRE_XY[0], static.CENTRE_XY[1], static.CEILING_Z)
+    lamps = scene.installation.true_lamps
+    pairs = [(0, 1)] if pairs is None else pairs
     jobs = []
     while len(jobs) < n:
-        pos = (static.CENTRE_XY[0] + rng.uniform(-1.5, 1.5), static.CENTRE_XY[1] + rng.uniform(-1.5, 1.5),
-               static.CAMERA_Z + rng.uniform(-0.2, 0.3))
-        ang = C.aimed_orientation(rng, pos, target, scene.installation.true_lamps, profile, 0.4, static.MAX_ANGLE)
+        pair = pairs[int(rng.integers(len(pairs)))] if len(pairs) > 1 else pairs[0]
+        target = np.mean([lamps[i].centre_m for i in pair], axis=0)
+        pos = (target[0] + rng.uniform(-spread_m, spread_m), target[1] + rng.uniform(-spread_m, spread_m),
+               camera_z_m + rng.uniform(-0.2, 0.3))
+        ang = C.aimed_orientation(rng, pos, target, [lamps[i] for i in pair], profile, 0.4, static.MAX_ANGLE)
         if ang is None or math.degrees(math.acos(math.cos(ang[0]) * math.cos(ang[1]))) < 10:
             continue
         idx = len(jobs)

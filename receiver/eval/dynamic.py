@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -29,7 +30,8 @@ HAND_Z = 1.2
 WALK_X = (-0.3, 2.7)
 STEP_M = 0.05
 STRIDE_M = 0.7                 # one step: bob and pitch wobble
-VARIANTS = (C.PAPER, C.OURS, "ours-2", C.OURS_PRIOR)
+VARIANTS = (C.PAPER, C.OURS, "ours-2", C.OURS_PRIOR, C.OURS_CALIBRATED)
+N_CALIBRATION = 12             # photos for `vlp camera calibrate-focal` (receiver/eval/calibrated.py)
 
 
 def lamps() -> list[tuple[int, tuple[float, float, float]]]:
@@ -108,12 +110,22 @@ def _error_figure(path: Path, records) -> None:
 
 
 def run(out: Path, *, quick: bool = False, workers: int = 2, seed: int = 0) -> dict:
+    from ..focal_calibration import calibrate_focal
+    from ..pose import CameraModel
+    from .calibrated import calibration_jobs, observe
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     realism = C.Realism()
     scene = C.Scene(C.make_installation(lamps(), realism, seed), realism, variants=VARIANTS)
     jobs = make_jobs(scene, seed, quick)
     t0 = time.monotonic()
+    # The walker's phone calibrated beforehand: photos of neighbouring lamps of a row from nearby.
+    n_row = len(LAMP_X)
+    pairs = [(r * n_row + k, r * n_row + k + 1) for r in range(len(ROW_Y)) for k in range(n_row - 1)]
+    photos = calibration_jobs(scene, jobs[0].focal_px, seed, 4 if quick else N_CALIBRATION, pairs, 1.0, HAND_Z)
+    frames = C.run_tasks(f"{NAME} (calibration photos)", observe, [(scene, j) for j in photos], workers)
+    cal = calibrate_focal(frames, CameraModel.from_profile(realism.receiver_profile()))
+    scene = replace(scene, calibrated_focal_px=cal.focal_px)
     records = C.run_jobs(NAME, scene, jobs, workers)
     elapsed = time.monotonic() - t0
     C.sample_figure(out / "sample.png", records[0], "dynamic")
@@ -137,6 +149,9 @@ def run(out: Path, *, quick: bool = False, workers: int = 2, seed: int = 0) -> d
               else "3 frames (quick)",
               "phone": f"hand height {HAND_Z} m, face up, azimuth 90° (long side across the rows), one focal "
                        f"length for the walk ({jobs[0].focal_px:.0f} px, unknown to the solvers)",
+              "calibrated f": f"{cal.focal_px:.1f} px ± {cal.focal_sigma_px:.1f} from {cal.frames_used} photos "
+                              f"of neighbouring lamps (`vlp camera calibrate-focal`), error "
+                              f"{100 * (cal.focal_px / jobs[0].focal_px - 1):+.2f} %",
               "sway": "bob ±2 cm and pitch ±4° per 0.7 m step, lateral ±3 cm and roll ±3° per stride, "
                       "heading ±2°, plus 1° / 5 mm jitter"}
     text = C.report_header("A walker under ten lamps (Figs. 7-8)", NAME, seed, quick, params, scene,

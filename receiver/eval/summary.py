@@ -90,6 +90,9 @@ def headline_rows(reports: Path) -> list[list[str]]:
         rows.append([f"dynamic: median 3-D error along the walk (cm){q}", walk(OURS), walk(PAPER),
                      "\"roughly close\"", ""])
         rows.append([f"dynamic: median 3-D error, ours + 5 % focal prior (cm){q}", walk(OURS_PRIOR), "-", "-", ""])
+        if OURS_CALIBRATED in s.get("solvers", {}):
+            rows.append([f"dynamic: median 3-D error, ours with f calibrated from photos (cm){q}",
+                         walk(OURS_CALIBRATED), "-", "-", ""])
     s = _load(reports, "latency")
     if s:
         q = " (quick)" if s.get("quick") else ""
