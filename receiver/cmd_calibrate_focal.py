@@ -90,6 +90,9 @@ def run(args) -> int:
     singles = [f for f in cal.single_frame_focal_px if math.isfinite(f)]
     spread = (f"; photos that fix f alone: {min(singles):.1f}..{max(singles):.1f} px" if singles else "")
     print(f"focal_px = {cal.focal_px:.2f} +- {cal.focal_sigma_px:.2f} (1 sigma) from {cal.frames_used} photos{spread}")
+    if cal.misfit > 3.0:
+        print(f"warning: the photos disagree {math.sqrt(cal.misfit):.1f}x more than their edge noise (sigma widened "
+              f"to match): an uncalibrated lens distortion? a moved lamp?", file=sys.stderr)
     for lamp_id, tilt in cal.lamp_tilt_rad.items():
         print(f"  lamp {lamp_id}: tilt {math.degrees(math.hypot(*tilt)):.2f} deg toward "
               f"{math.degrees(math.atan2(tilt[1], tilt[0])):.0f} deg from +x (world)")

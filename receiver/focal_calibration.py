@@ -36,6 +36,7 @@ class FocalCalibration:
     focal_px: float
     focal_sigma_px: float                 # 1 sigma, marginalised over poses and installation
     frames_used: int
+    misfit: float                         # chi-square per degree of freedom of the joint fit (1: as modelled)
     single_frame_focal_px: list           # each photo's own estimate (nan where it had none)
     lamp_tilt_rad: dict = field(default_factory=dict)      # lamp ID -> (t_x, t_y), see pose_refine
     lamp_offset_m: dict = field(default_factory=dict)      # lamp ID -> (3,) world frame
@@ -169,9 +170,12 @@ def calibrate_focal(frames: list[list[LampObservation]], camera: CameraModel,
         raise CalibrationError("the photos do not fix f (its profile falls toward the end of the range): "
                                "take them tilted 10 deg or more, from different places")
     cov = covariance(np.vstack([sol.jac, sol.jac_prior]), 1.0)
+    # Photos that disagree more than their edge noise (an uncalibrated lens distortion, say) widen
+    # the sigma by the root of the misfit; systematic errors can still make it too small.
+    misfit = sol.cost / max(len(sol.whitened) - int(free.sum()), 1)
     f = float(np.exp(sol.x[0]))
-    out = FocalCalibration(focal_px=f, focal_sigma_px=f * float(np.sqrt(cov[0, 0])), frames_used=len(kept),
-                           single_frame_focal_px=singles)
+    out = FocalCalibration(focal_px=f, focal_sigma_px=f * float(np.sqrt(cov[0, 0] * max(misfit, 1.0))),
+                           frames_used=len(kept), misfit=float(misfit), single_frame_focal_px=singles)
     for j, i in enumerate(ids):
         offsets = sol.x[model.lamp_block(j)]
         out.lamp_offset_m[i] = offsets[:3].copy()

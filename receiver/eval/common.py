@@ -538,7 +538,7 @@ def report_header(title: str, experiment: str, seed: int, quick: bool, params: d
               "(N1·N2-1)², accepted when |i·k| < 0.2), **ours** = receiver/pose_default.py on every whole lamp. "
               "Neither is told the focal length; neither knows the lens distortion, the lamp tilts or the survey error."
               if PAPER in scene.variants else
-              "Solvers, all on the very same JPEG frames: " + ", ".join(LABELS[v] for v in scene.variants)
+              "Solvers, all on the very same JPEG frames: " + "; ".join(f"**{LABELS[v]}**" for v in scene.variants)
               + " (receiver/pose_default.py on every whole lamp). None knows the lens distortion, the lamp "
               "tilts or the survey error."),
              "", "## Parameters", "",
