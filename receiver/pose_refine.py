@@ -243,7 +243,6 @@ class EllipseSummaryModel(PoseModel):
         self.ellipses = np.array([g for g, _, _ in summaries])
         self.info = [r for _, r, _ in summaries]
         self.own_residuals = [own for _, _, own in summaries]
-        self.point_sizes = self.sizes
         self.sizes = [5] * self.n_lamps
 
     def lamp_residuals(self, conic_k: np.ndarray, k: int) -> np.ndarray:

@@ -508,10 +508,7 @@ def _sweep_figure(path: Path, fine: dict, realistic_deg: float, measured: dict) 
             ax.plot([realistic_deg], [100 * measured["static"][key]], "r*", ms=12, label="ours, measured")
         if key is None and "focal" in measured:
             ax.plot([realistic_deg], [100 * measured["focal"]["ours"]], "r*", ms=12, label="ours, measured")
-        ax.set_yscale("log")
-        ax.set_xlabel("lamp tilt prior sd per component (deg)")
-        ax.set_ylabel(ylabel)
-        ax.grid(alpha=0.3, which="both")
+        C.log_axes(ax, "lamp tilt prior sd per component (deg)", ylabel, None)
     axes[0].legend(fontsize=6, ncol=2)
     C.save_figure(fig, path)
 
@@ -575,12 +572,10 @@ def _pose(job: C.FrameJob) -> FramePose:
 
 
 def run(out: Path, *, quick: bool = False, workers: int = 2, seed: int = 0) -> dict:
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = C.output_dir(out)
     t0 = time.monotonic()
-    realism = C.Realism()
-    installation = C.make_installation(C.PAPER_LAMPS, realism, seed)
-    scene = C.Scene(installation, realism)
+    scene = C.paper_scene(seed)
+    realism, installation = scene.realism, scene.installation
     static_jobs = static_exp.make_jobs(scene, seed, quick)
     pose_sets = {"static": [_pose(j) for j in static_jobs],
                  "posture": [_pose(j) for j in posture_exp.make_jobs(scene, seed, quick)],

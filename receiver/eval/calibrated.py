@@ -63,12 +63,10 @@ def observe(args) -> list:
 def run(out: Path, *, quick: bool = False, workers: int = 2, seed: int = 0) -> dict:
     from ..focal_calibration import calibrate_focal
     from ..pose import CameraModel
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    realism = C.Realism()
-    installation = C.make_installation(C.PAPER_LAMPS, realism, seed)
+    out = C.output_dir(out)
+    scene = C.paper_scene(seed, (C.OURS, C.OURS_CALIBRATED))
+    realism, installation = scene.realism, scene.installation
     focal_px = C.draw_focal(np.random.default_rng([seed, 29]), realism)       # one phone
-    scene = C.Scene(installation, realism, variants=(C.OURS, C.OURS_CALIBRATED))
     t0 = time.monotonic()
     n_cal = 4 if quick else N_CALIBRATION
     frames = C.run_tasks(f"{NAME} (calibration photos)", observe,

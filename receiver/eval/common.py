@@ -188,6 +188,21 @@ class Scene:
     clutter: bool = True
 
 
+def output_dir(out) -> Path:
+    """An experiment's --out directory, created if need be."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    return out
+
+
+def paper_scene(seed: int, variants: tuple[str, ...] = (PAPER, OURS), nominal=PAPER_LAMPS,
+                realism: Realism | None = None) -> Scene:
+    """The scene most experiments share: ``nominal`` lamps (default Table I's) installed with the
+    realism's tilts and survey errors drawn from ``seed``."""
+    realism = realism or Realism()
+    return Scene(make_installation(nominal, realism, seed), realism, variants=variants)
+
+
 def frame_seed(seed: int, index: int) -> int:
     return int(np.random.SeedSequence([seed, index]).generate_state(1)[0])
 
@@ -243,6 +258,14 @@ def _fix_record(fix, true_focal_px, profile) -> dict:
     return rec
 
 
+def at_truth_lamp(lamp: dict, fitted: list) -> list:
+    """The items of ``fitted`` (anything with ``.fit.centre_px``, px) whose outline centre lies
+    within half the truth lamp's minor semi-axis (+5 px) of its true centre."""
+    c = np.asarray(lamp["ellipse"]["centre_px"])
+    tol = 0.5 * lamp["ellipse"]["semi_axes_px"][1] + 5
+    return [m for m in fitted if np.linalg.norm(np.asarray(m.fit.centre_px) - c) < tol]
+
+
 def _decode_record(fix, truth) -> list[dict]:
     """Per whole lamp in the truth: the ID the pipeline decoded on the blob at its place."""
     out = []
@@ -250,9 +273,7 @@ def _decode_record(fix, truth) -> list[dict]:
     for lamp in truth["lamps"]:
         if lamp.get("in_frame") != "full":
             continue
-        c = np.asarray(lamp["ellipse"]["centre_px"])
-        tol = 0.5 * lamp["ellipse"]["semi_axes_px"][1] + 5
-        near = [r for r in reports if np.linalg.norm(np.asarray(r.fit.centre_px) - c) < tol]
+        near = at_truth_lamp(lamp, reports)
         out.append({"true_id": lamp["id"], "found": bool(near),
                     "decoded_id": None if not near or near[0].id is None else int(near[0].id),
                     "reason": near[0].decode.reason if near and near[0].decode is not None else "not_detected"})
@@ -437,6 +458,16 @@ def plt():
     matplotlib.use("Agg")
     import matplotlib.pyplot as pyplot
     return pyplot
+
+
+def log_axes(ax, xlabel: str, ylabel: str, legend_fontsize: float | None = 7) -> None:
+    """Label an error plot: log y, grid on major and minor ticks, and a legend (None: none)."""
+    ax.set_yscale("log")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.grid(alpha=0.3, which="both")
+    if legend_fontsize is not None:
+        ax.legend(fontsize=legend_fontsize)
 
 
 def save_figure(fig, path: Path, dpi: int = 110) -> None:

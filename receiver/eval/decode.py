@@ -81,9 +81,7 @@ def decode_frame(args) -> dict:
     for lamp in truth["lamps"]:
         if lamp.get("in_frame") != "full":
             continue
-        c = np.asarray(lamp["ellipse"]["centre_px"])
-        tol = 0.5 * lamp["ellipse"]["semi_axes_px"][1] + 5
-        near = [m for m in meas if np.linalg.norm(np.asarray(m.fit.centre_px) - c) < tol]
+        near = C.at_truth_lamp(lamp, meas)
         if not near:
             lamps.append({"true_id": lamp["id"], "decoded_id": None, "reason": "not_detected"})
             continue
@@ -191,10 +189,9 @@ def _sample(path: Path, rec: dict) -> None:
 
 
 def run(out: Path, *, quick: bool = False, workers: int = 2, seed: int = 0) -> dict:
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    realism = C.Realism()
-    scene = C.Scene(C.make_installation(C.PAPER_LAMPS, realism, seed), realism)
+    out = C.output_dir(out)
+    scene = C.paper_scene(seed)
+    realism = scene.realism
     jobs = make_jobs(scene, seed, quick)
     t0 = time.monotonic()
     records = C.run_tasks(NAME, decode_frame, [(scene, j) for j in jobs], workers)

@@ -101,11 +101,7 @@ def _error_figure(path: Path, records) -> None:
     for k in range(1, len(groups)):
         if groups[k] != groups[k - 1]:
             ax.axvline(0.5 * (x[k] + x[k - 1]), color="0.6", lw=0.7, ls=":")
-    ax.set_yscale("log")
-    ax.set_xlabel("walker x (m); dotted: the paper's lamp pair switches")
-    ax.set_ylabel("3-D error (cm)")
-    ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=8)
+    C.log_axes(ax, "walker x (m); dotted: the paper's lamp pair switches", "3-D error (cm)", 8)
     C.save_figure(fig, path)
 
 
@@ -113,10 +109,9 @@ def run(out: Path, *, quick: bool = False, workers: int = 2, seed: int = 0) -> d
     from ..focal_calibration import calibrate_focal
     from ..pose import CameraModel
     from .calibrated import calibration_jobs, observe
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    realism = C.Realism()
-    scene = C.Scene(C.make_installation(lamps(), realism, seed), realism, variants=VARIANTS)
+    out = C.output_dir(out)
+    scene = C.paper_scene(seed, VARIANTS, nominal=lamps())
+    realism = scene.realism
     jobs = make_jobs(scene, seed, quick)
     t0 = time.monotonic()
     # The walker's phone calibrated beforehand: photos of neighbouring lamps of a row from nearby.

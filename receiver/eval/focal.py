@@ -118,11 +118,7 @@ def _figure(path: Path, summaries: dict, records) -> None:
     pt = summaries[name0]["per_tilt"]
     ax.plot(list(pt.keys()), [v["ik_true_f"]["median"] for v in pt.values()], "k--", label="at the true f")
     ax.axhline(0.2, color="r", lw=0.8, label="paper's gate 0.2")
-    ax.set_yscale("log")
-    ax.set_xlabel("camera tilt from vertical (deg)")
-    ax.set_ylabel("median |i·k|")
-    ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=7)
+    C.log_axes(ax, "camera tilt from vertical (deg)", "median |i·k|")
     C.save_figure(fig, path)
 
 
@@ -135,27 +131,21 @@ def _ablation_figure(path: Path, ablation: dict) -> None:
         ax.plot(list(pt.keys()), [100 * v["abs_ef"]["median"] for v in pt.values()], "o-" if name == C.OURS else "s--",
                 color=f"C{labels.index(label)}", label=f"{C.LABELS.get(name, name)}: {label}")
     ax.axhline(0.5, color="g", lw=0.8, label="target 0.5 %")
-    ax.set_yscale("log")
-    ax.set_xlabel("camera tilt from vertical (deg)")
-    ax.set_ylabel("median |f error| (%)")
-    ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=7)
+    C.log_axes(ax, "camera tilt from vertical (deg)", "median |f error| (%)")
     C.save_figure(fig, path)
 
 
 def run(out: Path, *, quick: bool = False, workers: int = 2, seed: int = 0) -> dict:
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    realism = C.Realism()
-    scene = C.Scene(C.make_installation(C.PAPER_LAMPS, realism, seed), realism,
-                    variants=(C.PAPER, C.OURS, C.OURS_PRIOR))
+    out = C.output_dir(out)
+    scene = C.paper_scene(seed, (C.PAPER, C.OURS, C.OURS_PRIOR))
+    realism = scene.realism
     jobs = make_jobs(realism, scene.installation.true_lamps, seed, quick)
     # Ablation frames: the tilted ones only (tilt > 10 deg is where f is meant to be observable).
     abl_jobs = [replace(j, keep_jpeg=False) for j in jobs if j.tags["tilt_deg"] > 10]
     ablation_scenes = []
     for label, change in ABLATIONS.items():
         r = replace(realism, **change)
-        ablation_scenes.append((label, C.Scene(C.make_installation(C.PAPER_LAMPS, r, seed), r)))
+        ablation_scenes.append((label, C.paper_scene(seed, realism=r)))
     tasks = [(scene, j) for j in jobs]
     for _, sc in ablation_scenes:
         tasks += [(sc, j) for j in abl_jobs]

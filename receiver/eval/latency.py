@@ -26,8 +26,8 @@ STAGES = ("decode_jpeg", "detect", "ellipse", "decode_id", "solve", "pipeline", 
 def make_frames(seed: int, n: int, realism: C.Realism | None = None) -> tuple[C.Scene, list[dict]]:
     """``n`` fixed frames: [{"jpeg": bytes, "job": FrameJob}], and their scene."""
     from .focal import make_jobs as focal_jobs
-    realism = realism or C.Realism()
-    scene = C.Scene(C.make_installation(C.PAPER_LAMPS, realism, seed), realism)
+    scene = C.paper_scene(seed, realism=realism)
+    realism = scene.realism
     jobs = [j for j in focal_jobs(realism, scene.installation.true_lamps, seed, quick=False)
             if 10 <= j.tags["tilt_deg"] <= 30]
     rng = np.random.default_rng([seed, 6])
@@ -96,11 +96,7 @@ def _figure(path: Path, timing: dict) -> None:
         ax.plot(np.arange(1, len(t) + 1), t, ".-", ms=3, lw=0.6, label=f"{C.LABELS[name]} (mean {t.mean():.1f} ms)")
         ax.axhline(t.mean(), color="r" if name == C.PAPER else "k", lw=0.8)
     ax.axhline(182, color="m", ls="--", lw=0.8, label="paper, published: 182 ms (phone)")
-    ax.set_xlabel("run")
-    ax.set_ylabel("JPEG decode + pipeline (ms)")
-    ax.set_yscale("log")
-    ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=7)
+    C.log_axes(ax, "run", "JPEG decode + pipeline (ms)")
     ax = axes[1]
     stages = ("decode_jpeg", "detect", "ellipse", "decode_id", "solve")
     x = np.arange(len(timing))
@@ -127,8 +123,7 @@ def stage_table(timing: dict) -> tuple[str, dict]:
 
 
 def run(out: Path, *, quick: bool = False, workers: int = 2, seed: int = 0) -> dict:
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = C.output_dir(out)
     runs, n_frames = (4, 2) if quick else (RUNS, N_FRAMES)
     t0 = time.monotonic()
     scene, frames = make_frames(seed, n_frames)

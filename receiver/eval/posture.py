@@ -106,19 +106,14 @@ def _sweep_figure(path: Path, summaries: dict) -> None:
             lo = np.array([v["min"] for v in pa.values()])
             hi = np.array([v["max"] for v in pa.values()])
             ax.errorbar(a, m, yerr=[np.clip(m - lo, 0, None), np.clip(hi - m, 0, None)], fmt="o-", capsize=3, label=C.LABELS.get(name, name), ms=4)
-        ax.set_xlabel(f"true {sweep} (deg)" + (" at pitch = roll = 10°" if sweep == "azimuth" else ""))
-        ax.set_ylabel(f"|{sweep} error| (deg): mean, min-max")
-        ax.set_yscale("log")
-        ax.grid(alpha=0.3, which="both")
-        ax.legend(fontsize=8)
+        C.log_axes(ax, f"true {sweep} (deg)" + (" at pitch = roll = 10°" if sweep == "azimuth" else ""),
+                   f"|{sweep} error| (deg): mean, min-max", 8)
     C.save_figure(fig, path)
 
 
 def run(out: Path, *, quick: bool = False, workers: int = 2, seed: int = 0) -> dict:
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    realism = C.Realism()
-    scene = C.Scene(C.make_installation(C.PAPER_LAMPS, realism, seed), realism)
+    out = C.output_dir(out)
+    scene = C.paper_scene(seed)
     jobs = make_jobs(scene, seed, quick)
     t0 = time.monotonic()
     records = C.run_jobs(NAME, scene, jobs, workers)

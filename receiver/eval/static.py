@@ -145,12 +145,9 @@ def _scatter_figure(path: Path, summaries: dict) -> None:
 
 
 def run(out: Path, *, quick: bool = False, workers: int = 2, seed: int = 0) -> dict:
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    realism = C.Realism()
+    out = C.output_dir(out)
     # ours + prior: what a phone app would run, with a 5 % focal prior as from EXIF.
-    scene = C.Scene(C.make_installation(C.PAPER_LAMPS, realism, seed), realism,
-                    variants=(C.PAPER, C.OURS, C.OURS_PRIOR))
+    scene = C.paper_scene(seed, (C.PAPER, C.OURS, C.OURS_PRIOR))
     jobs = make_jobs(scene, seed, quick)
     t0 = time.monotonic()
     records = C.run_jobs(NAME, scene, jobs, workers)
