@@ -43,7 +43,6 @@ from __future__ import annotations
 import time
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 from scipy.special import chdtri, ndtri
 
 from receiver.attitude import euler_from_rotation
@@ -53,7 +52,7 @@ from receiver.pose import (FOCAL_ESTIMATED, FOCAL_KNOWN, FOCAL_PRIOR, FOCAL_UNOB
                            InstallationPrior, LampObservation, LampResidual, PoseResult, failed_result, usable_lamps)
 from receiver.pose_candidates import circle_candidates, normal_angle
 from receiver.pose_refine import (N_LAMP, N_POSE, EllipseSummaryModel, FocalProfile, PoseModel, covariance,
-                                  refine as refine_lsq, rotvec_matrices)
+                                  refine as refine_lsq, rotvec_from_matrix, rotvec_matrices)
 from receiver.pose_projection import LAMP_NORMAL_WORLD, ellipse_perimeter_px, sample_conic_points
 
 # Relative sigma of f, marginalised over the installation, above which f is not an estimate
@@ -489,7 +488,7 @@ def _refine(result: PoseResult, closed: ClosedForm, max_points, n_conic_points,
     focal_source = FOCAL_KNOWN if known else FOCAL_ESTIMATED
     tested = None               # the fit the per-lamp test judges, if not the one reported
     free_idx = np.flatnonzero(free)
-    start = _ClosedFormStart(model, closed)
+    start = _ClosedFormStart(model, closed, lamp_sigmas)
     profile = FocalProfile(model, start, free, data_sigma, prior_mean, prior_sigma)
     if known:
         x0 = np.zeros(n_par)
@@ -575,19 +574,57 @@ def closed_form_start(closed: ClosedForm, R0: np.ndarray, logf: float, base=None
         logf_b, pos_fit, R_fit = base
         R_b, pos_b, _ = closed.pose(np.exp(logf_b))
         R_f, pos_f = R_f @ R_b.T @ R_fit, pos_fit + pos_f - pos_b
-    return np.r_[pos_f, Rotation.from_matrix(R_f @ R0.T).as_rotvec()]
+    return np.r_[pos_f, rotvec_from_matrix(R_f @ R0.T)]
 
 
 class _ClosedFormStart:
-    """Starting points of one frame's fixed-f fits (pose_refine.FocalProfile): closed_form_start,
-    with the installation offsets of the base fit."""
+    """Starting points of one frame's fixed-f fits (pose_refine.FocalProfile): the MAP pose of
+    the closed form's lamps at f, with the installation offsets that make those lamps exact.
 
-    def __init__(self, model: PoseModel, closed: ClosedForm):
+    At fixed f each ellipse fixes its lamp in the camera frame almost exactly (edge noise moves
+    it far less than the survey and tilt priors allow), so the fit is nearly a weighted
+    alignment of those lamps with the database: centres weighted by 1 / survey sigma^2, normals
+    by 1 / tilt sigma^2 (weighted Kabsch), the offsets then whatever is left. The fit starts
+    within micrometres of its minimum and needs one or two Gauss-Newton steps; started from the
+    plain closed form it crept along the stiff data against the soft tilt prior for 6-7.
+    ``lamp_sigmas`` (m, 2): each lamp's survey (m) and tilt (rad) sigma; 0 pins the offset.
+    """
+
+    def __init__(self, model: PoseModel, closed: ClosedForm, lamp_sigmas: np.ndarray):
         self.model, self.closed = model, closed
+        sig = np.asarray(lamp_sigmas, float)
+        # A pinned offset (sigma 0) is fixed: its lamp's centre or normal then dominates.
+        self.w_centre = 1.0 / np.maximum(sig[:, 0], 1e-9) ** 2
+        self.w_normal = 1.0 / np.maximum(sig[:, 1], 1e-9) ** 2
+        self.free_centre, self.free_tilt = sig[:, 0] > 0, sig[:, 1] > 0
 
     def __call__(self, logf: float, base=None) -> np.ndarray:
-        x0 = np.zeros(self.model.n_params) if base is None else base.x.copy()
-        fit = None if base is None else (base.x[6], base.x[:3], self.model.rotations(base.x[None])[0])
-        x0[:6] = closed_form_start(self.closed, self.model.R0, logf, fit)
+        """Parameters (n_params,) at log f; ``base`` (another f's fit) is not needed."""
+        closed, model = self.closed, self.model
+        f = float(np.exp(logf))
+        normals, centres = closed.lamps_at(f, int(np.argmin(closed.angles(f))))
+        R, position = _weighted_alignment(centres, normals, closed.centres_w, self.w_centre, self.w_normal)
+        x0 = np.zeros(model.n_params)
+        x0[:3] = position
+        x0[3:6] = rotvec_from_matrix(R @ model.R0.T)
         x0[6] = logf
+        if model.nuisance:
+            offsets = x0[N_POSE:].reshape(-1, N_LAMP)          # a view: fills x0
+            normals_w = normals @ R.T
+            offsets[self.free_centre, :3] = (centres @ R.T + position - closed.centres_w)[self.free_centre]
+            offsets[self.free_tilt, 3:] = (normals_w[:, :2] / -normals_w[:, 2:])[self.free_tilt]
         return x0
+
+
+def _weighted_alignment(centres_c, normals_c, centres_w, w_centre, w_normal):
+    """(R_world_from_camera, position_m (world)) minimising
+    sum_k w_centre_k |R c_k + position - C_k|^2 + w_normal_k |R n_k - (0, 0, -1)|^2 for lamp
+    centres c_k and emitting normals n_k (camera frame) and database centres C_k (world)."""
+    c_bar = w_centre @ centres_c / w_centre.sum()
+    w_bar = w_centre @ centres_w / w_centre.sum()
+    h = ((centres_c - c_bar) * w_centre[:, None]).T @ (centres_w - w_bar) \
+        + np.outer(w_normal @ normals_c, LAMP_NORMAL_WORLD)
+    u, _, vt = np.linalg.svd(h)
+    d = np.sign(np.linalg.det(vt.T @ u.T))
+    R = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
+    return R, w_bar - R @ c_bar

@@ -65,6 +65,16 @@ def rotvec_matrices(w: np.ndarray) -> np.ndarray:
     return np.eye(3) + a * k + b * (k @ k)
 
 
+def rotvec_from_matrix(R: np.ndarray) -> np.ndarray:
+    """Rotation vector (3,) (rad) of a rotation matrix R (3, 3) by an angle below pi (the
+    inverse of rotvec_matrices; the fits only turn R0 by small angles)."""
+    skew = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    s = 0.5 * np.sqrt(skew @ skew)                          # sin(theta)
+    theta = np.arctan2(s, 0.5 * (np.trace(R) - 1.0))
+    # theta / sin(theta), by its series where both vanish.
+    return 0.5 * skew * (1.0 + theta ** 2 / 6.0 if s < 1e-4 else theta / s)
+
+
 class PoseModel:
     """Sampson residuals of lamps' points for parameter vectors x around rotation R0.
 
