@@ -37,6 +37,15 @@ def circle_conic(center_c, normal_c, radius_m: float, K: np.ndarray) -> np.ndarr
     return q / np.linalg.norm(q)
 
 
+def is_real_ellipse(q: np.ndarray) -> bool:
+    """Whether the conic q (3, 3, any scale or sign) is a real ellipse: its quadratic part is
+    definite and the conic's value at the centre, det(q) / det(q[:2, :2]), has the opposite
+    sign (the test conic_to_ellipse makes, without its decomposition)."""
+    q = 0.5 * (np.asarray(q, dtype=float) + np.asarray(q, dtype=float).T)
+    det2 = q[0, 0] * q[1, 1] - q[0, 1] * q[1, 0]
+    return bool(det2 > 0 and (q[0, 0] + q[1, 1]) * np.linalg.det(q) < 0)
+
+
 def conic_to_ellipse(q: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
     """(centre_px (2,), semi_axes_px (major, minor), angle_rad of the major axis from +u toward +v).
 

@@ -169,16 +169,12 @@ def failed_result(status: str, solver: str, message: str, t0: float) -> PoseResu
 def usable_lamps(lamps: list[LampObservation]) -> list[LampObservation]:
     """The lamps whose conic is a real ellipse (a hyperbola, a parabola or an imaginary conic
     cannot be the image of a lamp in front of the camera)."""
-    from receiver.conic import conic_to_ellipse
+    from receiver.conic import is_real_ellipse
     out = []
     for lamp in lamps:
-        try:
-            q = np.asarray(lamp.conic_px, dtype=float)
-            if q.shape == (3, 3) and np.all(np.isfinite(q)):
-                conic_to_ellipse(q)
-                out.append(lamp)
-        except (ValueError, np.linalg.LinAlgError):
-            pass
+        q = np.asarray(lamp.conic_px, dtype=float)
+        if q.shape == (3, 3) and np.all(np.isfinite(q)) and is_real_ellipse(q):
+            out.append(lamp)
     return out
 
 

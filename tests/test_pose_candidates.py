@@ -51,3 +51,24 @@ def test_sampson_distance_is_the_geometric_offset_for_small_errors():
     # Moving 0.5 px along the radial direction moves about 0.5 px * cos(angle to the normal).
     d = np.abs(sampson_distance_px(q, pts + 0.5 * outward))
     assert np.all((d > 0.3) & (d < 0.51))
+
+
+def test_real_ellipse_test_agrees_with_the_decomposition():
+    # usable_lamps' quick test must refuse exactly what conic_to_ellipse refuses: hyperbolae,
+    # parabolae and imaginary ellipses (x^2 + y^2 + 1 = 0), at any scale and sign.
+    from receiver.conic import conic_to_ellipse, ellipse_to_conic, is_real_ellipse
+    rng = np.random.default_rng(5)
+    conics = [ellipse_to_conic(rng.normal(size=2) * 500, rng.uniform(1, 300, 2), rng.uniform(0, np.pi))
+              * rng.choice([-2.0, 0.5]) for _ in range(200)]
+    conics += [np.diag([1.0, 1.0, 1.0]), np.diag([1.0, -1.0, -1.0]), np.array([[1.0, 0, 0], [0, 0, -0.5], [0, -0.5, 0]])]
+    conics += [s + s.T for s in rng.normal(size=(500, 3, 3))]
+    verdicts = []
+    for q in conics:
+        try:
+            conic_to_ellipse(q)
+            real = True
+        except ValueError:
+            real = False
+        assert is_real_ellipse(q) == real
+        verdicts.append(real)
+    assert 150 < sum(verdicts) < len(conics) - 150       # both kinds are exercised
