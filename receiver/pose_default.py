@@ -230,11 +230,24 @@ def lamp_data_points(lamp: LampObservation, max_points: int, n_conic_points: int
 
 
 def _euler_jacobian(R0: np.ndarray) -> np.ndarray:
-    """d(pitch, roll, azimuth) / d(rotation vector applied on the world side of R0), 3x3."""
-    e0 = euler_from_rotation(R0)
-    h = 1e-7
-    turned = rotvec_matrices(h * np.eye(3)) @ R0
-    return np.column_stack([np.angle(np.exp(1j * (euler_from_rotation(R) - e0))) / h for R in turned])
+    """d(pitch, roll, azimuth) / d(rotation vector applied on the world side of R0), 3x3.
+
+    Turning R0 by a small w on the world side turns r = R0^T (receiver.attitude's
+    R_camera_from_world) into r (I - [w]x); the angles' derivatives follow from their formulas.
+    """
+    r = R0.T
+    # d r / d w_i = -r [e_i]x, for i = x, y, z: (3, 3, 3), indexed [i, row, col].
+    dr = -np.einsum("ab,ibc->iac", r, _CROSS_BASIS)
+    pitch = (r[2, 2] * dr[:, 2, 1] - r[2, 1] * dr[:, 2, 2]) / (r[2, 1] ** 2 + r[2, 2] ** 2)
+    roll = -dr[:, 2, 0] / np.sqrt(max(1.0 - r[2, 0] ** 2, 1e-300))
+    azimuth = (r[0, 0] * dr[:, 1, 0] - r[1, 0] * dr[:, 0, 0]) / (r[0, 0] ** 2 + r[1, 0] ** 2)
+    return np.array([pitch, roll, azimuth])
+
+
+# [e_i]x for the unit vectors e_x, e_y, e_z.
+_CROSS_BASIS = np.array([[[0, 0, 0], [0, 0, -1], [0, 1, 0]],
+                         [[0, 0, 1], [0, 0, 0], [-1, 0, 0]],
+                         [[0, -1, 0], [1, 0, 0], [0, 0, 0]]], dtype=float)
 
 
 def solve_pose_default(lamps: list[LampObservation], camera: CameraModel, refine: bool = True,

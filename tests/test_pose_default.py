@@ -254,3 +254,17 @@ def test_sigmas_are_honest_on_simulated_jpegs():
     assert 0.5 < rms_all < 2.0, rms_z
     assert np.all(rms_z < 2.5), rms_z                  # x, y, z, pitch, roll, azimuth, f
     assert np.median(pos_err) < 0.003                  # m; ~1 mm measured
+
+
+def test_euler_jacobian_matches_finite_differences():
+    # The reported angle sigmas go through this derivative; near-vertical and strongly
+    # tilted cameras alike.
+    from receiver.pose_default import _euler_jacobian
+    from receiver.pose_refine import rotvec_matrices
+    rng = np.random.default_rng(3)
+    for angles in [(0.0, 0.0, 0.0), *rng.uniform(-0.8, 0.8, (6, 3))]:
+        R0 = rotation_from_euler(*angles)
+        h = 1e-6
+        numeric = np.column_stack([wrap_angle(euler_from_rotation(R) - euler_from_rotation(R0)) / h
+                                   for R in rotvec_matrices(h * np.eye(3)) @ R0])
+        assert np.allclose(_euler_jacobian(R0), numeric, atol=2e-6)
