@@ -314,7 +314,7 @@ def solve_pose_default(lamps: list[LampObservation], camera: CameraModel, refine
         found = []
         # The refinement moves f by far more than 1e-6 (log f); only the closed form alone needs
         # the search to rounding level.
-        search_tol = 1e-3 if refine else 1e-8
+        search_tol = 1e-6 if refine else 1e-8
         # Secondary minima are refined only if they could be a second solution: interior and
         # within a few grid steps' worth of angle of agreeing (steep cases change ~2 deg/step).
         minima = [m for k, m in enumerate(minima)
