@@ -23,8 +23,9 @@ Steps (frames: docs/conventions.md):
    sampled on the input conic when no edge points are given), each lamp's points summarised by
    their best-fit ellipse and its information matrix (pose_refine.EllipseSummaryModel: the same
    minimum and covariance to second order, at a cost independent of the number of points). With
-   f estimated, f is found on the profile cost (pose_refine.FocalProfile: fixed-f fits started
-   along the closed form's curve, Newton then secant steps in log f), because f, height and the
+   f estimated, f is found on the profile cost (pose_refine.FocalProfile: fixed-f fits, each
+   started at the MAP alignment of the closed form's lamps at its f, so one or two Gauss-Newton
+   steps finish it; Newton then secant steps in log f), because f, height and the
    lamp tilts form a long curved valley that Gauss-Newton steps on all parameters follow only
    slowly. The edge noise sigma comes from
    each lamp's points against its own ellipse (independent of the pose); the covariance is
@@ -504,9 +505,7 @@ def _refine(result: PoseResult, closed: ClosedForm, max_points, n_conic_points,
     start = _ClosedFormStart(model, closed, lamp_sigmas)
     profile = FocalProfile(model, start, free, data_sigma, prior_mean, prior_sigma)
     if known:
-        x0 = np.zeros(n_par)
-        x0[:N_POSE] = np.r_[result.position_m, np.zeros(3), np.log(result.focal_px)]
-        sol = refine_lsq(model, x0, free, data_sigma, prior_mean, prior_sigma)
+        sol = refine_lsq(model, start(np.log(result.focal_px)), free, data_sigma, prior_mean, prior_sigma)
     else:
         # The fit at the search's f gives the covariance that decides how f is to be found.
         sol = profile.at(np.log(result.focal_px))
