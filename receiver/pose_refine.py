@@ -222,18 +222,39 @@ def summarise_edge_points(points_px: np.ndarray, conic_px: np.ndarray):
     # Algebraic distance p^T C p = design @ (C00, C01, C11, C02, C12, C22).
     design = np.column_stack([u * u, 2 * u * v, v * v, 2 * u, 2 * v, np.ones(len(u))])
     g = ellipse_coordinates(np.asarray(conic_px, float))
-    # Difference steps ~1e-6 of the ellipse's size: far below the noise, far above rounding.
-    size = 0.5 * (g[2] + g[4])           # mean squared semi-axis, px^2
-    steps = 1e-6 * np.r_[np.sqrt(size), np.sqrt(size), size, size, size]
-    c6 = conics_from_coordinates(np.vstack([g, g + np.diag(steps)]))[:, [0, 0, 1, 0, 1, 2], [0, 1, 1, 2, 2, 2]]
-    grad = 2.0 * np.hypot(c6[0, 0] * u + c6[0, 1] * v + c6[0, 3], c6[0, 1] * u + c6[0, 2] * v + c6[0, 4])
-    own = design @ c6[0] / grad
+    c6, dc6 = _conic_entries_and_derivatives(g)
+    grad = 2.0 * np.hypot(c6[0] * u + c6[1] * v + c6[3], c6[1] * u + c6[2] * v + c6[4])
+    own = design @ c6 / grad
     # The distance's gradient in g: that of the algebraic distance over |grad| (the change of
     # |grad| itself multiplies the algebraic distance, ~0 on the edge).
-    jac = design @ ((c6[1:] - c6[0]) / steps[:, None]).T / grad[:, None]
-    q, r = np.linalg.qr(jac)
-    step = -np.linalg.solve(r, q.T @ own)
+    jac = design @ dc6.T / grad[:, None]
+    # R from the normal equations (5 x 5; J is well conditioned in these coordinates).
+    r = np.linalg.cholesky(jac.T @ jac).T
+    step = -np.linalg.solve(r, np.linalg.solve(r.T, jac.T @ own))
     return g + step, r, own + jac @ step
+
+
+def _conic_entries_and_derivatives(g: np.ndarray):
+    """Entries c (6,) = (C00, C01, C11, C02, C12, C22) of the conic of ellipse coordinates g (5,)
+    (:func:`conics_from_coordinates`) and their derivatives (5, 6), row i = dc / dg_i.
+
+    With A = M^-1, the conic is [[A, -A c], [-(A c)^T, c^T A c - 1]] (c the centre): d A =
+    -A dM A, and the centre enters only the last row and column."""
+    cu, cv, m11, m12, m22 = (float(x) for x in g)
+    det = m11 * m22 - m12 * m12
+    a = np.array([[m22, -m12], [-m12, m11]]) / det
+    c = np.array([cu, cv])
+    ac = a @ c
+    entries = np.array([a[0, 0], a[0, 1], a[1, 1], -ac[0], -ac[1], c @ ac - 1.0])
+    rows = np.zeros((5, 6))
+    rows[0, 3:] = -a[0, 0], -a[0, 1], 2.0 * ac[0]      # d / d cu
+    rows[1, 3:] = -a[1, 0], -a[1, 1], 2.0 * ac[1]      # d / d cv
+    for i, e in enumerate((np.array([[1.0, 0.0], [0.0, 0.0]]), np.array([[0.0, 1.0], [1.0, 0.0]]),
+                           np.array([[0.0, 0.0], [0.0, 1.0]]))):
+        da = -a @ e @ a
+        dac = da @ c
+        rows[2 + i] = da[0, 0], da[0, 1], da[1, 1], -dac[0], -dac[1], c @ dac
+    return entries, rows
 
 
 class EllipseSummaryModel(PoseModel):
