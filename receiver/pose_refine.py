@@ -155,20 +155,22 @@ class PoseModel:
         conic = self.conics(xs)                                   # cheap: (P, m) 3x3 matrices
         r0, jac = [], np.zeros((sum(self.sizes), len(free_idx)))
         start = 0
-        for k, cols in enumerate(self._lamp_columns(free_idx)):
-            rs = self.lamp_residuals(conic[np.r_[0, 1 + cols], k], k)
+        for k, (cols, rows) in enumerate(self._lamp_columns(free_idx)):
+            rs = self.lamp_residuals(conic[rows, k], k)
             r0.append(rs[0])
             jac[start:start + self.sizes[k], cols] = ((rs[1:] - rs[0]) / steps[cols, None]).T
             start += self.sizes[k]
         return np.concatenate(r0), jac
 
     def _lamp_columns(self, free_idx: np.ndarray) -> list:
-        """Per lamp, the Jacobian columns (indices into free_idx) that can touch its residuals:
-        the pose and its own nuisance (the other lamps' columns are zero)."""
+        """Per lamp, the Jacobian columns (indices into free_idx) that can touch its residuals
+        (the pose and its own nuisance: the other lamps' columns are zero), and the parameter
+        vectors of a Jacobian pass (0: the point itself) that change them."""
         key = free_idx.tobytes()
         if key not in self._columns:
             owner = np.where(free_idx < N_POSE, -1, (free_idx - N_POSE) // N_LAMP)   # lamp of a column
-            self._columns[key] = [np.flatnonzero((owner == -1) | (owner == k)) for k in range(self.n_lamps)]
+            cols = [np.flatnonzero((owner == -1) | (owner == k)) for k in range(self.n_lamps)]
+            self._columns[key] = [(c, np.r_[0, 1 + c]) for c in cols]
         return self._columns[key]
 
     def split(self, r: np.ndarray) -> list:
