@@ -29,7 +29,7 @@ def reports(tmp_path_factory):
     """Every experiment once, quick, through the CLI, into one reports directory."""
     out = tmp_path_factory.mktemp("reports")
     codes = {}
-    for name in ("static", "posture", "focal", "decode", "dynamic", "latency", "calibrated"):
+    for name in ("static", "posture", "focal", "decode", "dynamic", "latency", "calibrated", "third_lamp"):
         codes[name] = main(["eval", name, "--out", str(out / name), "--quick", "--workers", "2", "--seed", "3"])
     return out, codes
 
@@ -51,6 +51,7 @@ def _summary(out: Path, name: str) -> dict:
     ("dynamic", ["sample.png", "track.png", "error_along_track.png"]),
     ("latency", ["sample.png", "latency.png"]),
     ("calibrated", ["sample.png", "error_map.png", "cdf.png"]),
+    ("third_lamp", ["sample.png", "error_map.png", "angle_cdf.png"]),
 ])
 def test_experiment_outputs(reports, name, pngs):
     out, codes = reports
@@ -133,7 +134,7 @@ def test_readme_headline_table(reports):
     readme = (out / "README.md").read_text()
     assert "7.91" in readme and "16.08" in readme and "1.58" in readme and "182" in readme
     assert "(quick)" in readme
-    for name in ("static", "posture", "focal", "decode", "dynamic", "latency", "calibrated"):
+    for name in ("static", "posture", "focal", "decode", "dynamic", "latency", "calibrated", "third_lamp"):
         assert f"({name}/report.md)" in readme
     assert main(["eval", "summary", "--out", str(out)]) == 0
 
@@ -307,3 +308,19 @@ def test_calibrated_numbers(reports):
     assert all(set(r["variants"]) == {C.OURS, C.OURS_CALIBRATED} for r in records)
     assert all(r["variants"][C.OURS_CALIBRATED]["focal_source"] == "known"
                for r in records if r["variants"][C.OURS_CALIBRATED]["ok"])
+
+
+def test_third_lamp_numbers(reports):
+    out, _ = reports
+    s = _summary(out, "third_lamp")
+    assert s["frames"] == 3 and s["focal"]["photos"] >= 3
+    records = json.loads((out / "third_lamp" / "records.json").read_text())
+    assert all(set(r["variants"]) == {C.PAPER, C.OURS, C.OURS_CALIBRATED} for r in records)
+    assert all(len(r["truth"]["in_frame"]) == 3 for r in records)
+    # Ours uses every whole lamp it identified; the paper's rule takes two.
+    assert any(len(r["variants"][C.OURS]["used_ids"]) == 3 for r in records)
+    assert all(len(r["variants"][C.PAPER]["used_ids"]) <= 2 for r in records)
+    for name in (C.OURS, C.OURS_CALIBRATED):
+        v = s["solvers"][name]
+        _consistent(v["frame_e3d_m"], 3, v["failed_frames"])
+        assert all(0 <= a < 10 for a in v["angle_mean_deg"].values() if np.isfinite(a))

@@ -6,4 +6,4 @@ table of a reports directory.  Entry point: ``vlp eval EXPERIMENT --out reports/
 """
 
 # "bound" last: it compares its Cramér–Rao bound with the numbers the others measured.
-EXPERIMENTS = ("static", "posture", "focal", "decode", "dynamic", "latency", "calibrated", "bound")
+EXPERIMENTS = ("static", "posture", "focal", "decode", "dynamic", "latency", "calibrated", "third_lamp", "bound")

@@ -57,6 +57,24 @@ def headline_rows(reports: Path) -> list[list[str]]:
         rows.append([f"calibrated: f error after `vlp camera calibrate-focal` (%){q}",
                      fmt(abs(_get(s, "focal", "calibrated_px") / _get(s, "focal", "true_px") - 1), 2, 100),
                      "-", "-", "≤ 0.5"])
+    s = _load(reports, "third_lamp")
+    if s:
+        q = " (quick)" if s.get("quick") else ""
+        for name, label in ((OURS, "f per photo"), (OURS_CALIBRATED, "f calibrated")):
+            a = _get(s, "solvers", name, "angle_mean_deg")
+            rows.append([f"third lamp in view, {label}: mean / max 3-D error per point (cm); mean pitch / roll / "
+                         f"azimuth error (°); median abs f error, tilt > 10° (%){q}",
+                         fmt(_get(s, "solvers", name, "point_e3d_m", "mean"), 2, 100) + " / "
+                         + fmt(_get(s, "solvers", name, "point_e3d_m", "max"), 2, 100) + "; "
+                         + " / ".join(fmt(_get(a, k), 3) for k in ("pitch", "roll", "az")) + "; "
+                         + fmt(_get(s, "solvers", name, "focal_median_abs_tilted"), 2, 100),
+                         "-" if name == OURS_CALIBRATED else
+                         fmt(_get(s, "solvers", PAPER, "point_e3d_m", "mean"), 2, 100) + " / "
+                         + fmt(_get(s, "solvers", PAPER, "point_e3d_m", "max"), 2, 100) + "; "
+                         + " / ".join(fmt(_get(s, "solvers", PAPER, "angle_mean_deg", k), 3)
+                                      for k in ("pitch", "roll", "az")) + "; "
+                         + fmt(_get(s, "solvers", PAPER, "focal_median_abs_tilted"), 2, 100),
+                         "-", "≤ 2 / ≤ 6; ≤ 0.3; ≤ 0.5"])
     s = _load(reports, "posture")
     if s:
         q = " (quick)" if s.get("quick") else ""
