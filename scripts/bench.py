@@ -60,7 +60,7 @@ def main(argv=None) -> int:
     stages = list(latency.STAGES) + ["solver_alone"]
     for stage in stages:
         if stage == "solver_alone":
-            p, o = float(np.median(solver_only[C.PAPER])), float(np.median(solver_only[C.OURS]))
+            p, o = float(np.median(solver_only[C.PAPER]["total"])), float(np.median(solver_only[C.OURS]["total"]))
         else:
             p, o = float(np.nanmedian(timing[C.PAPER][stage])), float(np.nanmedian(timing[C.OURS][stage]))
         ratio = o / p if p > 0 else float("nan")
@@ -68,6 +68,9 @@ def main(argv=None) -> int:
         result["stages_ms"][stage] = {"paper_median": p, "ours_median": o, "ours_over_paper": ratio,
                                       "target_ms": target, "ours_meets_target": None if target is None else o <= target}
         rows.append((stage, p, o, ratio, "" if target is None else f"<= {target:g}"))
+    # Where our solver's time goes (its own phases: focal search, then the MAP fit).
+    result["solver_phases_ms"] = {phase: float(np.median(t)) for phase, t in solver_only[C.OURS].items()
+                                  if phase != "total"}
     result["status"] = {n: {s: rec["status"].count(s) for s in set(rec["status"])} for n, rec in timing.items()}
 
     print(f"bench: {runs} runs over {n_frames} fixed 12 MP frames, {calls} solver-only calls, seed {args.seed}, "
@@ -75,6 +78,7 @@ def main(argv=None) -> int:
     print(f"{'stage':<14}{'paper med ms':>14}{'ours med ms':>14}{'ours/paper':>12}  target")
     for stage, p, o, ratio, target in rows:
         print(f"{stage:<14}{p:>14.3f}{o:>14.3f}{ratio:>12.3f}  {target}")
+    print("ours, solver phases (median ms): " + ", ".join(f"{p} {t:.3f}" for p, t in result["solver_phases_ms"].items()))
     print("status: " + "; ".join(f"{n}: {d}" for n, d in result["status"].items()))
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)

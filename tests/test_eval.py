@@ -127,6 +127,7 @@ def test_latency_numbers(reports):
         assert all(np.isfinite(m[k]) and m[k] > 0 for k in ("decode_jpeg", "detect", "ellipse", "decode_id", "solve"))
         assert m["pipeline"] >= m["detect"] + m["ellipse"]
         assert s["solver_only_ms"][name]["n"] >= 20
+    assert set(s["solver_phase_median_ms"][C.OURS]) == {"search", "refine"}
 
 
 def test_readme_headline_table(reports):
@@ -164,6 +165,10 @@ def test_bench_quick(tmp_path):
         st = data["stages_ms"][stage]
         assert st["paper_median"] > 0 and st["ours_median"] > 0
         assert st["ours_over_paper"] == pytest.approx(st["ours_median"] / st["paper_median"])
+    # Our solver's phases (focal search, MAP fit) are parts of its total.
+    phases = data["solver_phases_ms"]
+    assert set(phases) == {"search", "refine"} and all(t > 0 for t in phases.values())
+    assert sum(phases.values()) <= 1.2 * data["stages_ms"]["solver_alone"]["ours_median"]
 
 
 # ---------------------------------------------------------------- the pieces

@@ -68,7 +68,8 @@ def time_pipeline(scene: C.Scene, frames: list[dict], runs: int, progress: bool 
 
 
 def time_solvers(scene: C.Scene, frames: list[dict], runs: int) -> dict:
-    """The solvers alone on fixed observations (the fits of the first frame), ms per call."""
+    """The solvers alone on fixed observations (the fits of the first frame), ms per call:
+    {solver: {"total": [...], and per phase the solver reports in PoseResult.timing_s: [...]}}."""
     from ..locate import locate
     from ..pose import CameraModel, solve_pose
     gray = cv2.imdecode(np.frombuffer(frames[0]["jpeg"], np.uint8), cv2.IMREAD_GRAYSCALE)
@@ -78,11 +79,14 @@ def time_solvers(scene: C.Scene, frames: list[dict], runs: int) -> dict:
     cam = CameraModel.from_profile(profile)
     out = {}
     for name, solver in ((C.PAPER, "paper"), (C.OURS, "default")):
-        times = []
+        times = {"total": []}
         for _ in range(runs):
             t0 = time.perf_counter()
-            solve_pose(obs, cam, solver=solver)
-            times.append(1e3 * (time.perf_counter() - t0))
+            result = solve_pose(obs, cam, solver=solver)
+            times["total"].append(1e3 * (time.perf_counter() - t0))
+            for phase, t in (result.timing_s or {}).items():
+                if phase != "total":
+                    times.setdefault(phase, []).append(1e3 * t)
         out[name] = times
     return out
 
@@ -133,7 +137,8 @@ def run(out: Path, *, quick: bool = False, workers: int = 2, seed: int = 0) -> d
     C.sample_figure(out / "sample.png", {"jpeg": frames[0]["jpeg"], "truth_full": frames[0]["truth"]}, "latency")
     _figure(out / "latency.png", timing)
     table, med = stage_table(timing)
-    so = {n: C.stats(v) for n, v in solver_only.items()}
+    so = {n: C.stats(v["total"]) for n, v in solver_only.items()}
+    phases = {n: {p: C.stats(t)["median"] for p, t in v.items() if p != "total"} for n, v in solver_only.items()}
     params = {"runs": runs, "frames": f"{n_frames} fixed 12 MP frames, tilt 10-30°, cycled",
               "threads": "one (cv2.setNumThreads(1)); both solvers in this process, one after the other",
               "workers": "ignored: timing runs in one process"}
@@ -145,8 +150,9 @@ def run(out: Path, *, quick: bool = False, workers: int = 2, seed: int = 0) -> d
         table, "",
         "Targets: pipeline ≤ 25 ms median on one core, solver ≤ 2 ms. Paper, published: 182 ms mean "
         "(157-220 ms) on a Snapdragon 855 phone, JPEG decode and ID decoding included.", "",
-        "Solvers alone on the fixed lamp fits of the first frame ({} calls): ".format(len(solver_only[C.PAPER]))
+        "Solvers alone on the fixed lamp fits of the first frame ({} calls): ".format(len(solver_only[C.PAPER]["total"]))
         + "; ".join(f"{C.LABELS[n]}: median {C.fmt(s['median'], 3)} ms, p90 {C.fmt(s['p90'], 3)} ms"
+                    + "".join(f", {p} {C.fmt(m, 3)}" for p, m in phases[n].items())
                     for n, s in so.items())
         + f"; ours / paper = {C.fmt(so[C.OURS]['median'] / so[C.PAPER]['median'], 3)}.", "",
         "![latency](latency.png)", "",
@@ -157,7 +163,7 @@ def run(out: Path, *, quick: bool = False, workers: int = 2, seed: int = 0) -> d
         "robust to it, means and maxima are not.", ""])
     (out / "report.md").write_text(text)
     js = {"experiment": NAME, "seed": seed, "quick": quick, "runs": runs, "elapsed_s": elapsed,
-          "median_ms": med, "solver_only_ms": so,
+          "median_ms": med, "solver_only_ms": so, "solver_phase_median_ms": phases,
           "mean_total_ms": {n: float(np.mean(rec["total"])) for n, rec in timing.items()}}
     C.write_json(out / "summary.json", js)
     return js
