@@ -178,9 +178,12 @@ class ClosedForm:
                 dx = -h if y0 < y2 else h           # not convex here: walk downhill
             else:
                 dx = float(np.clip(0.5 * h * (y0 - y2) / curv, -h, h))
-            x = float(np.clip(x + dx, logf_lo, logf_hi))
-            if abs(dx) < tol:
+            x_new = float(np.clip(x + dx, logf_lo, logf_hi))
+            if abs(dx) < tol or x_new == x:
+                # (x_new == x: at an end of the range with the minimum beyond it.)
+                x = x_new
                 break
+            x = x_new
             # Clipped step: the minimum is farther, widen; otherwise tighten around it (the
             # parabola gets exact as h shrinks), but not below 5 % of h: a wide parabola's vertex
             # can be off by a few %, and a bracket that misses the minimum costs a widening.
