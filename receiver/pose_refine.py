@@ -397,7 +397,7 @@ class FocalProfile:
         return 2.0 * float(jf_own @ sol.whitened), 2.0 * float(jf_own @ jf_own)
 
     def minimise(self, sol: RefineResult, bounds: tuple[float, float] = (-np.inf, np.inf),
-                 max_fits: int = 12, max_step: float = 0.1, tol_sigma: float = 0.05) -> tuple[RefineResult, bool]:
+                 max_fits: int = 12, max_step: float = 0.2, tol_sigma: float = 0.05) -> tuple[RefineResult, bool]:
         """Minimise the profile from the fixed-f fit ``sol`` within ``bounds`` (log f): a Newton
         step, then secant steps (the Gauss-Newton curvature underestimates a curved valley's),
         each clipped to a trust step (``max_step`` (log f), doubled after every clipped step that
