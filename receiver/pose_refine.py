@@ -19,6 +19,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.linalg import cho_factor, cho_solve
 
 # Difference steps: position (m), rotation vector (rad), log f; per lamp dc (m), t (rad).
 _STEPS_POSE = np.array([1e-6, 1e-6, 1e-6, 1e-7, 1e-7, 1e-7, 1e-7])
@@ -433,7 +434,20 @@ class FocalProfile:
 
 
 def covariance(jac: np.ndarray, s2: float) -> np.ndarray:
-    """s^2 (J^T J)^-1; directions the data do not constrain get a huge variance, not a tiny one."""
-    w, v = np.linalg.eigh(jac.T @ jac)
-    w = np.maximum(w, 1e-12 * max(w.max(), 1e-300))
-    return s2 * (v / w) @ v.T
+    """s^2 (J^T J)^-1; directions the data do not constrain get a huge variance, not a tiny one.
+
+    The whitened curvatures span ~1e12 (0.05 px edges against degree-sized tilt priors), so the
+    ridge that stands in for "unconstrained" sits at rounding level (1e-15 of the mean
+    curvature): a floor of 1e-12 of the largest eigenvalue clipped genuine, prior-held
+    directions (f near level) and understated their sigma by up to 2x. By Cholesky: LAPACK's
+    symmetric eigensolver goes multi-threaded from ~25 parameters (four lamps) and, with the
+    other core busy, waited milliseconds per call."""
+    a = jac.T @ jac
+    ridge = 1e-15 * max(np.trace(a) / len(a), 1e-300)
+    try:
+        factor = cho_factor(a + ridge * np.eye(len(a)), lower=True, check_finite=False)
+    except np.linalg.LinAlgError:           # singular to rounding: the eigenvalues, floored
+        w, v = np.linalg.eigh(a)
+        w = np.maximum(w, ridge)
+        return s2 * (v / w) @ v.T
+    return s2 * cho_solve(factor, np.eye(len(a)), check_finite=False)
