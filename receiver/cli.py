@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 SUBCOMMANDS = {
@@ -22,6 +23,11 @@ SUBCOMMANDS = {
 
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
+    # One BLAS thread unless the user asks for more (before numpy loads; inherited by eval's
+    # workers): every matrix here is tiny, and a multi-threaded LAPACK call that waits for a
+    # busy core costs milliseconds.
+    for var in ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
     parser = argparse.ArgumentParser(prog="vlp", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     # Only the chosen subcommand's module is imported: `vlp db` must not depend on

@@ -329,3 +329,15 @@ def test_third_lamp_numbers(reports):
         v = s["solvers"][name]
         _consistent(v["frame_e3d_m"], 3, v["failed_frames"])
         assert all(0 <= a < 10 for a in v["angle_mean_deg"].values() if np.isfinite(a))
+
+
+@pytest.mark.parametrize("user_value", [None, "2"])
+def test_cli_runs_blas_on_one_thread_unless_told(monkeypatch, tmp_path, user_value):
+    # Set before numpy loads in a `vlp` process (and inherited by eval's spawned workers).
+    import os
+    if user_value is None:
+        monkeypatch.delenv("OPENBLAS_NUM_THREADS", raising=False)
+    else:
+        monkeypatch.setenv("OPENBLAS_NUM_THREADS", user_value)
+    assert main(["eval", "summary", "--out", str(tmp_path)]) == 0
+    assert os.environ["OPENBLAS_NUM_THREADS"] == (user_value or "1")
