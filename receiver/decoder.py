@@ -125,7 +125,7 @@ _BITS = 1 << np.arange(N, dtype=np.int64)
 
 def _lookup(words: np.ndarray):
     """(valid, lamp_id, rotation) for each 30-bit chip word."""
-    pos = np.clip(np.searchsorted(_VALID_WORDS, words), 0, len(_VALID_WORDS) - 1)
+    pos = np.minimum(np.searchsorted(_VALID_WORDS, words), len(_VALID_WORDS) - 1)
     valid = _VALID_WORDS[pos] == words
     return valid, _VALID_INFO[pos, 0], _VALID_INFO[pos, 1]
 
@@ -213,7 +213,7 @@ def _evaluate(y, w, rows, c, psi, i_ref, e):
     # Slice: the 15 highest free levels are the on chips.
     s = np.zeros(x.shape)
     top = np.argpartition(-x, N_ON - 1, axis=1)[:, :N_ON]
-    np.put_along_axis(s, top, 1.0, axis=1)
+    s[np.arange(len(s))[:, None], top] = 1.0
     # Binary refit y ~ gain * H s + offset (as _linfit, from the sums).
     As = (A @ s[..., None])[..., 0]
     zm = As.sum(1) / sw                    # sum_k (A 1)_k s_k, A symmetric
@@ -229,15 +229,29 @@ def _evaluate(y, w, rows, c, psi, i_ref, e):
                 lamp_id=lamp_id, rotation=rot)
 
 
-def _linfit(y, w, z):
-    """Weighted y ~ gain * z + offset along the last axis; (gain, offset, residual sum)."""
+def _wmean(a, w, sw):
+    """np.average(a, weights=w) with ``sw`` = w.sum() at hand: the same sums, a tenth of the
+    time (np.average validates its arguments on every call)."""
+    return (a * w).sum() / sw
+
+
+def _y_sums(y, w):
+    """(sum of w, weighted mean of y, y minus that mean, weighted sum of squares of the
+    latter): the parts of ``_linfit`` that do not depend on z."""
     sw = w.sum()
     ym = (w * y).sum() / sw
+    yc = y - ym
+    return sw, ym, yc, (w * yc ** 2).sum()
+
+
+def _linfit(y, w, z, y_sums=None):
+    """Weighted y ~ gain * z + offset along the last axis; (gain, offset, residual sum).
+    ``y_sums``: ``_y_sums(y, w)`` when fitting the same y to many z."""
+    sw, ym, yc, syy = _y_sums(y, w) if y_sums is None else y_sums
     zm = (w * z).sum(-1) / sw
     dz = z - zm[..., None]
     szz = (w * dz * dz).sum(-1)
-    szy = (w * dz * (y - ym)).sum(-1)
-    syy = (w * (y - ym) ** 2).sum()
+    szy = (w * dz * yc).sum(-1)
     gain = np.where(szz > 0, szy / np.where(szz > 0, szz, 1.0), 0.0)
     gain = np.maximum(gain, 0.0)          # the lamp is brighter when on
     offset = ym - gain * zm
@@ -261,7 +275,9 @@ def _binary_profile(s, rows, c, psi, i_ref, e, cs=None):
         return q * cs[N] + cs[k] + (r - k) * s[k]
 
     u = psi + (rows - i_ref) / c
-    return (integral(u + e) - integral(u)) / e
+    # both ends of every row's exposure in one pass (the array ops cost more than their data)
+    ends = integral(np.concatenate([u + e, u]))
+    return (ends[:len(u)] - ends[len(u):]) / e
 
 
 def _chip_at(s, u):
@@ -303,34 +319,41 @@ def _refine(y, w, rows, s, c, psi, i_ref, e, order=0, iterations=8):
     s = np.asarray(s, dtype=float)
     cs = _chip_integrals(s)
     di = rows - i_ref
+    di_max = np.abs(di).max()
     P = _envelope_basis(rows, order)
     sw = np.sqrt(w)
+    ysw = y * sw
     n_p = P.shape[1]
+    # What every fit of this y shares, computed once (the same arithmetic as inside the fits)
+    y_sums = _y_sums(y, w)
+    w_sum = y_sums[0]
 
     def fit(c, psi):
         z = _binary_profile(s, rows, c, psi, i_ref, e, cs)
         if order == 0:
-            g, b, r = _linfit(y, w, z)
+            g, b, r = _linfit(y, w, z, y_sums)
             return z, np.full_like(z, g), np.full_like(z, b), float(g), float(r)
         X = np.concatenate([z[:, None] * P, P], axis=1) * sw[:, None]
-        coef = _lstsq(X, y * sw)
+        coef = _lstsq(X, ysw)
         gi = P @ coef[:n_p]
-        r = float(np.sum((y * sw - X @ coef) ** 2))
-        return z, gi, P @ coef[n_p:], float(np.average(gi, weights=w)), r
+        r = float(np.sum((ysw - X @ coef) ** 2))
+        return z, gi, P @ coef[n_p:], float(_wmean(gi, w, w_sum)), r
 
     z, gi, bi, g, r = fit(c, psi)
     for _ in range(iterations):
         if g <= 0:
             break
         u = psi + di / c
-        dz = gi * (_chip_at(s, u + e) - _chip_at(s, u)) / e
+        at = _chip_at(s, np.concatenate([u + e, u]))
+        dz = gi * (at[:len(u)] - at[len(u):]) / e
         X = np.concatenate([z[:, None] * P, P, (-dz * di / c ** 2)[:, None], dz[:, None]], axis=1)
-        coef = _lstsq(X * sw[:, None], y * sw)
+        coef = _lstsq(X * sw[:, None], ysw)
         dc, dpsi = coef[-2], coef[-1]
         # Keep steps inside the region where the linearisation holds (about a tenth of a
-        # chip of drift anywhere in the window).
-        lim = 0.1 / max(np.abs(di).max() / c ** 2, 1e-12)
-        dc, dpsi = np.clip(dc, -lim, lim), np.clip(dpsi, -0.1, 0.1)
+        # chip of drift anywhere in the window).  min/max: np.clip on scalars, without its
+        # overhead.
+        lim = 0.1 / max(di_max / c ** 2, 1e-12)
+        dc, dpsi = min(max(dc, -lim), lim), min(max(dpsi, -0.1), 0.1)
         for _half in range(4):
             z2, gi2, bi2, g2, r2 = fit(c + dc, psi + dpsi)
             if r2 < r:
@@ -533,6 +556,7 @@ def _search(y, w, rows, e, c_min, c_max, *, noise_factor, model_floor, max_resid
     # accurate enough to converge), then on the full window; re-slice once at the result.
     # Residuals from here on are relative to the fitted stripe amplitude: the profile is
     # normalised by each candidate's gain and offset envelopes.
+    w_sum = w.sum()
     dof_bin = len(rows) - 2 * (envelope_order + 1)
     dof_free = max(len(rows) - N - 1, 1)
     final = []
@@ -542,15 +566,15 @@ def _search(y, w, rows, e, c_min, c_max, *, noise_factor, model_floor, max_resid
         for _ in range(2):
             c, psi, *_ = _refine(y[sel], w[sel], r1, s, c, psi, i_ref, e)
             c, psi, gi, bi, r = _refine(y, w, rows, s, c, psi, i_ref, e, envelope_order)
-            g_mean = float(np.average(gi, weights=w))
+            g_mean = float(_wmean(gi, w, w_sum))
             if not (g_mean > 0 and gi.min() > 0.2 * g_mean):
                 break                     # no sensible stripe amplitude: not a lamp here
-            m = float(np.average(gi * gi, weights=w))
+            m = float(_wmean(gi * gi, w, w_sum))
             ev = _evaluate((y - bi) / gi, w * gi * gi / m, rows, np.array([c]), np.array([psi]),
                            i_ref, e)
             n_hyp += 1
             noise_rel = min(noise_rel, float(ev["r_free"][0]) / dof_free)
-            final.append((r / m, c, psi, g_mean, float(np.average(bi, weights=w)), s))
+            final.append((r / m, c, psi, g_mean, float(_wmean(bi, w, w_sum)), s))
             if np.array_equal(ev["s"][0], s) or ev["r_bin"][0] >= r / m:
                 break
             s = ev["s"][0]        # the finer alignment sliced differently: refit with it
@@ -560,7 +584,7 @@ def _search(y, w, rows, e, c_min, c_max, *, noise_factor, model_floor, max_resid
     r, c_f, psi_f, gain, offset, s = min(final, key=lambda f: f[0])
     # Fitted stripe power against residual power: pure noise or a flat lamp has none.
     z_best = _binary_profile(s, rows, c_f, psi_f, i_ref, e)
-    stripe_var = np.average((z_best - np.average(z_best, weights=w)) ** 2, weights=w)
+    stripe_var = _wmean((z_best - _wmean(z_best, w, w_sum)) ** 2, w, w_sum)
     if not stripe_var > MIN_SNR * r / dof_bin:
         return DecodeResult(None, "no_stripes", n_hypotheses=n_hyp)
     valid_final = [f for f in final if _cyclic_id(f[5]) is not None]

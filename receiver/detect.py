@@ -145,26 +145,49 @@ def reduce_image(gray: np.ndarray, scale: int) -> np.ndarray:
     return small
 
 
+def _count_at_most(small: np.ndarray, level: int) -> int:
+    """Number of pixels of a uint8 image at or below ``level`` DN (one vectorised pass)."""
+    return small.size - cv2.countNonZero(cv2.threshold(small, level, 255, cv2.THRESH_BINARY)[1])
+
+
+def _count_within(small: np.ndarray, centre: int, dev: int) -> int:
+    """Number of pixels of a uint8 image within ``dev`` DN of ``centre`` DN (inclusive)."""
+    return cv2.countNonZero(cv2.inRange(small, centre - dev, centre + dev))
+
+
 def background_threshold(small: np.ndarray, min_contrast_dn: float = 25.0,
-                         noise_factor: float = 8.0) -> tuple[float, float]:
+                         noise_factor: float = 8.0, sample_step: int = 8) -> tuple[float, float]:
     """(background DN, threshold DN) of a reduced frame.
 
     Lamps cover ~1% of a frame, so the median is the background; the threshold sits
     ``min_contrast_dn`` above it, or ``noise_factor`` robust noise sigmas if the frame is
     noisier.  It deliberately ignores how bright the brightest thing is: a saturated
     window must not lift the threshold above a dim lamp's half-lit rows.
+
+    Both the median and the MAD (median of |x - median|) are exact over the whole frame: the
+    histogram of every ``sample_step``-th row guesses them and counts over the frame move the
+    guesses to the smallest level with at least half of the pixels at or below (within) it.
+    Each count is one SIMD pass (threshold or inRange, then countNonZero), so the usual two
+    per statistic cost a quarter of one full histogram (calcHist is a scalar loop).
     """
-    # calcHist: half the time of np.bincount, which first widens every pixel to int64
-    hist = cv2.calcHist([small], [0], None, [256], [0, 256]).ravel().astype(np.int64)
-    cum = hist.cumsum()
-    n = cum[-1]
-    bg = float(np.searchsorted(cum, 0.5 * n))
-    # MAD from the histogram: the median of |x - bg|
-    levels = np.arange(256)
-    dev = np.abs(levels - bg)
+    half = 0.5 * small.size
+    sample = np.ascontiguousarray(small[::sample_step])
+    hist = cv2.calcHist([sample], [0], None, [256], [0, 256]).ravel().astype(np.int64)
+    n = hist.sum()
+    bg = int(np.searchsorted(hist.cumsum(), 0.5 * n))
+    while _count_at_most(small, bg) < half:               # at most 255: all pixels
+        bg += 1
+    while bg > 0 and _count_at_most(small, bg - 1) >= half:
+        bg -= 1
+    # MAD: the smallest deviation d with half of the pixels within d of the background
+    dev = np.abs(np.arange(256) - bg)
     order = np.argsort(dev, kind="stable")
-    mad = float(dev[order][np.searchsorted(hist[order].cumsum(), 0.5 * n)])
-    return bg, bg + max(min_contrast_dn, noise_factor * 1.4826 * mad)
+    mad = int(dev[order][np.searchsorted(hist[order].cumsum(), 0.5 * n)])
+    while _count_within(small, bg, mad) < half:            # at most max(bg, 255 - bg): all pixels
+        mad += 1
+    while mad > 0 and _count_within(small, bg, mad - 1) >= half:
+        mad -= 1
+    return float(bg), float(bg) + max(min_contrast_dn, noise_factor * 1.4826 * float(mad))
 
 
 def outline_residual(mask: np.ndarray) -> float:
@@ -200,10 +223,84 @@ def _moment_ellipse(mask: np.ndarray):
     dx = np.arange(mask.shape[1]) - cx                # broadcast as rows x columns below
     dy = np.arange(mask.shape[0])[:, None] - cy
     c, s = np.cos(angle), np.sin(angle)
-    inside = ((c * dx + s * dy) / a) ** 2 + ((-s * dx + c * dy) / b) ** 2 <= 1
+    # ((c dx + s dy) / a)^2 + ((-s dx + c dy) / b)^2 <= 1, in place (the same arithmetic)
+    u = c * dx + s * dy
+    u /= a
+    u *= u
+    v = -s * dx + c * dy
+    v /= b
+    v *= v
+    u += v
+    inside = u <= 1
     region = mask > 0
     iou = np.count_nonzero(inside & region) / max(np.count_nonzero(inside | region), 1)
     return cx, cy, a, b, angle, iou
+
+
+def _windows(mask: np.ndarray, max_boxes: int = 24) -> list[tuple[int, int, int, int]]:
+    """Boxes (x0, y0, x1, y1), half-open, that hold every foreground pixel of a binary mask
+    with no connected component split between two boxes.
+
+    Recursive XY cut: a box is trimmed to its foreground and cut along its empty rows, else
+    its empty columns; a lamp frame's few bright regions end up in boxes of a few percent of
+    the frame.  A frame that would need more than ``max_boxes`` (a noisy one's specks) gets
+    its foreground's bounding box alone: labelling many small boxes costs more than one
+    large one.
+    """
+    boxes, stack, whole = [], [(0, 0, mask.shape[1], mask.shape[0])], None
+    while stack:
+        x0, y0, x1, y1 = stack.pop()
+        win = mask[y0:y1, x0:x1]
+        rows = np.flatnonzero(cv2.reduce(win, 1, cv2.REDUCE_MAX).ravel())
+        if rows.size == 0:
+            continue
+        cols = np.flatnonzero(win.max(axis=0))     # cv2.reduce down the columns is 15x slower
+        y0, y1, x0 = y0 + int(rows[0]), y0 + int(rows[-1]) + 1, x0 + int(cols[0])
+        x1 = x0 + int(cols[-1] - cols[0]) + 1
+        whole = whole or (x0, y0, x1, y1)          # the first box holds all the foreground
+        row_breaks = np.flatnonzero(np.diff(rows) > 1)
+        col_breaks = np.flatnonzero(np.diff(cols) > 1)
+        if row_breaks.size:
+            starts, ends = rows[np.r_[0, row_breaks + 1]], rows[np.r_[row_breaks, -1]] + 1
+            pieces = [(x0, y0 + int(a - rows[0]), x1, y0 + int(b - rows[0])) for a, b in zip(starts, ends)]
+        elif col_breaks.size:
+            starts, ends = cols[np.r_[0, col_breaks + 1]], cols[np.r_[col_breaks, -1]] + 1
+            pieces = [(x0 + int(a - cols[0]), y0, x0 + int(b - cols[0]), y1) for a, b in zip(starts, ends)]
+        else:
+            boxes.append((x0, y0, x1, y1))
+            continue
+        if len(boxes) + len(stack) + len(pieces) > max_boxes:
+            return [whole]
+        stack += pieces
+    return boxes
+
+
+def _components(mask: np.ndarray, min_area: float):
+    """The 8-connected components of a binary uint8 mask with at least ``min_area`` pixels, as
+    (x, y, w, h, area, sub) in the label order of OpenCV's connected components on the whole
+    mask; ``sub``: the component's own uint8 0/1 mask over its box (x, y, w, h).
+
+    Labelling each box of :func:`_windows` instead of the whole frame skips the empty pixels,
+    which cost most of the time (the statistics visit every pixel).  OpenCV numbers components
+    by the first 2x2 block (block row, then block column) that holds one of their pixels, the
+    order its block-based scan meets them in; sorting by that key restores the whole-mask
+    order (blobs of equal area keep it).
+    """
+    found = []
+    for bx0, by0, bx1, by1 in _windows(mask):
+        # Grana's block-based algorithm: same labels as the default, 2.5x faster on one thread.
+        n, labels, stats, _ = cv2.connectedComponentsWithStatsWithAlgorithm(
+            mask[by0:by1, bx0:bx1], 8, cv2.CV_32S, cv2.CCL_BBDT)
+        # specks are dropped in one go: a noisy frame has thousands
+        for i in (np.flatnonzero(stats[1:, cv2.CC_STAT_AREA] >= min_area) + 1).tolist():
+            x, y, w, h, area = stats[i].tolist()
+            sub = (labels[y:y + h, x:x + w] == i).astype(np.uint8)
+            x, y = x + bx0, y + by0
+            top = sub[:1] if y % 2 else sub[:2]              # the pixels of the block row of y
+            key = (y // 2, (x + int(np.argmax(top.any(axis=0)))) // 2)
+            found.append((key, (x, y, w, h, area, sub)))
+    found.sort(key=lambda f: f[0])
+    return [c for _, c in found]
 
 
 def detect_blobs(gray: np.ndarray, *, scale: int = 4, readout_axis: str = "rows",
@@ -237,20 +334,20 @@ def detect_blobs(gray: np.ndarray, *, scale: int = 4, readout_axis: str = "rows"
     bg, thr = background_threshold(small)
     if threshold_dn is not None:
         thr = threshold_dn
-    mask = (small > thr).astype(np.uint8)
+    if np.isfinite(thr):
+        # small > thr as 0/1: OpenCV compares whole DN with floor(thr), the same test for
+        # integer pixels, 10x faster than numpy's (which a non-finite thr still needs)
+        mask = cv2.threshold(small, thr, 1, cv2.THRESH_BINARY)[1]
+    else:
+        mask = (small > thr).astype(np.uint8)
     k = int(np.ceil(max_gap_px / scale)) + 2
     kernel = cv2.getStructuringElement(cv2.MORPH_RECT, (1, k) if readout_axis == "rows" else (k, 1))
     mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, kernel)
-    # Grana's block-based algorithm: same labels as the default, 2.5x faster on one thread.
-    n, labels, stats, _ = cv2.connectedComponentsWithStatsWithAlgorithm(mask, 8, cv2.CV_32S, cv2.CCL_BBDT)
     hs, ws = small.shape
     min_area_small = np.pi * (min_radius_px / scale) ** 2
     blobs = []
-    for i in range(1, n):
-        x, y, w, h, area = stats[i]
-        if area < 0.1 * min_area_small:          # noise specks: not worth a record
-            continue
-        sub = (labels[y:y + h, x:x + w] == i).astype(np.uint8)
+    # noise specks (below a tenth of the smallest lamp) are not worth a record
+    for x, y, w, h, area, sub in _components(mask, 0.1 * min_area_small):
         cx, cy, a, b, angle, iou = _moment_ellipse(sub)
         resid = outline_residual(sub)
         flags = set()

@@ -51,11 +51,18 @@ def fit_ellipse_direct(points: np.ndarray) -> np.ndarray:
     pts = np.asarray(points, dtype=float).reshape(-1, 2)
     if len(pts) < 6:
         raise FitError(f"need at least 6 edge points, got {len(pts)}")
-    mean = pts.mean(axis=0)
+    n = len(pts)
+    # sums over n rather than .mean() and the columns written in place rather than stacked:
+    # the same arithmetic, without numpy's per-call overhead (a dozen fits per frame)
+    mean = pts.sum(axis=0) / n
     d = pts - mean
-    scale = np.sqrt(2.0) / np.sqrt((d ** 2).sum(axis=1).mean())
-    x, y = d[:, 0] * scale, d[:, 1] * scale
-    design = np.column_stack([x * x, x * y, y * y, x, y, np.ones_like(x)])
+    scale = np.sqrt(2.0) / np.sqrt((d ** 2).sum(axis=1).sum() / n)
+    design = np.empty((n, 6))
+    x, y = np.multiply(d[:, 0], scale, out=design[:, 3]), np.multiply(d[:, 1], scale, out=design[:, 4])
+    np.multiply(x, x, out=design[:, 0])
+    np.multiply(x, y, out=design[:, 1])
+    np.multiply(y, y, out=design[:, 2])
+    design[:, 5] = 1.0
     scatter = design.T @ design                        # the quadratic and linear blocks at once
     s1, s2, s3 = scatter[:3, :3], scatter[:3, 3:], scatter[3:, 3:]
     try:
@@ -67,10 +74,10 @@ def fit_ellipse_direct(points: np.ndarray) -> np.ndarray:
     evals, evecs = np.linalg.eig(m)
     evecs = np.real(evecs)
     cond = 4 * evecs[0] * evecs[2] - evecs[1] ** 2
-    ok = np.flatnonzero(cond > 0)
-    if len(ok) == 0:
+    ok = [j for j in range(3) if cond[j] > 0]          # three values: plain Python is cheaper
+    if not ok:
         raise FitError("no ellipse fits the edge points")
-    a1 = evecs[:, ok[np.argmin(np.abs(np.real(evals[ok])))]]
+    a1 = evecs[:, min(ok, key=lambda j: abs(evals[j].real))]     # the first smallest, as argmin
     a = np.concatenate([a1, t @ a1])
     qn = np.array([[a[0], a[1] / 2, a[3] / 2], [a[1] / 2, a[2], a[4] / 2], [a[3] / 2, a[4] / 2, a[5]]])
     tm = np.array([[scale, 0, -scale * mean[0]], [0, scale, -scale * mean[1]], [0, 0, 1]])
@@ -95,6 +102,18 @@ def sampson_distance(q: np.ndarray, points: np.ndarray) -> np.ndarray:
     p = np.column_stack([np.asarray(points, float).reshape(-1, 2), np.ones(len(points))])
     qp = p @ q
     return np.einsum("ij,ij->i", qp, p) / (2 * np.hypot(qp[:, 0], qp[:, 1]))
+
+
+def _median(x: np.ndarray):
+    """``np.median`` of a non-empty 1-D float array: the same value (NaN if it holds one) in
+    the same dtype, for a fifth of the time (on a few hundred values np.median's generic
+    handling of axes costs four times its partition)."""
+    h = len(x) // 2
+    odd = len(x) % 2
+    part = np.partition(x, [h, -1] if odd else [h - 1, h, -1])
+    if np.isnan(part[-1]):
+        return part[-1]
+    return part[h] if odd else (part[h - 1] + part[h]) / 2
 
 
 def _chord(q: np.ndarray, line: np.ndarray):
@@ -134,16 +153,16 @@ class _Region:
 def _region(gray: np.ndarray, bbox, readout_axis: str, gamma: float) -> _Region:
     u0, v0, u1, v1 = bbox
     roi = gray[v0:v1, u0:u1]
-    if gamma != 1.0:
-        lut = (255.0 * (np.arange(256) / 255.0) ** gamma).astype(np.float32)
-        a = lut[roi]
-    else:
-        a = roi.astype(np.float32)
     if readout_axis == "rows":
         l0, c0 = v0, u0
     else:
-        a, l0, c0 = np.ascontiguousarray(a.T), u0, v0
-    return _Region(a, l0, c0, cv2.integral(a, sdepth=cv2.CV_64F))
+        roi, l0, c0 = np.ascontiguousarray(roi.T), u0, v0
+    if gamma != 1.0:
+        lut = (255.0 * (np.arange(256) / 255.0) ** gamma).astype(np.float32)
+        a = lut[roi]
+        return _Region(a, l0, c0, cv2.integral(a, sdepth=cv2.CV_64F))
+    # Whole DN: the integral of the uint8 pixels has the same (exact) sums, in a third of the time.
+    return _Region(roi.astype(np.float32), l0, c0, cv2.integral(roi, sdepth=cv2.CV_64F))
 
 
 def _chord_sums(integral: np.ndarray, rows: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
@@ -152,8 +171,11 @@ def _chord_sums(integral: np.ndarray, rows: np.ndarray, lo: np.ndarray, hi: np.n
 
 
 def _gather(a: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
-    """a[rows[:, None], cols] with columns clipped to the array (cols: (N, k))."""
-    return a[rows[:, None], np.clip(cols, 0, a.shape[1] - 1)]
+    """a[rows[:, None], cols] with columns clipped to the array (cols: (N, k)); ``a`` C-contiguous.
+
+    One flat take: half the time of the 2-D fancy index."""
+    nc = a.shape[1]
+    return np.take(a.ravel(), rows[:, None] * nc + np.clip(cols, 0, nc - 1))
 
 
 def _crossings(a, rows, guess, level, rising: np.ndarray, half_window: int) -> np.ndarray:
@@ -163,9 +185,9 @@ def _crossings(a, rows, guess, level, rising: np.ndarray, half_window: int) -> n
     base = np.floor(guess).astype(int) - half_window
     cols = base[:, None] + np.arange(2 * half_window + 2)[None, :]
     w = _gather(a, rows, cols)
-    lv = level[:, None]
-    w0, w1 = w[:, :-1], w[:, 1:]
-    hit = np.where(rising[:, None], (w0 < lv) & (w1 >= lv), (w0 >= lv) & (w1 < lv))
+    below = w < level[:, None]
+    # rising: below, then not; falling: not, then below (a NaN level is never crossed)
+    hit = (below[:, :-1] != below[:, 1:]) & (below[:, :-1] == rising[:, None])
     dist = np.abs(np.arange(2 * half_window + 1)[None, :] + 0.5 - (guess - base)[:, None])
     dist = np.where(hit, dist, np.inf)
     k = np.argmin(dist, axis=1)
@@ -187,7 +209,7 @@ def _side_samples(a, rows, x_edge, inward, offsets, stretch=None):
     offsets along the normal keeps every row's levels at the same distance from the edge.
     """
     s = np.ones(len(rows)) if stretch is None else stretch
-    step = (np.broadcast_to(inward, s.shape) * s)[:, None]
+    step = (inward * s)[:, None]
     cols = np.round(x_edge[:, None] + step * np.asarray(offsets, dtype=float)[None, :]).astype(int)
     return _gather(a, rows, cols)
 
@@ -225,6 +247,9 @@ class EdgeStats:
     plateau_dn: float = float("nan")
     background_dn: float = float("nan")
     saturated_fraction: float = 0.0
+    # (plateau, background) DN of the last pass's good points; the levels above are their
+    # medians, taken once after the last pass (fit_lamp) rather than after every pass
+    edge_levels: tuple | None = None
 
 
 # Normal distances (px) of the samples beside an edge: the plateau and the inner slope 3..15
@@ -243,10 +268,11 @@ def _first_pass_chords(reg: _Region, centre_local, blob_lines, min_contrast_dn: 
     nl, nc = a.shape
     lmin, lmax = blob_lines
     rows = np.arange(max(int(np.ceil(lmin)), 0), min(int(np.floor(lmax)) + 1, nl))
-    c = int(np.clip(round(centre_local[0]), 0, nc - 1))
-    bg = float(np.median(np.concatenate([a[:, :3].ravel(), a[:, -3:].ravel()])))
-    level_row = a[rows, max(c - 3, 0):c + 4].mean(axis=1)
-    below = a[rows] < 0.5 * (bg + level_row)[:, None]
+    c = min(max(int(round(centre_local[0])), 0), nc - 1)
+    bg = float(_median(np.concatenate([a[:, :3].ravel(), a[:, -3:].ravel()])))
+    block = a[rows[0]:rows[-1] + 1] if len(rows) else a[:0]     # the rows, without a copy
+    level_row = block[:, max(c - 3, 0):c + 4].mean(axis=1)
+    below = block < 0.5 * (bg + level_row)[:, None]
     k_left = _first_true(below[:, :c][:, ::-1])
     k_right = _first_true(below[:, c + 1:])
     left = np.where(k_left >= 0, c - 1 - k_left, -1)               # last dark px left of c
@@ -280,7 +306,7 @@ def _predicted_chords(reg: _Region, q_local: np.ndarray, cap_fraction: float):
 
 def _edge_pass(reg: _Region, q_local: np.ndarray | None, centre_local, blob_lines, *,
                lit_fraction: float, min_contrast_dn: float, cap_fraction: float,
-               half_window: int, stats: EdgeStats, saturation_dn: float = 250.0) -> np.ndarray:
+               half_window: int, stats: EdgeStats) -> np.ndarray:
     """Edge points (N, 2) as (across, line) array indices, from one pass over the region.
 
     Without ``q_local`` (first pass) every row is searched outward from ``centre_local``;
@@ -337,20 +363,20 @@ def _edge_pass(reg: _Region, q_local: np.ndarray | None, centre_local, blob_line
     long_ok = (15 * st < room[have]) & (far_out >= 0) & (far_out <= nc - 1)
     use = long_ok & (contrast > min_contrast_dn) & (gr > 0)
     t = np.arange(3, 16, dtype=float) - 9.0
-    slope = (inner[use] - inner[use].mean(axis=1, keepdims=True)) @ t / (t @ t)   # DN per px inward
-    ks = slope / (contrast[use] * gr[use])
-    slope_out = (outer[use] - outer[use].mean(axis=1, keepdims=True)) @ t / (t @ t)   # DN per px outward
-    kbs = slope_out / contrast[use]
-    k = float(np.clip(np.median(ks), -1.0, 1.0)) if len(ks) >= 10 else 0.0
-    kb = float(np.clip(np.median(kbs), -0.05, 0.05)) if len(kbs) >= 10 else 0.0
+    inner_u, outer_u, contrast_u = inner[use], outer[use], contrast[use]
+    slope = (inner_u - inner_u.mean(axis=1, keepdims=True)) @ t / (t @ t)   # DN per px inward
+    ks = slope / (contrast_u * gr[use])
+    slope_out = (outer_u - outer_u.mean(axis=1, keepdims=True)) @ t / (t @ t)   # DN per px outward
+    kbs = slope_out / contrast_u
+    # min/max as np.clip, without its overhead on a scalar
+    k = float(min(max(_median(ks), -1.0), 1.0)) if len(ks) >= 10 else 0.0
+    kb = float(min(max(_median(kbs), -0.05), 0.05)) if len(kbs) >= 10 else 0.0
     rim = plateau - 6.0 * k * gr * contrast       # extrapolated to normal distance 0
     bg0 = bgl - 7.0 * kb * contrast
     x = _crossings(a, r, g, 0.5 * (rim + bg0), inw > 0, half_window)
     good = (contrast > min_contrast_dn) & np.isfinite(x)
     if np.any(good):
-        stats.plateau_dn = float(np.median(plateau[good]))
-        stats.saturated_fraction = float(np.mean(plateau[good] >= saturation_dn))
-        stats.background_dn = float(np.median(bgl[good]))
+        stats.edge_levels = (plateau[good], bgl[good])
     return np.column_stack([x[good], r[good].astype(float)])
 
 
@@ -448,7 +474,7 @@ def fit_lamp(gray: np.ndarray, blob, *, readout_axis: str = "rows", K: np.ndarra
     # 250 DN in the JPEG, in the linearised units the region is in
     saturation = 255.0 * (250.0 / 255.0) ** gamma
     opts = dict(lit_fraction=lit_fraction, min_contrast_dn=min_contrast_dn,
-                cap_fraction=cap_fraction, stats=stats, saturation_dn=saturation)
+                cap_fraction=cap_fraction, stats=stats)
     pts = _edge_pass(reg, None, centre_local, (centre_local[1] - half, centre_local[1] + half),
                      half_window=3, **opts)
     pts = pts[np.all(np.isfinite(pts), axis=1)]
@@ -457,10 +483,16 @@ def fit_lamp(gray: np.ndarray, blob, *, readout_axis: str = "rows", K: np.ndarra
         pts = _edge_pass(reg, q, None, None, half_window=3, **opts)
         q = fit_ellipse_direct(pts)
         r = sampson_distance(q, pts)
-        sigma = 1.4826 * np.median(np.abs(r - np.median(r)))
+        sigma = 1.4826 * _median(np.abs(r - _median(r)))
         keep = np.abs(r) <= max(outlier_px, 4 * sigma)
-        pts = pts[keep]
-        q = fit_ellipse_direct(pts)
+        if not keep.all():              # else the same points: the same fit
+            pts = pts[keep]
+            q = fit_ellipse_direct(pts)
+    if stats.edge_levels is not None:
+        plateau, background = stats.edge_levels
+        stats.plateau_dn = float(_median(plateau))
+        stats.saturated_fraction = float(np.mean(plateau >= saturation))
+        stats.background_dn = float(_median(background))
     q_image = _conic_from_local(q, reg, readout_axis)
     pts_img = _to_image(pts, reg, readout_axis)
     if dist is not None:
