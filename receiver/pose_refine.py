@@ -19,7 +19,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import cho_factor, cho_solve
 
 # Difference steps: position (m), rotation vector (rad), log f; per lamp dc (m), t (rad).
 _STEPS_POSE = np.array([1e-6, 1e-6, 1e-6, 1e-7, 1e-7, 1e-7, 1e-7])
@@ -436,18 +435,19 @@ class FocalProfile:
 def covariance(jac: np.ndarray, s2: float) -> np.ndarray:
     """s^2 (J^T J)^-1; directions the data do not constrain get a huge variance, not a tiny one.
 
-    The whitened curvatures span ~1e12 (0.05 px edges against degree-sized tilt priors), so the
-    ridge that stands in for "unconstrained" sits at rounding level (1e-15 of the mean
-    curvature): a floor of 1e-12 of the largest eigenvalue clipped genuine, prior-held
-    directions (f near level) and understated their sigma by up to 2x. By Cholesky: LAPACK's
-    symmetric eigensolver goes multi-threaded from ~25 parameters (four lamps) and, with the
-    other core busy, waited milliseconds per call."""
-    a = jac.T @ jac
-    ridge = 1e-15 * max(np.trace(a) / len(a), 1e-300)
-    try:
-        factor = cho_factor(a + ridge * np.eye(len(a)), lower=True, check_finite=False)
-    except np.linalg.LinAlgError:           # singular to rounding: the eigenvalues, floored
-        w, v = np.linalg.eigh(a)
-        w = np.maximum(w, ridge)
-        return s2 * (v / w) @ v.T
-    return s2 * cho_solve(factor, np.eye(len(a)), check_finite=False)
+    From the QR factor of J rather than from J^T J: the whitened curvatures span ~1e12 (0.05 px
+    edges against degree-sized tilt priors), past what the normal equations resolve, and a
+    floor of 1e-12 of the largest eigenvalue had clipped genuine, prior-held directions (f near
+    level) to half their sigma. numpy's LAPACK only: its symmetric eigensolver (from ~25
+    parameters) and scipy's triangular solve go multi-threaded and, with the other core busy,
+    waited milliseconds per call. A diagonal of R at rounding level (a column nothing
+    constrains) is floored there."""
+    n = jac.shape[1]
+    if len(jac) < n:                       # fewer residuals than parameters: the rest are free
+        jac = np.vstack([jac, np.zeros((n - len(jac), n))])
+    r = np.linalg.qr(jac, mode="r")
+    d = np.diag(r)
+    floor = 1e-13 * max(np.abs(d).max(), 1e-300)
+    r[np.diag_indices_from(r)] = np.where(np.abs(d) < floor, floor, d)
+    r_inv = np.linalg.inv(r)
+    return s2 * (r_inv @ r_inv.T)

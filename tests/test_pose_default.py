@@ -268,3 +268,62 @@ def test_euler_jacobian_matches_finite_differences():
         numeric = np.column_stack([wrap_angle(euler_from_rotation(R) - euler_from_rotation(R0)) / h
                                    for R in rotvec_matrices(h * np.eye(3)) @ R0])
         assert np.allclose(_euler_jacobian(R0), numeric, atol=2e-6)
+
+
+def test_fixed_focal_fits_start_next_to_their_minimum(monkeypatch):
+    # Each fixed-f fit starts at the MAP alignment of the closed form's lamps at its f, so it
+    # finishes in a Gauss-Newton step or two; from the plain closed form it took 6-7 on the
+    # same frames (stiff 0.05 px data against the soft tilt prior).
+    import receiver.pose_default as pd
+    import receiver.pose_refine as pr
+    iterations = []
+    original = pr.refine
+
+    def counting(*args, **kwargs):
+        result = original(*args, **kwargs)
+        iterations.append(result.iterations)
+        return result
+
+    monkeypatch.setattr(pr, "refine", counting)
+    monkeypatch.setattr(pd, "refine_lsq", counting)
+    rng = np.random.default_rng(77)
+    for _ in range(6):
+        scene = random_scene(rng, tilt_range_rad=(np.radians(15), np.radians(40)))
+        r = solve_pose(with_edge_points(scene, rng, 200, 0.05), camera_for(scene))
+        assert r.status == "ok"
+    assert iterations and max(iterations) <= 3
+
+
+def test_focal_search_stops_at_the_end_of_its_range(monkeypatch):
+    # A pair whose normals only agree better toward the end of the range (near level): the
+    # polish must stop there instead of spending its whole budget against the bound.
+    import receiver.pose_default as pd
+    calls = []
+    original = pd.ClosedForm.sq_angle
+    monkeypatch.setattr(pd.ClosedForm, "sq_angle", lambda self, logf: calls.append(1) or original(self, logf))
+    scene = make_scene([0.3, 0.05, 0.5], rotation_from_euler(np.radians(0.3), 0.0, 0.4), 3000.0)
+    closed = pd.ClosedForm(scene.lamps, camera_for(scene), (0, 1))
+    lo, hi = np.log(1000.0), np.log(9000.0)
+    x = closed.minimise(lo, 0.0365, lo, hi, first=None, tol=1e-8)
+    slope = closed.sq_angle(np.array([lo, lo + 1e-3]))
+    if slope[1] > slope[0]:            # the minimum lies beyond the lower end
+        assert x == lo and len(calls) <= 3
+    else:
+        assert lo < x < hi
+
+
+def test_covariance_keeps_prior_held_directions():
+    # Whitened curvatures spanning 1e12 (sub-pixel data, a soft prior): the inverse must be
+    # exact in the weak direction too (a floor at 1e-12 of the largest eigenvalue halved its
+    # sigma); a direction nothing constrains gets a huge variance.
+    from receiver.pose_refine import covariance
+    rng = np.random.default_rng(4)
+    stiff = rng.normal(size=(10, 4)) * 3e5                   # curvatures ~1e12, as 0.05 px edges give
+    stiff[:, 3] = stiff[:, 0] + stiff[:, 1]                  # column 3: a combination ...
+    prior = np.diag([0.0, 0.0, 0.0, 1.0])                    # ... held only by its prior
+    jac = np.vstack([stiff, prior])
+    u, s, vt = np.linalg.svd(jac, full_matrices=False)
+    exact = (vt.T / s ** 2) @ vt
+    assert np.allclose(np.sqrt(np.diag(covariance(jac, 1.0))), np.sqrt(np.diag(exact)), rtol=1e-9)
+    free = np.hstack([jac, np.zeros((len(jac), 1))])         # a parameter nothing constrains
+    assert covariance(free, 1.0)[4, 4] > 1e6 * exact.max()
