@@ -53,7 +53,7 @@ from receiver.pose import (FOCAL_ESTIMATED, FOCAL_KNOWN, FOCAL_PRIOR, FOCAL_UNOB
                            InstallationPrior, LampObservation, LampResidual, PoseResult, failed_result, usable_lamps)
 from receiver.pose_candidates import circle_candidates, normal_angle
 from receiver.pose_refine import (N_LAMP, N_POSE, EllipseSummaryModel, FocalProfile, PoseModel, covariance,
-                                  refine as refine_lsq, rotvec_from_matrix, rotvec_matrices)
+                                  refine as refine_lsq, rotvec_from_matrix)
 from receiver.pose_projection import LAMP_NORMAL_WORLD, ellipse_perimeter_px, sample_conic_points
 
 # Relative sigma of f, marginalised over the installation, above which f is not an estimate
