@@ -60,6 +60,19 @@ def observe(args) -> list:
     return [r.observation() for r in fix.lamps if r.used]
 
 
+def write_results(out: Path, name: str, seed: int, quick: bool, records: list[dict], elapsed: float,
+                  focal_px: float, cal, summaries: dict) -> dict:
+    """summary.json and records.json of an experiment with one calibrated phone; the summary."""
+    summary = {"experiment": name, "seed": seed, "quick": quick, "frames": len(records), "elapsed_s": elapsed,
+               "focal": {"true_px": focal_px, "calibrated_px": cal.focal_px, "sigma_px": cal.focal_sigma_px,
+                         "photos": cal.frames_used},
+               "solvers": {n: {k: v for k, v in s.items() if k != "points"} for n, s in summaries.items()},
+               "points": {n: s["points"] for n, s in summaries.items()}}
+    C.write_json(out / "summary.json", summary)
+    C.write_json(out / "records.json", C.strip_records(records), indent=None)
+    return summary
+
+
 def run(out: Path, *, quick: bool = False, workers: int = 2, seed: int = 0) -> dict:
     from ..focal_calibration import calibrate_focal
     from ..pose import CameraModel
@@ -125,11 +138,4 @@ def run(out: Path, *, quick: bool = False, workers: int = 2, seed: int = 0) -> d
                        "Solver status over all frames:", "", C.status_table(records, scene.variants), "",
                        "![CDF](cdf.png)", ""])
     (out / "report.md").write_text(text)
-    summary = {"experiment": NAME, "seed": seed, "quick": quick, "frames": len(records), "elapsed_s": elapsed,
-               "focal": {"true_px": focal_px, "calibrated_px": cal.focal_px, "sigma_px": cal.focal_sigma_px,
-                         "photos": cal.frames_used},
-               "solvers": {n: {k: v for k, v in s.items() if k != "points"} for n, s in summaries.items()},
-               "points": {n: s["points"] for n, s in summaries.items()}}
-    C.write_json(out / "summary.json", summary)
-    C.write_json(out / "records.json", C.strip_records(records), indent=None)
-    return summary
+    return write_results(out, NAME, seed, quick, records, elapsed, focal_px, cal, summaries)

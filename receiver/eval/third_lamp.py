@@ -120,11 +120,4 @@ def run(out: Path, *, quick: bool = False, workers: int = 2, seed: int = 0) -> d
         "![angle CDF](angle_cdf.png)", "",
         "Solver status over all frames:", "", C.status_table(records, scene.variants), ""])
     (out / "report.md").write_text(text)
-    summary = {"experiment": NAME, "seed": seed, "quick": quick, "frames": len(records), "elapsed_s": elapsed,
-               "focal": {"true_px": focal_px, "calibrated_px": cal.focal_px, "sigma_px": cal.focal_sigma_px,
-                         "photos": cal.frames_used},
-               "solvers": {n: {k: v for k, v in s.items() if k != "points"} for n, s in summaries.items()},
-               "points": {n: s["points"] for n, s in summaries.items()}}
-    C.write_json(out / "summary.json", summary)
-    C.write_json(out / "records.json", C.strip_records(records), indent=None)
-    return summary
+    return calibrated.write_results(out, NAME, seed, quick, records, elapsed, focal_px, cal, summaries)
