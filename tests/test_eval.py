@@ -322,6 +322,7 @@ def test_third_lamp_numbers(reports):
     records = json.loads((out / "third_lamp" / "records.json").read_text())
     assert all(set(r["variants"]) == {C.PAPER, C.OURS, C.OURS_CALIBRATED} for r in records)
     assert all(len(r["truth"]["in_frame"]) == 3 for r in records)
+    assert 0 < abs(s["survey_rotation_deg"]) < 2       # mm of survey error over 0.6 m
     # Ours uses every whole lamp it identified; the paper's rule takes two.
     assert any(len(r["variants"][C.OURS]["used_ids"]) == 3 for r in records)
     assert all(len(r["variants"][C.PAPER]["used_ids"]) <= 2 for r in records)
@@ -341,3 +342,14 @@ def test_cli_runs_blas_on_one_thread_unless_told(monkeypatch, tmp_path, user_val
         monkeypatch.setenv("OPENBLAS_NUM_THREADS", user_value)
     assert main(["eval", "summary", "--out", str(tmp_path)]) == 0
     assert os.environ["OPENBLAS_NUM_THREADS"] == (user_value or "1")
+
+
+def test_survey_rotation_is_the_turn_of_the_database_layout():
+    true = [simulate.SimLamp(i, c, simulate.LAMP_RADIUS_M, (0.0, 0.0, -1.0))
+            for i, c in ((1, (0.0, 0.0, 2.5)), (2, (0.6, 0.0, 2.5)), (3, (0.3, 0.6, 2.5)))]
+    turn = math.radians(0.4)
+    rot = np.array([[math.cos(turn), -math.sin(turn)], [math.sin(turn), math.cos(turn)]])
+    shift = np.array([0.01, -0.02])
+    db = [C.Lamp(l.lamp_id, np.r_[rot @ np.asarray(l.centre_m[:2]) + shift, 2.5], l.radius_m) for l in true]
+    got = C.survey_rotation_rad(C.Installation(tuple(true), tuple(db)))
+    assert got == pytest.approx(turn, abs=1e-12)

@@ -61,13 +61,14 @@ def observe(args) -> list:
 
 
 def write_results(out: Path, name: str, seed: int, quick: bool, records: list[dict], elapsed: float,
-                  focal_px: float, cal, summaries: dict) -> dict:
-    """summary.json and records.json of an experiment with one calibrated phone; the summary."""
+                  focal_px: float, cal, summaries: dict, extra: dict | None = None) -> dict:
+    """summary.json (with ``extra`` entries) and records.json of an experiment with one
+    calibrated phone; the summary."""
     summary = {"experiment": name, "seed": seed, "quick": quick, "frames": len(records), "elapsed_s": elapsed,
                "focal": {"true_px": focal_px, "calibrated_px": cal.focal_px, "sigma_px": cal.focal_sigma_px,
                          "photos": cal.frames_used},
                "solvers": {n: {k: v for k, v in s.items() if k != "points"} for n, s in summaries.items()},
-               "points": {n: s["points"] for n, s in summaries.items()}}
+               "points": {n: s["points"] for n, s in summaries.items()}} | (extra or {})
     C.write_json(out / "summary.json", summary)
     C.write_json(out / "records.json", C.strip_records(records), indent=None)
     return summary

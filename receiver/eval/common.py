@@ -114,6 +114,15 @@ def make_installation(nominal, realism: Realism, seed: int) -> Installation:
     return Installation(tuple(true), tuple(db))
 
 
+def survey_rotation_rad(installation: Installation) -> float:
+    """Angle (rad, about world z, least squares) by which the database's lamp layout is turned
+    against the true one: the azimuth error that every fix inherits from the survey."""
+    true = np.array([lamp.centre_m for lamp in installation.true_lamps])[:, :2]
+    db = np.array([lamp.position_m for lamp in installation.db_lamps])[:, :2]
+    a, b = true - true.mean(axis=0), db - db.mean(axis=0)
+    return float(np.arctan2(np.sum(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]), np.sum(a * b)))
+
+
 class MemoryDB:
     """The part of LampDB that locate uses (``get``), in memory so workers need no file."""
 

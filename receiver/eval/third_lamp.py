@@ -114,10 +114,14 @@ def run(out: Path, *, quick: bool = False, workers: int = 2, seed: int = 0) -> d
         "(mean, °, the posture targets); focal error per frame (median, %, tilt > 10°):", "",
         C.md_table(["solver", "mean 3-D (cm)", "max 3-D", "near-centre / grid mean", "pitch (°)", "roll (°)",
                     "azimuth (°)", "|f error| (%)", "failed frames", "lamps used (fixes)"], rows), "",
+        f"Azimuth: the database's lamp layout is turned by {math.degrees(C.survey_rotation_rad(scene.installation)):+.3f}° "
+        "against the true one (survey error, least squares about z); every fix inherits that, whatever the solver "
+        f"(the paper's two lamps alone: {math.degrees(C.survey_rotation_rad(C.paper_scene(seed).installation)):+.3f}°).", "",
         "Two lamps on the same kind of frames: reports/static (f per photo) and reports/calibrated (f calibrated); "
         "what the bound expects of each configuration: reports/bound (\"What would reach each target\").", "",
         "![error map](error_map.png)", "",
         "![angle CDF](angle_cdf.png)", "",
         "Solver status over all frames:", "", C.status_table(records, scene.variants), ""])
     (out / "report.md").write_text(text)
-    return calibrated.write_results(out, NAME, seed, quick, records, elapsed, focal_px, cal, summaries)
+    return calibrated.write_results(out, NAME, seed, quick, records, elapsed, focal_px, cal, summaries,
+                                    {"survey_rotation_deg": math.degrees(C.survey_rotation_rad(scene.installation))})
