@@ -520,14 +520,17 @@ def _refine(result: PoseResult, closed: ClosedForm, max_points, n_conic_points,
         pose_cols = free_idx < N_POSE
         sigma_logf_images = float(np.sqrt(covariance(sol.jac[:, pose_cols], 1.0)[6, 6]))
         prior = camera.focal_px_prior
-        if prior and (sigma_logf > camera.focal_prior_sigma_rel or pinned):
-            # The data fix f worse than the prior does (or the pair's normals found no f at
-            # all): MAP with the prior on log f, from the closed form at the prior.
+
+        def with_prior():
+            # MAP with the prior on log f, from the closed form at the prior.
             prior_mean[6] = np.log(prior)
             prior_sigma[6] = camera.focal_prior_sigma_rel
-            profile = FocalProfile(model, start, free, data_sigma, prior_mean, prior_sigma)
-            sol, _ = profile.minimise(profile.at(np.log(prior)), logf_bounds)
-            focal_source = FOCAL_PRIOR
+            p = FocalProfile(model, start, free, data_sigma, prior_mean, prior_sigma)
+            return p.minimise(p.at(np.log(prior)), logf_bounds)[0]
+
+        if prior and (sigma_logf > camera.focal_prior_sigma_rel or pinned):
+            # The data fix f worse than the prior does (or the pair's normals found no f at all).
+            sol, focal_source = with_prior(), FOCAL_PRIOR
         elif pinned or sigma_logf_images > unobservable_rel or sigma_logf > _UNOBSERVABLE_MARGINAL:
             # Nothing fixes f: keep it at the search value so that it cannot wander along the
             # degenerate direction and drag the horizontal position with it. The covariance is
@@ -538,7 +541,9 @@ def _refine(result: PoseResult, closed: ClosedForm, max_points, n_conic_points,
             # wider field of view with the camera closer, the lamps' tilts paying for it): the
             # data then do not find f, whatever the first covariance said.
             fitted, at_bound = profile.minimise(sol, logf_bounds)
-            if at_bound:
+            if at_bound and prior:
+                sol, focal_source = with_prior(), FOCAL_PRIOR
+            elif at_bound:
                 # The pose is reported at the search's f; the lamps are judged at the best f
                 # found (holding a wrong f must not look like a moved lamp).
                 focal_source, tested = FOCAL_UNOBSERVABLE, fitted

@@ -327,3 +327,27 @@ def test_covariance_keeps_prior_held_directions():
     assert np.allclose(np.sqrt(np.diag(covariance(jac, 1.0))), np.sqrt(np.diag(exact)), rtol=1e-9)
     free = np.hstack([jac, np.zeros((len(jac), 1))])         # a parameter nothing constrains
     assert covariance(free, 1.0)[4, 4] > 1e6 * exact.max()
+
+
+@pytest.mark.parametrize("seed", [10, 53, 55])
+def test_a_prior_takes_over_when_the_profile_runs_off(seed):
+    # Near level with the lamps tilted by ~0.6 deg: the covariance at the search's f looks
+    # better than the 5 % prior, but the profile then only falls toward the end of the range.
+    # With a prior at hand that is a prior fix, not "focal_unobservable" (as these were).
+    from receiver.conic import circle_conic
+    from receiver.pose_projection import sample_conic_points
+    from receiver.pose_synthetic import CX, CY
+    rng = np.random.default_rng(seed)
+    scene = random_scene(rng, tilt_range_rad=(np.radians(2), np.radians(7)))
+    K = np.array([[scene.focal_px, 0, CX], [0, scene.focal_px, CY], [0, 0, 1.0]])
+    r_cw = scene.R_world_from_camera.T
+    lamps = []
+    for lamp in scene.lamps:
+        tilt, direction = np.radians(0.8) * rng.uniform(0.5, 1.0), rng.uniform(0, 2 * np.pi)
+        normal = [np.sin(tilt) * np.cos(direction), np.sin(tilt) * np.sin(direction), -np.cos(tilt)]
+        q = circle_conic(r_cw @ (lamp.center_world_m - scene.position_m), r_cw @ normal, lamp.radius_m, K)
+        points = sample_conic_points(q, 200) + rng.normal(0, 0.05, (200, 2))
+        lamps.append(LampObservation(lamp.lamp_id, q, lamp.center_world_m, lamp.radius_m, points))
+    r = solve_pose(lamps, camera_for(scene, focal_px_prior=scene.focal_px * 1.02))
+    assert r.status == "ok" and r.focal_source == "prior"
+    assert abs(r.focal_px / scene.focal_px - 1) < 0.05
