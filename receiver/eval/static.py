@@ -99,7 +99,8 @@ def summarise(records: list[dict], name: str) -> dict:
             "points_without_fix": sum(p["n_ok"] == 0 for p in pts)}
 
 
-def map_figure(path: Path, summaries: dict) -> None:
+def map_figure(path: Path, summaries: dict, lamps_xy=((0.0, 0.0), (0.6, 0.0))) -> None:
+    """Per variant, each grid point's 3-D error (cm) on the floor plan; ``lamps_xy`` (m) marked."""
     plt = C.plt()
     fig, axes = plt.subplots(1, len(summaries), figsize=(5.6 * len(summaries), 4.6), layout="constrained")
     for ax, (name, s) in zip(np.atleast_1d(axes), summaries.items()):
@@ -111,7 +112,7 @@ def map_figure(path: Path, summaries: dict) -> None:
         for (x, y), v in zip(xy, e):
             ax.text(x, y, "x" if not np.isfinite(v) else f"{v:.1f}", ha="center", va="center", fontsize=6,
                     color="w")
-        ax.plot([0, 0.6], [0, 0], "r*", ms=10, label="lamps")
+        ax.plot(*np.transpose(lamps_xy), "r*", ms=10, label="lamps")
         if (~bad).any():
             fig.colorbar(sc, ax=ax, label="3-D error of the point mean (cm)", shrink=0.8)
         ax.set_xlim(CENTRE_XY[0] - GRID_HALF_M - 0.3, CENTRE_XY[0] + GRID_HALF_M + 0.3)

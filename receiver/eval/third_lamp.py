@@ -84,7 +84,7 @@ def run(out: Path, *, quick: bool = False, workers: int = 2, seed: int = 0) -> d
 
     C.sample_figure(out / "sample.png", records[0], "third lamp")
     summaries = {name: static.summarise(records, name) | frame_summary(records, name) for name in scene.variants}
-    static.map_figure(out / "error_map.png", summaries)
+    static.map_figure(out / "error_map.png", summaries, [c[:2] for _, c in LAMPS])
     C.cdf_figure(out / "angle_cdf.png", {f"{C.LABELS[n]}, {k}": [math.degrees(C.pose_errors(r, n)["e" + k])
                                                                  for r in records]
                                          for n in (C.OURS, C.OURS_CALIBRATED) for k in ("pitch", "roll", "az")},
