@@ -142,12 +142,12 @@ class ClosedForm:
         key = (self._key(f), pairing)
         if key not in self._poses:
             normals, centres = self.lamps_at(f, pairing)
-            normal_c = normals.mean(axis=0)
-            normal_c /= np.linalg.norm(normal_c)
             ia, ib = self.pair
+            m = len(centres)
+            # Centres alike; the shared normal weighted like their spread (the pair's baseline
+            # squared), so that neither dominates the rotation.
             baseline = np.linalg.norm(self.centres_w[ib] - self.centres_w[ia])
-            R = _kabsch_world_from_camera(centres, self.centres_w, normal_c, normal_weight=baseline ** 2)
-            position = (self.centres_w - centres @ R.T).mean(axis=0)
+            R, position = _weighted_alignment(centres, normals, self.centres_w, np.ones(m), np.full(m, baseline ** 2 / m))
             self._poses[key] = (R, position, centres)
         return self._poses[key]
 
@@ -195,18 +195,6 @@ def _local_minima(values: np.ndarray) -> np.ndarray:
     """Indices of the interior and end local minima of a 1-D array."""
     v = np.concatenate([[np.inf], values, [np.inf]])
     return np.flatnonzero((v[1:-1] <= v[:-2]) & (v[1:-1] < v[2:]))
-
-
-def _kabsch_world_from_camera(centres_c: np.ndarray, centres_w: np.ndarray, normal_c: np.ndarray,
-                              normal_weight: float) -> np.ndarray:
-    """Rotation R (camera -> world) best aligning the centred lamp centres and the lamp normal
-    (camera frame, toward the camera) with the database centres and world -z."""
-    a = centres_c - centres_c.mean(axis=0)
-    b = centres_w - centres_w.mean(axis=0)
-    h = a.T @ b + normal_weight * np.outer(normal_c, LAMP_NORMAL_WORLD)
-    u, _, vt = np.linalg.svd(h)
-    d = np.sign(np.linalg.det(vt.T @ u.T))
-    return vt.T @ np.diag([1.0, 1.0, d]) @ u.T
 
 
 def select_pair(lamps: list[LampObservation]) -> tuple[int, int]:
