@@ -305,11 +305,10 @@ def test_focal_search_stops_at_the_end_of_its_range(monkeypatch):
     closed = pd.ClosedForm(scene.lamps, camera_for(scene), (0, 1))
     lo, hi = np.log(1000.0), np.log(9000.0)
     x = closed.minimise(lo, 0.0365, lo, hi, first=None, tol=1e-8)
-    slope = closed.sq_angle(np.array([lo, lo + 1e-3]))
-    if slope[1] > slope[0]:            # the minimum lies beyond the lower end
-        assert x == lo and len(calls) <= 3
-    else:
-        assert lo < x < hi
+    calls_polish = len(calls)
+    at_end = closed.sq_angle(np.array([lo, lo + 1e-3]))
+    assert at_end[1] > at_end[0]                     # the set-up: the minimum lies beyond the end
+    assert x == lo and calls_polish <= 3             # (it took 30 before)
 
 
 def test_covariance_keeps_prior_held_directions():
