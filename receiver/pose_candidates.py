@@ -28,20 +28,17 @@ def normal_angle(n1: np.ndarray, n2: np.ndarray) -> np.ndarray:
 
 def cone_stack(conics_px: np.ndarray, focal_px, cx: float, cy: float, fy_over_fx: float = 1.0) -> np.ndarray:
     """Cones K^T C K / f^2 (camera frame), shape (m, n, 3, 3), of m conics (m, 3, 3) for n focal
-    lengths. The 1/f^2 keeps entries O(1) for unit-norm conics (eigh conditioning)."""
+    lengths, scaled to unit norm and signed so that their signature is (+, +, -) (a real
+    ellipse's cone has det < 0 then; the sign of det K^T C K is that of det C for every f). The
+    1/f^2 keeps entries O(1) (eigh conditioning)."""
     f = np.atleast_1d(np.asarray(focal_px, dtype=float))
     c = np.asarray(conics_px, dtype=float).reshape(-1, 3, 3)
     c = 0.5 * (c + c.transpose(0, 2, 1))
-    c = c / np.linalg.norm(c, axis=(1, 2), keepdims=True)
-    # K / f = [[1, 0, cx/f], [0, a, cy/f], [0, 0, 1/f]].
-    k = np.zeros((f.size, 3, 3))
-    k[:, 0, 0] = 1.0
-    k[:, 1, 1] = fy_over_fx
-    k[:, 0, 2] = cx / f
-    k[:, 1, 2] = cy / f
-    k[:, 2, 2] = 1.0 / f
-    kt = k.transpose(0, 2, 1)
-    return kt[None] @ c[:, None] @ k[None]
+    sign = -np.copysign(1.0, np.linalg.det(c))
+    c = c * (sign / np.sqrt(np.sum(c * c, axis=(1, 2))))[:, None, None]
+    # K / f = diag(1, a, 0) + (1 / f) [[0, 0, cx], [0, 0, cy], [0, 0, 1]].
+    k = np.diag([1.0, fy_over_fx, 0.0]) + (1.0 / f)[:, None, None] * np.array([[0, 0, cx], [0, 0, cy], [0, 0, 1.0]])
+    return k.transpose(0, 2, 1)[None] @ c[:, None] @ k[None]
 
 
 _S2 = np.array([1.0, -1.0])[:, None]      # the two sign choices that are distinct circles
@@ -54,30 +51,24 @@ def circle_candidates(conics_px: np.ndarray, focal_px, cx: float, cy: float, rad
     ``conics_px``: (m, 3, 3) or one (3, 3); ``radii_m``: (m,) or a scalar; ``focal_px``: (n,) or a
     scalar. Returns (normals_c, centres_c), each (m, n, 2, 3), camera frame: candidate j of conic
     i at focal length k is [i, k, j] (centres_c is None if ``normals_only``).
-    Eigenvalues are ordered by sign, not value (lambda1 >= lambda2 > 0 > lambda3 after fixing the
-    sign of Q), which is what makes the formulas valid for any conic scale or sign.
+    The cone's eigenvalues are lambda3 < 0 < lambda2 <= lambda1 (cone_stack fixes its sign),
+    which is what makes the formulas valid for any conic scale or sign.
     """
-    q = cone_stack(conics_px, focal_px, cx, cy, fy_over_fx)
-    w, v = np.linalg.eigh(q)
-    # A real cone has signature (+, +, -). If eigh found (-, -, +), the cone is -Q: negate and
-    # reverse so that lambda3 < 0 < lambda2 <= lambda1 always.
-    flip = (w[..., 1] < 0)[..., None]
-    l3 = np.where(flip[..., 0], -w[..., 2], w[..., 0])[..., None, None]
-    l2 = np.where(flip[..., 0], -w[..., 1], w[..., 1])[..., None, None]
-    l1 = np.where(flip[..., 0], -w[..., 0], w[..., 2])[..., None, None]
-    v3 = np.where(flip, v[..., :, 2], v[..., :, 0])[..., None, :]
-    v1 = np.where(flip, v[..., :, 0], v[..., :, 2])[..., None, :]
+    w, v = np.linalg.eigh(cone_stack(conics_px, focal_px, cx, cy, fy_over_fx))
+    l3, l2, l1 = (w[..., i, None, None] for i in range(3))
+    v3, v1 = v[..., None, :, 0], v[..., None, :, 2]
     den = l1 - l3
     # lambda1 - lambda2 goes slightly negative from rounding for a circle seen head-on.
-    a = np.sqrt(np.maximum((l1 - l2) / den, 0.0))
-    b = np.sqrt(np.maximum((l2 - l3) / den, 0.0))
-    nrm = _S2 * a * v1 - b * v3                                   # (m, n, 2, 3)
-    radii = np.asarray(radii_m, dtype=float).reshape(-1, 1, 1, 1)
-    z0 = radii * l2 / np.sqrt(np.maximum(-l1 * l3, 1e-300))
-    ctr = z0 * (_S2 * (l3 / l2) * a * v1 - (l1 / l2) * b * v3)
+    a = np.sqrt(np.maximum((l1 - l2) / den, 0.0)) * _S2 * v1
+    b = np.sqrt(np.maximum((l2 - l3) / den, 0.0)) * v3
+    nrm = a - b                                                   # (m, n, 2, 3), unit
+    # The centre's direction; its depth scale z0 > 0 follows.
+    ctr = (l3 / l2) * a - (l1 / l2) * b
     # The other two sign choices are the same circle mirrored through the optical centre:
     # keep the one in front of the camera and orient the normal toward the camera (N . C < 0).
-    ctr = ctr * np.where(ctr[..., 2:] < 0, -1.0, 1.0)
-    nrm = nrm * np.where(np.sum(nrm * ctr, axis=-1, keepdims=True) > 0, -1.0, 1.0)
-    nrm = nrm / np.sqrt(np.sum(nrm * nrm, axis=-1, keepdims=True))
-    return nrm, (None if normals_only else ctr)
+    ctr = ctr * np.copysign(1.0, ctr[..., 2:])
+    nrm = nrm * -np.copysign(1.0, np.sum(nrm * ctr, axis=-1, keepdims=True))
+    if normals_only:
+        return nrm, None
+    radii = np.asarray(radii_m, dtype=float).reshape(-1, 1, 1, 1)
+    return nrm, ctr * (radii * l2 / np.sqrt(np.maximum(-l1 * l3, 1e-300)))

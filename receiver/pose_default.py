@@ -17,25 +17,25 @@ Steps (frames: docs/conventions.md):
    normal angle in log f), and a small image-measurement term (``distance_sigma_rel``); the
    test is two-sided normal at ``false_alarm``. Each lamp's survey and tilt sigmas are its own
    where the lamp database has them (InstallationPrior.for_lamp).
-4. Joint MAP least squares over (position, rotation, log f) and, per lamp, its installation
-   offsets (centre 3, tilt 2; Gaussian priors from ``installation``, receiver.pose.InstallationPrior)
-   on the Sampson distances of the edge points of all lamps to their projected circles (points
-   sampled on the input conic when no edge points are given), each lamp's points summarised by
-   their best-fit ellipse and its information matrix (pose_refine.EllipseSummaryModel: the same
-   minimum and covariance to second order, at a cost independent of the number of points). With
-   f estimated, f is found on the profile cost (pose_refine.FocalProfile: fixed-f fits, each
-   started at the MAP alignment of the closed form's lamps at its f, so one or two Gauss-Newton
-   steps finish it; Newton then secant steps in log f), because f, height and the
-   lamp tilts form a long curved valley that Gauss-Newton steps on all parameters follow only
-   slowly. The edge noise sigma comes from
-   each lamp's points against its own ellipse (independent of the pose); the covariance is
-   (J^T J)^-1 of the whitened system, marginalised over the installation offsets. When the data do
-   not fix f (near fronto-parallel: the image is then a scaled copy of the ceiling), the covariance
-   says so; f then comes from CameraModel.focal_px_prior as a MAP prior term (focal_source
-   "prior"), or, with nothing given, the result says "focal_unobservable" (horizontal position is
-   still well determined).
-5. Per-lamp normalised innovation (LampResidual.nis: excess residuals and installation offsets in
-   units of their sigmas) against the chi-square (5 dof) quantile at ``false_alarm`` ->
+4. Joint MAP over (position, rotation, log f) and, per lamp, its installation offsets (centre 3,
+   tilt 2; Gaussian priors from ``installation``, receiver.pose.InstallationPrior) given the edge
+   points of all lamps (points sampled on the input conic when no edge points are given). Each
+   lamp's points are summarised by their best-fit ellipse and its covariance
+   (pose_refine.summarise_edge_points), and the offsets are marginalised in closed form
+   (receiver.pose_marginal): each lamp's closed-form centre and normal at f, put in the world by
+   the pose, minus the database, weighted by the installation's covariance plus the ellipse's
+   noise carried through the closed form. The same minimum and covariance as the joint MAP over
+   all 7 + 5 m parameters to second order, on 7. With f estimated, f is found on the profile
+   cost (fixed-f fits, each started at the weighted alignment of the closed form's lamps at its
+   f, where it is already converged; Newton then secant steps in log f), because the pose moves
+   with f far from linearly. The edge noise sigma comes from each lamp's points against its own
+   ellipse (independent of the pose); the covariance is (J^T J)^-1 of the whitened system. When
+   the data do not fix f (near fronto-parallel: the image is then a scaled copy of the ceiling),
+   the covariance says so; f then comes from CameraModel.focal_px_prior as a MAP prior term
+   (focal_source "prior"), or, with nothing given, the result says "focal_unobservable"
+   (horizontal position is still well determined).
+5. Per-lamp normalised innovation (LampResidual.nis: the lamp's offset from the database in units
+   of its covariance, i.e. its share of the MAP cost) against the chi-square (5 dof) quantile at ``false_alarm`` ->
    "residual_too_high". Two coplanar circles can admit a second focal solution; the database
    distances pick between minima, and two that both pass -> "ambiguous".
 """
@@ -52,8 +52,9 @@ from receiver.pose import (FOCAL_ESTIMATED, FOCAL_KNOWN, FOCAL_PRIOR, FOCAL_UNOB
                            STATUS_OK, STATUS_RESIDUAL_TOO_HIGH, STATUS_TOO_FEW_LAMPS, CameraModel,
                            InstallationPrior, LampObservation, LampResidual, PoseResult, failed_result, usable_lamps)
 from receiver.pose_candidates import circle_candidates, normal_angle
-from receiver.pose_refine import (N_LAMP, N_POSE, EllipseSummaryModel, FocalProfile, PoseModel, covariance,
-                                  refine as refine_lsq, rotvec_from_matrix)
+from receiver.pose_marginal import LampAlignment, weighted_alignment
+from receiver.pose_refine import (N_LAMP, PoseModel, conics_from_coordinates, covariance, rotvec_from_matrix,
+                                  sampson_batch, summarise_edge_points)
 from receiver.pose_projection import LAMP_NORMAL_WORLD, ellipse_perimeter_px, sample_conic_points
 
 # Relative sigma of f, marginalised over the installation, above which f is not an estimate
@@ -147,7 +148,7 @@ class ClosedForm:
             # Centres alike; the shared normal weighted like their spread (the pair's baseline
             # squared), so that neither dominates the rotation.
             baseline = np.linalg.norm(self.centres_w[ib] - self.centres_w[ia])
-            R, position = _weighted_alignment(centres, normals, self.centres_w, np.ones(m), np.full(m, baseline ** 2 / m))
+            R, position = weighted_alignment(centres, normals, self.centres_w, np.ones(m), np.full(m, baseline ** 2 / m))
             self._poses[key] = (R, position, centres)
         return self._poses[key]
 
@@ -462,8 +463,9 @@ def _lamp_residuals(lamps, camera, result, max_points, n_conic_points) -> list[L
 def _refine(result: PoseResult, closed: ClosedForm, max_points, n_conic_points,
             assumed_sigma, unobservable_rel, installation: InstallationPrior, pinned: bool = False,
             logf_bounds: tuple[float, float] | None = None) -> None:
-    """Joint MAP least squares, covariance, focal-source policy and per-lamp innovations;
-    updates ``result`` in place. ``logf_bounds``: the focal search's range (log f)."""
+    """Joint MAP fit (installation marginalised: receiver.pose_marginal), covariance, focal-source
+    policy and per-lamp innovations; updates ``result`` in place. ``logf_bounds``: the focal
+    search's range (log f)."""
     lamps, camera = closed.lamps, closed.cam
     data = [lamp_data_points(l, max_points, n_conic_points) for l in lamps]
     points = [p for p, _ in data]
@@ -471,50 +473,39 @@ def _refine(result: PoseResult, closed: ClosedForm, max_points, n_conic_points,
     conic_only = all(s == "conic" for s in sources)
     # Conic-sampled points stand for the whole perimeter (one point per pixel) in the covariance.
     weight = sum(len(p) for p in points) / sum(ellipse_perimeter_px(l.conic_px) for l in lamps) if conic_only else 1.0
-    known = camera.focal_px is not None
+    summaries = [summarise_edge_points(p, l.conic_px) for p, l in zip(points, lamps)]
+    s2 = edge_noise_variance([own for _, _, own in summaries], sources, assumed_sigma)
+    ellipse_covs = []
+    for _, r, _ in summaries:
+        r_inv = np.linalg.inv(r)
+        ellipse_covs.append(s2 * weight * (r_inv @ r_inv.T))
     lamp_sigmas = np.array([installation.for_lamp(l) for l in lamps])          # (m, 2)
-    nuisance = bool(np.any(lamp_sigmas > 0))
-    model = EllipseSummaryModel([l.center_world_m for l in lamps], [l.radius_m for l in lamps], points,
-                                [l.conic_px for l in lamps], camera.cx, camera.cy, camera.fy_over_fx,
-                                result.R_world_from_camera, nuisance=nuisance)
-    s2 = edge_noise_variance(model.own_residuals, sources, assumed_sigma)
-    data_sigma = np.sqrt(s2 * weight)           # px per (effective) point
-    n_par = model.n_params
-    # Priors: installation offsets zero-mean; a zero sigma pins the offset (the parameter is held).
-    prior_mean = np.zeros(n_par)
-    prior_sigma = np.full(n_par, np.inf)
-    free = np.zeros(n_par, bool)
-    free[:6] = True
-    free[6] = not known
-    if nuisance:
-        lamp_sigma = np.repeat(lamp_sigmas, [3, 2], axis=1).ravel()          # (dc 3, t 2) per lamp
-        prior_sigma[N_POSE:] = lamp_sigma
-        free[N_POSE:] = lamp_sigma > 0
+    fit = LampAlignment([g for g, _, _ in summaries], ellipse_covs, closed.radii, closed.centres_w, lamp_sigmas,
+                        camera.cx, camera.cy, camera.fy_over_fx)
+    known = camera.focal_px is not None
+    bounds = (-np.inf, np.inf) if logf_bounds is None else logf_bounds
+
+    def fit_from_closed_form(logf, hold_f):
+        start = fit.aligned(closed.pose(float(np.exp(logf)))[0], logf)
+        return fit.fit(start, hold_f, bounds)
+
     focal_source = FOCAL_KNOWN if known else FOCAL_ESTIMATED
     tested = None               # the fit the per-lamp test judges, if not the one reported
-    free_idx = np.flatnonzero(free)
-    start = _ClosedFormStart(model, closed, lamp_sigmas)
-    profile = FocalProfile(model, start, free, data_sigma, prior_mean, prior_sigma)
-    if known:
-        sol = refine_lsq(model, start(np.log(result.focal_px)), free, data_sigma, prior_mean, prior_sigma)
-    else:
+    sol = fit_from_closed_form(np.log(result.focal_px), hold_f=True)
+    if not known:
         # The fit at the search's f gives the covariance that decides how f is to be found.
-        sol = profile.at(np.log(result.focal_px))
-        cov = covariance(np.vstack([sol.jac, sol.jac_prior]), 1.0)
-        sigma_logf = float(np.sqrt(cov[6, 6]))      # marginalised over the installation offsets
+        sigma_logf = float(np.sqrt(covariance(sol.jac, 1.0)[6, 6]))      # marginalised over the installation
         # What the images alone say (installation as in the database): "unobservable" is a
         # property of the geometry (near fronto-parallel), not of the installation's tolerance,
         # which only widens the reported sigma.
-        pose_cols = free_idx < N_POSE
-        sigma_logf_images = float(np.sqrt(covariance(sol.jac[:, pose_cols], 1.0)[6, 6]))
+        jac_images = fit.state(sol.R, sol.position_m, sol.logf, installation=False).jac
+        sigma_logf_images = float(np.sqrt(covariance(jac_images, 1.0)[6, 6]))
         prior = camera.focal_px_prior
 
         def with_prior():
             # MAP with the prior on log f, from the closed form at the prior.
-            prior_mean[6] = np.log(prior)
-            prior_sigma[6] = camera.focal_prior_sigma_rel
-            p = FocalProfile(model, start, free, data_sigma, prior_mean, prior_sigma)
-            return p.minimise(p.at(np.log(prior)), logf_bounds)[0]
+            fit.focal_prior = (float(np.log(prior)), camera.focal_prior_sigma_rel)
+            return fit_from_closed_form(float(np.clip(np.log(prior), *bounds)), hold_f=False)
 
         if prior and (sigma_logf > camera.focal_prior_sigma_rel or pinned):
             # The data fix f worse than the prior does (or the pair's normals found no f at all).
@@ -525,10 +516,12 @@ def _refine(result: PoseResult, closed: ClosedForm, max_points, n_conic_points,
             # that of f free, which is the honest uncertainty (huge in f and height).
             focal_source = FOCAL_UNOBSERVABLE
         else:
-            # Near level the profile can keep falling toward the end of the search range (a
-            # wider field of view with the camera closer, the lamps' tilts paying for it): the
-            # data then do not find f, whatever the first covariance said.
-            fitted, at_bound = profile.minimise(sol, logf_bounds)
+            fitted = fit.fit(sol.state, False, bounds)
+            # Near level the cost can keep falling toward the end of the search range (a wider
+            # field of view with the camera closer, the lamps' tilts paying for it): the data
+            # then do not find f, whatever the first covariance said.
+            at_bound = ((fitted.logf - bounds[0] < 1e-9 and fitted.slope_logf > 0)
+                        or (bounds[1] - fitted.logf < 1e-9 and fitted.slope_logf < 0))
             if at_bound and prior:
                 sol, focal_source = with_prior(), FOCAL_PRIOR
             elif at_bound:
@@ -537,37 +530,33 @@ def _refine(result: PoseResult, closed: ClosedForm, max_points, n_conic_points,
                 focal_source, tested = FOCAL_UNOBSERVABLE, fitted
             else:
                 sol = fitted
-    cov = covariance(np.vstack([sol.jac, sol.jac_prior]), 1.0)
-
-    x = sol.x
-    R = model.rotations(x[None])[0]
-    f = float(camera.focal_px) if known else float(np.exp(x[6]))
-    result.position_m, result.R_world_from_camera, result.focal_px = x[:3].copy(), R, f
+    # Covariance of (position, euler, focal_px): that of (position, rotation vector, log f),
+    # marginalised over the installation offsets; f's column only where f was estimated.
+    n_free = 6 if known else 7
+    cov = covariance(sol.jac[:, :n_free], 1.0)
+    R, f = sol.R, float(camera.focal_px) if known else float(np.exp(sol.logf))
+    result.position_m, result.R_world_from_camera, result.focal_px = sol.position_m.copy(), R, f
     result.euler = euler_from_rotation(R)
     result.focal_source = focal_source
-    # Covariance of (position, euler, focal_px) from that of the free parameters: the pose block
-    # of the joint inverse, i.e. marginalised over the installation offsets.
-    pose_free = free_idx < N_POSE
-    cov_pose = cov[np.ix_(pose_free, pose_free)]
     t = np.zeros((7, 7))
     t[:3, :3] = np.eye(3)
     t[3:6, 3:6] = _euler_jacobian(R)
     t[6, 6] = f
-    t = t[:, free_idx[pose_free]]
-    full = t @ cov_pose @ t.T
+    t = t[:, :n_free]
+    full = t @ cov @ t.T
     result.covariance = full
     result.position_sigma_m = np.sqrt(np.diag(full)[:3])
     result.euler_sigma_rad = np.sqrt(np.diag(full)[3:6])
     result.focal_sigma_px = float(np.sqrt(full[6, 6]))
     # Per-lamp normalised innovation: the lamp's share of the MAP cost beyond its own ellipse
-    # (the part no pose could remove: the summary residuals), plus its offsets in prior sigmas.
-    result.lamp_residuals = []
+    # (its offset from the database in units of the installation's and the ellipse's sigma).
     tested = sol if tested is None else tested
-    for k, (l, d, r, s) in enumerate(zip(lamps, model.point_residuals(x), tested.lamp_residuals, sources)):
-        offsets = tested.prior_residuals[N_POSE + N_LAMP * k:N_POSE + N_LAMP * (k + 1)] if nuisance else np.zeros(1)
-        nis = float(r @ r) / data_sigma ** 2 + float(offsets @ offsets)
+    conics = conics_from_coordinates(sol.ellipses)
+    result.lamp_residuals = []
+    for k, (l, p, s) in enumerate(zip(lamps, points, sources)):
+        d = sampson_batch(conics[k][None], np.column_stack([p, np.ones(len(p))]))[0]
         result.lamp_residuals.append(LampResidual(l.lamp_id, float(np.sqrt(np.mean(d * d))), float(np.abs(d).max()),
-                                                  len(d), s, nis=nis))
+                                                  len(d), s, nis=float(tested.nis[k])))
 
 
 def closed_form_start(closed: ClosedForm, R0: np.ndarray, logf: float, base=None) -> np.ndarray:
@@ -583,56 +572,3 @@ def closed_form_start(closed: ClosedForm, R0: np.ndarray, logf: float, base=None
         R_b, pos_b, _ = closed.pose(np.exp(logf_b))
         R_f, pos_f = R_f @ R_b.T @ R_fit, pos_fit + pos_f - pos_b
     return np.r_[pos_f, rotvec_from_matrix(R_f @ R0.T)]
-
-
-class _ClosedFormStart:
-    """Starting points of one frame's fixed-f fits (pose_refine.FocalProfile): the MAP pose of
-    the closed form's lamps at f, with the installation offsets that make those lamps exact.
-
-    At fixed f each ellipse fixes its lamp in the camera frame almost exactly (edge noise moves
-    it far less than the survey and tilt priors allow), so the fit is nearly a weighted
-    alignment of those lamps with the database: centres weighted by 1 / survey sigma^2, normals
-    by 1 / tilt sigma^2 (weighted Kabsch), the offsets then whatever is left. The fit starts
-    within micrometres of its minimum and needs one or two Gauss-Newton steps; started from the
-    plain closed form it crept along the stiff data against the soft tilt prior for 6-7.
-    ``lamp_sigmas`` (m, 2): each lamp's survey (m) and tilt (rad) sigma; 0 pins the offset.
-    """
-
-    def __init__(self, model: PoseModel, closed: ClosedForm, lamp_sigmas: np.ndarray):
-        self.model, self.closed = model, closed
-        sig = np.asarray(lamp_sigmas, float)
-        # A pinned offset (sigma 0) is fixed: its lamp's centre or normal then dominates.
-        self.w_centre = 1.0 / np.maximum(sig[:, 0], 1e-9) ** 2
-        self.w_normal = 1.0 / np.maximum(sig[:, 1], 1e-9) ** 2
-        self.free_centre, self.free_tilt = sig[:, 0] > 0, sig[:, 1] > 0
-
-    def __call__(self, logf: float, base=None) -> np.ndarray:
-        """Parameters (n_params,) at log f; ``base`` (another f's fit) is not needed."""
-        closed, model = self.closed, self.model
-        f = float(np.exp(logf))
-        normals, centres = closed.lamps_at(f, int(np.argmin(closed.angles(f))))
-        R, position = _weighted_alignment(centres, normals, closed.centres_w, self.w_centre, self.w_normal)
-        x0 = np.zeros(model.n_params)
-        x0[:3] = position
-        x0[3:6] = rotvec_from_matrix(R @ model.R0.T)
-        x0[6] = logf
-        if model.nuisance:
-            offsets = x0[N_POSE:].reshape(-1, N_LAMP)          # a view: fills x0
-            normals_w = normals @ R.T
-            offsets[self.free_centre, :3] = (centres @ R.T + position - closed.centres_w)[self.free_centre]
-            offsets[self.free_tilt, 3:] = (normals_w[:, :2] / -normals_w[:, 2:])[self.free_tilt]
-        return x0
-
-
-def _weighted_alignment(centres_c, normals_c, centres_w, w_centre, w_normal):
-    """(R_world_from_camera, position_m (world)) minimising
-    sum_k w_centre_k |R c_k + position - C_k|^2 + w_normal_k |R n_k - (0, 0, -1)|^2 for lamp
-    centres c_k and emitting normals n_k (camera frame) and database centres C_k (world)."""
-    c_bar = w_centre @ centres_c / w_centre.sum()
-    w_bar = w_centre @ centres_w / w_centre.sum()
-    h = ((centres_c - c_bar) * w_centre[:, None]).T @ (centres_w - w_bar) \
-        + np.outer(w_normal @ normals_c, LAMP_NORMAL_WORLD)
-    u, _, vt = np.linalg.svd(h)
-    d = np.sign(np.linalg.det(vt.T @ u.T))
-    R = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
-    return R, w_bar - R @ c_bar

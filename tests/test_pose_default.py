@@ -270,30 +270,6 @@ def test_euler_jacobian_matches_finite_differences():
         assert np.allclose(_euler_jacobian(R0), numeric, atol=2e-6)
 
 
-def test_fixed_focal_fits_start_next_to_their_minimum(monkeypatch):
-    # Each fixed-f fit starts at the MAP alignment of the closed form's lamps at its f, so it
-    # finishes in a Gauss-Newton step or two; from the plain closed form it took 6-7 on the
-    # same frames (stiff 0.05 px data against the soft tilt prior).
-    import receiver.pose_default as pd
-    import receiver.pose_refine as pr
-    iterations = []
-    original = pr.refine
-
-    def counting(*args, **kwargs):
-        result = original(*args, **kwargs)
-        iterations.append(result.iterations)
-        return result
-
-    monkeypatch.setattr(pr, "refine", counting)
-    monkeypatch.setattr(pd, "refine_lsq", counting)
-    rng = np.random.default_rng(77)
-    for _ in range(6):
-        scene = random_scene(rng, tilt_range_rad=(np.radians(15), np.radians(40)))
-        r = solve_pose(with_edge_points(scene, rng, 200, 0.05), camera_for(scene))
-        assert r.status == "ok"
-    assert iterations and max(iterations) <= 3
-
-
 def test_focal_search_stops_at_the_end_of_its_range(monkeypatch):
     # A pair whose normals only agree better toward the end of the range (near level): the
     # polish must stop there instead of spending its whole budget against the bound.

@@ -1,0 +1,278 @@
+"""The MAP pose with every lamp's installation offsets marginalised in closed form.
+
+At a fixed focal length f each lamp's ellipse fixes the lamp in the camera frame: its centre
+c_k and emitting normal n_k (receiver.pose_candidates), up to the ellipse's noise. Placed by the
+pose (R = R_world_from_camera, t = position_m, world frame), the lamp is off the database by
+
+    e_k = (R c_k + t - C_k,  tilt(R n_k)),   tilt(m) = (m_x, m_y) / -m_z,
+
+which are exactly the installation offsets (centre 3, tilt 2; receiver.pose_refine's dc_k and
+t_k) that would make the lamp fit. Their prior covariance is P_k = diag(survey^2 (3), tilt^2 (2));
+the ellipse's noise Sigma_k (in receiver.pose_refine.ellipse_coordinates) adds E_k Sigma_k E_k^T,
+E_k = d e_k / d g_k. Minimising pose_refine's joint MAP cost (edge data + installation priors)
+over the offsets leaves, to second order,
+
+    sum_k e_k^T S_k^-1 e_k,   S_k = P_k + E_k Sigma_k E_k^T,
+
+a cost in (t, R, log f) alone: 7 parameters instead of 7 + 5 per lamp, with Jacobians in closed
+form except for the closed form's own derivatives in g and log f (finite differences, each set
+in one vectorised eigendecomposition). E is linearised once per fit and again only when f moves
+by more than _NOISE_LOGF_TOL (E Sigma E^T is a few % of P and scales with depth). Same minimum
+and covariance as the full MAP to second order (tests/test_pose_marginal.py compares the two).
+e_k^T S_k^-1 e_k is lamp k's normalised innovation.
+
+Each lamp uses, of its two closed-form candidates, the one whose normal the current rotation
+turns closest to world -z (the lamps face down; the candidates' labels can swap between focal
+lengths, their geometry cannot).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from receiver.pose_candidates import circle_candidates
+from receiver.pose_refine import CONVERGED_CHI2, conics_from_coordinates, converged_chi2, rotvec_matrices
+
+# Difference steps: ellipse coordinates relative to the ellipse's size (px, px^2); log f.
+_G_STEP = 1e-6
+_LOGF_STEP = 1e-5
+_LOGF_SHIFTS = np.array([-_LOGF_STEP, 0.0, _LOGF_STEP])
+# The ellipses' noise propagated through the closed form (E Sigma E^T) is re-linearised when
+# log f moved farther than this (it is a few % of the installation's and scales with depth).
+_NOISE_LOGF_TOL = 0.02
+# -[e_i]x for the unit vectors: v @ _MINUS_CROSS = -[v]x, flattened (3, 9).
+_MINUS_CROSS = -np.array([[[0, 0, 0], [0, 0, -1], [0, 1, 0]],
+                          [[0, 0, 1], [0, 0, 0], [-1, 0, 0]],
+                          [[0, -1, 0], [1, 0, 0], [0, 0, 0]]], dtype=float).reshape(3, 9)
+
+
+@dataclass
+class Alignment:
+    """One fit: the pose, its whitened Jacobian, the lamps' innovations."""
+    R: np.ndarray                 # R_world_from_camera
+    position_m: np.ndarray        # (3,) world frame
+    logf: float
+    cost: float                   # sum of the lamps' innovations (+ the focal prior's term)
+    nis: np.ndarray               # (m,) each lamp's e_k^T S_k^-1 e_k
+    jac: np.ndarray               # (5 m (+ 1), 7) whitened Jacobian in (t, w, log f) (+ the prior's row)
+    slope_logf: float             # d cost / d log f with the pose re-fitted: 0 at an interior minimum
+    ellipses: np.ndarray          # (m, 5) MAP ellipse of each lamp (pose_refine.ellipse_coordinates)
+    state: "_State"
+
+
+@dataclass
+class _State:
+    R: np.ndarray
+    t: np.ndarray
+    logf: float
+    cost: float
+    r: np.ndarray | None = None           # whitened residuals (n,)
+    jac: np.ndarray | None = None         # whitened Jacobian (n, 7)
+    s_inv_e: np.ndarray | None = None     # (m, 5) S^-1 e
+
+
+class LampAlignment:
+    """The marginalised MAP cost of one frame's lamps (module docstring) and its minimisation.
+
+    ``ellipses`` (m, 5) and ``ellipse_covs`` (m, 5, 5): each lamp's best-fit ellipse and its
+    covariance (px, px^2); ``radii`` (m,) m; ``centres_w`` (m, 3) database centres (world, m);
+    ``lamp_sigmas`` (m, 2): survey (m) and tilt (rad) sigma, 0 for exact; camera intrinsics cx,
+    cy, fy_over_fx. ``focal_prior``: (mean of log f, sigma) or None, may be set later.
+    """
+
+    def __init__(self, ellipses, ellipse_covs, radii, centres_w, lamp_sigmas, cx, cy, fy_over_fx):
+        g = np.asarray(ellipses, float)
+        self.m = m = len(g)
+        self.ellipses, self.ellipse_covs = g, np.asarray(ellipse_covs, float)
+        self.radii, self.centres_w = np.asarray(radii, float), np.asarray(centres_w, float)
+        self.cam = (cx, cy, fy_over_fx)
+        self.focal_prior: tuple[float, float] | None = None
+        sig = np.asarray(lamp_sigmas, float)
+        # Weights of the alignment that starts each fit; a pinned offset (sigma 0) is fixed, its
+        # lamp's centre or normal then dominates.
+        self._w_centre = 1.0 / np.maximum(sig[:, 0], 1e-9) ** 2
+        self._w_normal = 1.0 / np.maximum(sig[:, 1], 1e-9) ** 2
+        self.prior_cov = np.zeros((m, 5, 5))
+        idx = np.arange(5)
+        self.prior_cov[:, idx, idx] = np.repeat(sig ** 2, [3, 2], axis=1)
+        # Each ellipse, then +h along each coordinate: (m, 6, 5).
+        size = np.sqrt(g[:, 2] + g[:, 4])
+        self.h = _G_STEP * np.column_stack([size, size, size ** 2, size ** 2, size ** 2])
+        steps = np.zeros((m, 6, 5))
+        steps[:, 1 + idx, idx] = self.h
+        self._conics = conics_from_coordinates(g[:, None] + steps)            # (m, 6, 3, 3)
+        self._noise = None            # (log f, chol(S), chol(E Sigma E^T), E (m, 5, 5))
+        self._last = None
+
+    def _candidates(self, conics, logfs, radii):
+        cx, cy, a = self.cam
+        n, c = circle_candidates(conics, np.exp(logfs), cx, cy, radii, a)
+        return c, n                                   # (k, len(logfs), 2, 3)
+
+    def _lamp_candidates(self, logf: float):
+        """Both candidates of every lamp at log f - h, log f, log f + h: centres and normals
+        (m, 3, 2, 3), camera frame (the last focal length's kept: a fit asks for it again)."""
+        if self._last is None or self._last[0] != logf:
+            self._last = (logf, self._candidates(self.ellipse_conics, logf + _LOGF_SHIFTS, self.radii))
+        return self._last[1]
+
+    def _chosen(self, c, n, R, reference=None):
+        """Of each (lamp, f) pair of candidates (k, F, 2, 3) the one facing down under R (or
+        closest to ``reference`` normals (k, 3)): centres and normals (k, F, 3)."""
+        if reference is None:
+            pick = np.argmax(-(n @ R[2]), axis=-1)                     # most toward world -z
+        else:
+            pick = np.argmax(np.einsum("kfjx,kx->kfj", n, reference), axis=-1)
+        pick = pick[..., None, None]
+        return np.take_along_axis(c, pick, axis=2)[:, :, 0], np.take_along_axis(n, pick, axis=2)[:, :, 0]
+
+    def _linearise_noise(self, R, logf):
+        """E = d e / d g at (R, log f) (forward differences of the closed form) and the Cholesky
+        factors of S with and without the installation."""
+        c, n = self._candidates(self._conics.reshape(-1, 3, 3), np.array([logf]), np.repeat(self.radii, 6))
+        c, n = c.reshape(self.m, 6, 2, 3), n.reshape(self.m, 6, 2, 3)
+        c0, n0 = self._chosen(c[:, :1], n[:, :1], R)
+        c, n = self._chosen(c, n, R, n0[:, 0])
+        dc = (c[:, 1:] - c[:, :1]) / self.h[..., None]                   # (m, 5 coordinates, 3)
+        dn = (n[:, 1:] - n[:, :1]) @ R.T / self.h[..., None]
+        mw = n0[:, 0] @ R.T
+        E = np.concatenate([(dc @ R.T).swapaxes(1, 2), _tilt_derivative(mw) @ dn.swapaxes(1, 2)], axis=1)
+        s_data = E @ self.ellipse_covs @ E.swapaxes(1, 2)
+        self._noise = (logf, np.linalg.cholesky(s_data + self.prior_cov), np.linalg.cholesky(s_data), E)
+
+    def state(self, R, t, logf, installation: bool = True) -> _State:
+        """Cost, whitened residuals and Jacobian in (t, w, log f) (w: rotation vector on the
+        world side of R) at a pose and focal length. ``installation`` False: the lamps exactly
+        as in the database (S from the ellipses' noise alone)."""
+        if self._noise is None or abs(logf - self._noise[0]) > _NOISE_LOGF_TOL:
+            self._linearise_noise(R, logf)
+        with np.errstate(over="ignore", divide="ignore", invalid="ignore"):
+            c, n = self._chosen(*self._lamp_candidates(logf), R)
+            rc, mw = c @ R.T, n @ R.T                                    # (m, 3 f, 3) world frame
+            mz = mw[:, 1, 2]
+            e = np.concatenate([rc[:, 1] + t - self.centres_w, mw[:, 1, :2] / -mz[:, None]], axis=1)
+            tz = _tilt_derivative(mw[:, 1])
+            J = np.zeros((self.m, 5, 7))
+            J[:, :3, :3] = np.eye(3)
+            J[:, :3, 3:6] = (rc[:, 1] @ _MINUS_CROSS).reshape(-1, 3, 3)
+            J[:, 3:, 3:6] = tz @ (mw[:, 1] @ _MINUS_CROSS).reshape(-1, 3, 3)
+            J[:, :3, 6] = (rc[:, 2] - rc[:, 0]) / (2.0 * _LOGF_STEP)
+            J[:, 3:, 6] = (tz @ ((mw[:, 2] - mw[:, 0]) / (2.0 * _LOGF_STEP))[..., None])[..., 0]
+            chol = self._noise[1] if installation else self._noise[2]
+            try:
+                we = np.linalg.solve(chol, np.concatenate([e[..., None], J], axis=2))
+            except np.linalg.LinAlgError:
+                return _State(R, t, logf, np.inf)
+        r, jac = we[..., 0].reshape(-1), we[..., 1:].reshape(-1, 7)
+        s_inv_e = np.linalg.solve(chol.swapaxes(1, 2), we[..., :1])[..., 0]
+        if self.focal_prior is not None and installation:
+            mean, sigma = self.focal_prior
+            prior_row = np.zeros((1, 7))
+            prior_row[0, 6] = 1.0 / sigma
+            r, jac = np.r_[r, (logf - mean) / sigma], np.vstack([jac, prior_row])
+        cost = float(r @ r)
+        return _State(R, t, logf, cost if np.isfinite(cost) else np.inf, r, jac, s_inv_e)
+
+    @property
+    def ellipse_conics(self) -> np.ndarray:
+        return self._conics[:, 0]
+
+    def aligned(self, R0, logf) -> _State:
+        """The state at log f of the weighted alignment (:func:`weighted_alignment`) of the
+        closed form's lamps (candidates chosen under R0) with the database. At fixed f that is
+        nearly the MAP (the ellipses' noise is small against the installation's), so a fit from
+        it finishes in a Gauss-Newton step or two."""
+        c, n = self._chosen(*self._lamp_candidates(logf), R0)
+        R, t = weighted_alignment(c[:, 1], n[:, 1], self.centres_w, self._w_centre, self._w_normal)
+        return self.state(R, t, logf)
+
+    def fit(self, start: _State, hold_f: bool, bounds=(-np.inf, np.inf)) -> Alignment:
+        """The MAP from ``start``: at its f if ``hold_f``, else with log f in ``bounds`` (a fit
+        whose cost only falls toward a bound ends there: see Alignment.slope_logf)."""
+        st = self._fit_pose(start)
+        if not hold_f:
+            st = self._minimise_f(st, bounds)
+        slope, _ = self._profile_derivatives(st)
+        # MAP ellipses: each lamp's ellipse moved toward the pose by its share of the innovation.
+        ellipses = self.ellipses - np.einsum("kij,kxj,kx->ki", self.ellipse_covs, self._noise[3], st.s_inv_e)
+        nis = np.sum(st.r[:5 * self.m].reshape(self.m, 5) ** 2, axis=1)
+        return Alignment(R=st.R, position_m=st.t, logf=st.logf, cost=st.cost, nis=nis, jac=st.jac,
+                         slope_logf=2.0 * slope, ellipses=ellipses, state=st)
+
+    def _fit_pose(self, st: _State, max_iterations: int = 10) -> _State:
+        """Gauss-Newton on the pose at fixed f (the start is usually converged already)."""
+        for _ in range(max_iterations):
+            a, g = st.jac[:, :6].T @ st.jac[:, :6], st.jac[:, :6].T @ st.r
+            step = np.linalg.solve(a, -g)
+            if -(g @ step) <= converged_chi2(st.cost):          # the predicted decrease
+                break
+            for _ in range(8):
+                trial = self.state(rotvec_matrices(step[None, 3:6])[0] @ st.R, st.t + step[:3], st.logf)
+                if trial.cost <= st.cost:
+                    break
+                step = 0.5 * step
+            else:
+                break
+            st = trial
+        return st
+
+    def _profile_derivatives(self, st: _State) -> tuple[float, float]:
+        """(slope, curvature) of half the profile cost in log f at a fixed-f fit: the part of the
+        f column that the pose cannot absorb (Schur complement)."""
+        a, g = st.jac.T @ st.jac, st.jac.T @ st.r
+        u = np.linalg.solve(a[:6, :6], np.column_stack([g[:6], a[:6, 6]]))
+        return float(g[6] - a[6, :6] @ u[:, 0]), float(a[6, 6] - a[6, :6] @ u[:, 1])
+
+    def _minimise_f(self, st: _State, bounds, max_fits: int = 12, max_step: float = 0.2,
+                    tol_sigma: float = 0.05) -> _State:
+        """Minimise the profile over log f from the fixed-f fit ``st``: a Newton step, then secant
+        steps (Gauss-Newton's curvature underestimates a curved valley's), each from the weighted
+        alignment at the new f (the pose moves with f far from linearly), clipped to a trust
+        step (``max_step``, doubled after every clipped step that paid off, up to 1, halved after
+        every step that did not); stops when the step is below ``tol_sigma`` of the profile's
+        own sigma of log f (less for exact data, as in converged_chi2)."""
+        slope, curv = self._profile_derivatives(st)
+        prev, trust = None, max_step
+        for _ in range(max_fits):
+            if prev is not None and (prev[1] - slope) * (prev[0] - st.logf) > 0:
+                curv = (prev[1] - slope) / (prev[0] - st.logf)
+            if curv <= 0:
+                break
+            wanted = -slope / curv
+            step = float(np.clip(np.clip(wanted, -trust, trust), bounds[0] - st.logf, bounds[1] - st.logf))
+            scale = np.sqrt(converged_chi2(st.cost) / CONVERGED_CHI2)
+            if abs(step) < max(tol_sigma * scale / np.sqrt(curv), 1e-12):
+                break
+            trial = self._fit_pose(self.aligned(st.R, st.logf + step))
+            if trial.cost < st.cost:
+                prev = (st.logf, slope)
+                st = trial
+                slope, curv = self._profile_derivatives(st)
+                if abs(wanted) > trust:
+                    trust = min(2.0 * trust, 1.0)
+            else:
+                trust = 0.5 * abs(step)
+        return st
+
+
+def _tilt_derivative(m: np.ndarray) -> np.ndarray:
+    """d tilt / d m (..., 2, 3) of tilt(m) = (m_x, m_y) / -m_z, for vectors m (..., 3)."""
+    out = np.zeros(m.shape[:-1] + (2, 3))
+    out[..., 0, 0] = out[..., 1, 1] = -1.0 / m[..., 2]
+    out[..., :, 2] = m[..., :2] / (m[..., 2] ** 2)[..., None]
+    return out
+
+
+def weighted_alignment(centres_c, normals_c, centres_w, w_centre, w_normal):
+    """(R_world_from_camera, position_m (world)) minimising
+    sum_k w_centre_k |R c_k + position - C_k|^2 + w_normal_k |R n_k - (0, 0, -1)|^2 for lamp
+    centres c_k and emitting normals n_k (camera frame) and database centres C_k (world)."""
+    c_bar = w_centre @ centres_c / w_centre.sum()
+    w_bar = w_centre @ centres_w / w_centre.sum()
+    h = ((centres_c - c_bar) * w_centre[:, None]).T @ (centres_w - w_bar) \
+        + np.outer(w_normal @ normals_c, [0.0, 0.0, -1.0])
+    u, _, vt = np.linalg.svd(h)
+    d = np.sign(np.linalg.det(vt.T @ u.T))
+    R = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
+    return R, w_bar - R @ c_bar

@@ -1,0 +1,100 @@
+"""The marginalised MAP (receiver.pose_marginal) against the full joint MAP over pose and every
+lamp's installation offsets (receiver.pose_refine), on the same lamps."""
+import numpy as np
+import pytest
+
+from receiver.conic import circle_conic
+from receiver.pose import InstallationPrior, LampObservation, solve_pose
+from receiver.pose_default import edge_noise_variance
+from receiver.pose_projection import sample_conic_points
+from receiver.pose_refine import N_LAMP, N_POSE, EllipseSummaryModel, FocalProfile, refine, rotvec_from_matrix
+from receiver.pose_synthetic import CX, CY, camera_for, random_scene
+
+
+# A tight installation (1 mm, 0.2 deg) and 0.3 px edges: the ellipses' own noise is then a
+# sizeable part of each lamp's covariance S, so a wrong propagation through the closed form shows.
+INSTALLATION = InstallationPrior(0.001, np.radians(0.2))
+
+
+def _installed_lamps(rng, tilt_range_rad, n_lamps=2, noise_px=0.3, installation=INSTALLATION):
+    """A scene whose lamps are tilted and off the database as ``installation`` says, seen with
+    200 edge points of ``noise_px`` each."""
+    scene = random_scene(rng, tilt_range_rad=tilt_range_rad)
+    K = np.array([[scene.focal_px, 0, CX], [0, scene.focal_px, CY], [0, 0, 1.0]])
+    r_cw = scene.R_world_from_camera.T
+    lamps = []
+    for lamp in scene.lamps[:n_lamps]:
+        tilt, direction = installation.tilt_sigma_rad * rng.rayleigh(), rng.uniform(0, 2 * np.pi)
+        normal = [np.sin(tilt) * np.cos(direction), np.sin(tilt) * np.sin(direction), -np.cos(tilt)]
+        true_centre = lamp.center_world_m + rng.normal(0, installation.position_sigma_m, 3)
+        q = circle_conic(r_cw @ (true_centre - scene.position_m), r_cw @ normal, lamp.radius_m, K)
+        points = sample_conic_points(q, 200) + rng.normal(0, noise_px, (200, 2))
+        lamps.append(LampObservation(lamp.lamp_id, q, lamp.center_world_m, lamp.radius_m, points))
+    return scene, lamps
+
+
+def _full_map_at(lamps, camera, result):
+    """The full MAP (pose + 5 offsets per lamp, INSTALLATION) at the focal length of
+    ``result``, started from its pose with zero offsets: (fit, model, profile, data sigma px)."""
+    inst = INSTALLATION
+    points = [l.edge_points_px for l in lamps]
+    model = EllipseSummaryModel([l.center_world_m for l in lamps], [l.radius_m for l in lamps], points,
+                                [l.conic_px for l in lamps], camera.cx, camera.cy, camera.fy_over_fx,
+                                result.R_world_from_camera, nuisance=True)
+    data_sigma = np.sqrt(edge_noise_variance(model.own_residuals, ["edge_points"] * len(lamps), 0.3))
+    n = model.n_params
+    free = np.ones(n, bool)
+    prior_mean, prior_sigma = np.zeros(n), np.full(n, np.inf)
+    prior_sigma[N_POSE:] = np.tile([inst.position_sigma_m] * 3 + [inst.tilt_sigma_rad] * 2, len(lamps))
+    x0 = np.zeros(n)
+    x0[:3], x0[6] = result.position_m, np.log(result.focal_px)
+    profile = FocalProfile(model, lambda logf, base: x0, free, data_sigma, prior_mean, prior_sigma,
+                           max_iterations=100)
+    hold = np.zeros(n, bool)
+    hold[6] = True
+    fit = refine(model, x0, free, data_sigma, prior_mean, prior_sigma, max_iterations=100, hold=hold)
+    return fit, model, profile, data_sigma
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_the_marginalised_fit_is_the_full_map(seed):
+    # Same pose, same focal length (the full MAP's profile is flat there) and the same per-lamp
+    # innovations, to a small fraction of their sigmas.
+    rng = np.random.default_rng(seed)
+    scene, lamps = _installed_lamps(rng, (np.radians(10), np.radians(40)), n_lamps=2 + seed % 2)
+    cam = camera_for(scene)
+    r = solve_pose(lamps, cam, installation=INSTALLATION)
+    assert r.status == "ok" and r.focal_source == "estimated"
+    fit, model, profile, data_sigma = _full_map_at(lamps, cam, r)
+    R_full = model.rotations(fit.x[None])[0]
+    sigma_pos = r.position_sigma_m
+    assert np.all(np.abs(fit.x[:3] - r.position_m) < 0.05 * sigma_pos)
+    turn = np.linalg.norm(rotvec_from_matrix(R_full @ r.R_world_from_camera.T))
+    assert turn < 0.05 * r.euler_sigma_rad.min()
+    slope, curvature = profile.derivatives(fit)
+    sigma_logf = np.sqrt(2.0 / curvature)
+    assert abs(slope / curvature) < 0.05 * sigma_logf           # the full MAP's f is within 0.05 sigma
+    assert sigma_logf == pytest.approx(r.focal_sigma_px / r.focal_px, rel=0.05)
+    for k, lamp in enumerate(r.lamp_residuals):
+        offsets = fit.prior_residuals[N_POSE + N_LAMP * k:N_POSE + N_LAMP * (k + 1)]
+        nis_full = float(fit.lamp_residuals[k] @ fit.lamp_residuals[k]) / data_sigma ** 2 + offsets @ offsets
+        assert lamp.nis == pytest.approx(nis_full, rel=0.02, abs=0.02)
+
+
+def test_a_fixed_focal_fit_starts_at_its_minimum(monkeypatch):
+    # The weighted alignment of the closed form's lamps is the fixed-f MAP up to the ellipses'
+    # noise, which is small against a real installation's: no Gauss-Newton step is needed.
+    import receiver.pose_marginal as pm
+    steps = []
+    original = pm.LampAlignment.state
+    monkeypatch.setattr(pm.LampAlignment, "state",
+                        lambda self, R, t, logf, installation=True: steps.append(logf) or original(self, R, t, logf,
+                                                                                                installation))
+    rng = np.random.default_rng(77)
+    for _ in range(6):
+        scene, lamps = _installed_lamps(rng, (np.radians(15), np.radians(40)), noise_px=0.1,
+                                        installation=InstallationPrior())
+        steps.clear()
+        r = solve_pose(lamps, camera_for(scene, focal_px=scene.focal_px))
+        assert r.status == "ok"
+        assert len(steps) == 1                          # the start itself; the fit is converged there
