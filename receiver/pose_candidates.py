@@ -55,20 +55,20 @@ def circle_candidates(conics_px: np.ndarray, focal_px, cx: float, cy: float, rad
     which is what makes the formulas valid for any conic scale or sign.
     """
     w, v = np.linalg.eigh(cone_stack(conics_px, focal_px, cx, cy, fy_over_fx))
-    l3, l2, l1 = (w[..., i, None, None] for i in range(3))
-    v3, v1 = v[..., None, :, 0], v[..., None, :, 2]
+    l3, l2, l1 = w[..., 0], w[..., 1], w[..., 2]
     den = l1 - l3
     # lambda1 - lambda2 goes slightly negative from rounding for a circle seen head-on.
-    a = np.sqrt(np.maximum((l1 - l2) / den, 0.0)) * _S2 * v1
-    b = np.sqrt(np.maximum((l2 - l3) / den, 0.0)) * v3
-    nrm = a - b                                                   # (m, n, 2, 3), unit
-    # The centre's direction; its depth scale z0 > 0 follows.
-    ctr = (l3 / l2) * a - (l1 / l2) * b
+    a = (np.sqrt(np.maximum((l1 - l2) / den, 0.0))[..., None] * v[..., :, 2])[..., None, :] * _S2
+    b = (np.sqrt(np.maximum((l2 - l3) / den, 0.0))[..., None] * v[..., :, 0])[..., None, :]
+    # Normal a - b and the centre's direction (unscaled); with a . b = 0 their dot product is
+    # positive (lambda2 (lambda1 - lambda3) / (lambda2 den) = 1 times the scale).
+    ctr = (l3 / l2)[..., None, None] * a - (l1 / l2)[..., None, None] * b
     # The other two sign choices are the same circle mirrored through the optical centre:
-    # keep the one in front of the camera and orient the normal toward the camera (N . C < 0).
-    ctr = ctr * np.copysign(1.0, ctr[..., 2:])
-    nrm = nrm * -np.copysign(1.0, np.sum(nrm * ctr, axis=-1, keepdims=True))
+    # keep the one in front of the camera, and so the normal toward the camera (N . C < 0).
+    side = np.copysign(1.0, ctr[..., 2:])
+    nrm = side * (b - a)
     if normals_only:
         return nrm, None
-    radii = np.asarray(radii_m, dtype=float).reshape(-1, 1, 1, 1)
-    return nrm, ctr * (radii * l2 / np.sqrt(np.maximum(-l1 * l3, 1e-300)))
+    radii = np.asarray(radii_m, dtype=float).reshape(-1, 1)
+    z0 = radii * l2 / np.sqrt(np.maximum(-l1 * l3, 1e-300))
+    return nrm, (side * ctr) * z0[..., None, None]

@@ -53,8 +53,8 @@ from receiver.pose import (FOCAL_ESTIMATED, FOCAL_KNOWN, FOCAL_PRIOR, FOCAL_UNOB
                            InstallationPrior, LampObservation, LampResidual, PoseResult, failed_result, usable_lamps)
 from receiver.pose_candidates import circle_candidates, normal_angle
 from receiver.pose_marginal import LampAlignment, weighted_alignment
-from receiver.pose_refine import (N_LAMP, PoseModel, conics_from_coordinates, covariance, rotvec_from_matrix,
-                                  sampson_batch, summarise_edge_points)
+from receiver.pose_refine import (N_LAMP, PoseModel, conics_from_coordinates, covariance, last_sigma,
+                                  rotvec_from_matrix, sampson_batch, summarise_edge_points)
 from receiver.pose_projection import LAMP_NORMAL_WORLD, ellipse_perimeter_px, sample_conic_points
 
 # Relative sigma of f, marginalised over the installation, above which f is not an estimate
@@ -423,7 +423,10 @@ class _Checks:
             h = _DISTANCE_STEP
             f_lo, f_hi = f * np.exp(-h), f * np.exp(h)
             closed.prepare([f_lo, f_hi])
-            y = np.array([closed.angles(f_lo)[pairing], closed.angles(f)[pairing], closed.angles(f_hi)[pairing]]) ** 2
+            ia, ib = closed.pair
+            i, j = _PAIRINGS[pairing]
+            normals = np.array([closed.candidates(x)[0] for x in (f_lo, f, f_hi)])     # (3, m, 2, 3)
+            y = normal_angle(normals[:, ia, i], normals[:, ib, j]) ** 2
             k = np.sqrt(max(0.5 * (y[0] - 2.0 * y[1] + y[2]) / h ** 2, 1e-12))
             sigma_logf = tilt_sigma / k
             d_lo = _pair_distances(closed.lamps_at(f_lo, pairing)[1])
@@ -485,21 +488,22 @@ def _refine(result: PoseResult, closed: ClosedForm, max_points, n_conic_points,
     known = camera.focal_px is not None
     bounds = (-np.inf, np.inf) if logf_bounds is None else logf_bounds
 
-    def fit_from_closed_form(logf, hold_f):
-        start = fit.aligned(closed.pose(float(np.exp(logf)))[0], logf)
-        return fit.fit(start, hold_f, bounds)
+    def fit_from_closed_form(logf, hold_f, R0=None):
+        # R0 only chooses each lamp's candidate: the closed form's rotation at (or near) f.
+        R0 = closed.pose(float(np.exp(logf)))[0] if R0 is None else R0
+        return fit.fit(fit.aligned(R0, logf), hold_f, bounds)
 
     focal_source = FOCAL_KNOWN if known else FOCAL_ESTIMATED
     tested = None               # the fit the per-lamp test judges, if not the one reported
-    sol = fit_from_closed_form(np.log(result.focal_px), hold_f=True)
+    sol = fit_from_closed_form(np.log(result.focal_px), hold_f=True, R0=result.R_world_from_camera)
     if not known:
         # The fit at the search's f gives the covariance that decides how f is to be found.
-        sigma_logf = float(np.sqrt(covariance(sol.jac, 1.0)[6, 6]))      # marginalised over the installation
+        sigma_logf = last_sigma(sol.jac)          # marginalised over the installation
         # What the images alone say (installation as in the database): "unobservable" is a
         # property of the geometry (near fronto-parallel), not of the installation's tolerance,
         # which only widens the reported sigma.
         jac_images = fit.state(sol.R, sol.position_m, sol.logf, installation=False).jac
-        sigma_logf_images = float(np.sqrt(covariance(jac_images, 1.0)[6, 6]))
+        sigma_logf_images = last_sigma(jac_images)
         prior = camera.focal_px_prior
 
         def with_prior():

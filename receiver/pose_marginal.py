@@ -117,27 +117,27 @@ class LampAlignment:
             self._last = (logf, self._candidates(self.ellipse_conics, logf + _LOGF_SHIFTS, self.radii))
         return self._last[1]
 
-    def _chosen(self, c, n, R, reference=None):
-        """Of each (lamp, f) pair of candidates (k, F, 2, 3) the one facing down under R (or
-        closest to ``reference`` normals (k, 3)): centres and normals (k, F, 3)."""
+    @staticmethod
+    def _chosen(c, n, R=None, reference=None):
+        """Of each pair of candidates (..., 2, 3) the one facing down under R, or the one closer
+        to ``reference`` normals (broadcasting against (..., 3)): centres and normals (..., 3)."""
         if reference is None:
-            pick = np.argmax(-(n @ R[2]), axis=-1)                     # most toward world -z
+            second = (n[..., 1, :] @ R[2] < n[..., 0, :] @ R[2])[..., None]      # more toward world -z
         else:
-            pick = np.argmax(np.einsum("kfjx,kx->kfj", n, reference), axis=-1)
-        pick = pick[..., None, None]
-        return np.take_along_axis(c, pick, axis=2)[:, :, 0], np.take_along_axis(n, pick, axis=2)[:, :, 0]
+            second = (np.sum((n[..., 1, :] - n[..., 0, :]) * reference, axis=-1) > 0)[..., None]
+        return np.where(second, c[..., 1, :], c[..., 0, :]), np.where(second, n[..., 1, :], n[..., 0, :])
 
     def _linearise_noise(self, R, logf):
         """E = d e / d g at (R, log f) (forward differences of the closed form) and the Cholesky
         factors of S with and without the installation."""
         c, n = self._candidates(self._conics.reshape(-1, 3, 3), np.array([logf]), np.repeat(self.radii, 6))
         c, n = c.reshape(self.m, 6, 2, 3), n.reshape(self.m, 6, 2, 3)
-        c0, n0 = self._chosen(c[:, :1], n[:, :1], R)
-        c, n = self._chosen(c, n, R, n0[:, 0])
-        dc = (c[:, 1:] - c[:, :1]) / self.h[..., None]                   # (m, 5 coordinates, 3)
-        dn = (n[:, 1:] - n[:, :1]) @ R.T / self.h[..., None]
-        mw = n0[:, 0] @ R.T
-        E = np.concatenate([(dc @ R.T).swapaxes(1, 2), _tilt_derivative(mw) @ dn.swapaxes(1, 2)], axis=1)
+        n0 = self._chosen(c[:, 0], n[:, 0], R)[1]
+        c, n = self._chosen(c, n, reference=n0[:, None])
+        h = self.h[..., None]
+        dc = (c[:, 1:] - c[:, :1]) @ R.T / h                             # (m, 5 coordinates, 3) world
+        dn = (n[:, 1:] - n[:, :1]) @ R.T / h
+        E = np.concatenate([dc.swapaxes(1, 2), _tilt_derivative(n0 @ R.T) @ dn.swapaxes(1, 2)], axis=1)
         s_data = E @ self.ellipse_covs @ E.swapaxes(1, 2)
         self._noise = (logf, np.linalg.cholesky(s_data + self.prior_cov), np.linalg.cholesky(s_data), E)
 
@@ -148,7 +148,9 @@ class LampAlignment:
         if self._noise is None or abs(logf - self._noise[0]) > _NOISE_LOGF_TOL:
             self._linearise_noise(R, logf)
         with np.errstate(over="ignore", divide="ignore", invalid="ignore"):
-            c, n = self._chosen(*self._lamp_candidates(logf), R)
+            c, n = self._lamp_candidates(logf)
+            # The candidate facing down at f, and at f -+ h the one that continues it.
+            c, n = self._chosen(c, n, reference=self._chosen(c[:, 1], n[:, 1], R)[1][:, None])
             rc, mw = c @ R.T, n @ R.T                                    # (m, 3 f, 3) world frame
             mz = mw[:, 1, 2]
             e = np.concatenate([rc[:, 1] + t - self.centres_w, mw[:, 1, :2] / -mz[:, None]], axis=1)
@@ -268,11 +270,12 @@ def weighted_alignment(centres_c, normals_c, centres_w, w_centre, w_normal):
     """(R_world_from_camera, position_m (world)) minimising
     sum_k w_centre_k |R c_k + position - C_k|^2 + w_normal_k |R n_k - (0, 0, -1)|^2 for lamp
     centres c_k and emitting normals n_k (camera frame) and database centres C_k (world)."""
-    c_bar = w_centre @ centres_c / w_centre.sum()
-    w_bar = w_centre @ centres_w / w_centre.sum()
-    h = ((centres_c - c_bar) * w_centre[:, None]).T @ (centres_w - w_bar) \
-        + np.outer(w_normal @ normals_c, [0.0, 0.0, -1.0])
+    wc = w_centre / w_centre.sum()
+    c_bar, w_bar = wc @ centres_c, wc @ centres_w
+    h = ((centres_c - c_bar) * w_centre[:, None]).T @ (centres_w - w_bar)
+    h[:, 2] -= w_normal @ normals_c                   # the normals' term, against (0, 0, -1)
     u, _, vt = np.linalg.svd(h)
-    d = np.sign(np.linalg.det(vt.T @ u.T))
-    R = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
+    R = (u @ vt).T
+    if np.linalg.det(R) < 0:                          # a reflection: turn the weakest axis back
+        R = (u[:, :2] @ vt[:2] - np.outer(u[:, 2], vt[2])).T
     return R, w_bar - R @ c_bar

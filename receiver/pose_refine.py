@@ -206,9 +206,12 @@ def conics_from_coordinates(g: np.ndarray) -> np.ndarray:
     det = m11 * m22 - m12 * m12
     a11, a12, a22 = m22 / det, -m12 / det, m11 / det
     b1, b2 = -(a11 * cu + a12 * cv), -(a12 * cu + a22 * cv)
-    f = -(b1 * cu + b2 * cv) - 1.0
-    return np.stack([np.stack([a11, a12, b1], -1), np.stack([a12, a22, b2], -1),
-                     np.stack([b1, b2, f], -1)], -2)
+    out = np.empty(g.shape[:-1] + (3, 3))
+    out[..., 0, 0], out[..., 1, 1], out[..., 2, 2] = a11, a22, -(b1 * cu + b2 * cv) - 1.0
+    out[..., 0, 1] = out[..., 1, 0] = a12
+    out[..., 0, 2] = out[..., 2, 0] = b1
+    out[..., 1, 2] = out[..., 2, 1] = b2
+    return out
 
 
 def summarise_edge_points(points_px: np.ndarray, conic_px: np.ndarray):
@@ -222,18 +225,20 @@ def summarise_edge_points(points_px: np.ndarray, conic_px: np.ndarray):
     """
     u, v = points_px[:, 0], points_px[:, 1]
     # Algebraic distance p^T C p = design @ (C00, C01, C11, C02, C12, C22).
-    design = np.column_stack([u * u, 2 * u * v, v * v, 2 * u, 2 * v, np.ones(len(u))])
+    design = np.empty((len(u), 6))
+    design[:, 0], design[:, 1], design[:, 2] = u * u, 2.0 * u * v, v * v
+    design[:, 3], design[:, 4], design[:, 5] = 2.0 * u, 2.0 * v, 1.0
     g = ellipse_coordinates(np.asarray(conic_px, float))
     c6, dc6 = _conic_entries_and_derivatives(g)
     grad = 2.0 * np.hypot(c6[0] * u + c6[1] * v + c6[3], c6[1] * u + c6[2] * v + c6[4])
     own = design @ c6 / grad
     # The distance's gradient in g: that of the algebraic distance over |grad| (the change of
     # |grad| itself multiplies the algebraic distance, ~0 on the edge).
-    jac = design @ dc6.T / grad[:, None]
+    jac = (design / grad[:, None]) @ dc6.T
     # R from the normal equations (5 x 5; J is well conditioned in these coordinates).
-    r = np.linalg.cholesky(jac.T @ jac).T
-    step = -np.linalg.solve(r, np.linalg.solve(r.T, jac.T @ own))
-    return g + step, r, own + jac @ step
+    normal = jac.T @ jac
+    step = -np.linalg.solve(normal, jac.T @ own)
+    return g + step, np.linalg.cholesky(normal).T, own + jac @ step
 
 
 def _conic_entries_and_derivatives(g: np.ndarray):
@@ -241,22 +246,22 @@ def _conic_entries_and_derivatives(g: np.ndarray):
     (:func:`conics_from_coordinates`) and their derivatives (5, 6), row i = dc / dg_i.
 
     With A = M^-1, the conic is [[A, -A c], [-(A c)^T, c^T A c - 1]] (c the centre): d A =
-    -A dM A, and the centre enters only the last row and column."""
+    -A dM A, and the centre enters only the last row and column. (Scalar arithmetic: for one
+    ellipse it costs less than numpy's calls.)"""
     cu, cv, m11, m12, m22 = (float(x) for x in g)
     det = m11 * m22 - m12 * m12
-    a = np.array([[m22, -m12], [-m12, m11]]) / det
-    c = np.array([cu, cv])
-    ac = a @ c
-    entries = np.array([a[0, 0], a[0, 1], a[1, 1], -ac[0], -ac[1], c @ ac - 1.0])
-    rows = np.zeros((5, 6))
-    rows[0, 3:] = -a[0, 0], -a[0, 1], 2.0 * ac[0]      # d / d cu
-    rows[1, 3:] = -a[1, 0], -a[1, 1], 2.0 * ac[1]      # d / d cv
-    for i, e in enumerate((np.array([[1.0, 0.0], [0.0, 0.0]]), np.array([[0.0, 1.0], [1.0, 0.0]]),
-                           np.array([[0.0, 0.0], [0.0, 1.0]]))):
-        da = -a @ e @ a
-        dac = da @ c
-        rows[2 + i] = da[0, 0], da[0, 1], da[1, 1], -dac[0], -dac[1], c @ dac
-    return entries, rows
+    a00, a01, a11 = m22 / det, -m12 / det, m11 / det
+    ac0, ac1 = a00 * cu + a01 * cv, a01 * cu + a11 * cv
+    rows = [[0.0, 0.0, 0.0, -a00, -a01, 2.0 * ac0],          # d / d cu
+            [0.0, 0.0, 0.0, -a01, -a11, 2.0 * ac1]]          # d / d cv
+    # dA = -A E A for E = dM / dm11, dm12, dm22: columns p, q of A give -(A E A)_ij.
+    for d00, d01, d11 in ((-a00 * a00, -a00 * a01, -a01 * a01),
+                          (-2.0 * a00 * a01, -(a00 * a11 + a01 * a01), -2.0 * a01 * a11),
+                          (-a01 * a01, -a01 * a11, -a11 * a11)):
+        dac0, dac1 = d00 * cu + d01 * cv, d01 * cu + d11 * cv
+        rows.append([d00, d01, d11, -dac0, -dac1, cu * dac0 + cv * dac1])
+    entries = np.array([a00, a01, a11, -ac0, -ac1, cu * ac0 + cv * ac1 - 1.0])
+    return entries, np.array(rows)
 
 
 class EllipseSummaryModel(PoseModel):
@@ -451,3 +456,13 @@ def covariance(jac: np.ndarray, s2: float) -> np.ndarray:
     r[np.diag_indices_from(r)] = np.where(np.abs(d) < floor, floor, d)
     r_inv = np.linalg.inv(r)
     return s2 * (r_inv @ r_inv.T)
+
+
+def last_sigma(jac: np.ndarray) -> float:
+    """sqrt of the last diagonal entry of (J^T J)^-1, i.e. the sigma of the last parameter with
+    the others free: 1 / |R_nn| of J's QR factor (the last row of R^-1 is (0, ..., 1 / R_nn)),
+    floored as in :func:`covariance`."""
+    if len(jac) < jac.shape[1]:
+        return np.inf
+    d = np.abs(np.diag(np.linalg.qr(jac, mode="r")))
+    return float(1.0 / max(d[-1], 1e-13 * max(d.max(), 1e-300)))
