@@ -13,31 +13,26 @@ from __future__ import annotations
 import numpy as np
 
 
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Cross product along the last axis (np.cross is slow on small stacks)."""
-    return np.stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
-                     a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
-                     a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], axis=-1)
-
-
 def normal_angle(n1: np.ndarray, n2: np.ndarray) -> np.ndarray:
-    """Angle (rad) between unit vectors along the last axis, accurate near zero (atan2 form)."""
-    c = _cross(n1, n2)
-    return np.arctan2(np.sqrt(np.sum(c * c, axis=-1)), np.sum(n1 * n2, axis=-1))
+    """Angle (rad) between unit vectors along the last axis, from their chord (accurate near zero,
+    where the dot product's arccos is not)."""
+    d = n1 - n2
+    return 2.0 * np.arcsin(np.minimum(0.5 * np.sqrt(np.sum(d * d, axis=-1)), 1.0))
 
 
 def cone_stack(conics_px: np.ndarray, focal_px, cx: float, cy: float, fy_over_fx: float = 1.0) -> np.ndarray:
     """Cones K^T C K / f^2 (camera frame), shape (m, n, 3, 3), of m conics (m, 3, 3) for n focal
-    lengths, scaled to unit norm and signed so that their signature is (+, +, -) (a real
-    ellipse's cone has det < 0 then; the sign of det K^T C K is that of det C for every f). The
-    1/f^2 keeps entries O(1) (eigh conditioning)."""
+    lengths, scaled to unit norm and signed so that their signature is (+, +, -): that of a real
+    ellipse whose 2x2 block is positive definite (K^T C K keeps it for every f). The 1/f^2 keeps
+    entries O(1) (eigh conditioning)."""
     f = np.atleast_1d(np.asarray(focal_px, dtype=float))
     c = np.asarray(conics_px, dtype=float).reshape(-1, 3, 3)
     c = 0.5 * (c + c.transpose(0, 2, 1))
-    sign = -np.copysign(1.0, np.linalg.det(c))
+    sign = np.copysign(1.0, c[:, 0, 0] + c[:, 1, 1])
     c = c * (sign / np.sqrt(np.sum(c * c, axis=(1, 2))))[:, None, None]
     # K / f = diag(1, a, 0) + (1 / f) [[0, 0, cx], [0, 0, cy], [0, 0, 1]].
-    k = np.diag([1.0, fy_over_fx, 0.0]) + (1.0 / f)[:, None, None] * np.array([[0, 0, cx], [0, 0, cy], [0, 0, 1.0]])
+    k = (np.array([[1.0, 0.0, 0.0], [0.0, fy_over_fx, 0.0], [0.0, 0.0, 0.0]])
+         + (1.0 / f)[:, None, None] * np.array([[0.0, 0.0, cx], [0.0, 0.0, cy], [0.0, 0.0, 1.0]]))
     return k.transpose(0, 2, 1)[None] @ c[:, None] @ k[None]
 
 

@@ -178,8 +178,8 @@ class ClosedForm:
             if not np.isfinite(curv) or curv <= 0.0:
                 dx = -h if y0 < y2 else h           # not convex here: walk downhill
             else:
-                dx = float(np.clip(0.5 * h * (y0 - y2) / curv, -h, h))
-            x_new = float(np.clip(x + dx, logf_lo, logf_hi))
+                dx = min(max(0.5 * h * (y0 - y2) / curv, -h), h)
+            x_new = min(max(x + dx, logf_lo), logf_hi)
             if abs(dx) < tol or x_new == x:
                 # (x_new == x: at an end of the range with the minimum beyond it.)
                 x = x_new
@@ -200,6 +200,8 @@ def _local_minima(values: np.ndarray) -> np.ndarray:
 
 def select_pair(lamps: list[LampObservation]) -> tuple[int, int]:
     """Indices of the two lamps farthest apart in the image (best-conditioned closed form)."""
+    if len(lamps) == 2:
+        return (0, 1)
     centres = []
     for lamp in lamps:
         q = lamp.conic_px
@@ -226,21 +228,27 @@ def _euler_jacobian(R0: np.ndarray) -> np.ndarray:
     """d(pitch, roll, azimuth) / d(rotation vector applied on the world side of R0), 3x3.
 
     Turning R0 by a small w on the world side turns r = R0^T (receiver.attitude's
-    R_camera_from_world) into r (I - [w]x); the angles' derivatives follow from their formulas.
-    """
-    r = R0.T
-    # d r / d w_i = -r [e_i]x, for i = x, y, z: (3, 3, 3), indexed [i, row, col].
-    dr = -np.einsum("ab,ibc->iac", r, _CROSS_BASIS)
-    pitch = (r[2, 2] * dr[:, 2, 1] - r[2, 1] * dr[:, 2, 2]) / (r[2, 1] ** 2 + r[2, 2] ** 2)
-    roll = -dr[:, 2, 0] / np.sqrt(max(1.0 - r[2, 0] ** 2, 1e-300))
-    azimuth = (r[0, 0] * dr[:, 1, 0] - r[1, 0] * dr[:, 0, 0]) / (r[0, 0] ** 2 + r[1, 0] ** 2)
-    return np.array([pitch, roll, azimuth])
+    R_camera_from_world) into r (I - [w]x), so d r[row] / d w_i = -r[row] [e_i]x = e_i x r[row]
+    (row vectors); the angles' derivatives follow from their formulas (pitch = atan2(r21, r22),
+    roll = -asin(r20), azimuth = atan2(r10, r00)). Scalar arithmetic: cheaper than numpy's
+    calls for 3x3."""
+    r = R0.T.tolist()
+    e = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
 
+    def dr(row, i):                       # e_i x r[row]
+        a, b = e[i], r[row]
+        return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
 
-# [e_i]x for the unit vectors e_x, e_y, e_z.
-_CROSS_BASIS = np.array([[[0, 0, 0], [0, 0, -1], [0, 1, 0]],
-                         [[0, 0, 1], [0, 0, 0], [-1, 0, 0]],
-                         [[0, -1, 0], [1, 0, 0], [0, 0, 0]]], dtype=float)
+    p_den = r[2][1] ** 2 + r[2][2] ** 2
+    roll_den = max(1.0 - r[2][0] ** 2, 1e-300) ** 0.5
+    a_den = r[0][0] ** 2 + r[1][0] ** 2
+    out = np.empty((3, 3))
+    for i in range(3):
+        d0, d1, d2 = dr(0, i), dr(1, i), dr(2, i)
+        out[0, i] = (r[2][2] * d2[1] - r[2][1] * d2[2]) / p_den
+        out[1, i] = -d2[0] / roll_den
+        out[2, i] = (r[0][0] * d1[0] - r[1][0] * d0[0]) / a_den
+    return out
 
 
 def solve_pose_default(lamps: list[LampObservation], camera: CameraModel, refine: bool = True,
@@ -307,7 +315,7 @@ def solve_pose_default(lamps: list[LampObservation], camera: CameraModel, refine
         found = []
         # The refinement moves f by far more than 1e-6 (log f); only the closed form alone needs
         # the search to rounding level.
-        search_tol = 1e-6 if refine else 1e-8
+        search_tol = 1e-5 if refine else 1e-8
         # Secondary minima are refined only if they could be a second solution: interior and
         # within a few grid steps' worth of angle of agreeing (steep cases change ~2 deg/step).
         minima = [m for k, m in enumerate(minima)

@@ -40,7 +40,7 @@ _LOGF_STEP = 1e-5
 _LOGF_SHIFTS = np.array([-_LOGF_STEP, 0.0, _LOGF_STEP])
 # The ellipses' noise propagated through the closed form (E Sigma E^T) is re-linearised when
 # log f moved farther than this (it is a few % of the installation's and scales with depth).
-_NOISE_LOGF_TOL = 0.02
+_NOISE_LOGF_TOL = 0.1
 # -[e_i]x for the unit vectors: v @ _MINUS_CROSS = -[v]x, flattened (3, 9).
 _MINUS_CROSS = -np.array([[[0, 0, 0], [0, 0, -1], [0, 1, 0]],
                           [[0, 0, 1], [0, 0, 0], [-1, 0, 0]],
@@ -70,6 +70,7 @@ class _State:
     r: np.ndarray | None = None           # whitened residuals (n,)
     jac: np.ndarray | None = None         # whitened Jacobian (n, 7)
     s_inv_e: np.ndarray | None = None     # (m, 5) S^-1 e
+    normal: tuple | None = None           # (J^T J, J^T r, A66^-1 [J^T r, A_f]_pose): _normal()
 
 
 class LampAlignment:
@@ -102,44 +103,49 @@ class LampAlignment:
         steps = np.zeros((m, 6, 5))
         steps[:, 1 + idx, idx] = self.h
         self._conics = conics_from_coordinates(g[:, None] + steps)            # (m, 6, 3, 3)
-        self._noise = None            # (log f, chol(S), chol(E Sigma E^T), E (m, 5, 5))
+        self._noise = None            # (log f, whitening of S, of E Sigma E^T, E (m, 5, 5))
         self._last = None
 
     def _candidates(self, conics, logfs, radii):
+        """Both candidates of each conic at each log f, centre and normal side by side (camera
+        frame): (k, len(logfs), 2, 6)."""
         cx, cy, a = self.cam
         n, c = circle_candidates(conics, np.exp(logfs), cx, cy, radii, a)
-        return c, n                                   # (k, len(logfs), 2, 3)
+        return np.concatenate([c, n], axis=-1)
 
     def _lamp_candidates(self, logf: float):
-        """Both candidates of every lamp at log f - h, log f, log f + h: centres and normals
-        (m, 3, 2, 3), camera frame (the last focal length's kept: a fit asks for it again)."""
+        """Both candidates of every lamp at log f - h, log f, log f + h (m, 3, 2, 6), as
+        _candidates (the last focal length's kept: a fit asks for it again)."""
         if self._last is None or self._last[0] != logf:
             self._last = (logf, self._candidates(self.ellipse_conics, logf + _LOGF_SHIFTS, self.radii))
         return self._last[1]
 
     @staticmethod
-    def _chosen(c, n, R=None, reference=None):
-        """Of each pair of candidates (..., 2, 3) the one facing down under R, or the one closer
-        to ``reference`` normals (broadcasting against (..., 3)): centres and normals (..., 3)."""
+    def _chosen(cn, R=None, reference=None):
+        """Of each pair of candidates (..., 2, 6) (_candidates) the one facing down under R, or
+        the one whose normal is closer to ``reference`` (broadcasting against (..., 3)): (..., 6)."""
+        n0, n1 = cn[..., 0, 3:], cn[..., 1, 3:]
         if reference is None:
-            second = (n[..., 1, :] @ R[2] < n[..., 0, :] @ R[2])[..., None]      # more toward world -z
+            second = n1 @ R[2] < n0 @ R[2]                                 # more toward world -z
         else:
-            second = (np.sum((n[..., 1, :] - n[..., 0, :]) * reference, axis=-1) > 0)[..., None]
-        return np.where(second, c[..., 1, :], c[..., 0, :]), np.where(second, n[..., 1, :], n[..., 0, :])
+            second = np.sum((n1 - n0) * reference, axis=-1) > 0
+        return np.where(second[..., None], cn[..., 1, :], cn[..., 0, :])
 
     def _linearise_noise(self, R, logf):
-        """E = d e / d g at (R, log f) (forward differences of the closed form) and the Cholesky
-        factors of S with and without the installation."""
-        c, n = self._candidates(self._conics.reshape(-1, 3, 3), np.array([logf]), np.repeat(self.radii, 6))
-        c, n = c.reshape(self.m, 6, 2, 3), n.reshape(self.m, 6, 2, 3)
-        n0 = self._chosen(c[:, 0], n[:, 0], R)[1]
-        c, n = self._chosen(c, n, reference=n0[:, None])
+        """E = d e / d g at (R, log f) (forward differences of the closed form) and the whitening
+        matrices (inverse Cholesky factors) of S with and without the installation."""
+        cn = self._candidates(self._conics.reshape(-1, 3, 3), np.array([logf]), np.repeat(self.radii, 6))
+        cn = cn.reshape(self.m, 6, 2, 6)
+        n0 = self._chosen(cn[:, 0], R)[:, 3:]
+        cn = self._chosen(cn, reference=n0[:, None])
+        c, n = cn[..., :3], cn[..., 3:]
         h = self.h[..., None]
         dc = (c[:, 1:] - c[:, :1]) @ R.T / h                             # (m, 5 coordinates, 3) world
         dn = (n[:, 1:] - n[:, :1]) @ R.T / h
         E = np.concatenate([dc.swapaxes(1, 2), _tilt_derivative(n0 @ R.T) @ dn.swapaxes(1, 2)], axis=1)
         s_data = E @ self.ellipse_covs @ E.swapaxes(1, 2)
-        self._noise = (logf, np.linalg.cholesky(s_data + self.prior_cov), np.linalg.cholesky(s_data), E)
+        whiten = np.linalg.inv(np.linalg.cholesky(np.stack([s_data + self.prior_cov, s_data])))
+        self._noise = (logf, whiten[0], whiten[1], E)
 
     def state(self, R, t, logf, installation: bool = True) -> _State:
         """Cost, whitened residuals and Jacobian in (t, w, log f) (w: rotation vector on the
@@ -148,10 +154,10 @@ class LampAlignment:
         if self._noise is None or abs(logf - self._noise[0]) > _NOISE_LOGF_TOL:
             self._linearise_noise(R, logf)
         with np.errstate(over="ignore", divide="ignore", invalid="ignore"):
-            c, n = self._lamp_candidates(logf)
+            cn = self._lamp_candidates(logf)
             # The candidate facing down at f, and at f -+ h the one that continues it.
-            c, n = self._chosen(c, n, reference=self._chosen(c[:, 1], n[:, 1], R)[1][:, None])
-            rc, mw = c @ R.T, n @ R.T                                    # (m, 3 f, 3) world frame
+            cn = self._chosen(cn, reference=self._chosen(cn[:, 1], R)[:, None, 3:])
+            rc, mw = cn[..., :3] @ R.T, cn[..., 3:] @ R.T                # (m, 3 f, 3) world frame
             mz = mw[:, 1, 2]
             e = np.concatenate([rc[:, 1] + t - self.centres_w, mw[:, 1, :2] / -mz[:, None]], axis=1)
             tz = _tilt_derivative(mw[:, 1])
@@ -161,13 +167,10 @@ class LampAlignment:
             J[:, 3:, 3:6] = tz @ (mw[:, 1] @ _MINUS_CROSS).reshape(-1, 3, 3)
             J[:, :3, 6] = (rc[:, 2] - rc[:, 0]) / (2.0 * _LOGF_STEP)
             J[:, 3:, 6] = (tz @ ((mw[:, 2] - mw[:, 0]) / (2.0 * _LOGF_STEP))[..., None])[..., 0]
-            chol = self._noise[1] if installation else self._noise[2]
-            try:
-                we = np.linalg.solve(chol, np.concatenate([e[..., None], J], axis=2))
-            except np.linalg.LinAlgError:
-                return _State(R, t, logf, np.inf)
+            whiten = self._noise[1] if installation else self._noise[2]
+            we = whiten @ np.concatenate([e[..., None], J], axis=2)
         r, jac = we[..., 0].reshape(-1), we[..., 1:].reshape(-1, 7)
-        s_inv_e = np.linalg.solve(chol.swapaxes(1, 2), we[..., :1])[..., 0]
+        s_inv_e = (whiten.swapaxes(1, 2) @ we[..., :1])[..., 0]
         if self.focal_prior is not None and installation:
             mean, sigma = self.focal_prior
             prior_row = np.zeros((1, 7))
@@ -185,8 +188,8 @@ class LampAlignment:
         closed form's lamps (candidates chosen under R0) with the database. At fixed f that is
         nearly the MAP (the ellipses' noise is small against the installation's), so a fit from
         it finishes in a Gauss-Newton step or two."""
-        c, n = self._chosen(*self._lamp_candidates(logf), R0)
-        R, t = weighted_alignment(c[:, 1], n[:, 1], self.centres_w, self._w_centre, self._w_normal)
+        cn = self._chosen(self._lamp_candidates(logf)[:, 1], R0)
+        R, t = weighted_alignment(cn[:, :3], cn[:, 3:], self.centres_w, self._w_centre, self._w_normal)
         return self.state(R, t, logf)
 
     def fit(self, start: _State, hold_f: bool, bounds=(-np.inf, np.inf)) -> Alignment:
@@ -205,9 +208,9 @@ class LampAlignment:
     def _fit_pose(self, st: _State, max_iterations: int = 10) -> _State:
         """Gauss-Newton on the pose at fixed f (the start is usually converged already)."""
         for _ in range(max_iterations):
-            a, g = st.jac[:, :6].T @ st.jac[:, :6], st.jac[:, :6].T @ st.r
-            step = np.linalg.solve(a, -g)
-            if -(g @ step) <= converged_chi2(st.cost):          # the predicted decrease
+            _, g, u = self._normal(st)
+            step = -u[:, 0]
+            if g[:6] @ u[:, 0] <= converged_chi2(st.cost):          # the predicted decrease
                 break
             for _ in range(8):
                 trial = self.state(rotvec_matrices(step[None, 3:6])[0] @ st.R, st.t + step[:3], st.logf)
@@ -219,11 +222,18 @@ class LampAlignment:
             st = trial
         return st
 
+    @staticmethod
+    def _normal(st: _State):
+        """(J^T J, J^T r, A66^-1 [(J^T r)_pose, A_pose,f]) of a state, computed once."""
+        if st.normal is None:
+            a, g = st.jac.T @ st.jac, st.jac.T @ st.r
+            st.normal = (a, g, np.linalg.solve(a[:6, :6], np.column_stack([g[:6], a[:6, 6]])))
+        return st.normal
+
     def _profile_derivatives(self, st: _State) -> tuple[float, float]:
         """(slope, curvature) of half the profile cost in log f at a fixed-f fit: the part of the
         f column that the pose cannot absorb (Schur complement)."""
-        a, g = st.jac.T @ st.jac, st.jac.T @ st.r
-        u = np.linalg.solve(a[:6, :6], np.column_stack([g[:6], a[:6, 6]]))
+        a, g, u = self._normal(st)
         return float(g[6] - a[6, :6] @ u[:, 0]), float(a[6, 6] - a[6, :6] @ u[:, 1])
 
     def _minimise_f(self, st: _State, bounds, max_fits: int = 12, max_step: float = 0.2,
@@ -242,7 +252,7 @@ class LampAlignment:
             if curv <= 0:
                 break
             wanted = -slope / curv
-            step = float(np.clip(np.clip(wanted, -trust, trust), bounds[0] - st.logf, bounds[1] - st.logf))
+            step = min(max(wanted, -trust, bounds[0] - st.logf), trust, bounds[1] - st.logf)
             scale = np.sqrt(converged_chi2(st.cost) / CONVERGED_CHI2)
             if abs(step) < max(tol_sigma * scale / np.sqrt(curv), 1e-12):
                 break
@@ -276,6 +286,8 @@ def weighted_alignment(centres_c, normals_c, centres_w, w_centre, w_normal):
     h[:, 2] -= w_normal @ normals_c                   # the normals' term, against (0, 0, -1)
     u, _, vt = np.linalg.svd(h)
     R = (u @ vt).T
-    if np.linalg.det(R) < 0:                          # a reflection: turn the weakest axis back
+    (a, b, c) = R.tolist()
+    if a[0] * (b[1] * c[2] - b[2] * c[1]) - a[1] * (b[0] * c[2] - b[2] * c[0]) + a[2] * (b[0] * c[1] - b[1] * c[0]) < 0:
+        # A reflection: turn the weakest axis back.
         R = (u[:, :2] @ vt[:2] - np.outer(u[:, 2], vt[2])).T
     return R, w_bar - R @ c_bar
