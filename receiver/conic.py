@@ -41,9 +41,11 @@ def is_real_ellipse(q: np.ndarray) -> bool:
     """Whether the conic q (3, 3, any scale or sign) is a real ellipse: its quadratic part is
     definite and the conic's value at the centre, det(q) / det(q[:2, :2]), has the opposite
     sign (the test conic_to_ellipse makes, without its decomposition)."""
-    q = 0.5 * (np.asarray(q, dtype=float) + np.asarray(q, dtype=float).T)
-    det2 = q[0, 0] * q[1, 1] - q[0, 1] * q[1, 0]
-    return bool(det2 > 0 and (q[0, 0] + q[1, 1]) * np.linalg.det(q) < 0)
+    (a, b, d), (b2, c, e), (d2, e2, f) = np.asarray(q, dtype=float).tolist()
+    b, d, e = 0.5 * (b + b2), 0.5 * (d + d2), 0.5 * (e + e2)
+    det2 = a * c - b * b
+    det3 = a * (c * f - e * e) - b * (b * f - e * d) + d * (b * e - c * d)
+    return det2 > 0 and (a + c) * det3 < 0
 
 
 def conic_to_ellipse(q: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:

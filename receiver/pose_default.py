@@ -41,6 +41,7 @@ Steps (frames: docs/conventions.md):
 """
 from __future__ import annotations
 
+import functools
 import time
 
 import numpy as np
@@ -54,7 +55,7 @@ from receiver.pose import (FOCAL_ESTIMATED, FOCAL_KNOWN, FOCAL_PRIOR, FOCAL_UNOB
 from receiver.pose_candidates import circle_candidates, normal_angle
 from receiver.pose_marginal import LampAlignment, weighted_alignment
 from receiver.pose_refine import (N_LAMP, PoseModel, conics_from_coordinates, covariance, last_sigma,
-                                  rotvec_from_matrix, sampson_batch, summarise_edge_points)
+                                  rotvec_from_matrix, summarise_edge_points)
 from receiver.pose_projection import LAMP_NORMAL_WORLD, ellipse_perimeter_px, sample_conic_points
 
 # Relative sigma of f, marginalised over the installation, above which f is not an estimate
@@ -192,6 +193,14 @@ class ClosedForm:
         return x
 
 
+@functools.lru_cache(maxsize=8)
+def _unit_grid(lo: float, hi: float, n: int) -> np.ndarray:
+    """The focal grid's relative values (geomspace costs more than the grid's closed form)."""
+    grid = np.geomspace(lo, hi, n)
+    grid.flags.writeable = False
+    return grid
+
+
 def _local_minima(values: np.ndarray) -> np.ndarray:
     """Indices of the interior and end local minima of a 1-D array."""
     v = np.concatenate([[np.inf], values, [np.inf]])
@@ -301,7 +310,7 @@ def solve_pose_default(lamps: list[LampObservation], camera: CameraModel, refine
         # without a prior; a rough prior only centres the range, it must not exclude the truth.
         f_ref = camera.focal_px_prior if camera.focal_px_prior else 2.0 * max(camera.cx, camera.cy) + 1.0
         lo, hi = 0.3, 3.0
-        grid = f_ref * np.geomspace(lo, hi, grid_points)
+        grid = f_ref * _unit_grid(lo, hi, grid_points)
         with np.errstate(invalid="ignore"):
             ang = closed.pair_angles(grid)
         ang = np.where(np.isfinite(ang), ang, np.inf)
@@ -384,16 +393,23 @@ def solve_pose_default(lamps: list[LampObservation], camera: CameraModel, refine
     return result
 
 
+@functools.lru_cache(maxsize=16)
+def _pairs(n: int):
+    """Index arrays (i, j) of all lamp pairs i < j."""
+    return np.triu_indices(n, 1)
+
+
 def _pair_distances(centres):
-    """Distances of all lamp pairs i < j, (n (n - 1) / 2,)."""
-    n = len(centres)
-    return np.array([np.sqrt(np.sum((centres[i] - centres[j]) ** 2)) for i in range(n) for j in range(i + 1, n)])
+    """Distances of all lamp pairs i < j, (n (n - 1) / 2,); ``centres`` (..., n, 3)."""
+    i, j = _pairs(centres.shape[-2])
+    d = centres[..., i, :] - centres[..., j, :]
+    return np.sqrt(np.sum(d * d, axis=-1))
 
 
 def _pair_sums(values):
     """values[i] + values[j] for all lamp pairs i < j, in the order of _pair_distances."""
-    n = len(values)
-    return np.array([values[i] + values[j] for i in range(n) for j in range(i + 1, n)])
+    i, j = _pairs(len(values))
+    return values[i] + values[j]
 
 
 def _max_distance_error(centres_c, centres_w) -> float:
@@ -437,8 +453,7 @@ class _Checks:
             y = normal_angle(normals[:, ia, i], normals[:, ib, j]) ** 2
             k = np.sqrt(max(0.5 * (y[0] - 2.0 * y[1] + y[2]) / h ** 2, 1e-12))
             sigma_logf = tilt_sigma / k
-            d_lo = _pair_distances(closed.lamps_at(f_lo, pairing)[1])
-            d_hi = _pair_distances(closed.lamps_at(f_hi, pairing)[1])
+            d_lo, d_hi = _pair_distances(np.array([closed.lamps_at(x, pairing)[1] for x in (f_lo, f_hi)]))
             var = var + ((d_hi - d_lo) / (2.0 * h) * sigma_logf) ** 2
         z = np.abs(dc - dw) / np.sqrt(var)
         return bool(np.any(z > self.z_max)), float(np.max(z))
@@ -510,8 +525,7 @@ def _refine(result: PoseResult, closed: ClosedForm, max_points, n_conic_points,
         # What the images alone say (installation as in the database): "unobservable" is a
         # property of the geometry (near fronto-parallel), not of the installation's tolerance,
         # which only widens the reported sigma.
-        jac_images = fit.state(sol.R, sol.position_m, sol.logf, installation=False).jac
-        sigma_logf_images = last_sigma(jac_images)
+        sigma_logf_images = last_sigma(fit.images_jacobian(sol.state))
         prior = camera.focal_px_prior
 
         def with_prior():
@@ -566,9 +580,17 @@ def _refine(result: PoseResult, closed: ClosedForm, max_points, n_conic_points,
     conics = conics_from_coordinates(sol.ellipses)
     result.lamp_residuals = []
     for k, (l, p, s) in enumerate(zip(lamps, points, sources)):
-        d = sampson_batch(conics[k][None], np.column_stack([p, np.ones(len(p))]))[0]
+        d = _edge_distances(conics[k], p)
         result.lamp_residuals.append(LampResidual(l.lamp_id, float(np.sqrt(np.mean(d * d))), float(np.abs(d).max()),
                                                   len(d), s, nis=float(tested.nis[k])))
+
+
+def _edge_distances(conic: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Sampson distances (px) of points (N, 2) px to one conic (3, 3)."""
+    (a, b, d), (_, c, e), (_, _, f) = conic.tolist()
+    u, v = points[:, 0], points[:, 1]
+    gu, gv = a * u + b * v + d, b * u + c * v + e          # half the conic's gradient
+    return (u * gu + v * gv + d * u + e * v + f) / (2.0 * np.hypot(gu, gv))
 
 
 def closed_form_start(closed: ClosedForm, R0: np.ndarray, logf: float, base=None) -> np.ndarray:

@@ -71,6 +71,7 @@ class _State:
     jac: np.ndarray | None = None         # whitened Jacobian (n, 7)
     s_inv_e: np.ndarray | None = None     # (m, 5) S^-1 e
     normal: tuple | None = None           # (J^T J, J^T r, A66^-1 [J^T r, A_f]_pose): _normal()
+    raw: np.ndarray | None = None         # (m, 5, 8) the residuals and Jacobian before whitening
 
 
 class LampAlignment:
@@ -147,10 +148,9 @@ class LampAlignment:
         whiten = np.linalg.inv(np.linalg.cholesky(np.stack([s_data + self.prior_cov, s_data])))
         self._noise = (logf, whiten[0], whiten[1], E)
 
-    def state(self, R, t, logf, installation: bool = True) -> _State:
+    def state(self, R, t, logf) -> _State:
         """Cost, whitened residuals and Jacobian in (t, w, log f) (w: rotation vector on the
-        world side of R) at a pose and focal length. ``installation`` False: the lamps exactly
-        as in the database (S from the ellipses' noise alone)."""
+        world side of R) at a pose and focal length."""
         if self._noise is None or abs(logf - self._noise[0]) > _NOISE_LOGF_TOL:
             self._linearise_noise(R, logf)
         with np.errstate(over="ignore", divide="ignore", invalid="ignore"):
@@ -167,17 +167,23 @@ class LampAlignment:
             J[:, 3:, 3:6] = tz @ (mw[:, 1] @ _MINUS_CROSS).reshape(-1, 3, 3)
             J[:, :3, 6] = (rc[:, 2] - rc[:, 0]) / (2.0 * _LOGF_STEP)
             J[:, 3:, 6] = (tz @ ((mw[:, 2] - mw[:, 0]) / (2.0 * _LOGF_STEP))[..., None])[..., 0]
-            whiten = self._noise[1] if installation else self._noise[2]
-            we = whiten @ np.concatenate([e[..., None], J], axis=2)
+            whiten = self._noise[1]
+            raw = np.concatenate([e[..., None], J], axis=2)
+            we = whiten @ raw
         r, jac = we[..., 0].reshape(-1), we[..., 1:].reshape(-1, 7)
         s_inv_e = (whiten.swapaxes(1, 2) @ we[..., :1])[..., 0]
-        if self.focal_prior is not None and installation:
+        if self.focal_prior is not None:
             mean, sigma = self.focal_prior
             prior_row = np.zeros((1, 7))
             prior_row[0, 6] = 1.0 / sigma
             r, jac = np.r_[r, (logf - mean) / sigma], np.vstack([jac, prior_row])
         cost = float(r @ r)
-        return _State(R, t, logf, cost if np.isfinite(cost) else np.inf, r, jac, s_inv_e)
+        return _State(R, t, logf, cost if np.isfinite(cost) else np.inf, r, jac, s_inv_e, raw=raw)
+
+    def images_jacobian(self, st: _State) -> np.ndarray:
+        """Whitened Jacobian (5 m, 7) of a state with the lamps exactly as in the database (S from
+        the ellipses' noise alone): what the images alone say."""
+        return (self._noise[2] @ st.raw[..., 1:]).reshape(-1, 7)
 
     @property
     def ellipse_conics(self) -> np.ndarray:

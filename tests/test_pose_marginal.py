@@ -87,9 +87,7 @@ def test_a_fixed_focal_fit_starts_at_its_minimum(monkeypatch):
     import receiver.pose_marginal as pm
     steps = []
     original = pm.LampAlignment.state
-    monkeypatch.setattr(pm.LampAlignment, "state",
-                        lambda self, R, t, logf, installation=True: steps.append(logf) or original(self, R, t, logf,
-                                                                                                installation))
+    monkeypatch.setattr(pm.LampAlignment, "state", lambda self, R, t, logf: steps.append(logf) or original(self, R, t, logf))
     rng = np.random.default_rng(77)
     for _ in range(6):
         scene, lamps = _installed_lamps(rng, (np.radians(15), np.radians(40)), noise_px=0.1,
