@@ -65,6 +65,8 @@ _UNOBSERVABLE_MARGINAL = 0.4
 
 # Step in log f of the distance test's derivatives (_Checks).
 _DISTANCE_STEP = 1e-3
+# Step in log f of the focal polish's central differences (ClosedForm.minimise).
+_CHORD_STEP = 1e-4
 
 # Pairings of candidate normals: (candidate of lamp a, candidate of lamp b).
 _PAIRINGS = ((0, 0), (0, 1), (1, 0), (1, 1))
@@ -159,37 +161,52 @@ class ClosedForm:
         between neighbouring f), and the squared angle is smooth and quadratic at its minimum."""
         return self.pair_angles(np.exp(logf)).min(axis=1) ** 2
 
+    def pair_chords(self, logf: float, h: float) -> np.ndarray:
+        """Differences n_a - n_b (3 focal lengths, 3) of the pair's best-agreeing candidate
+        normals at log f - h, log f, log f + h: at log f the pairing with the smallest angle, at
+        log f -+ h each lamp's candidate that continues it (the labels can swap between f)."""
+        c = self.cam
+        normals, _ = circle_candidates(self.conics[list(self.pair)], np.exp(logf + np.array([-h, 0.0, h])),
+                                       c.cx, c.cy, self.radii[list(self.pair)], c.fy_over_fx, normals_only=True)
+        i, j = _PAIRINGS[int(np.argmin(_pair_angles(normals[0, 1:2], normals[1, 1:2])[0]))]
+        centre = np.stack([normals[0, 1, i], normals[1, 1, j]])                      # (2, 3)
+        # Per lamp and f, the candidate closer to the centre's.
+        second = np.sum((normals[:, :, 1] - normals[:, :, 0]) * centre[:, None], axis=-1) > 0
+        chosen = np.where(second[..., None], normals[:, :, 1], normals[:, :, 0])     # (2, 3 f, 3)
+        return chosen[0] - chosen[1]
+
     def minimise(self, logf: float, step: float, logf_lo: float, logf_hi: float, first=None,
                  tol: float = 1e-8) -> float:
-        """Successive parabolic interpolation of sq_angle in log f from a grid minimum ``logf``
-        with grid spacing ``step``; stays in [logf_lo, logf_hi]. Near the minimum sq_angle is
-        a^2 + k^2 (log f - x*)^2 (a = residual angle from noise), so each parabola lands almost
-        exactly on x*: a few batched evaluations instead of Brent's ~25 scalar ones.
-        ``first``: sq_angle at (logf - step, logf, logf + step) if already known (the grid).
+        """Newton's method on the squared chord |n_a - n_b|^2 between the pair's best-agreeing
+        candidate normals (the same minimum as the angle's), in log f from a grid minimum
+        ``logf`` with grid spacing ``step``; stays in [logf_lo, logf_hi]. The chord vector is
+        smooth in log f, so its central differences give the gradient and the exact curvature
+        and the steps converge quadratically: from the grid's parabola (``first``: sq_angle at
+        (logf - step, logf, logf + step), if known) one or two evaluations. Steps are clipped to
+        ``step``; where the curvature is not positive the step goes downhill by ``step``.
         ``tol``: the step (log f) that ends the search."""
-        x, h = logf, step
-        for it in range(30):
-            if it == 0 and first is not None:
-                y0, y1, y2 = first
-            else:
-                y0, y1, y2 = self.sq_angle(np.array([x - h, x, x + h]))
+        x = logf
+        if first is not None:
+            y0, y1, y2 = first
             curv = y0 - 2.0 * y1 + y2
-            if abs(curv) < 1e-9 * y1:
-                break                               # below rounding noise: at the minimum
-            if not np.isfinite(curv) or curv <= 0.0:
-                dx = -h if y0 < y2 else h           # not convex here: walk downhill
-            else:
-                dx = min(max(0.5 * h * (y0 - y2) / curv, -h), h)
+            if np.isfinite(curv) and curv > 0:
+                x = min(max(x + min(max(0.5 * step * (y0 - y2) / curv, -step), step), logf_lo), logf_hi)
+        for _ in range(30):
+            r = self.pair_chords(x, _CHORD_STEP)
+            d1 = (r[2] - r[0]) / (2.0 * _CHORD_STEP)
+            d2 = (r[2] - 2.0 * r[1] + r[0]) / _CHORD_STEP ** 2
+            slope, curv = float(r[1] @ d1), float(d1 @ d1 + r[1] @ d2)
+            if not np.isfinite(slope) or not np.isfinite(curv):
+                break
+            dx = -step if slope > 0 else step                # not convex here: walk downhill
+            if curv > 0:
+                dx = min(max(-slope / curv, -step), step)
             x_new = min(max(x + dx, logf_lo), logf_hi)
             if abs(dx) < tol or x_new == x:
                 # (x_new == x: at an end of the range with the minimum beyond it.)
                 x = x_new
                 break
             x = x_new
-            # Clipped step: the minimum is farther, widen; otherwise tighten around it (the
-            # parabola gets exact as h shrinks), but not below 5 % of h: a wide parabola's vertex
-            # can be off by a few %, and a bracket that misses the minimum costs a widening.
-            h = min(3.0 * h, step) if abs(dx) >= h else max(2.0 * abs(dx), 0.05 * h, tol)
         return x
 
 

@@ -275,8 +275,8 @@ def test_focal_search_stops_at_the_end_of_its_range(monkeypatch):
     # polish must stop there instead of spending its whole budget against the bound.
     import receiver.pose_default as pd
     calls = []
-    original = pd.ClosedForm.sq_angle
-    monkeypatch.setattr(pd.ClosedForm, "sq_angle", lambda self, logf: calls.append(1) or original(self, logf))
+    original = pd.ClosedForm.pair_chords
+    monkeypatch.setattr(pd.ClosedForm, "pair_chords", lambda self, logf, h: calls.append(1) or original(self, logf, h))
     scene = make_scene([0.3, 0.05, 0.5], rotation_from_euler(np.radians(0.3), 0.0, 0.4), 3000.0)
     closed = pd.ClosedForm(scene.lamps, camera_for(scene), (0, 1))
     lo, hi = np.log(1000.0), np.log(9000.0)
