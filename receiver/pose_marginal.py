@@ -114,11 +114,20 @@ class LampAlignment:
         n, c = circle_candidates(conics, np.exp(logfs), cx, cy, radii, a)
         return np.concatenate([c, n], axis=-1)
 
+    def _needs_noise(self, logf: float) -> bool:
+        return self._noise is None or abs(logf - self._noise[0]) > _NOISE_LOGF_TOL
+
     def _lamp_candidates(self, logf: float):
         """Both candidates of every lamp at log f - h, log f, log f + h (m, 3, 2, 6), as
-        _candidates (the last focal length's kept: a fit asks for it again)."""
+        _candidates (the last focal length's kept: a fit asks for it again). Where the noise
+        is to be linearised at log f, the perturbed ellipses come in the same pass."""
         if self._last is None or self._last[0] != logf:
-            self._last = (logf, self._candidates(self.ellipse_conics, logf + _LOGF_SHIFTS, self.radii))
+            if self._needs_noise(logf):
+                cn = self._candidates(self._conics.reshape(-1, 3, 3), logf + _LOGF_SHIFTS, np.repeat(self.radii, 6))
+                cn = cn.reshape(self.m, 6, 3, 2, 6)
+                self._last = (logf, cn[:, 0], cn[:, :, 1])
+            else:
+                self._last = (logf, self._candidates(self.ellipse_conics, logf + _LOGF_SHIFTS, self.radii), None)
         return self._last[1]
 
     @staticmethod
@@ -135,8 +144,11 @@ class LampAlignment:
     def _linearise_noise(self, R, logf):
         """E = d e / d g at (R, log f) (forward differences of the closed form) and the whitening
         matrices (inverse Cholesky factors) of S with and without the installation."""
-        cn = self._candidates(self._conics.reshape(-1, 3, 3), np.array([logf]), np.repeat(self.radii, 6))
-        cn = cn.reshape(self.m, 6, 2, 6)
+        self._lamp_candidates(logf)
+        cn = self._last[2]
+        if cn is None:                # (the base ellipses' candidates came without the others)
+            cn = self._candidates(self._conics.reshape(-1, 3, 3), np.array([logf]), np.repeat(self.radii, 6))
+            cn = cn.reshape(self.m, 6, 2, 6)
         n0 = self._chosen(cn[:, 0], R)[:, 3:]
         cn = self._chosen(cn, reference=n0[:, None])
         c, n = cn[..., :3], cn[..., 3:]
@@ -151,7 +163,7 @@ class LampAlignment:
     def state(self, R, t, logf) -> _State:
         """Cost, whitened residuals and Jacobian in (t, w, log f) (w: rotation vector on the
         world side of R) at a pose and focal length."""
-        if self._noise is None or abs(logf - self._noise[0]) > _NOISE_LOGF_TOL:
+        if self._needs_noise(logf):
             self._linearise_noise(R, logf)
         with np.errstate(over="ignore", divide="ignore", invalid="ignore"):
             cn = self._lamp_candidates(logf)
