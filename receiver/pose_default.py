@@ -598,7 +598,7 @@ def _refine(result: PoseResult, closed: ClosedForm, max_points, n_conic_points,
     result.lamp_residuals = []
     for k, (l, p, s) in enumerate(zip(lamps, points, sources)):
         d = _edge_distances(conics[k], p)
-        result.lamp_residuals.append(LampResidual(l.lamp_id, float(np.sqrt(np.mean(d * d))), float(np.abs(d).max()),
+        result.lamp_residuals.append(LampResidual(l.lamp_id, float(np.sqrt(d @ d / len(d))), float(np.abs(d).max()),
                                                   len(d), s, nis=float(tested.nis[k])))
 
 

@@ -95,14 +95,12 @@ class LampAlignment:
         # lamp's centre or normal then dominates.
         self._w_centre = 1.0 / np.maximum(sig[:, 0], 1e-9) ** 2
         self._w_normal = 1.0 / np.maximum(sig[:, 1], 1e-9) ** 2
-        self.prior_cov = np.zeros((m, 5, 5))
-        idx = np.arange(5)
-        self.prior_cov[:, idx, idx] = np.repeat(sig ** 2, [3, 2], axis=1)
+        variances = sig[:, [0, 0, 0, 1, 1]] ** 2
+        self.prior_cov = variances[:, :, None] * np.eye(5)
         # Each ellipse, then +h along each coordinate: (m, 6, 5).
-        size = np.sqrt(g[:, 2] + g[:, 4])
-        self.h = _G_STEP * np.column_stack([size, size, size ** 2, size ** 2, size ** 2])
-        steps = np.zeros((m, 6, 5))
-        steps[:, 1 + idx, idx] = self.h
+        size = np.sqrt(g[:, 2] + g[:, 4])[:, None]
+        self.h = _G_STEP * size ** np.array([1.0, 1.0, 2.0, 2.0, 2.0])
+        steps = np.concatenate([np.zeros((m, 1, 5)), self.h[:, :, None] * np.eye(5)], axis=1)
         self._conics = conics_from_coordinates(g[:, None] + steps)            # (m, 6, 3, 3)
         self._noise = None            # (log f, whitening of S, of E Sigma E^T, E (m, 5, 5))
         self._last = None
