@@ -5,9 +5,11 @@ Steps (frames: docs/conventions.md):
 1. Focal search (skipped if the focal length is known). For the two lamps farthest apart in the
    image, each conic gives two candidate normals at any f (receiver.pose_candidates); coplanar lamps
    share one normal, so f minimises the angle between the best-matching candidate normals. A log
-   grid over a decade brackets the minima, successive parabolic interpolation (a Brent-style
-   polish, batched) refines them on the squared angle (smooth, quadratic at the minimum; the
-   paper's (N1.N2 - 1)^2 is quartic and flat there). Deterministic: no annealing.
+   grid over a decade (32 points, 7.7 % apart) brackets the minima; Newton's method on the
+   squared chord between the two normals (the chord vector is smooth in log f, so its central
+   differences give the exact curvature) refines them in one or two evaluations. The squared
+   chord is quadratic at the minimum; the paper's (N1.N2 - 1)^2 is quartic and flat there.
+   Deterministic: no annealing.
 2. Closed-form pose: the lamp centres in the camera frame and the shared normal are aligned with
    the database centres and world -z (weighted Kabsch), giving R_world_from_camera and position_m.
 3. Database check: every solved lamp-pair distance against the database (a wrong ID or a moved
@@ -282,7 +284,7 @@ def solve_pose_default(lamps: list[LampObservation], camera: CameraModel, refine
                        assumed_edge_sigma_px: float = 0.3,
                        installation: InstallationPrior | None = None, false_alarm: float = 1e-4,
                        distance_sigma_rel: float = 0.005, focal_unobservable_rel: float = 0.1,
-                       ambiguity_angle_rad: float = 1e-3, grid_points: int = 64,
+                       ambiguity_angle_rad: float = 1e-3, grid_points: int = 32,
                        secondary_max_rad: float = 0.2) -> PoseResult:
     """Pose from two or more identified lamps (see the module docstring).
 
@@ -343,7 +345,7 @@ def solve_pose_default(lamps: list[LampObservation], camera: CameraModel, refine
         # the search to rounding level.
         search_tol = 1e-5 if refine else 1e-8
         # Secondary minima are refined only if they could be a second solution: interior and
-        # within a few grid steps' worth of angle of agreeing (steep cases change ~2 deg/step).
+        # within a few grid steps' worth of angle of agreeing (steep cases change ~4 deg/step).
         minima = [m for k, m in enumerate(minima)
                   if k == 0 or (0 < m < grid_points - 1 and best[m] < secondary_max_rad)]
         for m in minima:
