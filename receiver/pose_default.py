@@ -67,8 +67,9 @@ _UNOBSERVABLE_MARGINAL = 0.4
 
 # Step in log f of the distance test's derivatives (_Checks).
 _DISTANCE_STEP = 1e-3
-# Step in log f of the focal polish's central differences (ClosedForm.minimise).
-_CHORD_STEP = 1e-4
+# Step in log f of the focal polish's five-point stencil (ClosedForm.minimise).
+_CHORD_STEP = 1e-3
+_STENCIL = np.array([-2.0, -1.0, 0.0, 1.0, 2.0])
 
 # Pairings of candidate normals: (candidate of lamp a, candidate of lamp b).
 _PAIRINGS = ((0, 0), (0, 1), (1, 0), (1, 1))
@@ -164,47 +165,52 @@ class ClosedForm:
         return self.pair_angles(np.exp(logf)).min(axis=1) ** 2
 
     def pair_chords(self, logf: float, h: float) -> np.ndarray:
-        """Differences n_a - n_b (3 focal lengths, 3) of the pair's best-agreeing candidate
-        normals at log f - h, log f, log f + h: at log f the pairing with the smallest angle, at
-        log f -+ h each lamp's candidate that continues it (the labels can swap between f)."""
+        """Differences n_a - n_b (5 focal lengths, 3) of the pair's best-agreeing candidate
+        normals at log f + (-2, -1, 0, 1, 2) h: at log f the pairing with the smallest angle,
+        elsewhere each lamp's candidate that continues it (the labels can swap between f)."""
         c = self.cam
-        normals, _ = circle_candidates(self.conics[list(self.pair)], np.exp(logf + np.array([-h, 0.0, h])),
+        normals, _ = circle_candidates(self.conics[list(self.pair)], np.exp(logf + h * _STENCIL),
                                        c.cx, c.cy, self.radii[list(self.pair)], c.fy_over_fx, normals_only=True)
-        i, j = _PAIRINGS[int(np.argmin(_pair_angles(normals[0, 1:2], normals[1, 1:2])[0]))]
-        centre = np.stack([normals[0, 1, i], normals[1, 1, j]])                      # (2, 3)
+        i, j = _PAIRINGS[int(np.argmin(_pair_angles(normals[0, 2:3], normals[1, 2:3])[0]))]
+        centre = np.stack([normals[0, 2, i], normals[1, 2, j]])                      # (2, 3)
         # Per lamp and f, the candidate closer to the centre's.
         second = np.sum((normals[:, :, 1] - normals[:, :, 0]) * centre[:, None], axis=-1) > 0
-        chosen = np.where(second[..., None], normals[:, :, 1], normals[:, :, 0])     # (2, 3 f, 3)
+        chosen = np.where(second[..., None], normals[:, :, 1], normals[:, :, 0])     # (2, 5 f, 3)
         return chosen[0] - chosen[1]
 
     def minimise(self, logf: float, step: float, logf_lo: float, logf_hi: float, first=None,
                  tol: float = 1e-8) -> float:
-        """Newton's method on the squared chord |n_a - n_b|^2 between the pair's best-agreeing
-        candidate normals (the same minimum as the angle's), in log f from a grid minimum
-        ``logf`` with grid spacing ``step``; stays in [logf_lo, logf_hi]. The chord vector is
-        smooth in log f, so its central differences give the gradient and the exact curvature
-        and the steps converge quadratically: from the grid's parabola (``first``: sq_angle at
-        (logf - step, logf, logf + step), if known) one or two evaluations. Steps are clipped to
-        ``step``; where the curvature is not positive the step goes downhill by ``step``.
-        ``tol``: the step (log f) that ends the search."""
+        """Newton's method on s = |n_a - n_b|^2 / 2, the squared chord between the pair's
+        best-agreeing candidate normals (the same minimum as the angle's), in log f from a grid
+        minimum ``logf`` with grid spacing ``step``; stays in [logf_lo, logf_hi]. The chord
+        vector is smooth in log f, so a five-point stencil gives the first three derivatives of
+        s well enough: each step is Newton's, and it is the last when Newton's own error
+        estimate (s3 / 2 s2) dx^2 is below a tenth of ``tol`` (log f). From the grid's parabola
+        (``first``: sq_angle at (logf - step, logf, logf + step), if known) that takes one or
+        two evaluations. Steps are clipped to ``step``; where s2 is not positive the step goes
+        downhill by ``step``."""
         x = logf
         if first is not None:
             y0, y1, y2 = first
             curv = y0 - 2.0 * y1 + y2
             if np.isfinite(curv) and curv > 0:
                 x = min(max(x + min(max(0.5 * step * (y0 - y2) / curv, -step), step), logf_lo), logf_hi)
+        h = _CHORD_STEP
         for _ in range(30):
-            r = self.pair_chords(x, _CHORD_STEP)
-            d1 = (r[2] - r[0]) / (2.0 * _CHORD_STEP)
-            d2 = (r[2] - 2.0 * r[1] + r[0]) / _CHORD_STEP ** 2
-            slope, curv = float(r[1] @ d1), float(d1 @ d1 + r[1] @ d2)
-            if not np.isfinite(slope) or not np.isfinite(curv):
+            r = self.pair_chords(x, h)
+            r0 = r[2]
+            d1 = (r[0] - 8.0 * r[1] + 8.0 * r[3] - r[4]) / (12.0 * h)
+            d2 = (-r[0] + 16.0 * r[1] - 30.0 * r0 + 16.0 * r[3] - r[4]) / (12.0 * h * h)
+            d3 = (-r[0] + 2.0 * r[1] - 2.0 * r[3] + r[4]) / (2.0 * h ** 3)
+            s1, s2, s3 = float(r0 @ d1), float(d1 @ d1 + r0 @ d2), float(3.0 * d1 @ d2 + r0 @ d3)
+            if not np.isfinite(s1) or not np.isfinite(s2):
                 break
-            dx = -step if slope > 0 else step                # not convex here: walk downhill
-            if curv > 0:
-                dx = min(max(-slope / curv, -step), step)
+            dx = -step if s1 > 0 else step                   # not convex here: walk downhill
+            if s2 > 0:
+                dx = min(max(-s1 / s2, -step), step)
             x_new = min(max(x + dx, logf_lo), logf_hi)
-            if abs(dx) < tol or x_new == x:
+            last = s2 > 0 and abs(s3 / (2.0 * s2)) * dx * dx < 0.1 * tol
+            if abs(dx) < tol or x_new == x or last:
                 # (x_new == x: at an end of the range with the minimum beyond it.)
                 x = x_new
                 break
