@@ -127,19 +127,21 @@ class ClosedForm:
         ia, ib = self.pair
         return _pair_angles(normals[ia][None], normals[ib][None])[0]
 
-    def lamps_at(self, f: float, pairing: int):
+    def lamps_at(self, f, pairing: int):
         """Camera-frame normals (m, 3) and centres (m, 3) of all lamps at focal length f: the
         pair uses ``pairing``; every other lamp the candidate whose normal is closest to the
-        pair's."""
-        normals_all, centres_all = self.candidates(f)
+        pair's. ``f`` a sequence: (len(f), m, 3) each, in one pass."""
+        fs = np.atleast_1d(f)
+        normals_all, centres_all = (np.array(x) for x in zip(*(self.candidates(x) for x in fs)))    # (F, m, 2, 3)
         ia, ib = self.pair
         i, j = _PAIRINGS[pairing]
-        n_pair = normals_all[ia, i] + normals_all[ib, j]
-        n_pair /= np.linalg.norm(n_pair)
-        pick = np.argmax(normals_all @ n_pair, axis=1)
-        pick[ia], pick[ib] = i, j
-        rows = np.arange(len(self.lamps))
-        return normals_all[rows, pick], centres_all[rows, pick]
+        n_pair = normals_all[:, ia, i] + normals_all[:, ib, j]                        # (F, 3)
+        second = np.einsum("fmx,fx->fm", normals_all[:, :, 1] - normals_all[:, :, 0], n_pair) > 0
+        second[:, ia], second[:, ib] = i == 1, j == 1
+        pick = second[..., None]
+        normals = np.where(pick, normals_all[:, :, 1], normals_all[:, :, 0])
+        centres = np.where(pick, centres_all[:, :, 1], centres_all[:, :, 0])
+        return (normals, centres) if np.ndim(f) else (normals[0], centres[0])
 
     def pose(self, f: float, pairing: int | None = None):
         """(R_world_from_camera, position_m (world), lamp centres (m, 3, camera frame)) at focal
@@ -461,25 +463,24 @@ class _Checks:
 
     def _distance_test(self, closed: ClosedForm, f: float, pairing: int):
         dw = _pair_distances(closed.centres_w)
-        dc = _pair_distances(closed.lamps_at(f, pairing)[1])
         sigma = np.array([self.inst.for_lamp(l) for l in closed.lamps])        # (m, 2): survey, tilt
         var = _pair_sums(sigma[:, 0] ** 2) + (self.sigma_rel * dw) ** 2
         tilt_sigma = np.sqrt(np.sum(sigma[list(closed.pair), 1] ** 2))       # of the pair's difference
-        if not self.focal_known and tilt_sigma > 0:
+        if self.focal_known or tilt_sigma <= 0:
+            dc = _pair_distances(closed.lamps_at(f, pairing)[1])
+        else:
             # f comes from the angle between the pair's normals: near its minimum the squared
             # angle is a^2 + k^2 (log f - x*)^2, so the lamps' tilts move log f by
             # sqrt(sigma_ta^2 + sigma_tb^2) / k, and the closed-form distances move with it.
             h = _DISTANCE_STEP
-            f_lo, f_hi = f * np.exp(-h), f * np.exp(h)
-            closed.prepare([f_lo, f_hi])
+            fs = f * np.exp(np.array([-h, 0.0, h]))
+            closed.prepare(fs)
+            normals, centres = closed.lamps_at(fs, pairing)              # (3, m, 3) each
+            d_lo, dc, d_hi = _pair_distances(centres)
             ia, ib = closed.pair
-            i, j = _PAIRINGS[pairing]
-            normals = np.array([closed.candidates(x)[0] for x in (f_lo, f, f_hi)])     # (3, m, 2, 3)
-            y = normal_angle(normals[:, ia, i], normals[:, ib, j]) ** 2
+            y = normal_angle(normals[:, ia], normals[:, ib]) ** 2
             k = np.sqrt(max(0.5 * (y[0] - 2.0 * y[1] + y[2]) / h ** 2, 1e-12))
-            sigma_logf = tilt_sigma / k
-            d_lo, d_hi = _pair_distances(np.array([closed.lamps_at(x, pairing)[1] for x in (f_lo, f_hi)]))
-            var = var + ((d_hi - d_lo) / (2.0 * h) * sigma_logf) ** 2
+            var = var + ((d_hi - d_lo) / (2.0 * h) * tilt_sigma / k) ** 2
         z = np.abs(dc - dw) / np.sqrt(var)
         return bool(np.any(z > self.z_max)), float(np.max(z))
 
