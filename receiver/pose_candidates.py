@@ -56,14 +56,15 @@ def circle_candidates(conics_px: np.ndarray, focal_px, cx: float, cy: float, rad
     a = (np.sqrt(np.maximum((l1 - l2) / den, 0.0))[..., None] * v[..., :, 2])[..., None, :] * _S2
     b = (np.sqrt(np.maximum((l2 - l3) / den, 0.0))[..., None] * v[..., :, 0])[..., None, :]
     # Normal a - b and the centre's direction (unscaled); with a . b = 0 their dot product is
-    # positive (lambda2 (lambda1 - lambda3) / (lambda2 den) = 1 times the scale).
-    ctr = (l3 / l2)[..., None, None] * a - (l1 / l2)[..., None, None] * b
-    # The other two sign choices are the same circle mirrored through the optical centre:
-    # keep the one in front of the camera, and so the normal toward the camera (N . C < 0).
-    side = np.copysign(1.0, ctr[..., 2:])
+    # positive (lambda2 (lambda1 - lambda3) / (lambda2 den) = 1 times the scale). The other two
+    # sign choices are the same circle mirrored through the optical centre: keep the one in
+    # front of the camera, and so the normal toward the camera (N . C < 0).
+    p, q = (l3 / l2)[..., None, None], (l1 / l2)[..., None, None]
+    side = np.copysign(1.0, p * a[..., 2:] - q * b[..., 2:])
     nrm = side * (b - a)
     if normals_only:
         return nrm, None
+    ctr = p * a - q * b
     radii = np.asarray(radii_m, dtype=float).reshape(-1, 1)
     z0 = radii * l2 / np.sqrt(np.maximum(-l1 * l3, 1e-300))
     return nrm, (side * ctr) * z0[..., None, None]

@@ -131,12 +131,15 @@ class ClosedForm:
         """Camera-frame normals (m, 3) and centres (m, 3) of all lamps at focal length f: the
         pair uses ``pairing``; every other lamp the candidate whose normal is closest to the
         pair's. ``f`` a sequence: (len(f), m, 3) each, in one pass."""
-        fs = np.atleast_1d(f)
-        normals_all, centres_all = (np.array(x) for x in zip(*(self.candidates(x) for x in fs)))    # (F, m, 2, 3)
+        if np.ndim(f):
+            cands = [self.candidates(x) for x in f]
+            normals_all, centres_all = np.array([c[0] for c in cands]), np.array([c[1] for c in cands])
+        else:
+            normals_all, centres_all = (x[None] for x in self.candidates(f))         # (F, m, 2, 3)
         ia, ib = self.pair
         i, j = _PAIRINGS[pairing]
         n_pair = normals_all[:, ia, i] + normals_all[:, ib, j]                        # (F, 3)
-        second = np.einsum("fmx,fx->fm", normals_all[:, :, 1] - normals_all[:, :, 0], n_pair) > 0
+        second = np.sum((normals_all[:, :, 1] - normals_all[:, :, 0]) * n_pair[:, None], axis=-1) > 0
         second[:, ia], second[:, ib] = i == 1, j == 1
         pick = second[..., None]
         normals = np.where(pick, normals_all[:, :, 1], normals_all[:, :, 0])

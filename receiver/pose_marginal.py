@@ -16,8 +16,8 @@ over the offsets leaves, to second order,
 
 a cost in (t, R, log f) alone: 7 parameters instead of 7 + 5 per lamp, with Jacobians in closed
 form except for the closed form's own derivatives in g and log f (finite differences, each set
-in one vectorised eigendecomposition). E is linearised once per fit and again only when f moves
-by more than _NOISE_LOGF_TOL (E Sigma E^T is a few % of P and scales with depth). Same minimum
+in one vectorised eigendecomposition). E is linearised at the first focal length and again only
+where f moves by more than _NOISE_LOGF_TOL (E Sigma E^T is a few % of P and scales with depth). Same minimum
 and covariance as the full MAP to second order (tests/test_pose_marginal.py compares the two).
 e_k^T S_k^-1 e_k is lamp k's normalised innovation.
 
@@ -72,6 +72,7 @@ class _State:
     s_inv_e: np.ndarray | None = None     # (m, 5) S^-1 e
     normal: tuple | None = None           # (J^T J, J^T r, A66^-1 [J^T r, A_f]_pose): _normal()
     raw: np.ndarray | None = None         # (m, 5, 8) the residuals and Jacobian before whitening
+    noise: tuple | None = None            # the linearisation of S it was whitened with
 
 
 class LampAlignment:
@@ -188,12 +189,12 @@ class LampAlignment:
             prior_row[0, 6] = 1.0 / sigma
             r, jac = np.r_[r, (logf - mean) / sigma], np.vstack([jac, prior_row])
         cost = float(r @ r)
-        return _State(R, t, logf, cost if np.isfinite(cost) else np.inf, r, jac, s_inv_e, raw=raw)
+        return _State(R, t, logf, cost if np.isfinite(cost) else np.inf, r, jac, s_inv_e, raw=raw, noise=self._noise)
 
     def images_jacobian(self, st: _State) -> np.ndarray:
         """Whitened Jacobian (5 m, 7) of a state with the lamps exactly as in the database (S from
         the ellipses' noise alone): what the images alone say."""
-        return (self._noise[2] @ st.raw[..., 1:]).reshape(-1, 7)
+        return (st.noise[2] @ st.raw[..., 1:]).reshape(-1, 7)
 
     @property
     def ellipse_conics(self) -> np.ndarray:
@@ -202,8 +203,8 @@ class LampAlignment:
     def aligned(self, R0, logf) -> _State:
         """The state at log f of the weighted alignment (:func:`weighted_alignment`) of the
         closed form's lamps (candidates chosen under R0) with the database. At fixed f that is
-        nearly the MAP (the ellipses' noise is small against the installation's), so a fit from
-        it finishes in a Gauss-Newton step or two."""
+        nearly the MAP (the ellipses' noise is small against the installation's): a fit from it
+        is usually converged already."""
         cn = self._chosen(self._lamp_candidates(logf)[:, 1], R0)
         R, t = weighted_alignment(cn[:, :3], cn[:, 3:], self.centres_w, self._w_centre, self._w_normal)
         return self.state(R, t, logf)
@@ -216,7 +217,7 @@ class LampAlignment:
             st = self._minimise_f(st, bounds)
         slope, _ = self._profile_derivatives(st)
         # MAP ellipses: each lamp's ellipse moved toward the pose by its share of the innovation.
-        ellipses = self.ellipses - np.einsum("kij,kxj,kx->ki", self.ellipse_covs, self._noise[3], st.s_inv_e)
+        ellipses = self.ellipses - np.einsum("kij,kxj,kx->ki", self.ellipse_covs, st.noise[3], st.s_inv_e)
         nis = np.sum(st.r[:5 * self.m].reshape(self.m, 5) ** 2, axis=1)
         return Alignment(R=st.R, position_m=st.t, logf=st.logf, cost=st.cost, nis=nis, jac=st.jac,
                          slope_logf=2.0 * slope, ellipses=ellipses, state=st)
