@@ -41,6 +41,20 @@ def test_normals_agree_only_at_the_true_focal_length():
     assert best[1] < 1e-9 and best[0] > 1e-3 and best[2] > 1e-3
 
 
+def test_normal_angle_is_accurate_from_zero_to_pi():
+    # The focal search minimises it to ~1e-9 rad on exact conics: the arccos of a dot product
+    # cannot resolve below ~1e-8 rad there, the chord can.
+    rng = np.random.default_rng(9)
+    a = rng.normal(size=(6, 3))
+    a /= np.linalg.norm(a, axis=1, keepdims=True)
+    axis = np.cross(a, rng.normal(size=(6, 3)))
+    axis /= np.linalg.norm(axis, axis=1, keepdims=True)
+    for angle in (1e-12, 1e-9, 1e-4, 0.5, 2.0, np.pi - 1e-6):
+        # b: a turned about an axis perpendicular to it (Rodrigues' formula).
+        b = a * np.cos(angle) + np.cross(axis, a) * np.sin(angle)
+        assert np.allclose(normal_angle(a, b), angle, rtol=1e-9, atol=1e-15)
+
+
 def test_sampson_distance_is_the_geometric_offset_for_small_errors():
     scene = random_scene(np.random.default_rng(3))
     q = scene.lamps[0].conic_px
