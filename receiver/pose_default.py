@@ -446,6 +446,13 @@ def _max_distance_error(centres_c, centres_w) -> float:
     return float(np.max(np.abs(_pair_distances(centres_c) - _pair_distances(centres_w))))
 
 
+@functools.lru_cache(maxsize=8)
+def _check_quantiles(false_alarm: float) -> tuple[float, float]:
+    """(two-sided normal quantile per lamp pair, chi-square (5 dof) quantile per lamp) at
+    ``false_alarm``."""
+    return float(-ndtri(false_alarm / 2.0)), float(chdtri(N_LAMP, false_alarm))
+
+
 class _Checks:
     """The statistical database checks (module docstring, steps 3 and 5)."""
 
@@ -454,8 +461,7 @@ class _Checks:
         self.inst = installation
         self.sigma_rel = distance_sigma_rel
         self.focal_known = focal_known
-        self.z_max = float(-ndtri(false_alarm / 2.0))         # two-sided normal quantile, per lamp pair
-        self.nis_max = float(chdtri(N_LAMP, false_alarm))     # chi-square (5 dof) quantile, per lamp
+        self.z_max, self.nis_max = _check_quantiles(false_alarm)
         self._distances = {}
 
     def distances(self, closed: ClosedForm, f: float, pairing: int):
@@ -530,10 +536,8 @@ def _refine(result: PoseResult, closed: ClosedForm, max_points, n_conic_points,
     weight = sum(len(p) for p in points) / sum(ellipse_perimeter_px(l.conic_px) for l in lamps) if conic_only else 1.0
     summaries = [summarise_edge_points(p, l.conic_px) for p, l in zip(points, lamps)]
     s2 = edge_noise_variance([own for _, _, own in summaries], sources, assumed_sigma)
-    ellipse_covs = []
-    for _, r, _ in summaries:
-        r_inv = np.linalg.inv(r)
-        ellipse_covs.append(s2 * weight * (r_inv @ r_inv.T))
+    r_inv = np.linalg.inv(np.array([r for _, r, _ in summaries]))
+    ellipse_covs = s2 * weight * (r_inv @ r_inv.swapaxes(1, 2))
     lamp_sigmas = np.array([installation.for_lamp(l) for l in lamps])          # (m, 2)
     fit = LampAlignment([g for g, _, _ in summaries], ellipse_covs, closed.radii, closed.centres_w, lamp_sigmas,
                         camera.cx, camera.cy, camera.fy_over_fx)
@@ -550,11 +554,10 @@ def _refine(result: PoseResult, closed: ClosedForm, max_points, n_conic_points,
     sol = fit_from_closed_form(np.log(result.focal_px), hold_f=True, R0=result.R_world_from_camera)
     if not known:
         # The fit at the search's f gives the covariance that decides how f is to be found.
-        sigma_logf = last_sigma(sol.jac)          # marginalised over the installation
-        # What the images alone say (installation as in the database): "unobservable" is a
-        # property of the geometry (near fronto-parallel), not of the installation's tolerance,
-        # which only widens the reported sigma.
-        sigma_logf_images = last_sigma(fit.images_jacobian(sol.state))
+        # Marginalised over the installation, and what the images alone say (installation as
+        # in the database): "unobservable" is a property of the geometry (near fronto-parallel),
+        # not of the installation's tolerance, which only widens the reported sigma.
+        sigma_logf, sigma_logf_images = last_sigma(np.stack([sol.jac, fit.images_jacobian(sol.state)]))
         prior = camera.focal_px_prior
 
         def with_prior():

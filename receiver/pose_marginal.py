@@ -105,6 +105,8 @@ class LampAlignment:
         self._conics = conics_from_coordinates(g[:, None] + steps)            # (m, 6, 3, 3)
         self._noise = None            # (log f, whitening of S, of E Sigma E^T, E (m, 5, 5))
         self._last = None
+        self._jacobian_template = np.zeros((m, 5, 7))
+        self._jacobian_template[:, :3, :3] = np.eye(3)                   # d (R c + t) / d t
 
     def _candidates(self, conics, logfs, radii):
         """Both candidates of each conic at each log f, centre and normal side by side (camera
@@ -169,15 +171,16 @@ class LampAlignment:
             # The candidate facing down at f, and at f -+ h the one that continues it.
             cn = self._chosen(cn, reference=self._chosen(cn[:, 1], R)[:, None, 3:])
             rc, mw = cn[..., :3] @ R.T, cn[..., 3:] @ R.T                # (m, 3 f, 3) world frame
-            mz = mw[:, 1, 2]
-            e = np.concatenate([rc[:, 1] + t - self.centres_w, mw[:, 1, :2] / -mz[:, None]], axis=1)
-            tz = _tilt_derivative(mw[:, 1])
-            J = np.zeros((self.m, 5, 7))
-            J[:, :3, :3] = np.eye(3)
+            tilt = mw[..., :2] / -mw[..., 2:]                            # (m, 3 f, 2)
+            e = np.concatenate([rc[:, 1] + t - self.centres_w, tilt[:, 1]], axis=1)
+            J = self._jacobian_template.copy()
             J[:, :3, 3:6] = (rc[:, 1] @ _MINUS_CROSS).reshape(-1, 3, 3)
-            J[:, 3:, 3:6] = tz @ (mw[:, 1] @ _MINUS_CROSS).reshape(-1, 3, 3)
+            # d tilt / d w for a turn w on the world side (d m = w x m), with (u, v) = -tilt.
+            u, v = -tilt[:, 1, 0], -tilt[:, 1, 1]
+            J[:, 3, 3], J[:, 3, 4], J[:, 3, 5] = u * v, -1.0 - u * u, v
+            J[:, 4, 3], J[:, 4, 4], J[:, 4, 5] = 1.0 + v * v, -u * v, -u
             J[:, :3, 6] = (rc[:, 2] - rc[:, 0]) / (2.0 * _LOGF_STEP)
-            J[:, 3:, 6] = (tz @ ((mw[:, 2] - mw[:, 0]) / (2.0 * _LOGF_STEP))[..., None])[..., 0]
+            J[:, 3:, 6] = (tilt[:, 2] - tilt[:, 0]) / (2.0 * _LOGF_STEP)
             whiten = self._noise[1]
             raw = np.concatenate([e[..., None], J], axis=2)
             we = whiten @ raw

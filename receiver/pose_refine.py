@@ -466,11 +466,12 @@ def covariance(jac: np.ndarray, s2: float) -> np.ndarray:
     return s2 * (r_inv @ r_inv.T)
 
 
-def last_sigma(jac: np.ndarray) -> float:
+def last_sigma(jac: np.ndarray):
     """sqrt of the last diagonal entry of (J^T J)^-1, i.e. the sigma of the last parameter with
     the others free: 1 / |R_nn| of J's QR factor (the last row of R^-1 is (0, ..., 1 / R_nn)),
-    floored as in :func:`covariance`."""
-    if len(jac) < jac.shape[1]:
-        return np.inf
-    d = np.abs(np.diag(np.linalg.qr(jac, mode="r")))
-    return float(1.0 / max(d[-1], 1e-13 * max(d.max(), 1e-300)))
+    floored as in :func:`covariance`. ``jac`` (n, k), or a stack (s, n, k): one sigma each."""
+    if jac.shape[-2] < jac.shape[-1]:
+        return np.full(jac.shape[:-2], np.inf) if jac.ndim > 2 else np.inf
+    d = np.abs(np.diagonal(np.linalg.qr(jac, mode="r"), axis1=-2, axis2=-1))
+    sigma = 1.0 / np.maximum(d[..., -1], 1e-13 * np.maximum(d.max(axis=-1), 1e-300))
+    return sigma if jac.ndim > 2 else float(sigma)
