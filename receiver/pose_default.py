@@ -11,7 +11,8 @@ Steps (frames: docs/conventions.md):
    chord is quadratic at the minimum; the paper's (N1.N2 - 1)^2 is quartic and flat there.
    Deterministic: no annealing.
 2. Closed-form pose: the lamp centres in the camera frame and the shared normal are aligned with
-   the database centres and world -z (weighted Kabsch), giving R_world_from_camera and position_m.
+   the database centres and world -z (weighted Kabsch), giving R_world_from_camera and position_m
+   (only with refine=False: the fit of step 4 makes its own alignment).
 3. Database check: every solved lamp-pair distance against the database (a wrong ID or a moved
    lamp changes it) -> "lamp_distance_mismatch". The tolerance is the modelled uncertainty of the
    difference: survey error of both lamps, the closed form's distance change with f times the f
@@ -379,8 +380,13 @@ def solve_pose_default(lamps: list[LampObservation], camera: CameraModel, refine
         ambiguous = any(abs(np.log(m[1] / f_hat)) > 0.02 for m in consistent)
     timing["search"] = time.perf_counter() - t0
 
-    # 2. Closed form at f_hat: centres of all lamps, the normal shared by the pair.
-    R, position, centres = closed.pose(f_hat, pairing)
+    # 2. Closed form at f_hat: centres of all lamps, the normal shared by the pair. (The fit
+    # starts from its own alignment: with it the closed form's pose is not needed.)
+    if refine:
+        centres = closed.lamps_at(f_hat, pairing)[1]
+        R, position = np.full((3, 3), np.nan), np.full(3, np.nan)
+    else:
+        R, position, centres = closed.pose(f_hat, pairing)
 
     # 3. Database check on the closed-form lamp geometry.
     dist_err = _max_distance_error(centres, closed.centres_w)
@@ -394,7 +400,7 @@ def solve_pose_default(lamps: list[LampObservation], camera: CameraModel, refine
     # 4. Joint refinement.
     t1 = time.perf_counter()
     if refine:
-        _refine(result, closed, max_points_per_lamp, n_conic_points,
+        _refine(result, closed, pairing, max_points_per_lamp, n_conic_points,
                 assumed_edge_sigma_px, focal_unobservable_rel, installation, pinned,
                 None if camera.focal_px is not None else (log_lo, log_hi))
     else:
@@ -521,12 +527,12 @@ def _lamp_residuals(lamps, camera, result, max_points, n_conic_points) -> list[L
             for l, d, (_, src) in zip(lamps, pieces, data)]
 
 
-def _refine(result: PoseResult, closed: ClosedForm, max_points, n_conic_points,
+def _refine(result: PoseResult, closed: ClosedForm, pairing: int, max_points, n_conic_points,
             assumed_sigma, unobservable_rel, installation: InstallationPrior, pinned: bool = False,
             logf_bounds: tuple[float, float] | None = None) -> None:
     """Joint MAP fit (installation marginalised: receiver.pose_marginal), covariance, focal-source
-    policy and per-lamp innovations; updates ``result`` in place. ``logf_bounds``: the focal
-    search's range (log f)."""
+    policy and per-lamp innovations; updates ``result`` in place. ``pairing``: the focal
+    search's pairing at result.focal_px; ``logf_bounds``: its range (log f)."""
     lamps, camera = closed.lamps, closed.cam
     data = [lamp_data_points(l, max_points, n_conic_points) for l in lamps]
     points = [p for p, _ in data]
@@ -544,14 +550,15 @@ def _refine(result: PoseResult, closed: ClosedForm, max_points, n_conic_points,
     known = camera.focal_px is not None
     bounds = (-np.inf, np.inf) if logf_bounds is None else logf_bounds
 
-    def fit_from_closed_form(logf, hold_f, R0=None):
-        # R0 only chooses each lamp's candidate: the closed form's rotation at (or near) f.
-        R0 = closed.pose(float(np.exp(logf)))[0] if R0 is None else R0
-        return fit.fit(fit.aligned(R0, logf), hold_f, bounds)
+    def fit_from_closed_form(logf, hold_f, pairing=None):
+        # The closed form's lamps at f choose each lamp's candidate.
+        f = float(np.exp(logf))
+        pairing = int(np.argmin(closed.angles(f))) if pairing is None else pairing
+        return fit.fit(fit.aligned(logf, reference=closed.lamps_at(f, pairing)[0]), hold_f, bounds)
 
     focal_source = FOCAL_KNOWN if known else FOCAL_ESTIMATED
     tested = None               # the fit the per-lamp test judges, if not the one reported
-    sol = fit_from_closed_form(np.log(result.focal_px), hold_f=True, R0=result.R_world_from_camera)
+    sol = fit_from_closed_form(np.log(result.focal_px), hold_f=True, pairing=pairing)
     if not known:
         # The fit at the search's f gives the covariance that decides how f is to be found.
         # Marginalised over the installation, and what the images alone say (installation as

@@ -203,12 +203,13 @@ class LampAlignment:
     def ellipse_conics(self) -> np.ndarray:
         return self._conics[:, 0]
 
-    def aligned(self, R0, logf) -> _State:
+    def aligned(self, logf, R=None, reference=None) -> _State:
         """The state at log f of the weighted alignment (:func:`weighted_alignment`) of the
-        closed form's lamps (candidates chosen under R0) with the database. At fixed f that is
+        closed form's lamps with the database, each lamp's candidate the one facing down under
+        R or the one closest to ``reference`` normals (m, 3, camera frame). At fixed f that is
         nearly the MAP (the ellipses' noise is small against the installation's): a fit from it
         is usually converged already."""
-        cn = self._chosen(self._lamp_candidates(logf)[:, 1], R0)
+        cn = self._chosen(self._lamp_candidates(logf)[:, 1], R, reference)
         R, t = weighted_alignment(cn[:, :3], cn[:, 3:], self.centres_w, self._w_centre, self._w_normal)
         return self.state(R, t, logf)
 
@@ -276,7 +277,7 @@ class LampAlignment:
             scale = np.sqrt(converged_chi2(st.cost) / CONVERGED_CHI2)
             if abs(step) < max(tol_sigma * scale / np.sqrt(curv), 1e-12):
                 break
-            trial = self._fit_pose(self.aligned(st.R, st.logf + step))
+            trial = self._fit_pose(self.aligned(st.logf + step, R=st.R))
             if trial.cost < st.cost:
                 prev = (st.logf, slope)
                 st = trial
