@@ -6,9 +6,9 @@ Steps (frames: docs/conventions.md):
    image, each conic gives two candidate normals at any f (receiver.pose_candidates); coplanar lamps
    share one normal, so f minimises the angle between the best-matching candidate normals. A log
    grid over a decade (32 points, 7.7 % apart) brackets the minima; Newton's method on the
-   squared chord between the two normals (the chord vector is smooth in log f, so its central
-   differences give the exact curvature) refines them in one or two evaluations. The squared
-   chord is quadratic at the minimum; the paper's (N1.N2 - 1)^2 is quartic and flat there.
+   squared chord between the two normals (the chord vector is smooth in log f, so a five-point
+   stencil gives its derivatives) refines them in one or two evaluations. The squared chord is
+   quadratic at the minimum; the paper's (N1.N2 - 1)^2 is quartic and flat there.
    Deterministic: no annealing.
 2. Closed-form pose: the lamp centres in the camera frame and the shared normal are aligned with
    the database centres and world -z (weighted Kabsch), giving R_world_from_camera and position_m
@@ -38,8 +38,8 @@ Steps (frames: docs/conventions.md):
    (focal_source "prior"), or, with nothing given, the result says "focal_unobservable"
    (horizontal position is still well determined).
 5. Per-lamp normalised innovation (LampResidual.nis: the lamp's offset from the database in units
-   of its covariance, i.e. its share of the MAP cost) against the chi-square (5 dof) quantile at ``false_alarm`` ->
-   "residual_too_high". Two coplanar circles can admit a second focal solution; the database
+   of its covariance, i.e. its share of the MAP cost) against the chi-square (5 dof) quantile at
+   ``false_alarm`` -> "residual_too_high". Two coplanar circles can admit a second focal solution; the database
    distances pick between minima, and two that both pass -> "ambiguous".
 """
 from __future__ import annotations
@@ -59,7 +59,7 @@ from receiver.pose_candidates import circle_candidates, normal_angle
 from receiver.pose_marginal import LampAlignment, weighted_alignment
 from receiver.pose_refine import (N_LAMP, PoseModel, conics_from_coordinates, covariance, last_sigma,
                                   rotvec_from_matrix, summarise_edge_points)
-from receiver.pose_projection import LAMP_NORMAL_WORLD, ellipse_perimeter_px, sample_conic_points
+from receiver.pose_projection import ellipse_perimeter_px, sample_conic_points
 
 # Relative sigma of f, marginalised over the installation, above which f is not an estimate
 # at all (the images' own limit is ``focal_unobservable_rel``): with lamps tilted by a fraction
@@ -164,12 +164,6 @@ class ClosedForm:
             self._poses[key] = (R, position, centres)
         return self._poses[key]
 
-    def sq_angle(self, logf: np.ndarray) -> np.ndarray:
-        """Squared best-pairing normal angle at focal lengths exp(logf). The minimum over the
-        pairings does not depend on how eigh labels the two candidates (the label can swap
-        between neighbouring f), and the squared angle is smooth and quadratic at its minimum."""
-        return self.pair_angles(np.exp(logf)).min(axis=1) ** 2
-
     def pair_chords(self, logf: float, h: float) -> np.ndarray:
         """Differences n_a - n_b (5 focal lengths, 3) of the pair's best-agreeing candidate
         normals at log f + (-2, -1, 0, 1, 2) h: at log f the pairing with the smallest angle,
@@ -192,7 +186,7 @@ class ClosedForm:
         vector is smooth in log f, so a five-point stencil gives the first three derivatives of
         s well enough: each step is Newton's, and it is the last when Newton's own error
         estimate (s3 / 2 s2) dx^2 is below a tenth of ``tol`` (log f). From the grid's parabola
-        (``first``: sq_angle at (logf - step, logf, logf + step), if known) that takes one or
+        (``first``: squared angles at (logf - step, logf, logf + step), if known) that takes one or
         two evaluations. Steps are clipped to ``step``; where s2 is not positive the step goes
         downhill by ``step``."""
         x = logf
@@ -226,7 +220,7 @@ class ClosedForm:
 
 @functools.lru_cache(maxsize=8)
 def _unit_grid(lo: float, hi: float, n: int) -> np.ndarray:
-    """The focal grid's relative values (geomspace costs more than the grid's closed form)."""
+    """The focal grid's relative values, computed once (geomspace costs tens of microseconds)."""
     grid = np.geomspace(lo, hi, n)
     grid.flags.writeable = False
     return grid
@@ -353,7 +347,7 @@ def solve_pose_default(lamps: list[LampObservation], camera: CameraModel, refine
         step = np.log(hi / lo) / (grid_points - 1)
         log_lo, log_hi = np.log(grid[0]), np.log(grid[-1])
         found = []
-        # The refinement moves f by far more than 1e-6 (log f); only the closed form alone needs
+        # The refinement moves f by far more than 1e-5 (log f); only the closed form alone needs
         # the search to rounding level.
         search_tol = 1e-5 if refine else 1e-8
         # Secondary minima are refined only if they could be a second solution: interior and
