@@ -262,7 +262,7 @@ def _conic_entries_and_derivatives(g: np.ndarray):
     ac0, ac1 = a00 * cu + a01 * cv, a01 * cu + a11 * cv
     rows = [[0.0, 0.0, 0.0, -a00, -a01, 2.0 * ac0],          # d / d cu
             [0.0, 0.0, 0.0, -a01, -a11, 2.0 * ac1]]          # d / d cv
-    # dA = -A E A for E = dM / dm11, dm12, dm22: columns p, q of A give -(A E A)_ij.
+    # dA = -A E A for E = dM / dm11, dm12, dm22, written out entry by entry (A symmetric).
     for d00, d01, d11 in ((-a00 * a00, -a00 * a01, -a01 * a01),
                           (-2.0 * a00 * a01, -(a00 * a11 + a01 * a01), -2.0 * a01 * a11),
                           (-a01 * a01, -a01 * a11, -a11 * a11)):
