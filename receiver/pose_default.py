@@ -94,12 +94,17 @@ class ClosedForm:
         self.centres_w = np.array([l.center_world_m for l in lamps], dtype=float)
         self._candidates, self._poses = {}, {}
 
+    def pair_normals(self, f) -> np.ndarray:
+        """Both candidate normals (2 lamps, n, 2, 3) of the pair at focal lengths f (n,)
+        (vectorised, not cached: for the grid and the polish)."""
+        c, pair = self.cam, list(self.pair)
+        return circle_candidates(self.conics[pair], f, c.cx, c.cy, self.radii[pair], c.fy_over_fx,
+                                 normals_only=True)[0]
+
     def pair_angles(self, f) -> np.ndarray:
         """Angles (n, 4) between the pair's candidate normals at focal lengths f (n,), in the
-        order of _PAIRINGS (vectorised, not cached: for the grid)."""
-        c, pair = self.cam, list(self.pair)
-        normals, _ = circle_candidates(self.conics[pair], f, c.cx, c.cy, self.radii[pair], c.fy_over_fx,
-                                       normals_only=True)
+        order of _PAIRINGS."""
+        normals = self.pair_normals(f)
         return _pair_angles(normals[0], normals[1])
 
     @staticmethod
@@ -164,40 +169,24 @@ class ClosedForm:
             self._poses[key] = (R, position, centres)
         return self._poses[key]
 
-    def pair_chords(self, logf: float, h: float) -> np.ndarray:
-        """Differences n_a - n_b (5 focal lengths, 3) of the pair's best-agreeing candidate
-        normals at log f + (-2, -1, 0, 1, 2) h: at log f the pairing with the smallest angle,
-        elsewhere each lamp's candidate that continues it (the labels can swap between f)."""
-        c = self.cam
-        normals, _ = circle_candidates(self.conics[list(self.pair)], np.exp(logf + h * _STENCIL),
-                                       c.cx, c.cy, self.radii[list(self.pair)], c.fy_over_fx, normals_only=True)
-        i, j = _PAIRINGS[int(np.argmin(_pair_angles(normals[0, 2:3], normals[1, 2:3])[0]))]
-        centre = np.stack([normals[0, 2, i], normals[1, 2, j]])                      # (2, 3)
-        # Per lamp and f, the candidate closer to the centre's.
-        second = np.sum((normals[:, :, 1] - normals[:, :, 0]) * centre[:, None], axis=-1) > 0
-        chosen = np.where(second[..., None], normals[:, :, 1], normals[:, :, 0])     # (2, 5 f, 3)
-        return chosen[0] - chosen[1]
-
-    def minimise(self, logf: float, step: float, logf_lo: float, logf_hi: float, first=None,
-                 tol: float = 1e-8) -> float:
+    def minimise(self, logf: float, step: float, logf_lo: float, logf_hi: float, tol: float = 1e-8,
+                 grid_normals=None) -> float:
         """Newton's method on s = |n_a - n_b|^2 / 2, the squared chord between the pair's
         best-agreeing candidate normals (the same minimum as the angle's), in log f from a grid
         minimum ``logf`` with grid spacing ``step``; stays in [logf_lo, logf_hi]. The chord
         vector is smooth in log f, so a five-point stencil gives the first three derivatives of
         s well enough: each step is Newton's, and it is the last when Newton's own error
-        estimate (s3 / 2 s2) dx^2 is below a tenth of ``tol`` (log f). From the grid's parabola
-        (``first``: squared angles at (logf - step, logf, logf + step), if known) that takes one or
-        two evaluations. Steps are clipped to ``step``; where s2 is not positive the step goes
-        downhill by ``step``."""
+        estimate (s3 / 2 s2) dx^2 is below a tenth of ``tol`` (log f). ``grid_normals``: the
+        pair's normals (2, k, 2, 3) at the grid points around ``logf`` (k = 2-5, ``logf`` the
+        middle or an end one, see _grid_start): the start is the minimum of the chord's
+        polynomial through them, close enough for one evaluation. Steps are clipped to
+        ``step``; where s2 is not positive the step goes downhill by ``step``."""
         x = logf
-        if first is not None:
-            y0, y1, y2 = first
-            curv = y0 - 2.0 * y1 + y2
-            if np.isfinite(curv) and curv > 0:
-                x = min(max(x + min(max(0.5 * step * (y0 - y2) / curv, -step), step), logf_lo), logf_hi)
+        if grid_normals is not None:
+            x = min(max(x + step * _grid_start(*grid_normals), logf_lo), logf_hi)
         h = _CHORD_STEP
         for _ in range(30):
-            r = self.pair_chords(x, h)
+            r = _chords(self.pair_normals(np.exp(x + h * _STENCIL)), 2)
             r0 = r[2]
             d1 = (r[0] - 8.0 * r[1] + 8.0 * r[3] - r[4]) / (12.0 * h)
             d2 = (-r[0] + 16.0 * r[1] - 30.0 * r0 + 16.0 * r[3] - r[4]) / (12.0 * h * h)
@@ -216,6 +205,30 @@ class ClosedForm:
                 break
             x = x_new
         return x
+
+
+def _chords(normals: np.ndarray, centre: int) -> np.ndarray:
+    """Differences n_a - n_b (k, 3) of the pair's candidate normals (2, k, 2, 3) at k focal
+    lengths: at index ``centre`` the pairing with the smallest angle, elsewhere each lamp's
+    candidate that continues it (the labels can swap between f)."""
+    i, j = _PAIRINGS[int(np.argmin(_pair_angles(normals[0, centre:centre + 1], normals[1, centre:centre + 1])[0]))]
+    ref = np.stack([normals[0, centre, i], normals[1, centre, j]])                # (2, 3)
+    second = np.sum((normals[:, :, 1] - normals[:, :, 0]) * ref[:, None], axis=-1) > 0
+    chosen = np.where(second[..., None], normals[:, :, 1], normals[:, :, 0])       # (2, k, 3)
+    return chosen[0] - chosen[1]
+
+
+def _grid_start(normals: np.ndarray, centre: int) -> float:
+    """Offset (in grid steps from grid point ``centre``) of the minimum of |r(t)|^2, r the
+    polynomial through the pair's chords at the k grid points of ``normals`` (2, k, 2, 3),
+    searched within one step of ``centre`` (the grid minimum is there)."""
+    r = _chords(normals, centre)
+    t = np.arange(len(r), dtype=float) - centre
+    coef = np.linalg.solve(np.vander(t, increasing=True), r)                        # (k, 3)
+    fine = np.linspace(-1.0, 1.0, 201)
+    fine = fine[(fine >= t[0]) & (fine <= t[-1])]
+    s = np.sum((np.vander(fine, len(t), increasing=True) @ coef) ** 2, axis=1)
+    return float(fine[int(np.argmin(s))])
 
 
 @functools.lru_cache(maxsize=8)
@@ -337,7 +350,8 @@ def solve_pose_default(lamps: list[LampObservation], camera: CameraModel, refine
         lo, hi = 0.3, 3.0
         grid = f_ref * _unit_grid(lo, hi, grid_points)
         with np.errstate(invalid="ignore"):
-            ang = closed.pair_angles(grid)
+            grid_normals = closed.pair_normals(grid)
+            ang = _pair_angles(grid_normals[0], grid_normals[1])
         ang = np.where(np.isfinite(ang), ang, np.inf)
         best = ang.min(axis=1)
         minima = _local_minima(best)
@@ -355,8 +369,9 @@ def solve_pose_default(lamps: list[LampObservation], camera: CameraModel, refine
         minima = [m for k, m in enumerate(minima)
                   if k == 0 or (0 < m < grid_points - 1 and best[m] < secondary_max_rad)]
         for m in minima:
-            first = (best[m - 1] ** 2, best[m] ** 2, best[m + 1] ** 2) if 0 < m < grid_points - 1 else None
-            logf = closed.minimise(np.log(grid[m]), step, log_lo, log_hi, first, tol=search_tol)
+            near = slice(max(m - 2, 0), min(m + 3, grid_points))
+            logf = closed.minimise(np.log(grid[m]), step, log_lo, log_hi, tol=search_tol,
+                                   grid_normals=(grid_normals[:, near], m - near.start))
             closed.prepare(np.exp(logf + np.array([0.0, -_DISTANCE_STEP, _DISTANCE_STEP])))   # + the distance test's
             a_m = closed.angles(np.exp(logf))
             found.append((float(a_m.min()), float(np.exp(logf)), int(np.argmin(a_m))))

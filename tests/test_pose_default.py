@@ -275,12 +275,12 @@ def test_focal_search_stops_at_the_end_of_its_range(monkeypatch):
     # polish must stop there instead of spending its whole budget against the bound.
     import receiver.pose_default as pd
     calls = []
-    original = pd.ClosedForm.pair_chords
-    monkeypatch.setattr(pd.ClosedForm, "pair_chords", lambda self, logf, h: calls.append(1) or original(self, logf, h))
+    original = pd.ClosedForm.pair_normals
+    monkeypatch.setattr(pd.ClosedForm, "pair_normals", lambda self, f: calls.append(1) or original(self, f))
     scene = make_scene([0.3, 0.05, 0.5], rotation_from_euler(np.radians(0.3), 0.0, 0.4), 3000.0)
     closed = pd.ClosedForm(scene.lamps, camera_for(scene), (0, 1))
     lo, hi = np.log(1000.0), np.log(9000.0)
-    x = closed.minimise(lo, 0.0365, lo, hi, first=None, tol=1e-8)
+    x = closed.minimise(lo, 0.0365, lo, hi, tol=1e-8)
     calls_polish = len(calls)
     at_end = closed.pair_angles(np.exp([lo, lo + 1e-3])).min(axis=1)
     assert at_end[1] > at_end[0]                     # the set-up: the minimum lies beyond the end
