@@ -221,14 +221,22 @@ def _chords(normals: np.ndarray, centre: int) -> np.ndarray:
 def _grid_start(normals: np.ndarray, centre: int) -> float:
     """Offset (in grid steps from grid point ``centre``) of the minimum of |r(t)|^2, r the
     polynomial through the pair's chords at the k grid points of ``normals`` (2, k, 2, 3),
-    searched within one step of ``centre`` (the grid minimum is there)."""
-    r = _chords(normals, centre)
-    t = np.arange(len(r), dtype=float) - centre
-    coef = np.linalg.solve(np.vander(t, increasing=True), r)                        # (k, 3)
+    searched within one step of ``centre`` (the grid minimum is there) to 0.01 step."""
+    fine, interpolate = _chord_interpolation(normals.shape[1], centre)
+    p = interpolate @ _chords(normals, centre)
+    return float(fine[int(np.argmin(np.sum(p * p, axis=1)))])
+
+
+@functools.lru_cache(maxsize=16)
+def _chord_interpolation(k: int, centre: int):
+    """(t (n,), M (n, k)): M @ values at t = 0 - centre, ..., k - 1 - centre gives their
+    interpolating polynomial at t, t within one step of ``centre`` and inside the points."""
+    t = np.arange(k, dtype=float) - centre
     fine = np.linspace(-1.0, 1.0, 201)
     fine = fine[(fine >= t[0]) & (fine <= t[-1])]
-    s = np.sum((np.vander(fine, len(t), increasing=True) @ coef) ** 2, axis=1)
-    return float(fine[int(np.argmin(s))])
+    interpolate = np.vander(fine, k, increasing=True) @ np.linalg.inv(np.vander(t, increasing=True))
+    fine.flags.writeable = interpolate.flags.writeable = False
+    return fine, interpolate
 
 
 @functools.lru_cache(maxsize=8)
