@@ -114,7 +114,8 @@ class ClosedForm:
 
     def prepare(self, fs) -> None:
         """Compute the candidates at several focal lengths in one vectorised pass."""
-        missing = {self._key(f): float(f) for f in fs if self._key(f) not in self._candidates}
+        keys = {self._key(f): float(f) for f in fs}
+        missing = {k: f for k, f in keys.items() if k not in self._candidates}
         if missing:
             c = self.cam
             normals, centres = circle_candidates(self.conics, np.array(list(missing.values())), c.cx, c.cy,
@@ -124,8 +125,10 @@ class ClosedForm:
 
     def candidates(self, f: float):
         """Every lamp's two candidate (normals (m, 2, 3), centres (m, 2, 3)) at focal length f."""
-        self.prepare([f])
-        return self._candidates[self._key(f)]
+        key = self._key(f)
+        if key not in self._candidates:
+            self.prepare([f])
+        return self._candidates[key]
 
     def angles(self, f: float) -> np.ndarray:
         """Angles (4,) between the pair's candidate normals at one focal length f."""
