@@ -36,7 +36,6 @@ def _installed_lamps(rng, tilt_range_rad, n_lamps=2, noise_px=0.3, installation=
 def _full_map_at(lamps, camera, result):
     """The full MAP (pose + 5 offsets per lamp, INSTALLATION) at the focal length of
     ``result``, started from its pose with zero offsets: (fit, model, profile, data sigma px)."""
-    inst = INSTALLATION
     points = [l.edge_points_px for l in lamps]
     model = EllipseSummaryModel([l.center_world_m for l in lamps], [l.radius_m for l in lamps], points,
                                 [l.conic_px for l in lamps], camera.cx, camera.cy, camera.fy_over_fx,
@@ -45,7 +44,7 @@ def _full_map_at(lamps, camera, result):
     n = model.n_params
     free = np.ones(n, bool)
     prior_mean, prior_sigma = np.zeros(n), np.full(n, np.inf)
-    prior_sigma[N_POSE:] = np.tile([inst.position_sigma_m] * 3 + [inst.tilt_sigma_rad] * 2, len(lamps))
+    prior_sigma[N_POSE:] = np.tile([INSTALLATION.position_sigma_m] * 3 + [INSTALLATION.tilt_sigma_rad] * 2, len(lamps))
     x0 = np.zeros(n)
     x0[:3], x0[6] = result.position_m, np.log(result.focal_px)
     profile = FocalProfile(model, lambda logf, base: x0, free, data_sigma, prior_mean, prior_sigma,
