@@ -59,7 +59,7 @@ from receiver.pose_candidates import circle_candidates, normal_angle
 from receiver.pose_marginal import LampAlignment, weighted_alignment
 from receiver.pose_refine import (N_LAMP, PoseModel, conics_from_coordinates, covariance, last_sigma,
                                   rotvec_from_matrix, summarise_edge_points)
-from receiver.pose_projection import ellipse_perimeter_px, sample_conic_points
+from receiver.pose_projection import ellipse_perimeter_px, sample_conic_points, sampson_distance_px
 
 # Relative sigma of f, marginalised over the installation, above which f is not an estimate
 # at all (the images' own limit is ``focal_unobservable_rel``): with lamps tilted by a fraction
@@ -96,16 +96,10 @@ class ClosedForm:
 
     def pair_normals(self, f) -> np.ndarray:
         """Both candidate normals (2 lamps, n, 2, 3) of the pair at focal lengths f (n,)
-        (vectorised, not cached: for the grid and the polish)."""
+        (vectorised, not cached: for the grid and the polish; _pair_angles gives their angles)."""
         c, pair = self.cam, list(self.pair)
         return circle_candidates(self.conics[pair], f, c.cx, c.cy, self.radii[pair], c.fy_over_fx,
                                  normals_only=True)[0]
-
-    def pair_angles(self, f) -> np.ndarray:
-        """Angles (n, 4) between the pair's candidate normals at focal lengths f (n,), in the
-        order of _PAIRINGS."""
-        normals = self.pair_normals(f)
-        return _pair_angles(normals[0], normals[1])
 
     @staticmethod
     def _key(f) -> float:
@@ -639,17 +633,9 @@ def _refine(result: PoseResult, closed: ClosedForm, pairing: int, max_points, n_
     conics = conics_from_coordinates(sol.ellipses)
     result.lamp_residuals = []
     for k, (l, p, s) in enumerate(zip(lamps, points, sources)):
-        d = _edge_distances(conics[k], p)
+        d = sampson_distance_px(conics[k], p)
         result.lamp_residuals.append(LampResidual(l.lamp_id, float(np.sqrt(d @ d / len(d))), float(np.abs(d).max()),
                                                   len(d), s, nis=float(tested.nis[k])))
-
-
-def _edge_distances(conic: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """Sampson distances (px) of points (N, 2) px to one conic (3, 3)."""
-    (a, b, d), (_, c, e), (_, _, f) = conic.tolist()
-    u, v = points[:, 0], points[:, 1]
-    gu, gv = a * u + b * v + d, b * u + c * v + e          # half the conic's gradient
-    return (u * gu + v * gv + d * u + e * v + f) / (2.0 * np.hypot(gu, gv))
 
 
 def closed_form_start(closed: ClosedForm, R0: np.ndarray, logf: float, base=None) -> np.ndarray:

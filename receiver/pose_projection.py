@@ -24,12 +24,12 @@ def lamp_conic_px(R_world_from_camera: np.ndarray, position_m: np.ndarray, focal
 
 
 def sampson_distance_px(conic_px: np.ndarray, points_px: np.ndarray) -> np.ndarray:
-    """Signed first-order geometric distance (pixels) of points (N, 2) to a conic; N values."""
-    p = np.column_stack([points_px, np.ones(len(points_px))])
-    qp = p @ conic_px                       # conic is symmetric
-    alg = np.einsum("ni,ni->n", qp, p)
-    grad = 2.0 * np.sqrt(qp[:, 0] ** 2 + qp[:, 1] ** 2)
-    return alg / grad
+    """Signed first-order geometric distance (pixels) of points (N, 2) to a symmetric conic
+    (3, 3); N values."""
+    (a, b, d), (_, c, e), (_, _, f) = np.asarray(conic_px, dtype=float).tolist()
+    u, v = points_px[:, 0], points_px[:, 1]
+    gu, gv = a * u + b * v + d, b * u + c * v + e          # half the conic's gradient
+    return (u * gu + v * gv + d * u + e * v + f) / (2.0 * np.hypot(gu, gv))
 
 
 def sample_conic_points(conic_px: np.ndarray, n_points: int, phase_rad: float = 0.0) -> np.ndarray:

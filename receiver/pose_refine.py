@@ -228,7 +228,8 @@ def summarise_edge_points(points_px: np.ndarray, conic_px: np.ndarray):
     design = np.empty((len(u), 6))
     design[:, 0], design[:, 1], design[:, 2] = u * u, 2.0 * u * v, v * v
     design[:, 3], design[:, 4], design[:, 5] = 2.0 * u, 2.0 * v, 1.0
-    c6, dc6 = _conic_entries_and_derivatives(g := _ellipse_coordinates_one(conic_px))
+    g = ellipse_coordinates(np.asarray(conic_px, float))
+    c6, dc6 = _conic_entries_and_derivatives(g)
     grad = 2.0 * np.hypot(c6[0] * u + c6[1] * v + c6[3], c6[1] * u + c6[2] * v + c6[4])
     own = design @ c6 / grad
     # The distance's gradient in g: that of the algebraic distance over |grad| (the change of
@@ -238,15 +239,6 @@ def summarise_edge_points(points_px: np.ndarray, conic_px: np.ndarray):
     normal = jac.T @ jac
     step = -np.linalg.solve(normal, jac.T @ own)
     return g + step, np.linalg.cholesky(normal).T, own + jac @ step
-
-
-def _ellipse_coordinates_one(conic) -> np.ndarray:
-    """:func:`ellipse_coordinates` of one conic (3, 3), in scalar arithmetic."""
-    (a11, a12, b1), (_, a22, b2), (_, _, f) = np.asarray(conic, float).tolist()
-    det = a11 * a22 - a12 * a12
-    cu, cv = (a12 * b2 - a22 * b1) / det, (a12 * b1 - a11 * b2) / det
-    k = -(cu * b1 + cv * b2) - f
-    return np.array([cu, cv, k * a22 / det, -k * a12 / det, k * a11 / det])
 
 
 def _conic_entries_and_derivatives(g: np.ndarray):

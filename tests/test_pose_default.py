@@ -282,7 +282,7 @@ def test_focal_search_stops_at_the_end_of_its_range(monkeypatch):
     lo, hi = np.log(1000.0), np.log(9000.0)
     x = closed.minimise(lo, 0.0365, lo, hi, tol=1e-8)
     calls_polish = len(calls)
-    at_end = closed.pair_angles(np.exp([lo, lo + 1e-3])).min(axis=1)
+    at_end = [closed.angles(f).min() for f in np.exp([lo, lo + 1e-3])]
     assert at_end[1] > at_end[0]                     # the set-up: the minimum lies beyond the end
     assert x == lo and calls_polish <= 3             # (it took 30 before)
 
