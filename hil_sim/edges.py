@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from receiver import protocol
+from receiver.signal import protocol
 
 
 def read_edges(path) -> tuple[np.ndarray, np.ndarray]:
@@ -87,7 +87,7 @@ def window(cycles: np.ndarray, levels: np.ndarray, start: int, stop: int) -> tup
 
 def reference_edges(lamp_id: int | None, start: int, stop: int,
                     chip_cycles: int = protocol.CHIP_CYCLES) -> tuple[np.ndarray, np.ndarray]:
-    """The Python encoder's waveform (receiver.protocol.waveform_edges) placed at ``start``,
+    """The Python encoder's waveform (receiver.signal.protocol.waveform_edges) placed at ``start``,
     as exact cycles, up to (not including) ``stop``; same form as ``window``."""
     seconds = (stop - start) / protocol.F_CPU_HZ
     times, levels = protocol.waveform_edges(lamp_id, seconds)

@@ -1,0 +1,15 @@
+"""The camera side of VLP: one photo's pixels -> blobs -> (ellipse, ID) -> lamps from the database -> pose.
+
+Subpackages by stage, lowest first; a module imports only from its own stage or lower ones:
+
+    geometry/   conics, rotations and Euler angles (no other receiver module)
+    camera/     the camera profile and EXIF                     (geometry)
+    signal/     OOK protocol, rolling-shutter model, ID decoder, VCD  (nothing above)
+    lampdb      the ID-location database (SQLite)               (nothing above)
+    image/      loading, blob detection, sub-pixel ellipse, row profiles, annotation  (camera, geometry)
+    pose/       pose and focal length from identified lamps: closed form, solvers, calibration  (geometry)
+    locate      one photo -> one fix: the stages above in order (all of the above)
+    simulate    synthetic photos with ground truth              (signal, camera, geometry)
+    eval/       the paper's experiments on simulated frames     (all of the above)
+    cli/        the `vlp` command, one module per subcommand    (everything)
+"""

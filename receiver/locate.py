@@ -26,7 +26,7 @@ the principal point (as the paper does); the default solver gets all of them.
 
 Focal length given to the solver, first found: ``focal_px`` argument (known), the profile's
 ``focal_px`` (known), the profile's ``focal_px_prior`` (prior), the JPEG's EXIF focal length
-(prior, receiver.exif), else nothing (the solver estimates it from the ellipses).
+(prior, receiver.camera.exif), else nothing (the solver estimates it from the ellipses).
 ``fix.focal_input`` says which; ``fix.focal_source`` is what the solver made of it
 ("known", "estimated", "prior", "unobservable", "search").
 
@@ -44,12 +44,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .camera import CameraProfile
-from .conic import conic_to_ellipse
-from .decoder import DecodeResult, decode_rows
-from .detect import (Blob, EmptyImageError, ImageLoadError, ImageNotFoundError, TruncatedImageError,
-                     UnreadableImageError, detect_blobs, lamp_blobs, load_image)
-from .ellipse import EllipseFit, FitError, fit_lamp, row_profile
+from .camera.profile import CameraProfile
+from .geometry.conic import conic_to_ellipse
+from .signal.decoder import DecodeResult, decode_rows
+from .image.detect import (Blob, EmptyImageError, ImageLoadError, ImageNotFoundError, TruncatedImageError,
+                           UnreadableImageError, detect_blobs, lamp_blobs, load_image)
+from .image.ellipse import EllipseFit, FitError, fit_lamp, row_profile
 from .lampdb import Lamp, LampDB, UnknownLampError
 from .pose import (STATUS_LAMP_DISTANCE_MISMATCH, STATUS_NO_SOLUTION, CameraModel, LampObservation, PoseResult,
                    solve_pose)
@@ -178,7 +178,7 @@ class Fix:
     row_time_s: float = float("nan")                    # measured (median over decoded lamps)
     timing_ms: dict = field(default_factory=dict)
     pose: PoseResult | None = None
-    gray: np.ndarray | None = field(default=None, repr=False)   # the frame, for receiver.annotate
+    gray: np.ndarray | None = field(default=None, repr=False)   # the frame, for receiver.image.annotate
 
     @property
     def ok(self) -> bool:
@@ -227,8 +227,8 @@ def _r(x, nd):
 def exif_focal(path) -> tuple[float, float, str] | None:
     """(focal px, sigma px, tag) from the JPEG's EXIF, or None (no file, no tags, no module)."""
     try:
-        from . import exif
-    except ImportError:          # receiver/exif.py is optional
+        from .camera import exif
+    except ImportError:          # receiver/camera/exif.py is optional
         return None
     try:
         estimates = exif.focal_estimates(exif.read_jpeg_info(path))
@@ -324,7 +324,7 @@ def locate(image, db, camera: CameraProfile, *, solver: str = "default", focal_p
     ``focal_px``: a known focal length (px) that overrides the profile.
     ``gamma``: the JPEG's display gamma, undone before measuring (1: linear; default: the
     profile's ``gamma``).
-    ``keep_image``: keep the decoded frame in ``fix.gray`` (for receiver.annotate).
+    ``keep_image``: keep the decoded frame in ``fix.gray`` (for receiver.image.annotate).
     ``solver_options``: passed to pose.solve_pose (e.g. ``{"installation": InstallationPrior.exact()}``
     for the default solver).
     """

@@ -37,11 +37,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from . import protocol
-from .attitude import euler_from_rotation, rotation_from_euler
-from .camera import CameraProfile, profile_to_dict
-from .conic import circle_conic, conic_to_ellipse
-from .rolling_shutter import row_on_fraction
+from .signal import protocol
+from .geometry.attitude import euler_from_rotation, rotation_from_euler
+from .camera.profile import CameraProfile, profile_to_dict
+from .geometry.conic import circle_conic, conic_to_ellipse
+from .signal.rolling_shutter import row_on_fraction
 
 LAMP_RADIUS_M = 0.0875          # the Ø175 mm fixture
 DOWN = np.array([0.0, 0.0, -1.0])

@@ -1,9 +1,9 @@
 #!/usr/bin/env python3
-"""Decode-rate and false-decode benchmark of receiver.decoder over the design envelope.
+"""Decode-rate and false-decode benchmark of receiver.signal.decoder over the design envelope.
 
     .venv/bin/python scripts/bench_decode.py --trials 200 --false-trials 20000 --seed 1
 
-Scenes are drawn from the design envelope in receiver/decode_envelope.py (random lamp ID
+Scenes are drawn from the design envelope in receiver/signal/decode_envelope.py (random lamp ID
 and phase, 8-bit quantised).  Trials whose window is shorter than a frame are
 counted separately (no decoder can succeed there).  False decodes: random chip patterns
 (repeating 30-chip words, DC-balanced or not, and non-repeating chips), the idle square wave,
@@ -20,9 +20,9 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from receiver import decoder, protocol  # noqa: E402
-from receiver.decode_envelope import (ROW_TIMES_S, decode, draw_scene,  # noqa: E402
-                                     holds_frame, render)
+from receiver.signal import decoder, protocol  # noqa: E402
+from receiver.signal.decode_envelope import (ROW_TIMES_S, decode, draw_scene,  # noqa: E402
+                                             holds_frame, render)
 
 def decode_rates(rng, trials, **pin):
     print(f"decode rate, {trials} trials per row time, envelope pins: {pin or 'none'}")

@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Accuracy and timing of the pose solvers on fixed-seed synthetic sets (not a test).
 
-Sets: "exact" (conics from receiver.conic.circle_conic) and "noisy" (200 edge points per lamp
+Sets: "exact" (conics from receiver.geometry.conic.circle_conic) and "noisy" (200 edge points per lamp
 sampled on the exact ellipse + 0.3 px Gaussian noise, conic refitted from them), camera about 2 m
 below two 175 mm lamps 0.6 m apart, anywhere in 3 m x 3 m, tilt 5-45 deg, f 2800-3300 px unknown
 to the solvers. Prints median and 95th percentile of the errors and of the solve time (per
@@ -19,9 +19,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from receiver.attitude import euler_from_rotation, wrap_angle  # noqa: E402
+from receiver.geometry.attitude import euler_from_rotation, wrap_angle  # noqa: E402
 from receiver.pose import solve_pose  # noqa: E402
-from receiver.pose_synthetic import camera_for, random_scene, with_edge_points  # noqa: E402
+from receiver.pose.synthetic import camera_for, random_scene, with_edge_points  # noqa: E402
 
 
 def run(scenes, lamp_sets, solver, repeats, **options):

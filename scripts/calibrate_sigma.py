@@ -25,9 +25,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from receiver.attitude import rotation_from_euler  # noqa: E402
-from receiver.camera import default_profile  # noqa: E402
-from receiver.measure import measure_lamps  # noqa: E402
+from receiver.geometry.attitude import rotation_from_euler  # noqa: E402
+from receiver.camera.profile import default_profile  # noqa: E402
+from receiver.image.measure import measure_lamps  # noqa: E402
 from receiver.pose import CameraModel, LampObservation, solve_pose  # noqa: E402
 from receiver.simulate import SimLamp, lamp_geometry, render  # noqa: E402
 

@@ -36,7 +36,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from receiver.attitude import wrap_angle  # noqa: E402
+from receiver.geometry.attitude import wrap_angle  # noqa: E402
 from receiver.eval import common as C  # noqa: E402
 from receiver.eval import dynamic, focal  # noqa: E402
 from receiver.locate import locate  # noqa: E402

@@ -3,7 +3,7 @@
 The JPEGs are real files: OpenCV encodes the pixels and :func:`exif_app1` below writes an
 EXIF APP1 segment in the standard layout (TIFF header, IFD0 with an Exif sub-IFD pointer,
 values longer than 4 bytes in a data area after the directories), independently of the
-parser in receiver/exif.py.
+parser in receiver/camera/exif.py.
 """
 from __future__ import annotations
 
@@ -16,11 +16,12 @@ import cv2
 import numpy as np
 import pytest
 
-from receiver import cmd_camera, protocol
-from receiver.camera import CameraProfile, load_profile, profile_from_dict
+from receiver.cli import camera as cmd_camera
+from receiver.signal import protocol
+from receiver.camera.profile import CameraProfile, load_profile, profile_from_dict
 from receiver.cli import main as cli_main
-from receiver.detect import load_image
-from receiver.exif import parse_jpeg, read_jpeg_info
+from receiver.image.detect import load_image
+from receiver.camera.exif import parse_jpeg, read_jpeg_info
 from receiver.simulate import RenderOptions, simulate_to_files
 
 # ---------------------------------------------------------------- EXIF writer (test helper)
@@ -519,7 +520,7 @@ def test_calibrate_rows_rejects_an_unprovisioned_lamp(tmp_path, capsys):
 
 def test_frame_period_on_row_profiles():
     """The autocorrelation estimate alone, on noisy model profiles (fast, many cases)."""
-    from receiver.rolling_shutter import row_on_fraction
+    from receiver.signal.rolling_shutter import row_on_fraction
     rng = np.random.default_rng(7)
     errors = []
     for rt in (6e-6, 9e-6, 13e-6, 21e-6, 33e-6):

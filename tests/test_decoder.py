@@ -5,7 +5,7 @@ Envelope (docs/protocol.md section 4): row time 8/11/18/22 us known to +-20 %, e
 (rows = f D cos^2(tilt) / h, f 2800-3300 px, D = 0.175 m), lamp clock +-0.5 %, shot and read
 noise, 8-bit quantisation.  Trial counts are modest so the file runs in well under a minute;
 `scripts/bench_decode.py` measures the same rates with many more trials; both draw their
-scenes from receiver/decode_envelope.py.
+scenes from receiver/signal/decode_envelope.py.
 """
 from __future__ import annotations
 
@@ -14,12 +14,13 @@ from collections import Counter
 import numpy as np
 import pytest
 
-from receiver import cli, protocol as P, rolling_shutter as rs
-from receiver.decode_envelope import EXPOSURES_S as EXPOSURES
-from receiver.decode_envelope import ROW_TIMES_S as ROW_TIMES
-from receiver.decode_envelope import decode, holds_frame, render
-from receiver.decode_envelope import draw_scene as scene
-from receiver.decoder import REASONS, decode_rows
+from receiver import cli
+from receiver.signal import protocol as P, rolling_shutter as rs
+from receiver.signal.decode_envelope import EXPOSURES_S as EXPOSURES
+from receiver.signal.decode_envelope import ROW_TIMES_S as ROW_TIMES
+from receiver.signal.decode_envelope import decode, holds_frame, render
+from receiver.signal.decode_envelope import draw_scene as scene
+from receiver.signal.decoder import REASONS, decode_rows
 
 
 # ------------------------------------------------------------------- rolling-shutter model

@@ -1,5 +1,5 @@
-"""Lamp detection and sub-pixel outlines on simulated 12 MP JPEGs (receiver/detect.py,
-receiver/ellipse.py), checked against the simulator's exact conics."""
+"""Lamp detection and sub-pixel outlines on simulated 12 MP JPEGs (receiver/image/detect.py,
+receiver/image/ellipse.py), checked against the simulator's exact conics."""
 from __future__ import annotations
 
 import time
@@ -8,17 +8,17 @@ import cv2
 import numpy as np
 import pytest
 
-from receiver.attitude import rotation_from_euler
-from receiver.camera import default_profile
-from receiver.conic import conic_to_ellipse, ellipse_to_conic
-from receiver.decoder import decode_rows
-from receiver.detect import (EmptyImageError, ImageLoadError, ImageNotFoundError, TruncatedImageError,
-                             UnreadableImageError, detect_blobs, lamp_blobs, load_image, reduce_image)
-from receiver.measure import measure_lamps
-from receiver.ellipse import (FitError, fit_ellipse_direct, fit_lamp, normalise_conic, row_profile,
-                              sampson_distance)
-from receiver.protocol import waveform_edges
-from receiver.rolling_shutter import row_on_fraction
+from receiver.geometry.attitude import rotation_from_euler
+from receiver.camera.profile import default_profile
+from receiver.geometry.conic import conic_to_ellipse, ellipse_to_conic
+from receiver.signal.decoder import decode_rows
+from receiver.image.detect import (EmptyImageError, ImageLoadError, ImageNotFoundError, TruncatedImageError,
+                                   UnreadableImageError, detect_blobs, lamp_blobs, load_image, reduce_image)
+from receiver.image.measure import measure_lamps
+from receiver.image.ellipse import (FitError, fit_ellipse_direct, fit_lamp, normalise_conic, row_profile,
+                                    sampson_distance)
+from receiver.signal.protocol import waveform_edges
+from receiver.signal.rolling_shutter import row_on_fraction
 from receiver.simulate import RenderOptions, render, write_frame
 
 LAMPS = [(17, (0.0, 0.0, 2.5)), (200, (0.6, 0.0, 2.5))]     # the paper's pair, 2 m above the camera

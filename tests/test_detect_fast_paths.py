@@ -9,9 +9,9 @@ import cv2
 import numpy as np
 import pytest
 
-from receiver.decoder import _wmean
-from receiver.detect import _components, background_threshold
-from receiver.ellipse import _median
+from receiver.signal.decoder import _wmean
+from receiver.image.detect import _components, background_threshold
+from receiver.image.ellipse import _median
 
 
 def _random_mask(rng, h, w):

@@ -16,7 +16,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from receiver import simulate
-from receiver.attitude import rotation_from_euler
+from receiver.geometry.attitude import rotation_from_euler
 from receiver.cli import main
 from receiver.eval import common as C
 from receiver.eval import bound, decode, focal, static

@@ -22,7 +22,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from receiver import protocol  # noqa: E402
+from receiver.signal import protocol  # noqa: E402
 
 EEPROM_BYTES = 1024
 UNLIMITED = -1

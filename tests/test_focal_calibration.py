@@ -1,4 +1,4 @@
-"""Focal length from several photos (receiver.focal_calibration, `vlp camera calibrate-focal`).
+"""Focal length from several photos (receiver.pose.focal_calibration, `vlp camera calibrate-focal`).
 
 The lamps are tilted by 1 deg in different directions, which biases every single photo's f by
 percents; the joint fit over photos must separate the tilts from f.
@@ -11,14 +11,14 @@ import math
 import numpy as np
 import pytest
 
-from receiver.camera import default_profile, save_profile
+from receiver.camera.profile import default_profile, save_profile
 from receiver.cli import main as cli_main
-from receiver.conic import circle_conic, intrinsic_matrix
-from receiver.focal_calibration import CalibrationError, calibrate_focal
+from receiver.geometry.conic import circle_conic, intrinsic_matrix
+from receiver.pose.focal_calibration import CalibrationError, calibrate_focal
 from receiver.lampdb import Lamp, LampDB
 from receiver.pose import CameraModel, LampObservation
-from receiver.pose_projection import sample_conic_points
-from receiver.pose_synthetic import CX, CY, LAMP_CENTRES_M, LAMP_RADIUS_M, fit_conic_px, random_scene
+from receiver.pose.projection import sample_conic_points
+from receiver.pose.synthetic import CX, CY, LAMP_CENTRES_M, LAMP_RADIUS_M, fit_conic_px, random_scene
 from receiver.simulate import SimLamp, lamp_geometry, simulate_to_files
 
 F_TRUE = 3000.0
@@ -86,7 +86,7 @@ def _in_view(position, R, margin_px=60.0) -> bool:
 @pytest.fixture(scope="module")
 def photos(tmp_path_factory):
     """Six JPEGs of one phone (one f) from different places, camera tilted 15-40 deg."""
-    from receiver.attitude import rotation_from_euler
+    from receiver.geometry.attitude import rotation_from_euler
     d = tmp_path_factory.mktemp("calibrate_focal")
     with LampDB(d / "lamps.db") as db:
         for lamp in SIM_LAMPS:

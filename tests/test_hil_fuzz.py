@@ -12,7 +12,7 @@ import numpy as np
 from hil_sim import edges
 from hil_sim.lamp import SimLamp, provision_eeprom
 from hil_sim.serial_link import LampLink, ProtocolError, fields, frame, parse
-from receiver import protocol
+from receiver.signal import protocol
 
 LAMP_ID = 77
 ERROR_CODES = {"FRAMING", "CHECKSUM", "TOOLONG", "UNKNOWN", "ARGS", "RANGE", "EEPROM"}

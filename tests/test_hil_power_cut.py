@@ -11,7 +11,7 @@ import pytest
 from hil_sim import edges
 from hil_sim.lamp import SimLamp, provision_eeprom
 from hil_sim.serial_link import LampLink, fields, frame, parse
-from receiver import protocol
+from receiver.signal import protocol
 
 
 def update(workdir, eeprom, new_id, cut_after=None):

@@ -9,9 +9,9 @@ from pathlib import Path
 
 import numpy as np
 
-from receiver import protocol
+from receiver.signal import protocol
 from receiver.cli import main as vlp_main
-from receiver.vcd import read_vcd
+from receiver.signal.vcd import read_vcd
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -8,7 +8,7 @@ import pytest
 from hil_sim import edges
 from hil_sim.lamp import SimLamp, provision_eeprom
 from hil_sim.serial_link import LampLink, fields
-from receiver import protocol
+from receiver.signal import protocol
 
 CHIP = protocol.CHIP_CYCLES
 LONGEST_RUN = 4 * CHIP      # docs/protocol.md: the longest constant run is 4 chips

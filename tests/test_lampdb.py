@@ -1,4 +1,4 @@
-"""receiver/lampdb.py and `vlp db` (receiver/cmd_db.py), on real SQLite files."""
+"""receiver/lampdb.py and `vlp db` (receiver/cli/db.py), on real SQLite files."""
 from __future__ import annotations
 
 import io

@@ -15,12 +15,12 @@ import cv2
 import numpy as np
 import pytest
 
-from receiver.annotate import draw
-from receiver.attitude import rotation_from_euler
-from receiver.camera import default_profile, profile_to_dict, save_profile
+from receiver.image.annotate import draw
+from receiver.geometry.attitude import rotation_from_euler
+from receiver.camera.profile import default_profile, profile_to_dict, save_profile
 from receiver.cli import SUBCOMMANDS
 from receiver.cli import main as cli_main
-from receiver.detect import load_image
+from receiver.image.detect import load_image
 from receiver.lampdb import Lamp, LampDB
 from receiver.locate import STAGES, locate
 from receiver.simulate import RenderOptions, SimLamp, lamp_geometry, simulate_to_files
@@ -363,7 +363,7 @@ def test_bad_camera_db_and_usage_exit_codes(tmp_path, good_frame, db_path, camer
 
 def test_json_lines_and_annotation_for_several_images(accuracy_frames, bad_inputs, db_path, camera_json,
                                                       tmp_path, capsys):
-    assert SUBCOMMANDS["locate"][0] == "receiver.cmd_locate"
+    assert SUBCOMMANDS["locate"][0] == "receiver.cli.locate"
     good, _ = accuracy_frames[1]
     one, _ = bad_inputs["one_lamp"]
     empty, _ = bad_inputs["empty"]

@@ -3,7 +3,7 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from receiver.attitude import euler_from_rotation, rotation_from_euler, tilt_from_rotation, wrap_angle
+from receiver.geometry.attitude import euler_from_rotation, rotation_from_euler, tilt_from_rotation, wrap_angle
 
 angle = st.floats(-np.pi + 1e-6, np.pi - 1e-6)
 half = st.floats(-np.pi / 2 + 1e-3, np.pi / 2 - 1e-3)

@@ -2,10 +2,10 @@
 import numpy as np
 import pytest
 
-from receiver.pose_candidates import circle_candidates, normal_angle
-from receiver.pose_paper import _S, paper_candidates
-from receiver.pose_projection import sample_conic_points, sampson_distance_px
-from receiver.pose_synthetic import camera_for, random_scene
+from receiver.pose.candidates import circle_candidates, normal_angle
+from receiver.pose.paper import _S, paper_candidates
+from receiver.pose.projection import sample_conic_points, sampson_distance_px
+from receiver.pose.synthetic import camera_for, random_scene
 
 
 def _truth(scene, lamp):
@@ -70,7 +70,7 @@ def test_sampson_distance_is_the_geometric_offset_for_small_errors():
 def test_real_ellipse_test_agrees_with_the_decomposition():
     # usable_lamps' quick test must refuse exactly what conic_to_ellipse refuses: hyperbolae,
     # parabolae and imaginary ellipses (x^2 + y^2 + 1 = 0), at any scale and sign.
-    from receiver.conic import conic_to_ellipse, ellipse_to_conic, is_real_ellipse
+    from receiver.geometry.conic import conic_to_ellipse, ellipse_to_conic, is_real_ellipse
     rng = np.random.default_rng(5)
     conics = [ellipse_to_conic(rng.normal(size=2) * 500, rng.uniform(1, 300, 2), rng.uniform(0, np.pi))
               * rng.choice([-2.0, 0.5]) for _ in range(200)]

@@ -2,9 +2,9 @@
 import numpy as np
 import pytest
 
-from receiver.attitude import euler_from_rotation, rotation_from_euler, wrap_angle
+from receiver.geometry.attitude import euler_from_rotation, rotation_from_euler, wrap_angle
 from receiver.pose import CameraModel, InstallationPrior, LampObservation, solve_pose
-from receiver.pose_synthetic import camera_for, make_scene, random_scene, with_edge_points
+from receiver.pose.synthetic import camera_for, make_scene, random_scene, with_edge_points
 
 
 def _errors(result, scene):
@@ -193,7 +193,7 @@ def test_noisy_edge_points_errors_match_the_covariance():
 
 
 def test_camera_model_from_a_profile():
-    class Profile:                              # the fields of receiver.camera.CameraProfile
+    class Profile:                              # the fields of receiver.camera.profile.CameraProfile
         cx, cy, fy_over_fx, focal_px, focal_px_prior = 2015.5, 1511.5, 1.01, None, (3000.0, 90.0)
     cam = CameraModel.from_profile(Profile())
     assert (cam.cx, cam.cy, cam.fy_over_fx, cam.focal_px) == (2015.5, 1511.5, 1.01, None)
@@ -214,8 +214,8 @@ def test_sigmas_are_honest_on_simulated_jpegs():
     (scripts/calibrate_sigma.py: 2-3.5 per component over 36 frames)."""
     import cv2
 
-    from receiver.camera import default_profile
-    from receiver.measure import measure_lamps
+    from receiver.camera.profile import default_profile
+    from receiver.image.measure import measure_lamps
     from receiver.simulate import SimLamp, lamp_geometry, render
 
     prof = default_profile()
@@ -259,8 +259,8 @@ def test_sigmas_are_honest_on_simulated_jpegs():
 def test_euler_jacobian_matches_finite_differences():
     # The reported angle sigmas go through this derivative; near-vertical and strongly
     # tilted cameras alike.
-    from receiver.pose_default import _euler_jacobian
-    from receiver.pose_refine import rotvec_matrices
+    from receiver.pose.default import _euler_jacobian
+    from receiver.pose.refine import rotvec_matrices
     rng = np.random.default_rng(3)
     for angles in [(0.0, 0.0, 0.0), *rng.uniform(-0.8, 0.8, (6, 3))]:
         R0 = rotation_from_euler(*angles)
@@ -273,7 +273,7 @@ def test_euler_jacobian_matches_finite_differences():
 def test_focal_search_stops_at_the_end_of_its_range(monkeypatch):
     # A pair whose normals only agree better toward the end of the range (near level): the
     # polish must stop there instead of spending its whole budget against the bound.
-    import receiver.pose_default as pd
+    import receiver.pose.default as pd
     calls = []
     original = pd.ClosedForm.pair_normals
     monkeypatch.setattr(pd.ClosedForm, "pair_normals", lambda self, f: calls.append(1) or original(self, f))
@@ -291,7 +291,7 @@ def test_covariance_keeps_prior_held_directions():
     # Whitened curvatures spanning 1e12 (sub-pixel data, a soft prior): the inverse must be
     # exact in the weak direction too (a floor at 1e-12 of the largest eigenvalue halved its
     # sigma); a direction nothing constrains gets a huge variance.
-    from receiver.pose_refine import covariance
+    from receiver.pose.refine import covariance
     rng = np.random.default_rng(4)
     stiff = rng.normal(size=(10, 4)) * 3e5                   # curvatures ~1e12, as 0.05 px edges give
     stiff[:, 3] = stiff[:, 0] + stiff[:, 1]                  # column 3: a combination ...
@@ -309,9 +309,9 @@ def test_a_prior_takes_over_when_the_profile_runs_off(seed):
     # Near level with the lamps tilted by ~0.6 deg: the covariance at the search's f looks
     # better than the 5 % prior, but the profile then only falls toward the end of the range.
     # With a prior at hand that is a prior fix, not "focal_unobservable" (as these were).
-    from receiver.conic import circle_conic
-    from receiver.pose_projection import sample_conic_points
-    from receiver.pose_synthetic import CX, CY
+    from receiver.geometry.conic import circle_conic
+    from receiver.pose.projection import sample_conic_points
+    from receiver.pose.synthetic import CX, CY
     rng = np.random.default_rng(seed)
     scene = random_scene(rng, tilt_range_rad=(np.radians(2), np.radians(7)))
     K = np.array([[scene.focal_px, 0, CX], [0, scene.focal_px, CY], [0, 0, 1.0]])

@@ -1,14 +1,14 @@
-"""The marginalised MAP (receiver.pose_marginal) against the full joint MAP over pose and every
-lamp's installation offsets (receiver.pose_refine), on the same lamps."""
+"""The marginalised MAP (receiver.pose.marginal) against the full joint MAP over pose and every
+lamp's installation offsets (receiver.pose.refine), on the same lamps."""
 import numpy as np
 import pytest
 
-from receiver.conic import circle_conic
+from receiver.geometry.conic import circle_conic
 from receiver.pose import InstallationPrior, LampObservation, solve_pose
-from receiver.pose_default import edge_noise_variance
-from receiver.pose_projection import sample_conic_points
-from receiver.pose_refine import N_LAMP, N_POSE, EllipseSummaryModel, FocalProfile, refine, rotvec_from_matrix
-from receiver.pose_synthetic import CX, CY, camera_for, random_scene
+from receiver.pose.default import edge_noise_variance
+from receiver.pose.projection import sample_conic_points
+from receiver.pose.refine import N_LAMP, N_POSE, EllipseSummaryModel, FocalProfile, refine, rotvec_from_matrix
+from receiver.pose.synthetic import CX, CY, camera_for, random_scene
 
 
 # A tight installation (1 mm, 0.2 deg) and 0.3 px edges: the ellipses' own noise is then a
@@ -83,7 +83,7 @@ def test_the_marginalised_fit_is_the_full_map(seed):
 def test_a_fixed_focal_fit_starts_at_its_minimum(monkeypatch):
     # The weighted alignment of the closed form's lamps is the fixed-f MAP up to the ellipses'
     # noise, which is small against a real installation's: no Gauss-Newton step is needed.
-    import receiver.pose_marginal as pm
+    import receiver.pose.marginal as pm
     steps = []
     original = pm.LampAlignment.state
     monkeypatch.setattr(pm.LampAlignment, "state", lambda self, R, t, logf: steps.append(logf) or original(self, R, t, logf))

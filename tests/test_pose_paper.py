@@ -1,9 +1,9 @@
 """The paper's solver (baseline) on exact conics: works, within its looser, measured tolerance."""
 import numpy as np
 
-from receiver.attitude import euler_from_rotation, wrap_angle
+from receiver.geometry.attitude import euler_from_rotation, wrap_angle
 from receiver.pose import solve_pose
-from receiver.pose_synthetic import camera_for, random_scene
+from receiver.pose.synthetic import camera_for, random_scene
 
 
 def _errors(result, scene):

@@ -8,7 +8,7 @@ sigmas are checked over several of them, not over many frames of one (whose erro
 import cv2
 import numpy as np
 
-from receiver.attitude import wrap_angle
+from receiver.geometry.attitude import wrap_angle
 from receiver.eval import common as C
 from receiver.eval import focal
 from receiver.locate import locate

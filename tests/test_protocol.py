@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from receiver import protocol as P
+from receiver.signal import protocol as P
 
 VECTORS = Path(__file__).resolve().parent / "vectors" / "ook_v1.json"
 ALL_FRAMES = {i: P.frame_chips(i) for i in range(P.N_IDS)}

@@ -8,15 +8,15 @@ import cv2
 import numpy as np
 import pytest
 
-from receiver import protocol
-from receiver.attitude import rotation_from_euler
-from receiver.camera import (CameraProfile, ProfileError, default_profile, load_profile,
-                             profile_from_dict, save_profile)
+from receiver.signal import protocol
+from receiver.geometry.attitude import rotation_from_euler
+from receiver.camera.profile import (CameraProfile, ProfileError, default_profile, load_profile,
+                                     profile_from_dict, save_profile)
 from receiver.cli import SUBCOMMANDS
 from receiver.cli import main as cli_main
-from receiver.conic import conic_to_ellipse, ellipse_to_conic
-from receiver.detect import load_image
-from receiver.rolling_shutter import row_on_fraction
+from receiver.geometry.conic import conic_to_ellipse, ellipse_to_conic
+from receiver.image.detect import load_image
+from receiver.signal.rolling_shutter import row_on_fraction
 from receiver.simulate import (RenderOptions, SimLamp, _signed_conic, disc_coverage, distort_points,
                                render, simulate_to_files, truth_path_for, undistort_points)
 
@@ -189,7 +189,7 @@ def test_12mp_render_time():
 # ---------------------------------------------------------------- vlp simulate
 
 def _vlp_simulate(argv):
-    assert SUBCOMMANDS["simulate"][0] == "receiver.cmd_simulate"
+    assert SUBCOMMANDS["simulate"][0] == "receiver.cli.simulate"
     return cli_main(["simulate", *argv])
 
 
@@ -260,9 +260,9 @@ def test_lamps_out_of_view_are_recorded_not_drawn():
 def test_stripes_from_a_recorded_vcd_decode_to_its_id(tmp_path):
     """A lamp rendered from a recorded waveform (as hil_sim writes it: boot delay, then
     frames) shows that waveform's ID, at a time inside the recording."""
-    from receiver.decoder import decode_rows
-    from receiver.measure import measure_lamps
-    from receiver.vcd import VcdTrace, read_vcd, write_vcd
+    from receiver.signal.decoder import decode_rows
+    from receiver.image.measure import measure_lamps
+    from receiver.signal.vcd import VcdTrace, read_vcd, write_vcd
 
     boot_s = 0.0003
     times, levels = protocol.waveform_edges(99, 0.06)

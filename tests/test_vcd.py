@@ -4,8 +4,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from receiver import protocol as P
-from receiver.vcd import VcdError, parse_vcd, read_vcd, write_vcd
+from receiver.signal import protocol as P
+from receiver.signal.vcd import VcdError, parse_vcd, read_vcd, write_vcd
 
 HARNESS_STYLE = """$comment lamp_sim: LED drive pin PB1 of an atmega328p at 16000000 Hz $end
 $timescale 1ns $end

@@ -3,6 +3,7 @@
 One module per experiment, each with ``run(out_dir, *, quick, workers, seed) -> summary dict``;
 ``common`` holds the shared scene, runner and statistics; ``summary`` writes the headline
 table of a reports directory.  Entry point: ``vlp eval EXPERIMENT --out reports/EXPERIMENT/``.
+May import every receiver module but cli.
 """
 
 # "bound" last: it compares its Cramér–Rao bound with the numbers the others measured.

@@ -1,7 +1,7 @@
 """Cramér–Rao bound of the static grid: which accuracy targets no estimator can reach from
 these photos, and what (a tilt survey, a known focal length, a third lamp) would reach them.
 
-Measurement model (the one receiver/pose_refine.py fits): each lamp gives edge points whose
+Measurement model (the one receiver/pose/refine.py fits): each lamp gives edge points whose
 Sampson distances to the lamp's predicted image conic are independent Gaussian, sigma
 ``edge_sigma_px``.  Parameters per frame: camera position (3, m, world frame), rotation (3, rad,
 a rotation vector applied on the world side: R = exp([w]) R_true), log focal length (1), and per
@@ -9,14 +9,14 @@ lamp the installation nuisance: centre offset dc (3, m, world frame; lamp centre
 and tilt t (2, rad; the lamp's normal is (t_x, t_y, -1) normalised).  Priors: dc ~ N(0, survey
 sd^2), t ~ N(0, tilt sd^2) per component, optionally log f ~ N(log f_prior, focal prior^2).
 
-Edge points where a real fit has them (receiver/ellipse.py): two crossings per lit readout line
+Edge points where a real fit has them (receiver/image/ellipse.py): two crossings per lit readout line
 (image row), lines within ``CAP_FRACTION`` of the outline's half-height; the share of lines that
 are lit and the edge noise are measured on rendered frames of the static experiment (calibration
 below), the same estimate of the noise the solver makes (RMS of each lamp's points about its own
 ellipse, 5 parameters removed).
 
 The Jacobian of the Sampson distances is taken by central differences of this module's own
-residual function (receiver.conic and receiver.pose_projection helpers) at the true pose, lamps
+residual function (receiver.geometry.conic and receiver.pose.projection helpers) at the true pose, lamps
 level at their true centres.  Fisher information = (lit share / sigma^2) J^T J + prior
 information; its inverse is the Bayesian (van Trees) bound on the error covariance of any
 estimator, averaged over the installation prior, marginalised over the nuisance.  Three levels:
@@ -29,7 +29,7 @@ estimator, averaged over the installation prior, marginalised over the nuisance.
 - per grid point, any estimator of all its photos (the strict lower bound): position and
   installation shared, each photo's rotation and focal length its own.
 
-Photos the solver refuses as "focal_unobservable" (receiver/pose_default.py's rule, applied to
+Photos the solver refuses as "focal_unobservable" (receiver/pose/default.py's rule, applied to
 the bound's own sd of f) are left out, as the experiment leaves them out.  Expected |error| of a
 Gaussian: Monte Carlo with fixed draws (3-D), sqrt(2/pi) sigma (one angle); the median |f error|
 over many frames: of the mixture of their Gaussians.
@@ -56,13 +56,13 @@ from . import focal as focal_exp
 from . import posture as posture_exp
 from . import static as static_exp
 from .. import simulate
-from ..attitude import euler_from_rotation, rotation_from_euler, tilt_from_rotation
-from ..conic import circle_conic, conic_to_ellipse, intrinsic_matrix
-from ..pose_projection import sampson_distance_px
+from ..geometry.attitude import euler_from_rotation, rotation_from_euler, tilt_from_rotation
+from ..geometry.conic import circle_conic, conic_to_ellipse, intrinsic_matrix
+from ..pose.projection import sampson_distance_px
 
 NAME = "bound"
 THIRD_LAMP = (99, (0.3, 0.6, 2.5))          # m: off the paper's pair's line, in view from every grid pose
-CAP_FRACTION = 0.93                         # receiver.ellipse.fit_lamp's cap_fraction: lines used
+CAP_FRACTION = 0.93                         # receiver.image.ellipse.fit_lamp's cap_fraction: lines used
 TILT_SWEEP_DEG = (0.0, 0.1, 0.25, 0.5, 0.577, 1.0)
 TILT_FINE_DEG = np.round(np.linspace(0.0, 1.0, 21), 3)
 FOCAL_PRIORS = (("no focal prior", None), ("5 % focal prior", 0.05), ("1 % focal prior", 0.01),
@@ -308,7 +308,7 @@ def point_mean_parts(F_data: np.ndarray, cov: np.ndarray, sel: np.ndarray, setti
 
 
 def refused(sd_f_images: np.ndarray, sd_f: np.ndarray, setting: Setting) -> np.ndarray:
-    """Frames the solver would refuse as "focal_unobservable" (receiver/pose_default.py: without
+    """Frames the solver would refuse as "focal_unobservable" (receiver/pose/default.py: without
     a focal prior, f's sd from the images alone above 10 % or marginalised above 40 %); the
     static experiment leaves them out of its means, so the bound does too."""
     if setting.focal_prior_rel is not None:
@@ -411,7 +411,7 @@ def calibrate_frame(args) -> list[dict]:
     return the edge points' count, their RMS about their own ellipse, the design count of
     :func:`row_crossings`, the lag-1 correlation of neighbouring residuals, and their offset
     from the true outline (after removing the distortion the renderer applied)."""
-    from ..measure import measure_lamps
+    from ..image.measure import measure_lamps
     scene, job = args
     jpeg, _ = C.render_jpeg(scene, job)
     gray = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_GRAYSCALE)
@@ -839,7 +839,7 @@ def _report(summary, real, sweep, fine, survey, limit, measured, cal_rows, reali
               "third lamp": f"{THIRD_LAMP[1]} m, whole in view in {100 * summary['third_lamp_in_view']:.0f} % of the "
                             "static frames",
               "frames the solver refuses": "without a focal prior, sd of f from the images alone > 10 % or "
-                                           "marginalised > 40 % (receiver/pose_default.py); left out as the "
+                                           "marginalised > 40 % (receiver/pose/default.py); left out as the "
                                            f"experiment leaves them out ({rs['frames_refused']} static frames)",
               "Monte Carlo": f"{N_MC} fixed normal draws per E|e|; {luck['n']} installations for the spread"}
     cmd = f"vlp eval {NAME} --out reports/{NAME}/ --seed {seed}" + (" --quick" if quick else "")
@@ -847,15 +847,15 @@ def _report(summary, real, sweep, fine, survey, limit, measured, cal_rows, reali
              f"Reproduce: `{cmd}`  ({elapsed:.0f} s wall on {C.host_note()}).", "",
              "**Quick run (smoke test size): the numbers below are not the experiment.**" if quick else "", "",
              "A linearised Bayesian Cramér–Rao (van Trees) bound of the measurement model the solver fits "
-             "(receiver/pose_refine.py: Sampson distances of each lamp's edge points to its predicted image conic, "
+             "(receiver/pose/refine.py: Sampson distances of each lamp's edge points to its predicted image conic, "
              "lamp centre offsets and tilts as nuisance with Gaussian priors). No estimator that uses these edge "
              "points and these priors can have a smaller error covariance, averaged over installations drawn "
              "from the priors. Module docstring: receiver/eval/bound.py.", "",
              "## Parameters", "", C.md_table(["parameter", "value"], [[k, v] for k, v in params.items()]), "",
              "## Edge noise, measured", "",
              f"{len(cal_rows)} lamps in {len(set(r['index'] for r in cal_rows))} rendered static frames, measured as "
-             "the receiver measures them (receiver.measure.measure_lamps). σ is the solver's own estimate "
-             "(pose_default.edge_noise_variance: RMS Sampson distance of each lamp's points about its own ellipse, 5 "
+             "the receiver measures them (receiver.image.measure.measure_lamps). σ is the solver's own estimate "
+             "(pose.default.edge_noise_variance: RMS Sampson distance of each lamp's points about its own ellipse, 5 "
              "parameters removed, pooled).", "",
              C.md_table(["quantity", "value"], [
                  ["edge σ (px)", f"{noise['sigma_px']:.4f}"],

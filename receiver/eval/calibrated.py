@@ -4,7 +4,7 @@ The paper estimates f in every photo; with two lamps that f rests on the angle b
 normals, so the fixtures' fraction-of-a-degree tilts make it the largest error in the budget
 (reports/focal, reports/bound). A phone's f is a constant of the phone, though, and
 `vlp camera calibrate-focal` fits it once to a handful of photos together with the lamps' tilts
-(receiver.focal_calibration). This experiment does exactly that for one phone: calibration
+(receiver.pose.focal_calibration). This experiment does exactly that for one phone: calibration
 photos from random places, then the static grid (as reports/static, same realism) located with
 f unknown per photo ("ours") and with the calibrated f ("ours, f calibrated from photos").
 """
@@ -75,7 +75,7 @@ def write_results(out: Path, name: str, seed: int, quick: bool, records: list[di
 
 
 def run(out: Path, *, quick: bool = False, workers: int = 2, seed: int = 0) -> dict:
-    from ..focal_calibration import calibrate_focal
+    from ..pose.focal_calibration import calibrate_focal
     from ..pose import CameraModel
     out = C.output_dir(out)
     scene = C.paper_scene(seed, (C.OURS, C.OURS_CALIBRATED))
@@ -123,7 +123,7 @@ def run(out: Path, *, quick: bool = False, workers: int = 2, seed: int = 0) -> d
     rows.append(["target", "≤ 2", "≤ 6", "", "", "≤ 1.5", ""])
     params = {"phone": f"one focal length, {focal_px:.1f} px, unknown to the receiver",
               "calibration": f"{n_cal} photos from random places in the 3 m × 3 m area, camera tilted 10-45°, "
-                             "`vlp camera calibrate-focal` (receiver.focal_calibration)",
+                             "`vlp camera calibrate-focal` (receiver.pose.focal_calibration)",
               "test frames": f"the static grid (reports/static) with {1 if quick else IMAGES_PER_ORIENTATION} of "
                              "its frames per orientation, all with the phone's f"}
     text = C.report_header("One phone: focal length calibrated from photos, then located", NAME, seed, quick,

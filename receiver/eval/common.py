@@ -26,8 +26,8 @@ import cv2
 import numpy as np
 
 from .. import simulate
-from ..attitude import rotation_from_euler, tilt_from_rotation, wrap_angle
-from ..camera import CameraProfile, default_profile
+from ..geometry.attitude import rotation_from_euler, tilt_from_rotation, wrap_angle
+from ..camera.profile import CameraProfile, default_profile
 from ..lampdb import Lamp, UnknownLampError
 
 PAPER_LAMPS = [(17, (0.0, 0.0, 2.5)), (42, (0.6, 0.0, 2.5))]     # Table I, metres
@@ -232,7 +232,7 @@ def i_dot_k(conics, radii, focal_px: float, profile: CameraProfile) -> float:
     """The paper's coplanarity check |i . k| (Eq. 18-19) of two lamps' conics at ``focal_px``:
     0 when the focal length makes the two reconstructed lamp planes agree."""
     from ..pose import CameraModel
-    from ..pose_paper import paper_candidates
+    from ..pose.paper import paper_candidates
     cam = CameraModel.from_profile(profile)
     c1 = paper_candidates(conics[0], focal_px, radii[0], cam)
     c2 = paper_candidates(conics[1], focal_px, radii[1], cam)
@@ -574,12 +574,12 @@ def report_header(title: str, experiment: str, seed: int, quick: bool, params: d
              f"Reproduce: `{cmd}`  ({n_frames} frames, {elapsed_s:.0f} s wall on {host_note()}).",
              "" if not quick else "**Quick run (smoke test size): the numbers below are not the experiment.**", "",
              ("Both solvers run on the very same JPEG frames: **paper** = the published method "
-              "(receiver/pose_paper.py: two lamps nearest the image centre, f by simulated annealing of "
-              "(N1·N2-1)², accepted when |i·k| < 0.2), **ours** = receiver/pose_default.py on every whole lamp. "
+              "(receiver/pose/paper.py: two lamps nearest the image centre, f by simulated annealing of "
+              "(N1·N2-1)², accepted when |i·k| < 0.2), **ours** = receiver/pose/default.py on every whole lamp. "
               "Neither is told the focal length; neither knows the lens distortion, the lamp tilts or the survey error."
               if PAPER in scene.variants else
               "Solvers, all on the very same JPEG frames: " + "; ".join(f"**{LABELS[v]}**" for v in scene.variants)
-              + " (receiver/pose_default.py on every whole lamp). None knows the lens distortion, the lamp "
+              + " (receiver/pose/default.py on every whole lamp). None knows the lens distortion, the lamp "
               "tilts or the survey error."),
              "", "## Parameters", "",
              md_table(["parameter", "value"], [[k, v] for k, v in params.items()] + [["seed", seed]]), "",

@@ -26,9 +26,9 @@ import cv2
 import numpy as np
 
 from .. import simulate
-from ..attitude import rotation_from_euler
-from ..decoder import decode_rows
-from ..measure import measure_lamps
+from ..geometry.attitude import rotation_from_euler
+from ..signal.decoder import decode_rows
+from ..image.measure import measure_lamps
 from . import common as C
 from .static import CEILING_Z, CENTRE_XY
 

@@ -106,7 +106,7 @@ def _error_figure(path: Path, records) -> None:
 
 
 def run(out: Path, *, quick: bool = False, workers: int = 2, seed: int = 0) -> dict:
-    from ..focal_calibration import calibrate_focal
+    from ..pose.focal_calibration import calibrate_focal
     from ..pose import CameraModel
     from .calibrated import calibration_jobs, observe
     out = C.output_dir(out)

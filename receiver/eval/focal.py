@@ -36,7 +36,7 @@ MAIN_LABEL = "all imperfections (default)"
 
 
 def make_jobs(realism: C.Realism, lamps, seed: int, quick: bool) -> list[C.FrameJob]:
-    from ..attitude import rotation_from_euler
+    from ..geometry.attitude import rotation_from_euler
     rng = np.random.default_rng([seed, 3])
     tilts, n_images = (np.array([0, 30]), 1) if quick else (TILTS_DEG, 8)
     profile = realism.true_profile()

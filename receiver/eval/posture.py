@@ -28,7 +28,7 @@ def _place(rng, pitch, roll, az, realism, lamps, offset_m):
     lamps' midpoint, with both lamps whole in view; None if no such place is found."""
     axis = C.axis_from_angles(pitch, roll)
     profile = realism.true_profile()
-    from ..attitude import rotation_from_euler
+    from ..geometry.attitude import rotation_from_euler
     R = rotation_from_euler(pitch, roll, az)
     for k in range(100):
         off = rng.uniform(-1, 1, 2) * offset_m * (1 - k / 100)

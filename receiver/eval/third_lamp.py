@@ -67,7 +67,7 @@ def frame_summary(records: list[dict], name: str) -> dict:
 
 
 def run(out: Path, *, quick: bool = False, workers: int = 2, seed: int = 0) -> dict:
-    from ..focal_calibration import calibrate_focal
+    from ..pose.focal_calibration import calibrate_focal
     from ..pose import CameraModel
     out = C.output_dir(out)
     scene = C.paper_scene(seed, (C.PAPER, C.OURS, C.OURS_CALIBRATED), nominal=LAMPS)

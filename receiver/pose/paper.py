@@ -31,10 +31,10 @@ import time
 
 import numpy as np
 
-from receiver.attitude import euler_from_rotation
-from receiver.pose import (FOCAL_KNOWN, FOCAL_SEARCH, STATUS_NO_SOLUTION, STATUS_OK, STATUS_TOO_FEW_LAMPS,
-                           CameraModel, LampObservation, LampResidual, PoseResult, failed_result, usable_lamps)
-from receiver.pose_projection import lamp_conic_px, sample_conic_points, sampson_distance_px
+from receiver.geometry.attitude import euler_from_rotation
+from receiver.pose.types import (FOCAL_KNOWN, FOCAL_SEARCH, STATUS_NO_SOLUTION, STATUS_OK, STATUS_TOO_FEW_LAMPS,
+                                 CameraModel, LampObservation, LampResidual, PoseResult, failed_result, usable_lamps)
+from receiver.pose.projection import lamp_conic_px, sample_conic_points, sampson_distance_px
 
 _S = np.diag([-1.0, -1.0, 1.0])     # paper camera frame <-> OpenCV camera frame
 

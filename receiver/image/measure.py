@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .camera import CameraProfile
+from ..camera.profile import CameraProfile
 from .detect import Blob, detect_blobs, lamp_blobs
 from .ellipse import EllipseFit, FitError, RowProfile, fit_lamp, row_profile
 

@@ -69,8 +69,8 @@ def _usage(message: str) -> int:
 
 
 def run(args) -> int:
-    from .camera import ProfileError, load_profile
-    from .lampdb import LampDB, LampDBError
+    from ..camera.profile import ProfileError, load_profile
+    from ..lampdb import LampDB, LampDBError
 
     if args.focal_px is not None and not (math.isfinite(args.focal_px) and args.focal_px > 0):
         return _usage(f"--focal-px must be a positive number of pixels, got {args.focal_px}")
@@ -97,7 +97,7 @@ def run(args) -> int:
         print(f"vlp locate: bad --db file: {e}", file=sys.stderr)
         return EXIT_BAD_DB
 
-    from .locate import STATUS_INTERNAL, Fix, locate
+    from ..locate import STATUS_INTERNAL, Fix, locate
 
     code = EXIT_OK
     with db:
@@ -128,7 +128,7 @@ def run(args) -> int:
 
 def _annotate(fix, path: Path) -> tuple[dict, bool]:
     """Write the annotated PNG; (JSON record, True if writing failed)."""
-    from .annotate import AnnotateError, annotate
+    from ..image.annotate import AnnotateError, annotate
     if fix.gray is None:
         return {"path": None, "error": "no image to draw on"}, False
     try:

@@ -10,9 +10,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from receiver.attitude import rotation_from_euler
-from receiver.pose import CameraModel, LampObservation
-from receiver.pose_projection import lamp_conic_px, sample_conic_points
+from receiver.geometry.attitude import rotation_from_euler
+from receiver.pose.types import CameraModel, LampObservation
+from receiver.pose.projection import lamp_conic_px, sample_conic_points
 
 LAMP_RADIUS_M = 0.0875
 LAMP_CENTRES_M = (np.array([0.0, 0.0, 2.5]), np.array([0.6, 0.0, 2.5]))

@@ -21,7 +21,7 @@ import sys
 import traceback
 from pathlib import Path
 
-from .eval import EXPERIMENTS
+from ..eval import EXPERIMENTS
 
 EXIT_OK = 0
 EXIT_FAILED = 1
@@ -39,7 +39,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args) -> int:
-    from .eval.summary import write_readme
+    from ..eval.summary import write_readme
     if args.workers < 1:
         print(f"vlp eval: --workers must be at least 1, got {args.workers}", file=sys.stderr)
         return EXIT_BAD_INPUT

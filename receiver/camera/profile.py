@@ -55,7 +55,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .conic import intrinsic_matrix
+from ..geometry.conic import intrinsic_matrix
 
 READOUT_AXES = ("rows", "columns")
 _REQUIRED = ("width", "height", "cx", "cy", "row_time_us", "exposure_us")

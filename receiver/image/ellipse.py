@@ -30,7 +30,7 @@ import cv2
 import numpy as np
 from scipy.ndimage import maximum_filter1d
 
-from .conic import conic_to_ellipse, ellipse_to_conic
+from ..geometry.conic import conic_to_ellipse, ellipse_to_conic
 
 _SWAP = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
 

@@ -4,9 +4,9 @@ In one photo f is fixed only through the angle between the lamps' normals, so a 
 a fraction of a degree biases f by percents, and the height with it (reports/focal). A lamp's
 tilt is the same in every photo while the camera's view of it changes, so over photos taken from
 several places the tilts and f separate. :func:`calibrate_focal` is a MAP least squares over the
-lamp ellipses of all photos (receiver.pose_refine.EllipseSummaryModel per photo) of one log f, a
+lamp ellipses of all photos (receiver.pose.refine.EllipseSummaryModel per photo) of one log f, a
 pose per photo, and per lamp (by ID) its centre offset and tilt under the installation prior;
-log f by its profile (receiver.pose_refine.FocalProfile), everything else jointly at each f.
+log f by its profile (receiver.pose.refine.FocalProfile), everything else jointly at each f.
 
 Not observable even so: a rotation of the whole installation about the line through two lamps
 (it tilts both normals alike and every camera with them). The prior holds it at its sigma; f
@@ -18,10 +18,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from receiver.pose import (FOCAL_ESTIMATED, CameraModel, InstallationPrior, LampObservation, solve_pose,
-                           usable_lamps)
-from receiver.pose_default import ClosedForm, closed_form_start, edge_noise_variance, lamp_data_points, select_pair
-from receiver.pose_refine import N_LAMP, EllipseSummaryModel, FocalProfile, covariance
+from receiver.pose.solve import solve_pose
+from receiver.pose.types import (FOCAL_ESTIMATED, CameraModel, InstallationPrior, LampObservation,
+                                 usable_lamps)
+from receiver.pose.default import ClosedForm, closed_form_start, edge_noise_variance, lamp_data_points, select_pair
+from receiver.pose.refine import N_LAMP, EllipseSummaryModel, FocalProfile, covariance
 
 MIN_FRAMES = 3
 
@@ -38,7 +39,7 @@ class FocalCalibration:
     frames_used: int
     misfit: float                         # chi-square per degree of freedom of the joint fit (1: as modelled)
     single_frame_focal_px: list           # each photo's own estimate (nan where it had none)
-    lamp_tilt_rad: dict = field(default_factory=dict)      # lamp ID -> (t_x, t_y), see pose_refine
+    lamp_tilt_rad: dict = field(default_factory=dict)      # lamp ID -> (t_x, t_y), see pose.refine
     lamp_offset_m: dict = field(default_factory=dict)      # lamp ID -> (3,) world frame
 
 
@@ -46,7 +47,7 @@ class MultiFrameModel:
     """Whitened residuals of several photos for one parameter vector.
 
     x = (log f, then per photo k its position_m (3, world) and rotation vector (3, world side of
-    that photo's R0), then per lamp j its installation offsets (N_LAMP, as in pose_refine)).
+    that photo's R0), then per lamp j its installation offsets (N_LAMP, as in pose.refine)).
     ``frames``: one EllipseSummaryModel (with nuisance) per photo; ``slots[k]``: the lamp index j
     of each of photo k's lamps; ``sigmas[k]``: photo k's edge noise (px).
     """

@@ -55,9 +55,9 @@ from pathlib import Path
 
 import numpy as np
 
-from . import protocol
-from .camera import READOUT_AXES, CameraProfile, ProfileError, profile_from_dict
-from .exif import JpegError, focal_estimates, read_jpeg_info
+from ..signal import protocol
+from ..camera.profile import READOUT_AXES, CameraProfile, ProfileError, profile_from_dict
+from ..camera.exif import JpegError, focal_estimates, read_jpeg_info
 
 EXIT_OK = 0
 EXIT_WRITE = 1
@@ -135,7 +135,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="lamp clock tolerance (fraction, uniform) added to the uncertainty "
                         "(default: 0.005, a ceramic resonator; 0 for crystals)")
 
-    from .cmd_calibrate_focal import add_parser as add_calibrate_focal
+    from .calibrate_focal import add_parser as add_calibrate_focal
     add_calibrate_focal(sub)
 
 
@@ -143,7 +143,7 @@ def run(args) -> int:
     if args.camera_command == "init":
         return run_init(args)
     if args.camera_command == "calibrate-focal":
-        from .cmd_calibrate_focal import run as run_calibrate_focal
+        from .calibrate_focal import run as run_calibrate_focal
         return run_calibrate_focal(args)
     return run_calibrate_rows(args)
 
@@ -569,7 +569,7 @@ def lamp_row_time(rows, exposure_s: float | None, search_s: tuple[float, float],
     strong correlation: a whole frame cannot match itself at another cyclic shift, but a
     few chips can match a shifted piece of Manchester code.
     """
-    from .decoder import decode_rows
+    from ..signal.decoder import decode_rows
 
     lo, hi = search_s
     y, w = rows.profile, rows.weights
@@ -620,8 +620,8 @@ def image_row_times(path: str | Path, profile: CameraProfile, exposure_s: float 
                     search_s: tuple[float, float], gamma: float | None = None) -> ImageRowTimes:
     """Row-time estimates of every lamp in one photo, in its stored raster (errors become
     ``error``).  ``gamma``: the JPEG's display gamma (default: the profile's)."""
-    from .detect import ImageLoadError, load_image
-    from .measure import measure_lamps
+    from ..image.detect import ImageLoadError, load_image
+    from ..image.measure import measure_lamps
 
     try:
         gray = load_image(path)

@@ -14,8 +14,8 @@ import json
 import math
 import sys
 
-from . import simulate
-from .camera import ProfileError, default_profile, load_profile
+from .. import simulate
+from ..camera.profile import ProfileError, default_profile, load_profile
 
 EXIT_OK = 0
 EXIT_WRITE = 1
@@ -65,7 +65,7 @@ def _lamps(args):
         with open(args.lamps) as fh:
             return json.load(fh)
     if args.db:
-        from .lampdb import LampDB
+        from ..lampdb import LampDB
         with LampDB(args.db, create=False) as db:
             return db.all()
     return DEFAULT_LAMPS
@@ -73,7 +73,7 @@ def _lamps(args):
 
 def _recordings(specs: list[str]) -> dict:
     """``["17=a.vcd", ...]`` -> {17: VcdTrace}."""
-    from .vcd import read_vcd
+    from ..signal.vcd import read_vcd
     out = {}
     for spec in specs:
         lamp_id, sep, path = spec.partition("=")

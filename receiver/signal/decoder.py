@@ -376,7 +376,7 @@ def _frame_period_chip_rows(y, rows, c_min, c_max, min_overlap_chips=4.0):
     (over their overlap, so that the slow envelope matters little).  The best lag in the
     range must score MIN_PERIOD_CORR, and no lag below the range (past the first zero
     crossing) PERIOD_PEAK_FRACTION of it: a frame matches itself shifted by 10 or 15 chips
-    by at most ~0.6 (receiver/cmd_camera.py).  The peak is interpolated to a fraction of a
+    by at most ~0.6 (receiver/cli/camera.py).  The peak is interpolated to a fraction of a
     row.  On the design envelope it is within 0.1 % of the true chip length when the lamp
     image holds 1.2 frames or more.
     """

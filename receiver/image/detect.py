@@ -4,7 +4,7 @@ Detection runs on a reduced copy of the frame (1/``scale`` per side, area averag
 of the pixels by default): threshold above the background, a morphological
 close along the readout axis that bridges the dark rolling-shutter stripes, then
 connected components.  Each component becomes a :class:`Blob` with a full-resolution
-box for the sub-pixel work in ``receiver.ellipse``.  Components that cannot be lamps
+box for the sub-pixel work in ``receiver.image.ellipse``.  Components that cannot be lamps
 are kept but flagged, so callers can report why something bright was ignored.
 
 Pixel (u, v): (0, 0) is the centre of the top-left full-resolution pixel.  A reduced
@@ -19,7 +19,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .conic import conic_to_ellipse
+from ..geometry.conic import conic_to_ellipse
 from .ellipse import FitError, fit_ellipse_direct, sampson_distance
 
 

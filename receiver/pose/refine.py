@@ -121,7 +121,7 @@ class PoseModel:
         n = np.einsum("pij,pmj->pmi", r_cw, normals_w)
         d = np.einsum("pmi,pmi->pm", c, n)
         cc = np.einsum("pmi,pmi->pm", c, c) - self.radii[None] ** 2
-        # Cone of each circle (receiver.conic.circle_cone), (P, m, 3, 3).
+        # Cone of each circle (receiver.geometry.conic.circle_cone), (P, m, 3, 3).
         nc = np.einsum("pmi,pmj->pmij", n, c)
         q = (d[..., None, None] ** 2 * np.eye(3) - d[..., None, None] * (nc + nc.transpose(0, 1, 3, 2))
              + cc[..., None, None] * np.einsum("pmi,pmj->pmij", n, n))

@@ -4,7 +4,7 @@
 
 Each photo is located as by ``vlp locate`` (its lamps detected, fitted, decoded and looked up);
 then one focal length is fitted to all of them together with every photo's pose and every
-lamp's tilt and survey offset (receiver.focal_calibration). A single photo's f is only as good
+lamp's tilt and survey offset (receiver.pose.focal_calibration). A single photo's f is only as good
 as the lamps are level (a 1 deg tilt costs percents); over photos from several places the tilts
 separate from f. Take them from different spots and angles (tilted 10 deg or more: a level
 camera sees no f at all). ``--write`` stores the result as the profile's ``focal_px``.
@@ -42,12 +42,12 @@ def _err(msg: str) -> None:
 def run(args) -> int:
     from dataclasses import replace
 
-    from .camera import ProfileError, load_profile
-    from .focal_calibration import CalibrationError, calibrate_focal
-    from .lampdb import LampDB, LampDBError
-    from .locate import (STATUS_EMPTY, STATUS_IMAGE_NOT_FOUND, STATUS_SIZE_MISMATCH, STATUS_TRUNCATED,
-                         STATUS_UNREADABLE, locate)
-    from .pose import CameraModel
+    from ..camera.profile import ProfileError, load_profile
+    from ..pose.focal_calibration import CalibrationError, calibrate_focal
+    from ..lampdb import LampDB, LampDBError
+    from ..locate import (STATUS_EMPTY, STATUS_IMAGE_NOT_FOUND, STATUS_SIZE_MISMATCH, STATUS_TRUNCATED,
+                          STATUS_UNREADABLE, locate)
+    from ..pose import CameraModel
 
     if args.gamma is not None and not (math.isfinite(args.gamma) and args.gamma > 0):
         _err(f"--gamma must be positive, got {args.gamma}")

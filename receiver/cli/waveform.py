@@ -3,8 +3,8 @@ from __future__ import annotations
 
 import argparse
 
-from . import protocol
-from .vcd import write_vcd
+from ..signal import protocol
+from ..signal.vcd import write_vcd
 
 
 def _lamp_id(text: str) -> int | None:

@@ -1,7 +1,7 @@
 """vlp: camera-based visible light positioning.
 
-Each subcommand lives in its own module with ``add_arguments(parser)`` and
-``run(args) -> exit code``.
+The `vlp` command: each subcommand lives in its own module here with ``add_arguments(parser)``
+and ``run(args) -> exit code``. May import every other receiver module; none imports it.
 """
 from __future__ import annotations
 
@@ -11,13 +11,13 @@ import os
 import sys
 
 SUBCOMMANDS = {
-    "waveform": ("receiver.cmd_waveform", "write a lamp's reference LED waveform as VCD"),
-    "decode-waveform": ("receiver.cmd_decode_waveform", "decode a VCD through the rolling-shutter model"),
-    "db": ("receiver.cmd_db", "import, export and list the lamp database"),
-    "simulate": ("receiver.cmd_simulate", "render a synthetic phone photo of blinking lamps with ground truth"),
-    "camera": ("receiver.cmd_camera", "make a camera profile: init from EXIF/OpenCV, calibrate-rows, calibrate-focal"),
-    "locate": ("receiver.cmd_locate", "camera position, attitude and focal length from photos of the lamps"),
-    "eval": ("receiver.cmd_eval", "re-run the paper's experiments on simulated frames, both solvers"),
+    "waveform": ("receiver.cli.waveform", "write a lamp's reference LED waveform as VCD"),
+    "decode-waveform": ("receiver.cli.decode_waveform", "decode a VCD through the rolling-shutter model"),
+    "db": ("receiver.cli.db", "import, export and list the lamp database"),
+    "simulate": ("receiver.cli.simulate", "render a synthetic phone photo of blinking lamps with ground truth"),
+    "camera": ("receiver.cli.camera", "make a camera profile: init from EXIF/OpenCV, calibrate-rows, calibrate-focal"),
+    "locate": ("receiver.cli.locate", "camera position, attitude and focal length from photos of the lamps"),
+    "eval": ("receiver.cli.eval", "re-run the paper's experiments on simulated frames, both solvers"),
 }
 
 

@@ -8,10 +8,10 @@ from collections import Counter
 
 import numpy as np
 
-from . import protocol
-from .decoder import decode_rows
-from .rolling_shutter import disc_columns, render_row_profile
-from .vcd import VcdError, read_vcd
+from ..signal import protocol
+from ..signal.decoder import decode_rows
+from ..signal.rolling_shutter import disc_columns, render_row_profile
+from ..signal.vcd import VcdError, read_vcd
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from receiver.conic import circle_conic, conic_to_ellipse, intrinsic_matrix
+from receiver.geometry.conic import circle_conic, conic_to_ellipse, intrinsic_matrix
 
 LAMP_NORMAL_WORLD = np.array([0.0, 0.0, -1.0])   # lamps face down (docs/conventions.md)
 

@@ -1,15 +1,15 @@
 """The MAP pose with every lamp's installation offsets marginalised in closed form.
 
 At a fixed focal length f each lamp's ellipse fixes the lamp in the camera frame: its centre
-c_k and emitting normal n_k (receiver.pose_candidates), up to the ellipse's noise. Placed by the
+c_k and emitting normal n_k (receiver.pose.candidates), up to the ellipse's noise. Placed by the
 pose (R = R_world_from_camera, t = position_m, world frame), the lamp is off the database by
 
     e_k = (R c_k + t - C_k,  tilt(R n_k)),   tilt(m) = (m_x, m_y) / -m_z,
 
-which are exactly the installation offsets (centre 3, tilt 2; receiver.pose_refine's dc_k and
+which are exactly the installation offsets (centre 3, tilt 2; receiver.pose.refine's dc_k and
 t_k) that would make the lamp fit. Their prior covariance is P_k = diag(survey^2 (3), tilt^2 (2));
-the ellipse's noise Sigma_k (in receiver.pose_refine.ellipse_coordinates) adds E_k Sigma_k E_k^T,
-E_k = d e_k / d g_k. Minimising pose_refine's joint MAP cost (edge data + installation priors)
+the ellipse's noise Sigma_k (in receiver.pose.refine.ellipse_coordinates) adds E_k Sigma_k E_k^T,
+E_k = d e_k / d g_k. Minimising pose.refine's joint MAP cost (edge data + installation priors)
 over the offsets leaves, to second order,
 
     sum_k e_k^T S_k^-1 e_k,   S_k = P_k + E_k Sigma_k E_k^T,
@@ -31,8 +31,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from receiver.pose_candidates import circle_candidates
-from receiver.pose_refine import CONVERGED_CHI2, conics_from_coordinates, converged_chi2, rotvec_matrices
+from receiver.pose.candidates import circle_candidates
+from receiver.pose.refine import CONVERGED_CHI2, conics_from_coordinates, converged_chi2, rotvec_matrices
 
 # Difference steps: ellipse coordinates relative to the ellipse's size (px, px^2); log f.
 _G_STEP = 1e-6
@@ -57,7 +57,7 @@ class Alignment:
     nis: np.ndarray               # (m,) each lamp's e_k^T S_k^-1 e_k
     jac: np.ndarray               # (5 m (+ 1), 7) whitened Jacobian in (t, w, log f) (+ the prior's row)
     slope_logf: float             # d cost / d log f with the pose re-fitted: 0 at an interior minimum
-    ellipses: np.ndarray          # (m, 5) MAP ellipse of each lamp (pose_refine.ellipse_coordinates)
+    ellipses: np.ndarray          # (m, 5) MAP ellipse of each lamp (pose.refine.ellipse_coordinates)
     state: "_State"
 
 

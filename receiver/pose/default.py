@@ -3,7 +3,7 @@
 Steps (frames: docs/conventions.md):
 
 1. Focal search (skipped if the focal length is known). For the two lamps farthest apart in the
-   image, each conic gives two candidate normals at any f (receiver.pose_candidates); coplanar lamps
+   image, each conic gives two candidate normals at any f (receiver.pose.candidates); coplanar lamps
    share one normal, so f minimises the angle between the best-matching candidate normals. A log
    grid over a decade (32 points, 7.7 % apart) brackets the minima; Newton's method on the
    squared chord between the two normals (the chord vector is smooth in log f, so a five-point
@@ -24,8 +24,8 @@ Steps (frames: docs/conventions.md):
    tilt 2; Gaussian priors from ``installation``, receiver.pose.InstallationPrior) given the edge
    points of all lamps (points sampled on the input conic when no edge points are given). Each
    lamp's points are summarised by their best-fit ellipse and its covariance
-   (pose_refine.summarise_edge_points), and the offsets are marginalised in closed form
-   (receiver.pose_marginal): each lamp's closed-form centre and normal at f, put in the world by
+   (pose.refine.summarise_edge_points), and the offsets are marginalised in closed form
+   (receiver.pose.marginal): each lamp's closed-form centre and normal at f, put in the world by
    the pose, minus the database, weighted by the installation's covariance plus the ellipse's
    noise carried through the closed form. The same minimum and covariance as the joint MAP over
    all 7 + 5 m parameters to second order, on 7. With f estimated, f is found on the profile
@@ -50,16 +50,16 @@ import time
 import numpy as np
 from scipy.special import chdtri, ndtri
 
-from receiver.attitude import euler_from_rotation
-from receiver.pose import (FOCAL_ESTIMATED, FOCAL_KNOWN, FOCAL_PRIOR, FOCAL_UNOBSERVABLE, STATUS_AMBIGUOUS,
-                           STATUS_FOCAL_UNOBSERVABLE, STATUS_LAMP_DISTANCE_MISMATCH, STATUS_NO_SOLUTION,
-                           STATUS_OK, STATUS_RESIDUAL_TOO_HIGH, STATUS_TOO_FEW_LAMPS, CameraModel,
-                           InstallationPrior, LampObservation, LampResidual, PoseResult, failed_result, usable_lamps)
-from receiver.pose_candidates import circle_candidates, normal_angle
-from receiver.pose_marginal import LampAlignment, weighted_alignment
-from receiver.pose_refine import (N_LAMP, PoseModel, conics_from_coordinates, covariance, last_sigma,
+from receiver.geometry.attitude import euler_from_rotation
+from receiver.pose.types import (FOCAL_ESTIMATED, FOCAL_KNOWN, FOCAL_PRIOR, FOCAL_UNOBSERVABLE, STATUS_AMBIGUOUS,
+                                 STATUS_FOCAL_UNOBSERVABLE, STATUS_LAMP_DISTANCE_MISMATCH, STATUS_NO_SOLUTION,
+                                 STATUS_OK, STATUS_RESIDUAL_TOO_HIGH, STATUS_TOO_FEW_LAMPS, CameraModel,
+                                 InstallationPrior, LampObservation, LampResidual, PoseResult, failed_result, usable_lamps)
+from receiver.pose.candidates import circle_candidates, normal_angle
+from receiver.pose.marginal import LampAlignment, weighted_alignment
+from receiver.pose.refine import (N_LAMP, PoseModel, conics_from_coordinates, covariance, last_sigma,
                                   rotvec_from_matrix, summarise_edge_points)
-from receiver.pose_projection import ellipse_perimeter_px, sample_conic_points, sampson_distance_px
+from receiver.pose.projection import ellipse_perimeter_px, sample_conic_points, sampson_distance_px
 
 # Relative sigma of f, marginalised over the installation, above which f is not an estimate
 # at all (the images' own limit is ``focal_unobservable_rel``): with lamps tilted by a fraction
@@ -279,7 +279,7 @@ def lamp_data_points(lamp: LampObservation, max_points: int, n_conic_points: int
 def _euler_jacobian(R0: np.ndarray) -> np.ndarray:
     """d(pitch, roll, azimuth) / d(rotation vector applied on the world side of R0), 3x3.
 
-    Turning R0 by a small w on the world side turns r = R0^T (receiver.attitude's
+    Turning R0 by a small w on the world side turns r = R0^T (receiver.geometry.attitude's
     R_camera_from_world) into r (I - [w]x), so d r[row] / d w_i = -r[row] [e_i]x = e_i x r[row]
     (row vectors); the angles' derivatives follow from their formulas (pitch = atan2(r21, r22),
     roll = -asin(r20), azimuth = atan2(r10, r00)). Scalar arithmetic: cheaper than numpy's
@@ -544,7 +544,7 @@ def _lamp_residuals(lamps, camera, result, max_points, n_conic_points) -> list[L
 def _refine(result: PoseResult, closed: ClosedForm, pairing: int, max_points, n_conic_points,
             assumed_sigma, unobservable_rel, installation: InstallationPrior, pinned: bool = False,
             logf_bounds: tuple[float, float] | None = None) -> None:
-    """Joint MAP fit (installation marginalised: receiver.pose_marginal), covariance, focal-source
+    """Joint MAP fit (installation marginalised: receiver.pose.marginal), covariance, focal-source
     policy and per-lamp innovations; updates ``result`` in place. ``pairing``: the focal
     search's pairing at result.focal_px; ``logf_bounds``: its range (log f)."""
     lamps, camera = closed.lamps, closed.cam
