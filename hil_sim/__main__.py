@@ -1,4 +1,4 @@
-"""Record simulated lamps: boot blank, provision over serial, power-cycle, record the LED.
+"""Simulated lamps: record their LED after provisioning (record), or serve them as TCP serial ports (serve).
 
     python -m hil_sim record --id 17 --seconds 2 --vcd out/lamp17.vcd
     python -m hil_sim record --id 17 --id 42 --seconds 1 --vcd 'out/lamp{id}.vcd' \\
@@ -20,7 +20,7 @@ import threading
 import time
 from pathlib import Path
 
-from hil_sim import edges
+from hil_sim import edges, serve
 from hil_sim.lamp import BuildError, LampError, SimLamp, firmware_path, harness_path
 
 MAX_SECONDS = 600.0
@@ -65,6 +65,7 @@ def build_parser() -> argparse.ArgumentParser:
                      help="lamp position in metres, one per --id, in the same order")
     rec.add_argument("--workdir", metavar="DIR",
                      help="keep each lamp's EEPROM and logs in DIR/lamp<ID> (default: a temp dir)")
+    serve.add_parser(sub)
     return parser
 
 
@@ -187,6 +188,8 @@ def main(argv=None) -> int:
         args = parser.parse_args(argv)
     except SystemExit as exc:
         return int(exc.code or 0)
+    if args.command == "serve":
+        return serve.run(args)
     return cmd_record(args)
 
 

@@ -14,8 +14,8 @@
 
 Each ``SimLamp`` is one ``lamp_sim`` process (hil_sim/src, see hil_sim/README.md) with its
 own port and files, so several can run at once.  Files default to names inside ``workdir``:
-``eeprom.bin`` (1024 bytes, created erased = 0xFF when missing, saved at every stop and
-power cut), ``led.edges`` (exact edge log: ``<cycle> <level> <simavr_cycle>`` lines),
+``eeprom.bin`` (1024 bytes, created erased = 0xFF when missing, written through at every byte the
+firmware programs), ``led.edges`` (exact edge log: ``<cycle> <level> <simavr_cycle>`` lines),
 ``uart.log`` (every byte the MCU sent); ``vcd`` is written only when given.
 
 Timing: with nobody connected the simulation runs free, up to ~4.7x faster than real time

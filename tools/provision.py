@@ -3,6 +3,8 @@
     python tools/provision.py --port /dev/ttyUSB0 info
     python tools/provision.py --port socket://127.0.0.1:5000 get-id
     python tools/provision.py --port /dev/ttyUSB0 set-id 17 --at 1.20,3.40,2.75 --label "hall 3"
+    python tools/provision.py --port /dev/ttyUSB0 set-id --next-free --at 1.20,4.60,2.75
+    python tools/provision.py --port /dev/ttyUSB0 batch plan.csv --db lamps.db   (tools/batch.py)
 
 The serial protocol is docs/protocol.md §2 (framing in tools/framing.py).  ``--port`` is a
 device path or any pyserial URL (``socket://host:port``, ``rfc2217://``, ``loop://``).
@@ -68,6 +70,11 @@ EXIT_VERIFY = 6
 EXIT_DB_CONFLICT = 7
 EXIT_DB_ERROR = 8
 EXIT_INTERRUPTED = 130
+
+BATCH_DOC = """provision lamps from a plan CSV (id,x,y,z,radius[,label]), one board after another: wait for
+a board on the port, write the next planned ID, verify, record it, print its label, wait for the
+next board.  The database is the state: run the same command again to resume.  A board that
+already has an ID is skipped unless --force."""
 
 EPILOG = """\
 exit codes:
@@ -228,14 +235,14 @@ class LampLink:
 class Session:
     """An open port to a lamp that has been heard from (banner or INFO)."""
 
-    def __init__(self, args, log):
+    def __init__(self, args, log, port: str | None = None):
         self.log = log
-        self.port = args.port
+        self.port = port = port or args.port
         try:
-            self.ser = serial.serial_for_url(args.port, baudrate=args.baud, timeout=POLL_S,
+            self.ser = serial.serial_for_url(port, baudrate=args.baud, timeout=POLL_S,
                                              write_timeout=max(1.0, args.timeout))
         except (serial.SerialException, ValueError, OSError) as e:
-            raise ProvisionError(EXIT_NO_DEVICE, f"cannot open {args.port}: {e}. {_port_hint(args.port)}") from None
+            raise ProvisionError(EXIT_NO_DEVICE, f"cannot open {port}: {e}. {_port_hint(port)}") from None
         self.link = LampLink(self.ser, timeout_s=args.timeout, retries=args.retries, log=log)
         try:
             self.info = self._hello(args.banner_timeout)
@@ -250,11 +257,7 @@ class Session:
                 self.log(f"no READY banner within {banner_timeout_s:g} s "
                          f"(board without auto-reset?); asking with INFO")
             info = self.get_info()
-        if info.protocol != PROTOCOL_VERSION:
-            raise ProvisionError(EXIT_DEVICE_ERROR,
-                                 f"the lamp speaks protocol {info.protocol}, this tool speaks "
-                                 f"{PROTOCOL_VERSION}; use a matching tools/provision.py")
-        return info
+        return check_protocol(info)
 
     def get_info(self) -> LampInfo:
         _, keyed = self.link.request("INFO", "INFO")
@@ -277,6 +280,14 @@ class Session:
 
     def __exit__(self, *exc):
         self.close()
+
+
+def check_protocol(info: LampInfo) -> LampInfo:
+    if info.protocol != PROTOCOL_VERSION:
+        raise ProvisionError(EXIT_DEVICE_ERROR,
+                             f"the lamp speaks protocol {info.protocol}, this tool speaks "
+                             f"{PROTOCOL_VERSION}; use a matching tools/provision.py")
+    return info
 
 
 def _parse_id(fields: list[str], what: str) -> int | None:
@@ -329,15 +340,17 @@ def cmd_set_id(args, log) -> int:
     db_path = Path(args.db)
     if args.at is None:
         return _set_id_unrecorded(args, log, db_path)
-    lamp = lampdb.Lamp(args.id, args.at, args.radius, args.label)
     programmed = False
     with _open_db(db_path, create=True) as db:
         try:
             # The write lock is held while the lamp is programmed, so the conflict check
-            # still holds at COMMIT; any failure before COMMIT rolls back.
+            # (and the free ID) still holds at COMMIT; any failure before COMMIT rolls back.
             with db.transaction():
+                lamp = lampdb.Lamp(_next_free_id(db, db_path) if args.next_free else args.id,
+                                   args.at, args.radius, args.label)
                 _refuse_conflicts(db.check_conflicts(lamp), args, db_path)
-                info = _program(args, log)
+                with Session(args, log) as s:
+                    info = _program(s, lamp.id, log)
                 programmed = True
                 row = lampdb.Lamp(lamp.id, lamp.position_m, lamp.radius_m, lamp.label,
                                   provisioned_at=lampdb.utc_now_iso(),
@@ -346,7 +359,7 @@ def cmd_set_id(args, log) -> int:
         except (sqlite3.Error, lampdb.LampDBError) as e:
             if programmed:
                 raise ProvisionError(
-                    EXIT_DB_ERROR, f"the lamp now has ID {args.id}, but recording it in {db_path} "
+                    EXIT_DB_ERROR, f"the lamp now has ID {lamp.id}, but recording it in {db_path} "
                                    f"failed: {e}. Fix the database and run set-id again with --force") from None
             raise ProvisionError(EXIT_DB_ERROR, f"database {db_path}: {e}; the lamp was not changed") from None
     for old in replaced:
@@ -364,9 +377,20 @@ def _set_id_unrecorded(args, log, db_path: Path) -> int:
         with _open_db(db_path, create=False) as db:
             if args.id in db:
                 _refuse_conflicts([lampdb.Conflict(db.get(args.id), "id")], args, db_path)
-    _program(args, log)
+    with Session(args, log) as s:
+        _program(s, args.id, log)
     log(f"note: not recorded in {db_path} (give --at X,Y,Z to record the lamp)")
     return EXIT_OK
+
+
+def _next_free_id(db: lampdb.LampDB, db_path: Path) -> int:
+    """The lowest lamp ID the database does not have (call inside its write transaction)."""
+    taken = {lamp.id for lamp in db.all()}
+    for lamp_id in range(lampdb.ID_MIN, lampdb.ID_MAX + 1):
+        if lamp_id not in taken:
+            return lamp_id
+    raise ProvisionError(EXIT_DB_CONFLICT, f"{db_path} already has every ID "
+                                           f"{lampdb.ID_MIN}..{lampdb.ID_MAX}")
 
 
 def _open_db(db_path: Path, *, create: bool) -> lampdb.LampDB:
@@ -383,18 +407,17 @@ def _refuse_conflicts(conflicts, args, db_path) -> None:
                              f"The lamp was not changed. Use --force to replace the old entry")
 
 
-def _program(args, log) -> LampInfo:
-    """Connect, SETID, read back with GETID; returns what the lamp said at connect."""
-    with Session(args, log) as s:
-        log(f"lamp on {args.port}: firmware {s.info.firmware}, ID {_id_text(s.info.lamp_id)}")
-        s.set_id(args.id)
-        got = s.get_id()
-        if got != args.id:
-            raise ProvisionError(EXIT_VERIFY,
-                                 f"verify failed: after SETID,{args.id} the lamp reports ID "
-                                 f"{_id_text(got)}; nothing recorded")
-        print(f"lamp ID set to {args.id} and verified (was {_id_text(s.info.lamp_id)})")
-        return s.info
+def _program(s: Session, lamp_id: int, log) -> LampInfo:
+    """SETID on a connected lamp, read back with GETID; returns what the lamp said at connect."""
+    log(f"lamp on {s.port}: firmware {s.info.firmware}, ID {_id_text(s.info.lamp_id)}")
+    s.set_id(lamp_id)
+    got = s.get_id()
+    if got != lamp_id:
+        raise ProvisionError(EXIT_VERIFY,
+                             f"verify failed: after SETID,{lamp_id} the lamp reports ID "
+                             f"{_id_text(got)}; nothing recorded")
+    print(f"lamp ID set to {lamp_id} and verified (was {_id_text(s.info.lamp_id)})")
+    return s.info
 
 
 # -- argument parsing ---------------------------------------------------------------------
@@ -456,8 +479,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="provision.py", description=__doc__.splitlines()[0], epilog=EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--port", "-p", required=True,
-                        help="serial device (/dev/ttyUSB0, COM3) or pyserial URL (socket://HOST:PORT)")
+    parser.add_argument("--port", "-p", required=True, action="append",
+                        help="serial device (/dev/ttyUSB0, COM3) or pyserial URL (socket://HOST:PORT); "
+                             "batch takes several")
     parser.add_argument("--baud", "-b", type=_positive_int, default=115200,
                         help="baud rate (default %(default)s, what the firmware uses)")
     parser.add_argument("--timeout", type=_positive, default=1.0, metavar="S",
@@ -472,7 +496,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_parser("get-id", help="print the lamp's ID (or none)")
     p = sub.add_parser("set-id", help="write the lamp's ID, verify it, record it in the database",
                        epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("id", type=_lamp_id, metavar="ID", help="lamp ID, 0..255")
+    p.add_argument("id", type=_lamp_id, metavar="ID", nargs="?", help="lamp ID, 0..255")
+    p.add_argument("--next-free", action="store_true",
+                   help="instead of ID: the lowest ID the database does not have (needs --at)")
     p.add_argument("--at", type=_position, metavar="X,Y,Z",
                    help="lamp centre in metres, world frame (right-handed, z up); "
                         "without it nothing is recorded")
@@ -482,6 +508,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--db", default="lamps.db", metavar="PATH", help="lamp database (default %(default)s)")
     p.add_argument("--force", action="store_true",
                    help="replace a database entry with the same ID or within 1 cm")
+    b = sub.add_parser("batch", help="provision lamps from a plan CSV, one board after another",
+                       description=BATCH_DOC, epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    b.add_argument("plan", metavar="PLAN.csv", help="planned lamps: id,x,y,z,radius[,label] (metres)")
+    b.add_argument("--db", default="lamps.db", metavar="PATH", help="lamp database (default %(default)s)")
+    b.add_argument("--force", action="store_true",
+                   help="go ahead despite conflicts with the database, and overwrite boards that have an ID")
+    b.add_argument("--wait", type=_non_negative, default=0.0, metavar="S",
+                   help="give up (exit 3) when no board appears within S seconds (default 0: wait for ever)")
     return parser
 
 
@@ -499,7 +533,25 @@ def _join_negative_at(argv: list[str]) -> list[str]:
     return out
 
 
-COMMANDS = {"info": cmd_info, "get-id": cmd_get_id, "set-id": cmd_set_id}
+def cmd_batch(args, log) -> int:
+    from tools.batch import cmd_batch as run_batch
+    return run_batch(args, log)
+
+
+COMMANDS = {"info": cmd_info, "get-id": cmd_get_id, "set-id": cmd_set_id, "batch": cmd_batch}
+
+
+def _check_args(parser, args) -> None:
+    """What argparse cannot say: one --port except for batch; set-id's ID or --next-free."""
+    args.ports = args.port
+    if len(args.port) > 1 and args.command != "batch":
+        parser.error(f"{args.command} takes one --port, got {len(args.port)}")
+    args.port = args.port[0]
+    if args.command == "set-id":
+        if (args.id is None) == (not args.next_free):
+            parser.error("set-id: give an ID or --next-free (not both)")
+        if args.next_free and args.at is None:
+            parser.error("set-id --next-free needs --at X,Y,Z (the ID is taken in the database)")
 
 
 def main(argv=None) -> int:
@@ -507,6 +559,7 @@ def main(argv=None) -> int:
     parser = build_parser()
     try:
         args = parser.parse_args(_join_negative_at(sys.argv[1:] if argv is None else list(argv)))
+        _check_args(parser, args)
     except SystemExit as e:                 # --help (0) or a usage error (2)
         return int(e.code or 0)
 
@@ -525,10 +578,16 @@ def main(argv=None) -> int:
               file=sys.stderr)
         return EXIT_NO_RESPONSE
     except KeyboardInterrupt:
-        print("provision.py: interrupted (nothing recorded; if a SETID was on its way, "
-              "run get-id to see the lamp's ID)", file=sys.stderr)
+        if args.command == "batch":
+            print("provision.py: interrupted; the lamps recorded so far are in the database: "
+                  "run the same command to go on", file=sys.stderr)
+        else:
+            print("provision.py: interrupted (nothing recorded; if a SETID was on its way, "
+                  "run get-id to see the lamp's ID)", file=sys.stderr)
         return EXIT_INTERRUPTED
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # Run as tools.provision, the module tools/batch.py imports: one ProvisionError class.
+    from tools.provision import main as _main
+    sys.exit(_main())

@@ -13,6 +13,7 @@
  *   DONE (time limit) or STOP (SIGTERM/SIGINT)                 exit 0
  *   CUT reason=eeprom|cycle|signal (power cut, SIGUSR1)         exit 3
  *   END reason=crash / END reason=halt                          exit 4 / 5
+ *   END reason=eeprom_file (the EEPROM file could not be written) exit 1
  * Usage errors exit 2, runtime errors (files, socket) exit 1.  Cycles count from power-on
  * and keep counting across MCU resets.
  */
@@ -39,6 +40,7 @@
 
 #define F_CPU_HZ 16000000u
 #define MCUSR_ADDR 0x54
+#define EXIT_ERROR 1
 #define EXIT_CUT 3
 #define EXIT_CRASH 4
 #define EXIT_HALT 5
@@ -322,6 +324,9 @@ int main(int argc, char **argv)
 		}
 		if (eeprom.write_done) {
 			eeprom.write_done = 0;
+			/* Written through like the chip's own cells: a killed harness keeps every byte. */
+			if (eeprom_store_save(&eeprom))
+				return finish(&o, "END", "eeprom_file", EXIT_ERROR, t0);
 			if (o.cut_after_writes && eeprom.writes >= o.cut_after_writes)
 				return finish(&o, "CUT", "eeprom", EXIT_CUT, t0);
 		}
