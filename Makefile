@@ -2,7 +2,7 @@
 PY := .venv/bin/python
 BUILD := build
 
-.PHONY: setup firmware hil_sim demo test bench clean
+.PHONY: setup firmware hil_sim pio demo test bench clean
 
 setup:
 	@bash scripts/setup.sh
@@ -13,10 +13,14 @@ firmware: setup
 hil_sim: setup
 	@$(MAKE) --no-print-directory -C hil_sim BUILD=$(CURDIR)/$(BUILD)/hil_sim
 
+# `pio run` on firmware/platformio.ini, offline (firmware/pio_offline/pio.sh): both boards.
+pio: setup
+	@PLATFORMIO_WORKSPACE_DIR=$(CURDIR)/$(BUILD)/pio firmware/pio_offline/pio.sh run -s -d firmware -e nano -e uno
+
 demo: firmware hil_sim
 	@$(PY) scripts/demo.py --out out/demo
 
-test: firmware hil_sim
+test: firmware hil_sim pio
 	@$(PY) -m pytest -q tests
 
 # Stage and solver timings on fixed inputs -> reports/bench.json.  The full experiments

@@ -1,7 +1,7 @@
 """PlatformIO extra script: take the MCU, clock and flags from board.mk, the file the
 Makefile includes too, so both builds share one source of truth.
 
-platformio.ini lists it twice: as `pre:` it sets the board's MCU/F_CPU and the global
+platformio.ini lists it twice: as `pre:` it sets the build's MCU/F_CPU and the global
 (Arduino core) flags; as `post:` it adds the firmware's warning flags to the project's own
 sources only (projenv exists only for post scripts).
 """
@@ -37,6 +37,10 @@ except Exception:  # pre: stage, projenv does not exist yet
     projenv = None
 
 if projenv is None:
+    # PlatformIO has copied the board's build.mcu / build.f_cpu into BOARD_MCU / BOARD_F_CPU
+    # before any pre: script runs, and the builders read those: setting the board config
+    # alone changes nothing.  The board config is kept in agreement for scripts that read it.
+    env.Replace(BOARD_MCU=board_mk["MCU"], BOARD_F_CPU=board_mk["F_CPU"])  # noqa: F821
     board = env.BoardConfig()  # noqa: F821
     board.update("build.mcu", board_mk["MCU"])
     board.update("build.f_cpu", board_mk["F_CPU"])
