@@ -283,3 +283,20 @@ def test_simulated_eeprom_is_written_through_and_survives_sigkill(tmp_path):
         assert get_id(lamp.url) == "42"
     finally:
         lamp.stop()
+
+
+def test_a_board_with_an_unknown_id_is_skipped_unless_force(tmp_path, capsys):
+    plan = tmp_path / "plan.csv"
+    plan.write_text("id,x,y,z,radius\n9,0,0,2.5,0.0875\n")
+    db = tmp_path / "lamps.db"
+    with FakeLamp(lamp_id=5) as lamp:
+        code, out, err = run_tool(capsys, "--port", lamp.url, "batch", str(plan), "--db", str(db), "--wait", "1")
+        assert code == provision.EXIT_NO_DEVICE, err
+        assert "skipped: this board already has ID 5 (not in" in err and "was not replaced within 1 s" in err
+        assert not any(r.startswith("SETID") for r in lamp.requests)
+    with FakeLamp(lamp_id=5) as lamp:
+        code, out, err = run_tool(capsys, "--port", lamp.url, "batch", str(plan), "--db", str(db), "--force")
+        assert code == 0, err
+        assert "SETID,9" in lamp.requests and "label: LAMP 9  (0.000, 0.000, 2.500) m" in out
+    with lampdb.LampDB(db, create=False) as d:
+        assert [l.id for l in d.all()] == [9]
