@@ -8,6 +8,7 @@ Subpackages by stage, lowest first; a module imports only from its own stage or 
     lampdb      the ID-location database (SQLite)               (nothing above)
     image/      loading, blob detection, sub-pixel ellipse, row profiles, annotation  (camera, geometry)
     pose/       pose and focal length from identified lamps: closed form, solvers, calibration  (geometry)
+    readout     a frame's stripe direction and tone (readout axis, row time from a known tone)  (image, signal)
     locate      one photo -> one fix: the stages above in order (all of the above)
     simulate    synthetic photos with ground truth              (signal, camera, geometry)
     eval/       the paper's experiments on simulated frames     (all of the above)

@@ -11,10 +11,11 @@ BELOW = {
     "lampdb": set(),
     "image": {"camera", "geometry"},
     "pose": {"geometry"},
-    "locate": {"geometry", "camera", "signal", "lampdb", "image", "pose"},
+    "readout": {"image", "signal"},
+    "locate": {"geometry", "camera", "signal", "lampdb", "image", "pose", "readout"},
     "simulate": {"signal", "camera", "geometry"},
-    "eval": {"geometry", "camera", "signal", "lampdb", "image", "pose", "locate", "simulate"},
-    "cli": {"geometry", "camera", "signal", "lampdb", "image", "pose", "locate", "simulate", "eval"},
+    "eval": {"geometry", "camera", "signal", "lampdb", "image", "pose", "readout", "locate", "simulate"},
+    "cli": {"geometry", "camera", "signal", "lampdb", "image", "pose", "readout", "locate", "simulate", "eval"},
 }
 
 

@@ -30,7 +30,15 @@ lines repeats every 1.5 ms / row_time lines.  For each lamp (``measure.measure_l
    the whole stripe pattern) gives the row time;
 3. otherwise the autocorrelation period does, but only when it is conclusive on its own
    (a strong correlation over most of a second frame, see :func:`lamp_row_time`);
-4. the estimates are combined over lamps and images by their median (:func:`combine`).
+4. the estimates are combined over lamps and images by their median (:func:`combine`);
+   estimates that mostly disagree are refused (exit 4), never written.
+
+With ``--tone-hz F`` the photos show a light blinking a steady square wave instead (an
+unprovisioned lamp's 10 kHz idle pattern, an Arduino LED, another system's beacon): the
+frame's striped bands (receiver.readout) give the stripe period P along whichever axis the
+stripes say, and the row time is 1 / (F P); ``--write`` also sets the readout axis.  On real
+photos (tests/test_real_images.py): 0.1 % from the known line time of a Nikon 1 J1 (1000 Hz)
+and of a Nikon Z9 8K frame (500 Hz); photos without bands give none.
 
 A lamp must cover more than one frame period along the readout axis (at 11 us per row,
 136 lines plus the exposure) to decode, and two frame periods for the autocorrelation
@@ -58,6 +66,7 @@ import numpy as np
 from ..signal import protocol
 from ..camera.profile import READOUT_AXES, CameraProfile, ProfileError, profile_from_dict
 from ..camera.exif import JpegError, focal_estimates, read_jpeg_info
+from ..signal.tone import MIN_CYCLES as MIN_TONE_CYCLES
 
 EXIT_OK = 0
 EXIT_WRITE = 1
@@ -67,6 +76,8 @@ EXIT_NO_MEASUREMENT = 4
 # Row-time search range (s) when the profile has no row time: phone sensors read a line
 # in about 5..40 us depending on the mode.
 WIDE_ROW_TIME_S = (5e-6, 40e-6)
+# With --tone-hz and no row time to start from: from an 8K sensor's 3 us to a slow mode's.
+TONE_ROW_TIME_S = (0.5e-6, 500e-6)
 # Relative search half-width around the profile's row time.  Wide enough for a profile
 # from another mode of the same phone (20 % off), narrow enough to keep the frame repeat
 # apart from its multiples (a factor of 2 is outside the range).
@@ -88,7 +99,7 @@ FALLBACK_MIN_CORR = 0.9
 OUTLIER_FRACTION = 0.02        # see combine()
 # Per-lamp one-sigma accuracy of each method (relative), measured on simulated frames
 # (tests/test_camera_tools.py): used when too few lamps show their spread.
-METHOD_SIGMA = {"decoded": 0.001, "autocorrelation": 0.003}
+METHOD_SIGMA = {"decoded": 0.001, "autocorrelation": 0.003, "tone": 0.003}
 
 
 class CameraToolError(ValueError):
@@ -131,6 +142,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     c.add_argument("--gamma", type=float, default=None,
                    help="display gamma of the JPEGs, undone before decoding (default: the "
                         "profile's gamma, else 1 = linear)")
+    c.add_argument("--tone-hz", type=float, metavar="F",
+                   help="the photos show a light blinking a steady square wave of F Hz (an "
+                        "unprovisioned lamp: 10000, an Arduino LED): the row time is 1 / (F x the "
+                        "stripe period), and the stripes also tell the readout axis")
     c.add_argument("--clock-tolerance", type=float, default=0.005,
                    help="lamp clock tolerance (fraction, uniform) added to the uncertainty "
                         "(default: 0.005, a ceramic resonator; 0 for crystals)")
@@ -167,6 +182,8 @@ class ImageFacts:
 def image_facts(path: str | Path) -> ImageFacts:
     """Stored size (as ``detect.load_image`` decodes it, whatever the EXIF orientation) and
     EXIF values (focal estimates along the stored u axis)."""
+    if Path(path).is_file() and Path(path).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n":
+        return _png_facts(path)
     try:
         info = read_jpeg_info(path)
     except FileNotFoundError as e:
@@ -189,6 +206,19 @@ def image_facts(path: str | Path) -> ImageFacts:
         and exposure > 0 else None
     make = " ".join(str(info.exif[k]) for k in ("Make", "Model") if info.exif.get(k))
     return ImageFacts(width, height, exposure_us, focal_estimates(info), make, notes)
+
+
+def _png_facts(path: str | Path) -> ImageFacts:
+    """A PNG (a video frame grab, a screenshot of a sensor tool): its size, and no EXIF."""
+    from ..image.detect import ImageLoadError, load_image
+    try:
+        gray = load_image(path)
+    except ImageLoadError as e:
+        raise CameraToolError(str(e)) from None
+    height, width = gray.shape
+    return ImageFacts(width, height, None, [], "", [
+        f"warning: {path}: a PNG, no EXIF: the profile has the image size only (give "
+        f"--exposure-us and --focal-px if known)"])
 
 
 def load_opencv_calibration(path: str | Path) -> dict:
@@ -312,7 +342,7 @@ def build_init_profile(*, image: str | None = None, opencv: str | None = None,
     if facts:
         lines += facts.notes
         d["width"], d["height"] = facts.width, facts.height
-        lines.append(f"size {facts.width}x{facts.height} px from the JPEG frame header of {image}")
+        lines.append(f"size {facts.width}x{facts.height} px from the image header of {image}")
     if calib:
         cw, ch = calib["width"], calib["height"]
         if cw is None or ch is None:
@@ -614,6 +644,8 @@ class ImageRowTimes:
     lamps: list               # LampRowTime
     error: str | None = None
     hint: str | None = None   # e.g. the stripes seem to run along the other axis
+    axis: str | None = None   # --tone-hz: the readout axis the stripes say
+    tone: object = None       # --tone-hz: the readout.FrameTone
 
 
 def image_row_times(path: str | Path, profile: CameraProfile, exposure_s: float | None,
@@ -670,10 +702,15 @@ class RowTimeSummary:
     outliers: list = dataclasses.field(default_factory=list)
 
 
+class DisagreementError(ValueError):
+    """The row-time estimates disagree: no value can be trusted."""
+
+
 def combine(estimates: list[LampRowTime], clock_tolerance: float = 0.005) -> RowTimeSummary | None:
     """Median of the per-lamp row times with a one-sigma uncertainty, or None if none.
 
-    With 3 or more estimates, those more than OUTLIER_FRACTION from the median are left out.
+    With 3 or more estimates, those more than OUTLIER_FRACTION from the median are left out;
+    when that leaves fewer than half of them, the estimates disagree: DisagreementError.
     Scatter: 1.4826 MAD (sample standard deviation below 4 estimates) x 1.2533 (median's
     efficiency) / sqrt(n), at least the methods' measured accuracy / sqrt(n).  Each lamp's
     clock is off by up to ``clock_tolerance`` (uniform: sigma = tol / sqrt(3)), which the
@@ -689,7 +726,13 @@ def combine(estimates: list[LampRowTime], clock_tolerance: float = 0.005) -> Row
         # or more (> 3 %), so a 2 % cut keeps the first and drops the second.
         m0 = float(np.median([e.row_time_s for e in good]))
         outliers = [e for e in good if abs(e.row_time_s / m0 - 1) > OUTLIER_FRACTION]
-        good = [e for e in good if abs(e.row_time_s / m0 - 1) <= OUTLIER_FRACTION]
+        kept = [e for e in good if abs(e.row_time_s / m0 - 1) <= OUTLIER_FRACTION]
+        if 2 * len(kept) < len(good):
+            values = sorted(e.row_time_s * 1e6 for e in good)
+            raise DisagreementError(f"the {len(good)} estimates disagree: only {len(kept)} lie within "
+                                    f"{OUTLIER_FRACTION:.0%} of their median {m0 * 1e6:.4f} us (range "
+                                    f"{values[0]:.4f}..{values[-1]:.4f} us); no row time is trusted")
+        good = kept
     r = np.array([e.row_time_s for e in good])
     n = len(r)
     med = float(np.median(r))
@@ -706,6 +749,40 @@ def combine(estimates: list[LampRowTime], clock_tolerance: float = 0.005) -> Row
     clock = clock_tolerance / math.sqrt(3) * med / math.sqrt(n_lamps)
     return RowTimeSummary(med, math.hypot(spread, clock), spread, clock, n, n_lamps,
                           float(r.min()), float(r.max()), outliers)
+
+
+def image_tone_row_times(path: str | Path, profile: CameraProfile, tone_hz: float,
+                         search_s: tuple[float, float]) -> ImageRowTimes:
+    """Row-time estimates from a steady tone of ``tone_hz`` in one photo: one per striped band
+    of the frame (receiver.readout), in whichever readout axis the stripes say.  Bands whose row
+    time falls outside ``search_s`` are reported without one."""
+    from ..image.detect import ImageLoadError, load_image
+    from ..readout import frame_tone
+
+    try:
+        gray = load_image(path)
+    except ImageLoadError as e:
+        return ImageRowTimes(str(path), [], str(e))
+    if gray.shape != (profile.height, profile.width):
+        h, w = gray.shape
+        return ImageRowTimes(str(path), [], f"{path}: image is {w}x{h} px but the profile is "
+                                            f"{profile.width}x{profile.height}")
+    tone = frame_tone(gray)
+    result = ImageRowTimes(str(path), [], axis=tone.axis, tone=tone)
+    lo, hi = search_s
+    for b in tone.bands:
+        rt = 1.0 / (tone_hz * b.tone.period_lines)
+        mid = 0.5 * (b.lo + b.hi)
+        centre = (mid, float("nan")) if tone.axis == "rows" else (float("nan"), mid)
+        if lo <= rt <= hi:
+            result.lamps.append(LampRowTime(centre, gray.shape[0 if tone.axis == "rows" else 1], rt, "tone",
+                                            b.tone.period_lines, f"tone {tone_hz:g} Hz", b.tone.corr))
+        else:
+            result.lamps.append(LampRowTime(centre, 0, float("nan"), None, b.tone.period_lines,
+                                            reason=f"stripe period {b.tone.period_lines:.2f} lines at "
+                                                   f"{tone_hz:g} Hz means {rt * 1e6:.3f} us, outside the "
+                                                   f"search range {lo * 1e6:.2f}..{hi * 1e6:.2f} us"))
+    return result
 
 
 def _load_profile_dict(path: Path) -> tuple[dict, CameraProfile]:
@@ -755,10 +832,20 @@ def _backwards(axis: str) -> str:
     return f"time runs toward -{'v' if axis == 'rows' else 'u'}"
 
 
+def _band(e: LampRowTime) -> str:
+    """A --tone-hz band: its centre across the readout axis (the other coordinate is nan)."""
+    u, v = e.centre_px
+    return f"band at u = {u:.0f} px" if math.isfinite(u) else f"band at v = {v:.0f} px"
+
+
 def _describe(e: LampRowTime, axis: str) -> str:
     where = f"lamp at ({e.centre_px[0]:.0f}, {e.centre_px[1]:.0f}) px"
+    if not math.isfinite(e.row_time_s) and np.isnan(e.centre_px).any():
+        return f"  {_band(e)}: no estimate ({e.reason})"
     if not math.isfinite(e.row_time_s):
         return f"  {where}: no estimate ({e.reason})"
+    if e.method == "tone":
+        return f"  {_band(e)}: row time {e.row_time_s * 1e6:.4f} us (stripe period {e.period_lines:.3f} lines)"
     if e.method == "decoded":
         how = (f"decoded ID {e.lamp_id}, frame = {e.period_lines:.2f} lines"
                + (f", read backwards ({_backwards(axis)})" if e.readout_reversed else ""))
@@ -770,9 +857,15 @@ def _describe(e: LampRowTime, axis: str) -> str:
 
 def run_calibrate_rows(args) -> int:
     path = Path(args.camera)
+    tone_hz = getattr(args, "tone_hz", None)
     try:
+        if tone_hz is not None and not (math.isfinite(tone_hz) and tone_hz > 0):
+            raise CameraToolError(f"--tone-hz must be a positive frequency, got {tone_hz}")
         d, profile = _load_profile_dict(path)
-        search = search_range(d, args.search_us)
+        if tone_hz is not None and args.search_us is None and "row_time_us" not in d:
+            search = TONE_ROW_TIME_S           # a tone's period is unambiguous
+        else:
+            search = search_range(d, args.search_us)
         if args.gamma is not None and not (math.isfinite(args.gamma) and args.gamma > 0):
             raise CameraToolError(f"--gamma must be positive, got {args.gamma}")
         if not 0 <= args.clock_tolerance < 0.1:
@@ -787,28 +880,49 @@ def run_calibrate_rows(args) -> int:
     print(f"searching row times {search[0] * 1e6:.2f}..{search[1] * 1e6:.2f} us (prior: {prior}), "
           f"readout axis {profile.readout_axis}{direction}, gamma {gamma:g} "
           f"({'--gamma' if args.gamma is not None else 'profile'})")
-    if exposure_s is None:
+    if exposure_s is None and tone_hz is None:
         print("warning: the profile has no exposure_us: IDs are not decoded, only the stripe "
               "autocorrelation is used", file=sys.stderr)
-    estimates, bad_input = [], False
+    estimates, bad_input, axes = [], False, set()
     for img in args.images:
-        res = image_row_times(img, profile, exposure_s, search, gamma)
+        if tone_hz is not None:
+            res = image_tone_row_times(img, profile, tone_hz, search)
+        else:
+            res = image_row_times(img, profile, exposure_s, search, gamma)
         if res.error:
             _err(res.error)
             bad_input = True
             continue
         got = [e for e in res.lamps if math.isfinite(e.row_time_s)]
-        print(f"{img}: {len(res.lamps)} lamp(s), {len(got)} with a row time")
+        if tone_hz is not None:
+            if res.axis is None:
+                print(f"{img}: no tone ({res.tone.reason})")
+            else:
+                axes.add(res.axis)
+                print(f"{img}: stripes along {res.axis} (readout axis {res.axis}), period "
+                      f"{res.tone.period_lines:.3f} lines in {len(res.lamps)} band(s), "
+                      f"{len(got)} with a row time")
+        else:
+            print(f"{img}: {len(res.lamps)} lamp(s), {len(got)} with a row time")
         for e in res.lamps:
             print(_describe(e, profile.readout_axis))
         if res.hint:
             print(f"  hint: {res.hint}")
         estimates += got
-    summary = combine(estimates, args.clock_tolerance)
+    try:
+        summary = combine(estimates, args.clock_tolerance)
+    except DisagreementError as e:
+        _err(str(e))
+        return EXIT_NO_MEASUREMENT
     if summary is None:
-        _err("no lamp gave a row time" + ("" if bad_input else
-             " (photograph a blinking lamp so it covers > 1.5 ms / row time lines; check the "
-             "readout axis and --search-us)"))
+        if tone_hz is not None:
+            advice = (f" (the light must stripe {MIN_TONE_CYCLES:g} or more periods of the tone "
+                      f"across the photo; check --tone-hz and --search-us)")
+        else:
+            advice = (" (photograph a blinking lamp so it covers > 1.5 ms / row time lines; check "
+                      "the readout axis and --search-us)")
+        _err(("no tone gave a row time" if tone_hz is not None else "no lamp gave a row time")
+             + ("" if bad_input else advice))
         return EXIT_BAD_INPUT if bad_input else EXIT_NO_MEASUREMENT
     us = 1e6
     print(f"row_time_us = {summary.row_time_s * us:.4f} +- {summary.sigma_s * us:.4f} "
@@ -834,10 +948,20 @@ def run_calibrate_rows(args) -> int:
         reversed_found = directions.pop()
         print(f"the decoded lamps say readout_reversed = {json.dumps(reversed_found)} (the "
               f"profile has {json.dumps(profile.readout_reversed)}; --write corrects it)")
+    axis_found = None
+    if len(axes) > 1:
+        print("warning: the photos' stripes disagree on the readout axis; readout_axis is left "
+              "as it is", file=sys.stderr)
+    elif axes and axes != {profile.readout_axis}:
+        axis_found = axes.pop()
+        print(f"the stripes say readout_axis = {axis_found} (the profile has "
+              f"{profile.readout_axis}; --write corrects it)")
     if args.write:
         d["row_time_us"] = round(summary.row_time_s * us, 4)
         if reversed_found is not None:
             d["readout_reversed"] = reversed_found
+        if axis_found is not None:
+            d["readout_axis"] = axis_found
         try:
             path.write_text(json.dumps(d, indent=2) + "\n")
         except OSError as e:
@@ -845,5 +969,6 @@ def run_calibrate_rows(args) -> int:
             return EXIT_WRITE
         print(f"wrote row_time_us = {d['row_time_us']}"
               + ("" if reversed_found is None else f", readout_reversed = {json.dumps(reversed_found)}")
+              + ("" if axis_found is None else f", readout_axis = {axis_found}")
               + f" into {path}")
     return EXIT_BAD_INPUT if bad_input else EXIT_OK

@@ -1,0 +1,92 @@
+"""Which way a frame's stripes run, and the tone they carry: the readout axis and stripe
+period of a whole frame, from bands of pixels (image) and the tone estimator (signal.tone).
+
+    from receiver.readout import frame_tone
+    tone = frame_tone(gray)                  # uint8/float (H, W), stored raster
+    tone.axis                                # "rows", "columns" or None (no steady stripes)
+    tone.period_lines                        # median over the striped bands, readout lines
+
+A rolling shutter stripes a blinking light across its readout lines, so the line profile of a
+lit band of pixels is periodic along the readout axis and flat across it.  The frame is cut
+into ``n_bands`` bands across each axis (a band narrower than a lamp holds one lamp's stripes,
+even when two lamps blink in anti-phase); each band's mean per line goes to
+``signal.tone.tone_period``.  The axis is the one with striped bands; bands that disagree
+with their median by more than ``agree`` are left out, and a frame whose striped bands mostly
+disagree has no tone.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .signal.tone import ToneEstimate, tone_period
+
+AXES = ("rows", "columns")
+N_BANDS = 16
+AGREE = 0.01            # striped bands within 1 % of their median period agree (a tone's
+                        # bands agree to ~0.1 %; a band cut by a lamp's rim or text drifts)
+
+
+@dataclass(frozen=True)
+class Band:
+    """One band of the frame: lines ``lo``..``hi`` (exclusive) across the readout axis."""
+    axis: str
+    lo: int
+    hi: int
+    tone: ToneEstimate
+
+
+@dataclass
+class FrameTone:
+    """``axis``: readout axis the stripes say ("rows": intensity varies down the rows), or
+    None; ``period_lines``: median stripe period of the agreeing bands (nan if none);
+    ``bands``: the agreeing striped bands; ``striped``: count of striped bands per axis;
+    ``reason``: why there is no tone."""
+    axis: str | None
+    period_lines: float
+    bands: list = field(default_factory=list)
+    striped: dict = field(default_factory=dict)
+    reason: str | None = None
+
+
+def band_profiles(gray: np.ndarray, axis: str, n_bands: int = N_BANDS):
+    """(lo, hi, profile) per band: the mean brightness of each readout line over a band of
+    ``1/n_bands`` of the lines across it.  ``axis`` "rows": readout lines are image rows (v),
+    bands are column ranges; "columns": the transpose."""
+    g = np.asarray(gray, dtype=np.float32)
+    if axis == "columns":
+        g = g.T
+    elif axis != "rows":
+        raise ValueError(f"axis must be 'rows' or 'columns', got {axis!r}")
+    n_cross = g.shape[1]
+    edges = np.linspace(0, n_cross, n_bands + 1).round().astype(int)
+    return [(int(lo), int(hi), g[:, lo:hi].mean(axis=1)) for lo, hi in zip(edges[:-1], edges[1:]) if hi > lo]
+
+
+def frame_tone(gray: np.ndarray, n_bands: int = N_BANDS, agree: float = AGREE) -> FrameTone:
+    """The readout axis and stripe period of a frame (see the module docstring)."""
+    found = {axis: [Band(axis, lo, hi, tone_period(p)) for lo, hi, p in band_profiles(gray, axis, n_bands)]
+             for axis in AXES}
+    striped = {axis: [b for b in bands if b.tone.ok] for axis, bands in found.items()}
+    counts = {axis: len(b) for axis, b in striped.items()}
+    if counts["rows"] == counts["columns"]:
+        why = ("no band holds steady stripes" if counts["rows"] == 0 else
+               f"as many striped bands along rows as along columns ({counts['rows']})")
+        return FrameTone(None, float("nan"), striped=counts, reason=why)
+    axis = max(AXES, key=counts.get)
+    periods = np.array([b.tone.period_lines for b in striped[axis]])
+    med = float(np.median(periods))
+    agreeing = [b for b in striped[axis] if abs(b.tone.period_lines / med - 1) <= agree]
+    if len(agreeing) < 0.5 * len(periods):
+        return FrameTone(None, float("nan"), striped=counts,
+                         reason=f"the striped bands disagree (periods {periods.min():.2f}.."
+                                f"{periods.max():.2f} lines)")
+    period = float(np.median([b.tone.period_lines for b in agreeing]))
+    return FrameTone(axis, period, agreeing, counts)
+
+
+def tone_frequency_hz(period_lines: float, row_time_s: float) -> float:
+    """The blink frequency a stripe period means at a row time."""
+    return 1.0 / (period_lines * row_time_s) if period_lines > 0 and row_time_s > 0 else math.nan
