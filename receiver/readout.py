@@ -25,6 +25,7 @@ from .signal.tone import ToneEstimate, tone_period
 
 AXES = ("rows", "columns")
 N_BANDS = 16
+LIT_FRACTION = 0.2      # of the way from a band's darkest line to its brightest
 AGREE = 0.01            # striped bands within 1 % of their median period agree (a tone's
                         # bands agree to ~0.1 %; a band cut by a lamp's rim or text drifts)
 
@@ -53,8 +54,8 @@ class FrameTone:
 
 def band_profiles(gray: np.ndarray, axis: str, n_bands: int = N_BANDS):
     """(lo, hi, profile) per band: the mean brightness of each readout line over a band of
-    ``1/n_bands`` of the lines across it.  ``axis`` "rows": readout lines are image rows (v),
-    bands are column ranges; "columns": the transpose."""
+    ``1/n_bands`` of the lines across it, from its first to its last lit line.  ``axis``
+    "rows": readout lines are image rows (v), bands are column ranges; "columns": the transpose."""
     g = np.asarray(gray, dtype=np.float32)
     if axis == "columns":
         g = g.T
@@ -62,7 +63,17 @@ def band_profiles(gray: np.ndarray, axis: str, n_bands: int = N_BANDS):
         raise ValueError(f"axis must be 'rows' or 'columns', got {axis!r}")
     n_cross = g.shape[1]
     edges = np.linspace(0, n_cross, n_bands + 1).round().astype(int)
-    return [(int(lo), int(hi), g[:, lo:hi].mean(axis=1)) for lo, hi in zip(edges[:-1], edges[1:]) if hi > lo]
+    return [(int(lo), int(hi), lit_span(g[:, lo:hi].mean(axis=1)))
+            for lo, hi in zip(edges[:-1], edges[1:]) if hi > lo]
+
+
+def lit_span(profile: np.ndarray, fraction: float = LIT_FRACTION) -> np.ndarray:
+    """The profile from its first to its last line brighter than ``fraction`` of the way from
+    its darkest to its brightest line: a lamp's lines with the OFF stripes between them, not
+    the background around it."""
+    lo, hi = float(np.min(profile)), float(np.max(profile))
+    lit = np.flatnonzero(profile > lo + fraction * (hi - lo))
+    return profile[lit[0]:lit[-1] + 1] if lit.size else profile[:0]
 
 
 def frame_tone(gray: np.ndarray, n_bands: int = N_BANDS, agree: float = AGREE) -> FrameTone:

@@ -515,7 +515,21 @@ def test_calibrate_rows_rejects_an_unprovisioned_lamp(tmp_path, capsys):
     cam = init_profile(tmp_path / "cam.json")
     rc, out, err = run_cli(capsys, "calibrate-rows", img, "--camera", cam)
     assert rc == cmd_camera.EXIT_NO_MEASUREMENT
-    assert "below the search range" in out and "no lamp gave a row time" in err
+    assert "tone: steady stripes every 9.0" in out and "no lamp gave a row time" in err
+
+
+def test_a_steady_tone_is_named_not_read_as_frames_and_measures_the_row_time(tmp_path, capsys):
+    """The unprovisioned lamp's 10 kHz idle pattern: with a wide search range its 9-line
+    stripes were taken for a frame (a row time of ~165 us written with exit 0)."""
+    img = tmp_path / "idle.jpg"
+    sim_frame(img, 11.0, seed=3, lamps=[(None, (0.0, 0.0, 1.0))], options=RenderOptions(clutter=False))
+    cam = init_profile(tmp_path / "cam.json")
+    rc, out, err = run_cli(capsys, "calibrate-rows", img, "--camera", cam, "--search-us", "1", "200")
+    assert rc == cmd_camera.EXIT_NO_MEASUREMENT, out
+    assert "tone: steady stripes every 9.0" in out and "--tone-hz" in out
+    rc, out, err = run_cli(capsys, "calibrate-rows", img, "--camera", cam, "--tone-hz", "10000", "--write")
+    assert rc == 0, err
+    assert json.loads(cam.read_text())["row_time_us"] == pytest.approx(11.0, rel=3e-3)
 
 
 def test_frame_period_on_row_profiles():

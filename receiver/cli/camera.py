@@ -66,7 +66,7 @@ import numpy as np
 from ..signal import protocol
 from ..camera.profile import READOUT_AXES, CameraProfile, ProfileError, profile_from_dict
 from ..camera.exif import JpegError, focal_estimates, read_jpeg_info
-from ..signal.tone import MIN_CYCLES as MIN_TONE_CYCLES
+from ..signal.tone import MIN_CYCLES as MIN_TONE_CYCLES, tone_period
 
 EXIT_OK = 0
 EXIT_WRITE = 1
@@ -513,8 +513,8 @@ def frame_period(profile, weights, lag_min: float, lag_max: float,
     top = min(int(np.floor(lag_max)) + 1, n - 3)
     if n < MIN_OVERLAP_LINES or top < lag_min:
         return PeriodEstimate(float("nan"), float("nan"),
-                              f"lamp spans {n} lines, less than one frame period "
-                              f"({lag_min:.0f}+ lines)")
+                              f"lamp spans {n} lines; a frame period in the search range needs "
+                              f"more than {max(lag_min + 3, MIN_OVERLAP_LINES):.1f}")
     if np.ptp(y) <= 0:
         return PeriodEstimate(float("nan"), float("nan"), "no stripes (flat profile)")
     # Quarter-line steps: a sharp pattern (short exposure, chips of ~1 line) decorrelates
@@ -623,6 +623,14 @@ def lamp_row_time(rows, exposure_s: float | None, search_s: tuple[float, float],
                                        None, reverse)
                 tried.append(r.reason)
     why = f"decode: {tried[0]}" if tried else None
+    # A square wave repeats at every multiple of its period, so its autocorrelation would
+    # pass for a frame repeat: a steady tone is named, not measured as frames.
+    tone = tone_period(_prepare(y, w))
+    if tone.ok:
+        return LampRowTime(centre_px, n_lines, float("nan"), None, float("nan"), None, per.corr,
+                           f"tone: steady stripes every {tone.period_lines:.2f} lines, not lamp frames "
+                           f"(another system's beacon, or an unprovisioned lamp: 10 kHz); "
+                           f"`--tone-hz F` measures the row time from a known tone")
     if (math.isfinite(per.period_lines) and per.overlap_chips >= FALLBACK_OVERLAP_CHIPS
             and per.corr >= FALLBACK_MIN_CORR):
         return LampRowTime(centre_px, n_lines, protocol.FRAME_S / per.period_lines,
