@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import struct
 from fractions import Fraction
 
@@ -586,3 +587,21 @@ def test_read_jpeg_info_of_a_simulated_frame(frames):
     _, img = frames[11]
     info = read_jpeg_info(img)
     assert (info.width, info.height, info.has_exif, info.orientation) == (W, H, False, 1)
+
+
+@pytest.mark.parametrize("argv", [["locate"], ["camera", "init"], ["camera", "calibrate-rows"],
+                                  ["camera", "calibrate-focal"], ["simulate"], ["waveform"], ["eval"],
+                                  ["db"], ["decode-waveform"]])
+def test_every_command_help_lists_its_exit_codes(capsys, argv):
+    with pytest.raises(SystemExit) as e:
+        cli_main([*argv, "--help"])
+    assert e.value.code == 0
+    out = capsys.readouterr().out
+    assert re.search(r"exit (codes|status)", out, re.I) and re.search(r"\b0\b.*\b(ok|success|written|done|every)", out, re.I | re.S)
+
+
+def test_vlp_version(capsys):
+    from importlib.metadata import version
+    with pytest.raises(SystemExit) as e:
+        cli_main(["--version"])
+    assert e.value.code == 0 and capsys.readouterr().out.strip() == f"vlp {version('vlp')}"

@@ -29,6 +29,7 @@ def main(argv=None) -> int:
     for var in ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, "1")
     parser = argparse.ArgumentParser(prog="vlp", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"vlp {_version()}")
     sub = parser.add_subparsers(dest="command", required=True)
     # Only the chosen subcommand's module is imported: `vlp db` must not depend on
     # the imaging stack, and a startup stays fast.
@@ -39,8 +40,26 @@ def main(argv=None) -> int:
         if name == chosen:
             modules[name] = importlib.import_module(module_name)
             modules[name].add_arguments(subparser)
+            subparser.epilog = subparser.epilog or exit_codes(modules[name].__doc__ or "")
     args = parser.parse_args(argv)
     return modules[args.command].run(args)
+
+def exit_codes(doc: str) -> str | None:
+    """The "Exit codes: ..." paragraph of a command module's docstring, for its --help."""
+    start = doc.find("Exit codes:")
+    if start < 0:
+        return None
+    end = doc.find("\n\n", start)
+    return " ".join(doc[start:end if end >= 0 else None].split())
+
+
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+    try:
+        return version("vlp")
+    except PackageNotFoundError:        # run from a source tree without installing
+        return "unknown (not installed)"
+
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -23,10 +23,12 @@ EXIT_OK, EXIT_WRITE, EXIT_BAD_INPUT, EXIT_TOO_FEW = 0, 1, 3, 4
 
 
 def add_parser(sub) -> None:
+    from . import exit_codes
     c = sub.add_parser("calibrate-focal", help="fit the focal length to several photos of the lamps",
                        description="Fit one focal length to several photos of identified lamps (with "
                                    "every photo's pose and every lamp's tilt), and optionally write it "
-                                   "into the profile.")
+                                   "into the profile.",
+                       epilog=exit_codes(__doc__))
     c.add_argument("images", nargs="+", metavar="IMAGE", help="photos (same camera mode), three or more")
     c.add_argument("--camera", required=True, metavar="camera.json", help="camera profile")
     c.add_argument("--db", default="lamps.db", metavar="PATH", help="lamp database (default: lamps.db)")

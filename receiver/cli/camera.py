@@ -110,9 +110,12 @@ class CameraToolError(ValueError):
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     sub = parser.add_subparsers(dest="camera_command", required=True)
+    from . import exit_codes
+    epilog = exit_codes(__doc__)
     p = sub.add_parser("init", help="write a profile from a photo's EXIF and/or an OpenCV calibration",
-                       description="Write a camera profile from a photo (size, EXIF focal length and "
-                                   "exposure) and/or OpenCV calibration output.")
+                       description="Write a camera profile from a photo (JPEG: size, EXIF focal length "
+                                   "and exposure; PNG: size) and/or OpenCV calibration output.",
+                       epilog=epilog)
     p.add_argument("out", metavar="OUT.json", help="profile to write")
     p.add_argument("--from-image", metavar="IMG.jpg", help="a JPEG from the camera mode to profile")
     p.add_argument("--from-opencv", metavar="CALIB",
@@ -132,7 +135,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
     c = sub.add_parser("calibrate-rows", help="measure the row time from photos of blinking lamps",
                        description="Measure the rolling-shutter row time from photos of any "
-                                   "blinking lamp(s), and optionally write it into the profile.")
+                                   "blinking lamp(s), or of a light blinking a known tone "
+                                   "(--tone-hz), and optionally write it into the profile.",
+                       epilog=epilog)
     c.add_argument("images", nargs="+", metavar="IMAGE", help="photos (same camera mode)")
     c.add_argument("--camera", required=True, metavar="camera.json", help="camera profile")
     c.add_argument("--write", action="store_true", help="write the measured row time into the profile")

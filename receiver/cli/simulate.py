@@ -6,6 +6,9 @@
 Writes the JPEG and ``<stem>.truth.json`` beside it (camera pose, focal length, each
 lamp's ID, clock phase t0 and exact image conic in pixels).  Without --lamp/--lamps/--db
 it renders the paper's two lamps: ID 17 at (0, 0, 2.5) m and ID 42 at (0.6, 0, 2.5) m.
+
+Exit codes: 0 written, 1 could not write the files, 2 usage, 3 bad input (profile, database,
+VCD or a value).
 """
 from __future__ import annotations
 

@@ -1,7 +1,11 @@
-"""`vlp waveform`: the encoder's reference LED drive for one lamp ID, as a VCD file."""
+"""`vlp waveform`: the encoder's reference LED drive for one lamp ID, as a VCD file.
+
+Exit codes: 0 written, 1 the VCD could not be written, 2 bad arguments.
+"""
 from __future__ import annotations
 
 import argparse
+import sys
 
 from ..signal import protocol
 from ..signal.vcd import write_vcd
@@ -38,8 +42,12 @@ def run(args) -> int:
     chip_s = protocol.CHIP_S * (1 + args.clock_error_ppm * 1e-6)
     times, levels = protocol.waveform_edges(args.id, args.seconds, chip_s)
     label = "idle" if args.id is None else f"id={args.id}"
-    write_vcd(args.vcd, times, levels, end_s=args.seconds,
-              comment=f"vlp waveform {label} chip_s={chip_s:.9g} "
-                      f"protocol={protocol.PROTOCOL_VERSION}")
+    try:
+        write_vcd(args.vcd, times, levels, end_s=args.seconds,
+                  comment=f"vlp waveform {label} chip_s={chip_s:.9g} "
+                          f"protocol={protocol.PROTOCOL_VERSION}")
+    except OSError as e:
+        print(f"vlp waveform: could not write {args.vcd}: {e}", file=sys.stderr)
+        return 1
     print(f"wrote {args.vcd}: {label}, {args.seconds:g} s, {len(times)} edges")
     return 0
