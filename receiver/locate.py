@@ -51,8 +51,18 @@ from .image.detect import (Blob, EmptyImageError, ImageLoadError, ImageNotFoundE
                            UnreadableImageError, detect_blobs, lamp_blobs, load_image)
 from .image.ellipse import EllipseFit, FitError, fit_lamp, row_profile
 from .lampdb import Lamp, LampDB, UnknownLampError
+from .readout import stripe_axis, tone_frequency_hz
+from .signal import protocol
+from .signal.tone import ToneEstimate, stripe_contrast, tone_period
 from .pose import (STATUS_LAMP_DISTANCE_MISMATCH, STATUS_NO_SOLUTION, CameraModel, LampObservation, PoseResult,
                    solve_pose)
+
+# What a lamp blob's light does (LampReport.signal).
+SIGNAL_OOK = "ook"                 # stripes: a blinking lamp (decoded or not)
+SIGNAL_STEADY = "not_blinking"     # no stripes: a window, a fluorescent tube, a mains lamp
+SIGNAL_TONE = "tone"               # a steady square wave: another system, an unprovisioned lamp
+# signal.tone.stripe_contrast of a blinking lamp is ~0.5, of a steady light a few 0.01.
+MIN_STRIPE_CONTRAST = 0.12
 
 # Statuses of this module (the solver adds its own: receiver.pose STATUS_*).
 STATUS_OK = "ok"
@@ -69,11 +79,12 @@ STATUS_DECODE_FAILED = "decode_failed"
 STATUS_FIT_FAILED = "ellipse_fit_failed"
 STATUS_DUPLICATE_IDS = "duplicate_lamp_ids"
 STATUS_NEEDS_FOCAL = "focal_needed_for_distortion"
+STATUS_READOUT_AXIS = "readout_axis_mismatch"   # the stripes run along the other axis
 STATUS_INTERNAL = "internal_error"
 STATUSES = (STATUS_OK, STATUS_IMAGE_NOT_FOUND, STATUS_UNREADABLE, STATUS_TRUNCATED, STATUS_EMPTY,
             STATUS_SIZE_MISMATCH, STATUS_NO_LAMPS, STATUS_ONE_LAMP, STATUS_PARTLY_OUTSIDE,
             STATUS_UNKNOWN_IDS, STATUS_DECODE_FAILED, STATUS_FIT_FAILED, STATUS_DUPLICATE_IDS,
-            STATUS_NEEDS_FOCAL, STATUS_INTERNAL)
+            STATUS_NEEDS_FOCAL, STATUS_READOUT_AXIS, STATUS_INTERNAL)
 
 _LOAD_STATUS = ((EmptyImageError, STATUS_EMPTY), (TruncatedImageError, STATUS_TRUNCATED),
                 (ImageNotFoundError, STATUS_IMAGE_NOT_FOUND), (UnreadableImageError, STATUS_UNREADABLE))
@@ -108,10 +119,22 @@ class LampReport:
     used: bool = False
     note: str | None = None
     residual_px: float = float("nan")
+    signal: str | None = None         # "ook" (stripes), "not_blinking" or "tone"; None: not measured
+    tone: ToneEstimate | None = None  # the stripe period of a "tone"
+    row_time_s: float = float("nan")  # the profile's, to turn a tone's period into Hz
+
+    @property
+    def is_lamp(self) -> bool:
+        """A blinking light that may be one of ours: not a steady region, not a tone."""
+        return self.signal not in (SIGNAL_STEADY, SIGNAL_TONE)
 
     @property
     def partial(self) -> bool:
         return self.blob.partial
+
+    @property
+    def tone_hz(self) -> float:
+        return tone_frequency_hz(self.tone.period_lines, self.row_time_s) if self.tone else float("nan")
 
     def observation(self) -> LampObservation:
         """What the pose solver takes of a fitted, identified, known lamp (with the database's
@@ -146,6 +169,10 @@ class LampReport:
                            "noise_ratio": _r(dec.noise_ratio, 3)}
         else:
             d["decode"] = None
+        d["signal"] = self.signal
+        if self.signal == SIGNAL_TONE:
+            d["tone"] = {"period_lines": _r(self.tone.period_lines, 3), "cycles": _r(self.tone.cycles, 1),
+                         "frequency_hz": _r(self.tone_hz, 1)}
         d["in_database"] = self.known
         d["position_m"] = None if self.lamp is None else _r(self.lamp.position_m, 4)
         d["residual_px"] = _r(self.residual_px, 3)
@@ -176,6 +203,7 @@ class Fix:
     lamp_distance_error_m: float = float("nan")
     lamps: list[LampReport] = field(default_factory=list)
     row_time_s: float = float("nan")                    # measured (median over decoded lamps)
+    readout_axis_detected: str | None = None            # set with STATUS_READOUT_AXIS
     timing_ms: dict = field(default_factory=dict)
     pose: PoseResult | None = None
     gray: np.ndarray | None = field(default=None, repr=False)   # the frame, for receiver.image.annotate
@@ -204,6 +232,7 @@ class Fix:
                        "focal_px": _r(self.sigma_focal_px, 2) if ok else None},
              "lamp_distance_error_m": _r(self.lamp_distance_error_m, 4),
              "row_time_us": _r(self.row_time_s * 1e6, 4),
+             "readout_axis_detected": self.readout_axis_detected,
              "lamps": [lamp.to_json() for lamp in self.lamps],
              "timing_ms": {k: _r(v, 2) for k, v in self.timing_ms.items()}}
         if not ok and self.pose is not None and np.all(np.isfinite(self.pose.position_m)):
@@ -274,26 +303,49 @@ def _to_gray(image) -> np.ndarray:
 
 
 def _median_row_time(reports: list[LampReport]) -> float:
-    """Row time measured by the decoder: decoded lamps, else any fit the decoder made."""
-    for pick in (lambda r: r.decode.ok, lambda r: True):
-        t = [r.decode.row_time_s for r in reports
-             if r.decode is not None and pick(r) and np.isfinite(r.decode.row_time_s)]
-        if t:
-            return float(np.median(t))
-    return float("nan")
+    """Row time measured by the decoder: the median over decoded lamps (a failed decode's
+    fitted row time is not a measurement), nan without one."""
+    t = [r.decode.row_time_s for r in reports
+         if r.decode is not None and r.decode.ok and np.isfinite(r.decode.row_time_s)]
+    return float(np.median(t)) if t else float("nan")
 
 
-def _no_pose_status(reports: list[LampReport]) -> tuple[str, str]:
-    """Why fewer than two lamps could be used: the most specific reason."""
+def _classify_signal(rep: LampReport, rp, row_time_s: float) -> None:
+    """Why an outlined blob did not decode, from its row profile: no stripes at all (a steady
+    light, "not_blinking"), a steady square wave ("tone": another system's beacon, an
+    unprovisioned lamp), or stripes that are not a valid frame ("ook": a lamp that failed)."""
+    w = np.asarray(rp.weights, float)
+    y = np.asarray(rp.profile, float)[w >= 0.25 * w.max()] if w.size and w.max() > 0 else np.empty(0)
+    rep.row_time_s = row_time_s
+    # A window of three chips keeps the stripes whole and averages out slow shading.
+    if not stripe_contrast(y, 3 * protocol.CHIP_S / row_time_s) >= MIN_STRIPE_CONTRAST:
+        rep.signal = SIGNAL_STEADY
+        return
+    tone = tone_period(y)
+    if tone.ok:
+        rep.signal, rep.tone = SIGNAL_TONE, tone
+        return
+    rep.signal = SIGNAL_OOK
+
+
+def _no_pose_status(all_reports: list[LampReport]) -> tuple[str, str]:
+    """Why fewer than two lamps could be used: the most specific reason.  Steady lights and
+    tones are not lamps: they never make a frame decode_failed or one_lamp_only."""
+    reports = [r for r in all_reports if r.is_lamp]
+    others = _not_lamps_text(all_reports)
     n = len(reports)
+    if n < 2 and others:
+        what = "no blinking lamp" if n == 0 else "only one blinking lamp; a fix needs two"
+        return (STATUS_NO_LAMPS if n == 0 else STATUS_ONE_LAMP), f"{what} ({others})"
     whole = [r for r in reports if not r.partial]
     partial = [r for r in reports if r.partial]
     if n == 0:
         return STATUS_NO_LAMPS, "no lamp-shaped bright blob in the frame"
     if n == 1:
         return STATUS_ONE_LAMP, "only one lamp in the frame; a fix needs two"
-    if len(whole) < 2 and partial:
-        return STATUS_PARTLY_OUTSIDE, (f"{len(partial)} lamp(s) cut by the frame border, "
+    decoded_partial = [r for r in partial if r.id is not None]
+    if len(whole) < 2 and decoded_partial:
+        return STATUS_PARTLY_OUTSIDE, (f"{len(decoded_partial)} lamp(s) cut by the frame border, "
                                        f"{len(whole)} whole; a fix needs two whole lamps")
     unknown = sorted({r.id for r in whole if r.known is False})
     if unknown:
@@ -301,11 +353,37 @@ def _no_pose_status(reports: list[LampReport]) -> tuple[str, str]:
     dup = [r for r in whole if r.note == "duplicate_id"]
     if dup:
         return STATUS_DUPLICATE_IDS, f"ID {dup[0].id} decoded on {len(dup)} lamps"
-    failed = [r for r in whole if r.fit is not None and r.id is None]
+    failed = [r for r in reports if r.fit is not None and r.id is None]
     if failed:
         reasons = sorted({r.decode.reason for r in failed if r.decode is not None})
-        return STATUS_DECODE_FAILED, f"{len(failed)} lamp ID(s) not decoded ({', '.join(reasons)})"
+        cut = sum(r.partial for r in failed)
+        return STATUS_DECODE_FAILED, (f"{len(failed)} lamp ID(s) not decoded ({', '.join(reasons)})"
+                                      + (f"; {cut} of them cut by the frame border" if cut else ""))
     return STATUS_FIT_FAILED, "; ".join(r.error for r in whole if r.error) or "no lamp outline could be fitted"
+
+
+def _other_readout_axis(gray: np.ndarray, camera: CameraProfile, reports: list[LampReport]) -> str | None:
+    """The other axis when the frame's lamps are striped along it, else None.  Read along the
+    wrong axis, a lamp's stripes are not bridged into one blob: its ON stripes come apart as
+    thin bars that are no lamp shape, so the lamps are looked for again along the other axis."""
+    other = "columns" if camera.readout_axis == "rows" else "rows"
+    boxes = [r.blob.bbox for r in reports]
+    boxes += [b.bbox for b in lamp_blobs(detect_blobs(gray, readout_axis=other), include_partial=False)]
+    votes = [stripe_axis(gray, box, camera.row_time_s)[0] for box in boxes]
+    n_other, n_own = votes.count(other), votes.count(camera.readout_axis)
+    return other if n_other > n_own else None
+
+
+def _not_lamps_text(reports: list[LampReport]) -> str:
+    steady = sum(r.signal == SIGNAL_STEADY for r in reports)
+    tones = [r for r in reports if r.signal == SIGNAL_TONE]
+    parts = []
+    if steady:
+        parts.append(f"{steady} steady bright region(s), not blinking")
+    if tones:
+        parts.append(f"{len(tones)} light(s) blinking a steady tone (stripes every "
+                     + ", ".join(f"{r.tone.period_lines:.1f}" for r in tones) + " lines)")
+    return "; ".join(parts)
 
 
 def _choose_lamps(candidates: list[LampReport], solver: str, profile: CameraProfile) -> list[LampReport]:
@@ -405,6 +483,10 @@ def locate(image, db, camera: CameraProfile, *, solver: str = "default", focal_p
         rep.id = rep.decode.lamp_id
         if frame_row_time is None and rep.decode.ok:
             frame_row_time = rep.decode.row_time_s
+        if rep.decode.ok:
+            rep.signal = SIGNAL_OOK
+        else:
+            _classify_signal(rep, rp, camera.row_time_s)
     t = stage("decode_id", t)
 
     # lookup
@@ -424,6 +506,13 @@ def locate(image, db, camera: CameraProfile, *, solver: str = "default", focal_p
             rep.note = "partial"
     candidates = [r for r in fix.lamps if r.known and r.note is None]
     t = stage("lookup", t)
+    if not any(r.decode is not None and r.decode.ok for r in fix.lamps):
+        other = _other_readout_axis(gray, camera, fix.lamps)
+        if other is not None:
+            fix.readout_axis_detected = other
+            return done(STATUS_READOUT_AXIS, f"the lamps' stripes run along {other}, but the camera profile "
+                                             f"says readout_axis {camera.readout_axis}: set readout_axis to "
+                                             f"{other} (`vlp camera calibrate-rows --write` measures it)")
     if len(candidates) < 2:
         return done(*_no_pose_status(fix.lamps))
 

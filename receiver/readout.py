@@ -21,9 +21,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .signal.tone import ToneEstimate, tone_period
+from .signal import protocol
+from .signal.tone import ToneEstimate, stripe_contrast, tone_period
 
 AXES = ("rows", "columns")
+STRIPE_RATIO = 3.0      # one axis's stripe contrast over the other's that names the readout axis
 N_BANDS = 16
 LIT_FRACTION = 0.2      # of the way from a band's darkest line to its brightest
 AGREE = 0.01            # striped bands within 1 % of their median period agree (a tone's
@@ -101,3 +103,25 @@ def frame_tone(gray: np.ndarray, n_bands: int = N_BANDS, agree: float = AGREE) -
 def tone_frequency_hz(period_lines: float, row_time_s: float) -> float:
     """The blink frequency a stripe period means at a row time."""
     return 1.0 / (period_lines * row_time_s) if period_lines > 0 and row_time_s > 0 else math.nan
+
+
+def stripe_axis(gray: np.ndarray, bbox, row_time_s: float) -> tuple[str | None, float]:
+    """Which way one lamp's stripes run: (axis, contrast ratio rows / columns), axis None when
+    neither dominates by STRIPE_RATIO.  ``bbox``: (u0, v0, u1, v1) pixels, half-open.
+
+    Along the readout axis the mean per line swings with the blinking; across it each line
+    mean averages ON and OFF stripes, leaving only the lamp's shape (signal.tone.stripe_contrast
+    over three chips' worth of lines keeps the first and drops the second)."""
+    u0, v0, u1, v1 = (int(x) for x in bbox)
+    crop = np.asarray(gray, dtype=np.float32)[v0:v1, u0:u1]
+    if crop.size == 0:
+        return None, float("nan")
+    window = 3 * protocol.CHIP_S / row_time_s
+    rows = stripe_contrast(crop.mean(axis=1) - crop.min(), window)
+    cols = stripe_contrast(crop.mean(axis=0) - crop.min(), window)
+    ratio = rows / cols if cols > 0 else float("inf")
+    if ratio >= STRIPE_RATIO:
+        return "rows", ratio
+    if ratio <= 1 / STRIPE_RATIO:
+        return "columns", ratio
+    return None, ratio

@@ -65,8 +65,9 @@ class SimLamp:
 class Clutter:
     """Something bright that is not a lamp.
 
-    ``kind``: "window" (a rotated rectangle split into panes by dark bars) or
-    "streak" (a thin, elongated specular reflection).  ``centre_px`` (u, v),
+    ``kind``: "window" (a rotated rectangle split into panes by dark bars),
+    "streak" (a thin, elongated specular reflection) or "disc" (a steady, unstriped round
+    luminaire: another system's lamp, or one on mains power).  ``centre_px`` (u, v),
     ``size_px`` (full width, full height before rotation), ``angle_rad`` from +u
     toward +v, ``level`` linear brightness (1.0 = full scale; above 1 saturates).
     """
@@ -374,7 +375,7 @@ def _render_clutter(sig: np.ndarray, item: Clutter, opts: RenderOptions) -> None
                       -w / 2 + bar + i * (pw + bar) + pw, -h / 2 + bar + j * (ph + bar) + ph)
                  for i in range(2) for j in range(2)]
         cv2.fillPoly(mask, polys, 255, cv2.LINE_AA, shift)
-    elif item.kind == "streak":
+    elif item.kind in ("streak", "disc"):
         centre = (int(round((item.centre_px[0] - u0) * (1 << shift))),
                   int(round((item.centre_px[1] - v0) * (1 << shift))))
         axes = (int(round(w / 2 * (1 << shift))), int(round(h / 2 * (1 << shift))))

@@ -132,3 +132,23 @@ def test_disagreeing_row_times_are_refused_not_divided_by_zero():
     e = [cmd_camera.LampRowTime((0, 0), 100, rt, "autocorrelation", 100.0) for rt in (10e-6, 11e-6, 12.5e-6)]
     with pytest.raises(cmd_camera.DisagreementError, match="disagree"):
         cmd_camera.combine(e)
+
+
+@pytest.mark.parametrize("image", [GYROFLOW, Z9_8K, POSTER, *NO_BANDS, *sorted(HORSHACK.glob("[AZ]*.jpg"))],
+                         ids=lambda p: p.stem)
+def test_locate_on_real_photos_finds_no_lamp_of_ours(tmp_path, image):
+    """None of these photos shows one of our lamps: no ID, no row time, no fix, whatever the
+    stripes (a 1 kHz field, a PWM-lit poster, LED discs at 500 Hz) or their absence."""
+    import dataclasses
+    from receiver.camera.profile import default_profile
+    from receiver.lampdb import Lamp, LampDB
+    from receiver.locate import locate
+    h, w = load_image(image).shape
+    profile = dataclasses.replace(default_profile(), width=w, height=h, cx=(w - 1) / 2, cy=(h - 1) / 2)
+    db = tmp_path / "lamps.db"
+    with LampDB(db) as d:
+        d.add(Lamp(17, (0, 0, 2.5), 0.0875))
+    fix = locate(image, str(db), profile, focal_px=1000.0)
+    j = fix.to_json()
+    assert fix.status in ("no_lamps_found", "decode_failed", "one_lamp_only"), fix.message
+    assert all(lamp["id"] is None for lamp in j["lamps"]) and j["row_time_us"] is None

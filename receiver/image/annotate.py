@@ -7,7 +7,9 @@ Drawn: every lamp blob's fitted outline (the raw-image ellipse, so it sits on th
 with lens distortion), its ID or why it has none, the lamps the solver used in green (others
 orange, unknown IDs and failures red), and a text block with the status, position (m),
 pitch/roll/azimuth (deg), focal length (px) and its source.  Line widths and text scale with
-the image so a 12 MP frame stays readable when shown scaled down to a screen.
+the image so a 12 MP frame stays readable when shown scaled down to a screen; the text block
+wraps to the frame's width, and lamp labels are placed so they overlap neither each other nor
+the text block (clusters of lamps stay readable).
 """
 from __future__ import annotations
 
@@ -49,6 +51,11 @@ def _text(img, text, org, scale, thick, colour):
 def _lamp_label(rep) -> tuple[str, tuple]:
     if rep.fit is None:
         return "fit failed", RED
+    if getattr(rep, "signal", None) == "not_blinking":
+        return "steady light (not blinking)", ORANGE
+    if getattr(rep, "signal", None) == "tone":
+        hz = rep.tone_hz
+        return (f"tone {hz / 1e3:.2f} kHz" if math.isfinite(hz) else "steady tone"), ORANGE
     if rep.id is None:
         reason = rep.decode.reason if rep.decode is not None else "not decoded"
         return f"no ID: {reason}", RED
@@ -70,10 +77,59 @@ def pose_lines(fix) -> list[str]:
         lines.append(f"pitch {e['pitch']:+.2f}  roll {e['roll']:+.2f}  azimuth {e['azimuth']:+.2f} deg")
         lines.append(f"focal {fix.focal_px:.1f} px ({fix.focal_source})")
     elif fix.message:
-        lines.append(fix.message[:100])
+        lines.append(fix.message)
     if math.isfinite(fix.row_time_s):
-        lines.append(f"row time {fix.row_time_s * 1e6:.3f} us (measured)")
+        lines.append(f"row time {fix.row_time_s * 1e6:.3f} us (decoded lamps)")
     return lines
+
+
+def wrap_to_width(lines: list[str], width_px: float, scale: float, thick: int) -> list[str]:
+    """The lines broken at spaces so each one's rendered width fits ``width_px``."""
+    out = []
+    for line in lines:
+        words, cur = line.split(" "), ""
+        for word in words:
+            trial = word if not cur else f"{cur} {word}"
+            if cur and cv2.getTextSize(trial, cv2.FONT_HERSHEY_SIMPLEX, scale, thick)[0][0] > width_px:
+                out.append(cur)
+                cur = "  " + word
+            else:
+                cur = trial
+        out.append(cur)
+    return out
+
+
+def place_labels(sizes, anchors, width: int, height: int, gap: float, taken=()) -> list[tuple[float, float]]:
+    """Top-left corners for text boxes of ``sizes`` (w, h) near ``anchors`` (centre u, v, the
+    lamp's outline radius) that overlap neither each other nor the ``taken`` boxes (x, y, w,
+    h), inside the frame: below the lamp, else above, else pushed down past the boxes in the
+    way (greedy, in order)."""
+    placed = list(taken)
+    out = []
+    for (w, h), (u, v, r) in zip(sizes, anchors):
+        x = min(max(u - w / 2, 4), width - w - 4)
+        candidates = [v + r + gap, v - r - gap - h]
+        pad = 0.5 * gap            # a little air between neighbouring labels
+
+        def box(y):
+            return (x - pad, y - pad, w + 2 * pad, h + 2 * pad)
+        y = next((c for c in candidates if 4 <= c <= height - h - 4
+                  and not any(_overlap(box(c), b) for b in placed)), None)
+        if y is None:
+            y = min(max(candidates[0], 4), height - h - 4)
+            for _ in range(len(placed) + 1):
+                hit = [b for b in placed if _overlap(box(y), b)]
+                if not hit:
+                    break
+                y = max(b[1] + b[3] for b in hit) + pad + 1
+            y = min(y, height - h - 4)
+        placed.append((x, y, w, h))
+        out.append((x, y))
+    return out
+
+
+def _overlap(a, b) -> bool:
+    return a[0] < b[0] + b[2] and b[0] < a[0] + a[2] and a[1] < b[1] + b[3] and b[1] < a[1] + a[3]
 
 
 def draw(gray: np.ndarray, fix) -> np.ndarray:
@@ -81,6 +137,7 @@ def draw(gray: np.ndarray, fix) -> np.ndarray:
     img = cv2.cvtColor(gray, cv2.COLOR_GRAY2BGR) if gray.ndim == 2 else gray.copy()
     height, width = img.shape[:2]
     thick, scale, line_h = _style(width, height)
+    labels, sizes, anchors = [], [], []
     for rep in fix.lamps:
         label, colour = _lamp_label(rep)
         centre, axes, angle = rep.image_ellipse()
@@ -91,16 +148,23 @@ def draw(gray: np.ndarray, fix) -> np.ndarray:
                     0, 360, colour, t, cv2.LINE_AA, 4)
         cv2.drawMarker(img, (int(round(centre[0])), int(round(centre[1]))), colour, cv2.MARKER_CROSS,
                        4 * line_h // 3, thick)
-        # Label below the lamp, kept inside the frame.
-        (tw, th), _ = cv2.getTextSize(label, cv2.FONT_HERSHEY_SIMPLEX, scale, thick)
-        x = min(max(centre[0] - tw / 2, 4), width - tw - 4)
-        y = centre[1] + max(axes) + 1.3 * line_h
-        if y > height - 4:
-            y = centre[1] - max(axes) - 0.5 * line_h
-        _text(img, label, (x, min(max(y, th + 4), height - 4)), scale, thick, colour)
+        (tw, th), base = cv2.getTextSize(label, cv2.FONT_HERSHEY_SIMPLEX, scale, thick)
+        labels.append((label, colour, th))
+        sizes.append((tw, th + base + 2 * thick))
+        anchors.append((centre[0], centre[1], max(axes)))
+    # The header first, so labels keep out of it; drawn last, over the outlines.
+    header = wrap_to_width(pose_lines(fix), width - line_h, scale, thick)
+    header_h = int(line_h * (len(header) + 0.6))
+    header_w = min(width, line_h + max(cv2.getTextSize(line, cv2.FONT_HERSHEY_SIMPLEX, scale, thick)[0][0]
+                                       for line in header))
+    corners = place_labels(sizes, anchors, width, height, 0.5 * line_h, taken=[(0, 0, header_w, header_h)])
+    for (label, colour, th), (x, y) in zip(labels, corners):
+        _text(img, label, (x, y + th + thick), scale, thick, colour)
+    shade = img[:header_h, :header_w]
+    shade[:] = (shade * 0.35).astype(np.uint8)        # the outlines under the header fade out
     colour = GREEN if fix.ok else RED
-    for k, line in enumerate(pose_lines(fix)):
-        _text(img, line, (line_h // 2, line_h * (k + 1.3)), scale, thick, colour if k == 0 else WHITE)
+    for k, line in enumerate(header):
+        _text(img, line, (line_h // 2, line_h * (k + 1.1)), scale, thick, colour if k == 0 else WHITE)
     return img
 
 

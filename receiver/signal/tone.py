@@ -160,3 +160,16 @@ def tone_period(profile, *, min_cycles: float = MIN_CYCLES) -> ToneEstimate:
                             reason=f"not a steady tone (correlation {corr:.2f} one period on, {half:.2f} "
                                    f"half a period on, crossings off the grid by {jitter:.2f} period RMS)")
     return ToneEstimate(**est)
+
+
+def stripe_contrast(profile, window_lines: float) -> float:
+    """How strongly a lamp's light is striped: the RMS of its profile (brightness above the
+    background per readout line) about a moving average over ``window_lines``, over the
+    profile's mean.  Stripes a few lines wide stay whole (a blinking lamp: ~0.5); a steady
+    light's shading, even a bright centre, is slow and averages out (noise only: a few 0.01)."""
+    y = np.asarray(profile, dtype=float)
+    y = y[np.isfinite(y)]
+    mean = float(np.mean(y)) if y.size else 0.0
+    if y.size < 3 or not mean > 0:
+        return float("nan")
+    return float(np.std(_high_pass(y, min(float(window_lines), y.size / 2)))) / mean
