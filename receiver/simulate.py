@@ -83,8 +83,11 @@ class Clutter:
 class RenderOptions:
     """Knobs of the image model (linear units: 1.0 = full scale = 255 DN).
 
-    lamp_level: brightness of a lamp's centre while its LED is on.
+    lamp_level: brightness of a lamp's centre while its LED is on (without a hotspot).
     falloff: relative brightness drop from the centre to the rim (diffuser).
+    hotspot_gain / hotspot_radius: a bright centre (the LED board behind a thin diffuser)
+    hotspot_gain times the level around it, a Gaussian of e^-1/2 radius hotspot_radius disc
+    radii (1 = no hotspot, the flat disc).
     psf_sigma_px: lens blur; edge_softness_px: extra blur of the diffuser's rim.
     glare_fraction / glare_sigma_px: veiling glare, a wide faint halo.
     bloom_fraction / bloom_sigma_px: share of the charge above full scale that spills.
@@ -97,6 +100,8 @@ class RenderOptions:
 
     lamp_level: float = 0.78
     falloff: float = 0.12
+    hotspot_gain: float = 1.0
+    hotspot_radius: float = 0.3
     psf_sigma_px: float = 0.9
     edge_softness_px: float = 0.4
     glare_fraction: float = 0.01
@@ -114,6 +119,17 @@ class RenderOptions:
     supersample: int = 12
     jpeg_quality: int = 90
     clutter: bool = True
+
+
+def real_luminaire_options(**changes) -> RenderOptions:
+    """What real phone photos of striped LED luminaires looked like (issue 11: a short
+    exposure of ceiling fixtures): rims 5-20 DN of 255 over a 0-2 DN background, a centre
+    hotspot ~5x the rim, OFF stripes as dark as the background.  Render with a profile whose
+    readout_axis is "columns" for a portrait phone's stored raster."""
+    opts = dict(lamp_level=0.05, falloff=0.3, hotspot_gain=5.0, hotspot_radius=0.3, ambient=0.004,
+                ambient_gradient=0.3, glare_fraction=0.02)
+    opts.update(changes)
+    return RenderOptions(**opts)
 
 
 def as_sim_lamps(lamps) -> list[SimLamp]:
@@ -308,7 +324,10 @@ def _render_lamp(sig: np.ndarray, geom: dict, lamp: SimLamp, t0_s: float, profil
     u0, v0, u1, v1 = box
     qs = _signed_conic(geom["conic"])
     cover, rho2 = disc_coverage(qs, u0, v0, u1 - u0, v1 - v0, K, dist, opts.supersample)
-    radiance = cover * (1.0 - opts.falloff * rho2) * np.float32(opts.lamp_level)
+    shade = 1.0 - opts.falloff * rho2
+    if opts.hotspot_gain != 1.0:
+        shade *= 1.0 + (opts.hotspot_gain - 1.0) * np.exp(-rho2 / (2 * opts.hotspot_radius ** 2))
+    radiance = cover * shade.astype(np.float32) * np.float32(opts.lamp_level)
     img = cv2.GaussianBlur(radiance, (0, 0), sigma, borderType=cv2.BORDER_CONSTANT)
     if opts.glare_fraction > 0:
         img += opts.glare_fraction * cv2.GaussianBlur(radiance, (0, 0), opts.glare_sigma_px,

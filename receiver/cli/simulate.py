@@ -50,6 +50,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quality", type=int, default=90, help="JPEG quality (default: %(default)s)")
     parser.add_argument("--gamma", type=float, default=1.0, help="display gamma of the output (default: linear)")
     parser.add_argument("--no-clutter", action="store_true", help="no window or reflection")
+    parser.add_argument("--preset", choices=("default", "real-luminaire"), default="default",
+                        help="image model: our flat bright disc (default), or what real LED "
+                             "luminaires look like in a short exposure: dim rims (5-20 DN), a "
+                             "centre hotspot ~5x brighter, a near-black background")
     parser.add_argument("--vcd", action="append", default=[], metavar="ID=FILE.vcd",
                         help="take lamp ID's stripes from a recorded LED waveform (e.g. from "
                              "python -m hil_sim record) instead of the encoder; repeatable")
@@ -101,7 +105,8 @@ def run(args) -> int:
     except (ValueError, OSError) as e:
         print(f"vlp simulate: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    opts = simulate.RenderOptions(jpeg_quality=args.quality, gamma=args.gamma, clutter=not args.no_clutter)
+    make = simulate.real_luminaire_options if args.preset == "real-luminaire" else simulate.RenderOptions
+    opts = make(jpeg_quality=args.quality, gamma=args.gamma, clutter=not args.no_clutter)
     try:
         truth = simulate.simulate_to_files(
             args.out, lamps, profile, focal, args.position,
