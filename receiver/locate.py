@@ -53,6 +53,7 @@ from .image.ellipse import EllipseFit, FitError, fit_lamp, row_profile
 from .lampdb import Lamp, LampDB, UnknownLampError
 from .readout import stripe_axis, tone_frequency_hz
 from .signal import protocol
+from .signal.shading import MIN_SHADING_RATIO, flatten_shading
 from .signal.tone import ToneEstimate, stripe_contrast, tone_period
 from .pose import (STATUS_LAMP_DISTANCE_MISMATCH, STATUS_NO_SOLUTION, CameraModel, LampObservation, PoseResult,
                    solve_pose)
@@ -478,6 +479,16 @@ def locate(image, db, camera: CameraProfile, *, solver: str = "default", focal_p
         try:
             rep.decode = decode_rows(camera.in_time_order(rp.profile), camera.row_time_s, camera.exposure_s,
                                      weights=camera.in_time_order(rp.weights), frame_row_time_s=frame_row_time)
+            if not rep.decode.ok:
+                # A luminaire's hotspot makes its ON lines unequal, which the decoder's one gain
+                # cannot fit: try again with the shading divided out.
+                profile, weights, ratio = flatten_shading(rp.profile, rp.weights, camera.row_time_s,
+                                                          camera.exposure_s)
+                if ratio >= MIN_SHADING_RATIO:
+                    flat = decode_rows(camera.in_time_order(profile), camera.row_time_s, camera.exposure_s,
+                                       weights=camera.in_time_order(weights), frame_row_time_s=frame_row_time)
+                    if flat.ok:
+                        rep.decode = flat
         except ValueError as e:          # a profile the decoder cannot take (e.g. non-finite rows)
             rep.decode = DecodeResult(None, f"invalid_row_profile: {e}")
         rep.id = rep.decode.lamp_id

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from receiver.signal.decoder import _wmean
-from receiver.image.detect import _components, background_threshold
+from receiver.image.detect import MIN_CONTRAST_DN, _components, background_threshold
 from receiver.image.ellipse import _median
 
 
@@ -46,7 +46,7 @@ def test_components_match_whole_mask_labelling(threads):
         cv2.setNumThreads(old)
 
 
-def _threshold_from_histogram(small, min_contrast_dn=25.0, noise_factor=8.0):
+def _threshold_from_histogram(small, min_contrast_dn=MIN_CONTRAST_DN, noise_factor=8.0):
     """The full-histogram median and MAD (the computation background_threshold replaces)."""
     hist = cv2.calcHist([small], [0], None, [256], [0, 256]).ravel().astype(np.int64)
     cum = hist.cumsum()

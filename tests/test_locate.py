@@ -527,7 +527,8 @@ def test_profile_gamma_is_used_unless_the_argument_overrides_it(gamma_frame, db_
     encoded = dataclasses.replace(PROFILE, gamma=2.2)
     by_profile = locate(gamma_frame, db_path, encoded)
     assert by_profile.status == "ok", by_profile.message
-    assert all(r.decode.residual < 0.01 for r in by_profile.lamps)      # linearised: clean decodes
+    lamps = [r for r in by_profile.lamps if r.signal == "ook"]        # the clutter is not_blinking
+    assert len(lamps) == 2 and all(r.decode.residual < 0.01 for r in lamps)   # linearised: clean decodes
     assert _same_fix(by_profile.to_json(), locate(gamma_frame, db_path, PROFILE, gamma=2.2).to_json())
     linear = locate(gamma_frame, db_path, PROFILE).to_json()
     assert _same_fix(locate(gamma_frame, db_path, encoded, gamma=1.0).to_json(), linear)

@@ -155,7 +155,13 @@ def _count_within(small: np.ndarray, centre: int, dev: int) -> int:
     return cv2.countNonZero(cv2.inRange(small, centre - dev, centre + dev))
 
 
-def background_threshold(small: np.ndarray, min_contrast_dn: float = 25.0,
+# The least contrast a lamp's rim must have over the frame's background: a few DN of JPEG
+# quantisation, not a lamp level (real luminaires in a short exposure have rims of 5-20 DN
+# over a 0-2 DN background; a 25 DN floor put their outline on the hotspot).
+MIN_CONTRAST_DN = 4.0
+
+
+def background_threshold(small: np.ndarray, min_contrast_dn: float = MIN_CONTRAST_DN,
                          noise_factor: float = 8.0, sample_step: int = 8) -> tuple[float, float]:
     """(background DN, threshold DN) of a reduced frame.
 

@@ -259,11 +259,20 @@ _OUTER = np.arange(4, 17)
 _SIDE_OFFSETS = np.concatenate([_INNER, -_OUTER])
 
 
+# First-pass edge guess: where a row falls within this share of its centre level of the
+# background.  A centre 8x the rim (luminaire hotspot) and a 30 % diffuser falloff leave the
+# rim at ~9 % of the centre; 5 % stays below it.
+FIRST_PASS_FRACTION = 0.05
+
+
 def _first_pass_chords(reg: _Region, centre_local, blob_lines, min_contrast_dn: float):
     """(rows, guess_l, guess_r, interior) without an outline: each row searched outward from
-    ``centre_local`` for the first pixel below half-way between the background (the region's
-    border columns) and the row's level at the centre.  A lamp cut by the frame border has
-    only one side on some rows: a missing side is NaN."""
+    ``centre_local`` for the first pixel that is back near the background (the region's
+    border columns): within FIRST_PASS_FRACTION of the row's level at the centre, or
+    ``min_contrast_dn``.  Not half-way: a luminaire's centre can be several times brighter
+    than its rim, and half its level then lies on the hotspot's edge, not the lamp's.  The
+    guess lands a pixel or two outside the half-level edge, which the next passes refine.
+    A lamp cut by the frame border has only one side on some rows: a missing side is NaN."""
     a = reg.a
     nl, nc = a.shape
     lmin, lmax = blob_lines
@@ -272,7 +281,8 @@ def _first_pass_chords(reg: _Region, centre_local, blob_lines, min_contrast_dn: 
     bg = float(_median(np.concatenate([a[:, :3].ravel(), a[:, -3:].ravel()])))
     block = a[rows[0]:rows[-1] + 1] if len(rows) else a[:0]     # the rows, without a copy
     level_row = block[:, max(c - 3, 0):c + 4].mean(axis=1)
-    below = block < 0.5 * (bg + level_row)[:, None]
+    near_bg = bg + np.maximum(FIRST_PASS_FRACTION * (level_row - bg), min_contrast_dn)
+    below = block < near_bg[:, None]
     k_left = _first_true(below[:, :c][:, ::-1])
     k_right = _first_true(below[:, c + 1:])
     left = np.where(k_left >= 0, c - 1 - k_left, -1)               # last dark px left of c
@@ -443,7 +453,7 @@ def _conic_from_local(q_local: np.ndarray, reg: _Region, readout_axis: str) -> n
 
 def fit_lamp(gray: np.ndarray, blob, *, readout_axis: str = "rows", K: np.ndarray | None = None,
              dist=None, gamma: float = 1.0, lit_fraction: float = 0.5,
-             min_contrast_dn: float = 20.0, cap_fraction: float = 0.93,
+             min_contrast_dn: float = 3.0, cap_fraction: float = 0.93,
              outlier_px: float = 1.0) -> EllipseFit:
     """Sub-pixel outline of the lamp in ``blob`` on a uint8 grayscale frame.
 
@@ -455,7 +465,9 @@ def fit_lamp(gray: np.ndarray, blob, *, readout_axis: str = "rows", K: np.ndarra
     (DN = 255 x^(1/gamma)), undone before taking half-levels.  ``lit_fraction``: lines
     dimmer than this share of the nearby brightest lines are skipped.  ``cap_fraction``:
     lines beyond this share of the half-height are skipped, where the outline runs
-    nearly along the line and a crossing is ill-defined.  ``outlier_px``: points farther
+    nearly along the line and a crossing is ill-defined.  ``min_contrast_dn``: the least
+    rim-over-background contrast of a line (a few DN of JPEG quantisation, not a lamp level:
+    real luminaires in a short exposure have 5-20 DN rims).  ``outlier_px``: points farther
     than max(outlier_px, 4 x robust sigma) from the first fit are dropped.
     Raises FitError if too few points remain.
     """
