@@ -489,6 +489,61 @@ def test_power_cut_after_every_byte_write(lib, history, new_id):
         assert store(lib, image, 77)[0] == 0 and load(lib, image)[0] == 77
 
 
+EEPROM_READ = ctypes.CFUNCTYPE(ctypes.c_uint8, ctypes.c_void_p, ctypes.c_uint16)
+EEPROM_WRITE = ctypes.CFUNCTYPE(None, ctypes.c_void_p, ctypes.c_uint16, ctypes.c_uint8)
+
+
+class EepromIO(ctypes.Structure):
+    """struct vlp_eeprom_io (firmware/src/id_record.h)."""
+    _fields_ = [("read", EEPROM_READ), ("write", EEPROM_WRITE), ("ctx", ctypes.c_void_p)]
+
+
+class Record(ctypes.Structure):
+    """struct vlp_record."""
+    _fields_ = [("id", ctypes.c_int16), ("seq", ctypes.c_uint8), ("slot", ctypes.c_uint8)]
+
+
+def store_recording_writes(lib, image: bytearray, lamp_id: int) -> tuple[int, int, list[tuple[int, int]]]:
+    """vlp_record_store on ``image`` through an EEPROM io that logs every byte write:
+    (result, target slot address, [(address, value), ...] in write order)."""
+    writes: list[tuple[int, int]] = []
+
+    def read(_ctx, addr):
+        return image[addr]
+
+    def write(_ctx, addr, value):
+        writes.append((addr, value))
+        image[addr] = value
+
+    io = EepromIO(EEPROM_READ(read), EEPROM_WRITE(write), None)
+    lib.vlp_record_load.argtypes = [ctypes.POINTER(EepromIO), ctypes.POINTER(Record)]
+    lib.vlp_record_store.argtypes = [ctypes.POINTER(EepromIO), ctypes.POINTER(Record), ctypes.c_uint8]
+    lib.vlp_record_store.restype = ctypes.c_int
+    rec = Record()
+    lib.vlp_record_load(ctypes.byref(io), ctypes.byref(rec))
+    target = 16 if rec.slot == 0 else 0          # the slot that is not current
+    return lib.vlp_record_store(ctypes.byref(io), ctypes.byref(rec), lamp_id), target, writes
+
+
+@pytest.mark.parametrize("history, new_id", [([], 42), ([42], 43), ([42, 43], 44), ([42, 43], 43),
+                                             ([1, 2, 3], 255)])
+def test_commit_byte_is_written_last(lib, history, new_id):
+    # docs/protocol.md §3: byte 0 is cleared first and set to 'V' last, so that a power cut
+    # after any write leaves the target slot without its magic byte until it is complete.
+    before = image_with(lib, history)
+    image = bytearray(before)
+    result, target, writes = store_recording_writes(lib, image, new_id)
+    assert result == 0 and writes
+    assert all(target <= addr < target + 8 for addr, _ in writes), writes
+    assert writes[-1] == (target, 0x56)
+    for k in range(1, len(writes)):                  # a cut after k of the writes
+        cut = bytearray(before)
+        for addr, value in writes[:k]:
+            cut[addr] = value
+        assert cut[target] != 0x56, (k, writes)
+    assert image[target:target + 8] == record_bytes((load(lib, before)[1] + 1) & 0xFF, new_id)
+
+
 def test_sequence_wraps_and_newest_wins(lib):
     image = erased()
     for n in range(1, 600):

@@ -144,6 +144,19 @@ def test_duplicate_id_and_position_refused_then_forced(db):
     assert [l.id for l in db.all()] == [1, 3]
 
 
+def test_position_conflict_is_euclidean_distance_not_per_axis(db):
+    # 8 mm along x and y is 11.3 mm away: another fixture.  7 mm along both is 9.9 mm: the same.
+    db.add(Lamp(1, [2.0, 3.0, 2.5], 0.1))
+    near = Lamp(2, [2.007, 3.007, 2.5], 0.1)
+    assert [c.existing.id for c in lampdb.find_conflicts(near, db.all())] == [1]
+    with pytest.raises(ConflictError, match="lamp 1 is already at"):
+        db.add(near)
+    apart = Lamp(3, [2.008, 3.008, 2.5], 0.1)
+    assert lampdb.find_conflicts(apart, db.all()) == []
+    db.add(apart)
+    assert [l.id for l in db.all()] == [1, 3]
+
+
 def test_transaction_rolls_back_on_error(db):
     with pytest.raises(RuntimeError):
         with db.transaction():

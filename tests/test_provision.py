@@ -98,15 +98,21 @@ class FakeLamp:
     body it received."""
 
     def __init__(self, *, banner=True, lamp_id=None, corrupt_replies=0, silent=False,
-                 error_for=None, getid_lies=False, err_checksum_once=False, hang_up=False):
+                 error_for=None, getid_lies=False, err_checksum_once=False, hang_up=False,
+                 err_once=None, banner_delay_s=0.05, banner_body=None, info_body=None,
+                 id_reply=None):
         self.banner = banner
         self.lamp_id = lamp_id
         self.corrupt_replies = corrupt_replies
         self.silent = silent
         self.error_for = error_for or {}       # command -> ERR code
         self.getid_lies = getid_lies
-        self.err_checksum_once = err_checksum_once
+        self.err_once = "CHECKSUM" if err_checksum_once else err_once   # ERR code for the 1st request
         self.hang_up = hang_up                 # close the connection at the first request
+        self.banner_delay_s = banner_delay_s   # from the connect to the banner
+        self.banner_body = banner_body         # a READY body instead of the real one
+        self.info_body = info_body             # an INFO body instead of the real one
+        self.id_reply = id_reply               # the field of every ID reply instead of the ID
         self.requests: list[str] = []
         self._server = socket.create_server(("127.0.0.1", 0))
         self._server.settimeout(0.1)
@@ -150,9 +156,9 @@ class FakeLamp:
         if self.banner:
             # A real board's bootloader runs first.  Sending at once would also race
             # pyserial's socket:// open(), which discards input already received.
-            time.sleep(0.05)
+            time.sleep(self.banner_delay_s)
             conn.sendall(b"\x00\xff boot noise\r\n")          # what a bootloader might leave
-            conn.sendall(frame(f"READY,fw=1.0.0,proto=1,id={self._id()}"))
+            conn.sendall(frame(self.banner_body or f"READY,fw=1.0.0,proto=1,id={self._id()}"))
         buf = b""
         while not self._stop.is_set():
             try:
@@ -183,16 +189,20 @@ class FakeLamp:
 
     def _answer(self, conn, body):
         cmd, *args = body.split(",")
-        if self.err_checksum_once:
-            self.err_checksum_once = False
-            conn.sendall(frame("ERR,CHECKSUM"))
+        if self.err_once:
+            code, self.err_once = self.err_once, None
+            conn.sendall(frame(f"ERR,{code}"))
             return
         if cmd in self.error_for:
             conn.sendall(frame(f"ERR,{self.error_for[cmd]}"))
         elif cmd == "INFO":
-            self._send(conn, f"INFO,fw=1.0.0,proto=1,id={self._id()},seq=0,chip_cycles=800,frame_chips=30")
+            self._send(conn, self.info_body or
+                       f"INFO,fw=1.0.0,proto=1,id={self._id()},seq=0,chip_cycles=800,frame_chips=30")
         elif cmd == "GETID":
-            self._send(conn, "ID," + (str((self.lamp_id + 1) % 256) if self.getid_lies else self._id()))
+            if self.id_reply is not None:
+                self._send(conn, f"ID,{self.id_reply}")
+            else:
+                self._send(conn, "ID," + (str((self.lamp_id + 1) % 256) if self.getid_lies else self._id()))
         elif cmd == "SETID" and len(args) == 1 and args[0].isdigit():
             self.lamp_id = int(args[0])
             self._send(conn, f"OK,SETID,{self.lamp_id}")
@@ -245,6 +255,16 @@ def test_err_checksum_from_lamp_is_retried(capsys):
     assert (code, out.strip()) == (0, "3")
     assert "received a corrupted request (ERR,CHECKSUM)" in err
     assert lamp.commands() == ["GETID", "GETID"]   # the banner was seen: no INFO
+
+
+def test_err_toolong_from_lamp_is_retried(capsys, tmp_path):
+    # Our request arrived longer than 40 bytes: noise on the line ran into it; sent again, it fits.
+    with FakeLamp(lamp_id=None, err_once="TOOLONG") as lamp:
+        code, out, err = run_tool(capsys, "--port", lamp.url, *FAST, "set-id", "12",
+                                  "--db", str(tmp_path / "lamps.db"))
+    assert code == 0, err
+    assert "SETID: attempt 1 of 3 failed: the lamp received a corrupted request (ERR,TOOLONG)" in err
+    assert lamp.commands() == ["SETID", "SETID", "GETID"] and lamp.lamp_id == 12
 
 
 def test_too_many_corrupted_replies_is_no_response(capsys):
@@ -326,8 +346,7 @@ def test_err_range_is_final_and_leaves_database_alone(capsys, tmp_path):
     assert code == provision.EXIT_DEVICE_ERROR == 5
     assert "ERR,RANGE" in err and "retrying" not in err
     assert lamp.commands() == ["SETID"]               # no retry of a refusal
-    with lampdb.LampDB(db) as d:
-        assert len(d) == 0
+    assert not db.exists()                            # a failed run creates no database
 
 
 def test_verify_mismatch_exits_6_and_records_nothing(capsys, tmp_path):
@@ -337,8 +356,7 @@ def test_verify_mismatch_exits_6_and_records_nothing(capsys, tmp_path):
                                   "--at", "1,2,3", "--db", str(db))
     assert code == provision.EXIT_VERIFY == 6
     assert "verify failed" in err and "reports ID 8" in err
-    with lampdb.LampDB(db) as d:
-        assert 7 not in d
+    assert not db.exists()
 
 
 def test_set_id_records_row_and_conflict_refused_before_lamp_is_touched(capsys, tmp_path):
@@ -377,8 +395,7 @@ def test_database_failure_after_programming_says_what_state_things_are_in(capsys
     assert code == provision.EXIT_DB_ERROR
     assert "the lamp now has ID 7, but recording it" in err and "disk I/O error" in err
     assert lamp.lamp_id == 7
-    with lampdb.LampDB(db) as d:
-        assert len(d) == 0
+    assert not db.exists()                            # rolled back: no database was created
 
 
 def test_negative_coordinates_after_at(capsys, tmp_path):
@@ -467,9 +484,11 @@ def sim_lamp(request, firmware_build, hil_sim_build, tmp_path):
 
 
 def read_banner(url: str, timeout_s: float = 5.0) -> str:
-    """Open the port with plain pyserial (which resets the lamp) and return the banner body."""
-    import serial
-    with serial.serial_for_url(url, baudrate=115200, timeout=0.1) as ser:
+    """Open the port (which resets the lamp) and return the banner body.  Through the tool's
+    open_port: plain pyserial's socket:// open discards what arrived before it returned, and
+    the simulated lamp without a bootloader sends its banner a millisecond after the connect,
+    so on a loaded machine this helper itself used to miss it now and then."""
+    with provision.open_port(url, baudrate=115200, timeout=0.1) as ser:
         deadline = time.monotonic() + timeout_s
         buf = b""
         while time.monotonic() < deadline:

@@ -22,6 +22,7 @@ after the EEPROM commit), which is verified and recorded.  A board lost during t
 """
 from __future__ import annotations
 
+import sqlite3
 import time
 from pathlib import Path
 
@@ -29,9 +30,9 @@ import numpy as np
 import serial
 
 from receiver import lampdb
-from tools.provision import (EXIT_DB_CONFLICT, EXIT_DEVICE_ERROR, EXIT_NO_DEVICE, EXIT_NO_RESPONSE,
-                             EXIT_OK, EXIT_USAGE, EXIT_VERIFY, ProvisionError, Session, _id_text,
-                             _open_db, _program, check_protocol)
+from tools.provision import (EXIT_DB_CONFLICT, EXIT_DB_ERROR, EXIT_DEVICE_ERROR, EXIT_NO_DEVICE,
+                             EXIT_NO_RESPONSE, EXIT_OK, EXIT_USAGE, EXIT_VERIFY, ProvisionError, Session,
+                             _id_text, _open_db, _program, check_protocol)
 
 RETRY_OPEN_S = 0.5                  # how often a missing port is tried again
 
@@ -43,16 +44,17 @@ def read_plan(path: str) -> list[lampdb.Lamp]:
         return [lamp for _, lamp in lampdb.parse_csv(text, name)]
     except lampdb.CSVError as e:
         raise ProvisionError(EXIT_USAGE, f"{len(e.errors)} bad row(s) in the plan, no board was touched:\n"
-                             + "\n".join(f"{e.path}:{line}: {msg}" for line, msg in e.errors)) from None
+                             + lampdb.format_errors(e.path, e.errors)) from None
     except lampdb.LampDBError as e:
         raise ProvisionError(EXIT_USAGE, f"plan {path}: {e}") from None
 
 
-def plan_state(plan: list[lampdb.Lamp], db: lampdb.LampDB) -> tuple[list, list, list]:
-    """(done, to do, conflicts) of a plan against the database.  Done: its ID is recorded
-    at its position (within 1 cm); a conflict: a lamp.Conflict with the planned lamp."""
+def plan_state(plan: list[lampdb.Lamp], db: lampdb.LampDB | None) -> tuple[list, list, list]:
+    """(done, to do, conflicts) of a plan against the database (None: there is none yet).
+    Done: its ID is recorded at its position (within 1 cm); a conflict: a lamp.Conflict
+    with the planned lamp."""
     done, todo, conflicts = [], [], []
-    recorded = db.all()
+    recorded = db.all() if db is not None else []
     for lamp in plan:
         same = next((r for r in recorded if r.id == lamp.id), None)
         if same is not None and np.linalg.norm(same.position_m - lamp.position_m) < lampdb.POSITION_TOLERANCE_M:
@@ -145,33 +147,58 @@ def provision_board(s: Session, lamp: lampdb.Lamp, db_path: Path, args, log) -> 
     """Write ``lamp`` to the board on ``s`` and record it; False when the board is skipped."""
     current = s.get_id()
     if current is not None and current != lamp.id and not args.force:
-        with _open_db(db_path, create=False) as db:
-            known = db.get(current) if current in db else None
+        known = _recorded(db_path, current)
         where = (f"recorded at {lampdb.format_position(known.position_m)}" if known
                  else f"not in {db_path}; --force writes the plan's ID over it")
         log(f"skipped: this board already has ID {current} ({where})")
         return False
-    with _open_db(db_path, create=True) as db, db.transaction():
-        conflicts = db.check_conflicts(lamp)
-        if conflicts and not args.force:
-            raise ProvisionError(EXIT_DB_CONFLICT, "another station recorded "
-                                 + "; ".join(c.describe() for c in conflicts) + "; the board was not changed")
-        if current == lamp.id:
-            log(f"this board already has ID {lamp.id} (a write whose reply was lost); verifying")
-        _program(s, lamp.id, log)
-        db.add(lampdb.Lamp(lamp.id, lamp.position_m, lamp.radius_m, lamp.label,
-                           provisioned_at=lampdb.utc_now_iso(), firmware_version=s.info.firmware),
-               force=args.force)
+    programmed = False
+    try:
+        # A database that does not exist yet appears with this board's row, not before.
+        with lampdb.write_transaction(db_path) as db:
+            conflicts = db.check_conflicts(lamp)
+            if conflicts and not args.force:
+                raise ProvisionError(EXIT_DB_CONFLICT, "another station recorded "
+                                     + "; ".join(c.describe() for c in conflicts) + "; the board was not changed")
+            if current == lamp.id:
+                log(f"this board already has ID {lamp.id} (a write whose reply was lost); verifying")
+            _program(s, lamp.id, log)
+            programmed = True
+            db.add(lampdb.Lamp(lamp.id, lamp.position_m, lamp.radius_m, lamp.label,
+                               provisioned_at=lampdb.utc_now_iso(), firmware_version=s.info.firmware),
+                   force=args.force)
+    except (sqlite3.Error, lampdb.LampDBError) as e:
+        state = (f"the board now has ID {lamp.id}, but recording it failed" if programmed
+                 else "the board was not changed")
+        raise ProvisionError(EXIT_DB_ERROR, f"database {db_path}: {e}; {state}") from None
     print(f"recorded lamp {lamp.id} at {lampdb.format_position(lamp.position_m)} in {db_path}")
     print(f"label: {label_text(lamp)}", flush=True)
     return True
 
 
+def _recorded(db_path: Path, lamp_id: int) -> lampdb.Lamp | None:
+    """The database's lamp with this ID, if there is a database and it has one."""
+    if not db_path.exists():
+        return None
+    with _open_db(db_path) as db:
+        try:
+            return db.get(lamp_id) if lamp_id in db else None
+        except lampdb.LampDBError as e:
+            raise ProvisionError(EXIT_DB_ERROR, str(e)) from None
+
+
 def cmd_batch(args, log) -> int:
     plan = read_plan(args.plan)
     db_path = Path(args.db)
-    with _open_db(db_path, create=True) as db:
-        done, todo, conflicts = plan_state(plan, db)
+    # Read-only: the database file is created with the first recorded board.
+    if db_path.exists():
+        with _open_db(db_path) as db:
+            try:
+                done, todo, conflicts = plan_state(plan, db)
+            except lampdb.LampDBError as e:
+                raise ProvisionError(EXIT_DB_ERROR, f"{e}; no board was touched") from None
+    else:
+        done, todo, conflicts = plan_state(plan, None)
     if conflicts and not args.force:
         lines = [f"lamp {lamp.id} of the plan: " + "; ".join(c.describe() for c in found)
                  for lamp, found in conflicts]

@@ -13,13 +13,19 @@ Opening an Arduino's USB serial port resets the board (DTR auto-reset), and its
 bootloader runs for a second or more, so the tool waits for the firmware's READY banner
 instead of sleeping; a board without auto-reset (or a TCP bridge that doesn't reset)
 sends no banner, and the tool then asks with INFO.  The tool never sets DTR/RTS itself:
-ptys refuse those ioctls and ``socket://`` ignores them.  (pyserial's ``socket://``
-open discards input that arrived before it returned, so a TCP bridge must send the
-banner after the connection is set up, as hil_sim's reset-on-connect does.)
+ptys refuse those ioctls and ``socket://`` ignores them.  pyserial's ``socket://`` open
+discards input that arrived before it returned; a bridge that resets the lamp on connect
+(hil_sim) has it send its banner within a millisecond, so a client descheduled for that
+long lost the banner, waited the whole --banner-timeout and asked with INFO.  ``socket://``
+ports are therefore opened without that flush (``open_port``): a new TCP connection holds
+nothing stale.
 
 Every request is retried, with the reason printed, when the reply times out, arrives
 corrupted (bad CRC) or the lamp says our request arrived corrupted
-(ERR,CHECKSUM/FRAMING/TOOLONG); a refusal (ERR,RANGE/ARGS/UNKNOWN/EEPROM) is final.
+(ERR,CHECKSUM/FRAMING/TOOLONG); a refusal (ERR,RANGE/ARGS/UNKNOWN/EEPROM) is final, and
+so is a well-framed reply that makes no sense (an ID that is not ``none`` or ASCII digits
+0..255, a protocol version that is not a number): exit 5.  Numbers on the command line
+are plain ASCII decimals too (``1_7``, ``+17`` or full-width digits are usage errors).
 
 Order of ``set-id`` with ``--at``, so that a refused database write never leaves the lamp
 changed:
@@ -32,14 +38,15 @@ changed:
 4. connect, SETID, read back with GETID (exit 3/4/5/6 roll the transaction back);
 5. write the row (provisioned_at, firmware version) and COMMIT.
 
-Only a failure of the COMMIT itself (e.g. a full disk) leaves a lamp that has its new ID
-but no row; the tool then says exactly that.  Without --at nothing is recorded, but an
-existing database is still checked for the ID (exit 7 unless --force).
+A database that does not exist yet is created only by that COMMIT (lampdb.write_transaction):
+a run that fails leaves no new file.  Only a failure of the COMMIT itself (e.g. a full disk)
+leaves a lamp that has its new ID but no row; the tool then says exactly that.  Without --at
+nothing is recorded, but an existing database is still checked for the ID (exit 7 unless
+--force), opened read-only.
 """
 from __future__ import annotations
 
 import argparse
-import math
 import re
 import sqlite3
 import sys
@@ -52,6 +59,7 @@ if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import serial  # noqa: E402
+from serial.urlhandler.protocol_socket import Serial as _SocketSerial  # noqa: E402
 
 from receiver import lampdb  # noqa: E402
 from tools.framing import ChecksumError, FrameError, frame, parse_fields, parse_line  # noqa: E402
@@ -77,18 +85,23 @@ next board.  The database is the state: run the same command again to resume.  A
 already has an ID is skipped unless --force."""
 
 EPILOG = """\
+numbers are ASCII decimals: ID 0..255, positions within +-10000 m, 0 < radius <= 10 m; a
+label is one line of text without control characters.
+
 exit codes:
   0  success
-  2  usage error (bad arguments; nothing was sent)
+  2  usage error (bad arguments, e.g. 1_7 or a control character in --label; nothing was sent)
   3  cannot open the port (no such device, busy, no permission, connection refused)
   4  no valid reply from the lamp after all retries (wrong port or baud rate, lamp not
      powered, cable); after SETID the lamp's ID is then unknown: run get-id
-  5  the lamp refused the request (ERR,RANGE/ARGS/UNKNOWN/EEPROM) or speaks another
-     protocol version
+  5  the lamp refused the request (ERR,RANGE/ARGS/UNKNOWN/EEPROM), speaks another
+     protocol version, or sent a reply that makes no sense (an ID outside none/0..255,
+     a READY or INFO line with a bad id or proto field)
   6  verify failed: after SETID the lamp reports a different ID (database not written)
   7  database conflict: the ID, or a lamp within 1 cm of the position, is already in the
      database; the lamp was not changed (use --force to replace the old entry)
-  8  the database cannot be used (not a lamp database, newer schema, I/O error)
+  8  the database cannot be used (not a lamp database, corrupt, newer schema, read-only,
+     disk full, I/O error); a run that fails creates no database file
 130  interrupted
 """
 
@@ -123,13 +136,38 @@ class LampInfo:
 
     @classmethod
     def from_fields(cls, source: str, keyed: dict) -> "LampInfo":
-        try:
-            proto = int(keyed["proto"])
-            lamp_id = None if keyed["id"] == "none" else int(keyed["id"])
-            return cls(keyed["fw"], proto, lamp_id, source, keyed)
-        except (KeyError, ValueError) as e:
+        """From a READY or INFO line's key=value fields; EXIT_DEVICE_ERROR naming the field
+        that is missing or bad, and what it held."""
+        line = ",".join([source] + [f"{k}={v}" for k, v in keyed.items()])
+        for name in ("fw", "proto", "id"):
+            if name not in keyed:
+                raise ProvisionError(EXIT_DEVICE_ERROR, f"the lamp's {source} line has no {name} field: {line}")
+        if not _PROTO_TEXT.fullmatch(keyed["proto"]):
             raise ProvisionError(EXIT_DEVICE_ERROR,
-                                 f"the lamp's {source} line lacks a valid {e} field: {keyed}") from None
+                                 f"the lamp's {source} line has a bad proto field: {keyed['proto']!r} "
+                                 f"(expected a protocol version number): {line}")
+        lamp_id = _id_from_text(keyed["id"])
+        if lamp_id is _BAD:
+            raise ProvisionError(EXIT_DEVICE_ERROR,
+                                 f"the lamp's {source} line has a bad id field: {keyed['id']!r} "
+                                 f"(expected none or {lampdb.ID_MIN}..{lampdb.ID_MAX}): {line}")
+        return cls(keyed["fw"], int(keyed["proto"]), lamp_id, source, keyed)
+
+
+_PROTO_TEXT = re.compile(r"[0-9]{1,5}")
+_ID_REPLY = re.compile(r"none|[0-9]{1,3}")
+_BAD = object()
+
+
+def _id_from_text(text: str):
+    """A lamp's ID as it writes it: None for ``none``, 0..255 for ASCII digits; _BAD for
+    anything else (int() would take "4_2", "+42" or " 42")."""
+    if not _ID_REPLY.fullmatch(text):
+        return _BAD
+    if text == "none":
+        return None
+    value = int(text)
+    return value if value <= lampdb.ID_MAX else _BAD
 
 
 def _id_text(lamp_id: int | None) -> str:
@@ -232,6 +270,32 @@ class LampLink:
         return f"no reply within {self.timeout_s:g} s"
 
 
+class _KeepEarlyInput(_SocketSerial):
+    """pyserial's ``socket://`` port without the input flush at the end of open(): what
+    the lamp sent right after the connect (hil_sim's banner, a millisecond after the
+    reset the connect causes) is kept.  A new TCP connection holds nothing stale."""
+
+    _opening = False
+
+    def open(self):
+        self._opening = True
+        try:
+            super().open()
+        finally:
+            self._opening = False
+
+    def reset_input_buffer(self):
+        if not self._opening:
+            super().reset_input_buffer()
+
+
+def open_port(port: str, **kwargs):
+    """A pyserial port for a device path or URL; ``socket://`` keeps early input."""
+    if port.lower().startswith("socket://"):
+        return _KeepEarlyInput(port, **kwargs)
+    return serial.serial_for_url(port, **kwargs)
+
+
 class Session:
     """An open port to a lamp that has been heard from (banner or INFO)."""
 
@@ -239,8 +303,8 @@ class Session:
         self.log = log
         self.port = port = port or args.port
         try:
-            self.ser = serial.serial_for_url(port, baudrate=args.baud, timeout=POLL_S,
-                                             write_timeout=max(1.0, args.timeout))
+            self.ser = open_port(port, baudrate=args.baud, timeout=POLL_S,
+                                 write_timeout=max(1.0, args.timeout))
         except (serial.SerialException, ValueError, OSError) as e:
             raise ProvisionError(EXIT_NO_DEVICE, f"cannot open {port}: {e}. {_port_hint(port)}") from None
         self.link = LampLink(self.ser, timeout_s=args.timeout, retries=args.retries, log=log)
@@ -255,7 +319,7 @@ class Session:
         if info is None:
             if banner_timeout_s > 0:
                 self.log(f"no READY banner within {banner_timeout_s:g} s "
-                         f"(board without auto-reset?); asking with INFO")
+                         f"(a board without auto-reset, or a banner damaged on the line); asking with INFO")
             info = self.get_info()
         return check_protocol(info)
 
@@ -291,14 +355,13 @@ def check_protocol(info: LampInfo) -> LampInfo:
 
 
 def _parse_id(fields: list[str], what: str) -> int | None:
-    if len(fields) != 1:
-        raise ProvisionError(EXIT_DEVICE_ERROR, f"malformed {what} reply: {fields}")
-    if fields[0] == "none":
-        return None
-    try:
-        return int(fields[0])
-    except ValueError:
-        raise ProvisionError(EXIT_DEVICE_ERROR, f"malformed {what} reply: {fields}") from None
+    """The ID of an ``ID`` or ``OK,SETID`` reply: exactly ``none`` or ASCII digits 0..255."""
+    lamp_id = _id_from_text(fields[0]) if len(fields) == 1 else _BAD
+    if lamp_id is _BAD:
+        raise ProvisionError(EXIT_DEVICE_ERROR,
+                             f"the lamp replied {','.join([what] + fields)}: not a lamp ID "
+                             f"(none or {lampdb.ID_MIN}..{lampdb.ID_MAX}); its firmware may be faulty")
+    return lamp_id
 
 
 def _port_hint(port: str) -> str:
@@ -341,27 +404,27 @@ def cmd_set_id(args, log) -> int:
     if args.at is None:
         return _set_id_unrecorded(args, log, db_path)
     programmed = False
-    with _open_db(db_path, create=True) as db:
-        try:
-            # The write lock is held while the lamp is programmed, so the conflict check
-            # (and the free ID) still holds at COMMIT; any failure before COMMIT rolls back.
-            with db.transaction():
-                lamp = lampdb.Lamp(_next_free_id(db, db_path) if args.next_free else args.id,
-                                   args.at, args.radius, args.label)
-                _refuse_conflicts(db.check_conflicts(lamp), args, db_path)
-                with Session(args, log) as s:
-                    info = _program(s, lamp.id, log)
-                programmed = True
-                row = lampdb.Lamp(lamp.id, lamp.position_m, lamp.radius_m, lamp.label,
-                                  provisioned_at=lampdb.utc_now_iso(),
-                                  firmware_version=info.firmware)
-                replaced = db.add(row, force=args.force)
-        except (sqlite3.Error, lampdb.LampDBError) as e:
-            if programmed:
-                raise ProvisionError(
-                    EXIT_DB_ERROR, f"the lamp now has ID {lamp.id}, but recording it in {db_path} "
-                                   f"failed: {e}. Fix the database and run set-id again with --force") from None
-            raise ProvisionError(EXIT_DB_ERROR, f"database {db_path}: {e}; the lamp was not changed") from None
+    try:
+        # The write lock is held while the lamp is programmed, so the conflict check (and
+        # the free ID) still holds at COMMIT; any failure before COMMIT rolls back, and a
+        # database that did not exist is not created.
+        with lampdb.write_transaction(db_path) as db:
+            lamp = lampdb.Lamp(_next_free_id(db, db_path) if args.next_free else args.id,
+                               args.at, args.radius, args.label)
+            _refuse_conflicts(db.check_conflicts(lamp), args, db_path)
+            with Session(args, log) as s:
+                info = _program(s, lamp.id, log)
+            programmed = True
+            row = lampdb.Lamp(lamp.id, lamp.position_m, lamp.radius_m, lamp.label,
+                              provisioned_at=lampdb.utc_now_iso(),
+                              firmware_version=info.firmware)
+            replaced = db.add(row, force=args.force)
+    except (sqlite3.Error, lampdb.LampDBError) as e:
+        if programmed:
+            raise ProvisionError(
+                EXIT_DB_ERROR, f"the lamp now has ID {lamp.id}, but recording it in {db_path} "
+                               f"failed: {e}. Fix the database and run set-id again with --force") from None
+        raise ProvisionError(EXIT_DB_ERROR, f"database {db_path}: {e}; the lamp was not changed") from None
     for old in replaced:
         log(f"replaced database entry: lamp {old.id} at {lampdb.format_position(old.position_m)}"
             + (f" ({old.label})" if old.label else ""))
@@ -374,9 +437,13 @@ def _set_id_unrecorded(args, log, db_path: Path) -> int:
     """set-id without --at: no row to write, but an existing database is still asked
     whether another lamp has this ID (no database is created)."""
     if db_path.exists():
-        with _open_db(db_path, create=False) as db:
-            if args.id in db:
-                _refuse_conflicts([lampdb.Conflict(db.get(args.id), "id")], args, db_path)
+        with _open_db(db_path) as db:
+            try:
+                known = db.get(args.id) if args.id in db else None
+            except lampdb.LampDBError as e:
+                raise ProvisionError(EXIT_DB_ERROR, f"{e}; the lamp was not changed") from None
+            if known is not None:
+                _refuse_conflicts([lampdb.Conflict(known, "id")], args, db_path)
     with Session(args, log) as s:
         _program(s, args.id, log)
     log(f"note: not recorded in {db_path} (give --at X,Y,Z to record the lamp)")
@@ -393,9 +460,10 @@ def _next_free_id(db: lampdb.LampDB, db_path: Path) -> int:
                                            f"{lampdb.ID_MIN}..{lampdb.ID_MAX}")
 
 
-def _open_db(db_path: Path, *, create: bool) -> lampdb.LampDB:
+def _open_db(db_path: Path) -> lampdb.LampDB:
+    """An existing database, opened read-only (writers use lampdb.write_transaction)."""
     try:
-        return lampdb.LampDB(db_path, create=create)
+        return lampdb.LampDB(db_path, readonly=True)
     except lampdb.LampDBError as e:
         raise ProvisionError(EXIT_DB_ERROR, f"{e}; the lamp was not changed") from None
 
@@ -422,57 +490,79 @@ def _program(s: Session, lamp_id: int, log) -> LampInfo:
 
 # -- argument parsing ---------------------------------------------------------------------
 
+# Numbers are ASCII decimals only (lampdb.parse_decimal): int() and float() would take
+# "1_7", "+17" and full-width or Arabic-Indic digits, and str.isdigit() takes those digits.
+_WHOLE = re.compile(r"[0-9]{1,9}")
+
+
 def _lamp_id(text: str) -> int:
-    try:
-        value = int(text, 10)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"lamp ID must be an integer 0..255, got {text!r}") from None
+    if not re.fullmatch(r"[0-9]{1,10}", text):
+        raise argparse.ArgumentTypeError(f"lamp ID must be an integer 0..255 in ASCII digits, got {text!r}")
+    value = int(text)
     if not lampdb.ID_MIN <= value <= lampdb.ID_MAX:
         raise argparse.ArgumentTypeError(f"lamp ID must be 0..255, got {value}")
     return value
 
 
-def _position(text: str):
-    parts = text.split(",")
+def _decimal(text: str) -> float | None:
     try:
-        xyz = [float(p) for p in parts]
+        return lampdb.parse_decimal(text, "")
     except ValueError:
-        xyz = []
-    if len(xyz) != 3 or not all(math.isfinite(v) for v in xyz):
+        return None
+
+
+def _position(text: str):
+    xyz = [_decimal(p) for p in text.split(",")]
+    if len(xyz) != 3 or None in xyz:
         raise argparse.ArgumentTypeError(f"position must be X,Y,Z in metres, e.g. 1.2,3.4,2.75; got {text!r}")
+    ok, wording = lampdb.LIMITS["position"]
+    if not all(ok(v) for v in xyz):
+        raise argparse.ArgumentTypeError(f"position must be {wording} on every axis "
+                                         f"(|X|, |Y|, |Z| <= {lampdb.POSITION_LIMIT_M:g}), got {text!r}")
     return xyz
 
 
+def _radius(text: str) -> float:
+    value = _decimal(text)
+    ok, wording = lampdb.LIMITS["radius"]
+    if value is None or not ok(value):
+        raise argparse.ArgumentTypeError(f"radius must be {wording}, got {text!r}")
+    return value
+
+
 def _positive(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        value = float("nan")
-    if not (math.isfinite(value) and value > 0):
+    value = _decimal(text)
+    if value is None or not value > 0:
         raise argparse.ArgumentTypeError(f"must be a positive number, got {text!r}")
     return value
 
 
 def _positive_int(text: str) -> int:
-    if not text.isdigit() or int(text) == 0:
+    if not _WHOLE.fullmatch(text) or int(text) == 0:
         raise argparse.ArgumentTypeError(f"must be a whole number > 0, got {text!r}")
     return int(text)
 
 
 def _non_negative_int(text: str) -> int:
-    if not text.isdigit():
+    if not _WHOLE.fullmatch(text):
         raise argparse.ArgumentTypeError(f"must be a whole number >= 0, got {text!r}")
     return int(text)
 
 
 def _non_negative(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        value = float("nan")
-    if not (math.isfinite(value) and value >= 0):
+    value = _decimal(text)
+    if value is None or not value >= 0:
         raise argparse.ArgumentTypeError(f"must be a number >= 0, got {text!r}")
     return value
+
+
+def _label(text: str) -> str:
+    """One line of text: a control character would end up in the database and, printed,
+    could drive the terminal of whoever lists it."""
+    if lampdb.has_control_characters(text):
+        raise argparse.ArgumentTypeError(f"label must be one line of text without control characters, "
+                                         f"got {text!r}")
+    return text
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -502,9 +592,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--at", type=_position, metavar="X,Y,Z",
                    help="lamp centre in metres, world frame (right-handed, z up); "
                         "without it nothing is recorded")
-    p.add_argument("--radius", type=_positive, default=DEFAULT_RADIUS_M, metavar="R",
+    p.add_argument("--radius", type=_radius, default=DEFAULT_RADIUS_M, metavar="R",
                    help="lamp disc radius in metres (default %(default)s)")
-    p.add_argument("--label", default="", help="free text, e.g. the room")
+    p.add_argument("--label", type=_label, default="", help="free text, e.g. the room (one line)")
     p.add_argument("--db", default="lamps.db", metavar="PATH", help="lamp database (default %(default)s)")
     p.add_argument("--force", action="store_true",
                    help="replace a database entry with the same ID or within 1 cm")
