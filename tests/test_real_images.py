@@ -65,7 +65,7 @@ def test_stripes_along_columns_set_the_readout_axis(capsys, tmp_path):
     cv2.imwrite(str(turned), cv2.rotate(load_image(GYROFLOW), cv2.ROTATE_90_CLOCKWISE))
     rc, out, err, profile = calibrate(capsys, turned, tmp_path, 1000)
     assert rc == 0, err
-    assert "the stripes say readout_axis = columns" in out
+    assert 'the stripes say readout_axis = "columns"' in out
     assert profile["readout_axis"] == "columns"
     assert profile["row_time_us"] == pytest.approx(GYROFLOW_ROW_US, rel=0.01)
 

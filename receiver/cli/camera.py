@@ -868,6 +868,19 @@ def _describe(e: LampRowTime, axis: str) -> str:
     return f"  {where}, {e.n_lines} lines: row time {e.row_time_s * 1e6:.4f} us ({how})"
 
 
+def _setting_found(found: set, current, who: str, key: str):
+    """The value every photo agrees on for a profile setting when it is not the profile's
+    (``--write`` then corrects it), else None; says which."""
+    if len(found) > 1:
+        print(f"warning: the {who} disagree on {key}; it is left as it is", file=sys.stderr)
+    elif found and found != {current}:
+        value = next(iter(found))
+        print(f"the {who} say {key} = {json.dumps(value)} (the profile has {json.dumps(current)}; "
+              f"--write corrects it)")
+        return value
+    return None
+
+
 def run_calibrate_rows(args) -> int:
     path = Path(args.camera)
     tone_hz = getattr(args, "tone_hz", None)
@@ -952,23 +965,9 @@ def run_calibrate_rows(args) -> int:
     if "row_time_us" in d:
         print(f"profile had {d['row_time_us']} us ({summary.row_time_s * us / d['row_time_us'] - 1:+.2%})")
     # Decodes tell the readout direction (a frame read backwards is never valid).
-    directions = {e.readout_reversed for e in estimates if e.method == "decoded"}
-    reversed_found = None
-    if len(directions) > 1:
-        print("warning: the decoded lamps disagree on the readout direction; readout_reversed "
-              "is left as it is", file=sys.stderr)
-    elif directions and directions != {profile.readout_reversed}:
-        reversed_found = directions.pop()
-        print(f"the decoded lamps say readout_reversed = {json.dumps(reversed_found)} (the "
-              f"profile has {json.dumps(profile.readout_reversed)}; --write corrects it)")
-    axis_found = None
-    if len(axes) > 1:
-        print("warning: the photos' stripes disagree on the readout axis; readout_axis is left "
-              "as it is", file=sys.stderr)
-    elif axes and axes != {profile.readout_axis}:
-        axis_found = axes.pop()
-        print(f"the stripes say readout_axis = {axis_found} (the profile has "
-              f"{profile.readout_axis}; --write corrects it)")
+    reversed_found = _setting_found({e.readout_reversed for e in estimates if e.method == "decoded"},
+                                    profile.readout_reversed, "decoded lamps", "readout_reversed")
+    axis_found = _setting_found(axes, profile.readout_axis, "stripes", "readout_axis")
     if args.write:
         d["row_time_us"] = round(summary.row_time_s * us, 4)
         if reversed_found is not None:
