@@ -265,6 +265,39 @@ def test_reason_codes():
                             "no_valid_frame", "residual_too_high"}
 
 
+def test_window_check_is_exact_at_one_frame():
+    # The window check's boundary to the row: with the prior at its longest row time
+    # (prior * (1 + tolerance), plus the clock and search margins) the row starts of n rows
+    # span n - 1 row times and the last row adds one exposure; one frame plus the 0.5-chip
+    # guard needs n_min rows.  For 11 us / 1/12000 s that is 108 rows (106.49 row times
+    # + 1), the existing reason-code test (100 rows) is far from it.  A lamp whose true
+    # row time sits just inside that longest one decodes from n_min rows, and n_min - 1 rows
+    # are window_shorter_than_frame (a span counted one row long lets them through).
+    from receiver.signal import decoder as D
+    prior, exposure, tolerance = 11e-6, 1 / 12000, 0.2
+    rt_max = prior * (1 + tolerance) / (1 - D.CLOCK_TOLERANCE - D.SEARCH_MARGIN)
+    row_starts = (P.FRAME_S + D.COVER_GUARD_CHIPS * P.CHIP_S - exposure) / rt_max
+    n_min = int(np.ceil(row_starts)) + 1
+    assert n_min == 108 and 0.3 < row_starts % 1 < 0.7      # not a rounding coincidence
+    rng = np.random.default_rng(21)
+    cols = rs.disc_columns(n_min, 60)
+    for lamp, t0 in ((17, 1.5e-4), (200, 8.1e-4), (85, 1.6e-3), (3, 2.7e-3)):
+        times, levels = P.waveform_edges(lamp, 0.01)
+        y = rs.render_row_profile(times, levels, t0, rt_max / 1.002, exposure, n_min, columns=cols,
+                                  rng=rng)
+        full = decode_rows(y, prior, exposure, row_time_tolerance=tolerance, weights=cols)
+        assert full.lamp_id == lamp, full.reason
+        short = decode_rows(y[:-1], prior, exposure, row_time_tolerance=tolerance, weights=cols[:-1])
+        assert short.reason == "window_shorter_than_frame" and short.lamp_id is None
+        # The span runs from the first to the last weighted row, wherever they are.
+        w = np.r_[np.zeros(5), cols, np.zeros(3)]
+        padded = decode_rows(np.r_[np.full(5, np.nan), y, np.zeros(3)], prior, exposure, weights=w)
+        assert padded.lamp_id == lamp
+        w[5 + n_min - 1] = 0
+        assert decode_rows(np.r_[np.full(5, np.nan), y, np.zeros(3)], prior, exposure,
+                           weights=w).reason == "window_shorter_than_frame"
+
+
 @pytest.mark.parametrize("kwargs, message", [
     (dict(profile=np.zeros((10, 10))), "1-D"),
     (dict(row_time_s=-1e-6), "row_time_s"),
@@ -356,3 +389,57 @@ def test_cli_errors(tmp_path, capsys):
     assert "shorter than one image" in capsys.readouterr().out
     with pytest.raises(SystemExit):
         cli.main(["waveform", "--id", "256", "--vcd", str(short)])
+
+
+@pytest.fixture
+def ref_vcd(tmp_path):
+    path = tmp_path / "ref.vcd"
+    assert cli.main(["waveform", "--id", "42", "--seconds", "0.01", "--vcd", str(path)]) == 0
+    return path
+
+
+@pytest.mark.parametrize("flag, value, message", [
+    # Each was a traceback (exit 1, read as "rate below --min-rate"): numpy's uniform, Poisson,
+    # seed or disc code rejected the value deep inside the first trial.
+    ("--start-us", "nan", "--start-us must be a number of us, got nan"),
+    ("--gain-dn", "nan", "--gain-dn must be a number >= 0, got nan"),
+    ("--ambient-dn", "inf", "--ambient-dn must be a number >= 0, got inf"),
+    ("--columns", "inf", "--columns must be a number >= 1, got inf"),
+    ("--seed", "-1", "--seed must be >= 0, got -1"),
+    ("--read-noise-dn", "-5", "--read-noise-dn must be a number >= 0, got -5.0"),
+    ("--electrons-per-dn", "nan", "--electrons-per-dn must be a number > 0, got nan"),
+    ("--exposure-us", "inf", "--exposure-us must be a positive number of us, got inf"),
+    # NaN passed every check and, at 100 % success, exited 1 (rate >= nan is false).
+    ("--min-rate", "nan", "--min-rate must be in [0, 1], got nan"),
+    # 25 million simulated pixels per trial: a MemoryError or minutes, not a lamp image.
+    ("--rows", "5000", "a lamp image of 5000 rows x 5000 columns is too large to simulate"),
+])
+def test_cli_bad_numbers_are_usage_errors(ref_vcd, capsys, flag, value, message):
+    argv = ["decode-waveform", str(ref_vcd), "--row-time-us", "11", "--rows", "200", "--trials", "3"]
+    assert cli.main(argv + [flag, value]) == 2
+    assert f"vlp decode-waveform: {message}" in capsys.readouterr().out
+
+
+def test_cli_min_rate_bounds(ref_vcd, capsys):
+    # The same 100 % run: rate 1 meets --min-rate 1, and 0 is the loosest rate that exists.
+    argv = ["decode-waveform", str(ref_vcd), "--row-time-us", "11", "--rows", "200", "--trials", "3"]
+    assert cli.main(argv + ["--min-rate", "1"]) == 0
+    assert "success rate 1.0000 (3/3)" in capsys.readouterr().out
+    assert cli.main(argv + ["--min-rate", "0"]) == 0
+    assert cli.main(argv + ["--min-rate", "1.01"]) == 2
+
+
+def test_cli_vcd_with_an_absurd_timestamp(ref_vcd, tmp_path, capsys):
+    # A stamp beyond int64 overflowed (OverflowError traceback) where receiver/signal/vcd.py packs
+    # the times into an int64 array; one that fits but ends the recording at 1e17 s made every
+    # trial a steady light (float seconds that large resolve only 16 s) and exited 1.
+    lines = ref_vcd.read_text().splitlines()
+    argv = ["--row-time-us", "11", "--rows", "200", "--trials", "3"]
+    huge = tmp_path / "huge.vcd"
+    huge.write_text("\n".join(lines[:-1] + ["#99999999999999999999999999", "1!"]) + "\n")
+    assert cli.main(["decode-waveform", str(huge), *argv]) == 2
+    assert "a timestamp is too large (more than 2**63 - 1 time units)" in capsys.readouterr().out
+    late = tmp_path / "late.vcd"
+    late.write_text("\n".join(lines + ["#99999999999999999"]) + "\n")
+    assert cli.main(["decode-waveform", str(late), *argv]) == 2
+    assert "the recording ends at 1e+08 s, beyond the 1e+06 s" in capsys.readouterr().out

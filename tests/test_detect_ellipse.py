@@ -163,21 +163,25 @@ def test_detection_and_fit_are_fast_on_12mp(frames):
 
 @pytest.mark.parametrize("name", FRAMES)
 def test_ellipse_matches_exact_conic(frames, name):
-    """Centre and semi-axes within 0.15 px of the exact image conic (measured <= 0.05 px)."""
+    """Centre, semi-axes and outline against the exact image conic.  Measured on these frames
+    and 12 more lamps (other seeds): centre error <= 0.0096 px per coordinate (0.002-0.009 here),
+    semi-axes <= 0.038 px (the gamma frame; <= 0.018 in the others), edge RMS 0.037-0.047 px,
+    exact outline points <= 0.041 px from the fit.  Bounds at 2.5-3x those: a bias that shifts
+    every crossing by 0.1 px (the centre by 0.1 px) fails, as 0.15 px did not catch."""
     fr = frames[name]
     for fit in fr["fits"]:
         exact = np.array(_truth_for(fr["truth"], fit.centre_px)["conic_px"])
         centre, axes, angle = conic_to_ellipse(exact)
-        assert np.max(np.abs(fit.centre_px - centre)) < 0.15
-        assert np.max(np.abs(fit.semi_axes_px - axes)) < 0.15
-        assert fit.rms_px < 0.15 and not fit.saturated
+        assert np.max(np.abs(fit.centre_px - centre)) < 0.03
+        assert np.max(np.abs(fit.semi_axes_px - axes)) < 0.1
+        assert fit.rms_px < 0.1 and not fit.saturated
         assert len(fit.edge_points_px) >= 40
         # the whole outline, not just five numbers: exact outline points lie on the fit
         t = np.linspace(0, 2 * np.pi, 90, endpoint=False)
         c, s = np.cos(angle), np.sin(angle)
         pts = centre + np.column_stack([axes[0] * np.cos(t) * c - axes[1] * np.sin(t) * s,
                                         axes[0] * np.cos(t) * s + axes[1] * np.sin(t) * c])
-        assert np.max(np.abs(sampson_distance(fit.conic, pts))) < 0.2
+        assert np.max(np.abs(sampson_distance(fit.conic, pts))) < 0.08
 
 
 @pytest.mark.parametrize("name", [n for n in FRAMES if FRAMES[n][5] == 1.0])
@@ -201,14 +205,14 @@ def test_undistortion_and_linearisation_matter(frames):
         centre, axes, _ = conic_to_ellipse(exact)
         raw = fit_lamp(fr["gray"], b, readout_axis="columns")
         assert np.max(np.abs(raw.centre_px - centre)) > 1.0        # the corner moves by pixels
-        assert np.max(np.abs(fit.centre_px - centre)) < 0.15
+        assert np.max(np.abs(fit.centre_px - centre)) < 0.03       # measured <= 0.005
     fr = frames["roll45_gamma"]
     for b, fit in zip(fr["lamps"], fr["fits"]):
         exact = np.array(_truth_for(fr["truth"], fit.centre_px)["conic_px"])
         _, axes, _ = conic_to_ellipse(exact)
         raw = fit_lamp(fr["gray"], b)                               # half-levels in gamma space
         assert np.min(raw.semi_axes_px - axes) > 0.2                # the outline grows
-        assert np.max(np.abs(fit.semi_axes_px - axes)) < 0.15
+        assert np.max(np.abs(fit.semi_axes_px - axes)) < 0.1        # measured <= 0.038
 
 
 def test_direct_fit_exact_points_far_from_origin():

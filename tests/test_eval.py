@@ -43,6 +43,31 @@ def _summary(out: Path, name: str) -> dict:
     return json.loads((out / name / "summary.json").read_text())
 
 
+def _records(out: Path, name: str) -> list:
+    return json.loads((out / name / "records.json").read_text())
+
+
+# Frames of each experiment's quick design (receiver/eval/<name>.py, quick=True).
+QUICK_FRAMES = {"static": 3, "posture": 5, "focal": 6, "decode": 12, "dynamic": 3, "calibrated": 3, "third_lamp": 3}
+
+
+def _wrap(a):
+    return (np.asarray(a, float) + np.pi) % (2 * np.pi) - np.pi
+
+
+def _frame_e3d(records: list, variant: str) -> list:
+    """3-D errors (m) of the frames where ``variant`` has a fix, from each record's own truth and
+    estimate (not from the experiment's statistics code)."""
+    return [float(np.linalg.norm(np.subtract(r["variants"][variant]["position_m"], r["truth"]["position_m"])))
+            for r in records if r["variants"][variant]["ok"]]
+
+
+def _failures(records: list, variant: str) -> list:
+    """(status, camera tilt in deg) of the frames where ``variant`` has no fix."""
+    return [(r["variants"][variant]["status"], math.degrees(r["truth"]["tilt_rad"]))
+            for r in records if not r["variants"][variant]["ok"]]
+
+
 @pytest.mark.parametrize("name,pngs", [
     ("static", ["sample.png", "error_map.png", "cdf.png", "horizontal.png"]),
     ("posture", ["sample.png", "angle_errors.png", "cdf.png"]),
@@ -58,6 +83,13 @@ def test_experiment_outputs(reports, name, pngs):
     assert codes[name] == 0
     for png in pngs:
         assert _png_ok(out / name / png), png
+    # The run is the one asked for: its name, seed and the quick design's size.
+    s = _summary(out, name)
+    assert (s["experiment"], s["seed"], s["quick"]) == (name, 3, True)
+    if name == "latency":
+        assert s["runs"] == 4                                  # quick: 4 runs over 2 frames
+    else:
+        assert s["frames"] == QUICK_FRAMES[name] == len(_records(out, name))
     text = (out / name / "report.md").read_text()
     assert "--seed 3" in text and "Quick run" in text
     if name not in ("decode", "calibrated"):
@@ -65,47 +97,75 @@ def test_experiment_outputs(reports, name, pngs):
     assert "Realism" in text and "k1 k2 p1 p2 k3" in text
 
 
-def _consistent(stats: dict, frames: int, failed: int) -> None:
-    assert stats["n"] + failed == frames
-    if stats["n"]:
-        assert 0 <= stats["min"] <= stats["median"] <= stats["max"] < 5.0
+def _consistent(stats: dict, records: list, variant: str, failed: int, max_m: float) -> None:
+    """The summary's frame statistics are those of the records' own errors, one per frame with a
+    fix, and the largest is below ``max_m`` (about 3x the value measured at --seed 3)."""
+    e = _frame_e3d(records, variant)
+    assert stats["n"] == len(e) == len(records) - failed
+    if e:
+        assert (stats["min"], stats["median"], stats["max"]) == pytest.approx((min(e), np.median(e), max(e)))
+        assert max(e) < max_m, (variant, max(e))
 
 
 def test_static_numbers(reports):
     out, _ = reports
     s = _summary(out, "static")
+    records = _records(out, "static")
     assert s["frames"] == 3
-    finite = 0
-    for name in (C.PAPER, C.OURS):
-        v = s["solvers"][name]
-        _consistent(v["frame_e3d_m"], 3, v["failed_frames"])
-        finite += v["frame_e3d_m"]["n"]
-        assert len(s["points"][name]) == 3
-    assert finite > 0          # at least one solver produced a fix on the quick grid
-    records = json.loads((out / "static" / "records.json").read_text())
     assert all(set(r["variants"]) == {C.PAPER, C.OURS, C.OURS_PRIOR} for r in records)
-    # The paper's method always returns a pose; its frame errors are real numbers.
-    assert s["solvers"][C.PAPER]["frame_e3d_m"]["n"] >= 1
+    # Measured (m, --seed 3): paper 0.20-0.93 (its f search has no refinement), ours 0.018-0.038,
+    # ours + prior 0.018-0.10 (the level frame: the prior's 1 % off f is 2 cm of height per 2 m).
+    for name, max_m in ((C.PAPER, 3.0), (C.OURS, 0.12), (C.OURS_PRIOR, 0.3)):
+        v = s["solvers"][name]
+        _consistent(v["frame_e3d_m"], records, name, v["failed_frames"], max_m)
+        assert len(s["points"][name]) == 3
+    # The paper's method and ours with a prior fix every frame; ours alone gives up on the level
+    # frame only (near fronto-parallel f is unobservable) and says so.
+    assert _failures(records, C.PAPER) == [] and _failures(records, C.OURS_PRIOR) == []
+    (status, tilt), = _failures(records, C.OURS)
+    assert status == "focal_unobservable" and tilt < 1.0
 
 
 def test_posture_focal_dynamic_numbers(reports):
     out, _ = reports
     p = _summary(out, "posture")
+    records = _records(out, "posture")
+    # Quick sweeps: pitch and roll at -30 and +30 deg, one azimuth; every frame fixed by both.
+    frames = {"pitch": 2, "roll": 2, "azimuth": 1}
     for name in (C.PAPER, C.OURS):
-        for sweep in ("pitch", "roll", "azimuth"):
+        for k, sweep in enumerate(("pitch", "roll", "azimuth")):
             v = p["solvers"][name][sweep]
             o = v["overall_deg"]
-            assert o["n"] + v["failed"] == v["frames"] > 0
-            if o["n"]:
-                assert 0 <= o["mean"] < 180
+            assert (v["frames"], v["failed"], o["n"]) == (frames[sweep], 0, frames[sweep])
+            # The swept angle's error from each record; measured <= 1.04 deg (paper, pitch),
+            # <= 0.85 deg (ours).
+            e = [math.degrees(abs(_wrap(r["variants"][name]["euler_rad"][k] - r["truth"]["euler_rad"][k])))
+                 for r in records if r["tags"]["sweep"] == sweep]
+            assert o["mean"] == pytest.approx(np.mean(e)) and max(e) < 3.0, (name, sweep, e)
     f = _summary(out, "focal")
     assert set(f["solvers"]) == {C.PAPER, C.OURS, C.OURS_PRIOR}
     assert set(f["ablation"]) == {f"{label}|{n}" for label in list(focal.ABLATIONS) + [focal.MAIN_LABEL]
                                   for n in (C.PAPER, C.OURS)}
+    # Median |f error| at tilt > 10 deg, measured 7.5 % (paper) and 0.21 % (ours, with or
+    # without the prior: the data fix f there).
+    assert f["solvers"][C.PAPER]["median_abs_ef_tilt_gt_10"] < 0.25
+    assert f["solvers"][C.OURS]["median_abs_ef_tilt_gt_10"] < 0.007
+    assert f["solvers"][C.OURS_PRIOR]["median_abs_ef_tilt_gt_10"] < 0.007
     d = _summary(out, "dynamic")
+    records = _records(out, "dynamic")
     assert d["frames"] == 3 and set(d["solvers"]) == {C.PAPER, C.OURS, "ours-2", C.OURS_PRIOR, C.OURS_CALIBRATED}
-    for v in d["solvers"].values():
-        _consistent(v["e3d_m"], 3, v["failed"])
+    # The walk is near level (tilt ~2 deg): ours alone has no f there and says so on every
+    # frame; with a prior or the calibrated f every frame is fixed.  Measured (m): paper
+    # 0.20-0.25, ours + prior 0.021-0.046, ours + calibrated f 0.0045-0.0097.
+    for name, max_m in ((C.PAPER, 0.75), (C.OURS, 0.0), ("ours-2", 0.0), (C.OURS_PRIOR, 0.15),
+                        (C.OURS_CALIBRATED, 0.03)):
+        v = d["solvers"][name]
+        _consistent(v["e3d_m"], records, name, v["failed"], max_m)
+        failures = _failures(records, name)
+        if name in (C.OURS, "ours-2"):
+            assert len(failures) == 3 and all(st == "focal_unobservable" and t < 5 for st, t in failures)
+        else:
+            assert failures == []
 
 
 def test_decode_numbers(reports):
@@ -113,8 +173,16 @@ def test_decode_numbers(reports):
     s = _summary(out, "decode")
     o = s["overall"]
     assert o["frames"] == 12                      # 6 points x 2 frames
-    assert 0 <= o["ci95"][0] <= o["rate"] <= o["ci95"][1] <= 1
-    assert s["full_frame_check"]["frames"] == 1
+    # Inside the decoder's envelope every frame decodes both IDs (the decoder's own tests: 100 %),
+    # never a wrong one; the rate and its interval are those of that count.
+    assert (o["frames_ok"], o["lamps_wrong_id"]) == (12, 0)
+    assert o["rate"] == o["frames_ok"] / o["frames"]
+    assert o["ci95"] == pytest.approx(list(C.wilson(o["frames_ok"], o["frames"])))
+    points = s["points"].values()
+    assert len(points) == 6 and sum(pt["frames"] for pt in points) == 12
+    assert sum(pt["frames_ok"] for pt in points) == o["frames_ok"]
+    assert all(pt["lamps"] == 2 * pt["frames"] for pt in points)
+    assert s["full_frame_check"] == {"frames": 1, "frames_ok": 1, "lamps": 2, "lamps_ok": 2}
     records = json.loads((out / "decode" / "records.json").read_text())
     assert all(len(r["lamps"]) == 2 for r in records)     # both lamps whole in every crop
 
@@ -122,19 +190,49 @@ def test_decode_numbers(reports):
 def test_latency_numbers(reports):
     out, _ = reports
     s = _summary(out, "latency")
+    med, alone = s["median_ms"], s["solver_only_ms"]
     for name in (C.PAPER, C.OURS):
-        m = s["median_ms"][name]
-        assert all(np.isfinite(m[k]) and m[k] > 0 for k in ("decode_jpeg", "detect", "ellipse", "decode_id", "solve"))
-        assert m["pipeline"] >= m["detect"] + m["ellipse"]
-        assert s["solver_only_ms"][name]["n"] >= 20
-    assert set(s["solver_phase_median_ms"][C.OURS]) == {"search", "refine"}
+        m = med[name]
+        # The pipeline holds its stages (medians of sums: allow 10 %), the total adds the JPEG.
+        stages = m["detect"] + m["ellipse"] + m["decode_id"] + m["solve"]
+        assert 0.9 * stages <= m["pipeline"] <= m["total"]
+        assert m["total"] == pytest.approx(m["decode_jpeg"] + m["pipeline"], rel=0.1)
+        assert alone[name]["n"] == 20                          # max(4 runs, 20) solver calls
+        # The solver alone on the first frame's fits against its stage in the pipeline
+        # (measured 3.5 vs 4.0 ms, 51 vs 52 ms).
+        assert 0.5 < alone[name]["median"] / m["solve"] < 2.0
+    # The two solvers see the same decoded JPEGs (one decode per run, timed once).
+    assert med[C.PAPER]["decode_jpeg"] == med[C.OURS]["decode_jpeg"]
+    # Ours is the faster solver: measured 0.07x the paper's method's grid search.
+    assert alone[C.OURS]["median"] < 0.3 * alone[C.PAPER]["median"]
+    phases = s["solver_phase_median_ms"]
+    assert set(phases[C.OURS]) == {"search", "refine"} and set(phases[C.PAPER]) == {"search"}
+    assert sum(phases[C.OURS].values()) <= 1.2 * alone[C.OURS]["median"]
 
 
 def test_readme_headline_table(reports):
     out, _ = reports
     readme = (out / "README.md").read_text()
-    assert "7.91" in readme and "16.08" in readme and "1.58" in readme and "182" in readme
-    assert "(quick)" in readme
+    table = readme.split("| metric |", 1)[1].split("\n\n", 1)[0].splitlines()[2:]     # the headline table
+    rows = {cells[0]: cells[1:] for cells in ([c.strip() for c in line.strip().strip("|").split("|")]
+                                              for line in table)}
+    # Each headline row holds this run's own numbers from the summaries (not only the paper's
+    # published constants, which are in the template whatever the run gave).
+    st, po, la = (_summary(out, n) for n in ("static", "posture", "latency"))
+    v = st["solvers"]
+    assert rows["static: mean 3-D error per point (cm) (quick)"] == [
+        f"{100 * v[C.OURS]['point_e3d_m']['mean']:.2f}", f"{100 * v[C.PAPER]['point_e3d_m']['mean']:.2f}", "7.91", "≤ 2"]
+    assert rows["static: max 3-D error per point (cm) (quick)"] == [
+        f"{100 * v[C.OURS]['point_e3d_m']['max']:.2f}", f"{100 * v[C.PAPER]['point_e3d_m']['max']:.2f}", "16.08", "≤ 6"]
+    assert rows["static: frames without a fix; points without any (excluded from the means) (quick)"][:2] == [
+        "1/3; 1/3", "0/3; 0/3"]
+    for sweep, published in (("pitch", "1.58"), ("roll", "0.89"), ("azimuth", "0.67")):
+        assert rows[f"posture: mean {sweep} error (°) (quick)"] == [
+            f"{po['solvers'][n][sweep]['overall_deg']['mean']:.3f}" for n in (C.OURS, C.PAPER)] + [published, "≤ 0.3"]
+    assert rows["latency: in-memory frame to fix, median (ms, one core) (quick)"][:3] == [
+        f"{la['median_ms'][n]['pipeline']:.1f}" for n in (C.OURS, C.PAPER)] + ["182 (mean, phone, incl. JPEG)"]
+    assert rows["decode: both IDs right over the envelope (%) (quick)"][0] == "100.00 (75.75-100.00)"   # 12/12
+    assert len(rows) == 21                       # every experiment's rows, none dropped
     for name in ("static", "posture", "focal", "decode", "dynamic", "latency", "calibrated", "third_lamp"):
         assert f"({name}/report.md)" in readme
     assert main(["eval", "summary", "--out", str(out)]) == 0
@@ -161,14 +259,30 @@ def test_bench_quick(tmp_path):
     assert r.returncode == 0, r.stderr
     assert "ours/paper" in r.stdout
     data = json.loads(out.read_text())
-    for stage in ("detect", "solve", "pipeline", "solver_alone"):
-        st = data["stages_ms"][stage]
-        assert st["paper_median"] > 0 and st["ours_median"] > 0
+    # --quick: 1 frame, 3 pipeline runs, 10 solver-only calls; both solvers fix every run.
+    assert (data["frames"], data["runs"], data["solver_calls"], data["threads"]) == (1, 3, 10, 1)
+    assert data["status"] == {C.PAPER: {"ok": 3}, C.OURS: {"ok": 3}}
+    stages = data["stages_ms"]
+    assert set(stages) == {"decode_jpeg", "detect", "ellipse", "decode_id", "solve", "pipeline", "total",
+                           "solver_alone"}
+    for stage, st in stages.items():
         assert st["ours_over_paper"] == pytest.approx(st["ours_median"] / st["paper_median"])
+        target = {"pipeline": 25.0, "solver_alone": 2.0}.get(stage)
+        assert st["target_ms"] == target
+        assert st["ours_meets_target"] == (None if target is None else st["ours_median"] <= target)
+    # The same JPEG decode for both; the image stages are the same code for both solvers
+    # (measured 0.98-0.99); the solver is where they differ (measured 0.07-0.08).
+    assert stages["decode_jpeg"]["ours_over_paper"] == 1.0
+    for stage in ("detect", "ellipse", "decode_id"):
+        assert 0.5 < stages[stage]["ours_over_paper"] < 2.0, stage
+    assert stages["solve"]["ours_over_paper"] < 0.3 and stages["solver_alone"]["ours_over_paper"] < 0.3
+    for who in ("paper_median", "ours_median"):
+        parts = sum(stages[s][who] for s in ("detect", "ellipse", "decode_id", "solve"))
+        assert 0.9 * parts <= stages["pipeline"][who] <= stages["total"][who]
     # Our solver's phases (focal search, MAP fit) are parts of its total.
     phases = data["solver_phases_ms"]
     assert set(phases) == {"search", "refine"} and all(t > 0 for t in phases.values())
-    assert sum(phases.values()) <= 1.2 * data["stages_ms"]["solver_alone"]["ours_median"]
+    assert sum(phases.values()) <= 1.2 * stages["solver_alone"]["ours_median"]
 
 
 # ---------------------------------------------------------------- the pieces
@@ -244,9 +358,18 @@ def test_bound_quick_writes_report_and_figures(tmp_path):
     for png in ("bound_vs_tilt.png", "bound_map.png"):
         assert _png_ok(out / png), png
     s = json.loads((out / "summary.json").read_text())
-    assert 0.01 < s["edge_noise"]["sigma_px"] < 0.5 and 0.2 < s["edge_noise"]["lit_share"] < 1.0
+    noise = s["edge_noise"]
+    # The edge noise the bound uses is the fit's own (measured 0.051 px; the outline tests
+    # measure 0.037-0.047 px RMS) and agrees with the points' RMS distance from the true
+    # outline (measured 0.052 px, mean -0.0001 px: no bias); about half the rows are lit
+    # (15 of 30 chips on; measured 0.49).
+    assert 0.03 < noise["sigma_px"] < 0.1
+    assert noise["sigma_px"] == pytest.approx(noise["truth_rms_px"], rel=0.2)
+    assert abs(noise["truth_mean_px"]) < 0.01
+    assert 0.35 < noise["lit_share"] < 0.65
     st = s["realistic"]["static"]
-    assert len(st["points"]) == 3 and st["point_e3d_m"]["n"] >= 1     # a level point may have no fix
+    # The level point (f unobservable from its photo) has no fix; the two tilted ones do.
+    assert [p["n_frames"] for p in st["points"]] == [0, 1, 1] and st["point_e3d_m"]["n"] == 2
 
 
 def _bound_frames(n):
@@ -306,30 +429,49 @@ def test_bound_matches_least_squares_scatter_and_grows_with_tilt_prior():
 def test_calibrated_numbers(reports):
     out, _ = reports
     s = _summary(out, "calibrated")
-    assert s["focal"]["photos"] >= 3 and s["focal"]["sigma_px"] > 0
-    # Four quick photos already put f within a percent (single photos: several percent).
-    assert abs(s["focal"]["calibrated_px"] / s["focal"]["true_px"] - 1) < 0.01
-    records = json.loads((out / "calibrated" / "records.json").read_text())
+    fc = s["focal"]
+    # Four quick photos, all used, already put f within 0.5 % (measured 0.16 %, 4.8 px with a
+    # reported sigma of 6.7 px; single photos: several percent), and the sigma covers the error.
+    assert fc["photos"] == 4 and 1.0 < fc["sigma_px"] < 20.0
+    assert abs(fc["calibrated_px"] / fc["true_px"] - 1) < 0.005
+    assert abs(fc["calibrated_px"] - fc["true_px"]) < 3 * fc["sigma_px"]
+    records = _records(out, "calibrated")
     assert all(set(r["variants"]) == {C.OURS, C.OURS_CALIBRATED} for r in records)
     assert all(r["variants"][C.OURS_CALIBRATED]["focal_source"] == "known"
+               and r["variants"][C.OURS_CALIBRATED]["focal_px"] == fc["calibrated_px"]
                for r in records if r["variants"][C.OURS_CALIBRATED]["ok"])
+    # Measured (m): ours 0.041 (one frame), with the calibrated f 0.014-0.019.
+    for name, max_m in ((C.OURS, 0.12), (C.OURS_CALIBRATED, 0.06)):
+        v = s["solvers"][name]
+        _consistent(v["frame_e3d_m"], records, name, v["failed_frames"], max_m)
+    # The grid's 47 deg corner is beyond the decoder's envelope: no ID, whatever the f; the
+    # level frame has no f of its own, which the calibrated f supplies.
+    assert sorted(_failures(records, C.OURS_CALIBRATED)) == [("decode_failed", pytest.approx(46.7, abs=0.1))]
+    assert sorted(st for st, _ in _failures(records, C.OURS)) == ["decode_failed", "focal_unobservable"]
 
 
 def test_third_lamp_numbers(reports):
     out, _ = reports
     s = _summary(out, "third_lamp")
-    assert s["frames"] == 3 and s["focal"]["photos"] >= 3
-    records = json.loads((out / "third_lamp" / "records.json").read_text())
+    assert s["frames"] == 3 and s["focal"]["photos"] == 4
+    records = _records(out, "third_lamp")
     assert all(set(r["variants"]) == {C.PAPER, C.OURS, C.OURS_CALIBRATED} for r in records)
     assert all(len(r["truth"]["in_frame"]) == 3 for r in records)
-    assert 0 < abs(s["survey_rotation_deg"]) < 2       # mm of survey error over 0.6 m
-    # Ours uses every whole lamp it identified; the paper's rule takes two.
-    assert any(len(r["variants"][C.OURS]["used_ids"]) == 3 for r in records)
+    # mm of survey error over 0.6 m: measured 0.256 deg at --seed 3.
+    assert 0 < abs(s["survey_rotation_deg"]) < 0.8
+    # Ours uses every whole lamp it identified (three on both fixed frames); the paper's rule
+    # takes two.
+    assert s["solvers"][C.OURS]["lamps_used"] == {"3": 2} == s["solvers"][C.OURS_CALIBRATED]["lamps_used"]
+    assert s["solvers"][C.PAPER]["lamps_used"] == {"2": 2}
     assert all(len(r["variants"][C.PAPER]["used_ids"]) <= 2 for r in records)
-    for name in (C.OURS, C.OURS_CALIBRATED):
+    # Measured (m): paper 0.15-0.65, ours 0.038-0.30, calibrated f 0.017-0.022; mean angle errors
+    # <= 1.48 deg (paper pitch), <= 0.98 (ours), <= 0.61 (calibrated).
+    for name, max_m, max_deg in ((C.PAPER, 2.0, 4.5), (C.OURS, 0.9, 3.0), (C.OURS_CALIBRATED, 0.07, 1.8)):
         v = s["solvers"][name]
-        _consistent(v["frame_e3d_m"], 3, v["failed_frames"])
-        assert all(0 <= a < 10 for a in v["angle_mean_deg"].values() if np.isfinite(a))
+        _consistent(v["frame_e3d_m"], records, name, v["failed_frames"], max_m)
+        assert all(0 <= a < max_deg for a in v["angle_mean_deg"].values()), (name, v["angle_mean_deg"])
+        # The 48.6 deg corner is beyond the decoder's envelope for all three.
+        assert [st for st, _ in _failures(records, name)] == ["decode_failed"]
 
 
 @pytest.mark.parametrize("user_value", [None, "2"])

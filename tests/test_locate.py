@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -129,15 +130,19 @@ def test_default_solver_accuracy_on_random_poses(accuracy_frames, db_path):
             assert sorted(r.id for r in fix.lamps) == [17, 42]
             assert all(r.used for r in fix.lamps)
             assert fix.focal_input["kind"] == "none" and fix.focal_source == "estimated"
-            assert abs(fix.row_time_s - PROFILE.row_time_s) < 0.01 * PROFILE.row_time_s
+            # measured within 2.9e-5 of the true 11 us (the lamps' clocks are exact here)
+            assert abs(fix.row_time_s - PROFILE.row_time_s) < 1e-4 * PROFILE.row_time_s
             assert set(STAGES) <= set(fix.timing_ms)
             assert sum(fix.timing_ms[s] for s in STAGES[:-1]) <= fix.timing_ms["total"] + 1e-6
             errors.append(pose_errors(fix, truth))
             timings.append(fix.timing_ms)
     _summary("default solver", errors, timings)
     e = np.array(errors)
-    assert np.median(e[:, 0]) < 0.03
-    assert np.median(e[:, 1]) < 0.5
+    # Measured medians: 0.13 cm, 0.014 deg, 1.8 px (max 0.64 cm, 0.037 deg, 9 px).
+    assert np.median(e[:, 0]) < 0.005
+    assert np.median(e[:, 1]) < 0.05
+    assert np.median(e[:, 2]) < 6.0
+    assert e[:, 0].max() < 0.025
 
 
 def test_paper_solver_on_the_same_frames(accuracy_frames, db_path):
@@ -151,9 +156,9 @@ def test_paper_solver_on_the_same_frames(accuracy_frames, db_path):
             timings.append(fix.timing_ms)
     _summary("paper solver", errors, timings)
     # The baseline is looser than the default solver (its focal search has no refinement),
-    # but it must still be a fix, not noise.
+    # but it must still be a fix, not noise: measured medians 0.97 cm and 0.076 deg.
     e = np.array(errors)
-    assert np.median(e[:, 0]) < 0.10 and np.median(e[:, 1]) < 1.5
+    assert np.median(e[:, 0]) < 0.03 and np.median(e[:, 1]) < 0.25
 
 
 def test_paper_solver_uses_the_two_lamps_nearest_the_centre(tmp_path):
@@ -168,7 +173,7 @@ def test_paper_solver_uses_the_two_lamps_nearest_the_centre(tmp_path):
     assert paper.status == "ok" and default.status == "ok"
     assert sorted(r.id for r in paper.lamps if r.used) == sorted(nearest)
     assert sorted(r.id for r in default.lamps if r.used) == [17, 42, 77]
-    assert pose_errors(default, truth)[0] < 0.03
+    assert pose_errors(default, truth)[0] < 0.003          # measured 0.075 cm
 
 
 def test_an_unknown_third_lamp_is_reported_but_not_fatal(tmp_path, db_path):
@@ -182,7 +187,7 @@ def test_an_unknown_third_lamp_is_reported_but_not_fatal(tmp_path, db_path):
     assert set(by_id) == {17, 42, 99}
     assert by_id[99].known is False and not by_id[99].used and by_id[17].used and by_id[42].used
     assert fix.to_json()["lamps"][[r.id for r in fix.lamps].index(99)]["in_database"] is False
-    assert pose_errors(fix, truth)[0] < 0.03
+    assert pose_errors(fix, truth)[0] < 0.004              # measured 0.09 cm
 
 
 def test_column_readout_profile(tmp_path, db_path):
@@ -193,10 +198,12 @@ def test_column_readout_profile(tmp_path, db_path):
     assert all(l["in_frame"] == "full" for l in truth["lamps"])
     fix = locate(tmp_path / "cols.jpg", db_path, profile)
     assert fix.status == "ok" and sorted(r.id for r in fix.lamps) == [17, 42]
-    assert pose_errors(fix, truth)[0] < 0.03
-    # Read with a row-readout profile the stripes cross the detector's bridging direction:
-    # no fix (and no confident wrong one).
-    assert locate(tmp_path / "cols.jpg", db_path, PROFILE).status != "ok"
+    assert pose_errors(fix, truth)[0] < 0.01               # measured 0.27 cm
+    # Read with a row-readout profile the stripes run the other way: no fix (and no confident
+    # wrong one), and the reason names the axis to set.
+    wrong = locate(tmp_path / "cols.jpg", db_path, PROFILE)
+    assert wrong.status == "readout_axis_mismatch" and wrong.to_json()["position_m"] is None
+    assert "set readout_axis to columns" in wrong.message
 
 
 # ---------------------------------------------------------------- focal length
@@ -225,15 +232,18 @@ def test_fronto_parallel_with_a_focal_prior(fronto_frame, db_path):
     assert fix.focal_input == {"kind": "prior", "from": "profile.focal_px_prior", "value_px": 3050.0 * 1.01,
                                "sigma_px": 60.0}
     err = fix.position_m - truth["camera"]["position_m"]
-    assert np.hypot(err[0], err[1]) < 0.02
-    assert abs(err[2]) < 0.03 + 0.02     # 1 % prior error on a 2 m height, plus the fit
+    assert np.hypot(err[0], err[1]) < 0.003                 # measured 0.06 cm
+    # f is the prior (1 % long), so the 2 m height is 1 % long and the camera 2 cm low; the fit
+    # adds 0.01 cm (measured -2.01 cm).
+    assert fix.focal_px == pytest.approx(3050.0 * 1.01, rel=1e-4)
+    assert err[2] == pytest.approx(-0.02, abs=0.003)
 
 
 def test_known_focal_argument_is_used(fronto_frame, db_path):
     path, truth = fronto_frame
     fix = locate(path, db_path, PROFILE, focal_px=3050.0)
     assert fix.status == "ok" and fix.focal_source == "known" and fix.focal_px == 3050.0
-    assert np.linalg.norm(fix.position_m - truth["camera"]["position_m"]) < 0.02
+    assert np.linalg.norm(fix.position_m - truth["camera"]["position_m"]) < 0.003     # measured 0.064 cm
 
 
 # ---------------------------------------------------------------- database consistency
@@ -246,7 +256,7 @@ def test_moved_lamp_in_database_is_an_error_not_a_fix(good_frame, tmp_path, solv
     assert fix.status == "lamp_distance_mismatch", fix.message
     out = fix.to_json()
     assert out["position_m"] is None and "rejected_pose" in out
-    assert out["lamp_distance_error_m"] > 0.1
+    assert out["lamp_distance_error_m"] == pytest.approx(0.2, abs=0.01)       # the 20 cm move
 
 
 def test_surveyed_lamps_in_the_database_narrow_the_focal_sigma(good_frame, db_path, tmp_path):
@@ -259,7 +269,7 @@ def test_surveyed_lamps_in_the_database_narrow_the_focal_sigma(good_frame, db_pa
             db.add(Lamp(lamp_id, pos, 0.0875, survey_sigma_m=0.0005, tilt_sigma_deg=0.02))
     default, tight = locate(path, db_path, PROFILE), locate(path, str(surveyed), PROFILE)
     assert default.ok and tight.ok
-    assert tight.sigma_focal_px < 0.3 * default.sigma_focal_px
+    assert tight.sigma_focal_px < 0.15 * default.sigma_focal_px      # measured 0.048 (2.6 vs 56 px)
     assert abs(tight.focal_px - truth["focal_px"]) < 4 * tight.sigma_focal_px
 
 
@@ -324,8 +334,10 @@ def test_without_a_pose_every_lamp_is_still_reported(bad_inputs, db_path, camera
     assert by_id[17]["in_database"] is True and by_id[99]["in_database"] is False
     assert not any(l["used"] for l in out["lamps"])
     for lamp in out["lamps"]:
-        assert lamp["ellipse"]["semi_axes_px"][0] > 100 and lamp["decode"]["reason"] is None
-    assert out["row_time_us"] == pytest.approx(11.0, rel=0.01)
+        # 0.0875 m at 2 m with f = 3000 px: 131 px, a little more off-axis (measured 129.7-134.6)
+        assert 128 < lamp["ellipse"]["semi_axes_px"][1] <= lamp["ellipse"]["semi_axes_px"][0] < 137
+        assert lamp["decode"]["reason"] is None
+    assert out["row_time_us"] == pytest.approx(11.0, rel=1e-4)        # measured 11.0001
     # The partial lamp is listed with its flag and the decoder's reason.
     code, (out,) = _cli(capsys, bad_inputs["partly_outside"][0], "--db", db_path, "--camera", camera_json)
     partial = [l for l in out["lamps"] if l["partial"]]
@@ -349,6 +361,14 @@ def test_bad_camera_db_and_usage_exit_codes(tmp_path, good_frame, db_path, camer
     bad_camera.write_text(json.dumps({**profile_to_dict(PROFILE), "row_time_us": -1}))
     assert cli_main(["locate", good_frame[0], "--db", db_path, "--camera", str(bad_camera)]) == 3
     assert "row_time_us" in capsys.readouterr().err
+    # A directory or a non-UTF-8 file given as --camera: exit 3 with the reason (were tracebacks).
+    latin1 = tmp_path / "latin1.json"
+    latin1.write_bytes(json.dumps({**profile_to_dict(PROFILE), "name": "caf\u00e9"}, ensure_ascii=False)
+                       .encode("latin-1"))
+    for camera, reason in ((tmp_path, "is a directory"), (latin1, "not a UTF-8 text file")):
+        assert cli_main(["locate", good_frame[0], "--db", db_path, "--camera", str(camera)]) == 3
+        err = capsys.readouterr().err
+        assert err.startswith(f"vlp locate: bad --camera file: {camera}: {reason}") and "Traceback" not in err
     assert cli_main(["locate", good_frame[0], "--db", str(tmp_path / "nope.db"), "--camera", camera_json]) == 8
     not_a_db = tmp_path / "text.db"
     not_a_db.write_text("not sqlite")
@@ -397,6 +417,52 @@ def test_json_lines_and_annotation_for_several_images(accuracy_frames, bad_input
     assert np.count_nonzero(np.abs(original.astype(int) - png).sum(axis=2)) > 5000
 
 
+def test_photos_with_the_same_name_get_their_own_annotations(accuracy_frames, db_path, camera_json,
+                                                             tmp_path, capsys):
+    # a/photo.jpg and b/photo.jpg (two phones' folders): one <stem>.png each would overwrite the
+    # first annotation with the second and name that one file in both JSON lines.
+    photos = []
+    for folder, (frame, _) in zip("ab", accuracy_frames[:2]):
+        (tmp_path / folder).mkdir()
+        photos.append(tmp_path / folder / "photo.jpg")
+        photos[-1].write_bytes(open(frame, "rb").read())
+    out_dir = tmp_path / "ann"
+    code, out = _cli(capsys, *photos, "--db", db_path, "--camera", camera_json, "--annotate", out_dir)
+    assert code == 0 and [o["status"] for o in out] == ["ok", "ok"]
+    paths = [o["annotation"]["path"] for o in out]
+    assert paths == [str(out_dir / "a_photo.png"), str(out_dir / "b_photo.png")]
+    assert sorted(p.name for p in out_dir.iterdir()) == ["a_photo.png", "b_photo.png"]
+    # Each annotation is drawn on its own photo: outside the overlay it is that photo's pixels.
+    grays = [cv2.imread(str(p), cv2.IMREAD_GRAYSCALE).astype(int) for p in photos]
+    for k, path in enumerate(paths):
+        drawn = cv2.cvtColor(cv2.imread(path), cv2.COLOR_BGR2GRAY).astype(int)
+        same = [np.mean(np.abs(drawn - g) <= 2) for g in grays]
+        assert same[k] > 0.8 and same[k] > same[1 - k] + 0.05, same
+
+
+def test_annotation_names_are_distinct():
+    from receiver.cli.locate import annotation_paths, annotation_stems
+    assert annotation_stems(["a/photo.jpg", "b/photo.jpg", "c.jpg"]) == ["a_photo", "b_photo", "c"]
+    # The same photo twice, or stems differing only in case: a counter.
+    assert annotation_stems(["x.jpg", "x.jpg", "X.JPG"]) == ["x", "x-2", "X-3"]
+    # A folder-prefixed name that another photo already has; equal folder names.
+    assert annotation_stems(["a/photo.jpg", "b/photo.jpg", "a_photo.jpg"]) == ["a_photo", "b_photo", "a_photo-2"]
+    assert annotation_stems(["p/a/photo.jpg", "q/a/photo.jpg"]) == ["photo", "photo-2"]
+    assert annotation_paths("out/{stem}.ann.png", ["a/photo.jpg", "b/photo.jpg"]) == [
+        Path("out/a_photo.ann.png"), Path("out/b_photo.ann.png")]
+    assert annotation_paths("one.png", ["a/photo.jpg"]) == [Path("one.png")]      # one image: as given
+
+
+def test_an_annotation_may_not_overwrite_an_input_image(good_frame, db_path, camera_json, tmp_path, capsys):
+    photo = tmp_path / "photo.png"
+    photo.write_bytes(cv2.imencode(".png", cv2.imread(good_frame[0], cv2.IMREAD_GRAYSCALE))[1].tobytes())
+    before = photo.read_bytes()
+    assert cli_main(["locate", str(photo), "--db", db_path, "--camera", camera_json,
+                     "--annotate", str(tmp_path / "{stem}.png")]) == 2
+    assert "would overwrite an input image" in capsys.readouterr().err
+    assert photo.read_bytes() == before
+
+
 def test_unwritable_annotation_is_exit_5_with_the_fix_still_printed(good_frame, db_path, camera_json,
                                                                    tmp_path, capsys):
     target = tmp_path / "no_such_dir" / "out.png"
@@ -418,9 +484,10 @@ def test_annotation_scales_with_the_image(good_frame, db_path):
     small = draw(small_gray, fix)                 # same fix, a quarter-size canvas
     changed_big = np.count_nonzero(np.any(big != cv2.cvtColor(fix.gray, cv2.COLOR_GRAY2BGR), axis=2))
     changed_small = np.count_nonzero(np.any(small != cv2.cvtColor(small_gray, cv2.COLOR_GRAY2BGR), axis=2))
-    # Line widths and text grow with the canvas: the drawn share of the frame stays comparable
-    # (a fixed-size overlay would cover 1/16 of the share at 4x the width).
-    assert changed_big / big.shape[0] / big.shape[1] > 0.25 * changed_small / small.shape[0] / small.shape[1]
+    # Line widths and text grow with the canvas: the drawn share of the frame stays the same
+    # (measured ratio 0.985; a fixed-size overlay would cover 1/16 of the share at 4x the width).
+    ratio = (changed_big / big.shape[0] / big.shape[1]) / (changed_small / small.shape[0] / small.shape[1])
+    assert 0.6 < ratio < 1.6
 
 
 def _with_exif(jpeg: bytes, *, orientation: int | None = None, f35_mm: int | None = None) -> bytes:
@@ -451,7 +518,11 @@ def test_exif_focal_length_is_the_last_fallback(fronto_frame, db_path, tmp_path)
     assert fix.focal_input["kind"] == "prior" and fix.focal_input["from"] == "exif:FocalLengthIn35mmFilm"
     assert fix.status == "ok" and fix.focal_source == "prior"
     err = fix.position_m - truth["camera"]["position_m"]
-    assert np.hypot(err[0], err[1]) < 0.02 and abs(err[2]) < 0.04
+    # f is the EXIF prior (26 mm: 0.7 % short), so the height is 0.7 % short: the camera
+    # 1.4 cm high (measured +1.39 cm; horizontal 0.06 cm).
+    assert fix.focal_px == pytest.approx(f35 / math.hypot(36, 24) * math.hypot(4032, 3024), rel=1e-3)
+    assert np.hypot(err[0], err[1]) < 0.003
+    assert err[2] == pytest.approx(-2.0 * (fix.focal_px / 3050.0 - 1), abs=0.003)
     # A profile prior wins over EXIF.
     profile = dataclasses.replace(PROFILE, focal_px_prior=(3050.0, 30.0))
     assert locate(tagged, db_path, profile).focal_input["from"] == "profile.focal_px_prior"
@@ -479,7 +550,7 @@ def test_exif_orientation_tag_changes_nothing(good_frame, db_path, camera_json, 
     fix = locate(tagged, db_path, PROFILE)
     assert fix.status == "ok" and fix.image_size == (4032, 3024), fix.message
     assert _same_fix(fix.to_json(), locate(path, db_path, PROFILE).to_json())
-    assert pose_errors(fix, truth)[0] < 0.05
+    assert pose_errors(fix, truth)[0] < 0.003               # measured 0.057 cm
     # The annotation is drawn on the stored raster, where the JSON's pixel coordinates are.
     png = tmp_path / "annotated.png"
     code, (out,) = _cli(capsys, tagged, "--db", db_path, "--camera", camera_json, "--annotate", png)
@@ -509,7 +580,7 @@ def test_readout_reversed_profile_for_pixels_turned_when_saved(good_frame, db_pa
     R_turned = np.array(truth["camera"]["R_world_from_camera"]) @ np.diag([-1.0, -1.0, 1.0])
     turned_truth = {**truth, "camera": {**truth["camera"], "R_world_from_camera": R_turned.tolist()}}
     position_error, angle_error, _ = pose_errors(fix, turned_truth)
-    assert position_error < 0.02 and angle_error < 0.2
+    assert position_error < 0.005 and angle_error < 0.04    # measured 0.11 cm, 0.009 deg
     # A forward profile sees every frame backwards: no ID decodes.
     assert locate(turned, db_path, PROFILE).status == "decode_failed"
 

@@ -146,9 +146,42 @@ def test_swapped_ids_among_three_lamps_are_caught():
 
 
 def test_lamp_at_a_different_height_is_caught_by_the_residuals():
+    # 10 cm higher changes the pair distance by only 8 mm (within the distance test's
+    # tolerance): the per-lamp innovation test must be what rejects it (measured NIS 54.6 and
+    # 22.8 against the 25.7 gate of chi-square 5 dof at the default 1e-4).
+    from scipy.stats import chi2
     scene = make_scene([0.2, 0.3, 0.5], rotation_from_euler(0.3, -0.2, 0.7), 3100.0)
     r = solve_pose(_moved(scene.lamps, 1, [0.6, 0.0, 2.6]), camera_for(scene))
-    assert r.status != "ok"
+    assert r.status == "residual_too_high", (r.status, r.message)
+    assert 0.004 < r.lamp_distance_error_m < 0.012
+    worst = max(r.lamp_residuals, key=lambda res: res.nis)
+    assert worst.nis > 1.5 * chi2.isf(1e-4, 5)
+    assert f"lamp {worst.lamp_id}: normalised innovation {worst.nis:.1f} > {chi2.isf(1e-4, 5):.1f}" in r.message
+
+
+def test_per_lamp_gate_is_the_chi_square_5_dof_quantile():
+    # Three lamps, 0.2 px edges, lamp 2 surveyed 3 cm too low: its normalised innovation v
+    # (measured 14.7) is fixed by the data, whatever false_alarm says.  The gate must sit at
+    # chi2.isf(false_alarm, 5) (the installation's 5 offsets per lamp): a false alarm that
+    # puts that quantile 10 % above v passes, 10 % below rejects, and the message quotes the
+    # quantile.  With 3 dof the first one would already reject (gate 12.3 < 14.7).
+    from scipy.stats import chi2
+    centres = [np.array([0.0, 0.0, 2.5]), np.array([0.6, 0.0, 2.5]), np.array([0.0, 0.6, 2.5])]
+    scene = make_scene([0.2, 0.3, 0.5], rotation_from_euler(0.3, -0.2, 0.7), 3100.0, centres_m=centres)
+    lamps = with_edge_points(scene, np.random.default_rng(3), 200, 0.2)
+    lamps = _moved(lamps, 1, centres[1] + [0.0, 0.0, 0.03])
+    nis = [res.nis for res in solve_pose(lamps, camera_for(scene)).lamp_residuals]
+    v = max(nis)
+    assert 10 < v < 20 and np.argmax(nis) == 1                   # the moved lamp, measured 14.7
+    passes = chi2.sf(1.1 * v, 5)                                 # ~6e-3
+    r = solve_pose(lamps, camera_for(scene), false_alarm=passes)
+    assert r.status == "ok", r.message
+    assert [res.nis for res in r.lamp_residuals] == pytest.approx(nis, rel=1e-6)
+    assert chi2.isf(passes, 3) < v            # (so the test tells 5 dof from 3)
+    rejects = chi2.sf(0.9 * v, 5)
+    r = solve_pose(lamps, camera_for(scene), false_alarm=rejects)
+    assert r.status == "residual_too_high"
+    assert f"lamp 2: normalised innovation {v:.1f} > {0.9 * v:.1f}" in r.message
 
 
 def test_a_conic_that_is_not_an_ellipse_is_left_out():

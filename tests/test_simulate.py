@@ -76,6 +76,22 @@ def test_profile_file_errors(tmp_path):
     (tmp_path / "bad.json").write_text("{width: 1")
     with pytest.raises(ProfileError, match="not valid JSON"):
         load_profile(tmp_path / "bad.json")
+    # A directory and a Latin-1 file were an IsADirectoryError and a UnicodeDecodeError
+    # traceback (`vlp locate --camera DIR`), not a ProfileError that names the problem.
+    with pytest.raises(ProfileError, match="is a directory, not a camera profile file"):
+        load_profile(tmp_path)
+    good = {"width": 100, "height": 80, "cx": 49.5, "cy": 39.5, "row_time_us": 10, "exposure_us": 50}
+    (tmp_path / "latin1.json").write_bytes(json.dumps({**good, "name": "caf\u00e9"}, ensure_ascii=False)
+                                           .encode("latin-1"))
+    with pytest.raises(ProfileError, match=r"not a UTF-8 text file \(byte 0xe9 at offset \d+\)"):
+        load_profile(tmp_path / "latin1.json")
+    (tmp_path / "deep.json").write_text("[" * 100000 + "]" * 100000)
+    with pytest.raises(ProfileError, match="nested too deeply"):
+        load_profile(tmp_path / "deep.json")
+    # JSON is UTF-8 whatever the locale; a byte-order mark (Windows editors) is allowed.
+    (tmp_path / "bom.json").write_bytes(b"\xef\xbb\xbf" + json.dumps({**good, "name": "caf\u00e9"},
+                                                                       ensure_ascii=False).encode("utf-8"))
+    assert load_profile(tmp_path / "bom.json").name == "caf\u00e9"
     with pytest.raises(ProfileError, match="no focal_px"):
         default_profile().K()
 

@@ -232,16 +232,29 @@ def profile_to_dict(p: CameraProfile) -> dict:
 
 
 def load_profile(path: str | Path) -> CameraProfile:
-    """Read a profile JSON file; ProfileError (a ValueError) says what is wrong with it."""
+    """Read a profile JSON file (UTF-8, as JSON is; a leading byte-order mark is allowed);
+    ProfileError (a ValueError) says what is wrong with it: missing, a directory, unreadable,
+    not UTF-8 text, not JSON, or bad fields."""
     path = Path(path)
     try:
-        text = path.read_text()
+        data = path.read_bytes()
     except FileNotFoundError:
         raise ProfileError(f"{path}: camera profile file not found") from None
+    except IsADirectoryError:
+        raise ProfileError(f"{path}: is a directory, not a camera profile file") from None
+    except OSError as e:               # permissions, a device, an I/O error
+        raise ProfileError(f"{path}: cannot read the camera profile ({e.strerror or e})") from None
+    try:
+        text = data.decode("utf-8-sig")
+    except UnicodeDecodeError as e:
+        raise ProfileError(f"{path}: not a UTF-8 text file (byte 0x{data[e.start]:02x} at offset "
+                           f"{e.start}); a camera profile is JSON") from None
     try:
         d = json.loads(text)
     except json.JSONDecodeError as e:
         raise ProfileError(f"{path}: not valid JSON ({e})") from None
+    except RecursionError:
+        raise ProfileError(f"{path}: not a camera profile (JSON nested too deeply)") from None
     return profile_from_dict(d, str(path))
 
 

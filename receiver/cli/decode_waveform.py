@@ -1,8 +1,14 @@
 """`vlp decode-waveform`: decode a recorded (or reference) LED drive through the
-rolling-shutter model at random phases, and report the success rate."""
+rolling-shutter model at random phases, and report the success rate.
+
+Exit codes: 0 the success rate is at least --min-rate and no other ID was decoded, 1 otherwise,
+2 bad input: an argument out of range (NaN and infinities included), a missing, unreadable or
+malformed VCD (a timestamp beyond 64 bits too), or a recording shorter than one image.
+"""
 from __future__ import annotations
 
 import argparse
+import math
 import time
 from collections import Counter
 
@@ -18,7 +24,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.epilog = ("Each trial renders the lamp image's row profile at a random start time within "
                 "the recording (shot and read noise, 8-bit pixels, a disc of --columns) and "
                 "decodes it with the row-time prior.  Exit status: 0 when the success rate is "
-                "at least --min-rate and no other ID was decoded, 1 otherwise, 2 on bad input.")
+                "at least --min-rate and no other ID was decoded, 1 otherwise, 2 on bad input "
+                "(arguments out of range, an unreadable or malformed VCD, a recording shorter "
+                "than one image).")
     p.add_argument("vcd", help="VCD file with the LED drive (from `vlp waveform` or the harness)")
     p.add_argument("--wire", default="led", help="name of the LED wire in the VCD (default led)")
     p.add_argument("--row-time-us", type=float, required=True, help="true camera row time, us")
@@ -58,6 +66,17 @@ def run(args) -> int:
         trace = read_vcd(args.vcd, args.wire)
     except (OSError, VcdError) as exc:
         print(f"vlp decode-waveform: {exc}")
+        return 2
+    except OverflowError:
+        # receiver/signal/vcd.py parses timestamps as Python ints and only overflows when it
+        # packs them into int64 (or scales them to float): a stamp beyond 2**63 - 1 time units.
+        print(f"vlp decode-waveform: {args.vcd}: a timestamp is too large (more than 2**63 - 1 "
+              "time units); not a recording of a lamp")
+        return 2
+    if not (math.isfinite(trace.end_s) and trace.end_s < MAX_RECORDING_S):
+        print(f"vlp decode-waveform: {args.vcd}: the recording ends at {trace.end_s:.3g} s, beyond "
+              f"the {MAX_RECORDING_S:g} s this command takes (seconds that large no longer resolve "
+              "a row time)")
         return 2
     row_s, exp_s = args.row_time_us * 1e-6, args.exposure_us * 1e-6
     start = max(args.start_us * 1e-6, float(trace.times_s[0]))
@@ -114,19 +133,47 @@ def run(args) -> int:
     return 0 if rate >= args.min_rate and agree else 1
 
 
+# Times are float seconds: at 1e6 s (11.6 days, far longer than any recording) they still
+# resolve 0.2 ns; at the 1e17 s of a 64-bit nanosecond stamp only 16 s.
+MAX_RECORDING_S = 1e6
+# The trials simulate every pixel of the lamp image: cap its size (a lamp in a 12 MP frame has
+# ~1e5 pixels; 1e7 is ~80 MB per array).
+MAX_PIXELS = 10_000_000
+
+
 def _check(args) -> str | None:
-    if not args.row_time_us > 0:
-        return f"--row-time-us must be > 0, got {args.row_time_us}"
-    if not args.exposure_us > 0:
-        return f"--exposure-us must be > 0, got {args.exposure_us}"
+    """The first bad argument's message, or None.  NaN fails every comparison, so each range
+    is written as the condition that must hold, with an explicit finiteness check."""
+    def finite(x):
+        return isinstance(x, (int, float)) and math.isfinite(x)
+
+    if not (finite(args.row_time_us) and args.row_time_us > 0):
+        return f"--row-time-us must be a positive number of us, got {args.row_time_us}"
+    if not (finite(args.exposure_us) and args.exposure_us > 0):
+        return f"--exposure-us must be a positive number of us, got {args.exposure_us}"
     if args.rows < 1:
         return f"--rows must be >= 1, got {args.rows}"
     if args.trials < 1:
         return f"--trials must be >= 1, got {args.trials}"
+    if args.seed < 0:
+        return f"--seed must be >= 0, got {args.seed}"
     if not 0 <= args.prior_error < 1 or not 0 <= args.tolerance < 1:
         return "--prior-error and --tolerance must be in [0, 1)"
-    if args.columns is not None and args.columns < 1:
-        return f"--columns must be >= 1, got {args.columns}"
+    if args.columns is not None and not (finite(args.columns) and args.columns >= 1):
+        return f"--columns must be a number >= 1, got {args.columns}"
+    if args.rows * (args.columns or args.rows) > MAX_PIXELS:
+        return (f"a lamp image of {args.rows} rows x {args.columns or args.rows:g} columns is too large "
+                f"to simulate (at most {MAX_PIXELS:.0e} pixels)")
+    for flag, value, low, strict in (("--gain-dn", args.gain_dn, 0.0, False),
+                                     ("--ambient-dn", args.ambient_dn, 0.0, False),
+                                     ("--read-noise-dn", args.read_noise_dn, 0.0, False),
+                                     ("--electrons-per-dn", args.electrons_per_dn, 0.0, True)):
+        if not (finite(value) and (value > low if strict else value >= low)):
+            return f"{flag} must be a number {'>' if strict else '>='} {low:g}, got {value}"
+    if not finite(args.start_us):
+        return f"--start-us must be a number of us, got {args.start_us}"
+    if not (finite(args.min_rate) and 0 <= args.min_rate <= 1):
+        return f"--min-rate must be in [0, 1], got {args.min_rate}"
     if args.expect is not None and args.expect.lower() != "none":
         try:
             v = int(args.expect)

@@ -16,10 +16,15 @@ landscape photos of one phone use one profile and the pose is in the sensor's ca
 the annotation.
 
 --annotate: for one image a file name; for several a directory (``<stem>.png`` in it) or a
-pattern containing ``{stem}``.  --gamma overrides the profile's ``gamma``.
+pattern containing ``{stem}``.  Photos with the same stem in different folders
+(``a/photo.jpg b/photo.jpg``) get their folder's name in front (``a_photo.png``, ``b_photo.png``),
+and a name still taken a counter (``photo-2.png``): every image its own annotation, named in its
+JSON line.  An annotation that would overwrite an input image is a usage error.  --gamma
+overrides the profile's ``gamma``.
 
 Exit codes: 0 every image located, 1 any not (its JSON says why), 2 usage, 3 bad --camera
-file, 5 an annotation could not be written, 8 bad --db file.
+file (missing, unreadable, not UTF-8 JSON, bad values), 5 an annotation could not be written,
+8 bad --db file.
 """
 from __future__ import annotations
 
@@ -52,15 +57,45 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="write an annotated PNG (several images: a directory or a pattern with {stem})")
 
 
-def annotate_path(pattern: str, image: str, n_images: int) -> Path:
-    """Where the annotation of ``image`` goes (see the module docstring)."""
-    stem = Path(image).stem
+def annotate_path(pattern: str, image: str, n_images: int, stem: str | None = None) -> Path:
+    """Where the annotation of ``image`` goes (see the module docstring); ``stem``: the name to
+    use instead of the image's own stem (``annotation_paths`` makes them unique)."""
+    stem = Path(image).stem if stem is None else stem
     if "{stem}" in pattern:
         return Path(pattern.replace("{stem}", stem))
     p = Path(pattern)
     if n_images > 1 or p.is_dir() or pattern.endswith(("/", "\\")):
         return p / f"{stem}.png"
     return p
+
+
+def annotation_stems(images: list[str]) -> list[str]:
+    """One distinct name per image for its annotation: its stem; where images in different
+    folders share a stem, the folder's name in front (``a_photo``); where a name is still taken
+    (the same photo twice, equal folder names), ``-2``, ``-3``... after it.  Compared without
+    case (a case-insensitive file system would merge ``A.png`` and ``a.png``)."""
+    stems = [Path(image).stem for image in images]
+    folders = [Path(image).absolute().parent.name for image in images]
+    groups: dict[str, set] = {}
+    for stem, folder in zip(stems, folders):
+        groups.setdefault(stem.casefold(), set()).add(folder.casefold())
+    used, out = set(), []
+    for stem, folder in zip(stems, folders):
+        name = stem
+        if len(groups[stem.casefold()]) > 1 and folder:     # the folders tell them apart
+            name = f"{folder}_{stem}"
+        base, k = name, 2
+        while name.casefold() in used:
+            name, k = f"{base}-{k}", k + 1
+        used.add(name.casefold())
+        out.append(name)
+    return out
+
+
+def annotation_paths(pattern: str, images: list[str]) -> list[Path]:
+    """The annotation path of each image, all distinct (see the module docstring)."""
+    return [annotate_path(pattern, image, len(images), stem)
+            for image, stem in zip(images, annotation_stems(images))]
 
 
 def _usage(message: str) -> int:
@@ -86,6 +121,12 @@ def run(args) -> int:
         except OSError as e:
             print(f"vlp locate: --annotate {args.annotate}: {e.strerror or e}", file=sys.stderr)
             return EXIT_WRITE
+    targets = annotation_paths(args.annotate, args.images) if args.annotate else [None] * len(args.images)
+    if args.annotate:
+        inputs = {_same_file_key(image) for image in args.images}
+        clash = next((t for t in targets if _same_file_key(t) in inputs), None)
+        if clash is not None:
+            return _usage(f"--annotate {args.annotate}: the annotation {clash} would overwrite an input image")
     try:
         profile = load_profile(args.camera)
     except ProfileError as e:
@@ -101,14 +142,14 @@ def run(args) -> int:
 
     code = EXIT_OK
     with db:
-        for image in args.images:
+        for image, target in zip(args.images, targets):
             fix = None
             try:
                 fix = locate(image, db, profile, solver=args.solver, focal_px=args.focal_px,
                              gamma=args.gamma, keep_image=bool(args.annotate))
                 out = fix.to_json()
                 if args.annotate:
-                    out["annotation"], failed = _annotate(fix, annotate_path(args.annotate, image, len(args.images)))
+                    out["annotation"], failed = _annotate(fix, target)
                     if failed:
                         code = max(code, EXIT_WRITE)
                 line = json.dumps(out, allow_nan=False)      # strict JSON: NaN must not leak out
@@ -124,6 +165,16 @@ def run(args) -> int:
             if not ok and code == EXIT_OK:
                 code = EXIT_NOT_LOCATED
     return code
+
+
+def _same_file_key(path) -> str:
+    """A path's identity for the overwrite check: absolute, symlinks resolved, case folded
+    where the file system may ignore case (a false clash only costs a usage error)."""
+    try:
+        resolved = Path(path).resolve()
+    except (OSError, RuntimeError):
+        resolved = Path(path).absolute()
+    return str(resolved).casefold()
 
 
 def _annotate(fix, path: Path) -> tuple[dict, bool]:
