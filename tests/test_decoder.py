@@ -430,15 +430,15 @@ def test_cli_min_rate_bounds(ref_vcd, capsys):
 
 
 def test_cli_vcd_with_an_absurd_timestamp(ref_vcd, tmp_path, capsys):
-    # A stamp beyond int64 overflowed (OverflowError traceback) where receiver/signal/vcd.py packs
-    # the times into an int64 array; one that fits but ends the recording at 1e17 s made every
-    # trial a steady light (float seconds that large resolve only 16 s) and exited 1.
+    # A stamp beyond int64 overflowed (OverflowError traceback) where receiver/signal/vcd.py packed
+    # the times into an int64 array (it now refuses it); one that fits but ends the recording at
+    # 1e17 s made every trial a steady light (float seconds that large resolve only 16 s), exit 1.
     lines = ref_vcd.read_text().splitlines()
     argv = ["--row-time-us", "11", "--rows", "200", "--trials", "3"]
     huge = tmp_path / "huge.vcd"
     huge.write_text("\n".join(lines[:-1] + ["#99999999999999999999999999", "1!"]) + "\n")
     assert cli.main(["decode-waveform", str(huge), *argv]) == 2
-    assert "a timestamp is too large (more than 2**63 - 1 time units)" in capsys.readouterr().out
+    assert "exceeds 64 bits" in capsys.readouterr().out
     late = tmp_path / "late.vcd"
     late.write_text("\n".join(lines + ["#99999999999999999"]) + "\n")
     assert cli.main(["decode-waveform", str(late), *argv]) == 2

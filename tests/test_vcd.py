@@ -146,3 +146,13 @@ def test_read_vcd_names_the_file_and_rejects_binary(tmp_path):
 def test_write_rejects_bad_input(tmp_path, times, levels, kw, message):
     with pytest.raises(ValueError, match=message):
         write_vcd(tmp_path / "x.vcd", times, levels, **kw)
+
+
+@pytest.mark.parametrize("stamp, words", [("#99999999999999999999999999", "exceeds 64 bits"),
+                                          ("#1_0", "bad timestamp"), ("#\u0661\u0662", "bad timestamp")])
+def test_timestamps_are_ascii_int64(tmp_path, stamp, words):
+    path = tmp_path / "t.vcd"
+    path.write_text("$timescale 1ns $end\n$var wire 1 ! led $end\n$enddefinitions $end\n"
+                    f"#0\n0!\n{stamp}\n1!\n")
+    with pytest.raises(VcdError, match=words):
+        read_vcd(path)

@@ -67,12 +67,6 @@ def run(args) -> int:
     except (OSError, VcdError) as exc:
         print(f"vlp decode-waveform: {exc}")
         return 2
-    except OverflowError:
-        # receiver/signal/vcd.py parses timestamps as Python ints and only overflows when it
-        # packs them into int64 (or scales them to float): a stamp beyond 2**63 - 1 time units.
-        print(f"vlp decode-waveform: {args.vcd}: a timestamp is too large (more than 2**63 - 1 "
-              "time units); not a recording of a lamp")
-        return 2
     if not (math.isfinite(trace.end_s) and trace.end_s < MAX_RECORDING_S):
         print(f"vlp decode-waveform: {args.vcd}: the recording ends at {trace.end_s:.3g} s, beyond "
               f"the {MAX_RECORDING_S:g} s this command takes (seconds that large no longer resolve "

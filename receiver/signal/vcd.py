@@ -158,10 +158,14 @@ def parse_vcd(text: str, wire: str = "led") -> VcdTrace:
         pos += 1
         c = tok[0]
         if c == "#":
-            try:
-                stamp = int(tok[1:])
-            except ValueError:
-                raise VcdError(f"bad timestamp {tok!r}") from None
+            digits = tok[1:]
+            # ASCII digits only (int() takes "1_0" and other scripts' digits), and within
+            # int64: the times become an int64 array.
+            if not (digits.isascii() and digits.isdigit()):
+                raise VcdError(f"bad timestamp {tok!r}")
+            stamp = int(digits)
+            if stamp >= 2 ** 63:
+                raise VcdError(f"timestamp {tok[:24]}{'...' if len(tok) > 24 else ''} exceeds 64 bits")
             if last_stamp is not None and stamp < last_stamp:
                 raise VcdError(f"timestamp {tok} goes back from #{last_stamp}")
             now = last_stamp = stamp
