@@ -115,3 +115,27 @@ def test_shading_is_divided_out_only_where_the_lamp_is_shaded():
     # ON lines level again: within +-9 % (measured) where they spanned a factor of 4
     assert raw.max() > 2.5 * raw.min()
     assert np.ptp(y[40:-40][on]) < 0.25 * np.median(y[40:-40][on])
+
+
+@pytest.mark.parametrize("axis", ["rows", "columns"])
+def test_camera_init_reads_the_readout_axis_off_the_stripes(tmp_path, capsys, axis):
+    """A portrait phone stores its raster turned: the stripes run along the columns, and a
+    profile that said rows found no lamp at all."""
+    import json
+    from receiver.cli import main as cli_main
+    from receiver.simulate import simulate_to_files
+    profile = dataclasses.replace(default_profile(), readout_axis=axis)
+    photo = tmp_path / "photo.jpg"
+    simulate_to_files(photo, PAIR, profile, 3000.0, (0.3, 0.0, 0.6), pitch=np.radians(8), seed=4,
+                      options=real_luminaire_options())
+    out_json = tmp_path / "camera.json"
+    assert cli_main(["camera", "init", str(out_json), "--from-image", str(photo)]) == 0
+    assert f"readout axis {axis} from the stripes" in capsys.readouterr().out
+    assert json.loads(out_json.read_text())["readout_axis"] == axis
+
+
+def test_a_profile_without_exposure_says_how_to_add_it(tmp_path):
+    from receiver.camera.profile import ProfileError, profile_from_dict
+    d = {"width": 640, "height": 480, "cx": 319.5, "cy": 239.5, "row_time_us": 11.0}
+    with pytest.raises(ProfileError, match="--exposure-us US"):
+        profile_from_dict(d)

@@ -176,8 +176,14 @@ def profile_from_dict(d: dict, source: str = "<profile>") -> CameraProfile:
         raise ProfileError(f"{source}: a camera profile must be a JSON object, got {type(d).__name__}")
     missing = [k for k in _REQUIRED if k not in d]
     if missing:
-        hint = (" (measure it from a photo of a lamp: vlp camera calibrate-rows IMAGE --camera "
-                "PROFILE --write)" if "row_time_us" in missing else "")
+        hints = []
+        if "row_time_us" in missing:
+            hints.append("measure row_time_us from a photo of a lamp: vlp camera calibrate-rows IMAGE "
+                         "--camera PROFILE --write")
+        if "exposure_us" in missing:
+            hints.append("exposure_us is the photo's exposure time (EXIF ExposureTime; without EXIF: "
+                         "vlp camera init PROFILE --from-image IMAGE --exposure-us US --force)")
+        hint = f" ({'; '.join(hints)})" if hints else ""
         raise ProfileError(f"{source}: missing field(s) {', '.join(missing)}{hint}")
     unknown = sorted(set(d) - set(_REQUIRED) - set(_OPTIONAL))
     if unknown:

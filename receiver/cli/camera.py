@@ -226,6 +226,29 @@ def _png_facts(path: str | Path) -> ImageFacts:
         f"--exposure-us and --focal-px if known)"])
 
 
+def readout_axis_of_photo(path: str | Path, row_time_us: float | None) -> tuple[str | None, str]:
+    """The readout axis a photo's lamps say (their stripes run along it), and a line saying
+    how it was found; None when the photo does not tell (no striped lamp, or lamps that
+    disagree).  Lamps are looked for along both axes: along the wrong one a lamp's stripes
+    are not bridged into one blob."""
+    from ..image.detect import ImageLoadError, detect_blobs, lamp_blobs, load_image
+    from ..readout import stripe_axis
+    try:
+        gray = load_image(path)
+    except ImageLoadError:
+        return None, f"readout axis: {path} could not be read for its stripes"
+    row_time_s = (row_time_us or 11.0) * 1e-6       # only sets the stripe window: 3 chips of lines
+    votes = [stripe_axis(gray, b.bbox, row_time_s)[0]
+             for axis in ("rows", "columns") for b in lamp_blobs(detect_blobs(gray, readout_axis=axis))]
+    counts = {axis: votes.count(axis) for axis in ("rows", "columns")}
+    if counts["rows"] == counts["columns"]:
+        return None, (f"readout axis: the photo's lamps do not tell ({counts['rows']} striped along "
+                      f"rows, {counts['columns']} along columns)")
+    axis = max(counts, key=counts.get)
+    return axis, (f"readout axis {axis} from the stripes of the photo's lamps ({counts[axis]} blob(s) "
+                  f"striped along {axis}, {counts['rows' if axis == 'columns' else 'columns']} along the other)")
+
+
 def load_opencv_calibration(path: str | Path) -> dict:
     """camera_matrix (3x3), distortion (5,), image_width/height (or None) from OpenCV output.
 
@@ -408,6 +431,9 @@ def build_init_profile(*, image: str | None = None, opencv: str | None = None,
         lines.append(f"row time {row_time_us} us from --row-time-us")
     else:
         lines.append("no row time yet: run `vlp camera calibrate-rows IMAGES --camera OUT.json --write`")
+    if readout_axis is None and image:
+        readout_axis, why = readout_axis_of_photo(image, row_time_us)
+        lines.append(why)
     if readout_axis is None:
         readout_axis = "rows"
         lines.append("readout axis rows (default: the sensor reads the stored rows)")
