@@ -539,11 +539,15 @@ def write_frame(image_path: str | Path, image: np.ndarray, truth: dict, quality:
     """Write ``image`` as JPEG (or any format cv2 knows by the suffix) and its truth JSON."""
     image_path = Path(image_path)
     params = [cv2.IMWRITE_JPEG_QUALITY, int(quality)] if image_path.suffix.lower() in (".jpg", ".jpeg") else []
-    if not cv2.imwrite(str(image_path), image, params):
-        raise OSError(f"could not write image {image_path}")
-    truth = dict(truth, image=image_path.name, jpeg_quality=int(quality))
+    if not cv2.haveImageWriter(str(image_path)):
+        raise ValueError(f"{image_path}: OpenCV cannot write an image of that name (end it with .jpg or .png)")
     tp = truth_path_for(image_path)
+    truth = dict(truth, image=image_path.name, jpeg_quality=int(quality))
+    # The truth first: an image without its truth is a photo nobody can check.
     tp.write_text(json.dumps(truth, indent=1) + "\n")
+    if not cv2.imwrite(str(image_path), image, params):
+        tp.unlink()
+        raise OSError(f"could not write image {image_path}")
     return tp
 
 

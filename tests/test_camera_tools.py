@@ -568,9 +568,11 @@ def test_calibrate_rows_errors(tmp_path, capsys, frames):
     broken = tmp_path / "broken.jpg"
     broken.write_bytes(img8.read_bytes()[:5000])
     rc, out, err = run_cli(capsys, "calibrate-rows", broken, img8, "--camera", cam, "--write")
-    # The good image is still measured and written; the exit code reports the bad one.
-    assert rc == 3 and "JPEG is truncated" in err
-    assert json.loads(cam.read_text())["row_time_us"] == pytest.approx(8.0, rel=DECODED_TOL)
+    # The good image is still measured and shown, but a failed run changes no file: the
+    # exit code reports the bad image and the profile keeps what it had.
+    before = cam.read_bytes()
+    assert rc == 3 and "JPEG is truncated" in err and "not written" in err
+    assert "row_time_us = 8.0" in out and cam.read_bytes() == before
     rc, _, err = run_cli(capsys, "calibrate-rows", img8, "--camera", cam, "--search-us", 20, 10)
     assert rc == 3 and "--search-us wants 0 < LO < HI" in err
     rc, _, err = run_cli(capsys, "calibrate-rows", img8, "--camera", cam, "--gamma", -2)

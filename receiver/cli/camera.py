@@ -336,10 +336,16 @@ def _matrix(v, path, name):
 
 
 def _fs_mat(fs, name, path):
+    import cv2
     node = fs.getNode(name)
     if node.empty():
         return None
-    m = node.mat()
+    try:
+        m = node.mat()
+    except (cv2.error, SystemError) as e:       # rows x cols not what the data holds, a bad dt
+        cause = e.__cause__ or e.__context__ or e
+        raise CameraToolError(f"{path}: {name} is not a valid OpenCV matrix "
+                              f"({str(cause).strip().splitlines()[-1]})") from None
     if m is None:
         raise CameraToolError(f"{path}: {name} is not an OpenCV matrix")
     return m
@@ -994,7 +1000,9 @@ def run_calibrate_rows(args) -> int:
     reversed_found = _setting_found({e.readout_reversed for e in estimates if e.method == "decoded"},
                                     profile.readout_reversed, "decoded lamps", "readout_reversed")
     axis_found = _setting_found(axes, profile.readout_axis, "stripes", "readout_axis")
-    if args.write:
+    if args.write and bad_input:
+        _err(f"{path} not written: some images could not be measured (see above)")
+    elif args.write:
         d["row_time_us"] = round(summary.row_time_s * us, 4)
         if reversed_found is not None:
             d["readout_reversed"] = reversed_found

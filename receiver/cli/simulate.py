@@ -19,6 +19,7 @@ import sys
 
 from .. import simulate
 from ..camera.profile import ProfileError, default_profile, load_profile
+from ..lampdb import LampDBError
 
 EXIT_OK = 0
 EXIT_WRITE = 1
@@ -97,7 +98,10 @@ def run(args) -> int:
         lamps = simulate.as_sim_lamps(_lamps(args))
         if not 1 <= args.quality <= 100:
             raise ValueError(f"--quality must be 1..100, got {args.quality}")
-    except (ProfileError, ValueError, OSError, KeyError, TypeError) as e:
+        import cv2
+        if not cv2.haveImageWriter(str(args.out)):     # checked before minutes of rendering
+            raise ValueError(f"{args.out}: not an image name OpenCV can write (end it with .jpg or .png)")
+    except (ProfileError, LampDBError, ValueError, OSError, KeyError, TypeError) as e:
         print(f"vlp simulate: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT
     try:
