@@ -185,6 +185,10 @@ def cmd_record(args) -> int:
 def main(argv=None) -> int:
     parser = build_parser()
     try:
+        argv = sys.argv[1:] if argv is None else list(argv)
+        for arg in argv:        # Python 3.11's argparse gives `--option=--` an empty list
+            if arg.startswith("--") and arg.endswith("=--"):
+                parser.error(f"{arg}: '--' is not a value")
         args = parser.parse_args(argv)
     except SystemExit as exc:
         return int(exc.code or 0)

@@ -418,7 +418,7 @@ def _sqlite_errors(method):
     def wrapper(self, *args, **kwargs):
         try:
             return method(self, *args, **kwargs)
-        except sqlite3.Error as e:
+        except (sqlite3.Error, UnicodeDecodeError) as e:
             raise self._error(e) from e
     return wrapper
 
@@ -485,7 +485,7 @@ class LampDB:
                 self._conn.close()
                 self._conn = self._connect(immutable=True)
                 self._open()
-        except sqlite3.Error as e:
+        except (sqlite3.Error, UnicodeDecodeError) as e:
             self._close_quietly()
             if created:       # nobody else can have a row in it: the schema was never committed
                 _remove(Path(os.path.realpath(self.path)))
@@ -524,9 +524,11 @@ class LampDB:
 
     # -- errors --------------------------------------------------------------------------
 
-    def _error(self, e: sqlite3.Error, *, opening: bool = False) -> LampDBError:
+    def _error(self, e: Exception, *, opening: bool = False) -> LampDBError:
         """The LampDBError that says what an sqlite3 error means for this file."""
         msg = str(e)
+        if isinstance(e, UnicodeDecodeError):       # SQLite text must be UTF-8: damaged bytes
+            return CorruptDatabaseError(f"{self.path} is corrupt: text in it is not UTF-8 ({msg})")
         if "malformed" in msg:
             return CorruptDatabaseError(f"{self.path} is corrupt (SQLite: {msg}); restore it from a "
                                         f"backup, or rebuild it with `vlp db import`")

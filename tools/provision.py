@@ -648,7 +648,11 @@ def main(argv=None) -> int:
     """Run the tool; returns the exit code (see EPILOG)."""
     parser = build_parser()
     try:
-        args = parser.parse_args(_join_negative_at(sys.argv[1:] if argv is None else list(argv)))
+        argv = _join_negative_at(sys.argv[1:] if argv is None else list(argv))
+        for arg in argv:        # Python 3.11's argparse gives `--option=--` an empty list
+            if arg.startswith("--") and arg.endswith("=--"):
+                parser.error(f"{arg}: '--' is not a value")
+        args = parser.parse_args(argv)
         _check_args(parser, args)
     except SystemExit as e:                 # --help (0) or a usage error (2)
         return int(e.code or 0)

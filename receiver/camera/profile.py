@@ -58,6 +58,7 @@ import numpy as np
 from ..geometry.conic import intrinsic_matrix
 
 READOUT_AXES = ("rows", "columns")
+MAX_SIDE_PX = 100_000          # an image side beyond this is a typo, not a sensor
 _REQUIRED = ("width", "height", "cx", "cy", "row_time_us", "exposure_us")
 _OPTIONAL = ("name", "fy_over_fx", "distortion", "readout_axis", "readout_reversed", "gamma",
              "focal_px", "focal_px_prior")
@@ -126,9 +127,17 @@ class CameraProfile:
         return None if self.distortion is None else np.array(self.distortion, dtype=float)
 
 
+def _finite(value) -> bool:
+    """math.isfinite that is False, not OverflowError, for an integer beyond a float (10**400)."""
+    try:
+        return math.isfinite(value)
+    except OverflowError:
+        return False
+
+
 def _positive(name: str, value) -> None:
     if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) \
-            or not math.isfinite(value) or value <= 0:
+            or not _finite(value) or value <= 0:
         raise ProfileError(f"{name} must be a positive number, got {value!r}")
 
 
@@ -136,12 +145,13 @@ def validate_profile(p: CameraProfile) -> None:
     """Raise :class:`ProfileError` naming the first bad field of ``p``."""
     for name in ("width", "height"):
         v = getattr(p, name)
-        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v <= 0:
-            raise ProfileError(f"{name} must be a positive integer number of pixels, got {v!r}")
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or not 0 < v <= MAX_SIDE_PX:
+            raise ProfileError(f"{name} must be a positive integer number of pixels up to "
+                               f"{MAX_SIDE_PX}, got {v!r}")
     for name, size in (("cx", p.width), ("cy", p.height)):
         v = getattr(p, name)
         if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) \
-                or not math.isfinite(v):
+                or not _finite(v):
             raise ProfileError(f"{name} must be a number of pixels, got {v!r}")
         if not -0.5 <= v <= size - 0.5:
             raise ProfileError(f"{name} = {v} lies outside the image (0..{size - 1} px)")
@@ -153,13 +163,13 @@ def validate_profile(p: CameraProfile) -> None:
     if not isinstance(p.readout_reversed, (bool, np.bool_)):
         raise ProfileError(f"readout_reversed must be true or false, got {p.readout_reversed!r}")
     if isinstance(p.gamma, bool) or not isinstance(p.gamma, (int, float, np.integer, np.floating)) \
-            or not math.isfinite(p.gamma) or p.gamma <= 0:
+            or not _finite(p.gamma) or p.gamma <= 0:
         raise ProfileError(f"gamma (the JPEGs' display gamma, 1.0 = linear) must be a positive "
                            f"number, got {p.gamma!r}")
     if p.distortion is not None:
         d = p.distortion
         if len(d) != 5 or not all(isinstance(x, (int, float, np.integer, np.floating))
-                                  and not isinstance(x, bool) and math.isfinite(x) for x in d):
+                                  and not isinstance(x, bool) and _finite(x) for x in d):
             raise ProfileError(f"distortion must be 5 numbers (k1 k2 p1 p2 k3), got {d!r}")
     if p.focal_px is not None:
         _positive("focal_px", p.focal_px)

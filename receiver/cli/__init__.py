@@ -41,8 +41,17 @@ def main(argv=None) -> int:
             modules[name] = importlib.import_module(module_name)
             modules[name].add_arguments(subparser)
             subparser.epilog = subparser.epilog or exit_codes(modules[name].__doc__ or "")
-    args = parser.parse_args(argv)
+    args = parse_args(parser, argv)
     return modules[args.command].run(args)
+
+
+def parse_args(parser: argparse.ArgumentParser, argv):
+    """parser.parse_args, refusing ``--option=--``: Python 3.11's argparse gives such an
+    option an empty list for a value, whatever its type (a usage error, exit 2)."""
+    for arg in argv:
+        if arg.startswith("--") and arg.endswith("=--"):
+            parser.error(f"{arg}: '--' is not a value")
+    return parser.parse_args(argv)
 
 def exit_codes(doc: str) -> str | None:
     """The "Exit codes: ..." paragraph of a command module's docstring, for its --help."""

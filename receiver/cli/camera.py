@@ -237,6 +237,8 @@ def readout_axis_of_photo(path: str | Path, row_time_us: float | None) -> tuple[
         gray = load_image(path)
     except ImageLoadError:
         return None, f"readout axis: {path} could not be read for its stripes"
+    if min(gray.shape) < 16:
+        return None, f"readout axis: {path} is too small to show stripes"
     row_time_s = (row_time_us or 11.0) * 1e-6       # only sets the stripe window: 3 chips of lines
     votes = [stripe_axis(gray, b.bbox, row_time_s)[0]
              for axis in ("rows", "columns") for b in lamp_blobs(detect_blobs(gray, readout_axis=axis))]
@@ -314,7 +316,7 @@ def load_opencv_calibration(path: str | Path) -> dict:
         coeffs[:min(dist.size, 5)] = dist[:5].tolist()
     for name, v in (("image_width", w), ("image_height", h)):
         if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float)) or v <= 0
-                              or v != int(v)):
+                              or not math.isfinite(v) or v != int(v)):
             raise CameraToolError(f"{path}: {name} must be a positive integer, got {v!r}")
     return {"fx": float(fx), "fy": float(fy), "cx": float(K[0, 2]), "cy": float(K[1, 2]),
             "distortion": coeffs, "width": None if w is None else int(w),
@@ -842,6 +844,10 @@ def _load_profile_dict(path: Path) -> tuple[dict, CameraProfile]:
         raise CameraToolError(f"{path}: camera profile file not found") from None
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise CameraToolError(f"{path}: not valid JSON ({e})") from None
+    except RecursionError:
+        raise CameraToolError(f"{path}: JSON nested too deeply to be a camera profile") from None
+    except OSError as e:
+        raise CameraToolError(f"{path}: cannot read the camera profile ({e.strerror or e})") from None
     if not isinstance(d, dict):
         raise CameraToolError(f"{path}: a camera profile must be a JSON object")
     for key in ("row_time_us", "exposure_us"):

@@ -31,6 +31,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 from pathlib import Path
 
@@ -116,11 +117,6 @@ def run(args) -> int:
         if target.exists() and not target.is_dir():
             return _usage(f"--annotate {args.annotate}: several images need a directory "
                           "or a pattern with {stem}")
-        try:
-            target.mkdir(parents=True, exist_ok=True)
-        except OSError as e:
-            print(f"vlp locate: --annotate {args.annotate}: {e.strerror or e}", file=sys.stderr)
-            return EXIT_WRITE
     targets = annotation_paths(args.annotate, args.images) if args.annotate else [None] * len(args.images)
     if args.annotate:
         inputs = {_same_file_key(image) for image in args.images}
@@ -137,6 +133,14 @@ def run(args) -> int:
     except LampDBError as e:
         print(f"vlp locate: bad --db file: {e}", file=sys.stderr)
         return EXIT_BAD_DB
+
+    if args.annotate and len(args.images) > 1 and "{stem}" not in args.annotate:
+        try:       # only now: a run refused for its inputs leaves no directory behind
+            Path(args.annotate).mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            db.close()
+            print(f"vlp locate: --annotate {args.annotate}: {e.strerror or e}", file=sys.stderr)
+            return EXIT_WRITE
 
     from ..locate import STATUS_INTERNAL, Fix, locate
 
@@ -161,7 +165,11 @@ def run(args) -> int:
             finally:
                 if fix is not None:
                     fix.gray = None         # 12 MP per image: don't keep it around
-            print(line, flush=True)
+            try:
+                print(line, flush=True)
+            except BrokenPipeError:       # `vlp locate ... | head`: the reader has gone
+                os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+                return code
             if not ok and code == EXIT_OK:
                 code = EXIT_NOT_LOCATED
     return code

@@ -98,6 +98,8 @@ def run(args) -> int:
         lamps = simulate.as_sim_lamps(_lamps(args))
         if not 1 <= args.quality <= 100:
             raise ValueError(f"--quality must be 1..100, got {args.quality}")
+        if not (math.isfinite(args.gamma) and args.gamma > 0):
+            raise ValueError(f"--gamma must be a positive number, got {args.gamma}")
         import cv2
         if not cv2.haveImageWriter(str(args.out)):     # checked before minutes of rendering
             raise ValueError(f"{args.out}: not an image name OpenCV can write (end it with .jpg or .png)")

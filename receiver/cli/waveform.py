@@ -36,7 +36,7 @@ def run(args) -> int:
     if not 0 < args.seconds <= 100:
         print(f"vlp waveform: --seconds must be in (0, 100], got {args.seconds}")
         return 2
-    if abs(args.clock_error_ppm) > 1e5:
+    if not abs(args.clock_error_ppm) <= 1e5:        # NaN too
         print(f"vlp waveform: --clock-error-ppm must be within +-1e5, got {args.clock_error_ppm}")
         return 2
     chip_s = protocol.CHIP_S * (1 + args.clock_error_ppm * 1e-6)
