@@ -32,11 +32,10 @@ from hypothesis import given, strategies as st
 from receiver import cli as vlp_cli
 from tools import provision
 
-from fuzz_helpers import (CSV_REQUIRED, GarbleLamp, ROOT, TRACEBACK, banners, bytes_variants, check,
+from fuzz_helpers import (GarbleLamp, ROOT, banners, bytes_variants, check,
                           csv_files, db_files, encode_image, fuzz_settings, good_csv, image_files,
                           json_bytes, json_values, lamp_replies, make_db_bytes, mutated_dict,
-                          name_text, numbers_text, option, options, run_and_check, run_main,
-                          safe_text, snapshot, vcd_files, workdir)
+                          name_text, numbers_text, option, options, run_and_check, safe_text, snapshot, vcd_files, workdir)
 
 # ---------------------------------------------------------------- documented exit codes
 

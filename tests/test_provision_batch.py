@@ -12,7 +12,6 @@ import threading
 import time
 from pathlib import Path
 
-import pytest
 
 from hil_sim.lamp import SimLamp
 from receiver import lampdb
@@ -191,7 +190,7 @@ def test_one_port_boards_swapped_in_turn_reply_lost_after_commit_and_a_provision
         b = plug("b", b_eeprom)
         wait_for("skipped: this board already has ID 7")
         b.stop()
-        c = plug("c", tmp_path / "c.eeprom")
+        plug("c", tmp_path / "c.eeprom")
         run.wait(timeout=90)
         seen.append(run.stdout.read())
     finally:

@@ -32,7 +32,7 @@ import serial
 from receiver import lampdb
 from tools.provision import (EXIT_DB_CONFLICT, EXIT_DB_ERROR, EXIT_DEVICE_ERROR, EXIT_NO_DEVICE,
                              EXIT_NO_RESPONSE, EXIT_OK, EXIT_USAGE, EXIT_VERIFY, ProvisionError, Session,
-                             _id_text, _open_db, _program, check_protocol)
+                             _open_db, _program, check_protocol)
 
 RETRY_OPEN_S = 0.5                  # how often a missing port is tried again
 

@@ -5,3 +5,8 @@ from receiver.pose.types import (FOCAL_ESTIMATED, FOCAL_KNOWN, FOCAL_PRIOR, FOCA
                                  STATUS_AMBIGUOUS, STATUS_FOCAL_UNOBSERVABLE, STATUS_LAMP_DISTANCE_MISMATCH,
                                  STATUS_NO_SOLUTION, STATUS_OK, STATUS_RESIDUAL_TOO_HIGH, STATUS_TOO_FEW_LAMPS,
                                  CameraModel, InstallationPrior, LampObservation, LampResidual, PoseResult)
+
+__all__ = ["solve_pose", "FOCAL_ESTIMATED", "FOCAL_KNOWN", "FOCAL_PRIOR", "FOCAL_SEARCH", "FOCAL_UNOBSERVABLE",
+           "STATUS_AMBIGUOUS", "STATUS_FOCAL_UNOBSERVABLE", "STATUS_LAMP_DISTANCE_MISMATCH", "STATUS_NO_SOLUTION",
+           "STATUS_OK", "STATUS_RESIDUAL_TOO_HIGH", "STATUS_TOO_FEW_LAMPS", "CameraModel", "InstallationPrior",
+           "LampObservation", "LampResidual", "PoseResult"]
