@@ -53,7 +53,7 @@ from .image.ellipse import EllipseFit, FitError, fit_lamp, row_profile
 from .lampdb import Lamp, LampDB, UnknownLampError
 from .readout import stripe_axis, tone_frequency_hz
 from .signal import protocol
-from .signal.shading import MIN_SHADING_RATIO, flatten_shading
+from .signal.shading import MIN_SHADING_RATIO, flatten_shading, well_measured_lines
 from .signal.tone import ToneEstimate, stripe_contrast, tone_period
 from .pose import (STATUS_LAMP_DISTANCE_MISMATCH, STATUS_NO_SOLUTION, CameraModel, LampObservation, PoseResult,
                    solve_pose)
@@ -315,8 +315,7 @@ def _classify_signal(rep: LampReport, rp, row_time_s: float) -> None:
     """Why an outlined blob did not decode, from its row profile: no stripes at all (a steady
     light, "not_blinking"), a steady square wave ("tone": another system's beacon, an
     unprovisioned lamp), or stripes that are not a valid frame ("ook": a lamp that failed)."""
-    w = np.asarray(rp.weights, float)
-    y = np.asarray(rp.profile, float)[w >= 0.25 * w.max()] if w.size and w.max() > 0 else np.empty(0)
+    y = np.asarray(rp.profile, float)[well_measured_lines(rp.weights)]
     rep.row_time_s = row_time_s
     # A window of three chips keeps the stripes whole and averages out slow shading.
     if not stripe_contrast(y, 3 * protocol.CHIP_S / row_time_s) >= MIN_STRIPE_CONTRAST:

@@ -26,7 +26,6 @@ import sqlite3
 import struct
 import sys
 import tempfile
-import threading
 import time
 import traceback
 from dataclasses import dataclass
@@ -34,6 +33,8 @@ from pathlib import Path
 
 from hypothesis import HealthCheck, event, settings, strategies as st
 from hypothesis.control import currently_in_test_context
+
+from test_provision import FakeLamp
 
 ROOT = Path(__file__).resolve().parents[1]
 TRACEBACK = "Traceback (most recent call last)"
@@ -572,7 +573,7 @@ def framed(body: str) -> bytes:
     return frame(body)
 
 
-class GarbleLamp:
+class GarbleLamp(FakeLamp):
     """A lamp on 127.0.0.1 that answers each request with the next scripted reply.
 
     A reply is ("frame", body): a well-framed line; ("badcrc", body); ("raw", bytes): any bytes;
@@ -582,37 +583,18 @@ class GarbleLamp:
     """
 
     def __init__(self, banner: bytes | None, script: list):
+        super().__init__()                  # the socket and thread of test_provision's FakeLamp
         self.banner = banner
         self.script = list(script)
         self.lamp_id = None
-        self._server = socket.create_server(("127.0.0.1", 0))
-        self._server.settimeout(0.05)
-        self.url = f"socket://127.0.0.1:{self._server.getsockname()[1]}"
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._serve, daemon=True)
-
-    def __enter__(self):
-        self._thread.start()
-        return self
-
-    def __exit__(self, *exc):
-        self._stop.set()
-        self._thread.join(5)
-        self._server.close()
-
-    def _serve(self):
-        while not self._stop.is_set():
-            try:
-                conn, _ = self._server.accept()
-            except (socket.timeout, OSError):
-                continue
-            with conn:
-                try:
-                    self._session(conn)
-                except OSError:
-                    pass
 
     def _session(self, conn):
+        try:
+            self._scripted(conn)
+        except OSError:                     # the tool hung up mid-reply: wait for the next one
+            pass
+
+    def _scripted(self, conn):
         conn.settimeout(0.05)
         if self.banner is not None:
             time.sleep(0.02)

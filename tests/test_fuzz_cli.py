@@ -67,6 +67,18 @@ def write(path, data: bytes | None) -> None:
         Path(path).write_bytes(data)
 
 
+def write_photos_profile_and_db(data, assets, n_images: int) -> list[str]:
+    """Random photos img0.jpg.., a random cam.json and lamps.db; the photos' names."""
+    images = []
+    for k in range(n_images):
+        name = f"img{k}.jpg"
+        write(name, data.draw(image_files(assets.images), label=name))
+        images.append(name)
+    write("cam.json", data.draw(profile_files(), label="cam.json"))
+    write("lamps.db", data.draw(db_files(LAMPS), label="lamps.db"))
+    return images
+
+
 # ---------------------------------------------------------------- assets, made once
 
 class Assets(types.SimpleNamespace):
@@ -244,13 +256,7 @@ def test_locate(assets, data, n_images, solver, numbers, annotate):
     """vlp locate: random/damaged photos, random camera profiles, databases and options."""
     with workdir() as wd:
         (wd / "sub").mkdir()
-        images = []
-        for k in range(n_images):
-            name = f"img{k}.jpg"
-            write(name, data.draw(image_files(assets.images), label=name))
-            images.append(name)
-        write("cam.json", data.draw(profile_files(), label="cam.json"))
-        write("lamps.db", data.draw(db_files(LAMPS), label="lamps.db"))
+        images = write_photos_profile_and_db(data, assets, n_images)
         argv = ["locate", *images, "--db", "lamps.db", "--camera", "cam.json", *numbers]
         if solver:
             argv += ["--solver", solver]
@@ -323,13 +329,7 @@ def test_camera_calibrate_rows(assets, data, n_images, write_back, tone, numbers
 def test_camera_calibrate_focal(assets, data, n_images, write_back, gamma):
     """vlp camera calibrate-focal: random photos, profiles and databases."""
     with workdir():
-        images = []
-        for k in range(n_images):
-            name = f"img{k}.jpg"
-            write(name, data.draw(image_files(assets.images), label=name))
-            images.append(name)
-        write("cam.json", data.draw(profile_files(), label="cam.json"))
-        write("lamps.db", data.draw(db_files(LAMPS), label="lamps.db"))
+        images = write_photos_profile_and_db(data, assets, n_images)
         argv = ["camera", "calibrate-focal", *images, "--camera", "cam.json", "--db", "lamps.db"]
         if gamma is not None:
             argv += option("--gamma", gamma)

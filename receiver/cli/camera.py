@@ -695,24 +695,31 @@ class ImageRowTimes:
     tone: object = None       # --tone-hz: the readout.FrameTone
 
 
-def image_row_times(path: str | Path, profile: CameraProfile, exposure_s: float | None,
-                    search_s: tuple[float, float], gamma: float | None = None) -> ImageRowTimes:
-    """Row-time estimates of every lamp in one photo, in its stored raster (errors become
-    ``error``).  ``gamma``: the JPEG's display gamma (default: the profile's)."""
+def _load_frame(path: str | Path, profile: CameraProfile):
+    """(gray, None) for a photo of the profile's size, else (None, why)."""
     from ..image.detect import ImageLoadError, load_image
-    from ..image.measure import measure_lamps
-
     try:
         gray = load_image(path)
     except ImageLoadError as e:
-        return ImageRowTimes(str(path), [], str(e))
+        return None, str(e)
     if gray.shape != (profile.height, profile.width):
         h, w = gray.shape
         hint = (" (its transpose: vlp reads the stored raster, ignoring the EXIF orientation; "
                 "make the profile with `vlp camera init --from-image`)"
                 if (w, h) == (profile.height, profile.width) else "")
-        return ImageRowTimes(str(path), [], f"{path}: image is {w}x{h} px but the profile is "
-                                            f"{profile.width}x{profile.height}{hint}")
+        return None, f"{path}: image is {w}x{h} px but the profile is {profile.width}x{profile.height}{hint}"
+    return gray, None
+
+
+def image_row_times(path: str | Path, profile: CameraProfile, exposure_s: float | None,
+                    search_s: tuple[float, float], gamma: float | None = None) -> ImageRowTimes:
+    """Row-time estimates of every lamp in one photo, in its stored raster (errors become
+    ``error``).  ``gamma``: the JPEG's display gamma (default: the profile's)."""
+    from ..image.measure import measure_lamps
+
+    gray, error = _load_frame(path, profile)
+    if error:
+        return ImageRowTimes(str(path), [], error)
     out = []
     for m in measure_lamps(gray, profile, gamma=gamma):
         c = tuple(float(x) for x in m.blob.centre_px)
@@ -803,17 +810,11 @@ def image_tone_row_times(path: str | Path, profile: CameraProfile, tone_hz: floa
     """Row-time estimates from a steady tone of ``tone_hz`` in one photo: one per striped band
     of the frame (receiver.readout), in whichever readout axis the stripes say.  Bands whose row
     time falls outside ``search_s`` are reported without one."""
-    from ..image.detect import ImageLoadError, load_image
     from ..readout import frame_tone
 
-    try:
-        gray = load_image(path)
-    except ImageLoadError as e:
-        return ImageRowTimes(str(path), [], str(e))
-    if gray.shape != (profile.height, profile.width):
-        h, w = gray.shape
-        return ImageRowTimes(str(path), [], f"{path}: image is {w}x{h} px but the profile is "
-                                            f"{profile.width}x{profile.height}")
+    gray, error = _load_frame(path, profile)
+    if error:
+        return ImageRowTimes(str(path), [], error)
     tone = frame_tone(gray)
     result = ImageRowTimes(str(path), [], axis=tone.axis, tone=tone)
     lo, hi = search_s

@@ -32,12 +32,17 @@ def envelope_window_lines(row_time_s: float, exposure_s: float) -> int:
     return max(5, int(math.ceil((MAX_OFF_CHIPS * protocol.CHIP_S + exposure_s) / row_time_s)) + 3)
 
 
-def shading_envelope(profile, weights, window_lines: int) -> np.ndarray:
-    """The ON level of each line (same units as ``profile``): upper envelope of the lines that
-    hold a quarter or more of the widest chord's pixels, extended flat past them."""
-    y = np.asarray(profile, dtype=float)
+def well_measured_lines(weights: np.ndarray) -> np.ndarray:
+    """The lines holding a quarter or more of the widest chord's pixels."""
     w = np.asarray(weights, dtype=float)
-    good = w >= 0.25 * w.max() if w.size and w.max() > 0 else np.zeros(len(y), bool)
+    return w >= 0.25 * w.max() if w.size and w.max() > 0 else np.zeros(len(w), bool)
+
+
+def shading_envelope(profile, weights, window_lines: int) -> np.ndarray:
+    """The ON level of each line (same units as ``profile``): upper envelope of the
+    well-measured lines, extended flat past them."""
+    y = np.asarray(profile, dtype=float)
+    good = well_measured_lines(weights)
     if not good.any():
         return np.ones_like(y)
     idx = np.flatnonzero(good)
@@ -61,7 +66,7 @@ def flatten_shading(profile, weights, row_time_s: float, exposure_s: float):
     y = np.asarray(profile, dtype=float)
     w = np.asarray(weights, dtype=float)
     env = shading_envelope(y, w, envelope_window_lines(row_time_s, exposure_s))
-    good = w >= 0.25 * w.max() if w.size and w.max() > 0 else np.zeros(len(y), bool)
+    good = well_measured_lines(w)
     lo = env[good].min() if good.any() else 0.0
     if not lo > 0:
         return y, w, float("nan")
