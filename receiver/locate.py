@@ -207,6 +207,7 @@ class Fix:
     readout_axis_detected: str | None = None            # set with STATUS_READOUT_AXIS
     timing_ms: dict = field(default_factory=dict)
     pose: PoseResult | None = None
+    observations: list[LampObservation] = field(default_factory=list)   # what the solver was given
     gray: np.ndarray | None = field(default=None, repr=False)   # the frame, for receiver.image.annotate
 
     @property
@@ -394,7 +395,8 @@ def _choose_lamps(candidates: list[LampReport], solver: str, profile: CameraProf
 
 
 def locate(image, db, camera: CameraProfile, *, solver: str = "default", focal_px: float | None = None,
-           gamma: float | None = None, keep_image: bool = False, solver_options: dict | None = None) -> Fix:
+           gamma: float | None = None, keep_image: bool = False, solver_options: dict | None = None,
+           adjust_observations=None) -> Fix:
     """Locate the camera from one photo (a path or a uint8 array, grayscale or BGR).
 
     ``db``: a LampDB or the path of one (opened read-only-ish, closed again).
@@ -405,13 +407,16 @@ def locate(image, db, camera: CameraProfile, *, solver: str = "default", focal_p
     ``keep_image``: keep the decoded frame in ``fix.gray`` (for receiver.image.annotate).
     ``solver_options``: passed to pose.solve_pose (e.g. ``{"installation": InstallationPrior.exact()}``
     for the default solver).
+    ``adjust_observations``: list[LampObservation] -> list[LampObservation], applied just before
+    the solver (receiver.track undoes the camera's motion during the readout with it).
     """
     if solver not in ("default", "paper"):
         raise ValueError(f"unknown solver {solver!r} (use 'default' or 'paper')")
     if isinstance(db, (str, Path)):
         with LampDB(db, create=False) as opened:
             return locate(image, opened, camera, solver=solver, focal_px=focal_px, gamma=gamma,
-                          keep_image=keep_image, solver_options=solver_options)
+                          keep_image=keep_image, solver_options=solver_options,
+                          adjust_observations=adjust_observations)
     gamma = camera.gamma if gamma is None else gamma
     path = image if isinstance(image, (str, Path)) else None
     fix = Fix(status=STATUS_OK, solver=solver, source=str(path) if path is not None else "<array>")
@@ -534,6 +539,9 @@ def locate(image, db, camera: CameraProfile, *, solver: str = "default", focal_p
     for rep in chosen:
         rep.used = True
     obs = [r.observation() for r in chosen]
+    if adjust_observations is not None:
+        obs = adjust_observations(obs)
+    fix.observations = obs
     try:
         result = solve_pose(obs, model, solver=solver, **(solver_options or {}))
     except (ValueError, np.linalg.LinAlgError) as e:     # degenerate geometry the solver did not foresee

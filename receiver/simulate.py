@@ -46,6 +46,7 @@ from .signal.rolling_shutter import row_on_fraction
 LAMP_RADIUS_M = 0.0875          # the Ø175 mm fixture
 DOWN = np.array([0.0, 0.0, -1.0])
 TRUTH_VERSION = 1
+MOTION_BAND_LINES = 4           # readout lines rendered from one pose when the camera moves
 
 
 @dataclass(frozen=True)
@@ -298,14 +299,75 @@ def _recording_t0(waveform, end_s: float, profile: CameraProfile, rng: np.random
     return float(rng.uniform(lo, hi))
 
 
+@dataclass(frozen=True)
+class _LinePose:
+    """Readout line index -> the camera's pose while that line exposes, from ``motion`` (see
+    :func:`render`): the frame time is the middle line's exposure start."""
+
+    motion: object
+    profile: CameraProfile
+
+    @property
+    def columns(self) -> bool:
+        return self.profile.readout_axis != "rows"
+
+    def __call__(self, lines: np.ndarray):
+        lines = np.asarray(lines, float)
+        order = (self.profile.n_lines - 1 - lines) if self.profile.readout_reversed else lines
+        return self.motion((order - 0.5 * (self.profile.n_lines - 1)) * self.profile.row_time_s)
+
+
+def _moving_disc_coverage(lamp: SimLamp, box, profile: CameraProfile, K, dist, supersample: int,
+                          line_pose) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`disc_coverage` of a lamp seen by a moving camera: each band of MOTION_BAND_LINES
+    readout lines from the pose ``line_pose`` gives at its middle line."""
+    u0, v0, u1, v1 = box
+    columns = profile.readout_axis != "rows"
+    first, last = (u0, u1) if columns else (v0, v1)
+    starts = np.arange(first, last, MOTION_BAND_LINES)
+    positions, rotations = line_pose(np.minimum(starts + 0.5 * (MOTION_BAND_LINES - 1), last - 1))
+    cover = np.zeros((v1 - v0, u1 - u0), np.float32)
+    rho2 = np.ones_like(cover)
+    for a, p, R in zip(starts, positions, rotations):
+        b = min(a + MOTION_BAND_LINES, last)
+        geom = lamp_geometry(lamp, K, p, R)
+        if geom is None:
+            continue
+        qs = _signed_conic(geom["conic"])
+        if columns:
+            c, r = disc_coverage(qs, a, v0, b - a, v1 - v0, K, dist, supersample)
+            cover[:, a - u0:b - u0], rho2[:, a - u0:b - u0] = c, r
+        else:
+            c, r = disc_coverage(qs, u0, a, u1 - u0, b - a, K, dist, supersample)
+            cover[a - v0:b - v0], rho2[a - v0:b - v0] = c, r
+    return cover, rho2
+
+
+def _outline_box(lamp: SimLamp, geom: dict, K, dist, line_pose) -> tuple[np.ndarray, np.ndarray]:
+    """(lo, hi) pixel corners of the lamp's outline; with ``line_pose`` the union over the poses
+    of the lines it spans (the frame's outline moves while it is read out)."""
+    outline = distort_points(ellipse_points(geom["conic"]), K, dist)
+    lo, hi = outline.min(axis=0), outline.max(axis=0)
+    if line_pose is None:
+        return lo, hi
+    for _ in range(2):              # the lines the outline spans move it: grow the box twice
+        axis = 0 if line_pose.columns else 1
+        positions, rotations = line_pose(np.linspace(lo[axis], hi[axis], 5))
+        for p, R in zip(positions, rotations):
+            g = lamp_geometry(lamp, K, p, R)
+            if g is not None:
+                pts = distort_points(ellipse_points(g["conic"], 180), K, dist)
+                lo, hi = np.minimum(lo, pts.min(axis=0)), np.maximum(hi, pts.max(axis=0))
+    return lo, hi
+
+
 def _render_lamp(sig: np.ndarray, geom: dict, lamp: SimLamp, t0_s: float, profile: CameraProfile,
                  K: np.ndarray, opts: RenderOptions, chip_s: float = protocol.CHIP_S,
-                 waveform=None) -> dict:
+                 waveform=None, line_pose=None) -> dict:
     """Add one lamp into ``sig`` (linear, H x W) and return its ground-truth record."""
     height, width = sig.shape
     dist = profile.dist_coeffs()
-    outline = distort_points(ellipse_points(geom["conic"]), K, dist)
-    lo, hi = outline.min(axis=0), outline.max(axis=0)
+    lo, hi = _outline_box(lamp, geom, K, dist, line_pose)
     in_frame = bool(lo[0] >= -0.5 and lo[1] >= -0.5 and hi[0] <= width - 0.5 and hi[1] <= height - 0.5)
     sigma = float(np.hypot(opts.psf_sigma_px, opts.edge_softness_px))
     pad = int(np.ceil(max(4 * sigma, 3 * opts.glare_sigma_px if opts.glare_fraction > 0 else 0))) + 2
@@ -322,8 +384,11 @@ def _render_lamp(sig: np.ndarray, geom: dict, lamp: SimLamp, t0_s: float, profil
     if box is None:
         return record
     u0, v0, u1, v1 = box
-    qs = _signed_conic(geom["conic"])
-    cover, rho2 = disc_coverage(qs, u0, v0, u1 - u0, v1 - v0, K, dist, opts.supersample)
+    if line_pose is None:
+        cover, rho2 = disc_coverage(_signed_conic(geom["conic"]), u0, v0, u1 - u0, v1 - v0, K, dist,
+                                    opts.supersample)
+    else:
+        cover, rho2 = _moving_disc_coverage(lamp, box, profile, K, dist, opts.supersample, line_pose)
     shade = 1.0 - opts.falloff * rho2
     if opts.hotspot_gain != 1.0:
         shade *= 1.0 + (opts.hotspot_gain - 1.0) * np.exp(-rho2 / (2 * opts.hotspot_radius ** 2))
@@ -459,7 +524,8 @@ def _sensor(sig: np.ndarray, opts: RenderOptions, rng: np.random.Generator) -> n
 def render(lamps, profile: CameraProfile, focal_px: float, position_m, R_world_from_camera=None, *,
            pitch: float = 0.0, roll: float = 0.0, azimuth: float = 0.0, seed: int = 0,
            options: RenderOptions | None = None, clutter: list[Clutter] | None = None,
-           t0_s: list[float] | None = None, recordings: dict | None = None) -> tuple[np.ndarray, dict]:
+           t0_s: list[float] | None = None, recordings: dict | None = None,
+           motion=None) -> tuple[np.ndarray, dict]:
     """Render one grayscale frame; returns (uint8 H x W image, ground-truth dict).
 
     ``lamps``: see :func:`as_sim_lamps`.  ``position_m``: optical centre in the world (m).
@@ -470,7 +536,12 @@ def render(lamps, profile: CameraProfile, focal_px: float, position_m, R_world_f
     ``recordings``: lamp ID -> ``vcd.VcdTrace`` of a recorded LED drive (e.g. from hil_sim)
     to use instead of the encoder for that lamp; line 0 then starts at a random time of
     the recording, and the lamp-clock error option does not apply to it.
-    The conics in the truth are the *ideal* (undistorted) image conics in pixels.
+    ``motion``: the camera moving during the readout, a function of dt (s, array) -> (positions
+    (n, 3) world m, R_world_from_camera (n, 3, 3)): each band of readout lines is rendered from
+    the pose at its exposure time, dt from the middle line's.  ``position_m`` / R are the pose
+    at dt = 0, which the truth keeps (motion blur within one line's exposure, ~0.1 mm at
+    walking speed, is not rendered).
+    The conics in the truth are the *ideal* (undistorted) image conics in pixels, at dt = 0.
     """
     opts = options or RenderOptions()
     rng = np.random.default_rng(seed)
@@ -504,7 +575,8 @@ def render(lamps, profile: CameraProfile, focal_px: float, position_m, R_world_f
             waveform = trace.edges()
             t0 = _recording_t0(waveform, trace.end_s, profile, rng)
             chip_s = protocol.CHIP_S
-        rec = _render_lamp(sig, geom, lamp, float(t0), profile, K, opts, float(chip_s), waveform)
+        rec = _render_lamp(sig, geom, lamp, float(t0), profile, K, opts, float(chip_s), waveform,
+                           None if motion is None else _LinePose(motion, profile))
         rec["waveform"] = "recording" if trace is not None else "encoder"
         records.append(rec)
         avoid.append(rec["outline_bbox_px"])

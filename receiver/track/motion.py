@@ -1,0 +1,97 @@
+"""The camera's motion during one frame's readout, undone on a lamp's edge points.
+
+A rolling shutter exposes readout line l at t + (l - l_mid) * row_time (lines in time order,
+``CameraProfile.in_time_order``; t is the frame time, the middle line's): at walking speed the
+camera moves centimetres and turns degrees within one frame, so the two lamps (and the two
+sides of one lamp) are seen from different poses.  With the camera's velocity and rate of
+turn (from the track), each edge point is moved to where the camera at t would have seen it:
+its ray from the pose of its own line meets the lamp's plane (horizontal, at the database
+height; a fraction of a degree of tilt changes nothing here), and that point is projected
+from the pose at t.  The corrected points give the corrected conic.
+
+Frames: world and camera as in docs/conventions.md; pixels are undistorted (ideal) pixels.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from ..camera.profile import CameraProfile
+from ..geometry.attitude import rotation_from_euler
+from ..image.ellipse import FitError, fit_ellipse_direct, normalise_conic
+from ..pose import LampObservation
+
+
+@dataclass(frozen=True)
+class Motion:
+    """The camera at the frame time: ``position_m`` (3, world), ``euler_rad`` (pitch, roll,
+    azimuth), their rates ``velocity_m_s`` (world) and ``euler_rate_rad_s``."""
+
+    position_m: np.ndarray
+    euler_rad: np.ndarray
+    velocity_m_s: np.ndarray
+    euler_rate_rad_s: np.ndarray
+
+    def angular_velocity(self) -> np.ndarray:
+        """omega (rad/s, world frame): R(t + h) ~ exp([omega h]x) R(t)."""
+        h = 1e-3
+        R0 = rotation_from_euler(*self.euler_rad)
+        R1 = rotation_from_euler(*(self.euler_rad + h * self.euler_rate_rad_s))
+        return _log_rotation(R1 @ R0.T) / h
+
+
+def _log_rotation(R: np.ndarray) -> np.ndarray:
+    angle = np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))
+    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]) / 2
+    return w if angle < 1e-9 else w * angle / np.sin(angle)
+
+
+def _rotate(omega_dt: np.ndarray, vectors: np.ndarray) -> np.ndarray:
+    """exp([omega_dt_i]x) @ vectors_i for (n, 3) rotation vectors (Rodrigues, vectorised)."""
+    angle = np.linalg.norm(omega_dt, axis=1, keepdims=True)
+    axis = np.divide(omega_dt, angle, out=np.zeros_like(omega_dt), where=angle > 0)
+    c, s = np.cos(angle), np.sin(angle)
+    return vectors * c + np.cross(axis, vectors) * s + axis * np.sum(axis * vectors, axis=1, keepdims=True) * (1 - c)
+
+
+def line_times(points_px: np.ndarray, camera: CameraProfile) -> np.ndarray:
+    """Exposure time (s) of each pixel's readout line relative to the frame time (the middle
+    line's), for (N, 2) pixels (u, v)."""
+    line = points_px[:, 1] if camera.readout_axis == "rows" else points_px[:, 0]
+    n = camera.n_lines
+    order = (n - 1 - line) if camera.readout_reversed else line
+    return (order - 0.5 * (n - 1)) * camera.row_time_s
+
+
+def undo_motion(points_px: np.ndarray, plane_z_m: float, motion: Motion, K: np.ndarray,
+                camera: CameraProfile) -> np.ndarray:
+    """(N, 2) ideal pixels of points on the plane z = ``plane_z_m`` (world), each seen at its
+    line's time, -> where the camera at the frame time sees them."""
+    dt = line_times(points_px, camera)[:, None]
+    R = rotation_from_euler(*motion.euler_rad)
+    rays = np.column_stack([points_px, np.ones(len(points_px))]) @ np.linalg.inv(K).T
+    rays_world = _rotate(motion.angular_velocity()[None, :] * dt, rays @ R.T)
+    centres = motion.position_m[None, :] + motion.velocity_m_s[None, :] * dt
+    scale = (plane_z_m - centres[:, 2:3]) / rays_world[:, 2:3]
+    cam = (centres + scale * rays_world - motion.position_m) @ R       # R^T (X - p), row-wise
+    px = cam @ K.T
+    return px[:, :2] / px[:, 2:3]
+
+
+def correct_observation(obs: LampObservation, motion: Motion, K: np.ndarray,
+                        camera: CameraProfile) -> LampObservation:
+    """The lamp as the camera at the frame time would see it: edge points moved by
+    :func:`undo_motion` and the conic refitted to them (unchanged if the refit fails)."""
+    if obs.edge_points_px is None or len(obs.edge_points_px) < 6:
+        return obs
+    seen = np.asarray(obs.edge_points_px, float)
+    points = undo_motion(seen, float(obs.center_world_m[2]), motion, K, camera)
+    try:
+        change = fit_ellipse_direct(points) - fit_ellipse_direct(seen)
+    except FitError:
+        return obs
+    # The change of a direct fit, not the fit itself: the outline fit's conic (better than a
+    # direct fit) stays exactly as it was for a camera at rest.
+    conic = normalise_conic(normalise_conic(obs.conic_px) + change)
+    return replace(obs, conic_px=conic, edge_points_px=points)
