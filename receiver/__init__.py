@@ -10,7 +10,9 @@ Subpackages by stage, lowest first; a module imports only from its own stage or 
     pose/       pose and focal length from identified lamps: closed form, solvers, calibration  (geometry)
     readout     a frame's stripe direction and tone (readout axis, row time from a known tone)  (image, signal)
     locate      one photo -> one fix: the stages above in order (all of the above)
+    track/      a stream of frames -> a track: filter, smoother, f from the stream, readout motion  (locate and below)
     simulate    synthetic photos with ground truth              (signal, camera, geometry)
+    walk        walks under the lamps as video, with per-frame truth  (simulate and below)
     eval/       the paper's experiments on simulated frames     (all of the above)
     cli/        the `vlp` command, one module per subcommand    (everything)
 """

@@ -13,9 +13,13 @@ BELOW = {
     "pose": {"geometry"},
     "readout": {"image", "signal"},
     "locate": {"geometry", "camera", "signal", "lampdb", "image", "pose", "readout"},
+    "track": {"geometry", "camera", "signal", "lampdb", "image", "pose", "readout", "locate"},
     "simulate": {"signal", "camera", "geometry"},
-    "eval": {"geometry", "camera", "signal", "lampdb", "image", "pose", "readout", "locate", "simulate"},
-    "cli": {"geometry", "camera", "signal", "lampdb", "image", "pose", "readout", "locate", "simulate", "eval"},
+    "walk": {"signal", "camera", "geometry", "simulate"},
+    "eval": {"geometry", "camera", "signal", "lampdb", "image", "pose", "readout", "locate", "track",
+             "simulate", "walk"},
+    "cli": {"geometry", "camera", "signal", "lampdb", "image", "pose", "readout", "locate", "track",
+            "simulate", "walk", "eval"},
 }
 
 

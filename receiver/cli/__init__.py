@@ -17,6 +17,8 @@ SUBCOMMANDS = {
     "simulate": ("receiver.cli.simulate", "render a synthetic phone photo of blinking lamps with ground truth"),
     "camera": ("receiver.cli.camera", "make a camera profile: init from EXIF/OpenCV, calibrate-rows, calibrate-focal"),
     "locate": ("receiver.cli.locate", "camera position, attitude and focal length from photos of the lamps"),
+    "track": ("receiver.cli.track", "position, attitude and focal length over a video (smoothed or causal)"),
+    "simulate-walk": ("receiver.cli.simulate_walk", "render a walk under the lamps as a video with per-frame truth"),
     "eval": ("receiver.cli.eval", "re-run the paper's experiments on simulated frames, both solvers"),
 }
 

@@ -79,17 +79,30 @@ def undo_motion(points_px: np.ndarray, plane_z_m: float, motion: Motion, K: np.n
     return px[:, :2] / px[:, 2:3]
 
 
-def correct_observation(obs: LampObservation, motion: Motion, K: np.ndarray,
-                        camera: CameraProfile) -> LampObservation:
+def undo_image_motion(points_px: np.ndarray, velocity_px_s: np.ndarray, camera: CameraProfile) -> np.ndarray:
+    """(N, 2) pixels of a lamp moving across the image at ``velocity_px_s`` (u, v per second),
+    each seen at its line's time, -> where they are at the frame time.  First order: the lamp's
+    image moves as a whole, which needs neither f nor the camera's pose (the tracker's start)."""
+    return points_px - line_times(points_px, camera)[:, None] * np.asarray(velocity_px_s, float)[None, :]
+
+
+def correct_observation(obs: LampObservation, motion: Motion | None, K: np.ndarray | None,
+                        camera: CameraProfile, image_velocity_px_s=None) -> LampObservation:
     """The lamp as the camera at the frame time would see it: edge points moved by
-    :func:`undo_motion` and the conic refitted to them (unchanged if the refit fails)."""
+    :func:`undo_motion` (or, given ``image_velocity_px_s`` instead of a motion,
+    :func:`undo_image_motion`) and the conic refitted to them (unchanged if the refit fails)."""
     if obs.edge_points_px is None or len(obs.edge_points_px) < 6:
         return obs
     seen = np.asarray(obs.edge_points_px, float)
-    points = undo_motion(seen, float(obs.center_world_m[2]), motion, K, camera)
+    if motion is not None:
+        points = undo_motion(seen, float(obs.center_world_m[2]), motion, K, camera)
+    else:
+        points = undo_image_motion(seen, image_velocity_px_s, camera)
+    if not np.all(np.isfinite(points)):           # a ray parallel to the lamp's plane
+        return obs
     try:
         change = fit_ellipse_direct(points) - fit_ellipse_direct(seen)
-    except FitError:
+    except (FitError, np.linalg.LinAlgError):
         return obs
     # The change of a direct fit, not the fit itself: the outline fit's conic (better than a
     # direct fit) stays exactly as it was for a camera at rest.

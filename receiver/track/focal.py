@@ -1,0 +1,105 @@
+"""The focal length from the stream itself: tilted frames fix it, level frames borrow it.
+
+One photo fixes f only when the camera is tilted, and then only as well as the lamps' tilts
+allow (reports/focal).  A walk has tilted frames now and then; their lamp observations are kept
+and calibrated jointly (receiver.pose.focal_calibration: one f, each frame's pose, each lamp's
+tilt), which separates f from the lamps' tilts as `vlp camera calibrate-focal` does for photos.
+Frames of one tilt (a wrist flick lasts a few frames) see the same lamps from nearly the same
+place and so share their error: the calibration waits for MIN_EVENTS separate tilts and
+takes at most MAX_FRAMES frames, spread over the tilts and their lamps.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..pose import CameraModel, InstallationPrior, LampObservation
+from ..pose.focal_calibration import CalibrationError, calibrate_focal
+
+MIN_TILT_RAD = math.radians(5.0)    # frames less tilted than this hardly inform f
+EVENT_GAP_S = 0.2                   # tilted frames further apart in time are separate tilts
+MIN_EVENTS = 2
+MAX_FRAMES = 8
+
+
+@dataclass(frozen=True)
+class FocalEstimate:
+    """f (px) and its 1-sigma, from ``frames`` frames of ``events`` separate tilts."""
+    focal_px: float
+    sigma_px: float
+    frames: int
+    events: int
+    source: str          # "stream" (joint calibration), "frames" (single-frame mean), "profile"
+
+
+class StreamFocal:
+    """Collects tilted frames (:meth:`add`) and keeps :attr:`estimate` up to date."""
+
+    def __init__(self, camera: CameraModel, installation: InstallationPrior | None = None,
+                 start: FocalEstimate | None = None):
+        self.camera, self.installation = camera, installation
+        self.estimate: FocalEstimate | None = start
+        self._frames: list[tuple[float, float, list[LampObservation], float, float]] = []
+        self._events = 0
+        self._last_t = -math.inf
+        self._calibrated_with = 0
+
+    def add(self, t: float, observations: list[LampObservation], tilt_rad: float,
+            single_focal_px: float, single_sigma_px: float) -> bool:
+        """Offer a frame (its lamps, camera tilt, and its own f estimate or NaN); returns True
+        when the estimate changed.  The joint calibration reruns when a new tilt begins (the
+        ones before it are complete)."""
+        if tilt_rad < MIN_TILT_RAD or len(observations) < 2:
+            return False
+        new_event = t - self._last_t > EVENT_GAP_S
+        self._last_t = t
+        if new_event and self._events >= MIN_EVENTS and self.calibrate():
+            self._events += 1
+            self._frames.append((t, tilt_rad, observations, single_focal_px, single_sigma_px))
+            return True
+        self._events += new_event
+        self._frames.append((t, tilt_rad, observations, single_focal_px, single_sigma_px))
+        if self.estimate is None or self.estimate.source == "frames":
+            return self._frame_mean()
+        return False
+
+    def calibrate(self) -> bool:
+        """Calibrate jointly on the frames so far (MIN_EVENTS tilts at least); True if it did."""
+        if self._events < MIN_EVENTS or len(self._frames) <= self._calibrated_with:
+            return False
+        try:
+            cal = calibrate_focal([fr[2] for fr in self._chosen()], self.camera, installation=self.installation)
+        except (CalibrationError, ValueError, np.linalg.LinAlgError):
+            return False
+        if not (np.isfinite(cal.focal_px) and cal.focal_sigma_px > 0):
+            return False
+        self._calibrated_with = len(self._frames)
+        self.estimate = FocalEstimate(cal.focal_px, cal.focal_sigma_px, cal.frames_used, self._events, "stream")
+        return True
+
+    def _chosen(self) -> list:
+        """At most MAX_FRAMES frames, the most tilted first, one per (tilt, lamp set) before
+        any second one."""
+        order = sorted(self._frames, key=lambda fr: -fr[1])
+        seen, first, rest = set(), [], []
+        for fr in order:
+            key = (round(fr[0] / EVENT_GAP_S), tuple(sorted(str(o.lamp_id) for o in fr[2])))
+            (rest if key in seen else first).append(fr)
+            seen.add(key)
+        return (first + rest)[:MAX_FRAMES]
+
+    def _frame_mean(self) -> bool:
+        """Before the joint calibration: the frames' own estimates, inverse-variance weighted,
+        widened by their spread (they share the lamps' tilt errors) and to at least 2 %."""
+        f = np.array([fr[3] for fr in self._frames], float)
+        s = np.array([fr[4] for fr in self._frames], float)
+        ok = np.isfinite(f) & np.isfinite(s) & (s > 0)
+        if not np.any(ok):
+            return False
+        w = 1.0 / s[ok] ** 2
+        mean = float(np.sum(w * f[ok]) / np.sum(w))
+        sigma = max(float(np.sqrt(1.0 / np.sum(w))), float(np.std(f[ok])), 0.02 * mean)
+        self.estimate = FocalEstimate(mean, sigma, int(ok.sum()), self._events, "frames")
+        return True

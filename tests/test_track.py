@@ -1,0 +1,195 @@
+"""receiver.track and `vlp track`: the motion during the readout, the filter, bad streams, the CLI."""
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from receiver import walk
+from receiver.camera.profile import default_profile, load_profile, profile_to_dict
+from receiver.eval.common import MemoryDB
+from receiver.lampdb import Lamp, LampDB
+from receiver.locate import locate
+from receiver.simulate import LAMP_RADIUS_M
+from receiver.track import Tracker
+from receiver.track.filter import ConstantVelocity, smooth
+from receiver.track.motion import Motion, correct_observation
+from receiver.track import tracker as T
+
+F = 1500.0
+PROFILE = default_profile(2016, 1512, focal_px=F)
+DB = MemoryDB([Lamp(i, np.array(c), LAMP_RADIUS_M) for i, c in walk.TEN_LAMPS])
+VLP = [sys.executable, "-c", "import sys; from receiver import cli; sys.exit(cli.main())"]
+
+
+def true_motion(w: walk.Walk, t: float) -> Motion:
+    h = 1e-4
+    at = lambda fn, s: fn(np.array([s]))[0]
+    return Motion(at(w.centre, t), at(w.euler, t), (at(w.centre, t + h) - at(w.centre, t - h)) / (2 * h),
+                  (at(w.euler, t + h) - at(w.euler, t - h)) / (2 * h))
+
+
+@pytest.fixture(scope="module")
+def paper_frames():
+    """Eight frames of the paper's walk, each taken at rest (the stream, not the readout, under
+    test), known f."""
+    return list(walk.render_walk(walk.walk_by_name("paper"), walk.TEN_LAMPS, PROFILE, F, 30, n_frames=8,
+                                 motion=False))
+
+
+def test_undoing_the_true_motion_restores_a_turning_frame():
+    w = walk.walk_by_name("turning")
+    t, image, truth = next(walk.render_walk(w, walk.TEN_LAMPS, PROFILE, F, 30, frame_times_s=[0.1]))
+    at_rest = locate(image, DB, PROFILE)
+    m = true_motion(w, t)
+    K = PROFILE.K(F)
+    moved = locate(image, DB, PROFILE, adjust_observations=lambda obs: [correct_observation(o, m, K, PROFILE) for o in obs])
+    assert moved.ok, moved.message
+    err = np.linalg.norm(moved.position_m - truth["camera"]["position_m"])
+    assert err < 0.01
+    # Solved as if taken at rest, the frame either fails its residual check or is far off.
+    assert not at_rest.ok or np.linalg.norm(at_rest.position_m - truth["camera"]["position_m"]) > 3 * err
+
+
+def test_a_camera_at_rest_needs_no_correction(paper_frames):
+    t, image, truth = paper_frames[0]
+    fix = locate(image, DB, PROFILE)
+    still = Motion(np.array(truth["camera"]["position_m"]), walk.truth_euler(truth), np.zeros(3), np.zeros(3))
+    assert fix.observations
+    for obs in fix.observations:
+        same = correct_observation(obs, still, PROFILE.K(F), PROFILE)
+        np.testing.assert_allclose(same.edge_points_px, obs.edge_points_px, atol=1e-6)
+        np.testing.assert_allclose(same.conic_px, obs.conic_px / np.linalg.norm(obs.conic_px) * np.sign(
+            same.conic_px.ravel() @ obs.conic_px.ravel()), atol=1e-9)
+
+
+def test_smoothing_beats_filtering_and_coasting_grows_the_sigma():
+    rng = np.random.default_rng(1)
+    kf = ConstantVelocity(accel_psd=0.01, rate_sigma=1.0)
+    times = np.arange(0, 3, 1 / 30)
+    truth = np.column_stack([1.2 * times, 0.1 * np.sin(times), np.full_like(times, 1.2)])
+    R = np.eye(3) * 0.01 ** 2
+    kf.start(times[0], truth[0] + rng.normal(0, 0.01, 3), R)
+    for t, p in zip(times[1:], truth[1:]):
+        kf.step(t, p + rng.normal(0, 0.01, 3), R)
+    filtered = np.array([s.x[:3] for s in kf.steps])
+    smoothed = np.array([x[:3] for x, _ in smooth(kf.steps)])
+    e_f = np.median(np.linalg.norm(filtered - truth, axis=1))
+    e_s = np.median(np.linalg.norm(smoothed - truth, axis=1))
+    assert e_s < 0.8 * e_f
+    sig = []
+    for k in range(1, 4):
+        kf.step(times[-1] + k / 30)
+        sig.append(np.sqrt(kf.P[0, 0]))
+    assert sig[0] < sig[1] < sig[2]
+
+
+def test_bad_streams_give_statuses_not_crashes(paper_frames):
+    tr = Tracker(DB, PROFILE, motion_model=False)
+    uses = []
+    for t, image, _ in paper_frames[:4]:
+        uses.append(tr.update(image, t).use)
+    assert uses[0] == T.USE_STARTED and set(uses[1:]) <= {T.USE_FUSED}
+    t = paper_frames[3][0]
+    dark = np.zeros((PROFILE.height, PROFILE.width), np.uint8)
+    coast = [tr.update(dark, t + k / 30) for k in (1, 2)]               # lamps lost
+    assert [c.use for c in coast] == [T.USE_COASTING] * 2
+    assert coast[0].fix.status == "no_lamps_found" and coast[1].sigma_position_m[0] > coast[0].sigma_position_m[0]
+    corrupt = tr.update(None, t + 3 / 30, source="frame7.jpg")          # a frame that would not decode
+    assert corrupt.use == T.USE_COASTING and corrupt.fix.status == "unreadable_image"
+    back = tr.update(paper_frames[4][1], paper_frames[4][0] + 4 / 30)   # found again, later than taken
+    assert back.use in (T.USE_FUSED, T.USE_OUTLIER)
+    assert tr.update(paper_frames[5][1], back.t_s).use == T.USE_BAD_TIME  # a time that does not advance
+    gone = tr.update(dark, back.t_s + T.MAX_COAST_S + 0.1)              # nothing for longer than the coast
+    assert gone.use == T.USE_LOST and not gone.has_position
+    js = [json.dumps(fr.to_json(), allow_nan=False) for fr in tr.frames]
+    assert all('"track"' in line for line in js)
+
+
+def test_a_jump_restarts_the_track(paper_frames):
+    tr = Tracker(DB, PROFILE, motion_model=False)
+    for t, image, _ in paper_frames[:3]:
+        tr.update(image, t)
+    far = list(walk.render_walk(walk.walk_by_name("paper"), walk.TEN_LAMPS, PROFILE, F, 30,
+                                frame_times_s=[1.8, 1.833, 1.867], motion=False))
+    uses = [tr.update(image, paper_frames[2][0] + (k + 1) / 30).use for k, (_, image, _) in enumerate(far)]
+    assert uses == [T.USE_OUTLIER, T.USE_OUTLIER, T.USE_RESTARTED]
+    assert np.linalg.norm(tr.frames[-1].position_m - far[-1][2]["camera"]["position_m"]) < 0.02
+
+
+def test_trajectory_csv_round_trip_and_errors(tmp_path):
+    w = walk.walk_by_name("near-level")
+    csv_path = tmp_path / "traj.csv"
+    walk.write_trajectory(csv_path, w, np.arange(0, 1, 0.01))
+    back = walk.read_trajectory(csv_path)
+    t = np.array([0.105, 0.5])
+    np.testing.assert_allclose(back.centre(t), w.centre(t), atol=1e-4)
+    np.testing.assert_allclose(back.euler(t), w.euler(t), atol=1e-4)
+    lines = csv_path.read_text().splitlines()
+    lines[3] = lines[3].replace(lines[3].split(",")[2], "north", 1)
+    csv_path.write_text("\n".join(lines) + "\n")
+    with pytest.raises(walk.TrajectoryError, match="line 4: y_m"):
+        walk.read_trajectory(csv_path)
+
+
+@pytest.fixture(scope="module")
+def walk_files(tmp_path_factory):
+    d = tmp_path_factory.mktemp("walk")
+    with LampDB(d / "lamps.db") as db:
+        for i, c in walk.TEN_LAMPS:
+            db.add(Lamp(i, np.array(c), LAMP_RADIUS_M))
+    (d / "cam.json").write_text(json.dumps(profile_to_dict(PROFILE)))
+    run = subprocess.run(VLP + ["simulate-walk", str(d / "walk.avi"), "--walk", "paper", "--frames", "5", "--no-motion",
+                                "--db", str(d / "lamps.db")], capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr
+    return d
+
+
+def test_vlp_track_on_a_video(walk_files):
+    d = walk_files
+    out = d / "track.jsonl"
+    run = subprocess.run(VLP + ["track", str(d / "walk.avi"), "--db", str(d / "lamps.db"), "--camera",
+                                str(d / "cam.json"), "--out", str(out), "--annotate-video", str(d / "ann.avi"),
+                                "--no-motion-model"],
+                         capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr
+    rows = [json.loads(line) for line in out.read_text().splitlines()]
+    truth = walk.read_truth(d / "walk.avi")
+    assert len(rows) == len(truth) == 5
+    for row, tr in zip(rows, truth):
+        assert row["track"]["use"] in ("started", "fused")
+        assert np.linalg.norm(np.array(row["track"]["position_m"]) - tr["camera"]["position_m"]) < 0.02
+        assert set(row) >= {"source", "status", "position_m", "R_world_from_camera", "focal_px", "sigma", "lamps"}
+    cap = cv2.VideoCapture(str(d / "ann.avi"))
+    assert cap.isOpened() and int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 5
+
+
+def test_vlp_track_input_errors(walk_files, tmp_path):
+    d = walk_files
+    base = ["--db", str(d / "lamps.db"), "--camera", str(d / "cam.json"), "--no-motion-model"]
+    bad_video = tmp_path / "broken.mp4"
+    bad_video.write_bytes(b"not a video at all")
+    run = subprocess.run(VLP + ["track", str(bad_video)] + base, capture_output=True, text=True)
+    assert run.returncode == 3 and "cannot open this video" in run.stderr and "Traceback" not in run.stderr
+    cap = cv2.VideoCapture(str(d / "walk.avi"))
+    frames = []
+    for k in range(3):
+        ok, image = cap.read()
+        frames.append(tmp_path / f"f{k}.jpg")
+        cv2.imwrite(str(frames[-1]), cv2.cvtColor(image, cv2.COLOR_BGR2GRAY))
+    run = subprocess.run(VLP + ["track"] + [str(f) for f in frames] + base, capture_output=True, text=True)
+    assert run.returncode == 3 and "--fps" in run.stderr
+    frames[1].write_bytes(frames[1].read_bytes()[:5000])          # a truncated JPEG mid-stream
+    times = tmp_path / "times.csv"
+    times.write_text("file,t_s\nf0.jpg,0.0\nf1.jpg,0.04\nf2.jpg,0.1\n")  # variable frame rate
+    run = subprocess.run(VLP + ["track"] + [str(f) for f in frames] + base + ["--times", str(times), "--causal"],
+                         capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr
+    rows = [json.loads(line) for line in run.stdout.splitlines()]
+    assert [r["t_s"] for r in rows] == [0.0, 0.04, 0.1]
+    assert rows[1]["status"] == "truncated_image" and rows[1]["track"]["use"] == "coasting"
+    assert rows[2]["track"]["use"] == "fused"
