@@ -332,10 +332,17 @@ class Tracker:
         if not known:
             self.focal.calibrate()
         frames, est = self.frames, self.focal.estimate
+        best, best_fused = None, -1
         for _ in range(passes):
             if est is None:
                 break
             frames = self._smoothing_pass(frames, est)
+            fused = sum(fr.use in (USE_STARTED, USE_FUSED, USE_RESTARTED) for fr in frames)
+            if fused < best_fused:
+                # A pass that explains fewer frames went the wrong way (its f or motion from
+                # frames that were themselves off): keep the better one before it.
+                break
+            best, best_fused = frames, fused
             if known:
                 continue
             focal = StreamFocal(self.focal.camera, self.installation, est)
@@ -345,9 +352,8 @@ class Tracker:
                               math.nan, math.nan)
             if focal.calibrate():
                 est = focal.estimate
-        for fr in frames:
-            fr.focal = est
-        return frames
+        # No focal length at all: nothing to solve again with; the causal track is all there is.
+        return best if best is not None else list(self.frames)
 
     def _smoothing_pass(self, previous: list[TrackedFrame], est: FocalEstimate) -> list[TrackedFrame]:
         model = CameraModel.from_profile(self.camera if self.camera.focal_px is not None else
