@@ -541,13 +541,20 @@ def locate(image, db, camera: CameraProfile, *, solver: str = "default", focal_p
     obs = [r.observation() for r in chosen]
     if adjust_observations is not None:
         obs = adjust_observations(obs)
-    fix.observations = obs
-    try:
-        result = solve_pose(obs, model, solver=solver, **(solver_options or {}))
-    except (ValueError, np.linalg.LinAlgError) as e:     # degenerate geometry the solver did not foresee
-        stage("solve", t)
-        return done(STATUS_NO_SOLUTION, f"pose solver failed: {e}")
+    status, message = solve_fix(fix, obs, model, solver=solver, solver_options=solver_options)
     stage("solve", t)
+    return done(status, message)
+
+
+def solve_fix(fix: Fix, observations: list[LampObservation], model: CameraModel, *, solver: str = "default",
+              solver_options: dict | None = None) -> tuple[str, str]:
+    """The solve stage: pose from ``observations`` into ``fix`` (its pose fields, ``pose``,
+    ``observations``, focal source, the used lamps' residuals); returns (status, message)."""
+    fix.observations = observations
+    try:
+        result = solve_pose(observations, model, solver=solver, **(solver_options or {}))
+    except (ValueError, np.linalg.LinAlgError) as e:     # degenerate geometry the solver did not foresee
+        return STATUS_NO_SOLUTION, f"pose solver failed: {e}"
     fix.pose = result
     residuals = {res.lamp_id: res.rms_px for res in result.lamp_residuals}
     for rep in fix.lamps:
@@ -556,7 +563,7 @@ def locate(image, db, camera: CameraProfile, *, solver: str = "default", focal_p
     fix.focal_source = result.focal_source
     fix.lamp_distance_error_m = float(result.lamp_distance_error_m)
     if solver == "paper" and result.status == STATUS_OK:
-        spacing = float(np.linalg.norm(chosen[1].lamp.position_m - chosen[0].lamp.position_m))
+        spacing = float(np.linalg.norm(observations[1].center_world_m - observations[0].center_world_m))
         if not fix.lamp_distance_error_m <= PAPER_DISTANCE_TOL_REL * spacing:
             result.status = STATUS_LAMP_DISTANCE_MISMATCH
             result.message = (f"lamp-pair distance off by {fix.lamp_distance_error_m:.3f} m vs database "
@@ -569,5 +576,5 @@ def locate(image, db, camera: CameraProfile, *, solver: str = "default", focal_p
         fix.sigma_position_m = np.asarray(result.position_sigma_m, float)
         fix.sigma_euler_rad = np.asarray(result.euler_sigma_rad, float)
         fix.sigma_focal_px = float(result.focal_sigma_px)
-    msg = result.message or (f"{len(chosen)} lamps: " + ", ".join(str(r.id) for r in chosen))
-    return done(result.status, msg)
+    return result.status, result.message or (f"{len(observations)} lamps: "
+                                             + ", ".join(str(o.lamp_id) for o in observations))

@@ -1,13 +1,15 @@
 #!/usr/bin/env python3
 """`make bench`: time the receiver's stages and the two pose solvers on fixed inputs.
 
-    .venv/bin/python scripts/bench.py                 # ~1 min: 3 frames x 30 runs, 200 solver calls
+    .venv/bin/python scripts/bench.py                 # ~2 min: 3 frames x 30 runs, 200 solver calls,
+                                                      # a 16-frame tracked walk
     .venv/bin/python scripts/bench.py --quick         # seconds (used by the tests)
 
 Inputs are fixed (seed 0 by default): 12 MP frames rendered with the realism of
 receiver/eval (docs/simulation.md), 2 m below the lamps, tilted 10-30 deg.  Everything runs in
 this process on one thread.  Prints per stage the median of each solver's runs and the ratio
-ours / paper method measured in the same run, and writes the numbers to reports/bench.json.
+ours / paper method measured in the same run, the tracked frame against the full frame (also
+the same run), and writes the numbers to reports/bench.json.
 """
 from __future__ import annotations
 
@@ -52,6 +54,7 @@ def main(argv=None) -> int:
     scene, frames = latency.make_frames(args.seed, n_frames)
     timing = latency.time_pipeline(scene, frames, runs, progress=False)
     solver_only = latency.time_solvers(scene, frames, calls)
+    tracking = time_tracking(4 if args.quick else 16, args.seed)
     elapsed = time.monotonic() - t0
 
     rows = []
@@ -72,6 +75,7 @@ def main(argv=None) -> int:
     result["solver_phases_ms"] = {phase: float(np.median(t)) for phase, t in solver_only[C.OURS].items()
                                   if phase != "total"}
     result["status"] = {n: {s: rec["status"].count(s) for s in set(rec["status"])} for n, rec in timing.items()}
+    result["tracking_ms"] = tracking
 
     print(f"bench: {runs} runs over {n_frames} fixed 12 MP frames, {calls} solver-only calls, seed {args.seed}, "
           f"one thread ({elapsed:.1f} s)")
@@ -80,11 +84,43 @@ def main(argv=None) -> int:
         print(f"{stage:<14}{p:>14.3f}{o:>14.3f}{ratio:>12.3f}  {target}")
     print("ours, solver phases (median ms): " + ", ".join(f"{p} {t:.3f}" for p, t in result["solver_phases_ms"].items()))
     print("status: " + "; ".join(f"{n}: {d}" for n, d in result["status"].items()))
+    print(f"tracking (a walk's 12 MP frames, same run): full frame {tracking['full_frame']['median_ms']:.2f} ms "
+          f"({tracking['full_frame']['frames']} frames), tracked in windows {tracking['tracked']['median_ms']:.2f} ms "
+          f"({tracking['tracked']['frames']} frames), ratio {tracking['tracked_over_full_frame']:.3f} (target <= 0.25, "
+          f"<= 3 ms)")
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=1) + "\n")
     print(f"wrote {out}")
     return 0
+
+
+def time_tracking(n_frames: int, seed: int) -> dict:
+    """Per-frame time (ms) of a tracked 12 MP frame in memory (receiver.track: windows around
+    the lamps the track expects) against the full-frame pipeline on the same frames, one run
+    each, medians; frames of the paper's walk with the camera moving during the readout and
+    the focal length known (the speed, not the calibration, under test)."""
+    from receiver import walk
+    from receiver.camera.profile import default_profile
+    from receiver.lampdb import Lamp
+    from receiver.simulate import LAMP_RADIUS_M
+    from receiver.track import Tracker
+    profile = default_profile(focal_px=3000.0)
+    db = C.MemoryDB([Lamp(i, np.array(c), LAMP_RADIUS_M) for i, c in walk.TEN_LAMPS])
+    frames = list(walk.render_walk(walk.walk_by_name("paper", seed), walk.TEN_LAMPS, profile, 3000.0, 30,
+                                   seed=seed, n_frames=n_frames))
+    out = {}
+    for name, windows in (("full_frame", False), ("tracked", True)):
+        tracker = Tracker(db, profile, windows=windows)
+        ms = []
+        for t, image, _ in frames:
+            t0 = time.perf_counter()
+            tracked = tracker.update(image, t)
+            if tracked.measured == ("windows" if windows else "frame"):
+                ms.append(1e3 * (time.perf_counter() - t0))
+        out[name] = {"median_ms": float(np.median(ms)) if ms else float("nan"), "frames": len(ms)}
+    out["tracked_over_full_frame"] = out["tracked"]["median_ms"] / out["full_frame"]["median_ms"]
+    return out
 
 
 if __name__ == "__main__":

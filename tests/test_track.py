@@ -193,3 +193,68 @@ def test_vlp_track_input_errors(walk_files, tmp_path):
     assert [r["t_s"] for r in rows] == [0.0, 0.04, 0.1]
     assert rows[1]["status"] == "truncated_image" and rows[1]["track"]["use"] == "coasting"
     assert rows[2]["track"]["use"] == "fused"
+
+
+def _moving_outline(w: walk.Walk, t: float, lamp, K):
+    """Edge points of a lamp as the renderer draws it from a moving camera: each row's two
+    crossings of the conic at that row's pose (bands of MOTION_BAND_LINES)."""
+    from receiver.simulate import MOTION_BAND_LINES, lamp_geometry
+    from receiver.geometry.conic import conic_to_ellipse
+    P, R = w.pose(t)
+    q_t = lamp_geometry(lamp, K, P[0], R[0])["conic"]
+    c, axes, _ = conic_to_ellipse(q_t)
+    points = []
+    for v in range(int(c[1] - axes[0]) - 3, int(c[1] + axes[0]) + 4):
+        band = (v // MOTION_BAND_LINES) * MOTION_BAND_LINES + 0.5 * (MOTION_BAND_LINES - 1)
+        Pb, Rb = w.pose(t + (band - 0.5 * (PROFILE.n_lines - 1)) * PROFILE.row_time_s)
+        q = lamp_geometry(lamp, K, Pb[0], Rb[0])["conic"]
+        a, b, cc = q[0, 0], 2 * (q[0, 1] * v + q[0, 2]), q[1, 1] * v * v + 2 * q[1, 2] * v + q[2, 2]
+        disc = b * b - 4 * a * cc
+        if disc > 0:
+            points += [((-b - np.sqrt(disc)) / (2 * a), v), ((-b + np.sqrt(disc)) / (2 * a), v)]
+    return np.array(points), q_t
+
+
+def test_a_path_through_the_tracked_poses_follows_a_flick_where_constant_rates_do_not():
+    from scipy.interpolate import CubicSpline
+    from receiver.image.ellipse import normalise_conic, sampson_distance
+    from receiver.simulate import SimLamp
+    from receiver.track.motion import PosePath, undo_motion
+    w = walk.walk_by_name("near-level")
+    t, K = 0.775, PROFILE.K(F)                     # mid-flick: the roll rate changes by ~40 rad/s^2
+    frames = t + np.arange(-3, 4) / 30
+    path = PosePath(CubicSpline(frames, w.centre(frames)), CubicSpline(frames, w.euler(frames)), t)
+    lamp = SimLamp(31, dict(walk.TEN_LAMPS)[31])
+    seen, q_t = _moving_outline(w, t, lamp, K)
+    rms = lambda pts: float(np.sqrt(np.mean(sampson_distance(normalise_conic(q_t), pts) ** 2)))
+    assert rms(seen) > 2.0                          # the motion during the readout: pixels, not noise
+    assert rms(undo_motion(seen, 2.5, path, K, PROFILE)) < 0.03
+    assert rms(undo_motion(seen, 2.5, true_motion(w, t), K, PROFILE)) > 0.06
+
+
+def test_tracked_frames_are_measured_in_windows_like_the_whole_frame(paper_frames):
+    fast = Tracker(DB, PROFILE, motion_model=False)
+    full = Tracker(DB, PROFILE, motion_model=False, windows=False)
+    for t, image, _ in paper_frames:
+        a, b = fast.update(image, t), full.update(image, t)
+        if a.measured == "windows":
+            assert a.fix.ok and b.fix.ok
+            assert np.linalg.norm(a.fix.position_m - b.fix.position_m) < 0.002
+            assert a.to_json()["track"]["measured"] == "windows"
+    assert sum(fr.measured == "windows" for fr in fast.frames) >= len(paper_frames) - 2
+    assert all(fr.measured == "frame" for fr in full.frames)
+
+
+def test_a_window_whose_id_does_not_confirm_ends_the_fast_path(paper_frames):
+    from receiver.track.windows import measure_windows
+    tr = Tracker(DB, PROFILE, motion_model=False)
+    for t, image, _ in paper_frames[:3]:
+        tr.update(image, t)
+    t, image, _ = paper_frames[3]
+    expected = dict(tr._expected)
+    assert len(expected) >= 2
+    assert measure_windows(image, expected, t, PROFILE, confirm=True).ok
+    a, b = list(expected)[:2]
+    swapped = dict(expected)
+    swapped[a], swapped[b] = expected[b], expected[a]          # each window now claims the other's ID
+    assert measure_windows(image, swapped, t, PROFILE, confirm=True) is None

@@ -28,6 +28,20 @@ def rotation_from_euler(pitch: float, roll: float, azimuth: float) -> np.ndarray
     return (_rz(azimuth) @ _ry(roll) @ _rx(pitch)).T
 
 
+def rotations_from_euler(angles: np.ndarray) -> np.ndarray:
+    """R_world_from_camera (n, 3, 3) for (n, 3) (pitch, roll, azimuth) in rad, vectorised."""
+    a = np.asarray(angles, float).reshape(-1, 3)
+    cp, sp = np.cos(a[:, 0]), np.sin(a[:, 0])
+    cr, sr = np.cos(a[:, 1]), np.sin(a[:, 1])
+    ca, sa = np.cos(a[:, 2]), np.sin(a[:, 2])
+    # (Rz Ry Rx)^T written out
+    r = np.empty((len(a), 3, 3))
+    r[:, 0, 0], r[:, 1, 0], r[:, 2, 0] = ca * cr, ca * sr * sp - sa * cp, ca * sr * cp + sa * sp
+    r[:, 0, 1], r[:, 1, 1], r[:, 2, 1] = sa * cr, sa * sr * sp + ca * cp, sa * sr * cp - ca * sp
+    r[:, 0, 2], r[:, 1, 2], r[:, 2, 2] = -sr, cr * sp, cr * cp
+    return r
+
+
 def euler_from_rotation(R_world_from_camera: np.ndarray) -> np.ndarray:
     """(pitch, roll, azimuth) in rad from R_world_from_camera (inverse of rotation_from_euler)."""
     r = np.asarray(R_world_from_camera, dtype=float).T      # R_camera_from_world = Rz Ry Rx

@@ -27,14 +27,16 @@ import math
 from dataclasses import dataclass, field, replace
 
 import numpy as np
+from scipy.interpolate import CubicSpline
 
 from ..camera.profile import CameraProfile
 from ..geometry.attitude import rotation_from_euler, tilt_from_rotation, wrap_angle
-from ..locate import STATUS_UNREADABLE, Fix, _r, locate
-from ..pose import FOCAL_ESTIMATED, STATUS_OK, CameraModel, InstallationPrior, solve_pose
+from ..locate import STATUS_UNREADABLE, Fix, _r, _to_gray, locate, solve_fix
+from ..pose import FOCAL_ESTIMATED, CameraModel, InstallationPrior
 from .filter import ConstantVelocity, smooth
 from .focal import FocalEstimate, StreamFocal
-from .motion import Motion, correct_observation
+from .motion import Motion, PosePath, correct_observation, image_path_through, line_times
+from .windows import CONFIRM_EVERY, Expected, measure_windows
 
 GATE_D2 = 16.27                 # chi-square 3 dof, 0.999
 OUTLIERS_TO_RESTART = 3
@@ -42,7 +44,9 @@ MAX_COAST_S = 0.5
 POSITION_ACCEL_PSD = 4.0        # (m/s^2)^2/Hz: a hand-held phone's sway and steps
 ANGLE_ACCEL_PSD = 400.0         # (rad/s^2)^2/Hz: wrist tilts of ~10 deg within 0.3 s
 MAX_GAP_FOR_IMAGE_VELOCITY_S = 0.1
-SMOOTHING_PASSES = 3
+SMOOTHING_PASSES = 4
+MIN_RUN = 4                     # tracked frames in a row for a spline through their poses
+REDETECT_EVERY = 15             # a full frame at least this often: lamps come into view
 MIN_FUSED_FOR_RATES = 3
 MIN_POSITION_SIGMA_M = 0.002    # a fix is never trusted below this (survey, lamp tilt)
 MIN_ANGLE_SIGMA_RAD = math.radians(0.05)
@@ -76,6 +80,7 @@ class TrackedFrame:
     focal: FocalEstimate | None = None
     innovation_d2: tuple[float, float] = (math.nan, math.nan)    # position, attitude
     motion_corrected: str | None = None     # "track" (3-D motion), "image" (each lamp's image motion)
+    measured: str = "frame"                 # "frame" (the whole frame), "windows" (around expected lamps)
     raw_observations: list = field(default_factory=list, repr=False)
 
     @property
@@ -105,12 +110,64 @@ class TrackedFrame:
                       "focal_px": None if f is None else _r(f.sigma_px, 2)},
             "focal_from": None if f is None else {"source": f.source, "frames": f.frames, "tilts": f.events},
             "innovation_d2": {"position": _r(self.innovation_d2[0], 2), "attitude": _r(self.innovation_d2[1], 2)},
-            "motion_corrected": self.motion_corrected}})
+            "motion_corrected": self.motion_corrected, "measured": self.measured}})
         return d
 
 
 def _conic_centre(q: np.ndarray) -> np.ndarray:
     return np.linalg.solve(q[:2, :2], -q[:2, 2])
+
+
+def _fused(frames: list[TrackedFrame]) -> int:
+    return sum(fr.use in (USE_STARTED, USE_FUSED, USE_RESTARTED) for fr in frames)
+
+
+def _image_paths(frames: list[TrackedFrame], camera: CameraProfile) -> list[dict]:
+    """Per frame, lamp ID -> its image's path in time (receiver.track.motion.undo_image_motion):
+    the quadratic through its centres in the frames before, this and after (each at the time
+    its own lines were read, relative to this frame's time), or the straight line through two
+    of them at the ends of a run of frames."""
+    centres = [{o.lamp_id: _conic_centre(o.conic_px) for o in fr.raw_observations} for fr in frames]
+    out = []
+    for k, fr in enumerate(frames):
+        paths = {}
+        for lamp_id, c in centres[k].items():
+            near = [j for j in (k - 1, k, k + 1) if 0 <= j < len(frames) and lamp_id in centres[j]
+                    and abs(frames[j].t_s - fr.t_s) <= MAX_GAP_FOR_IMAGE_VELOCITY_S]
+            if len(near) < 2:
+                continue
+            times = [frames[j].t_s - fr.t_s + float(line_times(centres[j][lamp_id][None, :], camera)[0])
+                     for j in near]
+            points = [centres[j][lamp_id] for j in near]
+            if len(near) == 3:
+                paths[lamp_id] = image_path_through(times, points)
+            else:
+                paths[lamp_id] = (points[1] - points[0]) / (times[1] - times[0])
+        out.append(paths)
+    return out
+
+
+def _pose_paths(frames: list[TrackedFrame]) -> list:
+    """Per frame, the camera's path around it (motion.PosePath: cubic splines through the
+    tracked poses of its run of frames), or None for a frame outside any run of MIN_RUN."""
+    out = [None] * len(frames)
+    run: list[int] = []
+    for k in range(len(frames) + 1):
+        fr = frames[k] if k < len(frames) else None
+        tracked = fr is not None and fr.has_position and fr.use not in (USE_LOST, USE_BAD_TIME)
+        if tracked and (not run or fr.t_s - frames[run[-1]].t_s <= MAX_GAP_FOR_IMAGE_VELOCITY_S):
+            run.append(k)
+            continue
+        if len(run) >= MIN_RUN:
+            t = np.array([frames[j].t_s for j in run])
+            angles = np.array([frames[j].euler_rad for j in run])
+            angles[:, 2] = np.unwrap(angles[:, 2])
+            position = CubicSpline(t, np.array([frames[j].position_m for j in run]))
+            euler = CubicSpline(t, angles)
+            for j in run:
+                out[j] = PosePath(position, euler, frames[j].t_s)
+        run = [k] if tracked else []
+    return out
 
 
 def _measurement(fix: Fix) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -223,10 +280,11 @@ class Tracker:
     """See the module docstring.  ``db``: a LampDB (or anything with ``get(id)``); ``camera``:
     the CameraProfile of the frames; ``installation``: the solver's installation prior;
     ``motion_model``: undo the motion during the readout (False: treat each frame as taken at
-    rest)."""
+    rest); ``windows``: measure a tracked frame only around the lamps it expects (windows.py),
+    the whole frame every REDETECT_EVERY frames and whenever that fails."""
 
     def __init__(self, db, camera: CameraProfile, *, installation: InstallationPrior | None = None,
-                 motion_model: bool = True):
+                 motion_model: bool = True, windows: bool = True):
         self.db, self.camera = db, camera
         self.installation = installation
         self.motion_model = motion_model
@@ -241,6 +299,9 @@ class Tracker:
         self.frames: list[TrackedFrame] = []
         self._track = _Track()
         self._centres: dict = {}          # lamp ID -> (t, image centre px) in the previous frame
+        self._expected: dict = {}         # lamp ID -> windows.Expected for the next frame
+        self._windowed = 0                # frames measured in windows since the last full frame
+        self.windows = windows
 
     # ------------------------------------------------------------ one frame
 
@@ -298,14 +359,26 @@ class Tracker:
                     how.append("image")
             return out
 
-        fix = locate(frame, self.db, camera, solver_options=self._solver_options(), adjust_observations=adjust)
+        fix, measured = None, "frame"
+        if self.windows and isinstance(frame, np.ndarray) and self._fast_path_open(t):
+            self._windowed += 1
+            fix = measure_windows(_to_gray(frame), self._expected, t, camera,
+                                  confirm=self._windowed % CONFIRM_EVERY == 0,
+                                  solver_options=self._solver_options(), adjust_observations=adjust)
+            if fix is not None and fix.ok:
+                measured = "windows"
+            else:
+                fix, how[:], raw[:] = None, [], []
+        if fix is None:
+            self._windowed = 0
+            fix = locate(frame, self.db, camera, solver_options=self._solver_options(), adjust_observations=adjust)
         if source is not None:
             fix.source = source
         if camera is not self.camera:
             fix.focal_input = {"kind": "prior", "from": "track"}
-        self._centres = {o.lamp_id: (t, _conic_centre(o.conic_px)) for o in raw}
+        self._remember(fix, raw, t)
         out = TrackedFrame(index, t, fix, USE_LOST, motion_corrected=how[0] if how else None,
-                           raw_observations=raw)
+                           raw_observations=raw, measured=measured)
         self._track.use(out, fix)
         if fix.ok and self.camera.focal_px is None:
             self.focal.add(t, fix.observations, tilt_from_rotation(fix.R_world_from_camera),
@@ -314,6 +387,28 @@ class Tracker:
         out.focal = self.focal.estimate
         self.frames.append(out)
         return out
+
+    def _fast_path_open(self, t: float) -> bool:
+        """Can this frame be measured in windows around the expected lamps?"""
+        if len(self._expected) < 2 or self._windowed + 1 >= REDETECT_EVERY:
+            return False
+        return all(0 < t - e.t_s <= MAX_GAP_FOR_IMAGE_VELOCITY_S for e in self._expected.values())
+
+    def _remember(self, fix: Fix, raw, t: float) -> None:
+        """Keep the lamps this frame used (and their image velocities) for the next frame."""
+        previous = self._expected
+        self._centres = {o.lamp_id: (t, _conic_centre(o.conic_px)) for o in raw}
+        self._expected = {}
+        if not fix.ok:
+            return
+        for rep in fix.lamps:
+            if rep.used and rep.fit is not None:
+                before = previous.get(rep.id)
+                v = np.zeros(2)
+                if before is not None and t > before.t_s:
+                    v = (np.asarray(rep.image_ellipse()[0]) - np.asarray(before.report.image_ellipse()[0])) / (
+                        t - before.t_s)
+                self._expected[rep.id] = Expected(rep, t, v)
 
     def _image_velocity(self, obs, t: float):
         """px/s of this lamp's image since the previous frame (None if it was not seen there)."""
@@ -325,52 +420,68 @@ class Tracker:
     # ------------------------------------------------------------ the whole stream
 
     def smoothed(self, passes: int = SMOOTHING_PASSES) -> list[TrackedFrame]:
-        """Every frame again with everything the stream taught (see the module docstring),
-        ``passes`` times: each pass undoes the motion that the previous one tracked, with the
-        focal length calibrated on the previous pass's tilted frames."""
+        """Every frame again with everything the stream taught (see the module docstring).
+
+        Each pass undoes each lamp's own motion across the image (central differences of its
+        centre over the frames before and after, which needs neither f nor the pose), solves
+        every frame with the focal length calibrated on the previous pass's tilted frames
+        (the first: the causal track's), and filters and smooths the result."""
         known = self.camera.focal_px is not None
         if not known:
             self.focal.calibrate()
-        frames, est = self.frames, self.focal.estimate
-        best, best_fused = None, -1
-        for _ in range(passes):
+        est = self.focal.estimate
+        image_motion = _image_paths(self.frames, self.camera) if self.motion_model else None
+        best = self._smoothing_pass(self.frames, est, image_motion)
+        for _ in range(passes - 1):
+            if not known:
+                est = self._calibrated(best, est)
             if est is None:
                 break
-            frames = self._smoothing_pass(frames, est)
-            fused = sum(fr.use in (USE_STARTED, USE_FUSED, USE_RESTARTED) for fr in frames)
-            if fused < best_fused:
-                # A pass that explains fewer frames went the wrong way (its f or motion from
-                # frames that were themselves off): keep the better one before it.
-                break
-            best, best_fused = frames, fused
-            if known:
-                continue
-            focal = StreamFocal(self.focal.camera, self.installation, est)
-            for fr in frames:
-                if fr.fix.ok:
-                    focal.add(fr.t_s, fr.fix.observations, tilt_from_rotation(fr.fix.R_world_from_camera),
-                              math.nan, math.nan)
-            if focal.calibrate():
-                est = focal.estimate
-        # No focal length at all: nothing to solve again with; the causal track is all there is.
-        return best if best is not None else list(self.frames)
+            poses = _pose_paths(best) if self.motion_model else None
+            frames = self._smoothing_pass(best, est, image_motion, poses)
+            if _fused(frames) < _fused(best):
+                break                 # a worse f (fewer frames agree with it): keep the pass before
+            best = frames
+        return best
 
-    def _smoothing_pass(self, previous: list[TrackedFrame], est: FocalEstimate) -> list[TrackedFrame]:
-        model = CameraModel.from_profile(self.camera if self.camera.focal_px is not None else
-                                         replace(self.camera, focal_px_prior=(est.focal_px, est.sigma_px)))
-        K = self.camera.K(est.focal_px)
+    def _calibrated(self, frames: list[TrackedFrame], est: FocalEstimate | None) -> FocalEstimate | None:
+        """f calibrated on the tilted frames of a pass (``est`` if they do not fix it)."""
+        focal = StreamFocal(self.focal.camera, self.installation)
+        for fr in frames:
+            if fr.fix.ok:
+                focal.add(fr.t_s, fr.fix.observations, tilt_from_rotation(fr.fix.R_world_from_camera),
+                          fr.fix.focal_px if fr.fix.focal_source == FOCAL_ESTIMATED else math.nan,
+                          fr.fix.sigma_focal_px)
+        return focal.estimate if focal.calibrate() else est
+
+    def _smoothing_pass(self, previous: list[TrackedFrame], est: FocalEstimate | None,
+                        image_motion: list[dict] | None, poses: list | None = None) -> list[TrackedFrame]:
+        """Each frame solved again from its raw lamps, with ``est`` as the focal prior (the
+        profile's f if it knows one) and the motion during its readout undone: by the camera's
+        path (``poses``: per frame a motion.PosePath or None) where there is one, else by each
+        lamp's image path (``image_motion``: per frame, lamp ID -> path; None: as seen)."""
+        if self.camera.focal_px is not None or est is None:
+            model = CameraModel.from_profile(self.camera)
+        else:
+            model = CameraModel.from_profile(replace(self.camera, focal_px_prior=(est.focal_px, est.sigma_px)))
         track, out = _Track(), []
-        for fr in previous:
+        for k, fr in enumerate(previous):
             fix, corrected = fr.fix, None
             if fr.use != USE_BAD_TIME and len(fr.raw_observations) >= 2:
                 obs = fr.raw_observations
-                if self.motion_model and fr.has_position:
-                    motion = Motion(fr.position_m, fr.euler_rad, fr.velocity_m_s, fr.euler_rate_rad_s)
-                    obs = [correct_observation(o, motion, K, self.camera) for o in obs]
+                if poses is not None and poses[k] is not None and est is not None:
+                    K = self.camera.K(self.camera.focal_px or est.focal_px)
+                    obs = [correct_observation(o, poses[k], K, self.camera) for o in obs]
                     corrected = "track"
+                elif image_motion is not None and image_motion[k]:
+                    speeds = image_motion[k]
+                    obs = [correct_observation(o, None, None, self.camera, speeds[o.lamp_id])
+                           if o.lamp_id in speeds else o for o in obs]
+                    corrected = "image"
                 fix = self._resolve(fix, obs, model)
             new = TrackedFrame(fr.index, fr.t_s, fix, USE_BAD_TIME if fr.use == USE_BAD_TIME else USE_LOST,
-                               focal=est, motion_corrected=corrected, raw_observations=fr.raw_observations)
+                               focal=est, motion_corrected=corrected, raw_observations=fr.raw_observations,
+                               measured=fr.measured)
             if fr.use != USE_BAD_TIME:
                 track.use(new, fix)
             out.append(new)
@@ -378,29 +489,13 @@ class Tracker:
         return out
 
     def _resolve(self, fix: Fix, observations, model: CameraModel) -> Fix:
-        """``fix`` solved again from ``observations`` with the stream's focal length as prior."""
-        try:
-            result = solve_pose(observations, model, **self._solver_options())
-        except (ValueError, np.linalg.LinAlgError):
-            return fix
-        new = replace(fix, status=result.status, message=result.message or fix.message, pose=result,
+        """A copy of ``fix`` solved again from ``observations`` with ``model``'s focal length."""
+        new = replace(fix, lamps=[replace(r) for r in fix.lamps], position_m=np.full(3, np.nan), R_world_from_camera=np.full((3, 3), np.nan),
+                      euler_rad=np.full(3, np.nan), focal_px=math.nan, sigma_position_m=np.full(3, np.nan),
+                      sigma_euler_rad=np.full(3, np.nan), sigma_focal_px=math.nan, pose=None,
                       focal_input=({"kind": "known", "from": "profile"} if model.focal_px is not None
-                                   else {"kind": "prior", "from": "track"}),
-                      focal_source=result.focal_source,
-                      observations=observations)
-        if result.status == STATUS_OK:
-            new.position_m = np.asarray(result.position_m, float)
-            new.R_world_from_camera = np.asarray(result.R_world_from_camera, float)
-            new.euler_rad = np.asarray(result.euler, float)
-            new.focal_px = float(result.focal_px)
-            new.sigma_position_m = np.asarray(result.position_sigma_m, float)
-            new.sigma_euler_rad = np.asarray(result.euler_sigma_rad, float)
-            new.sigma_focal_px = float(result.focal_sigma_px)
-        else:
-            for name in ("position_m", "euler_rad", "sigma_position_m", "sigma_euler_rad"):
-                setattr(new, name, np.full(3, np.nan))
-            new.R_world_from_camera = np.full((3, 3), np.nan)
-            new.focal_px = new.sigma_focal_px = math.nan
+                                   else {"kind": "prior", "from": "track"}))
+        new.status, new.message = solve_fix(new, observations, model, solver_options=self._solver_options())
         return new
 
     def learned_profile(self) -> CameraProfile | None:

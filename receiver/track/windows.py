@@ -1,0 +1,101 @@
+"""The tracked frame: measure only around the lamps the track expects.
+
+A lamp seen in the previous frame is expected where its outline was, moved on by its image
+velocity; its window is that outline's bounding box with WINDOW_MARGIN of its size (at least
+MIN_MARGIN_PX) to spare.  The outline is fitted inside the window only (no detection over the
+frame) and the lamp keeps the ID its track decoded; every CONFIRM_EVERY frames the window's
+row profile is decoded again, and a lamp whose ID does not confirm ends the fast path (the
+tracker then runs the whole frame).  New lamps are found by the tracker's full-frame
+re-detection on a schedule.
+
+Pixels: the stored raster, (0, 0) at the centre of the top-left pixel; velocities px/s.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..camera.profile import CameraProfile
+from ..image.ellipse import FitError, fit_lamp, row_profile
+from ..locate import SIGNAL_OOK, STATUS_OK, Fix, LampReport, focal_input, solve_fix
+from ..signal.decoder import decode_rows
+
+WINDOW_MARGIN = 0.25
+MIN_MARGIN_PX = 12
+CONFIRM_EVERY = 10
+
+
+@dataclass(frozen=True)
+class Window:
+    """What ``ellipse.fit_lamp`` needs of a blob: a search box and a rough outline."""
+    bbox: tuple[int, int, int, int]
+    centre_px: tuple[float, float]
+    semi_axes_px: tuple[float, float]
+    angle_rad: float = 0.0
+    flags: frozenset = frozenset()
+    partial: bool = False
+
+
+@dataclass
+class Expected:
+    """A lamp the track expects: its last report (fit, ID, database entry), where and when."""
+    report: LampReport
+    t_s: float
+    velocity_px_s: np.ndarray
+
+
+def window_for(report: LampReport, shift_px: np.ndarray, width: int, height: int) -> Window | None:
+    """The window of a lamp whose last outline was ``report.fit``, moved by ``shift_px``; None
+    if it would leave the frame (the lamp may be cut by the border: the full frame decides)."""
+    centre, axes, angle = report.image_ellipse()
+    c = np.asarray(centre, float) + shift_px
+    a = float(max(axes))
+    margin = max(MIN_MARGIN_PX, WINDOW_MARGIN * a)
+    half = a + margin
+    u0, v0, u1, v1 = int(np.floor(c[0] - half)), int(np.floor(c[1] - half)), int(np.ceil(c[0] + half)) + 1, \
+        int(np.ceil(c[1] + half)) + 1
+    if u0 < 0 or v0 < 0 or u1 > width or v1 > height:
+        return None
+    return Window((u0, v0, u1, v1), (float(c[0]), float(c[1])), (float(axes[0]), float(axes[1])), float(angle))
+
+
+def measure_windows(gray: np.ndarray, expected: dict, t: float, camera: CameraProfile, *, confirm: bool,
+                    solver_options: dict | None = None, adjust_observations=None, source: str = "<array>") -> Fix | None:
+    """A Fix of the frame from the expected lamps' windows, or None if the fast path cannot
+    stand in for the full frame (a window leaves the frame, a fit fails, an ID does not
+    confirm, fewer than two lamps)."""
+    t_start = time.perf_counter()
+    fix = Fix(status=STATUS_OK, source=source, image_size=(int(gray.shape[1]), int(gray.shape[0])))
+    height, width = gray.shape
+    dist = camera.dist_coeffs()
+    model, fix.focal_input = focal_input(camera, None, None)
+    K = camera.K(model.focal_px or model.focal_px_prior) if dist is not None else None
+    for lamp_id, exp in expected.items():
+        win = window_for(exp.report, exp.velocity_px_s * (t - exp.t_s), width, height)
+        if win is None:
+            return None
+        rep = LampReport(win, id=lamp_id, lamp=exp.report.lamp, known=True, used=True, signal=SIGNAL_OOK)
+        try:
+            rep.fit = fit_lamp(gray, win, readout_axis=camera.readout_axis, K=K, dist=dist, gamma=camera.gamma)
+        except (FitError, ValueError, np.linalg.LinAlgError):
+            return None
+        if confirm:
+            rp = row_profile(gray, rep.fit, readout_axis=camera.readout_axis, gamma=camera.gamma)
+            rep.decode = decode_rows(camera.in_time_order(rp.profile), camera.row_time_s, camera.exposure_s,
+                                     weights=camera.in_time_order(rp.weights))
+            if rep.decode.lamp_id != lamp_id:
+                return None
+        fix.lamps.append(rep)
+    if len(fix.lamps) < 2:
+        return None
+    fix.timing_ms["ellipse"] = 1e3 * (time.perf_counter() - t_start)
+    t_solve = time.perf_counter()
+    obs = [r.observation() for r in fix.lamps]
+    if adjust_observations is not None:
+        obs = adjust_observations(obs)
+    fix.status, fix.message = solve_fix(fix, obs, model, solver_options=solver_options)
+    fix.timing_ms["solve"] = 1e3 * (time.perf_counter() - t_solve)
+    fix.timing_ms["total"] = 1e3 * (time.perf_counter() - t_start)
+    return fix
