@@ -81,9 +81,10 @@ def record_one(lamp_id: int, seconds: float, vcd: Path, workdir: Path, db: str |
 
     t0 = time.monotonic()
     eeprom = workdir / "eeprom.bin"
-    eeprom.unlink(missing_ok=True)          # a blank lamp: erased EEPROM
-    lamp = SimLamp(workdir, eeprom=eeprom)
+    lamp = None
     try:
+        eeprom.unlink(missing_ok=True)      # a blank lamp: erased EEPROM
+        lamp = SimLamp(workdir, eeprom=eeprom)
         lamp.start()
         _log(lamp_id, f"blank lamp booted, UART on {lamp.url}")
         argv = ["--port", lamp.url, "set-id", str(lamp_id)]
@@ -125,7 +126,7 @@ def record_one(lamp_id: int, seconds: float, vcd: Path, workdir: Path, db: str |
     except (LampError, OSError) as exc:
         return str(exc)
     finally:
-        if lamp.running:
+        if lamp is not None and lamp.running:
             lamp.stop()
 
 
@@ -151,7 +152,12 @@ def cmd_record(args) -> int:
         return 1
 
     if args.db:
-        Path(args.db).parent.mkdir(parents=True, exist_ok=True)
+        try:
+            Path(args.db).parent.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            print(f"python -m hil_sim record: error: cannot create the directory of --db {args.db}: "
+                  f"{exc.strerror}", file=sys.stderr)
+            return 1
     tmp = None
     if args.workdir:
         root = Path(args.workdir)
@@ -165,7 +171,10 @@ def cmd_record(args) -> int:
         at = args.at[i] if args.at else None
 
         def run(lamp_id=lamp_id, vcd=vcd, at=at):
-            reason = record_one(lamp_id, args.seconds, vcd, root / f"lamp{lamp_id}", args.db, at)
+            try:
+                reason = record_one(lamp_id, args.seconds, vcd, root / f"lamp{lamp_id}", args.db, at)
+            except Exception as exc:        # noqa: BLE001 -- a lamp that did not finish is a failure,
+                reason = f"{type(exc).__name__}: {exc}"    # never "recorded"
             if reason:
                 failures[lamp_id] = reason
                 _log(lamp_id, f"FAILED: {reason}")

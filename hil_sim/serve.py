@@ -22,7 +22,7 @@ import signal
 import threading
 from pathlib import Path
 
-from hil_sim.lamp import BUILD, LampError, SimLamp, firmware_path, harness_path
+from hil_sim.lamp import BUILD, BuildError, LampError, SimLamp, firmware_path, harness_path
 
 DEFAULT_EEPROM_DIR = BUILD / "hil_sim" / "serve"
 MAX_LAMPS = 64
@@ -80,13 +80,23 @@ def run(args) -> int:
              f"go past 65535")
         return 2
     eeprom_dir = Path(args.eeprom_dir) if args.eeprom_dir else DEFAULT_EEPROM_DIR
-    eeprom_dir.mkdir(parents=True, exist_ok=True)
-    if args.erase:
-        for k in range(args.lamps):
-            (eeprom_dir / f"lamp{k + 1}.eeprom").unlink(missing_ok=True)
-    firmware_path("hex")
-    harness_path()
-    bench = Bench(args.lamps, args.port, eeprom_dir, args.cut_after_eeprom_writes)
+    try:
+        eeprom_dir.mkdir(parents=True, exist_ok=True)
+        if args.erase:
+            for k in range(args.lamps):
+                (eeprom_dir / f"lamp{k + 1}.eeprom").unlink(missing_ok=True)
+        firmware_path("hex")
+        harness_path()
+        bench = Bench(args.lamps, args.port, eeprom_dir, args.cut_after_eeprom_writes)
+    except OSError as e:
+        # a file where the directory should be, no permission: the path and the reason
+        why = "a file is in the way (not a directory)" if isinstance(e, (FileExistsError, NotADirectoryError)) \
+            else e.strerror
+        _log(f"python -m hil_sim serve: error: cannot use --eeprom-dir {eeprom_dir}: {why} ({e.filename})")
+        return 1
+    except BuildError as e:
+        _log(f"python -m hil_sim serve: error: {e}")
+        return 1
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
@@ -108,7 +118,8 @@ def run(args) -> int:
 def add_parser(sub) -> None:
     p = sub.add_parser("serve", help="run simulated lamps as TCP serial ports until Ctrl-C",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
-                       epilog="exit codes: 0 stopped by Ctrl-C/SIGTERM, 1 a lamp could not start, "
+                       epilog="exit codes: 0 stopped by Ctrl-C/SIGTERM, 1 a lamp could not start "
+                              "(port in use, --eeprom-dir not a usable directory, build failed), "
                               "2 bad arguments")
     p.add_argument("--lamps", type=_lamps, default=1, metavar="N", help="number of lamps (default 1)")
     p.add_argument("--port", type=_port, default=0, metavar="P",

@@ -33,7 +33,9 @@ when it is opened for writing (read as it is otherwise).
 Readers open the file read-only (``create=False``): they never create, upgrade or change
 it.  A new file appears only with its first committed write: ``write_transaction`` builds
 it under a temporary name and links it into place after the COMMIT, so a provisioning run
-that fails leaves no empty database behind.
+that fails leaves no empty database behind; creators of one new file take turns (a flock on
+its directory), and the next creator removes what a killed one left.  A path that is not a
+regular file (a FIFO, /dev/null) is refused by name.
 
 Errors are named: a damaged file raises ``CorruptDatabaseError``, a row written around vlp
 that is not a valid lamp ``BadRowError``, a full disk or read-only directory a LampDBError
@@ -45,6 +47,7 @@ written to CSV formula-safe (see ``write_csv``).
 from __future__ import annotations
 
 import csv
+import fcntl
 import functools
 import io
 import itertools
@@ -53,6 +56,8 @@ import os
 import re
 import secrets
 import sqlite3
+import stat
+import time
 import urllib.parse
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -471,6 +476,12 @@ class LampDB:
                               f"`vlp db import LAMPS.csv` or tools/provision.py set-id --at)")
         if self.path.is_dir():
             raise LampDBError(f"{self.path} is a directory, not a lamp database")
+        if self.path.exists() and not self.path.is_file():
+            # SQLite would call a FIFO or /dev/null a "disk I/O error": name what it is.
+            kind = {stat.S_IFCHR: "a character device", stat.S_IFBLK: "a block device",
+                    stat.S_IFIFO: "a FIFO", stat.S_IFSOCK: "a socket"}.get(
+                stat.S_IFMT(os.stat(self.path).st_mode), "not a regular file")
+            raise LampDBError(f"{self.path} is {kind}, not a lamp database file")
         # (through a dangling symlink: its target is created, as SQLite itself would)
         created = create and _create_empty(Path(os.path.realpath(self.path)))
         try:
@@ -804,7 +815,8 @@ class LampDB:
 
 
 @contextmanager
-def write_transaction(path: str | Path, *, busy_timeout_s: float = BUSY_TIMEOUT_S) -> Iterator[LampDB]:
+def write_transaction(path: str | Path, *, busy_timeout_s: float = BUSY_TIMEOUT_S,
+                      force: bool = False) -> Iterator[LampDB]:
     """A LampDB in one write transaction, for a writer that may fail before it commits
     (tools/provision.py programs a lamp inside it): a file that did not exist appears
     only if the transaction commits, with its rows.
@@ -812,31 +824,94 @@ def write_transaction(path: str | Path, *, busy_timeout_s: float = BUSY_TIMEOUT_
     An existing file is opened and written as with ``LampDB(path).transaction()``.  A new
     one is built under a temporary name next to ``path`` and linked into place after the
     COMMIT (os.link: it fails rather than replace a file), so no run that fails leaves an
-    empty database behind.  If another program created ``path`` meanwhile, the new rows
-    are added to that file in one transaction, conflicts checked (ConflictError if any,
-    nothing written there)."""
+    empty database behind.
+
+    Creators of the same new file take turns: each holds an exclusive flock on the
+    directory from before its temporary file exists until it is linked (or removed), so a
+    second provisioning station waits, then finds the file and checks its conflicts
+    against the first one's rows, before it touches its lamp.  That lock also tells a
+    temporary file left by a killed creator (``kill -9``, a power cut) from a live one:
+    while we hold it every ``.NAME.XXXXXXXX.new`` is stale, and is removed.
+
+    If a program that does not take that lock (an older vlp, the sqlite3 shell) created
+    ``path`` meanwhile, the new rows are added to that file in one transaction, conflicts
+    checked: ConflictError if any, nothing written there, unless ``force``, which
+    replaces those lamps as ``add(force=True)`` does."""
     path = Path(path)
     if os.path.lexists(path):
         with LampDB(path, busy_timeout_s=busy_timeout_s) as db, db.transaction():
             yield db
         return
-    tmp = _new_temporary(path)
-    try:
-        with LampDB(tmp, busy_timeout_s=busy_timeout_s) as new:
-            with new.transaction():
-                yield new
-            rows = new.all()
-        # Closed: its WAL is checkpointed into the file and removed.
-        try:
-            os.link(tmp, path)
-        except FileExistsError:
+    with _creation_lock(path, busy_timeout_s) as locked:
+        if locked:
+            _remove_stale_temporaries(path)
+        if os.path.lexists(path):         # created by the station we waited for
             with LampDB(path, busy_timeout_s=busy_timeout_s) as db, db.transaction():
-                for lamp in rows:
-                    db.add(lamp)
-        except OSError as e:
-            raise LampDBError(f"cannot create the lamp database {path}: {e.strerror}") from None
+                yield db
+            return
+        tmp = _new_temporary(path)
+        try:
+            with LampDB(tmp, busy_timeout_s=busy_timeout_s) as new:
+                with new.transaction():
+                    yield new
+                rows = new.all()
+            # Closed: its WAL is checkpointed into the file and removed.
+            try:
+                os.link(tmp, path)
+            except FileExistsError:
+                with LampDB(path, busy_timeout_s=busy_timeout_s) as db, db.transaction():
+                    for lamp in rows:
+                        db.add(lamp, force=force)
+            except OSError as e:
+                raise LampDBError(f"cannot create the lamp database {path}: {e.strerror}") from None
+        finally:
+            _remove(tmp)
+
+
+@contextmanager
+def _creation_lock(path: Path, timeout_s: float) -> Iterator[bool]:
+    """Hold an exclusive flock on ``path``'s directory (True), waiting up to ``timeout_s``
+    as SQLite waits for its own lock; False where the directory cannot be locked (not
+    readable, a file system without flock): creation then relies on the merge."""
+    try:
+        fd = os.open(path.parent, os.O_RDONLY | os.O_DIRECTORY)
+    except OSError:
+        yield False
+        return
+    try:
+        deadline = time.monotonic() + timeout_s
+        locked = True
+        while True:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                break
+            except BlockingIOError:
+                if time.monotonic() >= deadline:
+                    raise LampDBError(f"cannot create {path}: another program has been creating a lamp "
+                                      f"database in {path.parent} for more than {timeout_s:g} s") from None
+                time.sleep(0.05)
+            except OSError:
+                locked = False
+                break
+        yield locked
     finally:
-        _remove(tmp)
+        os.close(fd)      # releases the flock
+
+
+def _temporary_name(path: Path) -> re.Pattern:
+    return re.compile(rf"\.{re.escape(path.name)}\.[0-9a-f]{{8}}\.new")
+
+
+def _remove_stale_temporaries(path: Path) -> None:
+    """Remove what creators of ``path`` that died left behind (call holding _creation_lock)."""
+    pattern = _temporary_name(path)
+    try:
+        names = os.listdir(path.parent)
+    except OSError:
+        return
+    for name in names:
+        if pattern.fullmatch(name):
+            _remove(path.parent / name)
 
 
 def _new_temporary(path: Path) -> Path:

@@ -288,7 +288,8 @@ def test_lamp_that_never_answers_exits_4(capsys):
 def test_connection_lost_midway_exits_4_with_advice(capsys):
     with FakeLamp(lamp_id=5, hang_up=True) as lamp:
         code, out, err = run_tool(capsys, "--port", lamp.url, *FAST, "set-id", "6")
-    assert code == provision.EXIT_NO_RESPONSE and lamp.commands() == ["SETID"]
+    # set-id reconnects to read the ID, and the lamp hangs up again at that GETID
+    assert code == provision.EXIT_NO_RESPONSE and lamp.commands() == ["SETID", "GETID"]
     assert "lost the connection" in err and "run get-id" in err
 
 

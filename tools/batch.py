@@ -155,7 +155,7 @@ def provision_board(s: Session, lamp: lampdb.Lamp, db_path: Path, args, log) -> 
     programmed = False
     try:
         # A database that does not exist yet appears with this board's row, not before.
-        with lampdb.write_transaction(db_path) as db:
+        with lampdb.write_transaction(db_path, force=args.force) as db:
             conflicts = db.check_conflicts(lamp)
             if conflicts and not args.force:
                 raise ProvisionError(EXIT_DB_CONFLICT, "another station recorded "

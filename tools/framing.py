@@ -74,13 +74,23 @@ def parse_line(line: bytes) -> str:
     return text
 
 
+class FieldError(ValueError):
+    """A well-framed body whose fields make no sense (a key given twice); not a FrameError:
+    the line arrived intact, so sending the request again would get the same answer."""
+
+
 def parse_fields(body: str) -> tuple[str, list[str], dict[str, str]]:
     """Split a body into (kind, positional fields, key=value fields).
 
     ``"INFO,fw=1.0.0,proto=1,id=7"`` -> ``("INFO", [], {"fw": "1.0.0", "proto": "1", "id": "7"})``;
-    ``"OK,SETID,7"`` -> ``("OK", ["SETID", "7"], {})``.
+    ``"OK,SETID,7"`` -> ``("OK", ["SETID", "7"], {})``.  A key given twice raises FieldError
+    naming it: ``id=5,id=7`` has no one meaning, and keeping either would be a guess.
     """
     kind, *rest = body.split(",")
     positional = [f for f in rest if "=" not in f]
-    keyed = dict(f.split("=", 1) for f in rest if "=" in f)
+    keyed: dict[str, str] = {}
+    for key, value in (f.split("=", 1) for f in rest if "=" in f):
+        if key in keyed:
+            raise FieldError(f"the field {key!r} appears twice ({key}={keyed[key]}, {key}={value}): {body!r}")
+        keyed[key] = value
     return kind, positional, keyed

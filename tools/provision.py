@@ -35,11 +35,16 @@ changed:
    take this ID or position until we commit;
 3. check for a lamp with the same ID or within 1 cm: refuse (exit 7) before the lamp is
    touched, unless --force;
-4. connect, SETID, read back with GETID (exit 3/4/5/6 roll the transaction back);
+4. connect, SETID, read back with GETID (exit 3/4/5/6 roll the transaction back); if the
+   connection is lost meanwhile (the lamp's power cut mid-write, the cable pulled), wait up
+   to RECONNECT_S for the lamp and read its ID: the old one (the write did not happen, exit
+   4, said so) or the new one (verified, go on), never anything else (docs/protocol.md §3);
 5. write the row (provisioned_at, firmware version) and COMMIT.
 
 A database that does not exist yet is created only by that COMMIT (lampdb.write_transaction):
-a run that fails leaves no new file.  Only a failure of the COMMIT itself (e.g. a full disk)
+a run that fails leaves no new file, and two stations creating it take turns (the second
+checks its conflicts against the first one's row before it touches its lamp).  SIGTERM
+unwinds as Ctrl-C does (exit 130).  Only a failure of the COMMIT itself (e.g. a full disk)
 leaves a lamp that has its new ID but no row; the tool then says exactly that.  Without --at
 nothing is recorded, but an existing database is still checked for the ID (exit 7 unless
 --force), opened read-only.
@@ -47,7 +52,10 @@ nothing is recorded, but an existing database is still checked for the ID (exit 
 from __future__ import annotations
 
 import argparse
+import os
 import re
+import signal
+import stat
 import sqlite3
 import sys
 import time
@@ -62,12 +70,15 @@ import serial  # noqa: E402
 from serial.urlhandler.protocol_socket import Serial as _SocketSerial  # noqa: E402
 
 from receiver import lampdb  # noqa: E402
-from tools.framing import ChecksumError, FrameError, frame, parse_fields, parse_line  # noqa: E402
+from tools.framing import ChecksumError, FieldError, FrameError, frame, parse_fields, parse_line  # noqa: E402
 
 PROTOCOL_VERSION = 1
 DEFAULT_RADIUS_M = 0.0875           # 175 mm disc, the reference lamp
 POLL_S = 0.05                       # serial read granularity; deadlines are ours
 MAX_LINE_BYTES = 256                # longer runs without "\n" are noise, dropped
+# A lamp that lost its power (or its cable) during SETID is looked for again this long
+# (hil_sim serve powers a cut lamp up again within a second; a person replugs a cable).
+RECONNECT_S = 10.0
 
 EXIT_OK = 0
 EXIT_USAGE = 2
@@ -93,7 +104,10 @@ exit codes:
   2  usage error (bad arguments, e.g. 1_7 or a control character in --label; nothing was sent)
   3  cannot open the port (no such device, busy, no permission, connection refused)
   4  no valid reply from the lamp after all retries (wrong port or baud rate, lamp not
-     powered, cable); after SETID the lamp's ID is then unknown: run get-id
+     powered, cable); after SETID the lamp's ID is then unknown: run get-id.  Also: the
+     connection was lost during set-id's SETID (power cut, cable) and the lamp came back
+     with its old ID (the EEPROM record is never half written), or did not come back within
+     10 s; the message says which.  (Back with the new ID, set-id verifies and records it.)
   5  the lamp refused the request (ERR,RANGE/ARGS/UNKNOWN/EEPROM), speaks another
      protocol version, or sent a reply that makes no sense (an ID outside none/0..255,
      a READY or INFO line with a bad id or proto field)
@@ -102,7 +116,7 @@ exit codes:
      database; the lamp was not changed (use --force to replace the old entry)
   8  the database cannot be used (not a lamp database, corrupt, newer schema, read-only,
      disk full, I/O error); a run that fails creates no database file
-130  interrupted
+130  interrupted (Ctrl-C or SIGTERM); a database that did not exist is not created
 """
 
 # ERR codes that mean our request was damaged on the way: sending it again can work.
@@ -187,6 +201,7 @@ class LampLink:
         self.retries = retries
         self.log = log or (lambda msg: print(msg, file=sys.stderr))
         self._buf = bytearray()
+        self.dropped = 0               # bytes of over-long lines thrown away (noise)
 
     def read_line(self, deadline: float) -> bytes | None:
         """The next line (without ``\\r\\n``), or None if ``deadline`` (time.monotonic) passes."""
@@ -197,6 +212,7 @@ class LampLink:
                 del self._buf[:nl + 1]
                 return line
             if len(self._buf) > MAX_LINE_BYTES:
+                self.dropped += len(self._buf)
                 self._buf.clear()
             if time.monotonic() >= deadline:
                 return None
@@ -212,9 +228,10 @@ class LampLink:
         deadline = time.monotonic() + timeout_s
         while (line := self.read_line(deadline)) is not None:
             try:
-                kind, _, keyed = parse_fields(parse_line(line))
+                body = parse_line(line)
             except FrameError:
                 continue               # bootloader output, or a banner damaged on the line
+            kind, _, keyed = _fields(body)
             if kind == "READY":
                 return LampInfo.from_fields("READY", keyed)
         return None
@@ -240,6 +257,7 @@ class LampLink:
     def _attempt(self, body: str, want: str):
         """One try: the reply's fields, or a string saying why it failed."""
         self.discard_input()
+        self.dropped = 0
         request = frame(body)
         self.ser.write(request)
         self.ser.flush()
@@ -248,13 +266,14 @@ class LampLink:
             if not line.strip() or line == request.rstrip(b"\n"):
                 continue               # blank, or our own request echoed (loop://, a terminal adapter)
             try:
-                kind, positional, keyed = parse_fields(parse_line(line))
+                reply = parse_line(line)
             except ChecksumError as e:
                 return f"corrupted reply: {e}"
             except FrameError as e:
                 if line.startswith(b"$"):
                     return f"garbled reply: {e}"
                 continue               # not a protocol line at all (noise): keep listening
+            kind, positional, keyed = _fields(reply)
             if kind == "ERR":
                 code = positional[0] if positional else "?"
                 if code in TRANSIENT_ERRORS:
@@ -267,7 +286,20 @@ class LampLink:
             if kind == want:
                 return positional, keyed
             # Otherwise a stale reply to an earlier request: not ours, keep listening.
+        if self.dropped:
+            return (f"no reply within {self.timeout_s:g} s, only noise ({self.dropped} bytes without a "
+                    f"line end; a wrong --baud, or not a lamp on this port?)")
         return f"no reply within {self.timeout_s:g} s"
+
+
+def _fields(body: str) -> tuple[str, list[str], dict]:
+    """parse_fields of a line that arrived intact: a key given twice is the lamp's fault,
+    not the line's, so it is final (EXIT_DEVICE_ERROR), not retried."""
+    try:
+        return parse_fields(body)
+    except FieldError as e:
+        raise ProvisionError(EXIT_DEVICE_ERROR, f"the lamp sent a line that makes no sense: {e}; "
+                                                f"its firmware may be faulty") from None
 
 
 class _KeepEarlyInput(_SocketSerial):
@@ -306,6 +338,10 @@ class Session:
             self.ser = open_port(port, baudrate=args.baud, timeout=POLL_S,
                                  write_timeout=max(1.0, args.timeout))
         except (serial.SerialException, ValueError, OSError) as e:
+            not_serial = _not_a_serial_port(port, e)
+            if not_serial:
+                raise ProvisionError(EXIT_NO_DEVICE, f"cannot open {port}: it is {not_serial}, not a "
+                                                     f"serial port. {_port_hint(port)}") from None
             raise ProvisionError(EXIT_NO_DEVICE, f"cannot open {port}: {e}. {_port_hint(port)}") from None
         self.link = LampLink(self.ser, timeout_s=args.timeout, retries=args.retries, log=log)
         try:
@@ -328,12 +364,12 @@ class Session:
         return LampInfo.from_fields("INFO", keyed)
 
     def get_id(self) -> int | None:
-        positional, _ = self.link.request("GETID", "ID")
-        return _parse_id(positional, "ID")
+        positional, keyed = self.link.request("GETID", "ID")
+        return _parse_id(positional, keyed, "ID")
 
     def set_id(self, lamp_id: int) -> None:
-        positional, _ = self.link.request(f"SETID,{lamp_id}", "OK")
-        if positional[:1] != ["SETID"] or _parse_id(positional[1:], "OK,SETID") != lamp_id:
+        positional, keyed = self.link.request(f"SETID,{lamp_id}", "OK")
+        if positional[:1] != ["SETID"] or _parse_id(positional[1:], keyed, "OK,SETID") != lamp_id:
             raise ProvisionError(EXIT_VERIFY, f"SETID,{lamp_id} was answered with OK,{','.join(positional)}")
 
     def close(self) -> None:
@@ -354,14 +390,34 @@ def check_protocol(info: LampInfo) -> LampInfo:
     return info
 
 
-def _parse_id(fields: list[str], what: str) -> int | None:
-    """The ID of an ``ID`` or ``OK,SETID`` reply: exactly ``none`` or ASCII digits 0..255."""
-    lamp_id = _id_from_text(fields[0]) if len(fields) == 1 else _BAD
+def _parse_id(fields: list[str], keyed: dict, what: str) -> int | None:
+    """The ID of an ``ID`` or ``OK,SETID`` reply: exactly ``none`` or ASCII digits 0..255,
+    and nothing else (``ID,5,id=7`` is no answer: which one would it be?)."""
+    lamp_id = _id_from_text(fields[0]) if len(fields) == 1 and not keyed else _BAD
     if lamp_id is _BAD:
+        text = ",".join([what] + fields + [f"{k}={v}" for k, v in keyed.items()])
         raise ProvisionError(EXIT_DEVICE_ERROR,
-                             f"the lamp replied {','.join([what] + fields)}: not a lamp ID "
+                             f"the lamp replied {text}: not a lamp ID "
                              f"(none or {lampdb.ID_MIN}..{lampdb.ID_MAX}); its firmware may be faulty")
     return lamp_id
+
+
+def _not_a_serial_port(port: str, error: Exception) -> str | None:
+    """What a --port path is when it is no serial port (pyserial says only "Inappropriate
+    ioctl for device" for /dev/null or a regular file), else None."""
+    if "://" in port:
+        return None
+    try:
+        mode = os.stat(port).st_mode
+    except OSError:
+        return None
+    if stat.S_ISDIR(mode):
+        return "a directory"
+    if stat.S_ISREG(mode):
+        return "a regular file"
+    if "Inappropriate ioctl" in str(error):
+        return "a device that is not a terminal"
+    return None
 
 
 def _port_hint(port: str) -> str:
@@ -408,12 +464,12 @@ def cmd_set_id(args, log) -> int:
         # The write lock is held while the lamp is programmed, so the conflict check (and
         # the free ID) still holds at COMMIT; any failure before COMMIT rolls back, and a
         # database that did not exist is not created.
-        with lampdb.write_transaction(db_path) as db:
+        with lampdb.write_transaction(db_path, force=args.force) as db:
             lamp = lampdb.Lamp(_next_free_id(db, db_path) if args.next_free else args.id,
                                args.at, args.radius, args.label)
             _refuse_conflicts(db.check_conflicts(lamp), args, db_path)
             with Session(args, log) as s:
-                info = _program(s, lamp.id, log)
+                info = _program_through_a_cut(s, args, lamp.id, log)
             programmed = True
             row = lampdb.Lamp(lamp.id, lamp.position_m, lamp.radius_m, lamp.label,
                               provisioned_at=lampdb.utc_now_iso(),
@@ -445,7 +501,7 @@ def _set_id_unrecorded(args, log, db_path: Path) -> int:
             if known is not None:
                 _refuse_conflicts([lampdb.Conflict(known, "id")], args, db_path)
     with Session(args, log) as s:
-        _program(s, args.id, log)
+        _program_through_a_cut(s, args, args.id, log)
     log(f"note: not recorded in {db_path} (give --at X,Y,Z to record the lamp)")
     return EXIT_OK
 
@@ -486,6 +542,60 @@ def _program(s: Session, lamp_id: int, log) -> LampInfo:
                              f"{_id_text(got)}; nothing recorded")
     print(f"lamp ID set to {lamp_id} and verified (was {_id_text(s.info.lamp_id)})")
     return s.info
+
+
+def _program_through_a_cut(s: Session, args, lamp_id: int, log) -> LampInfo:
+    """_program, and if the port goes away during SETID or its read-back (the lamp lost
+    power, the cable was pulled), find the lamp again and say which ID it has: its record
+    is written so that a cut leaves the old ID or the new one (docs/protocol.md §3), and
+    only the new one, read back, counts as done.  Returns what the lamp said at connect."""
+    old = s.info.lamp_id
+    try:
+        return _program(s, lamp_id, log)
+    except (serial.SerialException, OSError) as e:
+        lost = f"{e}".rstrip(".")
+    s.close()
+    log(f"lost the connection to {s.port} during SETID,{lamp_id} ({lost}); waiting up to "
+        f"{RECONNECT_S:g} s for the lamp to come back, to read its ID")
+    back = _reconnect(args, log, s.port)
+    if back is None:
+        raise ProvisionError(EXIT_NO_RESPONSE,
+                             f"lost the connection to {s.port} during SETID,{lamp_id} ({lost}), and "
+                             f"the lamp did not come back within {RECONNECT_S:g} s: it has its old ID "
+                             f"{_id_text(old)} or the new one {lamp_id}, nothing else; nothing "
+                             f"recorded. Check the power and the cable, then run get-id")
+    with back:
+        got = back.get_id()
+        if got == lamp_id:
+            print(f"lamp ID set to {lamp_id} and verified after the connection was lost and "
+                  f"came back (was {_id_text(old)})")
+            return back.info
+    if got == old:
+        raise ProvisionError(EXIT_NO_RESPONSE,
+                             f"lost the connection to {s.port} during SETID,{lamp_id} ({lost}); the lamp "
+                             f"is back and still has its old ID {_id_text(old)}: the write did not "
+                             f"happen (its EEPROM record is intact); nothing recorded. Check the "
+                             f"lamp's power and run the same command again")
+    raise ProvisionError(EXIT_VERIFY,
+                         f"lost the connection to {s.port} during SETID,{lamp_id} ({lost}); the lamp "
+                         f"came back with ID {_id_text(got)}, neither its old ID {_id_text(old)} nor "
+                         f"the new one: another board on the port? nothing recorded")
+
+
+def _reconnect(args, log, port: str) -> Session | None:
+    """A new session with the lamp on ``port`` within RECONNECT_S, or None."""
+    deadline = time.monotonic() + RECONNECT_S
+    while True:
+        try:
+            return Session(args, log, port=port)
+        except ProvisionError as e:
+            if e.exit_code not in (EXIT_NO_DEVICE, EXIT_NO_RESPONSE):
+                raise
+        except (serial.SerialException, OSError):
+            pass
+        if time.monotonic() >= deadline:
+            return None
+        time.sleep(0.2)
 
 
 # -- argument parsing ---------------------------------------------------------------------
@@ -660,6 +770,7 @@ def main(argv=None) -> int:
     def log(msg: str) -> None:
         print(msg, file=sys.stderr, flush=True)
 
+    restore = _terminate_as_interrupt()
     try:
         return COMMANDS[args.command](args, log)
     except ProvisionError as e:
@@ -679,6 +790,23 @@ def main(argv=None) -> int:
             print("provision.py: interrupted (nothing recorded; if a SETID was on its way, "
                   "run get-id to see the lamp's ID)", file=sys.stderr)
         return EXIT_INTERRUPTED
+    finally:
+        restore()
+
+
+def _terminate_as_interrupt():
+    """SIGTERM (kill, a service manager, a closed terminal's shell) raises KeyboardInterrupt,
+    so it unwinds as Ctrl-C does: the open transaction rolls back and the temporary file of
+    a database being created is removed.  Returns what puts the previous handler back (a
+    no-op off the main thread, where Python allows no handler: hil_sim record's threads)."""
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt
+
+    try:
+        previous = signal.signal(signal.SIGTERM, interrupt)
+    except ValueError:
+        return lambda: None
+    return lambda: signal.signal(signal.SIGTERM, previous if previous is not None else signal.SIG_DFL)
 
 
 if __name__ == "__main__":

@@ -22,6 +22,7 @@ EXIT_USAGE = 2        # argparse
 EXIT_BAD_INPUT = 3    # CSV file missing, unreadable or with bad rows
 EXIT_CONFLICT = 7     # same numbers as tools/provision.py
 EXIT_DB = 8
+EXIT_INTERRUPTED = 130
 
 EPILOG = f"""\
 CSV columns (header row required, any order): {",".join(lampdb.CSV_REQUIRED)}, in metres
@@ -53,6 +54,7 @@ exit codes:
   7  conflict with lamps already in the database (nothing imported; see --force)
   8  the database cannot be used: missing for export/list, not a lamp database, corrupt,
      a row that is not a valid lamp, written by a newer vlp, read-only, or the disk is full
+130  interrupted (Ctrl-C): nothing imported, an existing OUT left as it was
 """
 
 
@@ -98,6 +100,12 @@ def run(args) -> int:
     except (lampdb.CSVError, lampdb.CSVSourceError) as e:
         _err(str(e))
         return EXIT_BAD_INPUT
+    except lampdb.ConflictError as e:       # rows of a file another program created meanwhile
+        _err(f"{e}; nothing imported")
+        return EXIT_CONFLICT
+    except KeyboardInterrupt:
+        _err("interrupted; nothing imported or exported")
+        return EXIT_INTERRUPTED
     except lampdb.LampDBError as e:
         _err(str(e))
         return EXIT_DB
@@ -111,7 +119,7 @@ def _import(args) -> int:
     rows = lampdb.parse_csv(text, name)
     # A new database file appears only if the import commits; a conflict rolls it back.
     try:
-        with lampdb.write_transaction(args.db) as db:
+        with lampdb.write_transaction(args.db, force=args.force) as db:
             result = db.import_rows(rows, name, force=args.force)
             count = len(db)
     except lampdb.CSVConflictError as e:

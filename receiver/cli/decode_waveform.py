@@ -2,13 +2,18 @@
 rolling-shutter model at random phases, and report the success rate.
 
 Exit codes: 0 the success rate is at least --min-rate and no other ID was decoded, 1 otherwise,
-2 bad input: an argument out of range (NaN and infinities included), a missing, unreadable or
-malformed VCD (a timestamp beyond 64 bits too), or a recording shorter than one image.
+2 bad input: an argument out of range (NaN and infinities included; --trials over 10000, or
+more than 1e9 simulated pixels in all), a missing, unreadable, malformed or too large (over
+512 MiB) VCD, a device instead of a file, or a recording shorter than one image; 130
+interrupted (Ctrl-C).
 """
 from __future__ import annotations
 
 import argparse
 import math
+import os
+import re
+import stat
 import time
 from collections import Counter
 
@@ -17,7 +22,7 @@ import numpy as np
 from ..signal import protocol
 from ..signal.decoder import decode_rows
 from ..signal.rolling_shutter import disc_columns, render_row_profile
-from ..signal.vcd import VcdError, read_vcd
+from ..signal.vcd import VcdError, parse_vcd
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -25,8 +30,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                 "the recording (shot and read noise, 8-bit pixels, a disc of --columns) and "
                 "decodes it with the row-time prior.  Exit status: 0 when the success rate is "
                 "at least --min-rate and no other ID was decoded, 1 otherwise, 2 on bad input "
-                "(arguments out of range, an unreadable or malformed VCD, a recording shorter "
-                "than one image).")
+                "(arguments out of range, --trials over 10000 or 1e9 simulated pixels in all, "
+                "an unreadable, malformed or too large VCD, a recording shorter than one image), "
+                "130 interrupted.")
     p.add_argument("vcd", help="VCD file with the LED drive (from `vlp waveform` or the harness)")
     p.add_argument("--wire", default="led", help="name of the LED wire in the VCD (default led)")
     p.add_argument("--row-time-us", type=float, required=True, help="true camera row time, us")
@@ -58,12 +64,41 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args) -> int:
+    try:
+        return _run(args)
+    except KeyboardInterrupt:
+        print("vlp decode-waveform: interrupted")
+        return 130
+
+
+def _read_trace(path: str, wire: str):
+    """read_vcd with a bound: the file is read whole, so a device (/dev/zero) or a huge
+    file would otherwise be read until memory runs out."""
+    st = os.stat(path)
+    if stat.S_ISCHR(st.st_mode) or stat.S_ISBLK(st.st_mode):
+        raise VcdError(f"{path} is a device, not a VCD file")
+    with open(path, "rb") as f:
+        data = f.read(MAX_VCD_BYTES + 1)
+    if len(data) > MAX_VCD_BYTES:
+        raise VcdError(f"{path} is larger than {MAX_VCD_BYTES >> 20} MiB: not a recording this "
+                       f"command can take (hil_sim record's longest is about half that)")
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise VcdError(f"{path}: not a text VCD file ({exc})") from None
+    try:
+        return parse_vcd(text, wire)
+    except VcdError as exc:
+        raise VcdError(f"{path}: {exc}") from None
+
+
+def _run(args) -> int:
     err = _check(args)
     if err:
         print(f"vlp decode-waveform: {err}")
         return 2
     try:
-        trace = read_vcd(args.vcd, args.wire)
+        trace = _read_trace(args.vcd, args.wire)
     except (OSError, VcdError) as exc:
         print(f"vlp decode-waveform: {exc}")
         return 2
@@ -76,13 +111,13 @@ def run(args) -> int:
     start = max(args.start_us * 1e-6, float(trace.times_s[0]))
     last_t0 = trace.end_s - ((args.rows - 1) * row_s + exp_s)
     if last_t0 < start:
-        print(f"vlp decode-waveform: the recording ({trace.end_s * 1e3:.3f} ms, from "
-              f"{start * 1e3:.3f} ms) is shorter than one image of the lamp "
-              f"({((args.rows - 1) * row_s + exp_s) * 1e3:.3f} ms)")
+        print(f"vlp decode-waveform: the recording ({trace.end_s * 1e3:.6g} ms, from "
+              f"{start * 1e3:.6g} ms) is shorter than one image of the lamp "
+              f"({((args.rows - 1) * row_s + exp_s) * 1e3:.6g} ms)")
         return 2
     expect = None
     if args.expect is not None and args.expect.lower() != "none":
-        expect = int(args.expect)
+        expect = int(args.expect)           # _check: 1 to 3 ASCII digits
     rng = np.random.default_rng(args.seed)
     cols = disc_columns(args.rows, args.columns or args.rows)
     ids, reasons, chip_rows = Counter(), Counter(), []
@@ -133,6 +168,13 @@ MAX_RECORDING_S = 1e6
 # The trials simulate every pixel of the lamp image: cap its size (a lamp in a 12 MP frame has
 # ~1e5 pixels; 1e7 is ~80 MB per array).
 MAX_PIXELS = 10_000_000
+# Each trial renders and decodes one image (5-50 ms for a typical lamp): bound the run to
+# minutes, not days.  A typo (--trials 1000000000) is an error, not a hang.
+MAX_TRIALS = 10_000
+MAX_PIXEL_TRIALS = 1_000_000_000
+# The VCD is read whole; hil_sim record's longest recording (600 s) is about 250 MB.
+MAX_VCD_BYTES = 512 << 20
+_ID_TEXT = re.compile(r"[0-9]{1,3}")
 
 
 def _check(args) -> str | None:
@@ -147,8 +189,8 @@ def _check(args) -> str | None:
         return f"--exposure-us must be a positive number of us, got {args.exposure_us}"
     if args.rows < 1:
         return f"--rows must be >= 1, got {args.rows}"
-    if args.trials < 1:
-        return f"--trials must be >= 1, got {args.trials}"
+    if not 1 <= args.trials <= MAX_TRIALS:
+        return f"--trials must be 1..{MAX_TRIALS}, got {args.trials}"
     if args.seed < 0:
         return f"--seed must be >= 0, got {args.seed}"
     if not 0 <= args.prior_error < 1 or not 0 <= args.tolerance < 1:
@@ -158,6 +200,9 @@ def _check(args) -> str | None:
     if args.rows * (args.columns or args.rows) > MAX_PIXELS:
         return (f"a lamp image of {args.rows} rows x {args.columns or args.rows:g} columns is too large "
                 f"to simulate (at most {MAX_PIXELS:.0e} pixels)")
+    if args.trials * args.rows * (args.columns or args.rows) > MAX_PIXEL_TRIALS:
+        return (f"{args.trials} trials of a {args.rows} x {args.columns or args.rows:g} pixel lamp image "
+                f"simulate more than {MAX_PIXEL_TRIALS:.0e} pixels in all (hours): use fewer --trials")
     for flag, value, low, strict in (("--gain-dn", args.gain_dn, 0.0, False),
                                      ("--ambient-dn", args.ambient_dn, 0.0, False),
                                      ("--read-noise-dn", args.read_noise_dn, 0.0, False),
@@ -169,10 +214,7 @@ def _check(args) -> str | None:
     if not (finite(args.min_rate) and 0 <= args.min_rate <= 1):
         return f"--min-rate must be in [0, 1], got {args.min_rate}"
     if args.expect is not None and args.expect.lower() != "none":
-        try:
-            v = int(args.expect)
-        except ValueError:
-            return f"--expect must be an ID 0..255 or 'none', got {args.expect!r}"
-        if not 0 <= v < protocol.N_IDS:
-            return f"--expect must be an ID 0..255 or 'none', got {v}"
+        # ASCII digits only: int() would take "1_7", " 17" or full-width digits.
+        if not _ID_TEXT.fullmatch(args.expect) or not int(args.expect) < protocol.N_IDS:
+            return f"--expect must be an ID 0..255 in ASCII digits, or 'none'; got {args.expect!r}"
     return None

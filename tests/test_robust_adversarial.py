@@ -1,0 +1,460 @@
+"""Robustness, third pass (issue 13): what a hostile or clumsy user found after the first two.
+
+Two provisioning stations creating one new database, a creator killed mid-write, SIGTERM and
+Ctrl-C, a power cut during the EEPROM write (real firmware in ``python -m hil_sim serve``), a
+lamp that repeats a field or floods the line, and the unbounded inputs of ``vlp
+decode-waveform`` / ``vlp waveform``.  Real parts throughout: pyserial over TCP, SQLite files,
+subprocesses receiving real signals.
+"""
+from __future__ import annotations
+
+import binascii
+import errno
+import os
+import re
+import resource
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from receiver import cli, lampdb
+from receiver.cli import db as db_cli
+from receiver.lampdb import Lamp, LampDB
+from fuzz_helpers import run_main
+from test_provision import FAST, FakeLamp, run_tool
+from test_provision_batch import free_ports, start_serve
+from tools import provision
+from tools.framing import FieldError, parse_fields
+
+ROOT = Path(__file__).resolve().parents[1]
+PY = sys.executable
+VLP = [PY, "-c", "import sys; from receiver import cli; sys.exit(cli.main())"]
+
+
+def tool(*argv: str, **kwargs) -> subprocess.Popen:
+    return subprocess.Popen([PY, "tools/provision.py", *argv], cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, **kwargs)
+
+
+def wait_until(predicate, timeout_s: float = 30.0, what: str = "condition") -> None:
+    deadline = time.monotonic() + timeout_s
+    while not predicate():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out waiting for {what}")
+        time.sleep(0.02)
+
+
+def temporaries(directory: Path) -> list[str]:
+    return sorted(p.name for p in directory.iterdir() if ".new" in p.name)
+
+
+def interrupt_once_reading(fifo: Path, argv: list[str]) -> subprocess.CompletedProcess:
+    """Run ``argv`` with ``fifo`` as its input file and send SIGINT once it is blocked reading
+    it: the FIFO's write end opens only when the child has opened the read end, so the
+    signal cannot land during the interpreter's start-up."""
+    run = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    writer = None
+    try:
+        deadline = time.monotonic() + 60
+        while writer is None:
+            try:
+                writer = os.open(fifo, os.O_WRONLY | os.O_NONBLOCK)
+            except OSError as e:
+                if e.errno != errno.ENXIO or run.poll() is not None or time.monotonic() > deadline:
+                    raise AssertionError(f"the child never opened {fifo}: {run.poll()}") from None
+                time.sleep(0.02)
+        time.sleep(0.2)                   # from open() into read()
+        run.send_signal(signal.SIGINT)
+        out, err = run.communicate(timeout=30)
+    finally:
+        if writer is not None:
+            os.close(writer)
+        if run.poll() is None:
+            run.kill()
+    return subprocess.CompletedProcess(argv, run.returncode, out, err)
+
+
+def vlp(capsys, *argv):
+    code = cli.main(list(argv))
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+# -- two stations, one new database ------------------------------------------------------------
+
+def test_two_stations_creating_one_database_never_give_two_lamps_one_id(tmp_path):
+    # Before: each station built its own temporary database, found no conflict in it,
+    # programmed its lamp with ID 5, and the second failed only at the merge (exit 8):
+    # two lamps on the ceiling with ID 5.  Now the second waits for the first, then refuses
+    # before it touches its lamp.
+    db = tmp_path / "lamps.db"
+    with FakeLamp(lamp_id=None, banner_delay_s=1.5) as slow, FakeLamp(lamp_id=None) as other:
+        first = tool("--port", slow.url, *FAST, "set-id", "5", "--at", "0,0,2.5", "--db", str(db))
+        try:
+            wait_until(lambda: temporaries(tmp_path), what="the first station's temporary file")
+            second = tool("--port", other.url, *FAST, "set-id", "5", "--at", "1,0,2.5", "--db", str(db))
+            out2, err2 = second.communicate(timeout=60)
+            out1, err1 = first.communicate(timeout=60)
+        finally:
+            for p in (first, locals().get("second")):
+                if p is not None and p.poll() is None:
+                    p.kill()
+        assert first.returncode == 0, err1
+        assert second.returncode == provision.EXIT_DB_CONFLICT, err2
+        assert "lamp ID 5 is already in the database" in err2 and "The lamp was not changed" in err2
+        assert other.requests == [] and other.lamp_id is None        # never even asked
+        assert slow.lamp_id == 5
+    with LampDB(db, readonly=True) as d:
+        assert [(l.id, l.position_m.tolist()) for l in d.all()] == [(5, [0.0, 0.0, 2.5])]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["lamps.db"]
+
+
+def test_a_second_creator_in_one_process_waits_and_joins_the_first_ones_file(tmp_path):
+    path = tmp_path / "l.db"
+    inside = threading.Event()
+
+    def first():
+        with lampdb.write_transaction(path) as d:
+            d.add(Lamp(1, [0, 0, 3], 0.1))
+            inside.set()
+            time.sleep(0.5)                # a lamp being programmed
+
+    t = threading.Thread(target=first)
+    t.start()
+    inside.wait(10)
+    with lampdb.write_transaction(path) as d:      # waits for the first, then joins its file
+        assert [l.id for l in d.all()] == [1]
+        d.add(Lamp(2, [1, 0, 3], 0.1))
+    t.join()
+    with LampDB(path, readonly=True) as d:
+        assert [l.id for l in d.all()] == [1, 2]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["l.db"]
+
+
+def test_force_applies_to_a_file_another_program_created_meanwhile(tmp_path):
+    path = tmp_path / "l.db"
+    with lampdb.write_transaction(path, force=True) as d:
+        d.add(Lamp(1, [0, 0, 3], 0.1))
+        with LampDB(path) as other:                # a writer that takes no creation lock
+            other.add(Lamp(1, [7, 7, 3], 0.1))
+    with LampDB(path, readonly=True) as d:
+        assert [(l.id, l.position_m.tolist()) for l in d.all()] == [(1, [0.0, 0.0, 3.0])]
+
+
+# -- a creator that dies -----------------------------------------------------------------------
+
+def test_a_creator_killed_mid_write_leaves_nothing_the_next_writer_keeps(capsys, tmp_path):
+    db = tmp_path / "lamps.db"
+    with FakeLamp(banner=False, silent=True) as lamp:
+        run = tool("--port", lamp.url, "--banner-timeout", "30", "set-id", "9", "--at", "0,0,2.5",
+                   "--db", str(db))
+        try:
+            wait_until(lambda: temporaries(tmp_path), what="the temporary database")
+            run.kill()                                    # kill -9: no clean-up runs
+            run.wait(timeout=10)
+        finally:
+            if run.poll() is None:
+                run.kill()
+    assert temporaries(tmp_path)                          # what a SIGKILL leaves
+    code, _, err = vlp(capsys, "db", "list", "--db", str(db))
+    assert code == db_cli.EXIT_DB and "no lamp database at" in err   # never taken for the DB
+    csv = tmp_path / "l.csv"
+    csv.write_text("id,x,y,z,radius\n3,1,2,2.5,0.1\n")
+    code, out, err = vlp(capsys, "db", "import", str(csv), "--db", str(db))
+    assert code == 0, err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["l.csv", "lamps.db"]
+
+
+def test_sigterm_during_set_id_rolls_back_and_leaves_no_file(tmp_path):
+    db = tmp_path / "lamps.db"
+    with FakeLamp(banner=False, silent=True) as lamp:
+        run = tool("--port", lamp.url, "--banner-timeout", "30", "set-id", "9", "--at", "0,0,2.5",
+                   "--db", str(db))
+        try:
+            wait_until(lambda: temporaries(tmp_path), what="the temporary database")
+            run.send_signal(signal.SIGTERM)
+            _, err = run.communicate(timeout=30)
+        finally:
+            if run.poll() is None:
+                run.kill()
+    assert run.returncode == provision.EXIT_INTERRUPTED, err
+    assert "interrupted" in err and "Traceback" not in err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_ctrl_c_during_db_import_exits_130_and_creates_nothing(tmp_path):
+    fifo = tmp_path / "in.csv"
+    os.mkfifo(fifo)                       # nothing written: the import blocks reading it
+    run = interrupt_once_reading(fifo, VLP + ["db", "import", str(fifo), "--db", str(tmp_path / "l.db")])
+    err = run.stderr
+    assert run.returncode == db_cli.EXIT_INTERRUPTED, err
+    assert "interrupted; nothing imported" in err and "Traceback" not in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["in.csv"]
+
+
+@pytest.mark.parametrize("kind", ["fifo", "device"])
+def test_a_database_path_that_is_not_a_file_is_named(capsys, tmp_path, kind):
+    # SQLite called both a "disk I/O error: the disk may be full or failing".
+    if kind == "fifo":
+        path = tmp_path / "l.db"
+        os.mkfifo(path)
+        words = "is a FIFO"
+    else:
+        path = Path("/dev/null")
+        words = "is a character device"
+    csv = tmp_path / "l.csv"
+    csv.write_text("id,x,y,z,radius\n3,1,2,2.5,0.1\n")
+    for argv in (["db", "import", str(csv)], ["db", "list"]):
+        code, _, err = vlp(capsys, *argv, "--db", str(path))
+        assert code == db_cli.EXIT_DB and words in err and "disk" not in err, err
+
+
+# -- the power cut during the EEPROM write: real firmware in hil_sim serve ----------------------
+
+def writes_of_first_set_id(lamp_id: int) -> int:
+    """EEPROM byte writes of the first SETID on an erased lamp, from docs/protocol.md §3: slot A
+    is cleared (magic 0x00), bytes 1..7 are written where they differ from the erased 0xFF,
+    then the magic commits it."""
+    head = bytes([0x56, 0x4C, 1, 1, lamp_id, 0])           # magic, layout, seq 1, ID (LE)
+    record = head + binascii.crc_hqx(head, 0).to_bytes(2, "little")
+    return 1 + sum(b != 0xFF for b in record[1:]) + 1
+
+
+@pytest.mark.parametrize("cut", ["mid-record", "after the commit byte"])
+def test_set_id_through_a_power_cut_says_which_id_the_lamp_has(capsys, tmp_path, cut):
+    # Before: "lost the connection ... run get-id".  Now the tool finds the lamp again
+    # (serve powers it up on the same port) and says: the old ID, the write did not happen,
+    # or the new one, verified and recorded.
+    k = 3 if cut == "mid-record" else writes_of_first_set_id(17)
+    port = free_ports(1)
+    url = f"socket://127.0.0.1:{port}"
+    serve = start_serve(1, port, tmp_path / "eeprom", "--erase", "--cut-after-eeprom-writes", str(k))
+    db = tmp_path / "lamps.db"
+    try:
+        code, out, err = run_tool(capsys, "--port", url, "--timeout", "2", "set-id", "17", "--at", "0,0,2.5",
+                                  "--db", str(db))
+        recorded = db.exists()
+        after = run_tool(capsys, "--port", url, "--timeout", "2", "get-id")
+        # "run the same command again": serve cuts each lamp's power once, so it works now
+        again = run_tool(capsys, "--port", url, "--timeout", "2", "set-id", "17", "--at", "0,0,2.5",
+                         "--db", str(db), "--force")
+    finally:
+        serve.send_signal(signal.SIGINT)
+        serve.wait(timeout=30)
+    assert sum("CUT reason=eeprom" in line for line in serve.lines) == 1, "".join(serve.lines)
+    assert again[0] == 0 and "lost the connection" not in again[2], again[2]
+    assert "lost the connection" in err and "during SETID,17" in err, err
+    if cut == "mid-record":
+        assert code == provision.EXIT_NO_RESPONSE, err
+        assert "still has its old ID none" in err and "the write did not happen" in err
+        assert after[1].strip() == "none" and not recorded
+    else:
+        assert code == 0, err
+        assert "verified after the connection was lost" in out
+        assert after[1].strip() == "17" and recorded
+    with LampDB(db, readonly=True) as d:
+        assert [l.id for l in d.all()] == [17]
+
+
+class _Vanishing(FakeLamp):
+    """Hangs up at the first request and is gone for good (unplugged, not coming back)."""
+
+    def _session(self, conn):
+        super()._session(conn)
+        self._stop.set()
+        self._server.close()
+
+
+def test_a_lamp_that_never_comes_back_leaves_the_id_old_or_new(capsys, monkeypatch):
+    monkeypatch.setattr(provision, "RECONNECT_S", 1.0)
+    with _Vanishing(lamp_id=4, hang_up=True) as lamp:
+        code, _, err = run_tool(capsys, "--port", lamp.url, *FAST, "set-id", "6")
+    assert code == provision.EXIT_NO_RESPONSE, err
+    assert "did not come back within 1 s" in err and "old ID 4 or the new one 6, nothing else" in err
+
+
+# -- what the lamp says ------------------------------------------------------------------------
+
+def test_parse_fields_refuses_a_repeated_key():
+    with pytest.raises(FieldError, match="'id' appears twice"):
+        parse_fields("READY,fw=1.0.0,proto=1,id=5,id=7")
+
+
+@pytest.mark.parametrize("knobs, words", [
+    (dict(banner_body="READY,fw=1.0.0,proto=1,id=5,id=7"), "'id' appears twice"),
+    (dict(banner=False, info_body="INFO,fw=1.0.0,proto=1,proto=2,id=5"), "'proto' appears twice"),
+    (dict(lamp_id=5, id_reply="5,id=7"), "ID,5,id=7: not a lamp ID"),
+])
+def test_a_lamp_that_repeats_or_adds_a_field_is_a_device_error(capsys, knobs, words):
+    # Before: the last id= won (a banner id=5,id=7 read as 7), and ID,5,id=7 read as 5.
+    with FakeLamp(**knobs) as lamp:
+        code, out, err = run_tool(capsys, "--port", lamp.url, *FAST, "get-id")
+    assert code == provision.EXIT_DEVICE_ERROR and out == "", err
+    assert words in err
+
+
+def test_a_lamp_that_floods_the_line_is_named_noise(capsys):
+    server = socket.create_server(("127.0.0.1", 0))
+    stop = threading.Event()
+
+    def flood():
+        server.settimeout(5)
+        conn, _ = server.accept()
+        with conn:
+            while not stop.is_set():
+                try:
+                    conn.sendall(b"\x55" * 4096)        # no line end, ever
+                except OSError:
+                    return
+
+    t = threading.Thread(target=flood, daemon=True)
+    t.start()
+    try:
+        code, _, err = run_tool(capsys, "--port", f"socket://127.0.0.1:{server.getsockname()[1]}",
+                                "--timeout", "0.5", "--retries", "0", "--banner-timeout", "0.5", "get-id")
+    finally:
+        stop.set()
+        t.join(5)
+        server.close()
+    assert code == provision.EXIT_NO_RESPONSE, err
+    assert re.search(r"only noise \(\d+ bytes without a line end; a wrong --baud", err), err
+
+
+# -- vlp decode-waveform / vlp waveform ---------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def vcd17(tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("vcd") / "w17.vcd"
+    assert cli.main(["waveform", "--id", "17", "--seconds", "0.01", "--vcd", str(path)]) == 0
+    return path
+
+
+@pytest.mark.parametrize("extra, words", [
+    (["--trials", "1000000000"], "--trials must be 1..10000"),
+    (["--trials", "200", "--rows", "3000", "--columns", "3000"], "more than 1e+09 pixels in all"),
+    (["--expect", "1_7"], "--expect must be an ID 0..255 in ASCII digits"),
+    (["--expect", " 17"], "--expect must be an ID 0..255 in ASCII digits"),
+])
+def test_decode_waveform_bounds_its_work_and_reads_ids_strictly(vcd17, extra, words):
+    # Before: 1e9 trials ran for weeks (the alarm turns that into a failure here).
+    run = run_main(cli.main, ["decode-waveform", str(vcd17), "--row-time-us", "11", "--rows", "260",
+                              *extra], timeout_s=10)
+    assert run.exception is None and run.code == 2 and words in run.out, (run.exception, run.out)
+
+
+def test_decode_waveform_refuses_a_device_instead_of_reading_it_forever():
+    run = run_main(cli.main, ["decode-waveform", "/dev/zero", "--row-time-us", "11", "--rows", "260"],
+                   timeout_s=10)
+    assert run.exception is None and run.code == 2, run.exception
+    assert "/dev/zero is a device, not a VCD file" in run.out
+
+
+def test_decode_waveform_bounds_the_file_it_reads(capsys, tmp_path, monkeypatch):
+    from receiver.cli import decode_waveform
+    monkeypatch.setattr(decode_waveform, "MAX_VCD_BYTES", 1000)
+    big = tmp_path / "big.vcd"
+    big.write_bytes(b"$comment " + b"x" * 2000 + b" $end\n")
+    code, out, _ = vlp(capsys, "decode-waveform", str(big), "--row-time-us", "11", "--rows", "260")
+    assert code == 2 and "is larger than 0 MiB" in out
+
+
+@pytest.mark.parametrize("text", ["1_7", " 17", "\uff11\uff17"])
+def test_waveform_reads_ids_strictly(capsys, tmp_path, text):
+    with pytest.raises(SystemExit) as e:
+        cli.main(["waveform", "--id", text, "--vcd", str(tmp_path / "w.vcd")])
+    assert e.value.code == 2 and "ASCII digits" in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_waveform_that_fails_midway_keeps_the_old_file(tmp_path):
+    out = tmp_path / "w.vcd"
+    out.write_text("precious\n")
+
+    def limit():
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (20_000, 20_000))
+
+    r = subprocess.run(VLP + ["waveform", "--id", "17", "--seconds", "1", "--vcd", str(out)], cwd=ROOT,
+                       capture_output=True, text=True, timeout=60, preexec_fn=limit)
+    assert r.returncode == 1, r.stdout + r.stderr
+    assert f"could not write {out}: {os.strerror(errno.EFBIG)}" in r.stderr and "Traceback" not in r.stderr
+    assert out.read_text() == "precious\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["w.vcd"]
+
+
+# -- hil_sim serve -----------------------------------------------------------------------------
+
+def test_serve_with_a_file_for_its_eeprom_dir_says_so(tmp_path):
+    in_the_way = tmp_path / "eeproms"
+    in_the_way.write_text("")
+    r = subprocess.run([PY, "-m", "hil_sim", "serve", "--eeprom-dir", str(in_the_way)], cwd=ROOT,
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 1 and "Traceback" not in r.stdout + r.stderr
+    assert f"cannot use --eeprom-dir {in_the_way}: a file is in the way" in r.stdout
+
+
+# -- boundaries the mutation pass found unguarded ---------------------------------------------
+
+@pytest.mark.parametrize("lamp_id", [0, 255])
+def test_the_extreme_ids_in_a_lamps_reply_are_ids(capsys, lamp_id):
+    # A plant of `value < ID_MAX` (255 refused as "not a lamp ID") passed every test.
+    with FakeLamp(lamp_id=lamp_id) as lamp:
+        code, out, err = run_tool(capsys, "--port", lamp.url, *FAST, "get-id")
+    assert (code, out.strip()) == (0, str(lamp_id)), err
+
+
+@pytest.mark.parametrize("text, code", [("255", 0), ("256", 2), ("0", 0)])
+def test_waveform_id_range_ends_at_255(tmp_path, text, code):
+    run = run_main(cli.main, ["waveform", "--id", text, "--seconds", "0.005", "--vcd", str(tmp_path / "w.vcd")])
+    assert run.exception is None and run.code == code, (run.exception, run.err)
+    assert (tmp_path / "w.vcd").exists() == (code == 0)
+
+
+@pytest.mark.parametrize("code", ["FRAMING", "CHECKSUM", "TOOLONG"])
+def test_every_damaged_request_error_is_retried(capsys, code):
+    # A plant that dropped FRAMING from the retried errors passed every test: a request
+    # whose '$' was lost on the line made set-id give up (exit 5) instead of sending again.
+    with FakeLamp(lamp_id=3, err_once=code) as lamp:
+        c, out, err = run_tool(capsys, "--port", lamp.url, *FAST, "get-id")
+    assert (c, out.strip()) == (0, "3"), err
+    assert f"(ERR,{code}); retrying" in err and lamp.commands() == ["GETID", "GETID"]
+
+
+def test_ctrl_c_during_decode_waveform_exits_130_without_a_traceback(tmp_path):
+    fifo = tmp_path / "w.vcd"
+    os.mkfifo(fifo)
+    run = interrupt_once_reading(fifo, VLP + ["decode-waveform", str(fifo), "--row-time-us", "11",
+                                              "--rows", "260"])
+    assert run.returncode == 130, run.stdout + run.stderr
+    assert "vlp decode-waveform: interrupted" in run.stdout and "Traceback" not in run.stderr
+
+
+def test_record_with_an_unusable_workdir_fails_instead_of_counting_the_lamp_recorded(capsys, tmp_path):
+    # Before: a traceback in the lamp's thread, then "1 of 1 lamps recorded" and exit 0.
+    from hil_sim.__main__ import main as hil_sim_main
+    in_the_way = tmp_path / "work"
+    in_the_way.write_text("")
+    code = hil_sim_main(["record", "--id", "17", "--seconds", "0.01", "--vcd", str(tmp_path / "l.vcd"),
+                         "--workdir", str(in_the_way)])
+    out = capsys.readouterr().out
+    assert code == 1 and "0 of 1 lamps recorded" in out and "FAILED: " in out, out
+    assert not (tmp_path / "l.vcd").exists()
+
+
+@pytest.mark.parametrize("what, words", [("file", "a regular file"), ("directory", "a directory"),
+                                         ("/dev/null", "a device that is not a terminal")])
+def test_a_port_path_that_is_no_serial_port_is_named(capsys, tmp_path, what, words):
+    # Before: "Could not configure port: (25, 'Inappropriate ioctl for device')".
+    if what == "file":
+        port = tmp_path / "ttyUSB0"
+        port.write_text("")
+    else:
+        port = tmp_path if what == "directory" else Path(what)
+    code, _, err = run_tool(capsys, "--port", str(port), *FAST, "get-id")
+    assert code == provision.EXIT_NO_DEVICE and f"it is {words}, not a serial port" in err, err
