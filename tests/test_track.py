@@ -258,3 +258,13 @@ def test_a_window_whose_id_does_not_confirm_ends_the_fast_path(paper_frames):
     swapped = dict(expected)
     swapped[a], swapped[b] = expected[b], expected[a]          # each window now claims the other's ID
     assert measure_windows(image, swapped, t, PROFILE, confirm=True) is None
+
+
+def test_a_focal_length_converging_geometrically_jumps_to_its_limit():
+    from receiver.track.focal import FocalEstimate
+    est = FocalEstimate(1475.0, 10.0, 8, 5, "stream")
+    assert T._extrapolated(est, [1400.0, 1450.0, 1475.0]).focal_px == pytest.approx(1500.0)
+    # Not geometric (the change grew, or changed sign): left as calibrated.
+    assert T._extrapolated(est, [1450.0, 1460.0, 1475.0]).focal_px == 1475.0
+    assert T._extrapolated(est, [1400.0, 1500.0, 1475.0]).focal_px == 1475.0
+    assert T._extrapolated(est, [1450.0, 1475.0]).focal_px == 1475.0

@@ -44,7 +44,9 @@ MAX_COAST_S = 0.5
 POSITION_ACCEL_PSD = 4.0        # (m/s^2)^2/Hz: a hand-held phone's sway and steps
 ANGLE_ACCEL_PSD = 400.0         # (rad/s^2)^2/Hz: wrist tilts of ~10 deg within 0.3 s
 MAX_GAP_FOR_IMAGE_VELOCITY_S = 0.1
-SMOOTHING_PASSES = 4
+SMOOTHING_PASSES = 8
+F_CONVERGED_REL = 0.001
+MIN_FUSED_KEPT = 0.9            # a pass fusing fewer than this share of the last one's frames is dropped
 MIN_RUN = 4                     # tracked frames in a row for a spline through their poses
 REDETECT_EVERY = 15             # a full frame at least this often: lamps come into view
 MIN_FUSED_FOR_RATES = 3
@@ -118,6 +120,20 @@ def _conic_centre(q: np.ndarray) -> np.ndarray:
     return np.linalg.solve(q[:2, :2], -q[:2, 2])
 
 
+def _extrapolated(est: FocalEstimate, history: list[float]) -> FocalEstimate:
+    """``est`` moved to the limit of the last three calibrations if they converge geometrically
+    (each change 0.2-0.8 of the one before, the same sign), by at most the last change x 4."""
+    if len(history) < 3:
+        return est
+    f1, f2, f3 = history[-3:]
+    d1, d2 = f2 - f1, f3 - f2
+    if d1 == 0 or not 0.2 <= d2 / d1 <= 0.8:
+        return est
+    step = d2 * (d2 / d1) / (1 - d2 / d1)
+    step = float(np.clip(step, -4 * abs(d2), 4 * abs(d2)))
+    return replace(est, focal_px=est.focal_px + step)
+
+
 def _fused(frames: list[TrackedFrame]) -> int:
     return sum(fr.use in (USE_STARTED, USE_FUSED, USE_RESTARTED) for fr in frames)
 
@@ -159,10 +175,13 @@ def _pose_paths(frames: list[TrackedFrame]) -> list:
             run.append(k)
             continue
         if len(run) >= MIN_RUN:
+            # Each frame's own fix where it has one: the smoother damps a flick's peak rate.
             t = np.array([frames[j].t_s for j in run])
-            angles = np.array([frames[j].euler_rad for j in run])
+            own = [frames[j].fix.ok for j in run]
+            angles = np.array([frames[j].fix.euler_rad if ok else frames[j].euler_rad for j, ok in zip(run, own)])
             angles[:, 2] = np.unwrap(angles[:, 2])
-            position = CubicSpline(t, np.array([frames[j].position_m for j in run]))
+            position = CubicSpline(t, np.array([frames[j].fix.position_m if ok else frames[j].position_m
+                                                for j, ok in zip(run, own)]))
             euler = CubicSpline(t, angles)
             for j in run:
                 out[j] = PosePath(position, euler, frames[j].t_s)
@@ -422,26 +441,39 @@ class Tracker:
     def smoothed(self, passes: int = SMOOTHING_PASSES) -> list[TrackedFrame]:
         """Every frame again with everything the stream taught (see the module docstring).
 
-        Each pass undoes each lamp's own motion across the image (central differences of its
-        centre over the frames before and after, which needs neither f nor the pose), solves
-        every frame with the focal length calibrated on the previous pass's tilted frames
-        (the first: the causal track's), and filters and smooths the result."""
+        The first pass undoes each lamp's own motion across the image (the quadratic through its
+        centre in the frames before and after: no f or pose needed); each further pass undoes
+        the camera's motion along cubic splines through the previous pass's fixes, with f
+        calibrated on the previous pass's tilted frames, until f moves by less than
+        F_CONVERGED_REL (at most ``passes`` passes).  Poses solved with a focal length that is
+        off turn the wrong amount within a frame, which pulls the next calibration only part
+        of the way to the truth (about half, in simulation): where three passes shrink the
+        change geometrically, f jumps to the limit (Aitken's extrapolation)."""
         known = self.camera.focal_px is not None
         if not known:
             self.focal.calibrate()
         est = self.focal.estimate
         image_motion = _image_paths(self.frames, self.camera) if self.motion_model else None
         best = self._smoothing_pass(self.frames, est, image_motion)
+        history = []
         for _ in range(passes - 1):
             if not known:
-                est = self._calibrated(best, est)
+                new = self._calibrated(best, est)
+                if new is not None:
+                    history.append(new.focal_px)
+                    new = _extrapolated(new, history)
+                if est is not None and new is not None and abs(new.focal_px / est.focal_px - 1) < F_CONVERGED_REL:
+                    break
+                est = new
             if est is None:
                 break
             poses = _pose_paths(best) if self.motion_model else None
             frames = self._smoothing_pass(best, est, image_motion, poses)
-            if _fused(frames) < _fused(best):
-                break                 # a worse f (fewer frames agree with it): keep the pass before
+            if _fused(frames) < MIN_FUSED_KEPT * _fused(best):
+                break                 # a worse f (far fewer frames agree with it): keep the pass before
             best = frames
+            if known and not self.motion_model:
+                break                 # nothing changes from pass to pass
         return best
 
     def _calibrated(self, frames: list[TrackedFrame], est: FocalEstimate | None) -> FocalEstimate | None:
