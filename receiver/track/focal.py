@@ -45,6 +45,7 @@ class StreamFocal:
         self._events = 0
         self._last_t = -math.inf
         self._calibrated_with = 0
+        self._adopted = False
 
     def add(self, t: float, observations: list[LampObservation], tilt_rad: float,
             single_focal_px: float, single_sigma_px: float) -> bool:
@@ -52,6 +53,11 @@ class StreamFocal:
         when the estimate changed.  The joint calibration reruns when a new tilt begins (the
         ones before it are complete)."""
         if tilt_rad < MIN_TILT_RAD or len(observations) < 2:
+            return False
+        if self._adopted:
+            self._frames.append((t, tilt_rad, observations, single_focal_px, single_sigma_px))
+            self._events += t - self._last_t > EVENT_GAP_S
+            self._last_t = t
             return False
         new_event = t - self._last_t > EVENT_GAP_S
         self._last_t = t
@@ -65,9 +71,19 @@ class StreamFocal:
             return self._frame_mean()
         return False
 
+    @property
+    def events(self) -> int:
+        """Separate tilts seen so far."""
+        return self._events
+
+    def adopt(self, estimate: FocalEstimate) -> None:
+        """Take a better estimate from outside (the tracker's fixed-lag smoothing): the frames'
+        own calibration stops, it would only be worse."""
+        self.estimate, self._adopted = estimate, True
+
     def calibrate(self) -> bool:
         """Calibrate jointly on the frames so far (MIN_EVENTS tilts at least); True if it did."""
-        if self._events < MIN_EVENTS or len(self._frames) <= self._calibrated_with:
+        if self._adopted or self._events < MIN_EVENTS or len(self._frames) <= self._calibrated_with:
             return False
         try:
             cal = calibrate_focal([fr[2] for fr in self._chosen()], self.camera, installation=self.installation)

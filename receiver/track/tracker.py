@@ -5,18 +5,22 @@
         tracked = tracker.update(frame, t)      # causal: the filtered state at t
     smoothed = tracker.smoothed()               # every frame again, with all of the stream
 
-Per frame (``update``): the frame goes through ``receiver.locate`` with the focal length the
-stream has learned so far as a prior (receiver.track.focal) and, once the track knows the
-camera's velocity and rate of turn, with the motion during the readout undone on every lamp
-(receiver.track.motion).  The fix is checked against the track's prediction (squared
-Mahalanobis distance of position and of attitude, each against GATE_D2): a fix that disagrees
-is an outlier, reported and not fused; OUTLIERS_TO_RESTART in a row mean the camera really is
-elsewhere (a jump) and the track restarts there.  A frame without a fix coasts on the
-prediction with a growing sigma; after MAX_COAST_S without a fused fix the track is lost.
+Per frame (``update``): a frame that continues the track is measured only in windows around
+the lamps it expects (receiver.track.windows; the whole frame every REDETECT_EVERY frames and
+whenever that fails), else through ``receiver.locate``; either way with the focal length the
+stream has learned so far as a prior (receiver.track.focal) and with each lamp's motion during
+the readout undone (its image path extrapolated from its last frames, receiver.track.motion).
+The fix is checked against the track's prediction (squared Mahalanobis distance of position and
+of attitude, each against GATE_D2): a fix that disagrees is an outlier, reported and not fused;
+OUTLIERS_TO_RESTART in a row mean the camera really is elsewhere (a jump) and the track
+restarts there.  A frame without a fix coasts on the prediction with a growing sigma; after
+MAX_COAST_S without a fused fix the track is lost.  Every REFRESH_FRAMES frames the last
+REFRESH_WINDOW_S are smoothed as below for a better focal length (a fixed-lag smoother).
 
-``smoothed``: every frame is solved again with the final focal length and the motion from the
-first pass, filtered forwards and smoothed backwards (Rauch-Tung-Striebel) within each piece
-of track between restarts.
+``smoothed``: every frame solved again from its lamps, in passes: each lamp's image path
+interpolated between the frames around it, then the camera's path (splines through the fixes
+of the pass before), f recalibrated on the tilted frames each pass; filtered forwards and
+smoothed backwards (Rauch-Tung-Striebel) within each piece of track between restarts.
 
 Frames: world and camera as in docs/conventions.md; t in seconds (the frame time: the middle
 readout line's exposure start); positions m, angles rad, f px.
@@ -34,8 +38,8 @@ from ..geometry.attitude import rotation_from_euler, tilt_from_rotation, wrap_an
 from ..locate import STATUS_UNREADABLE, Fix, _r, _to_gray, locate, solve_fix
 from ..pose import FOCAL_ESTIMATED, CameraModel, InstallationPrior
 from .filter import ConstantVelocity, smooth
-from .focal import FocalEstimate, StreamFocal
-from .motion import Motion, PosePath, correct_observation, image_path_through, line_times
+from .focal import MIN_EVENTS, FocalEstimate, StreamFocal
+from .motion import PosePath, correct_observation, image_path_through, line_times
 from .windows import CONFIRM_EVERY, Expected, measure_windows
 
 GATE_D2 = 16.27                 # chi-square 3 dof, 0.999
@@ -46,10 +50,12 @@ ANGLE_ACCEL_PSD = 400.0         # (rad/s^2)^2/Hz: wrist tilts of ~10 deg within 
 MAX_GAP_FOR_IMAGE_VELOCITY_S = 0.1
 SMOOTHING_PASSES = 8
 F_CONVERGED_REL = 0.001
-MIN_FUSED_KEPT = 0.9            # a pass fusing fewer than this share of the last one's frames is dropped
+MIN_FUSED_KEPT = 0.9
+REFRESH_FRAMES = 30             # the causal track re-smooths its recent past this often ...
+REFRESH_WINDOW_S = 3.0          # ... over this much of it ...
+REFRESH_PASSES = 4              # ... in at most this many passes, for f            # a pass fusing fewer than this share of the last one's frames is dropped
 MIN_RUN = 4                     # tracked frames in a row for a spline through their poses
 REDETECT_EVERY = 15             # a full frame at least this often: lamps come into view
-MIN_FUSED_FOR_RATES = 3
 MIN_POSITION_SIGMA_M = 0.002    # a fix is never trusted below this (survey, lamp tilt)
 MIN_ANGLE_SIGMA_RAD = math.radians(0.05)
 
@@ -206,13 +212,7 @@ class _Segment:
         self.position.start(t, p, Rp)
         self.attitude.start(t, a, Ra)
         self.last_fused_t = t
-        self.fused = 1
         self.frames: list[int] = []
-
-    def motion_at(self, t: float) -> Motion:
-        xp, _, _ = self.position.predict(t)
-        xa, _, _ = self.attitude.predict(t)
-        return Motion(xp[:3], xa[:3], xp[3:], xa[3:])
 
     def gate(self, t: float, fix: Fix) -> tuple[float, float]:
         p, Rp, a, Ra = _measurement(fix)
@@ -230,7 +230,6 @@ class _Segment:
         self.position.step(t, p, Rp)
         self.attitude.step(t, xa[:3] + wrap_angle(a - xa[:3]), Ra)
         self.last_fused_t = t
-        self.fused += 1
 
 
 def _fill(out: TrackedFrame, xp, Pp, xa, Pa) -> None:
@@ -290,9 +289,10 @@ class _Track:
 
     def smooth_into(self, frames: list[TrackedFrame]) -> None:
         """Replace each tracked frame's state by the smoothed one (RTS within each segment)."""
+        at = {fr.index: k for k, fr in enumerate(frames)}
         for seg in self.segments:
-            for k, (xp, Pp), (xa, Pa) in zip(seg.frames, smooth(seg.position.steps), smooth(seg.attitude.steps)):
-                _fill(frames[k], xp, Pp, xa, Pa)
+            for i, (xp, Pp), (xa, Pa) in zip(seg.frames, smooth(seg.position.steps), smooth(seg.attitude.steps)):
+                _fill(frames[at[i]], xp, Pp, xa, Pa)
 
 
 class Tracker:
@@ -317,9 +317,10 @@ class Tracker:
                                  installation, start)
         self.frames: list[TrackedFrame] = []
         self._track = _Track()
-        self._centres: dict = {}          # lamp ID -> (t, image centre px) in the previous frame
+        self._centres: dict = {}          # lamp ID -> [(t, image centre px)] in its last two frames
         self._expected: dict = {}         # lamp ID -> windows.Expected for the next frame
         self._windowed = 0                # frames measured in windows since the last full frame
+        self._refreshed_at = 0            # len(self.frames) at the last fixed-lag focal refresh
         self.windows = windows
 
     # ------------------------------------------------------------ one frame
@@ -351,30 +352,20 @@ class Tracker:
             self._track.use(out, out.fix)
             self.frames.append(out)
             return out
-        seg = self._track.current(t)
-        motion = seg.motion_at(t) if seg is not None and self.motion_model else None
         camera = self._camera_now()
-        raw = []
-
-        f = camera.best_focal_px()
-        # The track's rates only once they are measured, and with an f worth projecting with.
-        use_state = (motion is not None and f is not None and seg.fused >= MIN_FUSED_FOR_RATES
-                     and self.focal.estimate.source != "frames")
-        how = []
+        raw, how = [], []
 
         def adjust(observations):
             raw.extend(observations)
             if not self.motion_model:
                 return observations
-            if use_state:
-                how.append("track")
-                return [correct_observation(o, motion, camera.K(f), camera) for o in observations]
-            # Before the track knows f and its rates: each lamp's own motion across the image.
+            # Each lamp's own path across the image, from its last frames: the camera's rates
+            # from the track would need f and a pose, and lag a flick by a frame.
             out = []
             for o in observations:
-                v = self._image_velocity(o, t)
-                out.append(o if v is None else correct_observation(o, None, None, camera, v))
-                if v is not None:
+                path = self._image_path(o, t, camera)
+                out.append(o if path is None else correct_observation(o, None, None, camera, path))
+                if path is not None:
                     how.append("image")
             return out
 
@@ -403,9 +394,21 @@ class Tracker:
             self.focal.add(t, fix.observations, tilt_from_rotation(fix.R_world_from_camera),
                            fix.focal_px if fix.focal_source == FOCAL_ESTIMATED else math.nan,
                            fix.sigma_focal_px)
-        out.focal = self.focal.estimate
         self.frames.append(out)
+        if (self.camera.focal_px is None and len(self.frames) - self._refreshed_at >= REFRESH_FRAMES
+                and self.focal.events >= MIN_EVENTS):
+            self._refresh_focal(t)
+        out.focal = self.focal.estimate
         return out
+
+    def _refresh_focal(self, t: float) -> None:
+        """The fixed-lag part of the causal track: the last REFRESH_WINDOW_S smoothed (as
+        :meth:`smoothed` does the whole stream) for its focal length, used from the next frame."""
+        self._refreshed_at = len(self.frames)
+        window = [fr for fr in self.frames if fr.t_s > t - REFRESH_WINDOW_S]
+        est = self._smooth(window, self.focal.estimate, REFRESH_PASSES)[-1].focal
+        if est is not None and est.source == "stream":
+            self.focal.adopt(est)
 
     def _fast_path_open(self, t: float) -> bool:
         """Can this frame be measured in windows around the expected lamps?"""
@@ -416,7 +419,10 @@ class Tracker:
     def _remember(self, fix: Fix, raw, t: float) -> None:
         """Keep the lamps this frame used (and their image velocities) for the next frame."""
         previous = self._expected
-        self._centres = {o.lamp_id: (t, _conic_centre(o.conic_px)) for o in raw}
+        for o in raw:          # each lamp's centre at the time its own lines were read
+            c = _conic_centre(o.conic_px)
+            self._centres.setdefault(o.lamp_id, []).append((t + float(line_times(c[None, :], self.camera)[0]), c))
+            del self._centres[o.lamp_id][:-2]
         self._expected = {}
         if not fix.ok:
             return
@@ -429,12 +435,19 @@ class Tracker:
                         t - before.t_s)
                 self._expected[rep.id] = Expected(rep, t, v)
 
-    def _image_velocity(self, obs, t: float):
-        """px/s of this lamp's image since the previous frame (None if it was not seen there)."""
-        last = self._centres.get(obs.lamp_id)
-        if last is None or not 0 < t - last[0] <= MAX_GAP_FOR_IMAGE_VELOCITY_S:
+    def _image_path(self, obs, t: float, camera: CameraProfile):
+        """This lamp's image path (motion.undo_image_motion) extrapolated from its centres in
+        the last frames that saw it (quadratic through three, else the line through two), or
+        None if it was not seen in the last MAX_GAP_FOR_IMAGE_VELOCITY_S."""
+        past = [(s, c) for s, c in self._centres.get(obs.lamp_id, []) if 0 < t - s <= 2 * MAX_GAP_FOR_IMAGE_VELOCITY_S]
+        if not past or t - past[-1][0] > MAX_GAP_FOR_IMAGE_VELOCITY_S:
             return None
-        return (_conic_centre(obs.conic_px) - last[1]) / (t - last[0])
+        here = _conic_centre(obs.conic_px)
+        times = [s - t for s, _ in past[-2:]] + [float(line_times(here[None, :], camera)[0])]
+        points = [c for _, c in past[-2:]] + [here]
+        if len(points) == 3:
+            return image_path_through(times, points)
+        return (points[1] - points[0]) / (times[1] - times[0])
 
     # ------------------------------------------------------------ the whole stream
 
@@ -452,9 +465,12 @@ class Tracker:
         known = self.camera.focal_px is not None
         if not known:
             self.focal.calibrate()
-        est = self.focal.estimate
-        image_motion = _image_paths(self.frames, self.camera) if self.motion_model else None
-        best = self._smoothing_pass(self.frames, est, image_motion)
+        return self._smooth(self.frames, self.focal.estimate, passes)
+
+    def _smooth(self, previous: list[TrackedFrame], est: FocalEstimate | None, passes: int) -> list[TrackedFrame]:
+        known = self.camera.focal_px is not None
+        image_motion = _image_paths(previous, self.camera) if self.motion_model else None
+        best = self._smoothing_pass(previous, est, image_motion)
         history = []
         for _ in range(passes - 1):
             if not known:
