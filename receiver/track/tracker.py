@@ -47,13 +47,11 @@ OUTLIERS_TO_RESTART = 3
 MAX_COAST_S = 0.5
 POSITION_ACCEL_PSD = 4.0        # (m/s^2)^2/Hz: a hand-held phone's sway and steps
 ANGLE_ACCEL_PSD = 400.0         # (rad/s^2)^2/Hz: wrist tilts of ~10 deg within 0.3 s
-MAX_GAP_FOR_IMAGE_VELOCITY_S = 0.1
-SMOOTHING_PASSES = 8
+MAX_GAP_FOR_IMAGE_VELOCITY_S = 0.1   # a lamp's image path only from frames this close
+SMOOTHING_PASSES = 8            # at most, until f moves by less than F_CONVERGED_REL
 F_CONVERGED_REL = 0.001
-MIN_FUSED_KEPT = 0.9
 REFRESH_FRAMES = 30             # the causal track re-smooths its recent past this often ...
-REFRESH_WINDOW_S = 3.0          # ... over this much of it ...
-REFRESH_PASSES = 4              # ... in at most this many passes, for f            # a pass fusing fewer than this share of the last one's frames is dropped
+REFRESH_WINDOW_S = 3.0          # ... over this much of it, for f
 MIN_RUN = 4                     # tracked frames in a row for a spline through their poses
 REDETECT_EVERY = 15             # a full frame at least this often: lamps come into view
 MIN_POSITION_SIGMA_M = 0.002    # a fix is never trusted below this (survey, lamp tilt)
@@ -138,10 +136,6 @@ def _extrapolated(est: FocalEstimate, history: list[float]) -> FocalEstimate:
     step = d2 * (d2 / d1) / (1 - d2 / d1)
     step = float(np.clip(step, -4 * abs(d2), 4 * abs(d2)))
     return replace(est, focal_px=est.focal_px + step)
-
-
-def _fused(frames: list[TrackedFrame]) -> int:
-    return sum(fr.use in (USE_STARTED, USE_FUSED, USE_RESTARTED) for fr in frames)
 
 
 def _image_paths(frames: list[TrackedFrame], camera: CameraProfile) -> list[dict]:
@@ -406,7 +400,7 @@ class Tracker:
         :meth:`smoothed` does the whole stream) for its focal length, used from the next frame."""
         self._refreshed_at = len(self.frames)
         window = [fr for fr in self.frames if fr.t_s > t - REFRESH_WINDOW_S]
-        est = self._smooth(window, self.focal.estimate, REFRESH_PASSES)[-1].focal
+        est = self._smooth(window, self.focal.estimate, SMOOTHING_PASSES)[-1].focal
         if est is not None and est.source == "stream":
             self.focal.adopt(est)
 
@@ -484,10 +478,7 @@ class Tracker:
             if est is None:
                 break
             poses = _pose_paths(best) if self.motion_model else None
-            frames = self._smoothing_pass(best, est, image_motion, poses)
-            if _fused(frames) < MIN_FUSED_KEPT * _fused(best):
-                break                 # a worse f (far fewer frames agree with it): keep the pass before
-            best = frames
+            best = self._smoothing_pass(best, est, image_motion, poses)
             if known and not self.motion_model:
                 break                 # nothing changes from pass to pass
         return best
