@@ -108,6 +108,8 @@ def _figures(out: Path, walks: dict, series: dict, scene: C.Scene) -> None:
             est = np.array(s[key], float)
             ax.plot(est[:, 0], est[:, 1], style, lw=0.8, ms=3, label=key)
         ax.set_title(f"{name} walk", fontsize=9)
+        ax.set_xlabel("x (m)")
+        ax.set_ylabel("y (m)")
         ax.set_aspect("equal")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7, loc="upper right", ncol=4)
