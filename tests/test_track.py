@@ -154,9 +154,12 @@ def test_vlp_track_on_a_video(walk_files):
     out = d / "track.jsonl"
     run = subprocess.run(VLP + ["track", str(d / "walk.avi"), "--db", str(d / "lamps.db"), "--camera",
                                 str(d / "cam.json"), "--out", str(out), "--annotate-video", str(d / "ann.avi"),
-                                "--no-motion-model"],
+                                "--no-motion-model", "--write-profile"],
                          capture_output=True, text=True)
     assert run.returncode == 0, run.stderr
+    # The profile knows f: nothing to learn, and the file is left as it was.
+    assert "did not fix the focal length" in run.stderr
+    assert load_profile(d / "cam.json") == PROFILE
     rows = [json.loads(line) for line in out.read_text().splitlines()]
     truth = walk.read_truth(d / "walk.avi")
     assert len(rows) == len(truth) == 5
@@ -268,3 +271,15 @@ def test_a_focal_length_converging_geometrically_jumps_to_its_limit():
     assert T._extrapolated(est, [1450.0, 1460.0, 1475.0]).focal_px == 1475.0
     assert T._extrapolated(est, [1400.0, 1500.0, 1475.0]).focal_px == 1475.0
     assert T._extrapolated(est, [1450.0, 1475.0]).focal_px == 1475.0
+
+
+def test_what_the_stream_learned_goes_into_the_profile_as_a_prior():
+    from dataclasses import replace
+    from receiver.track.focal import FocalEstimate
+    unknown = replace(PROFILE, focal_px=None)
+    tr = Tracker(DB, unknown)
+    assert tr.learned_profile() is None                       # nothing learned yet
+    tr.focal.adopt(FocalEstimate(1503.456, 4.321, 8, 5, "stream"))
+    learned = tr.learned_profile()
+    assert learned.focal_px_prior == (1503.46, 4.32) and learned.focal_px is None
+    assert Tracker(DB, learned).focal.estimate.focal_px == pytest.approx(1503.46)   # the next run starts there
