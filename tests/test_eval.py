@@ -19,7 +19,8 @@ from receiver import simulate
 from receiver.geometry.attitude import rotation_from_euler
 from receiver.cli import main
 from receiver.eval import common as C
-from receiver.eval import bound, decode, focal, static
+from receiver.eval import MULTI_INSTALLATION, bound, decode, focal, static
+from receiver.eval import installations as I
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -29,8 +30,11 @@ def reports(tmp_path_factory):
     """Every experiment once, quick, through the CLI, into one reports directory."""
     out = tmp_path_factory.mktemp("reports")
     codes = {}
-    for name in ("static", "posture", "focal", "decode", "dynamic", "latency", "calibrated", "third_lamp"):
-        codes[name] = main(["eval", name, "--out", str(out / name), "--quick", "--workers", "2", "--seed", "3"])
+    for name in ("static", "posture", "focal", "decode", "dynamic", "latency", "calibrated", "third_lamp", "prior"):
+        # Two installations where the experiment takes several: the aggregation is then exact to check.
+        extra = ["--installations", "2"] if name in MULTI_INSTALLATION else []
+        codes[name] = main(["eval", name, "--out", str(out / name), "--quick", "--workers", "2", "--seed", "3"]
+                           + extra)
     return out, codes
 
 
@@ -47,8 +51,16 @@ def _records(out: Path, name: str) -> list:
     return json.loads((out / name / "records.json").read_text())
 
 
-# Frames of each experiment's quick design (receiver/eval/<name>.py, quick=True).
-QUICK_FRAMES = {"static": 3, "posture": 5, "focal": 6, "decode": 12, "dynamic": 3, "calibrated": 3, "third_lamp": 3}
+# Frames of each experiment's quick design (receiver/eval/<name>.py, quick=True), two installations
+# where it takes several (focal: 2 x 2 frames + its ablation, 4 x the first one's tilted frame;
+# prior: 2 settings x 2 installations x 3 points).
+QUICK_FRAMES = {"static": 6, "posture": 10, "focal": 8, "decode": 12, "dynamic": 3, "calibrated": 3, "third_lamp": 3,
+                "prior": 12}
+
+
+def _first(records: list, seed: int = 3) -> list:
+    """The records of the first installation (the experiment's seed) of a multi-installation run."""
+    return [r for r in records if r["tags"].get("installation", seed) == seed]
 
 
 def _wrap(a):
@@ -77,6 +89,7 @@ def _failures(records: list, variant: str) -> list:
     ("latency", ["sample.png", "latency.png"]),
     ("calibrated", ["sample.png", "error_map.png", "cdf.png"]),
     ("third_lamp", ["sample.png", "error_map.png", "angle_cdf.png"]),
+    ("prior", ["sample.png"]),
 ])
 def test_experiment_outputs(reports, name, pngs):
     out, codes = reports
@@ -92,8 +105,10 @@ def test_experiment_outputs(reports, name, pngs):
         assert s["frames"] == QUICK_FRAMES[name] == len(_records(out, name))
     text = (out / name / "report.md").read_text()
     assert "--seed 3" in text and "Quick run" in text
-    if name not in ("decode", "calibrated"):
+    if name not in ("decode", "calibrated", "prior"):
         assert "paper method" in text and "ours" in text
+    if name in MULTI_INSTALLATION:
+        assert "--installations 2" in text
     assert "Realism" in text and "k1 k2 p1 p2 k3" in text
 
 
@@ -111,28 +126,41 @@ def test_static_numbers(reports):
     out, _ = reports
     s = _summary(out, "static")
     records = _records(out, "static")
-    assert s["frames"] == 3
-    assert all(set(r["variants"]) == {C.PAPER, C.OURS, C.OURS_PRIOR} for r in records)
-    # Measured (m, --seed 3): paper 0.20-0.93 (its f search has no refinement), ours 0.018-0.038,
-    # ours + prior 0.018-0.10 (the level frame: the prior's 1 % off f is 2 cm of height per 2 m).
-    for name, max_m in ((C.PAPER, 3.0), (C.OURS, 0.12), (C.OURS_PRIOR, 0.3)):
+    inst = s["installations"]
+    assert (inst["n"], inst["seeds"], inst["frames_per_installation"]) == (2, [3, 4], 3)
+    assert all(set(r["variants"]) == {C.PAPER_F0, C.PAPER, C.OURS, C.OURS_PRIOR} for r in records)
+    # One phone per installation: all its frames share its f, and the two phones differ.
+    for seed, f in zip(inst["seeds"], inst["phones_px"]):
+        assert {r["truth"]["focal_px"] for r in _first(records, seed)} == {f}
+    assert inst["phones_px"][0] != inst["phones_px"][1]
+    # The paper's f0 from each phone's level photo (Eq. 22) is within 2 % of its f (measured
+    # -0.9 % and +0.01 %: both lamps near the image centre, where the residual distortion is ~0).
+    for level, f in zip(inst["level_photos"], inst["phones_px"]):
+        assert level["lamps"] == 2 and abs(level["f0_px"] / f - 1) < 0.02
+    # The solver statistics are the first installation's (seed 3). Measured (m): paper 0.16-0.93
+    # (both f0s), ours 0.041, ours + prior 0.041-0.10.
+    first = _first(records)
+    assert len(first) == 3
+    for name, max_m in ((C.PAPER_F0, 3.0), (C.PAPER, 3.0), (C.OURS, 0.12), (C.OURS_PRIOR, 0.3)):
         v = s["solvers"][name]
-        _consistent(v["frame_e3d_m"], records, name, v["failed_frames"], max_m)
+        _consistent(v["frame_e3d_m"], first, name, v["failed_frames"], max_m)
         assert len(s["points"][name]) == 3
-    # The paper's method and ours with a prior fix every frame; ours alone gives up on the level
-    # frame only (near fronto-parallel f is unobservable) and says so.
-    assert _failures(records, C.PAPER) == [] and _failures(records, C.OURS_PRIOR) == []
-    (status, tilt), = _failures(records, C.OURS)
-    assert status == "focal_unobservable" and tilt < 1.0
+    # In each installation ours alone gives up on the level frame (near fronto-parallel f is
+    # unobservable) and says so; the other solvers return a fix there.
+    for seed in inst["seeds"]:
+        (level,) = [r for r in _first(records, seed) if r["tags"]["point"] == 0]
+        assert math.degrees(level["truth"]["tilt_rad"]) < 1.0
+        assert level["variants"][C.OURS]["status"] == "focal_unobservable"
+        assert all(level["variants"][n]["ok"] for n in (C.PAPER_F0, C.PAPER, C.OURS_PRIOR))
 
 
 def test_posture_focal_dynamic_numbers(reports):
     out, _ = reports
     p = _summary(out, "posture")
-    records = _records(out, "posture")
+    records = _first(_records(out, "posture"))
     # Quick sweeps: pitch and roll at -30 and +30 deg, one azimuth; every frame fixed by both.
     frames = {"pitch": 2, "roll": 2, "azimuth": 1}
-    for name in (C.PAPER, C.OURS):
+    for name in (C.PAPER_F0, C.PAPER, C.OURS):
         for k, sweep in enumerate(("pitch", "roll", "azimuth")):
             v = p["solvers"][name][sweep]
             o = v["overall_deg"]
@@ -143,12 +171,13 @@ def test_posture_focal_dynamic_numbers(reports):
                  for r in records if r["tags"]["sweep"] == sweep]
             assert o["mean"] == pytest.approx(np.mean(e)) and max(e) < 3.0, (name, sweep, e)
     f = _summary(out, "focal")
-    assert set(f["solvers"]) == {C.PAPER, C.OURS, C.OURS_PRIOR}
+    assert set(f["solvers"]) == {C.PAPER_F0, C.PAPER, C.OURS, C.OURS_PRIOR}
     assert set(f["ablation"]) == {f"{label}|{n}" for label in list(focal.ABLATIONS) + [focal.MAIN_LABEL]
                                   for n in (C.PAPER, C.OURS)}
-    # Median |f error| at tilt > 10 deg, measured 7.5 % (paper) and 0.21 % (ours, with or
-    # without the prior: the data fix f there).
+    # Median |f error| at tilt > 10 deg (the first installation), measured 7.0 % (paper, either
+    # f0) and 0.26 % (ours, with or without the prior: the data fix f there).
     assert f["solvers"][C.PAPER]["median_abs_ef_tilt_gt_10"] < 0.25
+    assert f["solvers"][C.PAPER_F0]["median_abs_ef_tilt_gt_10"] < 0.25
     assert f["solvers"][C.OURS]["median_abs_ef_tilt_gt_10"] < 0.007
     assert f["solvers"][C.OURS_PRIOR]["median_abs_ef_tilt_gt_10"] < 0.007
     d = _summary(out, "dynamic")
@@ -210,30 +239,67 @@ def test_latency_numbers(reports):
     assert sum(phases[C.OURS].values()) <= 1.2 * alone[C.OURS]["median"]
 
 
+def _grid_means(records: list, variant: str) -> list:
+    """Per installation (in seed order), the grid mean 3-D error (m) of the points' mean positions,
+    from the records alone: the aggregation's input, computed apart from the experiment's code."""
+    out = []
+    for seed in sorted({r["tags"]["installation"] for r in records}):
+        errs = []
+        for p in sorted({r["tags"]["point"] for r in _first(records, seed)}):
+            recs = [r for r in _first(records, seed) if r["tags"]["point"] == p]
+            ok = [r["variants"][variant]["position_m"] for r in recs if r["variants"][variant]["ok"]]
+            if ok:
+                errs.append(float(np.linalg.norm(np.mean(ok, axis=0) - recs[0]["truth"]["position_m"])))
+        out.append(float(np.mean(errs)) if errs else float("nan"))
+    return out
+
+
+def _median_range_cm(values: list) -> str:
+    """median (10-90 %) in cm of two values, written out: the 10 % point of two sorted values a, b
+    is a + 0.1 (b - a) (linear interpolation)."""
+    a, b = sorted(values)
+    return f"{50 * (a + b):.2f} ({100 * (a + 0.1 * (b - a)):.2f}-{100 * (b - 0.1 * (b - a)):.2f})"
+
+
 def test_readme_headline_table(reports):
     out, _ = reports
     readme = (out / "README.md").read_text()
     table = readme.split("| metric |", 1)[1].split("\n\n", 1)[0].splitlines()[2:]     # the headline table
     rows = {cells[0]: cells[1:] for cells in ([c.strip() for c in line.strip().strip("|").split("|")]
                                               for line in table)}
-    # Each headline row holds this run's own numbers from the summaries (not only the paper's
-    # published constants, which are in the template whatever the run gave).
+    # Each headline row holds this run's own numbers (not only the paper's published constants,
+    # which are in the template whatever the run gave): the static ones are the median and
+    # 10-90 % range over the two installations of grid means recomputed here from the records.
     st, po, la = (_summary(out, n) for n in ("static", "posture", "latency"))
-    v = st["solvers"]
-    assert rows["static: mean 3-D error per point (cm) (quick)"] == [
-        f"{100 * v[C.OURS]['point_e3d_m']['mean']:.2f}", f"{100 * v[C.PAPER]['point_e3d_m']['mean']:.2f}", "7.91", "≤ 2"]
-    assert rows["static: max 3-D error per point (cm) (quick)"] == [
-        f"{100 * v[C.OURS]['point_e3d_m']['max']:.2f}", f"{100 * v[C.PAPER]['point_e3d_m']['max']:.2f}", "16.08", "≤ 6"]
-    assert rows["static: frames without a fix; points without any (excluded from the means) (quick)"][:2] == [
-        "1/3; 1/3", "0/3; 0/3"]
+    records = _records(out, "static")
+    over = ", median (10-90 %) over 2 installations (quick)"
+    setting = rows[f"static: mean 3-D error per point (cm){over}"][0]
+    assert "tilt ≤ 1°" in setting and "survey 3 mm" in setting and "matched" in setting
+    ours, paper = _grid_means(records, C.OURS), _grid_means(records, C.PAPER_F0)
+    bound_means = [m["bound|efficient_mean_m"] for m in st["installations"]["per_installation"]]
+    assert rows[f"static: mean 3-D error per point (cm){over}"][1:] == [
+        _median_range_cm(ours), _median_range_cm(paper), _median_range_cm(bound_means), "7.91", "≤ 2"]
+    assert rows[f"static: mean / max 3-D error per point, paper method with f0 per photo (cm){over}"][2].startswith(
+        _median_range_cm(_grid_means(records, C.PAPER)) + " / ")
+    # Every row states the simulated installation and our prior.
+    assert all(r[0] for r in rows.values())
+    for sd, told, matched in ((1, 1, "matched"), (1, 0.25, "mismatched"), (0.25, 0.25, "matched"),
+                              (0.25, 1, "mismatched")):
+        key = (f"prior, simulated tilt sd {sd:g}°, ours told {told:g}°: mean / max 3-D error per point (cm), "
+               "median (10-90 %) over 2 installations, 1 frame per point (quick)")
+        assert f"tilt sd {sd:g}°" in rows[key][0] and f"prior tilt sd {told:g}° ({matched})" in rows[key][0]
     for sweep, published in (("pitch", "1.58"), ("roll", "0.89"), ("azimuth", "0.67")):
-        assert rows[f"posture: mean {sweep} error (°) (quick)"] == [
-            f"{po['solvers'][n][sweep]['overall_deg']['mean']:.3f}" for n in (C.OURS, C.PAPER)] + [published, "≤ 0.3"]
-    assert rows["latency: in-memory frame to fix, median (ms, one core) (quick)"][:3] == [
-        f"{la['median_ms'][n]['pipeline']:.1f}" for n in (C.OURS, C.PAPER)] + ["182 (mean, phone, incl. JPEG)"]
-    assert rows["decode: both IDs right over the envelope (%) (quick)"][0] == "100.00 (75.75-100.00)"   # 12/12
-    assert len(rows) == 21                       # every experiment's rows, none dropped
-    for name in ("static", "posture", "focal", "decode", "dynamic", "latency", "calibrated", "third_lamp"):
+        vals = sorted(m[f"{C.OURS}|{sweep}_deg"] for m in po["installations"]["per_installation"])
+        a, b = vals
+        assert rows[f"posture: mean {sweep} error (°){over}"][1] == \
+            f"{(a + b) / 2:.3f} ({a + 0.1 * (b - a):.3f}-{b - 0.1 * (b - a):.3f})"
+        assert rows[f"posture: mean {sweep} error (°){over}"][4:] == [published, "≤ 0.3"]
+    assert rows["latency: in-memory frame to fix, median (ms, one core) (quick)"][1:4] == [
+        f"{la['median_ms'][n]['pipeline']:.1f}" for n in (C.OURS, C.PAPER)] + [""]
+    assert rows["decode: both IDs right over the envelope (%) (quick)"][1] == "100.00 (75.75-100.00)"   # 12/12
+    # static 6, prior 4, calibrated 2, third lamp 2, posture 4, focal 3, decode 1, dynamic 3, latency 3
+    assert len(rows) == 28                       # every experiment's rows, none dropped
+    for name in ("static", "posture", "focal", "decode", "dynamic", "latency", "calibrated", "third_lamp", "prior"):
         assert f"({name}/report.md)" in readme
     assert main(["eval", "summary", "--out", str(out)]) == 0
 
@@ -246,6 +312,7 @@ def test_cli_exit_codes(tmp_path):
         main(["eval", "static"])                            # --out is required
     assert e.value.code == 2
     assert main(["eval", "static", "--out", str(tmp_path / "x"), "--workers", "0"]) == 3
+    assert main(["eval", "static", "--out", str(tmp_path / "x"), "--installations", "0"]) == 3
     a_file = tmp_path / "file"
     a_file.write_text("")
     assert main(["eval", "static", "--out", str(a_file), "--quick"]) == 3
@@ -495,3 +562,30 @@ def test_survey_rotation_is_the_turn_of_the_database_layout():
     db = [C.Lamp(l.lamp_id, np.r_[rot @ np.asarray(l.centre_m[:2]) + shift, 2.5], l.radius_m) for l in true]
     got = C.survey_rotation_rad(C.Installation(tuple(true), tuple(db)))
     assert got == pytest.approx(turn, abs=1e-12)
+
+
+def test_prior_numbers(reports):
+    """Ours matched and mismatched on the very same frames of each simulated tilt, and the
+    aggregate of each setting is the median (10-90 %) of its installations' grid means."""
+    out, _ = reports
+    s = _summary(out, "prior")
+    records = _records(out, "prior")
+    assert (s["installations"], s["seeds"], s["frames"]) == (2, [3, 4], 12)
+    for key, sim, told in (("tilt_sd_1", 1.0, (1.0, 0.25)), ("tilt_sd_0.25", 0.25, (0.25, 1.0))):
+        st = s["settings"][key]
+        assert st["sim_tilt_sd_deg"] == sim
+        assert [(p["tilt_sd_deg"], p["matched"]) for p in st["priors"]] == [(told[0], True), (told[1], False)]
+        recs = [r for r in records if r["tags"]["sim_tilt_sd_deg"] == sim]
+        assert len(recs) == 6
+        variants = [p["variant"] for p in st["priors"]]
+        assert all(set(r["variants"]) == set(variants) for r in recs)
+        for v in variants:
+            means = _grid_means(recs, v)
+            agg = st["aggregate"][f"{v}|mean_m"]
+            a, b = sorted(means)
+            assert (agg["median"], agg["p10"], agg["p90"]) == pytest.approx(((a + b) / 2, a + 0.1 * (b - a),
+                                                                              b - 0.1 * (b - a)), rel=1e-12)
+        # The prior reaches the solver: on some fixed frame the two priors give different f.
+        f = [(r["variants"][variants[0]]["focal_px"], r["variants"][variants[1]]["focal_px"]) for r in recs
+             if r["variants"][variants[0]]["ok"] and r["variants"][variants[1]]["ok"]]
+        assert f and any(abs(x - y) > 1.0 for x, y in f)

@@ -1,6 +1,8 @@
 """`vlp eval`: re-run an experiment of the paper on simulated frames, both solvers side by side.
 
-    vlp eval static --out reports/static/            # 1470 frames, tens of minutes on 2 cores
+    vlp eval static --out reports/static/            # 10 installations, 1470 frames, tens of minutes
+    vlp eval static --out /tmp/s --installations 1   # one installation (and phone), 30 frames per point
+    vlp eval prior --out reports/prior/              # ours with its installation prior mismatched
     vlp eval decode --out /tmp/decode --quick        # a handful of frames, seconds
     vlp eval calibrated --out reports/calibrated/    # f calibrated once from photos, then the grid
     vlp eval third_lamp --out reports/third_lamp/    # the grid with a third lamp in view
@@ -21,7 +23,8 @@ import sys
 import traceback
 from pathlib import Path
 
-from ..eval import EXPERIMENTS
+from ..eval import EXPERIMENTS, MULTI_INSTALLATION as MULTI
+from ..eval.installations import DEFAULT_INSTALLATIONS
 
 EXIT_OK = 0
 EXIT_FAILED = 1
@@ -36,12 +39,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quick", action="store_true", help="a tiny run (a handful of frames), for tests")
     parser.add_argument("--workers", type=int, default=2, help="worker processes (default: %(default)s)")
     parser.add_argument("--seed", type=int, default=0, help="seed of poses, noise and installation (default: 0)")
+    parser.add_argument("--installations", type=int, default=None, metavar="N",
+                        help="installations (lamp tilts and survey errors, seeds SEED..SEED+N-1) of the experiments "
+                             "that take several: " + ", ".join(MULTI) + f" (default: {DEFAULT_INSTALLATIONS})")
 
 
 def run(args) -> int:
     from ..eval.summary import write_readme
     if args.workers < 1:
         print(f"vlp eval: --workers must be at least 1, got {args.workers}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    if args.installations is not None and args.installations < 1:
+        print(f"vlp eval: --installations must be at least 1, got {args.installations}", file=sys.stderr)
         return EXIT_BAD_INPUT
     out = Path(args.out)
     if out.exists() and not out.is_dir():
@@ -55,7 +64,10 @@ def run(args) -> int:
         target = out / name if args.experiment == "all" else out
         module = importlib.import_module(f"receiver.eval.{name}")
         try:
-            module.run(target, quick=args.quick, workers=args.workers, seed=args.seed)
+            extra = {}
+            if name in MULTI:
+                extra["installations"] = DEFAULT_INSTALLATIONS if args.installations is None else args.installations
+            module.run(target, quick=args.quick, workers=args.workers, seed=args.seed, **extra)
         except KeyboardInterrupt:
             print(f"\nvlp eval: {name} interrupted", file=sys.stderr)
             return EXIT_FAILED

@@ -458,8 +458,10 @@ def edge_noise(rows: list[dict]) -> dict:
 
 # ---------------------------------------------------------------- measured numbers
 
-def _measured(reports: Path) -> dict:
-    """The headline numbers of the sibling experiments, where they have been run."""
+def _measured(reports: Path, static_frames: int | None = None) -> dict:
+    """The headline numbers of the sibling experiments, where they have been run; the static
+    grid's only if its first installation had ``static_frames`` frames (the bound's own design:
+    a multi-installation run has fewer frames per point, hence other point means)."""
     import json
 
     def load(name):
@@ -469,7 +471,8 @@ def _measured(reports: Path) -> dict:
             return None
     out = {}
     s = load("static")
-    if s and not s.get("quick"):
+    per_installation = (s or {}).get("installations", {}).get("frames_per_installation", (s or {}).get("frames"))
+    if s and not s.get("quick") and (static_frames is None or per_installation == static_frames):
         v = s["solvers"][C.OURS]["point_e3d_m"]
         out["static"] = {"mean": v["mean"], "max": v["max"], "points": s["points"][C.OURS],
                          "frame_e3d_median": s["solvers"][C.OURS]["frame_e3d_m"]["median"],
@@ -634,7 +637,7 @@ def run(out: Path, *, quick: bool = False, workers: int = 2, seed: int = 0) -> d
     # 4. Sanity check: an efficient single-photo solver of this model on this very installation
     #    (and on many others drawn the way the simulation draws them).
     #    Compared on the grid points where ours has a fix (the experiment's means leave the others out).
-    measured = _measured(out.parent)
+    measured = _measured(out.parent, len(static_jobs))
     n_points = len(real["static"]["points"])
     with_fix = np.array([p["e3d"] is not None for p in measured["static"]["points"]]) \
         if "static" in measured and len(measured["static"]["points"]) == n_points else np.ones(n_points, bool)
@@ -1044,3 +1047,45 @@ def _conclusion(summary, real, fine, survey, ms, mp, mf) -> list[str]:
                "covariance (the simulation's are bounded at 1°); edge noise independent, as measured; the lens "
                "distortion is a bias outside the bound (the installation check includes it: it is small).")
     return out
+
+
+# ---------------------------------------------------------------- bound of other experiments' installations
+
+def measured_weight(scene: C.Scene, jobs: list[C.FrameJob], workers: int, n_frames: int) -> tuple[float, dict]:
+    """lit share / edge sigma^2 (1/px^2) measured on ``n_frames`` of ``jobs`` rendered (as
+    step 1 of :func:`run`), and the edge-noise record."""
+    step = max(1, len(jobs) // max(n_frames, 1))
+    cal = [replace(j, keep_jpeg=False) for j in jobs[::step][:n_frames]]
+    rows = [r for rows in C.run_tasks(f"{NAME}: edge noise", calibrate_frame, [(scene, j) for j in cal], workers)
+            for r in rows]
+    noise = edge_noise(rows)
+    return noise["lit_share"] / noise["sigma_px"] ** 2, noise
+
+
+def static_installation_bound(scene: C.Scene, jobs: list[C.FrameJob], weight: float, with_fix,
+                              workers: int = 1, seed: int = 0) -> dict:
+    """The bound for one installation of a static-grid design (``jobs``: its frames, tagged with
+    their grid point): per point, the bound per photo averaged over the installation prior the
+    simulator draws from (``bound_*``), and the efficient single-photo solver on *this*
+    installation's tilts and survey errors, with the lens distortion (``efficient_*``); grid
+    mean and max (m) over the points where ``with_fix`` (per point, in order) is true, as the
+    experiment averages only points with a fix."""
+    realism = scene.realism
+    poses = [_pose(j) for j in jobs]
+    lamps = [(t.centre_m, t.radius_m) for t in scene.installation.true_lamps][:2]
+    chunks = [[(p, lamps, realism) for p in poses[s:s + 50]] for s in range(0, len(poses), 50)]
+    infos = [i for ch in C.run_tasks(f"{NAME}: Fisher information", _chunk_information, chunks, workers) for i in ch]
+    rng = np.random.default_rng([seed, 9001])
+    z3, z1 = rng.standard_normal((N_MC, 3)), rng.standard_normal(400)
+    F, g = assemble(infos, 2, weight)
+    sd_f_images = np.sqrt(frame_bounds(F, Setting(2, 0.0, 0.0, None))[:, 6, 6])
+    setting = Setting(2, true_tilt_sd_rad(realism), realism.db_sigma_m, None)
+    b = summarise_setting(F, infos, poses, setting, z3, z1, sd_f_images)
+    model = point_mean_error_model(F, g, b, poses, setting)
+    ideal = _installation_points(model, installation_truth(scene.installation), z3, b["points"])
+    with_fix = list(with_fix)
+    per_photo = C.stats([p["e3d"] for p, w in zip(b["points"], with_fix) if w])
+    this = C.stats([p["e3d"] for p, w in zip(ideal, with_fix) if w])
+    return {"bound_mean": per_photo["mean"], "bound_max": per_photo["max"],
+            "efficient_mean": this["mean"], "efficient_max": this["max"], "setting": setting.label(),
+            "points_efficient_m": [p["e3d"] for p in ideal], "points_bound_m": [p["e3d"] for p in b["points"]]}

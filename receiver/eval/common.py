@@ -34,11 +34,23 @@ PAPER_LAMPS = [(17, (0.0, 0.0, 2.5)), (42, (0.6, 0.0, 2.5))]     # Table I, metr
 
 # Solver variants run on every frame.  name -> (locate solver, focal prior relative sigma or None).
 PAPER = "paper"
+PAPER_F0 = "paper+f0"
 OURS = "ours"
 OURS_PRIOR = "ours+prior"
 OURS_CALIBRATED = "ours+calibrated"
-LABELS = {PAPER: "paper method (reimplemented)", OURS: "ours", OURS_PRIOR: "ours + 5 % focal prior",
+LABELS = {PAPER: "paper method, f0 per photo (Eq. 22 on every photo)",
+          PAPER_F0: "paper method, f0 once per phone (as published)", OURS: "ours",
+          OURS_PRIOR: "ours + 5 % focal prior",
           OURS_CALIBRATED: "ours, f calibrated from photos", "ours-2": "ours on the paper's two lamps"}
+
+
+def label(name: str) -> str:
+    """A variant's label; ours with a stated installation prior is named ``ours@<tilt sd deg>``."""
+    if name in LABELS:
+        return LABELS[name]
+    if name.startswith("ours@"):
+        return f"ours, installation prior tilt sd {name[5:]}°"
+    return name
 
 
 @dataclass(frozen=True)
@@ -195,6 +207,9 @@ class Scene:
     prior_sigma_rel: float = 0.05                    # OURS_PRIOR: 1-sigma of the focal prior
     calibrated_focal_px: float | None = None         # OURS_CALIBRATED: vlp camera calibrate-focal's f
     clutter: bool = True
+    paper_f0_px: float | None = None                 # PAPER_F0: f0 (px) of the phone's level photo, Eq. 22
+    # "ours@X" variants: the installation prior ours is told, variant -> (survey sd m, tilt sd deg).
+    installation_priors: dict = field(default_factory=dict)
 
 
 def output_dir(out) -> Path:
@@ -317,6 +332,23 @@ def run_frame(args) -> dict:
             fixes[name] = locate(gray, db, prof, solver="default")
         elif name == OURS_CALIBRATED:
             fixes[name] = locate(gray, db, replace(profile, focal_px=scene.calibrated_focal_px), solver="default")
+        elif name == PAPER_F0:
+            if scene.paper_f0_px is None or not np.isfinite(scene.paper_f0_px):
+                # The level photo gave no f0: the paper's method cannot start on this phone.
+                rec["variants"][name] = {"status": "no_f0", "ok": False, "message": "the level photo gave no f0",
+                                         "position_m": [float("nan")] * 3, "euler_rad": [float("nan")] * 3,
+                                         "focal_px": float("nan"), "focal_source": "none",
+                                         "sigma_focal_px": float("nan"), "used_ids": [], "timing_ms": {}}
+                continue
+            # The paper solver centres its search window on CameraModel.focal_px_prior when given:
+            # the f0 of the phone's one level photo, kept for all its photos (sigma unused there).
+            fixes[name] = locate(gray, db, replace(profile, focal_px_prior=(float(scene.paper_f0_px), None)),
+                                 solver="paper")
+        elif name in scene.installation_priors:
+            from ..pose import InstallationPrior
+            survey_m, tilt_deg = scene.installation_priors[name]
+            prior = InstallationPrior(position_sigma_m=float(survey_m), tilt_sigma_rad=math.radians(tilt_deg))
+            fixes[name] = locate(gray, db, profile, solver="default", solver_options={"installation": prior})
         else:
             fixes[name] = locate(gray, db, profile, solver="paper" if name == PAPER else "default")
         rec["variants"][name] = _fix_record(fixes[name], job.focal_px, profile)
@@ -339,8 +371,8 @@ def run_frame(args) -> dict:
             rec["variants"]["ours-2"] = {"status": fixes[PAPER].status, "ok": False, "message": "no two lamps",
                                          "position_m": [float("nan")] * 3, "euler_rad": [float("nan")] * 3,
                                          "focal_px": float("nan"), "used_ids": [], "timing_ms": {}}
-    first = fixes.get(OURS) or next(iter(fixes.values()))
-    rec["decode"] = _decode_record(first, truth)
+    first = fixes.get(OURS) or next(iter(fixes.values()), None)
+    rec["decode"] = _decode_record(first, truth) if first is not None else []
     if job.keep_jpeg:
         rec["jpeg"] = jpeg
         rec["truth_full"] = truth
@@ -450,7 +482,7 @@ def status_table(records: list[dict], names) -> str:
             st = r["variants"][n]["status"]
             counts[n][st] = counts[n].get(st, 0) + 1
     statuses = sorted({st for c in counts.values() for st in c}, key=lambda s: (s != "ok", s))
-    return md_table(["solver"] + statuses, [[LABELS.get(n, n)] + [counts[n].get(st, 0) for st in statuses]
+    return md_table(["solver"] + statuses, [[label(n)] + [counts[n].get(st, 0) for st in statuses]
                                             for n in names])
 
 
@@ -529,11 +561,12 @@ def sample_figure(path: Path, rec: dict, title: str) -> None:
 def realism_table(realism: Realism, installation: Installation) -> str:
     r = realism
     rows = [["image", f"{r.width}x{r.height}, row time {r.row_time_us} us, exposure {r.exposure_us} us"],
-            ["true focal length", f"uniform {r.focal_range_px[0]:.0f}-{r.focal_range_px[1]:.0f} px per frame, "
-                                  "not given to the solvers"],
+            ["true focal length", f"uniform {r.focal_range_px[0]:.0f}-{r.focal_range_px[1]:.0f} px, per frame or "
+                                  "per phone (see Parameters), not given to the solvers"],
             ["residual lens distortion (unknown to the receiver)", f"k1 k2 p1 p2 k3 = {list(r.distortion)}"],
             ["database survey error", f"{r.db_sigma_m * 1e3:.1f} mm per axis (1 sigma)"],
-            ["lamp tilt", f"up to {r.lamp_tilt_max_deg} deg, random direction"],
+            ["lamp tilt", f"up to {r.lamp_tilt_max_deg} deg, random direction (uniform over the cap: "
+                          f"sd {r.lamp_tilt_max_deg / 2:g} deg per component)"],
             ["lamp clock tolerance", f"±{r.clock_error * 100:.1f} %"],
             ["lamp brightness", f"{r.lamp_level_range[0]}-{r.lamp_level_range[1]} of full scale (>1 blooms)"],
             ["blur", f"PSF {r.psf_sigma_px} px, diffuser edge {r.edge_softness_px} px, bloom {r.bloom_fraction}"],
@@ -567,18 +600,22 @@ def host_note() -> str:
 
 
 def report_header(title: str, experiment: str, seed: int, quick: bool, params: dict, scene: Scene,
-                  n_frames: int, elapsed_s: float) -> str:
+                  n_frames: int, elapsed_s: float, installations: int | None = None) -> str:
     """The common top of every report.md: how to reproduce, parameters, realism, sample frame."""
-    cmd = f"vlp eval {experiment} --out reports/{experiment}/ --seed {seed}" + (" --quick" if quick else "")
+    cmd = (f"vlp eval {experiment} --out reports/{experiment}/ --seed {seed}"
+           + ("" if installations is None else f" --installations {installations}") + (" --quick" if quick else ""))
     lines = [f"# {title}", "",
              f"Reproduce: `{cmd}`  ({n_frames} frames, {elapsed_s:.0f} s wall on {host_note()}).",
              "" if not quick else "**Quick run (smoke test size): the numbers below are not the experiment.**", "",
              ("Both solvers run on the very same JPEG frames: **paper** = the published method "
               "(receiver/pose/paper.py: two lamps nearest the image centre, f by simulated annealing of "
-              "(N1·N2-1)², accepted when |i·k| < 0.2), **ours** = receiver/pose/default.py on every whole lamp. "
-              "Neither is told the focal length; neither knows the lens distortion, the lamp tilts or the survey error."
-              if PAPER in scene.variants else
-              "Solvers, all on the very same JPEG frames: " + "; ".join(f"**{LABELS[v]}**" for v in scene.variants)
+              "(N1·N2-1)² on [(1-t) f0, (1+t) f0], accepted when |i·k| < 0.2; f0 by Eq. 22 "
+              + ("either on every photo or, as published, once per phone from a level photo"
+                 if PAPER_F0 in scene.variants else "on every photo (the paper: once, from a level photo)")
+              + "), **ours** = receiver/pose/default.py on every whole lamp. Neither is told the focal length; "
+              "neither knows the lens distortion, the lamp tilts or the survey error."
+              if PAPER in scene.variants or PAPER_F0 in scene.variants else
+              "Solvers, all on the very same JPEG frames: " + "; ".join(f"**{label(v)}**" for v in scene.variants)
               + " (receiver/pose/default.py on every whole lamp). None knows the lens distortion, the lamp "
               "tilts or the survey error."),
              "", "## Parameters", "",

@@ -11,6 +11,9 @@ Why f gets lost: two lamps constrain f only through the angle between their two 
 normals, and near a level camera that angle barely depends on f.  A fixture tilted by a
 fraction of a degree then moves f by several percent, so the same frames are also rendered
 with perfectly level lamps (and 0.25 deg) to separate that effect from the image noise.
+Over several installations (``--installations N``) the frames per tilt are divided among them
+(``frames_per_tilt``); headline: median and 10-90 % range of each installation's median |f
+error| at tilt > 10 deg; the ablation re-renders the first installation only.
 """
 from __future__ import annotations
 
@@ -22,6 +25,8 @@ from pathlib import Path
 import numpy as np
 
 from . import common as C
+from . import installations as I
+from . import static
 from .static import CAMERA_Z, CEILING_Z, CENTRE_XY
 
 NAME = "focal"
@@ -35,10 +40,19 @@ ABLATIONS = {"lamps level": {"lamp_tilt_max_deg": 0.0},
 MAIN_LABEL = "all imperfections (default)"
 
 
-def make_jobs(realism: C.Realism, lamps, seed: int, quick: bool) -> list[C.FrameJob]:
+def frames_per_tilt(quick: bool, installations: int = 1) -> int:
+    """The single-installation design's 8 frames per tilt, divided among the installations (at
+    least 2, so that each installation's median over tilt > 10 deg has 14 frames)."""
+    return 1 if quick else max(2, round(8 / max(installations, 1)))
+
+
+def make_jobs(realism: C.Realism, lamps, seed: int, quick: bool, installations: int = 1,
+              focal_px: float | None = None) -> list[C.FrameJob]:
+    """Frames over the tilts (``frames_per_tilt`` each); every frame with the phone's focal
+    length ``focal_px`` (px) if given, else one drawn per frame."""
     from ..geometry.attitude import rotation_from_euler
     rng = np.random.default_rng([seed, 3])
-    tilts, n_images = (np.array([0, 30]), 1) if quick else (TILTS_DEG, 8)
+    tilts, n_images = (np.array([0, 30]) if quick else TILTS_DEG), frames_per_tilt(quick, installations)
     profile = realism.true_profile()
     jobs = []
     for tilt_deg in tilts:
@@ -59,7 +73,8 @@ def make_jobs(realism: C.Realism, lamps, seed: int, quick: bool) -> list[C.Frame
             else:
                 raise RuntimeError(f"no pose with both lamps in view at tilt {tilt_deg}")
             idx = len(jobs)
-            jobs.append(C.FrameJob(idx, tuple(map(float, pos)), pitch, roll, az, C.draw_focal(rng, realism),
+            f = C.draw_focal(rng, realism)               # drawn either way: same poses
+            jobs.append(C.FrameJob(idx, tuple(map(float, pos)), pitch, roll, az, f if focal_px is None else float(focal_px),
                                    C.frame_seed(seed, idx), C.draw_level(rng, realism),
                                    {"tilt_deg": float(tilt_deg)}, keep_jpeg=idx == 0))
     return jobs
@@ -98,7 +113,7 @@ def _figure(path: Path, summaries: dict, records) -> None:
             e = C.pose_errors(r, name)["ef"]
             xs.append(r["tags"]["tilt_deg"] + (k - 1) * 0.6)
             ys.append(100 * e)
-        ax.plot(xs, ys, "o", ms=3, alpha=0.6, label=C.LABELS.get(name, name))
+        ax.plot(xs, ys, "o", ms=3, alpha=0.6, label=C.label(name))
     if C.OURS in summaries:
         pt = summaries[C.OURS]["per_tilt"]
         t = np.array(list(pt.keys()))
@@ -113,7 +128,7 @@ def _figure(path: Path, summaries: dict, records) -> None:
     ax = axes[1]
     for name, s in summaries.items():
         pt = s["per_tilt"]
-        ax.plot(list(pt.keys()), [v["ik"]["median"] for v in pt.values()], "o-", label=f"{C.LABELS.get(name, name)}: at estimate")
+        ax.plot(list(pt.keys()), [v["ik"]["median"] for v in pt.values()], "o-", label=f"{C.label(name)}: at estimate")
     name0 = next(iter(summaries))
     pt = summaries[name0]["per_tilt"]
     ax.plot(list(pt.keys()), [v["ik_true_f"]["median"] for v in pt.values()], "k--", label="at the true f")
@@ -129,30 +144,43 @@ def _ablation_figure(path: Path, ablation: dict) -> None:
     for (label, name), s in ablation.items():
         pt = {t: v for t, v in s["per_tilt"].items() if t > 10}
         ax.plot(list(pt.keys()), [100 * v["abs_ef"]["median"] for v in pt.values()], "o-" if name == C.OURS else "s--",
-                color=f"C{labels.index(label)}", label=f"{C.LABELS.get(name, name)}: {label}")
+                color=f"C{labels.index(label)}", label=f"{C.label(name)}: {label}")
     ax.axhline(0.5, color="g", lw=0.8, label="target 0.5 %")
     C.log_axes(ax, "camera tilt from vertical (deg)", "median |f error| (%)")
     C.save_figure(fig, path)
 
 
-def run(out: Path, *, quick: bool = False, workers: int = 2, seed: int = 0) -> dict:
+def run(out: Path, *, quick: bool = False, workers: int = 2, seed: int = 0,
+        installations: int = I.DEFAULT_INSTALLATIONS) -> dict:
     out = C.output_dir(out)
-    scene = C.paper_scene(seed, (C.PAPER, C.OURS, C.OURS_PRIOR))
+    variants = (C.PAPER_F0, C.PAPER, C.OURS, C.OURS_PRIOR)
+    seeds = I.installation_seeds(seed, installations)
+    t0 = time.monotonic()
+    runs = static.run_installations(
+        NAME, seeds, variants, quick, workers, 1,
+        make=lambda sc, s, f: make_jobs(sc.realism, sc.installation.true_lamps, s, quick, installations, f))
+    inst = []
+    for r in runs:
+        m = {f"{n}|median_abs_ef_tilt_gt_10": summarise(r["records"], n)["median_abs_ef_tilt_gt_10"] for n in variants}
+        r["metrics"] = m
+        inst.append(m | {"seed": r["seed"]})
+    agg = I.aggregate([r["metrics"] for r in runs])
+    # The first installation in detail: the ablation re-renders its tilted frames (tilt > 10 deg,
+    # where f is meant to be observable) with one imperfection removed at a time.
+    scene, jobs = runs[0]["scene"], runs[0]["jobs"]
     realism = scene.realism
-    jobs = make_jobs(realism, scene.installation.true_lamps, seed, quick)
-    # Ablation frames: the tilted ones only (tilt > 10 deg is where f is meant to be observable).
     abl_jobs = [replace(j, keep_jpeg=False) for j in jobs if j.tags["tilt_deg"] > 10]
     ablation_scenes = []
     for label, change in ABLATIONS.items():
         r = replace(realism, **change)
         ablation_scenes.append((label, C.paper_scene(seed, realism=r)))
-    tasks = [(scene, j) for j in jobs]
+    tasks = []
     for _, sc in ablation_scenes:
         tasks += [(sc, j) for j in abl_jobs]
-    t0 = time.monotonic()
-    results = C.run_tasks(NAME, C.run_frame, tasks, workers)
+    results = runs[0]["records"] + C.run_tasks(f"{NAME}: ablation", C.run_frame, tasks, workers)
     elapsed = time.monotonic() - t0
     records = results[:len(jobs)]
+    frames = sum(len(r["records"]) for r in runs) + len(tasks)
     C.sample_figure(out / "sample.png", records[0], "focal")
     summaries = {name: summarise(records, name) for name in scene.variants}
     ablation = {}
@@ -179,27 +207,42 @@ def run(out: Path, *, quick: bool = False, workers: int = 2, seed: int = 0) -> d
         rows.append(row)
     header = ["tilt (°)"]
     for name in summaries:
-        lab = C.LABELS[name]
+        lab = C.label(name)
         header += [f"{lab}: median abs f err (%)", "predicted σ (%)", "median abs i·k", "focal source"]
     header.append("abs i·k at true f")
-    abl_rows = [[label, C.LABELS[n], C.fmt(s["median_abs_ef_tilt_gt_10"], 2, 100),
+    abl_rows = [[label, C.label(n), C.fmt(s["median_abs_ef_tilt_gt_10"], 2, 100),
                  C.fmt(C.stats([e for t, v in s["per_tilt"].items() if t > 10
                                 for e in [C.pose_errors(r, n)["e3d"] for r in v["records"]]])["median"], 2, 100),
                  f"{sum(v['failed'] for t, v in s['per_tilt'].items() if t > 10)}/"
                  f"{sum(v['n'] for t, v in s['per_tilt'].items() if t > 10)}"]
                 for (label, n), s in ablation.items()]
-    head_rows = [[C.LABELS[n], C.fmt(s["median_abs_ef_tilt_gt_10"], 2, 100),
+    head_rows = [[C.label(n), C.fmt(s["median_abs_ef_tilt_gt_10"], 2, 100),
                   C.fmt(C.stats([v["e3d_m"]["median"] for v in s["per_tilt"].values()])["median"], 2, 100)]
                  for n, s in summaries.items()] + [["target", "≤ 0.5", ""]]
-    params = {"tilts": f"{list(TILTS_DEG) if not quick else [0, 30]} deg, random tilt direction and azimuth",
-              "frames per tilt": 1 if quick else 8,
+    params = {"installations": f"{installations} (seeds {seeds[0]}-{seeds[-1]}): each its own lamp tilts, survey "
+                               "errors, poses, noise and phone",
+              "tilts": f"{list(TILTS_DEG) if not quick else [0, 30]} deg, random tilt direction and azimuth",
+              "frames per tilt": frames_per_tilt(quick, installations),
+              "phone": "one per installation, f uniform over the realism's range, unknown to the solvers",
+              "paper method's f0": "as published: once per phone from a level photo (Eq. 22); or Eq. 22 per photo",
               "prior (ours + prior)": f"mean = true f × (1 + {scene.prior_sigma_rel} N(0,1)), σ = {scene.prior_sigma_rel:.0%}",
               "ablation": "the frames with tilt > 10° again, one imperfection removed at a time: "
                           + "; ".join(f"{k}: {v}" for k, v in ABLATIONS.items()) + " (paper and ours only)"}
+    agg_rows = [[C.label(n), I.fmt_spread(agg[f"{n}|median_abs_ef_tilt_gt_10"], 2, 100)] for n in variants]
+    per_rows = [[r["seed"], ", ".join(f"{x['tilt_deg']:.2f}" for x in r["scene"].installation.summary()),
+                 f"{r['focal_px']:.0f}", C.fmt(r["level"]["f0_px"] / r["focal_px"], 3)]
+                + [C.fmt(r["metrics"][f"{n}|median_abs_ef_tilt_gt_10"], 2, 100) for n in variants] for r in runs]
     text = C.report_header("Focal length against tilt (Section IV-B3)", NAME, seed, quick, params, scene,
-                           len(results), elapsed)
+                           frames, elapsed, installations)
     text += "\n".join([
-        "## Results", "",
+        "## Over installations", "",
+        f"Median and 10-90 % range over the {installations} installations of each installation's median "
+        "|f error| at tilt > 10° (%):", "",
+        C.md_table(["solver", "median abs f error, tilt > 10° (%)"], agg_rows), "",
+        "Per installation (median |f error| at tilt > 10°, %):", "",
+        C.md_table(["seed", "lamp tilts (°)", "phone f (px)", "level-photo f0 / f"] + [C.label(n) for n in variants],
+                   per_rows), "",
+        f"## Results: the first installation (seed {seed})", "",
         "Median |f error| over the frames with tilt > 10° (target ≤ 0.5 %) and median 3-D error:", "",
         C.md_table(["solver", "median abs f error, tilt > 10° (%)", "median 3-D error (cm)"], head_rows), "",
         "![focal vs tilt](focal_vs_tilt.png)", "",
@@ -217,12 +260,17 @@ def run(out: Path, *, quick: bool = False, workers: int = 2, seed: int = 0) -> d
         "![ablation](lamp_tilt_ablation.png)", "",
         "Solver status over all frames:", "", C.status_table(records, scene.variants), ""])
     (out / "report.md").write_text(text)
-    summary = {"experiment": NAME, "seed": seed, "quick": quick, "frames": len(results), "elapsed_s": elapsed,
+    summary = {"experiment": NAME, "seed": seed, "quick": quick, "frames": frames, "elapsed_s": elapsed,
+               "installations": {"n": installations, "seeds": seeds, "frames_per_installation": len(records),
+                                 "phones_px": [r["focal_px"] for r in runs],
+                                 "level_photos": [r["level"] for r in runs], "per_installation": inst,
+                                 "aggregate": agg},
                "solvers": {n: {"median_abs_ef_tilt_gt_10": s["median_abs_ef_tilt_gt_10"],
                                "per_tilt": {t: {k: v for k, v in pt.items() if k not in ("ef_all", "records")}
                                             for t, pt in s["per_tilt"].items()}}
                            for n, s in summaries.items()},
                "ablation": {f"{label}|{n}": s["median_abs_ef_tilt_gt_10"] for (label, n), s in ablation.items()}}
     C.write_json(out / "summary.json", summary)
-    C.write_json(out / "records.json", C.strip_records(results), indent=None)
+    C.write_json(out / "records.json", C.strip_records([x for r in runs for x in r["records"]] + results[len(jobs):]),
+                 indent=None)
     return summary

@@ -5,16 +5,23 @@ Three orientations per point (aimed at the lamps with a random offset, random az
 and roll within +-45 deg, both lamps whole in view), ten frames each.  As in the paper, a point's
 position is the mean of its successful fixes; its error is the 3-D distance of that mean to the
 truth.  Per-frame errors are reported too (averaging hides noise).
+
+Over several installations (``--installations N``, receiver.eval.installations) the ten frames per
+orientation are divided among them (one each at N = 10), every installation has one phone, and
+the headline numbers are the median and 10-90 % range of each installation's grid mean and max,
+beside the bound model's efficient solver on the same installations and poses (receiver.eval.bound).
 """
 from __future__ import annotations
 
 import math
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
 from . import common as C
+from . import installations as I
 
 NAME = "static"
 CEILING_Z = 2.5
@@ -25,6 +32,8 @@ CENTRE_XY = (0.3, 0.0)               # midpoint of the two lamps
 MAX_ANGLE = math.radians(45)
 AIM_OFFSET_M = 0.25
 NEAR_CENTRE_M = 0.5                  # "near the centre": the 3 x 3 central points
+N_ORIENTATIONS = 3
+FRAMES_PER_ORIENTATION = 10          # with one installation; divided among several
 
 
 def grid_points(quick: bool) -> list[tuple[float, float]]:
@@ -35,9 +44,20 @@ def grid_points(quick: bool) -> list[tuple[float, float]]:
     return pts
 
 
-def make_jobs(scene: C.Scene, seed: int, quick: bool) -> list[C.FrameJob]:
+def frames_per_orientation(installations: int) -> int:
+    """Frames per orientation and point: the single-installation design's 10, divided among
+    the installations so that the run keeps about its frame count (1470)."""
+    return max(1, round(FRAMES_PER_ORIENTATION / max(installations, 1)))
+
+
+def make_jobs(scene: C.Scene, seed: int, quick: bool, n_images: int | None = None,
+              focal_px: float | None = None, n_orient: int | None = None) -> list[C.FrameJob]:
+    """The grid's frames: ``n_orient`` orientations per point (default 3), ``n_images`` frames
+    each (default 10); every frame with the phone's focal length ``focal_px`` (px) if given,
+    else one drawn per frame."""
     rng = np.random.default_rng([seed, 1])
-    n_orient, n_images = (1, 1) if quick else (3, 10)
+    n_orient = (1 if quick else N_ORIENTATIONS) if n_orient is None else n_orient
+    n_images = (1 if quick else FRAMES_PER_ORIENTATION) if n_images is None else n_images
     profile = scene.realism.true_profile()
     target = (CENTRE_XY[0], CENTRE_XY[1], CEILING_Z)
     jobs = []
@@ -50,7 +70,8 @@ def make_jobs(scene: C.Scene, seed: int, quick: bool) -> list[C.FrameJob]:
                 raise RuntimeError(f"no orientation keeps both lamps in view from {pos}")
             for k in range(n_images):
                 idx = len(jobs)
-                jobs.append(C.FrameJob(idx, pos, *ang, focal_px=C.draw_focal(rng, scene.realism),
+                f = C.draw_focal(rng, scene.realism)          # drawn either way: same poses
+                jobs.append(C.FrameJob(idx, pos, *ang, focal_px=f if focal_px is None else float(focal_px),
                                        seed=C.frame_seed(seed, idx), lamp_level=C.draw_level(rng, scene.realism),
                                        tags={"point": p_idx, "orientation": o, "xy": [x, y]},
                                        keep_jpeg=idx == 0))
@@ -117,7 +138,7 @@ def map_figure(path: Path, summaries: dict, lamps_xy=((0.0, 0.0), (0.6, 0.0))) -
             fig.colorbar(sc, ax=ax, label="3-D error of the point mean (cm)", shrink=0.8)
         ax.set_xlim(CENTRE_XY[0] - GRID_HALF_M - 0.3, CENTRE_XY[0] + GRID_HALF_M + 0.3)
         ax.set_ylim(CENTRE_XY[1] - GRID_HALF_M - 0.3, CENTRE_XY[1] + GRID_HALF_M + 0.3)
-        ax.set_title(f"{C.LABELS.get(name, name)}: mean {C.fmt(s['point_e3d_m']['mean'], 2, 100)} cm, "
+        ax.set_title(f"{C.label(name)}: mean {C.fmt(s['point_e3d_m']['mean'], 2, 100)} cm, "
                      f"max {C.fmt(s['point_e3d_m']['max'], 2, 100)} cm", fontsize=9)
         ax.set_xlabel("x (m)")
         ax.set_ylabel("y (m)")
@@ -136,7 +157,7 @@ def _scatter_figure(path: Path, summaries: dict) -> None:
         est = np.array([p["est_xy"] for p in s["points"]])
         ax.plot(xy[:, 0], xy[:, 1], "b*", ms=8, label="actual")
         ax.plot(est[:, 0], est[:, 1], "r*", ms=6, label="estimated (point mean)")
-        ax.set_title(C.LABELS.get(name, name), fontsize=9)
+        ax.set_title(C.label(name), fontsize=9)
         ax.set_xlabel("x (m)")
         ax.set_ylabel("y (m)")
         ax.set_aspect("equal")
@@ -145,34 +166,143 @@ def _scatter_figure(path: Path, summaries: dict) -> None:
     C.save_figure(fig, path)
 
 
-def run(out: Path, *, quick: bool = False, workers: int = 2, seed: int = 0) -> dict:
+def run_installations(name: str, seeds: list[int], variants: tuple[str, ...], quick: bool, workers: int,
+                      n_images: int, realism: C.Realism | None = None, installation_priors: dict | None = None,
+                      n_orient: int | None = None, make=None) -> list[dict]:
+    """The grid (or ``make(scene, seed, focal_px)``'s frames) on each installation (``seeds``): one
+    phone each (its f, px), its level photo's f0 (Eq. 22) when the paper+f0 variant runs, then
+    every frame through ``variants``.  Per installation: seed, scene, focal_px, level photo
+    record, jobs and records (in one pool, so the workers stay busy across installations).
+    Only the first installation keeps a JPEG."""
+    if make is None:
+        def make(scene, s, focal_px):
+            return make_jobs(scene, s, quick, n_images, focal_px=focal_px, n_orient=n_orient)
+    base = []
+    for s in seeds:
+        scene = C.paper_scene(s, variants, realism=realism)
+        if installation_priors:
+            scene = replace(scene, installation_priors=dict(installation_priors))
+        base.append({"seed": s, "scene": scene, "focal_px": I.phone_focal_px(scene.realism, s), "level": None})
+    if C.PAPER_F0 in variants:
+        tasks = [(b["scene"], I.level_photo_job(b["scene"].realism, b["focal_px"], b["seed"], CENTRE_XY, CEILING_Z))
+                 for b in base]
+        for b, lv in zip(base, C.run_tasks(f"{name}: level photos", I.level_photo_f0, tasks, workers)):
+            b["level"] = lv
+            b["scene"] = replace(b["scene"], paper_f0_px=lv["f0_px"])
+    tasks, spans = [], []
+    for k, b in enumerate(base):
+        jobs = make(b["scene"], b["seed"], b["focal_px"])
+        jobs = [replace(j, keep_jpeg=j.keep_jpeg and k == 0, tags=j.tags | {"installation": b["seed"]}) for j in jobs]
+        b["jobs"] = jobs
+        spans.append((len(tasks), len(tasks) + len(jobs)))
+        tasks += [(b["scene"], j) for j in jobs]
+    records = C.run_tasks(name, C.run_frame, tasks, workers)
+    for b, (lo, hi) in zip(base, spans):
+        b["records"] = records[lo:hi]
+    return base
+
+
+def installation_metrics(summaries: dict, bound: dict | None = None) -> dict:
+    """One installation's headline numbers (m, counts), flat ``variant|metric`` keys."""
+    out = {}
+    for n, s in summaries.items():
+        out |= {f"{n}|mean_m": s["point_e3d_m"]["mean"], f"{n}|max_m": s["point_e3d_m"]["max"],
+                f"{n}|near_ratio": s["near_centre"]["ratio_to_grid_mean"],
+                f"{n}|frame_median_m": s["frame_e3d_m"]["median"],
+                f"{n}|failed_frames": s["failed_frames"], f"{n}|points_without_fix": s["points_without_fix"]}
+    for k in ("bound_mean", "bound_max", "efficient_mean", "efficient_max"):
+        if bound is not None:
+            out[f"bound|{k}_m"] = bound[k]
+    return out
+
+
+def with_bound(runs: list[dict], quick: bool, workers: int, name: str = C.OURS) -> dict:
+    """Adds to every installation of ``runs`` the bound of its design and lamps (run["bound"]) over
+    the points where variant ``name`` has a fix, with the edge noise measured on the first
+    installation's frames; returns that noise."""
+    from . import bound as B
+    weight, noise = B.measured_weight(runs[0]["scene"], runs[0]["jobs"], workers, 1 if quick else 4)
+    for r in runs:
+        fixed = [p["n_ok"] > 0 for p in per_point(r["records"], name)]
+        r["bound"] = B.static_installation_bound(r["scene"], r["jobs"], weight, fixed, workers, r["seed"])
+    return noise
+
+
+def installation_rows(runs: list[dict], agg: dict, names: tuple[str, ...]) -> tuple[str, str]:
+    """Markdown: the median (10-90 %) table of ``names`` and the bound, and one row per installation."""
+    rows = []
+    for n in names:
+        rows.append([C.label(n)] + [I.fmt_spread(agg.get(f"{n}|{k}"), 2, 100) for k in ("mean_m", "max_m")]
+                    + [I.fmt_spread(agg.get(f"{n}|near_ratio"), 2), I.fmt_spread(agg.get(f"{n}|failed_frames"), 0)])
+    if "bound|efficient_mean_m" in agg:
+        rows.append(["efficient solver on the same installations (bound model)"]
+                    + [I.fmt_spread(agg[f"bound|efficient_{k}_m"], 2, 100) for k in ("mean", "max")] + ["", ""])
+        rows.append(["bound per photo, averaged over the installation prior"]
+                    + [I.fmt_spread(agg[f"bound|bound_{k}_m"], 2, 100) for k in ("mean", "max")] + ["", ""])
+    table = C.md_table(["solver", "mean 3-D per point (cm)", "max 3-D per point (cm)", "near-centre / grid mean",
+                        "failed frames"], rows)
+    per = []
+    for r in runs:
+        m = r["metrics"]
+        tilts = ", ".join(f"{x['tilt_deg']:.2f}" for x in r["scene"].installation.summary())
+        lv = r.get("level") or {}
+        per.append([r["seed"], tilts, f"{r['focal_px']:.0f}",
+                    C.fmt(lv.get("f0_px", float("nan")) / r["focal_px"], 3) if lv else "-"]
+                   + [f"{C.fmt(m.get(f'{n}|mean_m'), 1, 100)} / {C.fmt(m.get(f'{n}|max_m'), 1, 100)}" for n in names]
+                   + ([f"{C.fmt(m['bound|efficient_mean_m'], 1, 100)} / {C.fmt(m['bound|efficient_max_m'], 1, 100)}"]
+                      if "bound|efficient_mean_m" in m else []))
+    head = (["seed", "lamp tilts (°)", "phone f (px)", "level-photo f0 / f"]
+            + [f"{C.label(n)}: mean / max (cm)" for n in names]
+            + (["efficient solver: mean / max (cm)"] if "bound|efficient_mean_m" in runs[0]["metrics"] else []))
+    return table, C.md_table(head, per)
+
+
+def run(out: Path, *, quick: bool = False, workers: int = 2, seed: int = 0,
+        installations: int = I.DEFAULT_INSTALLATIONS) -> dict:
     out = C.output_dir(out)
     # ours + prior: what a phone app would run, with a 5 % focal prior as from EXIF.
-    scene = C.paper_scene(seed, (C.PAPER, C.OURS, C.OURS_PRIOR))
-    jobs = make_jobs(scene, seed, quick)
+    variants = (C.PAPER_F0, C.PAPER, C.OURS, C.OURS_PRIOR)
+    seeds = I.installation_seeds(seed, installations)
+    n_images = 1 if quick else frames_per_orientation(installations)
     t0 = time.monotonic()
-    records = C.run_jobs(NAME, scene, jobs, workers)
+    runs = run_installations(NAME, seeds, variants, quick, workers, n_images)
+    noise = with_bound(runs, quick, workers)
+    for r in runs:
+        r["summaries"] = {name: summarise(r["records"], name) for name in variants}
+        r["metrics"] = installation_metrics(r["summaries"], r["bound"])
+    agg = I.aggregate([r["metrics"] for r in runs])
     elapsed = time.monotonic() - t0
+    first = runs[0]
+    scene, records, summaries = first["scene"], first["records"], first["summaries"]
     C.sample_figure(out / "sample.png", records[0], "static")
-    summaries = {name: summarise(records, name) for name in scene.variants}
     map_figure(out / "error_map.png", summaries)
     _scatter_figure(out / "horizontal.png", summaries)
-    C.cdf_figure(out / "cdf.png", {f"{C.LABELS[n]}, per point": [p["e3d"] * 100 for p in s["points"]]
+    C.cdf_figure(out / "cdf.png", {f"{C.label(n)}, per point": [p["e3d"] * 100 for p in s["points"]]
                                    for n, s in summaries.items()}
-                 | {f"{C.LABELS[n]}, per frame": [C.pose_errors(r, n)["e3d"] * 100 for r in records]
+                 | {f"{C.label(n)}, per frame": [C.pose_errors(r, n)["e3d"] * 100 for r in records]
                     for n in summaries},
                  "3-D error (cm)", "Static grid: CDF of 3-D error")
-
-    params = {"grid": f"{len(grid_points(quick))} points, {GRID_STEP_M} m step, centre {CENTRE_XY} m",
+    frames = sum(len(r["records"]) for r in runs)
+    params = {"installations": f"{installations} (seeds {seeds[0]}-{seeds[-1]}): each its own lamp tilts, survey "
+                               "errors, poses, noise and phone",
+              "grid": f"{len(grid_points(quick))} points, {GRID_STEP_M} m step, centre {CENTRE_XY} m",
               "camera height": f"z = {CAMERA_Z} m (lamps at {CEILING_Z} m)",
-              "orientations per point": 1 if quick else 3, "frames per orientation": 1 if quick else 10,
+              "orientations per point": 1 if quick else N_ORIENTATIONS, "frames per orientation": n_images,
               "orientation": f"aimed at the lamps' midpoint + up to {AIM_OFFSET_M} m offset (first one: none), "
                              f"random azimuth, |pitch|, |roll| ≤ 45°",
-              "near centre": f"points within {NEAR_CENTRE_M} m (Chebyshev) of the grid centre"}
+              "phone": "one per installation, f uniform over the realism's range, unknown to the solvers",
+              "paper method's f0": f"as published: once per phone, Eq. 22 on one level photo "
+                                   f"{I.LEVEL_PHOTO_HEIGHT_M} m below the lamps' midpoint (H known exactly); "
+                                   "the per-photo variant applies Eq. 22 to every photo (H = 2 m)",
+              "our installation prior": "3 mm survey, tilt sd 0.5° per component: matched to the simulator "
+                                        "(tilt uniform over a 1° cap = sd 0.5°); mismatched: reports/prior",
+              "near centre": f"points within {NEAR_CENTRE_M} m (Chebyshev) of the grid centre",
+              "edge noise (bound)": f"{noise['sigma_px']:.3f} px, lit share {noise['lit_share']:.2f}, measured on "
+                                    f"{noise['n_lamps']} lamps of the first installation"}
     rows = []
     for name, s in summaries.items():
         e, nc = s["point_e3d_m"], s["near_centre"]
-        rows.append([C.LABELS[name], C.fmt(e["mean"], 2, 100), C.fmt(e["min"], 2, 100), C.fmt(e["max"], 2, 100),
+        rows.append([C.label(name), C.fmt(e["mean"], 2, 100), C.fmt(e["min"], 2, 100), C.fmt(e["max"], 2, 100),
                      C.fmt(e["std"], 2, 100), C.fmt(s["frame_e3d_m"]["median"], 2, 100),
                      C.fmt(s["frame_abs_ez_m"]["median"], 2, 100), C.fmt(nc["e3d_mean_m"], 2, 100),
                      C.fmt(nc["abs_ez_mean_m"], 2, 100), C.fmt(nc["ratio_to_grid_mean"], 2),
@@ -182,9 +312,15 @@ def run(out: Path, *, quick: bool = False, workers: int = 2, seed: int = 0) -> d
     table = C.md_table(["solver", "mean 3-D (cm)", "min", "max", "std", "median per frame", "median |dz| per frame",
                         "near-centre mean 3-D", "near-centre mean |dz|", "near-centre / grid mean", "failed frames"],
                        rows)
+    agg_table, per_table = installation_rows(runs, agg, variants)
     text = C.report_header("Static accuracy on the 3 m × 3 m grid (Fig. 4)", NAME, seed, quick, params, scene,
-                           len(records), elapsed)
-    text += "\n".join(["## Results", "",
+                           frames, elapsed, installations)
+    text += "\n".join(["## Over installations", "",
+                       f"Median and 10-90 % range over the {installations} installations of each installation's "
+                       "grid mean and max (3-D error of a point's mean position; points without a fix left out), "
+                       "all solvers on the same frames:", "", agg_table, "",
+                       "Per installation:", "", per_table, "",
+                       f"## Results: the first installation (seed {seed})", "",
                        "3-D error of each point's mean position (the paper's averaging over its frames), cm:", "",
                        table, "",
                        "![error map](error_map.png)", "",
@@ -192,13 +328,20 @@ def run(out: Path, *, quick: bool = False, workers: int = 2, seed: int = 0) -> d
                        "![CDF](cdf.png)", "",
                        "![horizontal](horizontal.png)", "",
                        "Per point (cm): " + "; ".join(
-                           f"{C.LABELS[n]}: " + ", ".join(C.fmt(p['e3d'], 1, 100) for p in s["points"])
+                           f"{C.label(n)}: " + ", ".join(C.fmt(p['e3d'], 1, 100) for p in s["points"])
                            for n, s in summaries.items()), ""])
     (out / "report.md").write_text(text)
-    summary = {"experiment": NAME, "seed": seed, "quick": quick, "frames": len(records),
+    summary = {"experiment": NAME, "seed": seed, "quick": quick, "frames": frames,
                "elapsed_s": elapsed, "solvers": {n: {k: v for k, v in s.items() if k != "points"}
                                                  for n, s in summaries.items()},
-               "points": {n: s["points"] for n, s in summaries.items()}}
+               "points": {n: s["points"] for n, s in summaries.items()},
+               "installations": {"n": installations, "seeds": seeds, "frames_per_orientation": n_images,
+                                 "frames_per_installation": len(records), "edge_noise": noise,
+                                 "tilt_sd_deg": I.tilt_sd_deg(scene.realism), "prior_tilt_sd_deg": 0.5,
+                                 "phones_px": [r["focal_px"] for r in runs],
+                                 "level_photos": [r["level"] for r in runs],
+                                 "per_installation": [r["metrics"] | {"seed": r["seed"]} for r in runs],
+                                 "aggregate": agg}}
     C.write_json(out / "summary.json", summary)
-    C.write_json(out / "records.json", C.strip_records(records), indent=None)
+    C.write_json(out / "records.json", C.strip_records([x for r in runs for x in r["records"]]), indent=None)
     return summary

@@ -6,7 +6,8 @@ import json
 from pathlib import Path
 
 from . import EXPERIMENTS
-from .common import OURS, OURS_CALIBRATED, OURS_PRIOR, PAPER, fmt, md_table
+from .common import OURS, OURS_CALIBRATED, OURS_PRIOR, PAPER, PAPER_F0, fmt, md_table
+from .installations import fmt_spread
 
 
 def _load(reports: Path, name: str) -> dict | None:
@@ -25,28 +26,80 @@ def _get(d, *keys):
     return float("nan") if d is None else d
 
 
+MATCHED = "tilt ≤ 1° (sd 0.5°), survey 3 mm; our prior matched"
+SINGLE = "seed 0 only; tilt ≤ 1°, survey 3 mm; our prior matched"
+
+
+def _spread(s: dict, key: str, nd: int = 2, scale: float = 100.0) -> str:
+    """median (10-90 %) of an aggregate metric of a multi-installation summary."""
+    agg = s.get("installations", {}).get("aggregate", {}) if "aggregate" not in s else s["aggregate"]
+    return fmt_spread(agg.get(key), nd, scale)
+
+
+def _n_inst(s: dict) -> int:
+    inst = s.get("installations")
+    return inst["n"] if isinstance(inst, dict) else int(inst or 1)
+
+
+def _static_rows(s: dict) -> list[list[str]]:
+    q = " (quick)" if s.get("quick") else ""
+    if "installations" not in s:          # a summary from before the installations
+        rows = []
+        for label, key, published, target in (("mean", "mean", "7.91", "≤ 2"), ("max", "max", "16.08", "≤ 6")):
+            rows.append([f"static: {label} 3-D error per point (cm){q}", SINGLE,
+                         fmt(_get(s, "solvers", OURS, "point_e3d_m", key), 2, 100),
+                         fmt(_get(s, "solvers", PAPER, "point_e3d_m", key), 2, 100), "", published, target])
+        return rows
+    n = _n_inst(s)
+    over = f", median (10-90 %) over {n} installations"
+    rows = []
+    for label, key, published, target in (("mean", "mean", "7.91", "≤ 2"), ("max", "max", "16.08", "≤ 6")):
+        rows.append([f"static: {label} 3-D error per point (cm){over}{q}", MATCHED, _spread(s, f"{OURS}|{key}_m"),
+                     _spread(s, f"{PAPER_F0}|{key}_m"), _spread(s, f"bound|efficient_{key}_m"), published, target])
+    rows.append([f"static: mean / max 3-D error per point, paper method with f0 per photo (cm){over}{q}", MATCHED,
+                 "-", _spread(s, f"{PAPER}|mean_m") + " / " + _spread(s, f"{PAPER}|max_m"), "-", "7.91 / 16.08", ""])
+    rows.append([f"static: near-centre / grid mean 3-D error{over}{q}", MATCHED,
+                 _spread(s, f"{OURS}|near_ratio", 2, 1.0), _spread(s, f"{PAPER_F0}|near_ratio", 2, 1.0), "",
+                 "largest errors near the centre", "≤ 1.5"])
+    rows.append([f"static: mean / max 3-D error per point, ours + 5 % focal prior (cm){over}{q}", MATCHED,
+                 _spread(s, f"{OURS_PRIOR}|mean_m") + " / " + _spread(s, f"{OURS_PRIOR}|max_m"), "-", "-", "-",
+                 "≤ 2 / ≤ 6"])
+    per = s["installations"].get("frames_per_installation")
+    rows.append([f"static: frames without a fix, of {per} per installation{over}{q}", MATCHED,
+                 _spread(s, f"{OURS}|failed_frames", 0, 1.0), _spread(s, f"{PAPER_F0}|failed_frames", 0, 1.0), "",
+                 "n/a", ""])
+    return rows
+
+
+def _prior_rows(s: dict) -> list[list[str]]:
+    q = " (quick)" if s.get("quick") else ""
+    rows = []
+    for st in s.get("settings", {}).values():
+        sim = st["sim_tilt_sd_deg"]
+        for pr in st["priors"]:
+            v = pr["variant"]
+            rows.append([f"prior, simulated tilt sd {sim:g}°, ours told {pr['tilt_sd_deg']:g}°: mean / max 3-D error "
+                         f"per point (cm), median (10-90 %) over {s['installations']} installations, 1 frame per "
+                         f"point{q}",
+                         f"tilt sd {sim:g}° (≤ {2 * sim:g}°), survey 3 mm; our prior tilt sd {pr['tilt_sd_deg']:g}° "
+                         f"({'matched' if pr['matched'] else 'mismatched'})",
+                         _spread(st, f"{v}|mean_m") + " / " + _spread(st, f"{v}|max_m"), "-",
+                         _spread(st, "bound|efficient_mean_m") + " / " + _spread(st, "bound|efficient_max_m"),
+                         "-", "≤ 2 / ≤ 6"])
+    return rows
+
+
 def headline_rows(reports: Path) -> list[list[str]]:
+    """One row per headline metric: metric, setting (simulated installation and our prior),
+    ours, the paper method (f0 as published where measured), the bound for the same
+    installations, the paper's published number, the target."""
     rows = []
     s = _load(reports, "static")
     if s:
-        q = " (quick)" if s.get("quick") else ""
-        for label, key, published, target in (("mean", "mean", "7.91", "≤ 2"), ("max", "max", "16.08", "≤ 6")):
-            rows.append([f"static: {label} 3-D error per point (cm){q}",
-                         fmt(_get(s, "solvers", OURS, "point_e3d_m", key), 2, 100),
-                         fmt(_get(s, "solvers", PAPER, "point_e3d_m", key), 2, 100), published, target])
-        rows.append([f"static: near-centre / grid mean 3-D error{q}",
-                     fmt(_get(s, "solvers", OURS, "near_centre", "ratio_to_grid_mean"), 2),
-                     fmt(_get(s, "solvers", PAPER, "near_centre", "ratio_to_grid_mean"), 2),
-                     "largest errors near the centre", "≤ 1.5"])
-        rows.append([f"static: mean / max 3-D error per point, ours + 5 % focal prior (cm){q}",
-                     fmt(_get(s, "solvers", OURS_PRIOR, "point_e3d_m", "mean"), 2, 100) + " / "
-                     + fmt(_get(s, "solvers", OURS_PRIOR, "point_e3d_m", "max"), 2, 100), "-", "-", "≤ 2 / ≤ 6"])
-        n_pts = len(s.get("points", {}).get(PAPER, []))
-        rows.append([f"static: frames without a fix; points without any (excluded from the means){q}",
-                     f"{_get(s, 'solvers', OURS, 'failed_frames')}/{s.get('frames')}; "
-                     f"{_get(s, 'solvers', OURS, 'points_without_fix')}/{n_pts}",
-                     f"{_get(s, 'solvers', PAPER, 'failed_frames')}/{s.get('frames')}; "
-                     f"{_get(s, 'solvers', PAPER, 'points_without_fix')}/{n_pts}", "n/a", ""])
+        rows += _static_rows(s)
+    s = _load(reports, "prior")
+    if s:
+        rows += _prior_rows(s)
     s = _load(reports, "calibrated")
     if s:
         q = " (quick)" if s.get("quick") else ""
@@ -78,18 +131,39 @@ def headline_rows(reports: Path) -> list[list[str]]:
     s = _load(reports, "posture")
     if s:
         q = " (quick)" if s.get("quick") else ""
+        multi = "installations" in s
+        over = f", median (10-90 %) over {_n_inst(s)} installations" if multi else ""
         for sweep, published in (("pitch", "1.58"), ("roll", "0.89"), ("azimuth", "0.67")):
-            rows.append([f"posture: mean {sweep} error (°){q}",
-                         fmt(_get(s, "solvers", OURS, sweep, "overall_deg", "mean"), 3),
-                         fmt(_get(s, "solvers", PAPER, sweep, "overall_deg", "mean"), 3), published, "≤ 0.3"])
+            if multi:
+                rows.append([f"posture: mean {sweep} error (°){over}{q}", MATCHED,
+                             _spread(s, f"{OURS}|{sweep}_deg", 3, 1.0), _spread(s, f"{PAPER_F0}|{sweep}_deg", 3, 1.0),
+                             "", published, "≤ 0.3"])
+            else:
+                rows.append([f"posture: mean {sweep} error (°){q}",
+                             fmt(_get(s, "solvers", OURS, sweep, "overall_deg", "mean"), 3),
+                             fmt(_get(s, "solvers", PAPER, sweep, "overall_deg", "mean"), 3), published, "≤ 0.3"])
+        if multi:
+            rows.append([f"posture: mean pitch / roll / azimuth error, paper method with f0 per photo (°){over}{q}",
+                         MATCHED, "-", " / ".join(_spread(s, f"{PAPER}|{k}_deg", 3, 1.0)
+                                                  for k in ("pitch", "roll", "azimuth")), "", "1.58 / 0.89 / 0.67", ""])
     s = _load(reports, "focal")
     if s:
         q = " (quick)" if s.get("quick") else ""
-        rows.append([f"focal: median abs f error, tilt > 10° (%){q}",
-                     fmt(_get(s, "solvers", OURS, "median_abs_ef_tilt_gt_10"), 2, 100),
-                     fmt(_get(s, "solvers", PAPER, "median_abs_ef_tilt_gt_10"), 2, 100), "not measured", "≤ 0.5"])
-        rows.append([f"focal: median abs f error, tilt > 10°, ours + 5 % prior (%){q}",
-                     fmt(_get(s, "solvers", OURS_PRIOR, "median_abs_ef_tilt_gt_10"), 2, 100), "-", "-", "≤ 0.5"])
+        if "installations" in s:
+            over = f", median (10-90 %) over {_n_inst(s)} installations"
+            key = "median_abs_ef_tilt_gt_10"
+            rows.append([f"focal: median abs f error, tilt > 10° (%){over}{q}", MATCHED, _spread(s, f"{OURS}|{key}"),
+                         _spread(s, f"{PAPER_F0}|{key}"), "", "not measured", "≤ 0.5"])
+            rows.append([f"focal: median abs f error, tilt > 10°, paper method with f0 per photo (%){over}{q}", MATCHED,
+                         "-", _spread(s, f"{PAPER}|{key}"), "", "not measured", ""])
+            rows.append([f"focal: median abs f error, tilt > 10°, ours + 5 % prior (%){over}{q}", MATCHED,
+                         _spread(s, f"{OURS_PRIOR}|{key}"), "-", "", "-", "≤ 0.5"])
+        else:
+            rows.append([f"focal: median abs f error, tilt > 10° (%){q}",
+                         fmt(_get(s, "solvers", OURS, "median_abs_ef_tilt_gt_10"), 2, 100),
+                         fmt(_get(s, "solvers", PAPER, "median_abs_ef_tilt_gt_10"), 2, 100), "not measured", "≤ 0.5"])
+            rows.append([f"focal: median abs f error, tilt > 10°, ours + 5 % prior (%){q}",
+                         fmt(_get(s, "solvers", OURS_PRIOR, "median_abs_ef_tilt_gt_10"), 2, 100), "-", "-", "≤ 0.5"])
     s = _load(reports, "decode")
     if s:
         q = " (quick)" if s.get("quick") else ""
@@ -121,7 +195,17 @@ def headline_rows(reports: Path) -> list[list[str]]:
                      "same", "included above", "reported apart"])
         rows.append([f"latency: solver alone, median (ms){q}", fmt(_get(s, "solver_only_ms", OURS, "median"), 2),
                      fmt(_get(s, "solver_only_ms", PAPER, "median"), 2), "n/a", "≤ 2"])
-    return rows
+    return [row if len(row) == 7 else _with_setting(row) for row in rows]
+
+
+def _with_setting(row: list[str]) -> list[str]:
+    """A single-installation row [metric, ours, paper, published, target] in the 7-column table."""
+    metric = row[0]
+    if metric.startswith(("decode", "latency")):
+        setting = "seed 0 only (does not depend on the installation)"
+    else:
+        setting = SINGLE
+    return [metric, setting, row[1], row[2], "", row[3], row[4]]
 
 
 def write_readme(reports: Path) -> Path:
@@ -135,10 +219,18 @@ def write_readme(reports: Path) -> Path:
         "**ours** = receiver/pose/default.py, **paper method** = our implementation of the published "
         "solver (receiver/pose/paper.py), both on the very same frames; **published** = the numbers in "
         "the paper (a real phone and real lamps). The simulation's imperfections are listed in "
-        "docs/simulation.md and in each report.", "",
-        md_table(["metric", "ours", "paper method (measured here)", "paper (published)", "target"], rows)
+        "docs/simulation.md and in each report. Rows over installations give the median and, in brackets, "
+        "the 10-90 % range over that many installations (each its own lamp tilts, survey errors and phone; "
+        "docs/simulation.md, Installations); the **bound** column is the efficient solver of the Cramér–Rao "
+        "model (reports/bound) on the very same installations and poses. Every row states the simulated "
+        "installation and the installation prior ours was told.", "",
+        *_run_times(reports),
+        md_table(["metric", "simulated installation; our prior", "ours", "paper method (measured here; f0 as "
+                  "published where stated)", "bound: efficient solver, same installations", "paper (published)",
+                  "target"], rows)
         if rows else "No experiment has been run yet.", "",
         "Reports: " + ", ".join(f"[{n}]({n}/report.md)" for n in present), "",
+        *_comparison(reports),
         *_bound(reports),
         *_limits(reports)])
     path = reports / "README.md"
@@ -206,4 +298,96 @@ def _bound(reports: Path) -> list[str]:
             "survey, a focal prior and a third lamp, and which of them reach each target: "
             "[bound/report.md](bound/report.md).", "",
             md_table(["metric", "bound per photo (as averaged by the experiment)", "bound, any estimator of a point's "
-                      "photos", "efficient solver, this installation", "ours", "target"], rows), ""]
+                      "photos", "efficient solver, this installation", "ours (as measured when the bound ran: seed 0, "
+                      "one installation)", "target"], rows), ""]
+
+
+def _below(values, limit: float) -> str:
+    """'k of n' finite values at or below ``limit``."""
+    v = [x for x in values if x is not None and x == x]
+    return f"{sum(x <= limit for x in v)} of {len(v)}"
+
+
+def _comparison(reports: Path) -> list[str]:
+    """How the simulated numbers compare with the published ones, from the static summary."""
+    s = _load(reports, "static")
+    if not s or "installations" not in s:
+        return []
+    inst = s["installations"]
+    per = inst["per_installation"]
+    n = inst["n"]
+    q = " (quick run: not the experiment)" if s.get("quick") else ""
+    ours = [m.get(f"{OURS}|mean_m") for m in per]
+    paper = [m.get(f"{PAPER_F0}|mean_m") for m in per]
+    paper_each = [m.get(f"{PAPER}|mean_m") for m in per]
+    better = sum(o < p for o, p in zip(ours, paper) if o == o and p == p)
+    both = sum(1 for o, p in zip(ours, paper) if o == o and p == p)
+    paper_agg = inst["aggregate"].get(f"{PAPER_F0}|mean_m", {})
+    below_all = paper_agg.get("n") and paper_agg.get("p10", float("nan")) > 0.0791
+    f0 = [lv["f0_px"] / f for lv, f in zip(inst["level_photos"], inst["phones_px"]) if lv]
+    f0_text = "The level photos' f0: not available."
+    if f0:
+        f0_text = f"The level photos' f0 is {min(f0):.3f}-{max(f0):.3f} of the true f"
+        f0_text += (": the first search window, [0.5 f0, 1.5 f0], always holds the true f, so the method's errors "
+                    "come from where (N1·N2 - 1)² is least on each photo, not from the window."
+                    if all(1 / 1.5 < x < 2 for x in f0) else ".")
+    luck_text = (" The published 7.91 cm lies below the whole 10-90 % range: the real installation was most likely "
+                 "closer to level or better surveyed than ours (or the real images favour the method in a way our "
+                 "renderings do not); the simulation cannot tell which." if below_all else "")
+    lines = ["## Comparing with the published numbers" + q, "",
+             "- **What our simulation assumes about the installation.** Each lamp's face is tilted in a random "
+             "direction, uniformly over a 1° cap (per component of the tilt a sd of 0.5°, a typical lamp 0.67° "
+             "off level); the database holds each lamp's centre 3 mm (1σ per axis) off; the lens keeps a residual "
+             "distortion of ~3 px at the frame corners that the receiver does not know; the focal length is "
+             "unknown. Each installation draws its own tilts, survey errors and phone; the static headline is "
+             f"the median over {n} installations, {inst['frames_per_installation']} frames each "
+             f"({inst['frames_per_orientation']} per orientation, 3 orientations per point, where the paper "
+             "averages ten images per point: our point means are noisier, the bound column is for our design).",
+             "- **What the paper's setup may have had.** One room, i.e. one installation: two circular lamps "
+             "(175 mm) \"mounted parallel to the ground\" 600 mm apart, one phone (intrinsics calibrated except f; "
+             "f0 from one level photo). The paper states neither how level the lamps' faces were nor how their "
+             "positions were measured. Faces within a fraction of a degree and a tape-measure survey of a few mm, "
+             "as simulated here, are plausible; better or worse are too, and the paper's method depends on it "
+             "most" + _level_gain(reports) + ".",
+             f"- **The paper's method, f0 as published**, on our installations: grid mean "
+             f"{fmt_spread(paper_agg, 2, 100)} cm; at or below the published 7.91 cm on {_below(paper, 0.0791)} "
+             f"installations (f0 per photo: {_below(paper_each, 0.0791)}). " + f0_text + luck_text,
+             f"- **Ours** on the same installations: grid mean {fmt_spread(inst['aggregate'].get(f'{OURS}|mean_m'), 2, 100)} "
+             f"cm, at or below 7.91 cm on {_below(ours, 0.0791)} installations, below the paper's method on "
+             f"{better} of {both}.",
+             "- **Which numbers compare.** The published 7.91 / 16.08 cm and Table II are one installation measured "
+             "with the paper's method: they compare with the paper method's range over installations (same "
+             "grid, height, per-point averaging and f0 procedure), and only as far as the real lamps hung as ours "
+             "are simulated. Ours against the published numbers mixes two differences (the solver and the "
+             "installation); ours against the paper method in the same row does not. The prior rows say how ours "
+             "fares when the installation prior it is told is wrong by a factor of four.", ""]
+    return lines
+
+
+def _level_gain(reports: Path) -> str:
+    """The focal ablation's paper-method f error, all imperfections vs level lamps, as a clause."""
+    s = _load(reports, "focal")
+    abl = (s or {}).get("ablation", {})
+    a, b = abl.get(f"all imperfections (default)|{PAPER}"), abl.get(f"lamps level|{PAPER}")
+    if a is None or b is None:
+        return ""
+    return (f" (focal experiment, first installation: its median |f error| at tilt > 10° is {fmt(a, 2, 100)} % "
+            f"with the lamps as simulated, {fmt(b, 2, 100)} % with the same frames rendered with level lamps)")
+
+
+def _run_times(reports: Path) -> list[str]:
+    """One command for every row, and each experiment's wall time as its summary recorded it."""
+    parts = []
+    for name in EXPERIMENTS:
+        s = _load(reports, name)
+        if s and isinstance(s.get("elapsed_s"), (int, float)):
+            frames = s.get("frames")
+            frames = sum(frames.values()) if isinstance(frames, dict) else frames
+            n = _n_inst(s) if ("installations" in s) else 1
+            what = ([f"{frames} frames"] if frames else []) + [f"{n} installation{'s' if n > 1 else ''}"]
+            parts.append(f"{name} {s['elapsed_s'] / 60:.1f} min ({', '.join(what)}{', quick' if s.get('quick') else ''})")
+    if not parts:
+        return []
+    return ["Every row: `vlp eval all --out reports/` (10 installations where an experiment takes several). Wall "
+            "time of each run, as recorded on a shared 2-core VM (the multi-installation runs with one worker each, "
+            "niced, while other jobs ran): " + "; ".join(parts) + ".", ""]
