@@ -283,3 +283,17 @@ def test_what_the_stream_learned_goes_into_the_profile_as_a_prior():
     learned = tr.learned_profile()
     assert learned.focal_px_prior == (1503.46, 4.32) and learned.focal_px is None
     assert Tracker(DB, learned).focal.estimate.focal_px == pytest.approx(1503.46)   # the next run starts there
+
+
+def test_vlp_eval_track_quick(tmp_path):
+    run = subprocess.run(VLP + ["eval", "track", "--quick", "--out", str(tmp_path / "track")],
+                         capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr
+    summary = json.loads((tmp_path / "track" / "summary.json").read_text())
+    walks = summary["walks"]
+    assert set(walks) == {"near-level", "turning"}
+    assert set(walks["turning"]) == {"per-frame locate", "track, smoothed", "track, smoothed, no motion model"}
+    # Even a quick turning walk: the motion model gives more frames a fix of their own.
+    assert walks["turning"]["track, smoothed"]["own_fix_share"] > walks["turning"]["track, smoothed, no motion model"]["own_fix_share"]
+    for name in ("report.md", "track.png", "focal.png"):
+        assert (tmp_path / "track" / name).stat().st_size > 0

@@ -6,6 +6,7 @@
     vlp eval decode --out /tmp/decode --quick        # a handful of frames, seconds
     vlp eval calibrated --out reports/calibrated/    # f calibrated once from photos, then the grid
     vlp eval third_lamp --out reports/third_lamp/    # the grid with a third lamp in view
+    vlp eval track --out reports/track/              # vlp track on walks (video), minutes
     vlp eval bound --out reports/bound/              # Cramér–Rao bound vs the measured numbers, minutes
     vlp eval all --out reports/                      # every experiment into reports/NAME/
     vlp eval summary --out reports/                  # rebuild reports/README.md only
