@@ -67,7 +67,9 @@ class StreamFocal:
             return True
         self._events += new_event
         self._frames.append((t, tilt_rad, observations, single_focal_px, single_sigma_px))
-        if self.estimate is None or self.estimate.source == "frames":
+        # One tilt's frames share their errors (and a fast one can be far off): no estimate
+        # before MIN_EVENTS of them.
+        if self._events >= MIN_EVENTS and (self.estimate is None or self.estimate.source == "frames"):
             return self._frame_mean()
         return False
 

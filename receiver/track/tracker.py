@@ -51,7 +51,9 @@ MAX_GAP_FOR_IMAGE_VELOCITY_S = 0.1   # a lamp's image path only from frames this
 SMOOTHING_PASSES = 8            # at most, until f moves by less than F_CONVERGED_REL
 F_CONVERGED_REL = 0.001
 REFRESH_FRAMES = 30             # the causal track re-smooths its recent past this often ...
-REFRESH_WINDOW_S = 3.0          # ... over this much of it, for f
+REFRESH_WINDOW_S = 3.0          # ... over this much of it, for f ...
+MAX_ADOPTED_SIGMA_REL = 0.02    # ... taken if at least this good (and from more than MIN_EVENTS tilts:
+                                # two tilts in a short window can agree on a wrong f)
 MIN_RUN = 4                     # tracked frames in a row for a spline through their poses
 REDETECT_EVERY = 15             # a full frame at least this often: lamps come into view
 MIN_POSITION_SIGMA_M = 0.002    # a fix is never trusted below this (survey, lamp tilt)
@@ -390,7 +392,7 @@ class Tracker:
                            fix.sigma_focal_px)
         self.frames.append(out)
         if (self.camera.focal_px is None and len(self.frames) - self._refreshed_at >= REFRESH_FRAMES
-                and self.focal.events >= MIN_EVENTS):
+                and self.focal.events > MIN_EVENTS):
             self._refresh_focal(t)
         out.focal = self.focal.estimate
         return out
@@ -401,7 +403,7 @@ class Tracker:
         self._refreshed_at = len(self.frames)
         window = [fr for fr in self.frames if fr.t_s > t - REFRESH_WINDOW_S]
         est = self._smooth(window, self.focal.estimate, SMOOTHING_PASSES)[-1].focal
-        if est is not None and est.source == "stream":
+        if est is not None and est.source == "stream" and est.sigma_px <= MAX_ADOPTED_SIGMA_REL * est.focal_px:
             self.focal.adopt(est)
 
     def _fast_path_open(self, t: float) -> bool:
@@ -456,10 +458,15 @@ class Tracker:
         off turn the wrong amount within a frame, which pulls the next calibration only part
         of the way to the truth (about half, in simulation): where three passes shrink the
         change geometrically, f jumps to the limit (Aitken's extrapolation)."""
-        known = self.camera.focal_px is not None
-        if not known:
-            self.focal.calibrate()
-        return self._smooth(self.frames, self.focal.estimate, passes)
+        # Without a known f the first pass starts from nothing: a causal estimate that went
+        # wrong early (one bad frame) must not steer it.
+        start = self.focal.estimate
+        if self.camera.focal_px is not None or start is not None and start.source == "profile":
+            return self._smooth(self.frames, start, passes)
+        out = self._smooth(self.frames, None, passes)
+        if out and out[-1].focal is None and start is not None:
+            out = self._smooth(self.frames, start, passes)      # the passes alone did not fix f
+        return out
 
     def _smooth(self, previous: list[TrackedFrame], est: FocalEstimate | None, passes: int) -> list[TrackedFrame]:
         known = self.camera.focal_px is not None
