@@ -1,9 +1,7 @@
 """receiver.track and `vlp track`: the motion during the readout, the filter, bad streams, the CLI."""
 import json
-import math
 import subprocess
 import sys
-from pathlib import Path
 
 import cv2
 import numpy as np
