@@ -261,14 +261,11 @@ def test_a_window_whose_id_does_not_confirm_ends_the_fast_path(paper_frames):
     assert measure_windows(image, swapped, t, PROFILE, confirm=True) is None
 
 
-def test_a_focal_length_converging_geometrically_jumps_to_its_limit():
+def test_the_passes_calibrations_are_pooled_by_their_sigmas():
     from receiver.track.focal import FocalEstimate
-    est = FocalEstimate(1475.0, 10.0, 8, 5, "stream")
-    assert T._extrapolated(est, [1400.0, 1450.0, 1475.0]).focal_px == pytest.approx(1500.0)
-    # Not geometric (the change grew, or changed sign): left as calibrated.
-    assert T._extrapolated(est, [1450.0, 1460.0, 1475.0]).focal_px == 1475.0
-    assert T._extrapolated(est, [1400.0, 1500.0, 1475.0]).focal_px == 1475.0
-    assert T._extrapolated(est, [1450.0, 1475.0]).focal_px == 1475.0
+    pooled = T._pooled([FocalEstimate(1400.0, 20.0, 8, 5, "stream"), FocalEstimate(1500.0, 10.0, 8, 5, "stream")])
+    assert pooled.focal_px == pytest.approx((1400 / 400 + 1500 / 100) / (1 / 400 + 1 / 100))
+    assert pooled.sigma_px == 10.0
 
 
 def test_what_the_stream_learned_goes_into_the_profile_as_a_prior():

@@ -48,8 +48,7 @@ MAX_COAST_S = 0.5
 POSITION_ACCEL_PSD = 4.0        # (m/s^2)^2/Hz: a hand-held phone's sway and steps
 ANGLE_ACCEL_PSD = 400.0         # (rad/s^2)^2/Hz: wrist tilts of ~10 deg within 0.3 s
 MAX_GAP_FOR_IMAGE_VELOCITY_S = 0.1   # a lamp's image path only from frames this close
-SMOOTHING_PASSES = 8            # at most, until f moves by less than F_CONVERGED_REL
-F_CONVERGED_REL = 0.001
+SMOOTHING_PASSES = 6
 REFRESH_FRAMES = 30             # the causal track re-smooths its recent past this often ...
 REFRESH_WINDOW_S = 3.0          # ... over this much of it, for f ...
 MAX_ADOPTED_SIGMA_REL = 0.02    # ... taken if at least this good (and from more than MIN_EVENTS tilts:
@@ -126,18 +125,14 @@ def _conic_centre(q: np.ndarray) -> np.ndarray:
     return np.linalg.solve(q[:2, :2], -q[:2, 2])
 
 
-def _extrapolated(est: FocalEstimate, history: list[float]) -> FocalEstimate:
-    """``est`` moved to the limit of the last three calibrations if they converge geometrically
-    (each change 0.2-0.8 of the one before, the same sign), by at most the last change x 4."""
-    if len(history) < 3:
-        return est
-    f1, f2, f3 = history[-3:]
-    d1, d2 = f2 - f1, f3 - f2
-    if d1 == 0 or not 0.2 <= d2 / d1 <= 0.8:
-        return est
-    step = d2 * (d2 / d1) / (1 - d2 / d1)
-    step = float(np.clip(step, -4 * abs(d2), 4 * abs(d2)))
-    return replace(est, focal_px=est.focal_px + step)
+def _pooled(calibrations: list[FocalEstimate]) -> FocalEstimate:
+    """The passes' calibrations pooled (inverse-variance mean; the sigma of the best one, as
+    they share most of their frames).  One pass's calibration scatters by its own sigma (a few
+    %, eight frames): iterating on the last one alone wanders."""
+    w = np.array([1.0 / c.sigma_px ** 2 for c in calibrations])
+    f = float(np.sum(w * [c.focal_px for c in calibrations]) / np.sum(w))
+    best = min(calibrations, key=lambda c: c.sigma_px)
+    return replace(best, focal_px=f)
 
 
 def _image_paths(frames: list[TrackedFrame], camera: CameraProfile) -> list[dict]:
@@ -451,37 +446,23 @@ class Tracker:
         """Every frame again with everything the stream taught (see the module docstring).
 
         The first pass undoes each lamp's own motion across the image (the quadratic through its
-        centre in the frames before and after: no f or pose needed); each further pass undoes
-        the camera's motion along cubic splines through the previous pass's fixes, with f
-        calibrated on the previous pass's tilted frames, until f moves by less than
-        F_CONVERGED_REL (at most ``passes`` passes).  Poses solved with a focal length that is
-        off turn the wrong amount within a frame, which pulls the next calibration only part
-        of the way to the truth (about half, in simulation): where three passes shrink the
-        change geometrically, f jumps to the limit (Aitken's extrapolation)."""
-        # Without a known f the first pass starts from nothing: a causal estimate that went
-        # wrong early (one bad frame) must not steer it.
-        start = self.focal.estimate
-        if self.camera.focal_px is not None or start is not None and start.source == "profile":
-            return self._smooth(self.frames, start, passes)
-        out = self._smooth(self.frames, None, passes)
-        if out and out[-1].focal is None and start is not None:
-            out = self._smooth(self.frames, start, passes)      # the passes alone did not fix f
-        return out
+        centre in the frames before and after: no f or pose needed), with the causal track's
+        focal length as the prior; each further pass undoes the camera's motion along cubic
+        splines through the previous pass's fixes, with f calibrated on the previous pass's
+        tilted frames and pooled over the passes (one pass's calibration scatters by a few %)."""
+        return self._smooth(self.frames, self.focal.estimate, passes)
 
     def _smooth(self, previous: list[TrackedFrame], est: FocalEstimate | None, passes: int) -> list[TrackedFrame]:
         known = self.camera.focal_px is not None
         image_motion = _image_paths(previous, self.camera) if self.motion_model else None
         best = self._smoothing_pass(previous, est, image_motion)
-        history = []
+        calibrations = []
         for _ in range(passes - 1):
             if not known:
-                new = self._calibrated(best, est)
+                new = self._calibrated(best, None)
                 if new is not None:
-                    history.append(new.focal_px)
-                    new = _extrapolated(new, history)
-                if est is not None and new is not None and abs(new.focal_px / est.focal_px - 1) < F_CONVERGED_REL:
-                    break
-                est = new
+                    calibrations.append(new)
+                    est = _pooled(calibrations)
             if est is None:
                 break
             poses = _pose_paths(best) if self.motion_model else None
