@@ -11,17 +11,24 @@ import time
 
 import serial
 
+from tools.framing import FieldError
 from tools.framing import FrameError as ProtocolError  # noqa: F401  (re-exported for tests)
 from tools.framing import frame  # noqa: F401
 from tools.framing import parse_line as parse  # noqa: F401
 
 
 def fields(body: str) -> dict[str, str]:
-    """``'READY,fw=1.0.0,proto=1,id=17'`` -> ``{'': 'READY', 'fw': '1.0.0', 'proto': '1', 'id': '17'}``."""
+    """``'READY,fw=1.0.0,proto=1,id=17'`` -> ``{'': 'READY', 'fw': '1.0.0', 'proto': '1', 'id': '17'}``.
+
+    A key given twice raises FieldError naming it, as tools/framing.parse_fields does: a
+    test that kept the last ``id=`` of ``id=5,id=7`` would pass on a lamp that is wrong.
+    """
     word, *items = body.split(",")
     out = {"": word}
     for item in items:
         key, _, value = item.partition("=")
+        if key in out:
+            raise FieldError(f"the field {key!r} appears twice ({key}={out[key]}, {key}={value}): {body!r}")
         out[key] = value
     return out
 

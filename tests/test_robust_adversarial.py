@@ -458,3 +458,27 @@ def test_a_port_path_that_is_no_serial_port_is_named(capsys, tmp_path, what, wor
         port = tmp_path if what == "directory" else Path(what)
     code, _, err = run_tool(capsys, "--port", str(port), *FAST, "get-id")
     assert code == provision.EXIT_NO_DEVICE and f"it is {words}, not a serial port" in err, err
+
+
+# -- Ctrl-C while vlp starts up, and the harness's own field parser --------------------------
+
+def test_ctrl_c_while_a_command_module_is_imported_exits_130_without_a_traceback(tmp_path):
+    # Before: a KeyboardInterrupt traceback (killed by SIGINT, no exit code of vlp's own).
+    # No real command blocks while importing, so a stand-in one does: it reads a FIFO at
+    # import time, which pins the signal inside main's importlib.import_module.
+    fifo = tmp_path / "gate"
+    os.mkfifo(fifo)
+    (tmp_path / "slow_start.py").write_text(f"open({str(fifo)!r}).read()\n")
+    argv = [PY, "-c", f"import sys; sys.path.insert(0, {str(tmp_path)!r}); from receiver import cli; "
+                      "cli.SUBCOMMANDS['slow'] = ('slow_start', 'imports slowly'); sys.exit(cli.main())",
+            "slow"]
+    run = interrupt_once_reading(fifo, argv)
+    assert run.returncode == cli.EXIT_INTERRUPTED == 130, run.stderr
+    assert run.stderr == "vlp: interrupted\n" and run.stdout == ""
+
+
+def test_the_harness_field_parser_refuses_a_repeated_key():
+    from hil_sim.serial_link import fields
+    assert fields("READY,fw=1.0.0,proto=1,id=17") == {"": "READY", "fw": "1.0.0", "proto": "1", "id": "17"}
+    with pytest.raises(FieldError, match=r"'id' appears twice \(id=5, id=7\)"):
+        fields("READY,fw=1.0.0,proto=1,id=5,id=7")

@@ -2,6 +2,9 @@
 
 The `vlp` command: each subcommand lives in its own module here with ``add_arguments(parser)``
 and ``run(args) -> exit code``. May import every other receiver module; none imports it.
+
+Exit codes: each command's own (see `vlp COMMAND --help`); 2 usage error; 130 interrupted
+(Ctrl-C), also while a command is still starting up.
 """
 from __future__ import annotations
 
@@ -23,14 +26,29 @@ SUBCOMMANDS = {
 }
 
 
+EXIT_INTERRUPTED = 130
+
+
 def main(argv=None) -> int:
+    try:
+        return _main(argv)
+    except KeyboardInterrupt:
+        # Ctrl-C while a command's modules load (numpy and OpenCV take a while) or in a
+        # command without a handler of its own: the user asked to stop, a traceback would
+        # read as a crash.  Commands that catch it keep their own message.
+        print("vlp: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+
+
+def _main(argv) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     # One BLAS thread unless the user asks for more (before numpy loads; inherited by eval's
     # workers): every matrix here is tiny, and a multi-threaded LAPACK call that waits for a
     # busy core costs milliseconds.
     for var in ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, "1")
-    parser = argparse.ArgumentParser(prog="vlp", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="vlp", description=__doc__.splitlines()[0],
+                                     epilog=exit_codes(__doc__))
     parser.add_argument("--version", action="version", version=f"vlp {_version()}")
     sub = parser.add_subparsers(dest="command", required=True)
     # Only the chosen subcommand's module is imported: `vlp db` must not depend on

@@ -22,7 +22,7 @@ import numpy as np
 from ..signal import protocol
 from ..signal.decoder import decode_rows
 from ..signal.rolling_shutter import disc_columns, render_row_profile
-from ..signal.vcd import VcdError, parse_vcd
+from ..signal.vcd import VcdError, parse_vcd_file
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -82,14 +82,7 @@ def _read_trace(path: str, wire: str):
     if len(data) > MAX_VCD_BYTES:
         raise VcdError(f"{path} is larger than {MAX_VCD_BYTES >> 20} MiB: not a recording this "
                        f"command can take (hil_sim record's longest is about half that)")
-    try:
-        text = data.decode("utf-8")
-    except UnicodeDecodeError as exc:
-        raise VcdError(f"{path}: not a text VCD file ({exc})") from None
-    try:
-        return parse_vcd(text, wire)
-    except VcdError as exc:
-        raise VcdError(f"{path}: {exc}") from None
+    return parse_vcd_file(data, path, wire)
 
 
 def _run(args) -> int:

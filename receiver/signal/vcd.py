@@ -84,8 +84,13 @@ def write_vcd(path, times_s, levels, *, end_s: float | None = None, wire: str = 
 
 def read_vcd(path, wire: str = "led") -> VcdTrace:
     """Read the 1-bit wire named ``wire`` from a VCD file (see ``parse_vcd``)."""
+    return parse_vcd_file(Path(path).read_bytes(), path, wire)
+
+
+def parse_vcd_file(data: bytes, path, wire: str = "led") -> VcdTrace:
+    """``parse_vcd`` of the bytes read from the file ``path``, errors named by that path."""
     try:
-        text = Path(path).read_text()
+        text = data.decode("utf-8")
     except UnicodeDecodeError as exc:
         raise VcdError(f"{path}: not a text VCD file ({exc})") from None
     try:

@@ -25,6 +25,7 @@ from ..signal.decoder import decode_rows
 WINDOW_MARGIN = 0.25
 MIN_MARGIN_PX = 12
 CONFIRM_EVERY = 10
+MAX_SIZE_CHANGE = 1.2           # a lamp's outline between two frames (1/30 s) changes less
 
 
 @dataclass(frozen=True)
@@ -61,11 +62,29 @@ def window_for(report: LampReport, shift_px: np.ndarray, width: int, height: int
     return Window((u0, v0, u1, v1), (float(c[0]), float(c[1])), (float(axes[0]), float(axes[1])), float(angle))
 
 
+def _fit_in(gray, win: Window, last: LampReport, options: dict):
+    """The lamp's outline in its window, or None if the fit fails or is not this lamp: its
+    size more than MAX_SIZE_CHANGE off the last frame's, or its outline reaching the window's
+    edge (a window that cut the lamp)."""
+    try:
+        fit = fit_lamp(gray, win, **options)
+    except (FitError, ValueError, np.linalg.LinAlgError):
+        return None
+    ratio = np.asarray(fit.semi_axes_px) / np.asarray(last.fit.semi_axes_px)
+    if not np.all((ratio > 1 / MAX_SIZE_CHANGE) & (ratio < MAX_SIZE_CHANGE)):
+        return None
+    u0, v0, u1, v1 = win.bbox
+    c, a = np.asarray(fit.centre_px), float(max(fit.semi_axes_px))
+    if c[0] - a < u0 + 2 or c[1] - a < v0 + 2 or c[0] + a > u1 - 3 or c[1] + a > v1 - 3:
+        return None
+    return fit
+
+
 def measure_windows(gray: np.ndarray, expected: dict, t: float, camera: CameraProfile, *, confirm: bool,
                     solver_options: dict | None = None, adjust_observations=None, source: str = "<array>") -> Fix | None:
     """A Fix of the frame from the expected lamps' windows, or None if the fast path cannot
-    stand in for the full frame (a window leaves the frame, a fit fails, an ID does not
-    confirm, fewer than two lamps)."""
+    stand in for the full frame (an ID does not confirm, or fewer than two lamps are left once
+    those whose window leaves the frame or whose fit fails are dropped)."""
     t_start = time.perf_counter()
     fix = Fix(status=STATUS_OK, source=source, image_size=(int(gray.shape[1]), int(gray.shape[0])))
     height, width = gray.shape
@@ -73,14 +92,15 @@ def measure_windows(gray: np.ndarray, expected: dict, t: float, camera: CameraPr
     model, fix.focal_input = focal_input(camera, None, None)
     K = camera.K(model.focal_px or model.focal_px_prior) if dist is not None else None
     for lamp_id, exp in expected.items():
-        win = window_for(exp.report, exp.velocity_px_s * (t - exp.t_s), width, height)
+        shift = exp.velocity_px_s * (t - exp.t_s)
+        win = window_for(exp.report, shift, width, height)
         if win is None:
-            return None
+            continue            # leaving the frame: the other lamps may still do
         rep = LampReport(win, id=lamp_id, lamp=exp.report.lamp, known=True, used=True, signal=SIGNAL_OOK)
-        try:
-            rep.fit = fit_lamp(gray, win, readout_axis=camera.readout_axis, K=K, dist=dist, gamma=camera.gamma)
-        except (FitError, ValueError, np.linalg.LinAlgError):
-            return None
+        rep.fit = _fit_in(gray, win, exp.report, dict(readout_axis=camera.readout_axis, K=K, dist=dist,
+                                                       gamma=camera.gamma))
+        if rep.fit is None:
+            continue
         if confirm:
             rp = row_profile(gray, rep.fit, readout_axis=camera.readout_axis, gamma=camera.gamma)
             rep.decode = decode_rows(camera.in_time_order(rp.profile), camera.row_time_s, camera.exposure_s,
