@@ -32,7 +32,7 @@ from scipy.interpolate import CubicSpline
 
 from . import simulate
 from .camera.profile import CameraProfile
-from .geometry.attitude import euler_from_rotation, rotation_from_euler
+from .geometry.attitude import euler_from_rotation, rotations_from_euler
 from .signal import protocol
 
 CEILING_Z = 2.5
@@ -61,8 +61,7 @@ class Walk:
     def pose(self, t) -> tuple[np.ndarray, np.ndarray]:
         """(positions (n, 3) world m, R_world_from_camera (n, 3, 3)) at times ``t`` (s)."""
         t = np.atleast_1d(np.asarray(t, float))
-        angles = self.euler(t)
-        return self.centre(t), np.array([rotation_from_euler(*a) for a in angles])
+        return self.centre(t), rotations_from_euler(self.euler(t))
 
 
 def _line_walk(name: str, speed_m_s: float, sway: float, tilt_deg: float, tilt_every_s: float,
@@ -111,12 +110,13 @@ def _turning_walk(seed: int) -> Walk:
     def heading(t):
         return np.radians(45.0) * np.sin(2 * math.pi * f_turn * t + phase[0])
 
+    # The path's x, y: the heading integrated on a fine grid, interpolated at t.
+    grid = np.linspace(0.0, duration, 2001)
+    h = heading(grid)
+    dx = np.r_[0, np.cumsum(np.cos(h[1:]) * np.diff(grid))] * speed
+    dy = np.r_[0, np.cumsum(np.sin(h[1:]) * np.diff(grid))] * speed
+
     def centre(t):
-        # Integrated heading on a fine grid (the path's x, y), then interpolated at t.
-        grid = np.linspace(0.0, duration, 2001)
-        h = heading(grid)
-        dx = np.r_[0, np.cumsum(np.cos(h[1:]) * np.diff(grid))] * speed
-        dy = np.r_[0, np.cumsum(np.sin(h[1:]) * np.diff(grid))] * speed
         return np.column_stack([-0.3 + np.interp(t, grid, dx), 0.6 + 0.25 * np.interp(t, grid, dy),
                                 HAND_Z + 0.02 * np.sin(2 * math.pi * 2.2 * t)])
 
