@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..camera.profile import CameraProfile
+from ..geometry.conic import conic_to_ellipse
 from ..image.ellipse import FitError, fit_lamp, row_profile
 from ..locate import SIGNAL_OOK, STATUS_OK, Fix, LampReport, focal_input, solve_fix
 from ..signal.decoder import decode_rows
@@ -74,7 +75,8 @@ def _fit_in(gray, win: Window, last: LampReport, options: dict):
     if not np.all((ratio > 1 / MAX_SIZE_CHANGE) & (ratio < MAX_SIZE_CHANGE)):
         return None
     u0, v0, u1, v1 = win.bbox
-    c, a = np.asarray(fit.centre_px), float(max(fit.semi_axes_px))
+    c, axes, _ = conic_to_ellipse(fit.conic_image)          # raw pixels, as the window
+    a = float(max(axes))
     if c[0] - a < u0 + 2 or c[1] - a < v0 + 2 or c[0] + a > u1 - 3 or c[1] + a > v1 - 3:
         return None
     return fit
