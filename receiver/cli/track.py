@@ -14,6 +14,13 @@ smoothed over the whole stream (each frame solved again with the final f); --cau
 the real-time (filtered) one as each frame arrived.  A coasting frame has a position with a
 growing sigma but no fix of its own; a lost frame has no position at all.
 
+How good it is (reports/track, simulated 2016x1512 walks): without any focal length the
+smoothed track of a near-level walk with a wrist tilt every half second has a fix of its own
+on ~95 % of the frames after the first second, 1-4 cm median error and f within 0.2-2.5 %;
+the causal one is worse until its f settles (two tilts, then its fixed-lag refresh).  The
+camera's motion during each readout is undone (--no-motion-model to compare): on a turning
+walk it halves the error and turns ~10 % of frames with a fix into 86-100 %.
+
 --write-profile stores the focal length learned from the stream in the --camera file as its
 ``focal_px_prior`` (mean, sigma), so the next run starts calibrated.  --annotate-video writes
 each frame with its lamps and the tracked pose drawn on it (codec by suffix: .avi MJPEG,
