@@ -299,3 +299,17 @@ def test_a_board_with_an_unknown_id_is_skipped_unless_force(tmp_path, capsys):
         assert "SETID,9" in lamp.requests and "label: LAMP 9  (0.000, 0.000, 2.500) m" in out
     with lampdb.LampDB(db, create=False) as d:
         assert [l.id for l in d.all()] == [9]
+
+
+def test_a_board_whose_banner_is_refused_is_set_aside_not_the_end_of_the_batch(tmp_path, capsys):
+    plan = tmp_path / "plan.csv"
+    plan.write_text("id,x,y,z,radius\n9,0,0,2.5,0.0875\n")
+    db = tmp_path / "lamps.db"
+    with FakeLamp(banner_body="READY,fw=1.0.0,proto=2,id=none") as lamp:      # another protocol
+        code, out, err = run_tool(capsys, "--port", lamp.url, "batch", str(plan), "--db", str(db), "--wait", "1")
+    # Set aside (waiting for the next board), not stopped with a device error.
+    assert code == provision.EXIT_NO_DEVICE, err
+    assert "skipped: the lamp speaks protocol 2" in err and "set this board aside" in err
+    assert "was not replaced within 1 s" in err
+    assert not any(r.startswith("SETID") for r in lamp.requests)
+    assert not db.exists()

@@ -18,7 +18,9 @@ batch stops (exit 7) unless ``--force``.
 A board that already has an ID is shown and skipped (``--force`` writes the plan's ID over
 it), except one that has the very ID being written: a write whose reply was lost (power cut
 after the EEPROM commit), which is verified and recorded.  A board lost during the write
-(unplugged, power cut) is waited for again; its ID is read when it is back.
+(unplugged, power cut) is waited for again; its ID is read when it is back.  A board this
+tool cannot talk to (another protocol version, a malformed banner or reply) is named and set
+aside: the batch waits for the next board.
 """
 from __future__ import annotations
 
@@ -90,15 +92,13 @@ class Bench:
         deadline = time.monotonic() + self.args.wait if self.args.wait else None
         old = self.sessions[port]
         if old is not None:
-            info = self._wait_gone(old, deadline)
-            if info is not None:
-                old.info = info
+            if self._wait_gone(old, deadline):
                 return old
             self.sessions[port] = None
         waiting_said = False
         while True:
             try:
-                s = Session(self.args, self.log, port=port)
+                s = Session(self.args, self.log, port=port, keep_refused=True)
                 self.sessions[port] = s
                 return s
             except ProvisionError as e:
@@ -114,17 +114,24 @@ class Bench:
                 raise ProvisionError(EXIT_NO_DEVICE, f"no board on {port} within {self.args.wait:g} s")
             time.sleep(RETRY_OPEN_S)
 
-    def _wait_gone(self, s: Session, deadline):
-        """Wait until the board on ``s`` goes away (None) or a new one says READY (its info)."""
+    def _wait_gone(self, s: Session, deadline) -> bool:
+        """Wait until the board on ``s`` goes away (False) or a new one says READY (True, with
+        ``s.info`` its info, or ``s.refused`` why this tool cannot talk to it)."""
         self.log(f"unplug the board from {s.port} and plug in the next one")
         while True:
             try:
                 info = s.link.wait_banner(1.0)
+                if info is not None:
+                    s.info, s.refused = check_protocol(info), None
+                    return True
             except (serial.SerialException, OSError):
                 s.close()
-                return None
-            if info is not None:
-                return check_protocol(info)
+                return False
+            except ProvisionError as e:
+                if e.exit_code != EXIT_DEVICE_ERROR:
+                    raise
+                s.info, s.refused = None, e
+                return True
             if deadline is not None and time.monotonic() > deadline:
                 raise ProvisionError(EXIT_NO_DEVICE, f"the board on {s.port} was not replaced "
                                                      f"within {self.args.wait:g} s")
@@ -212,6 +219,10 @@ def cmd_batch(args, log) -> int:
                 print(f"[{k}/{len(todo)}] next: lamp {lamp.id} at {lampdb.format_position(lamp.position_m)}"
                       + (f" ({lamp.label})" if lamp.label else ""), flush=True)
                 s = bench.next_board()
+                if s.refused is not None:
+                    # A board this tool cannot talk to: the others on the bench still can.
+                    log(f"skipped: {s.refused}; set this board aside")
+                    continue
                 try:
                     if provision_board(s, lamp, db_path, args, log):
                         break

@@ -331,8 +331,12 @@ def open_port(port: str, **kwargs):
 class Session:
     """An open port to a lamp that has been heard from (banner or INFO)."""
 
-    def __init__(self, args, log, port: str | None = None):
+    def __init__(self, args, log, port: str | None = None, *, keep_refused: bool = False):
+        """``keep_refused``: a board whose banner or INFO this tool refuses (another protocol,
+        a malformed reply) keeps the port open with ``refused`` set (batch sets the board aside
+        and waits for the next) instead of raising."""
         self.log = log
+        self.refused: ProvisionError | None = None
         self.port = port = port or args.port
         try:
             self.ser = open_port(port, baudrate=args.baud, timeout=POLL_S,
@@ -346,6 +350,11 @@ class Session:
         self.link = LampLink(self.ser, timeout_s=args.timeout, retries=args.retries, log=log)
         try:
             self.info = self._hello(args.banner_timeout)
+        except ProvisionError as e:
+            if not (keep_refused and e.exit_code == EXIT_DEVICE_ERROR):
+                self.ser.close()
+                raise
+            self.info, self.refused = None, e
         except BaseException:
             self.ser.close()
             raise
