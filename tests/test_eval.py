@@ -53,8 +53,9 @@ def _records(out: Path, name: str) -> list:
 
 # Frames of each experiment's quick design (receiver/eval/<name>.py, quick=True), two installations
 # where it takes several (focal: 2 x 2 frames + its ablation, 4 x the first one's tilted frame;
-# prior: 2 settings x 2 installations x 3 points).
-QUICK_FRAMES = {"static": 6, "posture": 10, "focal": 8, "decode": 12, "dynamic": 3, "calibrated": 3, "third_lamp": 3,
+# prior: 2 settings x 2 installations x 3 points; calibrated, third_lamp: 2 installations x 3 points;
+# dynamic: 2 walks of 3 frames).
+QUICK_FRAMES = {"static": 6, "posture": 10, "focal": 8, "decode": 12, "dynamic": 6, "calibrated": 6, "third_lamp": 6,
                 "prior": 12}
 
 
@@ -181,8 +182,13 @@ def test_posture_focal_dynamic_numbers(reports):
     assert f["solvers"][C.OURS]["median_abs_ef_tilt_gt_10"] < 0.007
     assert f["solvers"][C.OURS_PRIOR]["median_abs_ef_tilt_gt_10"] < 0.007
     d = _summary(out, "dynamic")
-    records = _records(out, "dynamic")
-    assert d["frames"] == 3 and set(d["solvers"]) == {C.PAPER, C.OURS, "ours-2", C.OURS_PRIOR, C.OURS_CALIBRATED}
+    all_records = _records(out, "dynamic")
+    # One walk per installation, each with its own phone; "solvers" describes the first walk.
+    assert (d["installations"]["n"], d["installations"]["seeds"], d["frames"]) == (2, [3, 4], 6)
+    for seed, fp in zip(d["installations"]["seeds"], d["installations"]["phones_px"]):
+        assert {r["truth"]["focal_px"] for r in _first(all_records, seed)} == {fp}
+    records = _first(all_records)
+    assert len(records) == 3 and set(d["solvers"]) == {C.PAPER, C.OURS, "ours-2", C.OURS_PRIOR, C.OURS_CALIBRATED}
     # The walk is near level (tilt ~2 deg): ours alone has no f there and says so on every
     # frame; with a prior or the calibrated f every frame is fixed.  Measured (m): paper
     # 0.20-0.25, ours + prior 0.021-0.046, ours + calibrated f 0.0045-0.0097.
@@ -294,6 +300,22 @@ def test_readme_headline_table(reports):
         assert rows[f"posture: mean {sweep} error (°){over}"][1] == \
             f"{(a + b) / 2:.3f} ({a + 0.1 * (b - a):.3f}-{b - 0.1 * (b - a):.3f})"
         assert rows[f"posture: mean {sweep} error (°){over}"][4:] == [published, "≤ 0.3"]
+    # Calibrated and third lamp: the median (10-90 %) of the two installations' grid means, from the records.
+    ca, tl = _records(out, "calibrated"), _records(out, "third_lamp")
+    over_cal = ", median (10-90 %) over 2 installations, 3 frames each"
+    key = f"static, one phone per installation with f calibrated from 4 photos: mean / max 3-D error per point (cm){over_cal} (quick)"
+    assert rows[key][1].startswith(_median_range_cm(_grid_means(ca, C.OURS_CALIBRATED)) + " / ")
+    key = ("third lamp in view, f per photo: mean / max 3-D error per point (cm); mean pitch / roll / azimuth error (°); "
+           f"median abs f error, tilt > 10° (%){over_cal}; paper method: f0 per photo (quick)")
+    assert rows[key][1].startswith(_median_range_cm(_grid_means(tl, C.OURS)) + " / ")
+    assert rows[key][2].startswith(_median_range_cm(_grid_means(tl, C.PAPER)) + " / ")
+    key = key.replace("f per photo", "f calibrated").replace("; paper method: f0 per photo", "")
+    assert rows[key][1].startswith(_median_range_cm(_grid_means(tl, C.OURS_CALIBRATED)) + " / ")
+    dy = _records(out, "dynamic")
+    walk_medians = [float(np.median(_frame_e3d(_first(dy, seed), C.OURS_CALIBRATED))) for seed in (3, 4)]
+    key = ("dynamic: median 3-D error, ours with f calibrated from photos (cm), median (10-90 %) over 2 walks, "
+           "one per installation, 3 frames each (quick)")
+    assert rows[key][1].startswith(_median_range_cm(walk_medians) + "; frames with a fix ")
     assert rows["latency: in-memory frame to fix, median (ms, one core) (quick)"][1:4] == [
         f"{la['median_ms'][n]['pipeline']:.1f}" for n in (C.OURS, C.PAPER)] + [""]
     assert rows["decode: both IDs right over the envelope (%) (quick)"][1] == "100.00 (75.75-100.00)"   # 12/12
@@ -496,14 +518,25 @@ def test_bound_matches_least_squares_scatter_and_grows_with_tilt_prior():
 def test_calibrated_numbers(reports):
     out, _ = reports
     s = _summary(out, "calibrated")
-    fc = s["focal"]
+    fc = s["focal"]                   # the first installation's phone
+    inst = s["installations"]
+    assert (inst["n"], inst["seeds"], inst["frames_per_installation"]) == (2, [3, 4], 3)
+    assert inst["phones_px"][0] == fc["true_px"] != inst["phones_px"][1]
+    # Every installation's frames are taken with its own phone and located with its own calibration.
+    all_records = _records(out, "calibrated")
+    for seed, f, f_cal in zip(inst["seeds"], inst["phones_px"], inst["calibrated_px"]):
+        recs = _first(all_records, seed)
+        assert len(recs) == 3 and {r["truth"]["focal_px"] for r in recs} == {f}
+        assert all(r["variants"][C.OURS_CALIBRATED]["focal_px"] == f_cal
+                   for r in recs if r["variants"][C.OURS_CALIBRATED]["ok"])
+        assert abs(f_cal / f - 1) < 0.005
     # Four quick photos, all used, already put f within 0.5 % (measured 0.16 %, 4.8 px with a
     # reported sigma of 6.7 px; single photos: several percent), and the sigma covers the error.
     assert fc["photos"] == 4 and 1.0 < fc["sigma_px"] < 20.0
     assert abs(fc["calibrated_px"] / fc["true_px"] - 1) < 0.005
     assert abs(fc["calibrated_px"] - fc["true_px"]) < 3 * fc["sigma_px"]
-    records = _records(out, "calibrated")
-    assert all(set(r["variants"]) == {C.OURS, C.OURS_CALIBRATED} for r in records)
+    records = _first(all_records)
+    assert all(set(r["variants"]) == {C.OURS, C.OURS_CALIBRATED} for r in all_records)
     assert all(r["variants"][C.OURS_CALIBRATED]["focal_source"] == "known"
                and r["variants"][C.OURS_CALIBRATED]["focal_px"] == fc["calibrated_px"]
                for r in records if r["variants"][C.OURS_CALIBRATED]["ok"])
@@ -520,10 +553,12 @@ def test_calibrated_numbers(reports):
 def test_third_lamp_numbers(reports):
     out, _ = reports
     s = _summary(out, "third_lamp")
-    assert s["frames"] == 3 and s["focal"]["photos"] == 4
-    records = _records(out, "third_lamp")
-    assert all(set(r["variants"]) == {C.PAPER, C.OURS, C.OURS_CALIBRATED} for r in records)
-    assert all(len(r["truth"]["in_frame"]) == 3 for r in records)
+    assert s["frames"] == 6 and s["focal"]["photos"] == 4
+    assert (s["installations"]["n"], s["installations"]["seeds"]) == (2, [3, 4])
+    all_records = _records(out, "third_lamp")
+    assert all(set(r["variants"]) == {C.PAPER, C.OURS, C.OURS_CALIBRATED} for r in all_records)
+    assert all(len(r["truth"]["in_frame"]) == 3 for r in all_records)
+    records = _first(all_records)           # the first installation: what "solvers" describes
     # mm of survey error over 0.6 m: measured 0.256 deg at --seed 3.
     assert 0 < abs(s["survey_rotation_deg"]) < 0.8
     # Ours uses every whole lamp it identified (three on both fixed frames); the paper's rule

@@ -67,3 +67,17 @@ def test_paper_f0_variant_without_a_level_photo_has_no_fix():
     v = rec["variants"][C.PAPER_F0]
     assert v["status"] == "no_f0" and not v["ok"] and all(math.isnan(x) for x in v["position_m"])
     assert rec["decode"] == [] and not C.pose_errors(rec, C.PAPER_F0)["ok"]
+
+
+def test_one_frame_per_point_cycles_the_orientations_over_the_grid():
+    """calibrated and third_lamp over installations: one frame per point, orientation point mod 3,
+    each with the pose that point and orientation have in the full design."""
+    from receiver.eval import calibrated, static
+    scene = C.paper_scene(0, (C.OURS,))
+    full = static.make_jobs(scene, 0, False, n_images=1, focal_px=3000.0)
+    jobs = calibrated.one_frame_per_point(full, static.N_ORIENTATIONS)
+    assert [j.tags["point"] for j in jobs] == list(range(49))
+    assert [j.tags["orientation"] for j in jobs] == [p % 3 for p in range(49)]
+    pose = {(j.tags["point"], j.tags["orientation"]): (j.position_m, j.pitch, j.roll, j.azimuth) for j in full}
+    assert all(pose[j.tags["point"], j.tags["orientation"]] == (j.position_m, j.pitch, j.roll, j.azimuth) for j in jobs)
+    assert calibrated.frames_design(False, 1) == "full" and calibrated.frames_design(False, 10) == "one per point"

@@ -4,8 +4,8 @@
     vlp eval static --out /tmp/s --installations 1   # one installation (and phone), 30 frames per point
     vlp eval prior --out reports/prior/              # ours with its installation prior mismatched
     vlp eval decode --out /tmp/decode --quick        # a handful of frames, seconds
-    vlp eval calibrated --out reports/calibrated/    # f calibrated once from photos, then the grid
-    vlp eval third_lamp --out reports/third_lamp/    # the grid with a third lamp in view
+    vlp eval calibrated --out reports/calibrated/    # f calibrated once per phone from photos, then the grid
+    vlp eval third_lamp --out reports/third_lamp/    # the grid with a third lamp in view (10 installations)
     vlp eval track --out reports/track/              # vlp track on walks (video), minutes
     vlp eval bound --out reports/bound/              # Cramér–Rao bound vs the measured numbers, minutes
     vlp eval all --out reports/                      # every experiment into reports/NAME/

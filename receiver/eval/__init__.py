@@ -11,4 +11,4 @@ May import every receiver module but cli.
 EXPERIMENTS = ("static", "posture", "focal", "decode", "dynamic", "latency", "calibrated", "third_lamp", "prior",
                "track", "bound")
 # Those that run on several installations (`--installations N`, receiver.eval.installations).
-MULTI_INSTALLATION = ("static", "posture", "focal", "prior")
+MULTI_INSTALLATION = ("static", "posture", "focal", "prior", "calibrated", "third_lamp", "dynamic")

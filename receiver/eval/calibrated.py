@@ -7,6 +7,10 @@ normals, so the fixtures' fraction-of-a-degree tilts make it the largest error i
 (receiver.pose.focal_calibration). This experiment does exactly that for one phone: calibration
 photos from random places, then the static grid (as reports/static, same realism) located with
 f unknown per photo ("ours") and with the calibrated f ("ours, f calibrated from photos").
+
+Over several installations (``--installations N``, receiver.eval.installations) every installation
+has its own phone, calibrated from its own photos, and one grid frame per point; the headline
+numbers are the median and 10-90 % range of each installation's grid mean and max and f error.
 """
 from __future__ import annotations
 
@@ -19,6 +23,7 @@ import cv2
 import numpy as np
 
 from . import common as C
+from . import installations as I
 from . import static
 
 NAME = "calibrated"
@@ -60,40 +65,152 @@ def observe(args) -> list:
     return [r.observation() for r in fix.lamps if r.used]
 
 
-def write_results(out: Path, name: str, seed: int, quick: bool, records: list[dict], elapsed: float,
-                  focal_px: float, cal, summaries: dict, extra: dict | None = None) -> dict:
-    """summary.json (with ``extra`` entries) and records.json of an experiment with one
-    calibrated phone; the summary."""
+
+def one_frame_per_point(jobs: list[C.FrameJob], n_orient: int) -> list[C.FrameJob]:
+    """Of a grid design with ``n_orient`` orientations per point and one frame each, the frame of
+    orientation ``point mod n_orient``: one frame per point, the orientations (aimed, offset)
+    still mixed over the grid, with the poses of the full design."""
+    return [j for j in jobs if j.tags["orientation"] == j.tags["point"] % n_orient]
+
+
+def run_phones(name: str, seeds: list[int], variants: tuple[str, ...], n_cal: int, workers: int, phone_px,
+               make_test, nominal=C.PAPER_LAMPS, pairs=None, spread_m: float = 1.5,
+               camera_z_m: float = static.CAMERA_Z) -> list[dict]:
+    """Each installation (``seeds``) with its phone (``phone_px(realism, seed)``, px): ``n_cal``
+    calibration photos, `vlp camera calibrate-focal` on them, then ``make_test(scene, focal_px,
+    seed)``'s frames through ``variants`` with that calibrated f (``pairs``, ``spread_m``, ``camera_z_m``:
+    where the photos are taken, :func:`calibration_jobs`).  The photos of all phones run
+    in one pool, then the frames of all (the workers stay busy across installations); only the
+    first installation keeps a JPEG.  Per installation: seed, scene, focal_px, cal, jobs, records."""
+    from ..pose.focal_calibration import calibrate_focal
+    from ..pose import CameraModel
+    base = []
+    for s in seeds:
+        scene = C.paper_scene(s, variants, nominal=nominal)
+        base.append({"seed": s, "scene": scene, "focal_px": phone_px(scene.realism, s)})
+    tasks, spans = [], []
+    for b in base:
+        jobs = calibration_jobs(b["scene"], b["focal_px"], b["seed"], n_cal, pairs, spread_m, camera_z_m)
+        spans.append((len(tasks), len(tasks) + len(jobs)))
+        tasks += [(b["scene"], j) for j in jobs]
+    photos = C.run_tasks(f"{name} (calibration photos)", observe, tasks, workers)
+    for b, (lo, hi) in zip(base, spans):
+        b["cal"] = calibrate_focal(photos[lo:hi], CameraModel.from_profile(b["scene"].realism.receiver_profile()))
+        b["scene"] = replace(b["scene"], calibrated_focal_px=b["cal"].focal_px)
+    tasks, spans = [], []
+    for k, b in enumerate(base):
+        jobs = make_test(b["scene"], b["focal_px"], b["seed"])
+        jobs = [replace(j, keep_jpeg=j.keep_jpeg and k == 0, tags=j.tags | {"installation": b["seed"]}) for j in jobs]
+        b["jobs"] = jobs
+        spans.append((len(tasks), len(tasks) + len(jobs)))
+        tasks += [(b["scene"], j) for j in jobs]
+    records = C.run_tasks(name, C.run_frame, tasks, workers)
+    for b, (lo, hi) in zip(base, spans):
+        b["records"] = records[lo:hi]
+    return base
+
+
+def focal_metrics(r: dict) -> dict:
+    """One installation's calibration: |f error| (fraction) and the reported 1-sigma (px)."""
+    cal = r["cal"]
+    return {"focal|abs_error": abs(cal.focal_px / r["focal_px"] - 1), "focal|sigma_px": cal.focal_sigma_px,
+            "focal|photos_used": cal.frames_used}
+
+
+def grid_metrics(summaries: dict) -> dict:
+    """One installation's grid numbers (m, counts), flat ``variant|metric`` keys."""
+    out = {}
+    for n, s in summaries.items():
+        out |= {f"{n}|mean_m": s["point_e3d_m"]["mean"], f"{n}|max_m": s["point_e3d_m"]["max"],
+                f"{n}|near_ratio": s["near_centre"]["ratio_to_grid_mean"],
+                f"{n}|frame_median_m": s["frame_e3d_m"]["median"], f"{n}|failed_frames": s["failed_frames"]}
+    return out
+
+
+def write_results(out: Path, name: str, seed: int, quick: bool, runs: list[dict], elapsed: float,
+                  n_frames_per: int, extra: dict | None = None) -> dict:
+    """summary.json and records.json of an experiment with one calibrated phone per installation:
+    the first installation's detail (focal, solvers, points, as before the installations) and the
+    ``installations`` block (per installation metrics, their median and 10-90 % range); the summary."""
+    first = runs[0]
+    cal = first["cal"]
+    records = [x for r in runs for x in r["records"]]
     summary = {"experiment": name, "seed": seed, "quick": quick, "frames": len(records), "elapsed_s": elapsed,
-               "focal": {"true_px": focal_px, "calibrated_px": cal.focal_px, "sigma_px": cal.focal_sigma_px,
+               "focal": {"true_px": first["focal_px"], "calibrated_px": cal.focal_px, "sigma_px": cal.focal_sigma_px,
                          "photos": cal.frames_used},
-               "solvers": {n: {k: v for k, v in s.items() if k != "points"} for n, s in summaries.items()},
-               "points": {n: s["points"] for n, s in summaries.items()}} | (extra or {})
+               "solvers": {n: {k: v for k, v in s.items() if k != "points"} for n, s in first["summaries"].items()},
+               "points": {n: s["points"] for n, s in first["summaries"].items()},
+               "installations": {"n": len(runs), "seeds": [r["seed"] for r in runs],
+                                 "frames_per_installation": n_frames_per,
+                                 "phones_px": [r["focal_px"] for r in runs],
+                                 "calibrated_px": [r["cal"].focal_px for r in runs],
+                                 "per_installation": [r["metrics"] | {"seed": r["seed"]} for r in runs],
+                                 "aggregate": I.aggregate([r["metrics"] for r in runs])}} | (extra or {})
     C.write_json(out / "summary.json", summary)
     C.write_json(out / "records.json", C.strip_records(records), indent=None)
     return summary
 
 
-def run(out: Path, *, quick: bool = False, workers: int = 2, seed: int = 0) -> dict:
-    from ..pose.focal_calibration import calibrate_focal
-    from ..pose import CameraModel
+def installation_table(runs: list[dict], agg: dict, names: tuple[str, ...]) -> tuple[str, str]:
+    """Markdown: the median (10-90 %) table of ``names`` (grid mean, max, failed frames) with the
+    calibration's f error, and one row per installation."""
+    rows = [[C.label(n)] + [I.fmt_spread(agg.get(f"{n}|{k}"), 2, 100) for k in ("mean_m", "max_m")]
+            + [I.fmt_spread(agg.get(f"{n}|near_ratio"), 2), I.fmt_spread(agg.get(f"{n}|failed_frames"), 0)]
+            for n in names]
+    rows.append(["calibrated f: abs error (%)", I.fmt_spread(agg.get("focal|abs_error"), 2, 100), "", "", ""])
+    table = C.md_table(["solver", "mean 3-D per point (cm)", "max 3-D per point (cm)", "near-centre / grid mean",
+                        "failed frames"], rows)
+    per = []
+    for r in runs:
+        m = r["metrics"]
+        tilts = ", ".join(f"{x['tilt_deg']:.2f}" for x in r["scene"].installation.summary())
+        per.append([r["seed"], tilts, f"{r['focal_px']:.0f}", f"{100 * (r['cal'].focal_px / r['focal_px'] - 1):+.2f}"]
+                   + [f"{C.fmt(m.get(f'{n}|mean_m'), 1, 100)} / {C.fmt(m.get(f'{n}|max_m'), 1, 100)}" for n in names])
+    head = (["seed", "lamp tilts (°)", "phone f (px)", "calibrated f error (%)"]
+            + [f"{C.label(n)}: mean / max (cm)" for n in names])
+    return table, C.md_table(head, per)
+
+
+def frames_design(quick: bool, installations: int) -> str:
+    """The test frames of each installation: the single-installation design (``IMAGES_PER_ORIENTATION``
+    frames per orientation, 294) on one, one frame per point (49) on several."""
+    if quick:
+        return "quick"
+    return "full" if installations == 1 else "one per point"
+
+
+def run(out: Path, *, quick: bool = False, workers: int = 2, seed: int = 0,
+        installations: int = I.DEFAULT_INSTALLATIONS) -> dict:
     out = C.output_dir(out)
-    scene = C.paper_scene(seed, (C.OURS, C.OURS_CALIBRATED))
-    realism, installation = scene.realism, scene.installation
-    focal_px = C.draw_focal(np.random.default_rng([seed, 29]), realism)       # one phone
-    t0 = time.monotonic()
+    variants = (C.OURS, C.OURS_CALIBRATED)
+    seeds = I.installation_seeds(seed, installations)
+    design = frames_design(quick, installations)
     n_cal = 4 if quick else N_CALIBRATION
-    frames = C.run_tasks(f"{NAME} (calibration photos)", observe,
-                         [(scene, j) for j in calibration_jobs(scene, focal_px, seed, n_cal)], workers)
-    cal = calibrate_focal(frames, CameraModel.from_profile(realism.receiver_profile()))
-    scene = replace(scene, calibrated_focal_px=cal.focal_px)
-    jobs = [replace(j, focal_px=focal_px) for j in static.make_jobs(scene, seed, quick)
-            if quick or j.index % 10 < IMAGES_PER_ORIENTATION]
-    records = C.run_jobs(NAME, scene, jobs, workers)
+
+    def make_test(scene, focal_px, s):
+        if design == "one per point":
+            # One frame per orientation of the full design, then one orientation per point.
+            jobs = static.make_jobs(scene, s, quick, n_images=1, focal_px=focal_px)
+            return one_frame_per_point(jobs, static.N_ORIENTATIONS)
+        return [replace(j, focal_px=focal_px) for j in static.make_jobs(scene, s, quick)
+                if quick or j.index % 10 < IMAGES_PER_ORIENTATION]
+
+    def phone(realism, s):
+        return C.draw_focal(np.random.default_rng([s, 29]), realism)       # this experiment's own phone draw
+
+    t0 = time.monotonic()
+    runs = run_phones(NAME, seeds, variants, n_cal, workers, phone, make_test)
+    for r in runs:
+        r["summaries"] = {name: static.summarise(r["records"], name) for name in variants}
+        r["metrics"] = grid_metrics(r["summaries"]) | focal_metrics(r)
+    agg = I.aggregate([r["metrics"] for r in runs])
     elapsed = time.monotonic() - t0
 
+    first = runs[0]
+    scene, records, summaries, cal, focal_px = (first["scene"], first["records"], first["summaries"], first["cal"],
+                                                first["focal_px"])
+    installation = scene.installation
     C.sample_figure(out / "sample.png", records[0], "calibrated")
-    summaries = {name: static.summarise(records, name) for name in scene.variants}
     static.map_figure(out / "error_map.png", summaries)
     C.cdf_figure(out / "cdf.png", {f"{C.LABELS[n]}, per point": [p["e3d"] * 100 for p in s["points"]]
                                    for n, s in summaries.items()}
@@ -121,22 +238,36 @@ def run(out: Path, *, quick: bool = False, workers: int = 2, seed: int = 0) -> d
                      C.fmt(s["frame_e3d_m"]["median"], 2, 100), C.fmt(nc["ratio_to_grid_mean"], 2),
                      f"{s['failed_frames']}/{s['frames']}"])
     rows.append(["target", "≤ 2", "≤ 6", "", "", "≤ 1.5", ""])
-    params = {"phone": f"one focal length, {focal_px:.1f} px, unknown to the receiver",
-              "calibration": f"{n_cal} photos from random places in the 3 m × 3 m area, camera tilted 10-45°, "
-                             "`vlp camera calibrate-focal` (receiver.pose.focal_calibration)",
-              "test frames": f"the static grid (reports/static) with {1 if quick else IMAGES_PER_ORIENTATION} of "
-                             "its frames per orientation, all with the phone's f"}
+    frames_text = {"quick": "the quick grid, one frame per point",
+                   "full": f"the static grid (reports/static) with {IMAGES_PER_ORIENTATION} of its frames per "
+                           "orientation, all with the phone's f",
+                   "one per point": f"the static grid (reports/static), one frame per point (its {static.N_ORIENTATIONS} "
+                                    "orientations taken in turn over the points), all with the phone's f"}[design]
+    params = {"installations": f"{installations} (seeds {seeds[0]}-{seeds[-1]}): each its own lamp tilts, survey "
+                               "errors, poses, noise and phone",
+              "phone": "one per installation, f uniform over the realism's range, unknown to the receiver",
+              "calibration": f"{n_cal} photos per phone from random places in the 3 m × 3 m area, camera tilted "
+                             "10-45°, `vlp camera calibrate-focal` (receiver.pose.focal_calibration)",
+              "test frames": f"{frames_text}; {len(records)} per installation"}
+    agg_table, per_table = installation_table(runs, agg, variants)
     text = C.report_header("One phone: focal length calibrated from photos, then located", NAME, seed, quick,
-                           params, scene, len(records) + n_cal, elapsed)
-    text += "\n".join(["## Calibration", "", C.md_table(["", "value"], cal_rows), "",
+                           params, scene, sum(len(r["records"]) for r in runs) + n_cal * len(runs), elapsed,
+                           installations)
+    text += "\n".join(["## Over installations", "",
+                       f"Median and 10-90 % range over the {installations} installations of each installation's "
+                       "grid mean and max (3-D error of a point's mean position; points without a fix left out) "
+                       "and of its phone's calibrated f error:", "", agg_table, "",
+                       "Per installation:", "", per_table, "",
+                       f"## Calibration: the first installation (seed {seed})", "", C.md_table(["", "value"], cal_rows), "",
                        "The tilts' common rotation about the line through the two lamps is not observable "
                        "(it turns every camera with it); the installation prior holds it.", "",
-                       "## Static grid with the calibrated f", "",
+                       "## Static grid with the calibrated f: the first installation", "",
                        "3-D error of each point's mean position, cm:", "",
                        C.md_table(["solver", "mean 3-D (cm)", "max", "std", "median per frame",
                                    "near-centre / grid mean", "failed frames"], rows), "",
                        "![error map](error_map.png)", "",
-                       "Solver status over all frames:", "", C.status_table(records, scene.variants), "",
+                       "Solver status over the first installation's frames:", "",
+                       C.status_table(records, scene.variants), "",
                        "![CDF](cdf.png)", ""])
     (out / "report.md").write_text(text)
-    return write_results(out, NAME, seed, quick, records, elapsed, focal_px, cal, summaries)
+    return write_results(out, NAME, seed, quick, runs, elapsed, len(records))

@@ -9,17 +9,22 @@ the walker moves), ours uses every whole lamp in view, and "ours on the paper's 
 our solver on exactly the paper's pair, to separate the solver from the lamp choice; "ours +
 prior" adds a 5 % focal prior as a phone app would have from EXIF (the phone is nearly level, so
 the images alone hardly fix f).
+
+Over several installations (``--installations N``, receiver.eval.installations) the walk is
+repeated once per installation (its own lamp tilts, survey errors, sway and phone, calibrated
+from its own photos); the headline numbers are the median and 10-90 % range of each walk's
+median 3-D error.
 """
 from __future__ import annotations
 
 import math
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
 from . import common as C
+from . import installations as I
 
 NAME = "dynamic"
 CEILING_Z = 2.5
@@ -105,62 +110,96 @@ def _error_figure(path: Path, records) -> None:
     C.save_figure(fig, path)
 
 
-def run(out: Path, *, quick: bool = False, workers: int = 2, seed: int = 0) -> dict:
-    from ..pose.focal_calibration import calibrate_focal
-    from ..pose import CameraModel
-    from .calibrated import calibration_jobs, observe
+def walk_summary(records: list[dict], name: str) -> dict:
+    """One walk's statistics of variant ``name`` (m, counts)."""
+    errs = [C.pose_errors(r, name) for r in records]
+    return {"e3d_m": C.stats([e["e3d"] for e in errs]), "eh_m": C.stats([e["eh"] for e in errs]),
+            "abs_ez_m": C.stats([abs(e["ez"]) for e in errs]),
+            "failed": sum(not e["ok"] for e in errs), "frames": len(errs),
+            "n_lamps_used": C.stats([len(r["variants"][name]["used_ids"]) for r in records])}
+
+
+def run(out: Path, *, quick: bool = False, workers: int = 2, seed: int = 0,
+        installations: int = I.DEFAULT_INSTALLATIONS) -> dict:
+    from .calibrated import run_phones
     out = C.output_dir(out)
-    scene = C.paper_scene(seed, VARIANTS, nominal=lamps())
-    realism = scene.realism
-    jobs = make_jobs(scene, seed, quick)
-    t0 = time.monotonic()
+    seeds = I.installation_seeds(seed, installations)
     # The walker's phone calibrated beforehand: photos of neighbouring lamps of a row from nearby.
     n_row = len(LAMP_X)
     pairs = [(r * n_row + k, r * n_row + k + 1) for r in range(len(ROW_Y)) for k in range(n_row - 1)]
-    photos = calibration_jobs(scene, jobs[0].focal_px, seed, 4 if quick else N_CALIBRATION, pairs, 1.0, HAND_Z)
-    frames = C.run_tasks(f"{NAME} (calibration photos)", observe, [(scene, j) for j in photos], workers)
-    cal = calibrate_focal(frames, CameraModel.from_profile(realism.receiver_profile()))
-    scene = replace(scene, calibrated_focal_px=cal.focal_px)
-    records = C.run_jobs(NAME, scene, jobs, workers)
+
+    def phone(realism, s):
+        # The walk draws its phone first (make_jobs); the same draw, without the scene.
+        return C.draw_focal(np.random.default_rng([s, 5]), realism)
+
+    def make_test(scene, focal_px, s):
+        jobs = make_jobs(scene, s, quick)
+        if jobs[0].focal_px != focal_px:       # the calibration photos must be of the walk's phone
+            raise RuntimeError(f"walk phone {jobs[0].focal_px} px is not the calibrated phone {focal_px} px")
+        return jobs
+
+    n_cal = 4 if quick else N_CALIBRATION
+    t0 = time.monotonic()
+    runs = run_phones(NAME, seeds, VARIANTS, n_cal, workers, phone, make_test,
+                      nominal=lamps(), pairs=pairs, spread_m=1.0, camera_z_m=HAND_Z)
+    for r in runs:
+        r["summaries"] = {name: walk_summary(r["records"], name) for name in VARIANTS}
+        r["metrics"] = {f"{n}|{k}": v for n, s in r["summaries"].items()
+                        for k, v in (("median_m", s["e3d_m"]["median"]), ("fixed_frames", s["frames"] - s["failed"]))}
+    agg = I.aggregate([r["metrics"] for r in runs])
     elapsed = time.monotonic() - t0
+    first = runs[0]
+    scene, records, cal, summaries = first["scene"], first["records"], first["cal"], first["summaries"]
+    jobs = first["jobs"]
     C.sample_figure(out / "sample.png", records[0], "dynamic")
     _track_figure(out / "track.png", records, scene.installation)
     _error_figure(out / "error_along_track.png", records)
-    summaries = {}
-    for name in VARIANTS:
-        errs = [C.pose_errors(r, name) for r in records]
-        summaries[name] = {"e3d_m": C.stats([e["e3d"] for e in errs]), "eh_m": C.stats([e["eh"] for e in errs]),
-                           "abs_ez_m": C.stats([abs(e["ez"]) for e in errs]),
-                           "failed": sum(not e["ok"] for e in errs), "frames": len(errs),
-                           "n_lamps_used": C.stats([len(r["variants"][name]["used_ids"]) for r in records])}
     groups = [tuple(sorted(r["variants"][C.PAPER]["used_ids"])) for r in records]
     switches = sum(groups[k] != groups[k - 1] for k in range(1, len(groups)))
     rows = [[C.LABELS[n], C.fmt(s["e3d_m"]["median"], 2, 100), C.fmt(s["e3d_m"]["mean"], 2, 100),
              C.fmt(s["e3d_m"]["max"], 2, 100), C.fmt(s["eh_m"]["median"], 2, 100),
              C.fmt(s["abs_ez_m"]["median"], 2, 100), C.fmt(s["n_lamps_used"]["mean"], 1),
              f"{s['failed']}/{s['frames']}"] for n, s in summaries.items()]
-    params = {"lamps": f"10, rows y = {ROW_Y} m, x = {LAMP_X} m, z = {CEILING_Z} m",
+    params = {"installations": f"{installations} (seeds {seeds[0]}-{seeds[-1]}): each its own lamp tilts, survey "
+                               "errors, walk (sway, noise) and phone, one walk each",
+              "lamps": f"10, rows y = {ROW_Y} m, x = {LAMP_X} m, z = {CEILING_Z} m",
               "walk": f"x {WALK_X[0]}..{WALK_X[1]} m every {STEP_M} m at y = {WALK_Y} m" if not quick
               else "3 frames (quick)",
               "phone": f"hand height {HAND_Z} m, face up, azimuth 90° (long side across the rows), one focal "
-                       f"length for the walk ({jobs[0].focal_px:.0f} px, unknown to the solvers)",
-              "calibrated f": f"{cal.focal_px:.1f} px ± {cal.focal_sigma_px:.1f} from {cal.frames_used} photos "
+                       f"length per walk (first: {jobs[0].focal_px:.0f} px, unknown to the solvers)",
+              "calibrated f": f"first walk's phone: {cal.focal_px:.1f} px ± {cal.focal_sigma_px:.1f} from {cal.frames_used} photos "
                               f"of neighbouring lamps (`vlp camera calibrate-focal`), error "
                               f"{100 * (cal.focal_px / jobs[0].focal_px - 1):+.2f} %",
               "sway": "bob ±2 cm and pitch ±4° per 0.7 m step, lateral ±3 cm and roll ±3° per stride, "
                       "heading ±2°, plus 1° / 5 mm jitter"}
+    n_frames = sum(len(r["records"]) for r in runs)
     text = C.report_header("A walker under ten lamps (Figs. 7-8)", NAME, seed, quick, params, scene,
-                           len(records), elapsed)
+                           n_frames + n_cal * len(runs), elapsed, installations)
+    agg_rows = [[C.LABELS[n], I.fmt_spread(agg[f"{n}|median_m"], 2, 100), I.fmt_spread(agg[f"{n}|fixed_frames"], 0)]
+                for n in VARIANTS]
+    per_rows = [[r["seed"], f"{r['focal_px']:.0f}", f"{100 * (r['cal'].focal_px / r['focal_px'] - 1):+.2f}"]
+                + [C.fmt(r["metrics"][f"{n}|median_m"], 1, 100) for n in VARIANTS] for r in runs]
     text += "\n".join([
-        "## Results", "",
+        "## Over installations", "",
+        f"Median and 10-90 % range over the {installations} walks (one per installation) of each walk's median "
+        f"3-D error (cm) and of its frames with a fix (of {len(records)}):", "",
+        C.md_table(["solver", "median 3-D per walk (cm)", "frames with a fix"], agg_rows), "",
+        "Per installation (median 3-D error of the walk, cm):", "",
+        C.md_table(["seed", "phone f (px)", "calibrated f error (%)"] + [C.LABELS[n] for n in VARIANTS], per_rows), "",
+        f"## Results: the first installation (seed {seed})", "",
         C.md_table(["solver", "median 3-D (cm)", "mean 3-D", "max 3-D", "median horizontal", "median |dz|",
                     "lamps used (mean)", "frames without fix"], rows), "",
         f"The paper's lamp pair switched {switches} times along the walk.", "",
         "![track](track.png)", "", "![error along the track](error_along_track.png)", "",
-        "Solver status over all frames:", "", C.status_table(records, VARIANTS), ""])
+        "Solver status over the first walk's frames:", "", C.status_table(records, VARIANTS), ""])
     (out / "report.md").write_text(text)
-    js = {"experiment": NAME, "seed": seed, "quick": quick, "frames": len(records), "elapsed_s": elapsed,
-          "group_switches": switches, "solvers": summaries}
+    js = {"experiment": NAME, "seed": seed, "quick": quick, "frames": n_frames, "elapsed_s": elapsed,
+          "group_switches": switches, "solvers": summaries,
+          "installations": {"n": installations, "seeds": seeds, "frames_per_installation": len(records),
+                            "phones_px": [r["focal_px"] for r in runs],
+                            "calibrated_px": [r["cal"].focal_px for r in runs],
+                            "per_installation": [r["metrics"] | {"seed": r["seed"]} for r in runs],
+                            "aggregate": agg}}
     C.write_json(out / "summary.json", js)
-    C.write_json(out / "records.json", C.strip_records(records), indent=None)
+    C.write_json(out / "records.json", C.strip_records([x for r in runs for x in r["records"]]), indent=None)
     return js

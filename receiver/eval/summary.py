@@ -89,6 +89,87 @@ def _prior_rows(s: dict) -> list[list[str]]:
     return rows
 
 
+def _calibrated_rows(s: dict) -> list[list[str]]:
+    q = " (quick)" if s.get("quick") else ""
+    photos = s["focal"]["photos"]
+    if "installations" not in s:          # a summary from before the installations
+        return [[f"static, one phone with f calibrated from {photos} photos: mean / max 3-D "
+                 f"error per point (cm){q}",
+                 fmt(_get(s, "solvers", OURS_CALIBRATED, "point_e3d_m", "mean"), 2, 100) + " / "
+                 + fmt(_get(s, "solvers", OURS_CALIBRATED, "point_e3d_m", "max"), 2, 100), "-", "-", "≤ 2 / ≤ 6"],
+                [f"calibrated: f error after `vlp camera calibrate-focal` (%){q}",
+                 fmt(abs(_get(s, "focal", "calibrated_px") / _get(s, "focal", "true_px") - 1), 2, 100),
+                 "-", "-", "≤ 0.5"]]
+    inst = s["installations"]
+    over = f", median (10-90 %) over {inst['n']} installations, {inst['frames_per_installation']} frames each"
+    return [[f"static, one phone per installation with f calibrated from {photos} photos: mean / max 3-D error "
+             f"per point (cm){over}{q}", MATCHED,
+             _spread(s, f"{OURS_CALIBRATED}|mean_m") + " / " + _spread(s, f"{OURS_CALIBRATED}|max_m"), "-", "", "-",
+             "≤ 2 / ≤ 6"],
+            [f"calibrated: abs f error after `vlp camera calibrate-focal` (%), median (10-90 %) over {inst['n']} "
+             f"installations{q}", MATCHED,
+             _spread(s, "focal|abs_error"), "-", "", "-", "≤ 0.5"]]
+
+
+def _third_lamp_rows(s: dict) -> list[list[str]]:
+    q = " (quick)" if s.get("quick") else ""
+    rows = []
+    if "installations" not in s:          # a summary from before the installations
+        for name, label in ((OURS, "f per photo"), (OURS_CALIBRATED, "f calibrated")):
+            def one(n):
+                return (fmt(_get(s, "solvers", n, "point_e3d_m", "mean"), 2, 100) + " / "
+                        + fmt(_get(s, "solvers", n, "point_e3d_m", "max"), 2, 100) + "; "
+                        + " / ".join(fmt(_get(s, "solvers", n, "angle_mean_deg", k), 3) for k in ("pitch", "roll", "az"))
+                        + "; " + fmt(_get(s, "solvers", n, "focal_median_abs_tilted"), 2, 100))
+            rows.append([f"third lamp in view, {label}: mean / max 3-D error per point (cm); mean pitch / roll / "
+                         f"azimuth error (°); median abs f error, tilt > 10° (%){q}",
+                         one(name), "-" if name == OURS_CALIBRATED else one(PAPER), "-", "≤ 2 / ≤ 6; ≤ 0.3; ≤ 0.5"])
+        return rows
+    inst = s["installations"]
+    over = f", median (10-90 %) over {inst['n']} installations, {inst['frames_per_installation']} frames each"
+
+    def spread(n):
+        return (_spread(s, f"{n}|mean_m") + " / " + _spread(s, f"{n}|max_m") + "; "
+                + " / ".join(_spread(s, f"{n}|{k}_deg", 3, 1.0) for k in ("pitch", "roll", "az")) + "; "
+                + _spread(s, f"{n}|focal_abs_tilted"))
+    for name, label in ((OURS, "f per photo"), (OURS_CALIBRATED, "f calibrated")):
+        rows.append([f"third lamp in view, {label}: mean / max 3-D error per point (cm); mean pitch / roll / "
+                     f"azimuth error (°); median abs f error, tilt > 10° (%){over}"
+                     + ("; paper method: f0 per photo" if name == OURS else "") + q, MATCHED,
+                     spread(name), "-" if name == OURS_CALIBRATED else spread(PAPER), "", "-",
+                     "≤ 2 / ≤ 6; ≤ 0.3; ≤ 0.5"])
+    return rows
+
+
+def _dynamic_rows(s: dict) -> list[list[str]]:
+    q = " (quick)" if s.get("quick") else ""
+    if "installations" not in s:          # a summary from before the installations
+        def walk(name):
+            """Median error (cm) and on how many of the walk's frames (near level: f often unobservable)."""
+            return (fmt(_get(s, "solvers", name, "e3d_m", "median"), 2, 100)
+                    + f" ({_get(s, 'solvers', name, 'e3d_m', 'n')}/{_get(s, 'solvers', name, 'frames')} frames)")
+        rows = [[f"dynamic: median 3-D error along the walk (cm){q}", walk(OURS), walk(PAPER), "\"roughly close\"", ""],
+                [f"dynamic: median 3-D error, ours + 5 % focal prior (cm){q}", walk(OURS_PRIOR), "-", "-", ""]]
+        if OURS_CALIBRATED in s.get("solvers", {}):
+            rows.append([f"dynamic: median 3-D error, ours with f calibrated from photos (cm){q}",
+                         walk(OURS_CALIBRATED), "-", "-", ""])
+        return rows
+    inst = s["installations"]
+    per = inst["frames_per_installation"]
+    over = f", median (10-90 %) over {inst['n']} walks, one per installation, {per} frames each"
+
+    def walk(name):
+        """The walks' median errors (cm), and their frames with a fix (near level: f often unobservable)."""
+        return (_spread(s, f"{name}|median_m") + "; frames with a fix " + _spread(s, f"{name}|fixed_frames", 0, 1.0)
+                + f" of {per}")
+    return [[f"dynamic: median 3-D error along the walk (cm){over}{q}", MATCHED, walk(OURS), walk(PAPER), "",
+             "\"roughly close\"", ""],
+            [f"dynamic: median 3-D error, ours + 5 % focal prior (cm){over}{q}", MATCHED, walk(OURS_PRIOR), "-", "",
+             "-", ""],
+            [f"dynamic: median 3-D error, ours with f calibrated from photos (cm){over}{q}", MATCHED,
+             walk(OURS_CALIBRATED), "-", "", "-", ""]]
+
+
 def headline_rows(reports: Path) -> list[list[str]]:
     """One row per headline metric: metric, setting (simulated installation and our prior),
     ours, the paper method (f0 as published where measured), the bound for the same
@@ -102,32 +183,10 @@ def headline_rows(reports: Path) -> list[list[str]]:
         rows += _prior_rows(s)
     s = _load(reports, "calibrated")
     if s:
-        q = " (quick)" if s.get("quick") else ""
-        rows.append([f"static, one phone with f calibrated from {s['focal']['photos']} photos: mean / max 3-D "
-                     f"error per point (cm){q}",
-                     fmt(_get(s, "solvers", OURS_CALIBRATED, "point_e3d_m", "mean"), 2, 100) + " / "
-                     + fmt(_get(s, "solvers", OURS_CALIBRATED, "point_e3d_m", "max"), 2, 100), "-", "-", "≤ 2 / ≤ 6"])
-        rows.append([f"calibrated: f error after `vlp camera calibrate-focal` (%){q}",
-                     fmt(abs(_get(s, "focal", "calibrated_px") / _get(s, "focal", "true_px") - 1), 2, 100),
-                     "-", "-", "≤ 0.5"])
+        rows += _calibrated_rows(s)
     s = _load(reports, "third_lamp")
     if s:
-        q = " (quick)" if s.get("quick") else ""
-        for name, label in ((OURS, "f per photo"), (OURS_CALIBRATED, "f calibrated")):
-            a = _get(s, "solvers", name, "angle_mean_deg")
-            rows.append([f"third lamp in view, {label}: mean / max 3-D error per point (cm); mean pitch / roll / "
-                         f"azimuth error (°); median abs f error, tilt > 10° (%){q}",
-                         fmt(_get(s, "solvers", name, "point_e3d_m", "mean"), 2, 100) + " / "
-                         + fmt(_get(s, "solvers", name, "point_e3d_m", "max"), 2, 100) + "; "
-                         + " / ".join(fmt(_get(a, k), 3) for k in ("pitch", "roll", "az")) + "; "
-                         + fmt(_get(s, "solvers", name, "focal_median_abs_tilted"), 2, 100),
-                         "-" if name == OURS_CALIBRATED else
-                         fmt(_get(s, "solvers", PAPER, "point_e3d_m", "mean"), 2, 100) + " / "
-                         + fmt(_get(s, "solvers", PAPER, "point_e3d_m", "max"), 2, 100) + "; "
-                         + " / ".join(fmt(_get(s, "solvers", PAPER, "angle_mean_deg", k), 3)
-                                      for k in ("pitch", "roll", "az")) + "; "
-                         + fmt(_get(s, "solvers", PAPER, "focal_median_abs_tilted"), 2, 100),
-                         "-", "≤ 2 / ≤ 6; ≤ 0.3; ≤ 0.5"])
+        rows += _third_lamp_rows(s)
     s = _load(reports, "posture")
     if s:
         q = " (quick)" if s.get("quick") else ""
@@ -174,17 +233,7 @@ def headline_rows(reports: Path) -> list[list[str]]:
                      "same decoder", "≥ 95", "≥ 99.5"])
     s = _load(reports, "dynamic")
     if s:
-        q = " (quick)" if s.get("quick") else ""
-        def walk(name):
-            """Median error (cm) and on how many of the walk's frames (near level: f often unobservable)."""
-            return (fmt(_get(s, "solvers", name, "e3d_m", "median"), 2, 100)
-                    + f" ({_get(s, 'solvers', name, 'e3d_m', 'n')}/{_get(s, 'solvers', name, 'frames')} frames)")
-        rows.append([f"dynamic: median 3-D error along the walk (cm){q}", walk(OURS), walk(PAPER),
-                     "\"roughly close\"", ""])
-        rows.append([f"dynamic: median 3-D error, ours + 5 % focal prior (cm){q}", walk(OURS_PRIOR), "-", "-", ""])
-        if OURS_CALIBRATED in s.get("solvers", {}):
-            rows.append([f"dynamic: median 3-D error, ours with f calibrated from photos (cm){q}",
-                         walk(OURS_CALIBRATED), "-", "-", ""])
+        rows += _dynamic_rows(s)
     s = _load(reports, "latency")
     if s:
         q = " (quick)" if s.get("quick") else ""

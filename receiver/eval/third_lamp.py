@@ -7,19 +7,23 @@ off the pair's line and a calibrated focal length. This experiment measures exac
 rendered JPEGs with the same realism: a third lamp at ``THIRD_LAMP`` (the bound's), the static
 grid's 49 points with all three lamps whole in view, located with f unknown per photo ("ours")
 and with f calibrated once from photos (`vlp camera calibrate-focal`, as reports/calibrated).
-The paper's method runs on the same frames (its rule uses two of the lamps).
+The paper's method runs on the same frames (its rule uses two of the lamps; f0 by Eq. 22 per photo).
+
+Over several installations (``--installations N``, receiver.eval.installations) every installation
+has its own lamp tilts, survey errors and phone (calibrated from its own photos) and one grid
+frame per point; the headline numbers are the median and 10-90 % range over installations.
 """
 from __future__ import annotations
 
 import math
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
 from . import calibrated, static
 from . import common as C
+from . import installations as I
 from .bound import THIRD_LAMP
 
 NAME = "third_lamp"
@@ -30,11 +34,13 @@ AIM_XY = tuple(np.mean([c[:2] for _, c in LAMPS], axis=0))     # centroid of the
 TILT_FOCAL_DEG = 10.0                # f error quoted where the camera is tilted by more than this
 
 
-def make_jobs(scene: C.Scene, focal_px: float, seed: int, quick: bool) -> list[C.FrameJob]:
+def make_jobs(scene: C.Scene, focal_px: float, seed: int, quick: bool,
+              n_images: int = IMAGES_PER_ORIENTATION) -> list[C.FrameJob]:
     """The static grid (same points and height), aimed near the three lamps' centroid, every
-    lamp whole in view; all frames with the phone's focal length ``focal_px``."""
+    lamp whole in view, ``n_images`` frames per orientation; all frames with the phone's focal
+    length ``focal_px``."""
     rng = np.random.default_rng([seed, 41])
-    n_orient, n_images = (1, 1) if quick else (N_ORIENTATIONS, IMAGES_PER_ORIENTATION)
+    n_orient, n_images = (1, 1) if quick else (N_ORIENTATIONS, n_images)
     profile = scene.realism.true_profile()
     target = (AIM_XY[0], AIM_XY[1], static.CEILING_Z)
     jobs = []
@@ -66,24 +72,44 @@ def frame_summary(records: list[dict], name: str) -> dict:
             "lamps_used": {str(n): used.count(n) for n in sorted(set(used))}}
 
 
-def run(out: Path, *, quick: bool = False, workers: int = 2, seed: int = 0) -> dict:
-    from ..pose.focal_calibration import calibrate_focal
-    from ..pose import CameraModel
+def installation_metrics(summaries: dict) -> dict:
+    """One installation's numbers: grid mean and max (m), mean angle errors (deg), median |f error|
+    at tilt > 10 deg (fraction), failed frames; flat ``variant|metric`` keys."""
+    out = calibrated.grid_metrics(summaries)
+    for n, s in summaries.items():
+        out |= {f"{n}|{k}_deg": v for k, v in s["angle_mean_deg"].items()}
+        out[f"{n}|focal_abs_tilted"] = s["focal_median_abs_tilted"]
+    return out
+
+
+def run(out: Path, *, quick: bool = False, workers: int = 2, seed: int = 0,
+        installations: int = I.DEFAULT_INSTALLATIONS) -> dict:
     out = C.output_dir(out)
-    scene = C.paper_scene(seed, (C.PAPER, C.OURS, C.OURS_CALIBRATED), nominal=LAMPS)
-    realism = scene.realism
-    focal_px = C.draw_focal(np.random.default_rng([seed, 43]), realism)       # one phone
-    t0 = time.monotonic()
+    variants = (C.PAPER, C.OURS, C.OURS_CALIBRATED)
+    seeds = I.installation_seeds(seed, installations)
+    design = calibrated.frames_design(quick, installations)
     n_cal = 4 if quick else calibrated.N_CALIBRATION
-    cal_jobs = calibrated.calibration_jobs(scene, focal_px, seed, n_cal, pairs=[(0, 1), (0, 2), (1, 2)])
-    photos = C.run_tasks(f"{NAME} (calibration photos)", calibrated.observe, [(scene, j) for j in cal_jobs], workers)
-    cal = calibrate_focal(photos, CameraModel.from_profile(realism.receiver_profile()))
-    scene = replace(scene, calibrated_focal_px=cal.focal_px)
-    records = C.run_jobs(NAME, scene, make_jobs(scene, focal_px, seed, quick), workers)
+
+    def make_test(scene, focal_px, s):
+        if design == "one per point":
+            return calibrated.one_frame_per_point(make_jobs(scene, focal_px, s, quick, n_images=1), N_ORIENTATIONS)
+        return make_jobs(scene, focal_px, s, quick)
+
+    t0 = time.monotonic()
+    runs = calibrated.run_phones(NAME, seeds, variants, n_cal, workers, I.phone_focal_px, make_test,
+                                 nominal=LAMPS, pairs=[(0, 1), (0, 2), (1, 2)])
+    for r in runs:
+        r["summaries"] = {name: static.summarise(r["records"], name) | frame_summary(r["records"], name)
+                          for name in variants}
+        r["metrics"] = (installation_metrics(r["summaries"]) | calibrated.focal_metrics(r)
+                        | {"survey_rotation_deg": math.degrees(C.survey_rotation_rad(r["scene"].installation))})
+    agg = I.aggregate([r["metrics"] for r in runs])
     elapsed = time.monotonic() - t0
 
+    first = runs[0]
+    scene, records, summaries, cal, focal_px = (first["scene"], first["records"], first["summaries"], first["cal"],
+                                                first["focal_px"])
     C.sample_figure(out / "sample.png", records[0], "third lamp")
-    summaries = {name: static.summarise(records, name) | frame_summary(records, name) for name in scene.variants}
     static.map_figure(out / "error_map.png", summaries, [c[:2] for _, c in LAMPS])
     C.cdf_figure(out / "angle_cdf.png", {f"{C.LABELS[n]}, {k}": [math.degrees(C.pose_errors(r, n)["e" + k])
                                                                  for r in records]
@@ -98,22 +124,49 @@ def run(out: Path, *, quick: bool = False, workers: int = 2, seed: int = 0) -> d
                      f"{s['failed_frames']}/{s['frames']}",
                      ", ".join(f"{n}: {c}" for n, c in s["lamps_used"].items())])
     rows.append(["target", "≤ 2", "≤ 6", "≤ 1.5", "≤ 0.3", "≤ 0.3", "≤ 0.3", "≤ 0.5", "", ""])
+    agg_rows = [[C.LABELS[n]] + [I.fmt_spread(agg.get(f"{n}|{k}"), 2, 100) for k in ("mean_m", "max_m")]
+                + [I.fmt_spread(agg.get(f"{n}|{k}_deg"), 3) for k in ("pitch", "roll", "az")]
+                + [I.fmt_spread(agg.get(f"{n}|focal_abs_tilted"), 2, 100), I.fmt_spread(agg.get(f"{n}|failed_frames"), 0)]
+                for n in variants]
+    agg_rows.append(["target", "≤ 2", "≤ 6", "≤ 0.3", "≤ 0.3", "≤ 0.3", "≤ 0.5", ""])
+    per_rows = [[r["seed"], ", ".join(f"{x['tilt_deg']:.2f}" for x in r["scene"].installation.summary()),
+                 f"{r['focal_px']:.0f}", f"{100 * (r['cal'].focal_px / r['focal_px'] - 1):+.2f}",
+                 f"{r['metrics']['survey_rotation_deg']:+.3f}"]
+                + [f"{C.fmt(r['metrics'][f'{n}|mean_m'], 1, 100)} / {C.fmt(r['metrics'][f'{n}|max_m'], 1, 100)}"
+                   for n in variants] for r in runs]
+    frames_text = {"quick": "the quick grid, one frame per point",
+                   "full": f"{N_ORIENTATIONS} orientations x {IMAGES_PER_ORIENTATION} frames per point",
+                   "one per point": f"one frame per point (its {N_ORIENTATIONS} orientations taken in turn over "
+                                    "the points)"}[design]
     params = {"lamps": ", ".join(f"{i} at {c} m" for i, c in LAMPS) + " (the third one is the bound's)",
-              "phone": f"one focal length, {focal_px:.1f} px, unknown to the receiver",
-              "calibration": f"{n_cal} photos aimed at pairs of the lamps from random places, `vlp camera "
-                             f"calibrate-focal`: f = {cal.focal_px:.1f} ± {cal.focal_sigma_px:.1f} px "
-                             f"({100 * (cal.focal_px / focal_px - 1):+.3f} %) from {cal.frames_used} photos",
-              "test frames": f"the static grid's points and height, {1 if quick else N_ORIENTATIONS} orientations "
-                             f"x {1 if quick else IMAGES_PER_ORIENTATION} frames, aimed near the lamps' centroid "
-                             f"{tuple(round(float(v), 2) for v in AIM_XY)} m, all three lamps whole in view"}
+              "installations": f"{installations} (seeds {seeds[0]}-{seeds[-1]}): each its own lamp tilts, survey "
+                               "errors, poses, noise and phone",
+              "phone": f"one per installation, f uniform over the realism's range, unknown to the receiver "
+                       f"(first: {focal_px:.1f} px)",
+              "calibration": f"{n_cal} photos per phone aimed at pairs of the lamps from random places, `vlp camera "
+                             f"calibrate-focal`; first installation: f = {cal.focal_px:.1f} ± {cal.focal_sigma_px:.1f} "
+                             f"px ({100 * (cal.focal_px / focal_px - 1):+.3f} %) from {cal.frames_used} photos",
+              "test frames": f"the static grid's points and height, {frames_text}, aimed near the lamps' centroid "
+                             f"{tuple(round(float(v), 2) for v in AIM_XY)} m, all three lamps whole in view; "
+                             f"{len(records)} per installation"}
     text = C.report_header("A third lamp in view, f per photo and f calibrated", NAME, seed, quick,
-                           params, scene, len(records) + n_cal, elapsed)
+                           params, scene, sum(len(r["records"]) for r in runs) + n_cal * len(runs), elapsed,
+                           installations)
     text += "\n".join([
-        "## Static grid with three lamps", "",
+        "## Over installations", "",
+        f"Median and 10-90 % range over the {installations} installations of each installation's grid mean and "
+        "max (3-D error of a point's mean position, cm), mean angle errors (°) and median |f error| at tilt > 10° "
+        "(%):", "",
+        C.md_table(["solver", "mean 3-D (cm)", "max 3-D", "pitch (°)", "roll (°)", "azimuth (°)", "abs f error (%)",
+                    "failed frames"], agg_rows), "",
+        "Per installation:", "",
+        C.md_table(["seed", "lamp tilts (°)", "phone f (px)", "calibrated f error (%)", "survey rotation (°)"]
+                   + [f"{C.LABELS[n]}: mean / max (cm)" for n in variants], per_rows), "",
+        f"## Static grid with three lamps: the first installation (seed {seed})", "",
         "3-D error of each point's mean position (cm, as reports/static averages); angle errors per frame "
         "(mean, °, the posture targets); focal error per frame (median, %, tilt > 10°):", "",
         C.md_table(["solver", "mean 3-D (cm)", "max 3-D", "near-centre / grid mean", "pitch (°)", "roll (°)",
-                    "azimuth (°)", "|f error| (%)", "failed frames", "lamps used (fixes)"], rows), "",
+                    "azimuth (°)", "abs f error (%)", "failed frames", "lamps used (fixes)"], rows), "",
         f"Azimuth: the database's lamp layout is turned by {math.degrees(C.survey_rotation_rad(scene.installation)):+.3f}° "
         "against the true one (survey error, least squares about z); every fix inherits that, whatever the solver "
         f"(the paper's two lamps alone: {math.degrees(C.survey_rotation_rad(C.paper_scene(seed).installation)):+.3f}°).", "",
@@ -121,7 +174,7 @@ def run(out: Path, *, quick: bool = False, workers: int = 2, seed: int = 0) -> d
         "what the bound expects of each configuration: reports/bound (\"What would reach each target\").", "",
         "![error map](error_map.png)", "",
         "![angle CDF](angle_cdf.png)", "",
-        "Solver status over all frames:", "", C.status_table(records, scene.variants), ""])
+        "Solver status over the first installation's frames:", "", C.status_table(records, scene.variants), ""])
     (out / "report.md").write_text(text)
-    return calibrated.write_results(out, NAME, seed, quick, records, elapsed, focal_px, cal, summaries,
+    return calibrated.write_results(out, NAME, seed, quick, runs, elapsed, len(records),
                                     {"survey_rotation_deg": math.degrees(C.survey_rotation_rad(scene.installation))})
