@@ -88,25 +88,16 @@ def run_phones(name: str, seeds: list[int], variants: tuple[str, ...], n_cal: in
     for s in seeds:
         scene = C.paper_scene(s, variants, nominal=nominal)
         base.append({"seed": s, "scene": scene, "focal_px": phone_px(scene.realism, s)})
-    tasks, spans = [], []
-    for b in base:
-        jobs = calibration_jobs(b["scene"], b["focal_px"], b["seed"], n_cal, pairs, spread_m, camera_z_m)
-        spans.append((len(tasks), len(tasks) + len(jobs)))
-        tasks += [(b["scene"], j) for j in jobs]
-    photos = C.run_tasks(f"{name} (calibration photos)", observe, tasks, workers)
-    for b, (lo, hi) in zip(base, spans):
-        b["cal"] = calibrate_focal(photos[lo:hi], CameraModel.from_profile(b["scene"].realism.receiver_profile()))
+    photo_tasks = [[(b["scene"], j) for j in calibration_jobs(b["scene"], b["focal_px"], b["seed"], n_cal, pairs,
+                                                            spread_m, camera_z_m)] for b in base]
+    for b, photos in zip(base, I.run_pooled(f"{name} (calibration photos)", observe, photo_tasks, workers)):
+        b["cal"] = calibrate_focal(photos, CameraModel.from_profile(b["scene"].realism.receiver_profile()))
         b["scene"] = replace(b["scene"], calibrated_focal_px=b["cal"].focal_px)
-    tasks, spans = [], []
     for k, b in enumerate(base):
-        jobs = make_test(b["scene"], b["focal_px"], b["seed"])
-        jobs = [replace(j, keep_jpeg=j.keep_jpeg and k == 0, tags=j.tags | {"installation": b["seed"]}) for j in jobs]
-        b["jobs"] = jobs
-        spans.append((len(tasks), len(tasks) + len(jobs)))
-        tasks += [(b["scene"], j) for j in jobs]
-    records = C.run_tasks(name, C.run_frame, tasks, workers)
-    for b, (lo, hi) in zip(base, spans):
-        b["records"] = records[lo:hi]
+        b["jobs"] = I.installation_jobs(b, make_test(b["scene"], b["focal_px"], b["seed"]), k == 0)
+    for b, records in zip(base, I.run_pooled(name, C.run_frame, [[(b["scene"], j) for j in b["jobs"]]
+                                                                  for b in base], workers)):
+        b["records"] = records
     return base
 
 

@@ -16,6 +16,7 @@ variant searches around it on every photo of that phone.
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import cv2
 import numpy as np
@@ -64,6 +65,23 @@ def fmt_spread(s: dict | None, nd: int = 2, scale: float = 1.0) -> str:
     if not s or not s.get("n"):
         return "n/a"
     return f"{C.fmt(s['median'], nd, scale)} ({C.fmt(s['p10'], nd, scale)}-{C.fmt(s['p90'], nd, scale)})"
+
+
+def run_pooled(name: str, fn, per_installation: list[list], workers: int) -> list[list]:
+    """Run ``fn`` on every installation's tasks in one pool (the workers stay busy across
+    installations) and give each installation its results back, in order."""
+    flat = [task for tasks in per_installation for task in tasks]
+    results = C.run_tasks(name, fn, flat, workers)
+    out, start = [], 0
+    for tasks in per_installation:
+        out.append(results[start:start + len(tasks)])
+        start += len(tasks)
+    return out
+
+
+def installation_jobs(b: dict, jobs: list[C.FrameJob], first: bool) -> list[C.FrameJob]:
+    """An installation's frame jobs tagged with its seed; only the first installation keeps a JPEG."""
+    return [replace(j, keep_jpeg=j.keep_jpeg and first, tags=j.tags | {"installation": b["seed"]}) for j in jobs]
 
 
 def level_photo_job(realism: C.Realism, focal_px: float, seed: int, centre_xy, ceiling_z: float) -> C.FrameJob:

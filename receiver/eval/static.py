@@ -189,16 +189,11 @@ def run_installations(name: str, seeds: list[int], variants: tuple[str, ...], qu
         for b, lv in zip(base, C.run_tasks(f"{name}: level photos", I.level_photo_f0, tasks, workers)):
             b["level"] = lv
             b["scene"] = replace(b["scene"], paper_f0_px=lv["f0_px"])
-    tasks, spans = [], []
     for k, b in enumerate(base):
-        jobs = make(b["scene"], b["seed"], b["focal_px"])
-        jobs = [replace(j, keep_jpeg=j.keep_jpeg and k == 0, tags=j.tags | {"installation": b["seed"]}) for j in jobs]
-        b["jobs"] = jobs
-        spans.append((len(tasks), len(tasks) + len(jobs)))
-        tasks += [(b["scene"], j) for j in jobs]
-    records = C.run_tasks(name, C.run_frame, tasks, workers)
-    for b, (lo, hi) in zip(base, spans):
-        b["records"] = records[lo:hi]
+        b["jobs"] = I.installation_jobs(b, make(b["scene"], b["seed"], b["focal_px"]), k == 0)
+    for b, records in zip(base, I.run_pooled(name, C.run_frame, [[(b["scene"], j) for j in b["jobs"]]
+                                                                  for b in base], workers)):
+        b["records"] = records
     return base
 
 
