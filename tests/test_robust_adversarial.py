@@ -19,6 +19,7 @@ import subprocess
 import sys
 import threading
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
@@ -149,18 +150,25 @@ def test_force_applies_to_a_file_another_program_created_meanwhile(tmp_path):
 
 # -- a creator that dies -----------------------------------------------------------------------
 
-def test_a_creator_killed_mid_write_leaves_nothing_the_next_writer_keeps(capsys, tmp_path):
-    db = tmp_path / "lamps.db"
+@contextmanager
+def set_id_creating(tmp_path, db):
+    """A set-id creating ``db``, held up by a silent lamp once its temporary database exists."""
     with FakeLamp(banner=False, silent=True) as lamp:
         run = tool("--port", lamp.url, "--banner-timeout", "30", "set-id", "9", "--at", "0,0,2.5",
                    "--db", str(db))
         try:
             wait_until(lambda: temporaries(tmp_path), what="the temporary database")
-            run.kill()                                    # kill -9: no clean-up runs
-            run.wait(timeout=10)
+            yield run
         finally:
             if run.poll() is None:
                 run.kill()
+
+
+def test_a_creator_killed_mid_write_leaves_nothing_the_next_writer_keeps(capsys, tmp_path):
+    db = tmp_path / "lamps.db"
+    with set_id_creating(tmp_path, db) as run:
+        run.kill()                                        # kill -9: no clean-up runs
+        run.wait(timeout=10)
     assert temporaries(tmp_path)                          # what a SIGKILL leaves
     code, _, err = vlp(capsys, "db", "list", "--db", str(db))
     assert code == db_cli.EXIT_DB and "no lamp database at" in err   # never taken for the DB
@@ -173,16 +181,9 @@ def test_a_creator_killed_mid_write_leaves_nothing_the_next_writer_keeps(capsys,
 
 def test_sigterm_during_set_id_rolls_back_and_leaves_no_file(tmp_path):
     db = tmp_path / "lamps.db"
-    with FakeLamp(banner=False, silent=True) as lamp:
-        run = tool("--port", lamp.url, "--banner-timeout", "30", "set-id", "9", "--at", "0,0,2.5",
-                   "--db", str(db))
-        try:
-            wait_until(lambda: temporaries(tmp_path), what="the temporary database")
-            run.send_signal(signal.SIGTERM)
-            _, err = run.communicate(timeout=30)
-        finally:
-            if run.poll() is None:
-                run.kill()
+    with set_id_creating(tmp_path, db) as run:
+        run.send_signal(signal.SIGTERM)
+        _, err = run.communicate(timeout=30)
     assert run.returncode == provision.EXIT_INTERRUPTED, err
     assert "interrupted" in err and "Traceback" not in err
     assert list(tmp_path.iterdir()) == []
