@@ -232,13 +232,14 @@ def truth_path_for(video_path: str | Path) -> Path:
     return p.with_name(p.stem + ".truth.jsonl")
 
 
-def video_writer(path: str | Path, fps: float, size: tuple[int, int], quality: int = 95) -> cv2.VideoWriter:
-    """An open grayscale cv2.VideoWriter for ``path`` (codec by suffix, :data:`CODECS`)."""
+def video_writer(path: str | Path, fps: float, size: tuple[int, int], quality: int = 95,
+                 colour: bool = False) -> cv2.VideoWriter:
+    """An open cv2.VideoWriter (grayscale unless ``colour``) for ``path`` (codec by suffix, :data:`CODECS`)."""
     path = Path(path)
     codec = CODECS.get(path.suffix.lower())
     if codec is None:
         raise ValueError(f"{path}: video must end in {', '.join(CODECS)} (MJPEG, lossless FFV1, MPEG-4)")
-    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*codec), float(fps), size, False)
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*codec), float(fps), size, colour)
     if not writer.isOpened():
         raise OSError(f"{path}: OpenCV cannot write {codec} video here")
     writer.set(cv2.VIDEOWRITER_PROP_QUALITY, quality)

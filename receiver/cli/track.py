@@ -151,9 +151,10 @@ class _VideoAnnotation:
     def add(self, image, tracked) -> None:
         import cv2
         from ..image.annotate import draw
+        from ..walk import video_writer
         picture = draw(image, tracked.fix)
         if self.writer is None:
-            self.writer = _colour_writer(self.path, picture.shape[1], picture.shape[0])
+            self.writer = video_writer(self.path, 30.0, (picture.shape[1], picture.shape[0]), colour=True)
         line = f"t {tracked.t_s:.3f} s  track: {tracked.use}"
         if tracked.has_position:
             line += "  x y z " + " ".join(f"{v:.3f}" for v in tracked.position_m) + " m"
@@ -164,13 +165,3 @@ class _VideoAnnotation:
     def close(self) -> None:
         if self.writer is not None:
             self.writer.release()
-
-
-def _colour_writer(path: str, width: int, height: int):
-    import cv2
-    from ..walk import CODECS
-    codec = CODECS[Path(path).suffix.lower()]
-    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*codec), 30.0, (width, height), True)
-    if not writer.isOpened():
-        raise OSError(f"OpenCV cannot write {codec} video to {path}")
-    return writer
