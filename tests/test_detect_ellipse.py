@@ -184,6 +184,39 @@ def test_ellipse_matches_exact_conic(frames, name):
         assert np.max(np.abs(sampson_distance(fit.conic, pts))) < 0.08
 
 
+def _moved_and_resized(conic_image: np.ndarray, shift_px, grow_px: float) -> np.ndarray:
+    centre, axes, angle = conic_to_ellipse(conic_image)
+    return ellipse_to_conic(centre + np.asarray(shift_px), axes + grow_px, angle)
+
+
+@pytest.mark.parametrize("name", FRAMES)
+def test_outline_from_a_prediction_is_the_outline_from_scratch(frames, name):
+    """The tracked fit (``predicted``: last frame's outline) lands where the full search does,
+    though the prediction is 30 px off (a swaying hand between frames) and 5 px too large or
+    small (a lamp near the frame's edge): centre and semi-axes within 0.01 px (measured <= 0.0073
+    px, at 1.5-2 px off in one pass; 0.044 px if one pass were kept at 5 px off).  A prediction
+    where no lamp is (the window moved off it) is a FitError or a fit a size check rejects,
+    never the old outline."""
+    fr = frames[name]
+    axis = fr["profile"].readout_axis
+    opts = dict(readout_axis=axis, K=fr["profile"].K(), dist=fr["profile"].dist_coeffs(), gamma=fr["gamma"])
+    for blob, fit in zip(fr["lamps"], fr["fits"]):
+        for shift, grow in (((30.0, -20.0), 5.0), ((-25.0, 15.0), -5.0), ((10.0, 10.0), 1.5), ((0.4, 0.2), -0.3)):
+            guess = _moved_and_resized(fit.conic_image, shift, grow)
+            tracked = fit_lamp(fr["gray"], blob, predicted=guess, **opts)
+            assert np.max(np.abs(tracked.centre_px - fit.centre_px)) < 0.01
+            assert np.max(np.abs(tracked.semi_axes_px - fit.semi_axes_px)) < 0.01
+        u0, v0, u1, v1 = blob.bbox
+        elsewhere = _moved_and_resized(fit.conic_image, (0.0, 0.0), 0.0)
+        empty = fr["gray"].copy()
+        empty[v0:v1, u0:u1] = np.median(fr["gray"])
+        try:
+            ghost = fit_lamp(empty, blob, predicted=elsewhere, **opts)
+        except FitError:
+            continue
+        assert not np.allclose(ghost.semi_axes_px, fit.semi_axes_px, rtol=0.2)
+
+
 @pytest.mark.parametrize("name", [n for n in FRAMES if FRAMES[n][5] == 1.0])
 def test_edge_points_are_unbiased(frames, name):
     """The edge points lie on the exact outline on average: mean signed distance (px, + outside)

@@ -6,6 +6,8 @@ Camera frame: OpenCV's (x right, y down, z along the optical axis), metres.
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 
@@ -53,18 +55,26 @@ def conic_to_ellipse(q: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
 
     Raises ValueError if ``q`` is not a real ellipse.
     """
-    q = 0.5 * (np.asarray(q, dtype=float) + np.asarray(q, dtype=float).T)
-    a2 = q[:2, :2]
-    if np.linalg.det(a2) <= 0:
+    # Closed form on Python floats: called for every outline several times per frame, where
+    # numpy's 2x2 solve and eigh cost ten times the arithmetic.
+    (a, b, d), (b2, c, e), (d2, e2, f) = np.asarray(q, dtype=float).tolist()
+    b, d, e = 0.5 * (b + b2), 0.5 * (d + d2), 0.5 * (e + e2)
+    det2 = a * c - b * b
+    if det2 <= 0:
         raise ValueError("conic is not an ellipse")
-    centre = np.linalg.solve(a2, -q[:2, 2])
-    k = centre @ a2 @ centre + 2 * q[:2, 2] @ centre + q[2, 2]   # value at the centre
-    evals, evecs = np.linalg.eigh(a2 / -k)
-    if np.any(evals <= 0):
+    u = (b * e - c * d) / det2
+    v = (b * d - a * e) / det2
+    # the conic's value at the centre, as the full form: stationary there, so the centre's
+    # rounding does not reach it (d u + e v + f would lose digits far from the origin)
+    k = a * u * u + 2.0 * b * u * v + c * v * v + 2.0 * (d * u + e * v) + f
+    p, r, s = -a / k, -b / k, -c / k       # the quadratic part scaled to 1 on the outline
+    large = 0.5 * (p + s) + math.hypot(0.5 * (p - s), r)
+    small = det2 / (k * k) / large         # the product of the two: no cancellation when elongated
+    if large <= 0 or small <= 0:
         raise ValueError("conic is imaginary (no real points)")
-    axes = 1.0 / np.sqrt(evals)            # ascending eigenvalues -> major axis first
-    major = evecs[:, 0]
-    return centre, axes, float(np.arctan2(major[1], major[0]) % np.pi)
+    # the major axis is the eigenvector of the smaller eigenvalue, a quarter turn from the larger's
+    angle = (0.5 * math.atan2(2.0 * r, p - s) + 0.5 * math.pi) % math.pi
+    return np.array([u, v]), np.array([1.0 / math.sqrt(small), 1.0 / math.sqrt(large)]), angle
 
 
 def ellipse_to_conic(centre_px, semi_axes_px, angle_rad: float) -> np.ndarray:

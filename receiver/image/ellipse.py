@@ -24,6 +24,7 @@ Intensities are DN (0..255), linearised first if the JPEG carries a display gamm
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import cv2
@@ -54,9 +55,9 @@ def fit_ellipse_direct(points: np.ndarray) -> np.ndarray:
     n = len(pts)
     # sums over n rather than .mean() and the columns written in place rather than stacked:
     # the same arithmetic, without numpy's per-call overhead (a dozen fits per frame)
-    mean = pts.sum(axis=0) / n
+    mean = np.ones(n) @ pts / n                        # a BLAS product: a strided sum costs 5x
     d = pts - mean
-    scale = np.sqrt(2.0) / np.sqrt((d ** 2).sum(axis=1).sum() / n)
+    scale = math.sqrt(2.0 * n / float(np.einsum("ij,ij->", d, d)))
     design = np.empty((n, 6))
     x, y = np.multiply(d[:, 0], scale, out=design[:, 3]), np.multiply(d[:, 1], scale, out=design[:, 4])
     np.multiply(x, x, out=design[:, 0])
@@ -64,37 +65,95 @@ def fit_ellipse_direct(points: np.ndarray) -> np.ndarray:
     np.multiply(y, y, out=design[:, 2])
     design[:, 5] = 1.0
     scatter = design.T @ design                        # the quadratic and linear blocks at once
-    s1, s2, s3 = scatter[:3, :3], scatter[:3, 3:], scatter[3:, 3:]
-    try:
-        t = -np.linalg.solve(s3, s2.T)
-    except np.linalg.LinAlgError:
-        raise FitError("degenerate edge points") from None
-    m = s1 + s2 @ t
-    m = np.array([m[2] / 2, -m[1], m[0] / 2])         # C1^-1 M for the constraint 4ac - b^2 = 1
-    evals, evecs = np.linalg.eig(m)
-    evecs = np.real(evecs)
-    cond = 4 * evecs[0] * evecs[2] - evecs[1] ** 2
-    ok = [j for j in range(3) if cond[j] > 0]          # three values: plain Python is cheaper
-    if not ok:
+    s1, s2 = scatter[:3, :3], scatter[:3, 3:]
+    s3inv = _inverse3(scatter[3:, 3:].tolist())
+    if s3inv is None:
+        raise FitError("degenerate edge points")
+    t = -np.array(s3inv) @ s2.T
+    m = (s1 + s2 @ t).tolist()
+    m = [[v / 2 for v in m[2]], [-v for v in m[1]], [v / 2 for v in m[0]]]    # C1^-1 M for 4ac - b^2 = 1
+    a1 = _ellipse_eigenvector(m)
+    if a1 is None:
         raise FitError("no ellipse fits the edge points")
-    a1 = evecs[:, min(ok, key=lambda j: abs(evals[j].real))]     # the first smallest, as argmin
-    a = np.concatenate([a1, t @ a1])
-    qn = np.array([[a[0], a[1] / 2, a[3] / 2], [a[1] / 2, a[2], a[4] / 2], [a[3] / 2, a[4] / 2, a[5]]])
-    tm = np.array([[scale, 0, -scale * mean[0]], [0, scale, -scale * mean[1]], [0, 0, 1]])
-    q = tm.T @ qn @ tm
-    return normalise_conic(q)
+    a = a1 + (t @ np.array(a1)).tolist()
+    # the conic of the normalised points, taken back through p_norm = scale (p - mean)
+    A, B, C, D, E, F = a[0], a[1] / 2, a[2], a[3] / 2, a[4] / 2, a[5]
+    mu, mv = float(mean[0]), float(mean[1])
+    s2_ = scale * scale
+    qa, qb, qc = A * s2_, B * s2_, C * s2_
+    qd = scale * D - (qa * mu + qb * mv)
+    qe = scale * E - (qb * mu + qc * mv)
+    qf = (A * mu * mu + 2 * B * mu * mv + C * mv * mv) * s2_ - 2 * scale * (D * mu + E * mv) + F
+    return normalise_conic(np.array([[qa, qb, qd], [qb, qc, qe], [qd, qe, qf]]))
+
+
+def _inverse3(m):
+    """Inverse of a 3x3 (nested lists), None if singular."""
+    (a, b, c), (d, e, f), (g, h, i) = m
+    co = [e * i - f * h, f * g - d * i, d * h - e * g]
+    det = a * co[0] + b * co[1] + c * co[2]
+    if det == 0 or not math.isfinite(det):
+        return None
+    return [[co[0] / det, (c * h - b * i) / det, (b * f - c * e) / det],
+            [co[1] / det, (a * i - c * g) / det, (c * d - a * f) / det],
+            [co[2] / det, (b * g - a * h) / det, (a * e - b * d) / det]]
+
+
+def _ellipse_eigenvector(m):
+    """Halir-Flusser's eigenvector of the reduced 3x3 ``m`` (nested lists) with 4ac - b^2 > 0,
+    the smallest |eigenvalue| among such; None if there is none.
+
+    The eigenvalues are the roots of the characteristic cubic (trigonometric form, three real
+    roots) and each eigenvector the largest cross product of two rows of m - lambda I: on
+    Python floats, a tenth of numpy.linalg.eig's time, which is kept for complex or repeated
+    roots."""
+    (a, b, c), (d, e, f), (g, h, i) = m
+    tr = a + e + i
+    minors = a * e - b * d + a * i - c * g + e * i - f * h
+    det = a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
+    p = minors - tr * tr / 3.0
+    q = -2.0 * tr ** 3 / 27.0 + tr * minors / 3.0 - det
+    candidates = []
+    if p < 0:
+        r = 2.0 * math.sqrt(-p / 3.0)
+        arg = 3.0 * q / (p * r)
+        if -1.0 <= arg <= 1.0:
+            phi = math.acos(arg) / 3.0
+            for k in range(3):
+                lam = r * math.cos(phi - 2.0 * math.pi * k / 3.0) + tr / 3.0
+                rows = ((a - lam, b, c), (d, e - lam, f), (g, h, i - lam))
+                best, norm2 = None, 0.0
+                for u, w in ((0, 1), (0, 2), (1, 2)):
+                    (u0, u1, u2), (w0, w1, w2) = rows[u], rows[w]
+                    v = (u1 * w2 - u2 * w1, u2 * w0 - u0 * w2, u0 * w1 - u1 * w0)
+                    nv = v[0] * v[0] + v[1] * v[1] + v[2] * v[2]
+                    if nv > norm2:
+                        best, norm2 = v, nv
+                scale2 = sum(x * x for row in rows for x in row)
+                if best is None or norm2 <= 1e-20 * scale2 * scale2:
+                    candidates = None           # a repeated root: no unique eigenvector
+                    break
+                candidates.append((abs(lam), best))
+    if not candidates:
+        evals, evecs = np.linalg.eig(np.array(m))
+        evecs = np.real(evecs)
+        candidates = [(abs(evals[j].real), tuple(evecs[:, j].tolist())) for j in range(3)]
+    ok = [(lam, v) for lam, v in candidates if 4 * v[0] * v[2] - v[1] * v[1] > 0]
+    return list(min(ok)[1]) if ok else None
 
 
 def normalise_conic(q: np.ndarray) -> np.ndarray:
     """``q`` symmetrised, scaled to unit Frobenius norm and signed negative inside."""
     q = 0.5 * (q + q.T)
     q = q / np.linalg.norm(q)
-    try:
-        centre = np.linalg.solve(q[:2, :2], -q[:2, 2])
-    except np.linalg.LinAlgError:
+    # the sign from the value at the centre, on Python floats (numpy's 2x2 solve costs more
+    # than the rest of a refit)
+    (a, b, d), (_, c, e), (_, _, f) = q.tolist()
+    det2 = a * c - b * b
+    if det2 == 0:
         return q
-    p = np.array([centre[0], centre[1], 1.0])
-    return -q if p @ q @ p > 0 else q
+    u, v = (b * e - c * d) / det2, (b * d - a * e) / det2
+    return -q if a * u * u + 2.0 * b * u * v + c * v * v + 2.0 * (d * u + e * v) + f > 0 else q
 
 
 def sampson_distance(q: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -265,21 +324,25 @@ _SIDE_OFFSETS = np.concatenate([_INNER, -_OUTER])
 FIRST_PASS_FRACTION = 0.05
 
 
-def _first_pass_chords(reg: _Region, centre_local, blob_lines, min_contrast_dn: float):
+def _first_pass_chords(reg: _Region, centre_local, blob_lines, min_contrast_dn: float, step: int = 1):
     """(rows, guess_l, guess_r, interior) without an outline: each row searched outward from
     ``centre_local`` for the first pixel that is back near the background (the region's
     border columns): within FIRST_PASS_FRACTION of the row's level at the centre, or
     ``min_contrast_dn``.  Not half-way: a luminaire's centre can be several times brighter
     than its rim, and half its level then lies on the hotspot's edge, not the lamp's.  The
     guess lands a pixel or two outside the half-level edge, which the next passes refine.
-    A lamp cut by the frame border has only one side on some rows: a missing side is NaN."""
+    A lamp cut by the frame border has only one side on some rows: a missing side is NaN.
+    ``step``: search every step-th row only."""
     a = reg.a
     nl, nc = a.shape
     lmin, lmax = blob_lines
-    rows = np.arange(max(int(np.ceil(lmin)), 0), min(int(np.floor(lmax)) + 1, nl))
+    rows = np.arange(max(int(np.ceil(lmin)), 0), min(int(np.floor(lmax)) + 1, nl), step)
     c = min(max(int(round(centre_local[0])), 0), nc - 1)
     bg = float(_median(np.concatenate([a[:, :3].ravel(), a[:, -3:].ravel()])))
-    block = a[rows[0]:rows[-1] + 1] if len(rows) else a[:0]     # the rows, without a copy
+    if step > 1:
+        block = a[rows]
+    else:
+        block = a[rows[0]:rows[-1] + 1] if len(rows) else a[:0]     # the rows, without a copy
     level_row = block[:, max(c - 3, 0):c + 4].mean(axis=1)
     near_bg = bg + np.maximum(FIRST_PASS_FRACTION * (level_row - bg), min_contrast_dn)
     below = block < near_bg[:, None]
@@ -314,14 +377,59 @@ def _predicted_chords(reg: _Region, q_local: np.ndarray, cap_fraction: float):
     return rows, guess_l, guess_r, _chord_sums(reg.integral, rows, lo, hi) / n - bg_mean
 
 
+def _edge_crossings(a, r, g, inw, st, gr, room, min_contrast_dn: float, half_window: int):
+    """(x, plateau, background, contrast) of edge candidates on rows ``r`` near across-positions
+    ``g`` (inward ``inw``, normal stretch ``st``, |grad rho^2| ``gr``, half chord ``room``): the
+    levels beside each guess and the crossing of the half-level nearest it (NaN if none)."""
+    nc = a.shape[1]
+    samples = _side_samples(a, r, g, inw, _SIDE_OFFSETS, st)
+    inner = samples[:, :len(_INNER)]                  # normal distance 3..15 px inside
+    outer = samples[:, len(_INNER):]                  # normal distance 4..16 px outside
+    plateau = inner[:, :7].mean(axis=1)
+    bgl = outer[:, :7].mean(axis=1)
+    contrast = plateau - bgl
+    # The plateau 3..9 px inside (6 px on average) is not the level at the rim: a diffuser is
+    # dimmer toward its rim, which put the half-level too high and every point ~0.02 px inside
+    # the outline (simulation: 12 % centre-to-rim falloff).  Model: plateau - background
+    # = rim level x (1 + k (rho^2 at the rim - rho^2)), i.e. a relative slope k |grad rho^2| per px
+    # of normal distance, with one k per lamp (the stripes scale a line, not the shape of its
+    # profile; |grad rho^2| carries the ellipse's changing scale around the outline).  k is the
+    # median over lines of each line's least-squares slope over 3..15 px: the long lever keeps
+    # its noise, which moves all of a lamp's points together, well below the edge noise
+    # (~0.001 px against ~0.003 px for the mean of 200 points).  The background 4..10 px
+    # outside is likewise extrapolated to the edge with one slope per lamp relative to the
+    # contrast (veiling glare is part of the lamp's light, so the stripes scale it too); at
+    # 5 % glare it otherwise moves the points ~0.01 px outward.
+    # Lines whose long windows (for the slopes) stay inside the chord and the region:
+    far_out = g - 16 * inw * st
+    long_ok = (15 * st < room) & (far_out >= 0) & (far_out <= nc - 1)
+    use = long_ok & (contrast > min_contrast_dn) & (gr > 0)
+    t = np.arange(3, 16, dtype=float) - 9.0
+    inner_u, outer_u, contrast_u = inner[use], outer[use], contrast[use]
+    slope = (inner_u - inner_u.mean(axis=1, keepdims=True)) @ t / (t @ t)   # DN per px inward
+    ks = slope / (contrast_u * gr[use])
+    slope_out = (outer_u - outer_u.mean(axis=1, keepdims=True)) @ t / (t @ t)   # DN per px outward
+    kbs = slope_out / contrast_u
+    # min/max as np.clip, without its overhead on a scalar
+    k = float(min(max(_median(ks), -1.0), 1.0)) if len(ks) >= 10 else 0.0
+    kb = float(min(max(_median(kbs), -0.05), 0.05)) if len(kbs) >= 10 else 0.0
+    rim = plateau - 6.0 * k * gr * contrast       # extrapolated to normal distance 0
+    bg0 = bgl - 7.0 * kb * contrast
+    x = _crossings(a, r, g, 0.5 * (rim + bg0), inw > 0, half_window)
+    return x, plateau, bgl, contrast
+
+
 def _edge_pass(reg: _Region, q_local: np.ndarray | None, centre_local, blob_lines, *,
                lit_fraction: float, min_contrast_dn: float, cap_fraction: float,
-               half_window: int, stats: EdgeStats) -> np.ndarray:
+               half_window: int, stats: EdgeStats, resample: bool = False) -> np.ndarray:
     """Edge points (N, 2) as (across, line) array indices, from one pass over the region.
 
     Without ``q_local`` (first pass) every row is searched outward from ``centre_local``;
     with it, the previous fit predicts where each row's chord ends.  Both ends of all rows
     are handled as one batch: the left ends (rising, inward +1), then the right ends.
+    ``resample``: the levels are taken again beside the crossings found (not the guesses)
+    and the crossings searched again within 3 px: what a second pass would give, when the
+    guesses were a few px off, without predicting the chords again.
     """
     a = reg.a
     nc = a.shape[1]
@@ -350,40 +458,10 @@ def _edge_pass(reg: _Region, q_local: np.ndarray | None, centre_local, blob_line
     far_bg = guess - 10 * inward * stretch
     have = np.isfinite(guess) & (far_bg >= 0) & (far_bg <= nc - 1)
     r, g, st, inw, gr = rows2[have], guess[have], stretch[have], inward[have], grad[have]
-    samples = _side_samples(a, r, g, inw, _SIDE_OFFSETS, st)
-    inner = samples[:, :len(_INNER)]                  # normal distance 3..15 px inside
-    outer = samples[:, len(_INNER):]                  # normal distance 4..16 px outside
-    plateau = inner[:, :7].mean(axis=1)
-    bgl = outer[:, :7].mean(axis=1)
-    contrast = plateau - bgl
-    # The plateau 3..9 px inside (6 px on average) is not the level at the rim: a diffuser is
-    # dimmer toward its rim, which put the half-level too high and every point ~0.02 px inside
-    # the outline (simulation: 12 % centre-to-rim falloff).  Model: plateau - background
-    # = rim level x (1 + k (rho^2 at the rim - rho^2)), i.e. a relative slope k |grad rho^2| per px
-    # of normal distance, with one k per lamp (the stripes scale a line, not the shape of its
-    # profile; |grad rho^2| carries the ellipse's changing scale around the outline).  k is the
-    # median over lines of each line's least-squares slope over 3..15 px: the long lever keeps
-    # its noise, which moves all of a lamp's points together, well below the edge noise
-    # (~0.001 px against ~0.003 px for the mean of 200 points).  The background 4..10 px
-    # outside is likewise extrapolated to the edge with one slope per lamp relative to the
-    # contrast (veiling glare is part of the lamp's light, so the stripes scale it too); at
-    # 5 % glare it otherwise moves the points ~0.01 px outward.
-    # Lines whose long windows (for the slopes) stay inside the chord and the region:
-    far_out = g - 16 * inw * st
-    long_ok = (15 * st < room[have]) & (far_out >= 0) & (far_out <= nc - 1)
-    use = long_ok & (contrast > min_contrast_dn) & (gr > 0)
-    t = np.arange(3, 16, dtype=float) - 9.0
-    inner_u, outer_u, contrast_u = inner[use], outer[use], contrast[use]
-    slope = (inner_u - inner_u.mean(axis=1, keepdims=True)) @ t / (t @ t)   # DN per px inward
-    ks = slope / (contrast_u * gr[use])
-    slope_out = (outer_u - outer_u.mean(axis=1, keepdims=True)) @ t / (t @ t)   # DN per px outward
-    kbs = slope_out / contrast_u
-    # min/max as np.clip, without its overhead on a scalar
-    k = float(min(max(_median(ks), -1.0), 1.0)) if len(ks) >= 10 else 0.0
-    kb = float(min(max(_median(kbs), -0.05), 0.05)) if len(kbs) >= 10 else 0.0
-    rim = plateau - 6.0 * k * gr * contrast       # extrapolated to normal distance 0
-    bg0 = bgl - 7.0 * kb * contrast
-    x = _crossings(a, r, g, 0.5 * (rim + bg0), inw > 0, half_window)
+    x, plateau, bgl, contrast = _edge_crossings(a, r, g, inw, st, gr, room[have], min_contrast_dn, half_window)
+    if resample:
+        x, plateau, bgl, contrast = _edge_crossings(a, r, np.where(np.isfinite(x), x, g), inw, st, gr, room[have],
+                                                    min_contrast_dn, 3)
     good = (contrast > min_contrast_dn) & np.isfinite(x)
     if np.any(good):
         stats.edge_levels = (plateau[good], bgl[good])
@@ -451,10 +529,54 @@ def _conic_from_local(q_local: np.ndarray, reg: _Region, readout_axis: str) -> n
     return normalise_conic(q)
 
 
+def _conic_to_local(q_image: np.ndarray, reg: _Region, readout_axis: str) -> np.ndarray:
+    """Conic in image (u, v) -> conic in region (across, line) index coordinates."""
+    q = q_image if readout_axis == "rows" else _SWAP @ q_image @ _SWAP
+    t = np.array([[1.0, 0, reg.c0], [0, 1.0, reg.l0], [0, 0, 1.0]])
+    return normalise_conic(t.T @ q @ t)
+
+
+# A fit this close to the outline that guided its pass needs no further pass (fit_lamp);
+# from a prediction, whose levels were taken again at the edge found, the shape may be farther.
+PREDICTION_TOLERANCE_PX = 0.25
+PREDICTED_SHAPE_TOLERANCE_PX = 2.0
+# Every this many lines, the chords that put a predicted outline where the lamp is now.
+RECENTRE_STEP = 4
+# How far (px along a line) the first pass from a predicted outline looks for the edge.
+PREDICTED_HALF_WINDOW = 8
+
+
+def _recentred(reg: _Region, q_local: np.ndarray, min_contrast_dn: float) -> np.ndarray:
+    """The predicted outline ``q_local`` moved to the lamp's centre in this frame.
+
+    A lamp's image moves tens of px from frame to frame in a swaying hand, but its size and
+    shape change by a fraction of a px: the first pass over every RECENTRE_STEP-th line finds
+    the centre (its guesses lie 1-2 px outside the edge on both sides, so the centre is
+    unbiased), and the predicted shape is kept."""
+    centre, axes, angle = conic_to_ellipse(q_local)
+    lmin, lmax = _line_extent(q_local)
+    rows, guess_l, guess_r, _ = _first_pass_chords(reg, centre, (lmin, lmax), min_contrast_dn, RECENTRE_STEP)
+    both = np.isfinite(guess_l) & np.isfinite(guess_r)
+    pts = np.concatenate([np.column_stack([guess_l[both], rows[both]]),
+                          np.column_stack([guess_r[both], rows[both]])])
+    found, _, _ = conic_to_ellipse(fit_ellipse_direct(pts))
+    t_inv = np.array([[1.0, 0.0, centre[0] - found[0]], [0.0, 1.0, centre[1] - found[1]], [0.0, 0.0, 1.0]])
+    return normalise_conic(t_inv.T @ q_local @ t_inv)
+
+
+def _ellipse_moved_px(qa: np.ndarray, qb: np.ndarray) -> float:
+    """About the largest distance (px) between two ellipses' outlines: the change of the
+    centre, of either semi-axis, or the turn of the axes times their difference."""
+    ca, aa, ta = conic_to_ellipse(qa)
+    cb, ab, tb = conic_to_ellipse(qb)
+    turn = abs((ta - tb + 0.5 * np.pi) % np.pi - 0.5 * np.pi)
+    return float(max(np.hypot(*(ca - cb)), np.max(np.abs(aa - ab)), turn * abs(aa[0] - aa[1])))
+
+
 def fit_lamp(gray: np.ndarray, blob, *, readout_axis: str = "rows", K: np.ndarray | None = None,
              dist=None, gamma: float = 1.0, lit_fraction: float = 0.5,
              min_contrast_dn: float = 3.0, cap_fraction: float = 0.93,
-             outlier_px: float = 1.0) -> EllipseFit:
+             outlier_px: float = 1.0, predicted: np.ndarray | None = None) -> EllipseFit:
     """Sub-pixel outline of the lamp in ``blob`` on a uint8 grayscale frame.
 
     ``blob``: a ``detect.Blob``, or anything with ``bbox`` (u0, v0, u1, v1; half-open, must
@@ -469,6 +591,11 @@ def fit_lamp(gray: np.ndarray, blob, *, readout_axis: str = "rows", K: np.ndarra
     rim-over-background contrast of a line (a few DN of JPEG quantisation, not a lamp level:
     real luminaires in a short exposure have 5-20 DN rims).  ``outlier_px``: points farther
     than max(outlier_px, 4 x robust sigma) from the first fit are dropped.
+    ``predicted``: the outline expected in this frame (raw image conic, e.g. the last frame's
+    outline moved on by its image velocity): moved to where every RECENTRE_STEP-th line puts
+    the lamp's centre, it replaces the first pass over every line; passes (up to three) stop
+    once a fit lands within PREDICTION_TOLERANCE_PX of its guide (the side samples are placed
+    from the guess, and a guess that close moves the points by ~0.001 px).
     Raises FitError if too few points remain.
     """
     if readout_axis not in ("rows", "columns"):
@@ -487,12 +614,20 @@ def fit_lamp(gray: np.ndarray, blob, *, readout_axis: str = "rows", K: np.ndarra
     saturation = 255.0 * (250.0 / 255.0) ** gamma
     opts = dict(lit_fraction=lit_fraction, min_contrast_dn=min_contrast_dn,
                 cap_fraction=cap_fraction, stats=stats)
-    pts = _edge_pass(reg, None, centre_local, (centre_local[1] - half, centre_local[1] + half),
-                     half_window=3, **opts)
-    pts = pts[np.all(np.isfinite(pts), axis=1)]
-    q = fit_ellipse_direct(pts)
-    for _ in range(2):                  # re-predict the chords from the fit, then clean up
-        pts = _edge_pass(reg, q, None, None, half_window=3, **opts)
+    if predicted is None:
+        pts = _edge_pass(reg, None, centre_local, (centre_local[1] - half, centre_local[1] + half),
+                         half_window=3, **opts)
+        pts = pts[np.all(np.isfinite(pts), axis=1)]
+        q = fit_ellipse_direct(pts)
+    else:
+        q = _recentred(reg, _conic_to_local(predicted, reg, readout_axis), min_contrast_dn)
+    for k in range(2 if predicted is None else 3):      # re-predict the chords from the fit, then clean up
+        guide = q
+        # A predicted shape can be a few px off (a lamp near the frame's edge changes fast):
+        # search farther, then take the levels again beside what was found.
+        from_prediction = predicted is not None and k == 0
+        pts = _edge_pass(reg, q, None, None, half_window=PREDICTED_HALF_WINDOW if from_prediction else 3,
+                         resample=from_prediction, **opts)
         q = fit_ellipse_direct(pts)
         r = sampson_distance(q, pts)
         sigma = 1.4826 * _median(np.abs(r - _median(r)))
@@ -500,6 +635,9 @@ def fit_lamp(gray: np.ndarray, blob, *, readout_axis: str = "rows", K: np.ndarra
         if not keep.all():              # else the same points: the same fit
             pts = pts[keep]
             q = fit_ellipse_direct(pts)
+        if predicted is not None and _ellipse_moved_px(guide, q) <= (
+                PREDICTED_SHAPE_TOLERANCE_PX if from_prediction else PREDICTION_TOLERANCE_PX):
+            break
     if stats.edge_levels is not None:
         plateau, background = stats.edge_levels
         stats.plateau_dn = float(_median(plateau))

@@ -19,7 +19,7 @@ import numpy as np
 
 from ..camera.profile import CameraProfile
 from ..geometry.attitude import rotation_from_euler, rotations_from_euler
-from ..image.ellipse import FitError, fit_ellipse_direct, normalise_conic
+from ..image.ellipse import FitError, fit_ellipse_direct
 from ..pose import LampObservation
 
 
@@ -133,7 +133,9 @@ def correct_observation(obs: LampObservation, motion: Motion | None, K: np.ndarr
                         camera: CameraProfile, image_path=None) -> LampObservation:
     """The lamp as the camera at the frame time would see it: edge points moved by
     :func:`undo_motion` (or, given ``image_path`` instead of a motion, :func:`undo_image_motion`)
-    and the conic refitted to them (unchanged if the refit fails)."""
+    and the conic refitted to them (unchanged if the refit fails).  ``obs.conic_px`` is taken
+    to be the direct fit of its edge points, as every ``fit_lamp`` outline is (the direct fit is
+    similarity-invariant, so a camera at rest gets its conic back to rounding)."""
     if obs.edge_points_px is None or len(obs.edge_points_px) < 6:
         return obs
     seen = np.asarray(obs.edge_points_px, float)
@@ -144,10 +146,7 @@ def correct_observation(obs: LampObservation, motion: Motion | None, K: np.ndarr
     if not np.all(np.isfinite(points)):           # a ray parallel to the lamp's plane
         return obs
     try:
-        change = fit_ellipse_direct(points) - fit_ellipse_direct(seen)
+        conic = fit_ellipse_direct(points)
     except (FitError, np.linalg.LinAlgError):
         return obs
-    # The change of a direct fit, not the fit itself: the outline fit's conic (better than a
-    # direct fit) stays exactly as it was for a camera at rest.
-    conic = normalise_conic(normalise_conic(obs.conic_px) + change)
     return replace(obs, conic_px=conic, edge_points_px=points)

@@ -420,11 +420,11 @@ class Tracker:
         for rep in fix.lamps:
             if rep.used and rep.fit is not None:
                 before = previous.get(rep.id)
-                v = np.zeros(2)
+                v, growth = np.zeros(2), np.zeros(2)
                 if before is not None and t > before.t_s:
-                    v = (np.asarray(rep.image_ellipse()[0]) - np.asarray(before.report.image_ellipse()[0])) / (
-                        t - before.t_s)
-                self._expected[rep.id] = Expected(rep, t, v)
+                    (c1, a1, _), (c0, a0, _) = rep.image_ellipse(), before.report.image_ellipse()
+                    v, growth = (np.asarray(c1) - c0) / (t - before.t_s), (np.asarray(a1) - a0) / (t - before.t_s)
+                self._expected[rep.id] = Expected(rep, t, v, growth)
 
     def _image_path(self, obs, t: float, camera: CameraProfile):
         """This lamp's image path (motion.undo_image_motion) extrapolated from its centres in

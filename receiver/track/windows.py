@@ -13,12 +13,12 @@ Pixels: the stored raster, (0, 0) at the centre of the top-left pixel; velocitie
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from ..camera.profile import CameraProfile
-from ..geometry.conic import conic_to_ellipse
+from ..geometry.conic import conic_to_ellipse, ellipse_to_conic
 from ..image.ellipse import FitError, fit_lamp, row_profile
 from ..locate import SIGNAL_OOK, STATUS_OK, Fix, LampReport, focal_input, solve_fix
 from ..signal.decoder import decode_rows
@@ -42,10 +42,21 @@ class Window:
 
 @dataclass
 class Expected:
-    """A lamp the track expects: its last report (fit, ID, database entry), where and when."""
+    """A lamp the track expects: its last report (fit, ID, database entry), where and when,
+    and how fast its image's centre and semi-axes were changing (px/s)."""
     report: LampReport
     t_s: float
     velocity_px_s: np.ndarray
+    axes_rate_px_s: np.ndarray = field(default_factory=lambda: np.zeros(2))
+
+    def outline_at(self, t: float) -> np.ndarray:
+        """The raw-image conic of the outline expected at t: the last one moved on at its rates
+        (a lamp's size changes by px per frame as the camera moves; the fit from it converges
+        in one pass when the guess is within a px)."""
+        centre, axes, angle = self.report.image_ellipse()
+        dt = t - self.t_s
+        return ellipse_to_conic(np.asarray(centre) + self.velocity_px_s * dt,
+                                np.maximum(np.asarray(axes) + self.axes_rate_px_s * dt, 1.0), angle)
 
 
 def window_for(report: LampReport, shift_px: np.ndarray, width: int, height: int) -> Window | None:
@@ -63,12 +74,12 @@ def window_for(report: LampReport, shift_px: np.ndarray, width: int, height: int
     return Window((u0, v0, u1, v1), (float(c[0]), float(c[1])), (float(axes[0]), float(axes[1])), float(angle))
 
 
-def _fit_in(gray, win: Window, last: LampReport, options: dict):
-    """The lamp's outline in its window, or None if the fit fails or is not this lamp: its
-    size more than MAX_SIZE_CHANGE off the last frame's, or its outline reaching the window's
-    edge (a window that cut the lamp)."""
+def _fit_in(gray, win: Window, last: LampReport, predicted: np.ndarray, options: dict):
+    """The lamp's outline in its window, searched from the ``predicted`` outline (raw-image
+    conic); None if the fit fails or is not this lamp: its size more than MAX_SIZE_CHANGE off
+    the last frame's, or its outline reaching the window's edge (a window that cut the lamp)."""
     try:
-        fit = fit_lamp(gray, win, **options)
+        fit = fit_lamp(gray, win, predicted=predicted, **options)
     except (FitError, ValueError, np.linalg.LinAlgError):
         return None
     ratio = np.asarray(fit.semi_axes_px) / np.asarray(last.fit.semi_axes_px)
@@ -99,7 +110,7 @@ def measure_windows(gray: np.ndarray, expected: dict, t: float, camera: CameraPr
         if win is None:
             continue            # leaving the frame: the other lamps may still do
         rep = LampReport(win, id=lamp_id, lamp=exp.report.lamp, known=True, used=True, signal=SIGNAL_OOK)
-        rep.fit = _fit_in(gray, win, exp.report, dict(readout_axis=camera.readout_axis, K=K, dist=dist,
+        rep.fit = _fit_in(gray, win, exp.report, exp.outline_at(t), dict(readout_axis=camera.readout_axis, K=K, dist=dist,
                                                        gamma=camera.gamma))
         if rep.fit is None:
             continue
