@@ -41,7 +41,7 @@ from .signal import protocol
 from .geometry.attitude import euler_from_rotation, rotation_from_euler
 from .camera.profile import CameraProfile, profile_to_dict
 from .geometry.conic import circle_conic, conic_to_ellipse
-from .signal.rolling_shutter import row_on_fraction
+from .signal.rolling_shutter import edges_from_chips, row_on_fraction
 
 LAMP_RADIUS_M = 0.0875          # the Ø175 mm fixture
 DOWN = np.array([0.0, 0.0, -1.0])
@@ -67,10 +67,12 @@ class Clutter:
     """Something bright that is not a lamp.
 
     ``kind``: "window" (a rotated rectangle split into panes by dark bars),
-    "streak" (a thin, elongated specular reflection) or "disc" (a steady, unstriped round
-    luminaire: another system's lamp, or one on mains power).  ``centre_px`` (u, v),
-    ``size_px`` (full width, full height before rotation), ``angle_rad`` from +u
-    toward +v, ``level`` linear brightness (1.0 = full scale; above 1 saturates).
+    "streak" (a thin, elongated specular reflection), "disc" (a steady, unstriped round
+    luminaire: another system's lamp, or one on mains power) or "tone" (a round lamp blinking
+    a steady square wave of ``tone_hz`` Hz, 50 % duty: another system's beacon; it is striped
+    along the readout axis with a period of 1 / (tone_hz * row time) lines).  ``centre_px``
+    (u, v), ``size_px`` (full width, full height before rotation), ``angle_rad`` from +u
+    toward +v, ``level`` linear brightness while lit (1.0 = full scale; above 1 saturates).
     """
 
     kind: str
@@ -78,6 +80,7 @@ class Clutter:
     size_px: tuple[float, float]
     angle_rad: float = 0.0
     level: float = 0.9
+    tone_hz: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -97,6 +100,17 @@ class RenderOptions:
     gamma: output encoding DN = 255 * x**(1/gamma); 1.0 keeps the JPEG linear.
     supersample: sub-samples per pixel side in the band around each outline.
     clutter: add the default random clutter when no explicit list is given.
+    clutter_kinds / clutter_scale: the kinds of that random clutter (see :class:`Clutter`) and a
+    factor on their levels (a short exposure dims windows as much as lamps).
+    tone_hz_range: (low, high) Hz of a random "tone" clutter lamp's square wave.
+    ring_gain / ring_leds / ring_radius / ring_width: a ring-of-LED luminaire: ring_gain times
+    lamp_level added at its peak (0 = no ring) on ``ring_leds`` round LED spots evenly spaced on a
+    circle (0 = a continuous annulus) of ring_radius disc radii, each a Gaussian of sigma
+    ring_width disc radii (radius and spot positions are taken in the image ellipse, i.e. affine,
+    not perspective, and ignore the lens distortion: fine for a brightness pattern).
+    core_level / core_radius: a small bulb's LED core, a flat disc of core_radius disc radii at
+    core_level (linear, 1.0 = full scale; above 1 it saturates and blooms) added while the LED is on
+    (0 = no core); with glare it makes the striped glow around a bulb.
     """
 
     lamp_level: float = 0.78
@@ -120,17 +134,46 @@ class RenderOptions:
     supersample: int = 12
     jpeg_quality: int = 90
     clutter: bool = True
+    clutter_kinds: tuple[str, ...] = ("window", "streak")
+    clutter_scale: float = 1.0
+    tone_hz_range: tuple[float, float] = (2000.0, 5000.0)
+    ring_gain: float = 0.0
+    ring_leds: int = 0
+    ring_radius: float = 0.75
+    ring_width: float = 0.06
+    core_level: float = 0.0
+    core_radius: float = 0.3
 
 
 def real_luminaire_options(**changes) -> RenderOptions:
     """What real phone photos of striped LED luminaires looked like (issue 11: a short
     exposure of ceiling fixtures): rims 5-20 DN of 255 over a 0-2 DN background, a centre
     hotspot ~5x the rim, OFF stripes as dark as the background.  Render with a profile whose
-    readout_axis is "columns" for a portrait phone's stored raster."""
+    readout_axis is "columns" for a portrait phone's stored raster.
+
+    Its random clutter is what such photos hold besides our lamps, at the same dim exposure
+    (clutter_scale 0.06: windows 12-20 DN, as bright as the rims): lit windows, specular
+    streaks, steady round luminaires and lamps blinking a 2-5 kHz tone.  ``changes`` override
+    any field; :func:`ring_luminaire_options` and :func:`bulb_options` are two variants."""
     opts = dict(lamp_level=0.05, falloff=0.3, hotspot_gain=5.0, hotspot_radius=0.3, ambient=0.004,
-                ambient_gradient=0.3, glare_fraction=0.02)
+                ambient_gradient=0.3, glare_fraction=0.02, clutter_kinds=("window", "streak", "disc", "tone"),
+                clutter_scale=0.06)
     opts.update(changes)
     return RenderOptions(**opts)
+
+
+def ring_luminaire_options(**changes) -> RenderOptions:
+    """:func:`real_luminaire_options` for a ring-of-LED luminaire: 12 LED spots at 0.75 disc
+    radii, each 3x the rim's level brighter, and no centre hotspot."""
+    return real_luminaire_options(**{"hotspot_gain": 1.0, "ring_gain": 3.0, "ring_leds": 12, **changes})
+
+
+def bulb_options(**changes) -> RenderOptions:
+    """:func:`real_luminaire_options` for a small bulb (20-50 px across at phone distances): a
+    saturated LED core (1.5x full scale, 0.3 bulb radii) that blooms, inside a dim striped
+    glass, and a strong striped glow (glare 8 % at 4 px) around it."""
+    return real_luminaire_options(**{"hotspot_gain": 1.0, "core_level": 1.5, "core_radius": 0.3,
+                                     "glare_fraction": 0.08, "glare_sigma_px": 4.0, **changes})
 
 
 def as_sim_lamps(lamps) -> list[SimLamp]:
@@ -361,6 +404,37 @@ def _outline_box(lamp: SimLamp, geom: dict, K, dist, line_pose) -> tuple[np.ndar
     return lo, hi
 
 
+def _ellipse_angle(geom: dict, box) -> np.ndarray:
+    """Polar angle (rad) of each pixel of ``box`` (u0, v0, u1, v1) about the lamp's image ellipse,
+    in the frame where that ellipse is a circle (0 along its major axis)."""
+    u0, v0, u1, v1 = box
+    vv, uu = np.mgrid[v0:v1, u0:u1].astype(np.float32)
+    du, dv = uu - np.float32(geom["centre"][0]), vv - np.float32(geom["centre"][1])
+    c, s = np.cos(geom["angle"]), np.sin(geom["angle"])
+    return np.arctan2((-s * du + c * dv) / geom["axes"][1], (c * du + s * dv) / geom["axes"][0])
+
+
+def _ring_pattern(rho2: np.ndarray, phi: np.ndarray, opts: RenderOptions) -> np.ndarray:
+    """A ring of LEDs, peak 1: an annulus of Gaussian section (``ring_leds`` 0) or that many round
+    Gaussian spots on it.  ``rho2``: squared radius in disc radii; ``phi``: angle (rad)."""
+    rho = np.sqrt(rho2)
+    w2 = 2 * opts.ring_width ** 2
+    if opts.ring_leds <= 0:
+        return np.exp(-(rho - opts.ring_radius) ** 2 / w2)
+    # Nearest spot: the angle to it, wrapped into half a spacing, as a chord on the ring.
+    step = 2 * np.pi / opts.ring_leds
+    dphi = (phi + 0.5 * step) % step - 0.5 * step
+    x, y = rho * np.cos(dphi) - opts.ring_radius, rho * np.sin(dphi)
+    return np.exp(-(x * x + y * y) / w2)
+
+
+def _core_mask(rho2: np.ndarray, axes_px, core_radius: float) -> np.ndarray:
+    """A flat disc of ``core_radius`` disc radii with a one-pixel linear edge (0..1, float32)."""
+    px_per_radius = float(np.min(axes_px))
+    edge = (core_radius - np.sqrt(rho2)) * px_per_radius + 0.5
+    return np.clip(edge, 0.0, 1.0).astype(np.float32)
+
+
 def _render_lamp(sig: np.ndarray, geom: dict, lamp: SimLamp, t0_s: float, profile: CameraProfile,
                  K: np.ndarray, opts: RenderOptions, chip_s: float = protocol.CHIP_S,
                  waveform=None, line_pose=None) -> dict:
@@ -392,7 +466,11 @@ def _render_lamp(sig: np.ndarray, geom: dict, lamp: SimLamp, t0_s: float, profil
     shade = 1.0 - opts.falloff * rho2
     if opts.hotspot_gain != 1.0:
         shade *= 1.0 + (opts.hotspot_gain - 1.0) * np.exp(-rho2 / (2 * opts.hotspot_radius ** 2))
+    if opts.ring_gain > 0:
+        shade = shade + opts.ring_gain * _ring_pattern(rho2, _ellipse_angle(geom, box), opts)
     radiance = cover * shade.astype(np.float32) * np.float32(opts.lamp_level)
+    if opts.core_level > 0:
+        radiance += cover * _core_mask(rho2, geom["axes"], opts.core_radius) * np.float32(opts.core_level)
     img = cv2.GaussianBlur(radiance, (0, 0), sigma, borderType=cv2.BORDER_CONSTANT)
     if opts.glare_fraction > 0:
         img += opts.glare_fraction * cv2.GaussianBlur(radiance, (0, 0), opts.glare_sigma_px,
@@ -408,32 +486,57 @@ def _render_lamp(sig: np.ndarray, geom: dict, lamp: SimLamp, t0_s: float, profil
     return record
 
 
-def _random_clutter(rng: np.random.Generator, width: int, height: int, avoid: list) -> list[Clutter]:
-    """A window and a streak at random places that do not overlap the lamps' boxes."""
+def _random_clutter(rng: np.random.Generator, width: int, height: int, avoid: list,
+                    opts: RenderOptions | None = None) -> list[Clutter]:
+    """One item of each of ``opts.clutter_kinds`` (default a window and a streak) at random places
+    that do not overlap the lamps' boxes, levels times ``opts.clutter_scale``."""
+    opts = opts or RenderOptions()
     out = []
     scale = min(width, height)
-    for kind in ("window", "streak"):
+    for kind in opts.clutter_kinds:
         for _ in range(200):
             if kind == "window":
                 size = (rng.uniform(0.18, 0.3) * scale, rng.uniform(0.12, 0.2) * scale)
                 level = rng.uniform(0.8, 1.3)
-            else:
+            elif kind == "streak":
                 size = (rng.uniform(0.2, 0.35) * scale, rng.uniform(0.012, 0.025) * scale)
                 level = rng.uniform(0.4, 0.8)
+            elif kind in ("disc", "tone"):
+                # A tone lamp big enough to hold 3+ periods of a 2 kHz tone at 11 us lines.
+                d = rng.uniform(*((0.04, 0.12) if kind == "disc" else (0.1, 0.2))) * scale
+                size = (d, d * rng.uniform(0.8, 1.0))
+                level = rng.uniform(0.6, 1.2)
+            else:
+                raise ValueError(f"unknown clutter kind {kind!r}")
             angle = rng.uniform(-0.4, 0.4)
             r = 0.5 * np.hypot(*size) + 20
             cu, cv_ = rng.uniform(r, width - r), rng.uniform(r, height - r)
             box = (cu - r, cv_ - r, cu + r, cv_ + r)
+            tone_hz = float(rng.uniform(*opts.tone_hz_range)) if kind == "tone" else 0.0
             if all(box[2] < a[0] or box[0] > a[2] or box[3] < a[1] or box[1] > a[3] for a in avoid):
                 out.append(Clutter(kind, (float(cu), float(cv_)), (float(size[0]), float(size[1])),
-                                   float(angle), float(level)))
+                                   float(angle), float(level * opts.clutter_scale), tone_hz))
                 avoid = avoid + [box]
                 break
     return out
 
 
-def _render_clutter(sig: np.ndarray, item: Clutter, opts: RenderOptions) -> None:
-    """Add one clutter item into ``sig``; drawn with OpenCV at 1/16 px and blurred."""
+def _tone_fractions(tone_hz: float, first_line: int, n_lines: int, profile: CameraProfile) -> np.ndarray:
+    """On-fraction of readout lines first_line.. of a 50 % square wave of ``tone_hz`` Hz that
+    rises at t = 0, when line 0 starts exposing."""
+    if not tone_hz > 0:
+        raise ValueError(f"a tone clutter lamp needs tone_hz > 0, got {tone_hz}")
+    t_end = (first_line + n_lines) * profile.row_time_s + profile.exposure_s
+    half = 0.5 / tone_hz
+    times, levels = edges_from_chips(np.resize([1, 0], int(np.ceil(t_end / half)) + 2), half)
+    return row_on_fraction(times, levels, first_line * profile.row_time_s, profile.row_time_s,
+                           profile.exposure_s, n_lines)
+
+
+def _render_clutter(sig: np.ndarray, item: Clutter, opts: RenderOptions,
+                    profile: CameraProfile | None = None) -> None:
+    """Add one clutter item into ``sig``; drawn with OpenCV at 1/16 px and blurred.  A "tone"
+    needs the ``profile`` for its readout timing."""
     height, width = sig.shape
     w, h = item.size_px
     r = 0.5 * np.hypot(w, h) + 4 * opts.psf_sigma_px + 4
@@ -459,7 +562,7 @@ def _render_clutter(sig: np.ndarray, item: Clutter, opts: RenderOptions) -> None
                       -w / 2 + bar + i * (pw + bar) + pw, -h / 2 + bar + j * (ph + bar) + ph)
                  for i in range(2) for j in range(2)]
         cv2.fillPoly(mask, polys, 255, cv2.LINE_AA, shift)
-    elif item.kind in ("streak", "disc"):
+    elif item.kind in ("streak", "disc", "tone"):
         centre = (int(round((item.centre_px[0] - u0) * (1 << shift))),
                   int(round((item.centre_px[1] - v0) * (1 << shift))))
         axes = (int(round(w / 2 * (1 << shift))), int(round(h / 2 * (1 << shift))))
@@ -468,7 +571,15 @@ def _render_clutter(sig: np.ndarray, item: Clutter, opts: RenderOptions) -> None
         raise ValueError(f"unknown clutter kind {item.kind!r}")
     layer = mask.astype(np.float32) * np.float32(item.level / 255.0)
     blur = opts.psf_sigma_px * (4.0 if item.kind == "streak" else 1.0)   # reflections are soft
-    sig[v0:v1, u0:u1] += cv2.GaussianBlur(layer, (0, 0), blur)
+    layer = cv2.GaussianBlur(layer, (0, 0), blur)
+    if item.kind == "tone":
+        if profile is None:
+            raise ValueError("a tone clutter lamp needs the camera profile")
+        if profile.readout_axis == "rows":
+            layer *= _tone_fractions(item.tone_hz, v0, v1 - v0, profile).astype(np.float32)[:, None]
+        else:
+            layer *= _tone_fractions(item.tone_hz, u0, u1 - u0, profile).astype(np.float32)[None, :]
+    sig[v0:v1, u0:u1] += layer
 
 
 def _ambient(width: int, height: int, opts: RenderOptions, rng: np.random.Generator) -> np.ndarray:
@@ -581,9 +692,9 @@ def render(lamps, profile: CameraProfile, focal_px: float, position_m, R_world_f
         records.append(rec)
         avoid.append(rec["outline_bbox_px"])
     if clutter is None:
-        clutter = _random_clutter(rng, width, height, avoid) if opts.clutter else []
+        clutter = _random_clutter(rng, width, height, avoid, opts) if opts.clutter else []
     for item in clutter:
-        _render_clutter(sig, item, opts)
+        _render_clutter(sig, item, opts, profile)
     image = _sensor(sig, opts, rng)
 
     truth = {

@@ -139,3 +139,128 @@ def test_a_profile_without_exposure_says_how_to_add_it(tmp_path):
     d = {"width": 640, "height": 480, "cx": 319.5, "cy": 239.5, "row_time_us": 11.0}
     with pytest.raises(ProfileError, match="--exposure-us US"):
         profile_from_dict(d)
+
+
+# -- the rest of the preset: rings, bulbs with cores, windows, tone lamps --------------------
+
+from receiver.simulate import Clutter, bulb_options, ring_luminaire_options
+
+
+def on_level(gray, u, v, axis, lines=10):
+    """A lamp pixel's level while its LED is on: the brightest of the few lines around it
+    along the readout axis (the stripes are a few lines wide)."""
+    u, v = int(round(u)), int(round(v))
+    if axis == "rows":
+        return float(gray[v - lines:v + lines + 1, u].max())
+    return float(gray[v, u - lines:u + lines + 1].max())
+
+
+def levels_on_circle(gray, truth, radius, n=72):
+    """Pixel levels at ``radius`` (disc radii) around the frame's one lamp, n angles."""
+    e = truth["lamps"][0]["ellipse"]
+    (cu, cv), a = e["centre_px"], float(np.mean(e["semi_axes_px"]))
+    t = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    return gray[np.round(cv + radius * a * np.sin(t)).astype(int), np.round(cu + radius * a * np.cos(t)).astype(int)]
+
+
+@pytest.mark.parametrize("axis", ["rows", "columns"])
+def test_ring_of_led_spots_and_annulus_are_brighter_than_the_diffuser(axis):
+    # A 15 ms exposure spans ten frames: every line sees the LED on half the time, no stripes,
+    # which leaves the luminaire's own pattern to look at.
+    profile = dataclasses.replace(default_profile(exposure_us=15000.0), readout_axis=axis)
+    opts = dict(clutter=False, lamp_level=0.3, ring_gain=3.0)
+    spots, truth = render(LAMP, profile, 3000.0, (0.0, 0.0, 0.5), seed=2,
+                          options=ring_luminaire_options(ring_leds=12, **opts))
+    ring, inner = levels_on_circle(spots, truth, 0.75, 360), levels_on_circle(spots, truth, 0.45)
+    # 12 spots, 4x the diffuser's level at their peak: the ring swings spot to gap, the inner circle does not
+    assert ring.max() >= 3.0 * np.median(inner)
+    assert np.percentile(ring, 95) >= 2.0 * np.percentile(ring, 5)
+    assert np.ptp(inner) <= 0.25 * np.median(inner)
+    lit = ring > 0.5 * (ring.max() + np.median(inner))
+    assert np.count_nonzero(lit & ~np.roll(lit, 1)) == 12          # one bright arc per LED spot
+    annulus, truth = render(LAMP, profile, 3000.0, (0.0, 0.0, 0.5), seed=2,
+                            options=ring_luminaire_options(ring_leds=0, **opts))
+    ring = levels_on_circle(annulus, truth, 0.75)
+    assert ring.min() >= 3.0 * np.median(levels_on_circle(annulus, truth, 0.45))
+    assert np.ptp(ring) <= 0.15 * np.median(ring)
+
+
+@pytest.mark.parametrize("axis", ["rows", "columns"])
+def test_bulb_has_a_saturated_core_inside_a_dim_striped_glow(axis):
+    profile = dataclasses.replace(default_profile(), readout_axis=axis)
+    bulb = [SimLamp(17, (0.0, 0.0, 2.5), 0.0125)]          # 2 m away: ~37 px across at f 3000
+    gray, truth = render(bulb, profile, 3000.0, (0.0, 0.0, 0.5), seed=2, options=bulb_options(clutter=False))
+    e = truth["lamps"][0]["ellipse"]
+    assert 30 <= 2 * e["semi_axes_px"][0] <= 45
+    assert on_level(gray, *e["centre_px"], axis) == 255                 # the core clips
+    # The glass beside the core, across the readout axis (along it, the window would reach the core)
+    across = np.array([1, 0] if axis == "rows" else [0, 1])
+    glass = [on_level(gray, *(np.array(e["centre_px"]) + k * 0.7 * e["semi_axes_px"][1] * across), axis)
+             for k in (-1, 1)]
+    assert 5 <= np.median(glass) <= 40 and np.median(glass) < 0.3 * 255
+    # The glow around the core, between it and the rim, is lit on ON lines only: striped
+    (cu, cv), a = np.round(e["centre_px"]).astype(int), e["semi_axes_px"][0]
+    lo, hi, h = int(0.5 * a), int(0.9 * a), int(0.7 * a)
+    band = gray[cv - h:cv + h + 1, cu + lo:cu + hi] if axis == "rows" else gray[cv + lo:cv + hi, cu - h:cu + h + 1].T
+    lines = band.astype(float).mean(axis=1)
+    assert lines.max() >= 5 + np.median(gray) and lines.max() >= 2.5 * max(lines.min(), 1.0)
+
+
+def test_new_knobs_off_are_the_default_image():
+    """Ring, core and clutter knobs at their "off" values leave the default image bit for bit."""
+    profile = default_profile()
+    plain, _ = render(LAMP, profile, 3000.0, (0.0, 0.0, 0.5), seed=2, options=RenderOptions())
+    off, _ = render(LAMP, profile, 3000.0, (0.0, 0.0, 0.5), seed=2,
+                    options=RenderOptions(ring_gain=0.0, ring_leds=12, core_level=0.0, core_radius=0.1,
+                                          clutter_scale=1.0, tone_hz_range=(1.0, 2.0)))
+    assert np.array_equal(plain, off)
+
+
+def test_preset_clutter_is_dim_and_of_every_kind():
+    _, default = render(LAMP, default_profile(), 3000.0, (0.0, 0.0, 0.5), seed=2)
+    assert [c["kind"] for c in default["clutter"]] == ["window", "streak"]
+    _, truth = render(LAMP, default_profile(), 3000.0, (0.0, 0.0, 0.5), seed=2, options=real_luminaire_options())
+    kinds = {c["kind"]: c for c in truth["clutter"]}
+    assert set(kinds) == {"window", "streak", "disc", "tone"}
+    assert 10 <= 255 * kinds["window"]["level"] <= 21             # as bright as the rims, not saturated
+    assert 2000 <= kinds["tone"]["tone_hz"] <= 5000
+
+
+PRESET_PROFILES = [dataclasses.replace(default_profile(), readout_axis=a) for a in ("rows", "columns")]
+
+
+@pytest.mark.parametrize("profile", PRESET_PROFILES, ids=["rows", "columns"])
+def test_dim_window_and_steady_disc_are_not_lamps_and_a_tone_lamp_is_a_tone(pair_db, profile):
+    clutter = [Clutter("window", (700.0, 2400.0), (700.0, 450.0), 0.2, 0.07),
+               Clutter("disc", (3300.0, 600.0), (260.0, 250.0), 0.0, 0.06),
+               Clutter("tone", (3300.0, 2300.0), (300.0, 300.0), 0.0, 0.06, tone_hz=3000.0)]
+    gray, _ = render(PAIR, profile, 3000.0, (0.3, 0.0, 0.5), seed=5, options=real_luminaire_options(),
+                     clutter=clutter)
+    fix = locate(gray, pair_db, profile, focal_px=3000.0)
+    assert fix.status == "ok" and sorted(r.id for r in fix.lamps if r.used) == [17, 42]
+
+    def at(u, v):
+        return [r for r in fix.lamps if np.hypot(r.blob.centre_px[0] - u, r.blob.centre_px[1] - v) < 100]
+    assert all(r.signal == "not_blinking" for r in at(700, 2400))           # if it is a blob at all
+    steady, = at(3300, 600)
+    assert steady.signal == "not_blinking" and steady.id is None
+    tone, = at(3300, 2300)
+    assert tone.signal == "tone" and tone.tone_hz == pytest.approx(3000.0, rel=0.01)
+
+
+def test_a_tone_clutter_lamp_needs_its_frequency():
+    with pytest.raises(ValueError, match="tone_hz"):
+        render(LAMP, default_profile(), 3000.0, (0.0, 0.0, 0.5),
+               clutter=[Clutter("tone", (500.0, 500.0), (100.0, 100.0))])
+
+
+@pytest.mark.parametrize("preset, knob, value", [("real-ring", "ring_leds", 12), ("real-bulb", "core_level", 1.5),
+                                                 ("real-luminaire", "clutter_scale", 0.06)])
+def test_vlp_simulate_renders_each_preset(tmp_path, capsys, preset, knob, value):
+    import json
+    from receiver.cli import main as cli_main
+    out = tmp_path / "frame.png"
+    assert cli_main(["simulate", str(out), "--preset", preset, "--radius", "0.03", "--no-clutter",
+                     "--lamp", "17", "0", "0", "2.5"]) == 0
+    truth = json.loads((tmp_path / "frame.truth.json").read_text())
+    assert truth["options"][knob] == value and truth["clutter"] == []

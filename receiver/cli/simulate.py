@@ -26,6 +26,8 @@ EXIT_WRITE = 1
 EXIT_BAD_INPUT = 3
 
 DEFAULT_LAMPS = [(17, (0.0, 0.0, 2.5)), (42, (0.6, 0.0, 2.5))]
+PRESETS = {"default": simulate.RenderOptions, "real-luminaire": simulate.real_luminaire_options,
+           "real-ring": simulate.ring_luminaire_options, "real-bulb": simulate.bulb_options}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -51,10 +53,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quality", type=int, default=90, help="JPEG quality (default: %(default)s)")
     parser.add_argument("--gamma", type=float, default=1.0, help="display gamma of the output (default: linear)")
     parser.add_argument("--no-clutter", action="store_true", help="no window or reflection")
-    parser.add_argument("--preset", choices=("default", "real-luminaire"), default="default",
+    parser.add_argument("--preset", choices=tuple(PRESETS), default="default",
                         help="image model: our flat bright disc (default), or what real LED "
                              "luminaires look like in a short exposure: dim rims (5-20 DN), a "
-                             "centre hotspot ~5x brighter, a near-black background")
+                             "centre hotspot ~5x brighter, a near-black background, dim windows, "
+                             "steady lamps and 2-5 kHz tone lamps (real-luminaire); the same with "
+                             "a ring of 12 LED spots instead of the hotspot (real-ring), or small "
+                             "bulbs' saturated core (real-bulb; give --radius ~0.015)")
     parser.add_argument("--vcd", action="append", default=[], metavar="ID=FILE.vcd",
                         help="take lamp ID's stripes from a recorded LED waveform (e.g. from "
                              "python -m hil_sim record) instead of the encoder; repeatable")
@@ -111,8 +116,7 @@ def run(args) -> int:
     except (ValueError, OSError) as e:
         print(f"vlp simulate: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    make = simulate.real_luminaire_options if args.preset == "real-luminaire" else simulate.RenderOptions
-    opts = make(jpeg_quality=args.quality, gamma=args.gamma, clutter=not args.no_clutter)
+    opts = PRESETS[args.preset](jpeg_quality=args.quality, gamma=args.gamma, clutter=not args.no_clutter)
     try:
         truth = simulate.simulate_to_files(
             args.out, lamps, profile, focal, args.position,

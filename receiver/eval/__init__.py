@@ -9,6 +9,6 @@ May import every receiver module but cli.
 
 # "bound" last: it compares its Cramér–Rao bound with the numbers the others measured.
 EXPERIMENTS = ("static", "posture", "focal", "decode", "dynamic", "latency", "calibrated", "third_lamp", "prior",
-               "track", "bound")
+               "track", "luminaire", "bound")
 # Those that run on several installations (`--installations N`, receiver.eval.installations).
 MULTI_INSTALLATION = ("static", "posture", "focal", "prior", "calibrated", "third_lamp", "dynamic")
