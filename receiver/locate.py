@@ -11,7 +11,8 @@ Stages, one direction only (each timed in ``fix.timing_ms``):
     decode_jpeg   file -> uint8 grayscale in the stored raster (detect.load_image ignores the
                   EXIF orientation tag), checked against the profile size
     detect        bright blobs; accepted lamp shapes, partial ones (cut by the border) included
-    ellipse       sub-pixel outline (ellipse.fit_lamp) and row profile (ellipse.row_profile)
+    ellipse       sub-pixel outline (ellipse.fit_lamp), its self-check (image.outline_check:
+                  nothing lit or striped just outside it) and row profile (ellipse.row_profile)
     decode_id     lamp ID per blob (decoder.decode_rows with the profile's row time, exposure
                   and readout direction)
     lookup        IDs -> lamps in the database (unknown IDs are reported per lamp)
@@ -20,9 +21,16 @@ Stages, one direction only (each timed in ``fix.timing_ms``):
 Pixels and the pose refer to the stored raster: the pose is in the sensor's camera frame
 whatever the EXIF orientation tag says (docs/conventions.md).
 
-Lamps used: only whole lamps (a partial outline is an arc, its fit is not trusted) with an ID
-that decoded once in the frame and is in the database.  The paper solver gets the two nearest
-the principal point (as the paper does); the default solver gets all of them.
+Lamps used: only whole lamps (a partial outline is an arc, its fit is not trusted) whose
+outline passed its self-check (an outline on a luminaire's hotspot or a bulb's core has the
+rest of the lamp lit outside it: note "outline_not_lamp") with an ID that decoded once in the
+frame and is in the database.  The paper solver gets the two nearest the principal point (as
+the paper does); the default solver gets all of them.
+
+Readout axis: a profile with ``readout_axis: auto`` is resolved once per frame, before
+detection, from the lamps' stripes (readout.lamps_readout_axis: lamp blobs along both axes
+vote); ``fix.readout_axis_detected`` says which, and a frame whose lamps are not striped
+gets status "readout_axis_unknown".
 
 Focal length given to the solver, first found: ``focal_px`` argument (known), the profile's
 ``focal_px`` (known), the profile's ``focal_px_prior`` (prior), the JPEG's EXIF focal length
@@ -44,14 +52,16 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .camera.profile import CameraProfile
+from .camera.profile import READOUT_AUTO, CameraProfile
 from .geometry.conic import conic_to_ellipse
 from .signal.decoder import DecodeResult, decode_rows
 from .image.detect import (Blob, EmptyImageError, ImageLoadError, ImageNotFoundError, TruncatedImageError,
                            UnreadableImageError, detect_blobs, lamp_blobs, load_image)
 from .image.ellipse import EllipseFit, FitError, fit_lamp, row_profile
+from .image.measure import checked_fit
+from .image.outline_check import FLAG as OUTLINE_FLAG, OutlineCheck, frame_background
 from .lampdb import Lamp, LampDB, UnknownLampError
-from .readout import stripe_axis, tone_frequency_hz
+from .readout import lamps_readout_axis, tone_frequency_hz
 from .signal import protocol
 from .signal.shading import MIN_SHADING_RATIO, flatten_shading, well_measured_lines
 from .signal.tone import ToneEstimate, stripe_contrast, tone_period
@@ -81,11 +91,14 @@ STATUS_FIT_FAILED = "ellipse_fit_failed"
 STATUS_DUPLICATE_IDS = "duplicate_lamp_ids"
 STATUS_NEEDS_FOCAL = "focal_needed_for_distortion"
 STATUS_READOUT_AXIS = "readout_axis_mismatch"   # the stripes run along the other axis
+STATUS_READOUT_AXIS_UNKNOWN = "readout_axis_unknown"   # readout_axis auto, and no lamp is striped
+STATUS_OUTLINE = "outline_not_lamp"             # lamps left out: their outline is not their rim
 STATUS_INTERNAL = "internal_error"
 STATUSES = (STATUS_OK, STATUS_IMAGE_NOT_FOUND, STATUS_UNREADABLE, STATUS_TRUNCATED, STATUS_EMPTY,
             STATUS_SIZE_MISMATCH, STATUS_NO_LAMPS, STATUS_ONE_LAMP, STATUS_PARTLY_OUTSIDE,
             STATUS_UNKNOWN_IDS, STATUS_DECODE_FAILED, STATUS_FIT_FAILED, STATUS_DUPLICATE_IDS,
-            STATUS_NEEDS_FOCAL, STATUS_READOUT_AXIS, STATUS_INTERNAL)
+            STATUS_NEEDS_FOCAL, STATUS_READOUT_AXIS, STATUS_READOUT_AXIS_UNKNOWN, STATUS_OUTLINE,
+            STATUS_INTERNAL)
 
 _LOAD_STATUS = ((EmptyImageError, STATUS_EMPTY), (TruncatedImageError, STATUS_TRUNCATED),
                 (ImageNotFoundError, STATUS_IMAGE_NOT_FOUND), (UnreadableImageError, STATUS_UNREADABLE))
@@ -107,7 +120,8 @@ class LampReport:
     ``fit``: the outline (None if it failed, ``error`` says why); ``lamp``: the database entry
     (None if not looked up or unknown); ``known``: True/False once looked up; ``used``: given to
     the solver; ``note``: why a decoded, known lamp was not used; ``residual_px``: the solver's
-    RMS edge residual for this lamp.
+    RMS edge residual for this lamp; ``outline``: the outline's self-check (None without a fit
+    or for a lamp cut by the border).
     """
 
     blob: Blob
@@ -123,6 +137,7 @@ class LampReport:
     signal: str | None = None         # "ook" (stripes), "not_blinking" or "tone"; None: not measured
     tone: ToneEstimate | None = None  # the stripe period of a "tone"
     row_time_s: float = float("nan")  # the profile's, to turn a tone's period into Hz
+    outline: OutlineCheck | None = None
 
     @property
     def is_lamp(self) -> bool:
@@ -163,6 +178,9 @@ class LampReport:
         else:
             d["ellipse"] = None
             d["fit_error"] = self.error
+        if self.outline is not None:
+            d["outline_check"] = {"ok": self.outline.ok, "lit_share": _r(self.outline.lit_share, 3),
+                                  "reason": self.outline.reason}
         if self.decode is not None:
             dec = self.decode
             d["decode"] = {"reason": dec.reason, "row_time_us": _r(dec.row_time_s * 1e6, 4),
@@ -204,7 +222,7 @@ class Fix:
     lamp_distance_error_m: float = float("nan")
     lamps: list[LampReport] = field(default_factory=list)
     row_time_s: float = float("nan")                    # measured (median over decoded lamps)
-    readout_axis_detected: str | None = None            # set with STATUS_READOUT_AXIS
+    readout_axis_detected: str | None = None            # STATUS_READOUT_AXIS, or the axis an auto profile followed
     timing_ms: dict = field(default_factory=dict)
     pose: PoseResult | None = None
     observations: list[LampObservation] = field(default_factory=list)   # what the solver was given
@@ -348,6 +366,14 @@ def _no_pose_status(all_reports: list[LampReport]) -> tuple[str, str]:
     if len(whole) < 2 and decoded_partial:
         return STATUS_PARTLY_OUTSIDE, (f"{len(decoded_partial)} lamp(s) cut by the frame border, "
                                        f"{len(whole)} whole; a fix needs two whole lamps")
+    # Decoded lamps only: an undecoded one would not have been used anyway (decode_failed below).
+    suspect = [r for r in whole if r.note == OUTLINE_FLAG]
+    usable = [r for r in whole if r.known and r.note is None]
+    if suspect and len(usable) < 2:
+        ids = ", ".join(f"ID {r.id}" for r in suspect)
+        return STATUS_OUTLINE, (f"{len(suspect)} lamp outline(s) ({ids}) have lit or striped pixels "
+                                f"outside them (a hotspot or a core, not the lamp's rim) and are not "
+                                f"used; {len(usable)} usable lamp(s), a fix needs two")
     unknown = sorted({r.id for r in whole if r.known is False})
     if unknown:
         return STATUS_UNKNOWN_IDS, f"lamp ID(s) {', '.join(map(str, unknown))} not in the database"
@@ -364,15 +390,10 @@ def _no_pose_status(all_reports: list[LampReport]) -> tuple[str, str]:
 
 
 def _other_readout_axis(gray: np.ndarray, camera: CameraProfile, reports: list[LampReport]) -> str | None:
-    """The other axis when the frame's lamps are striped along it, else None.  Read along the
-    wrong axis, a lamp's stripes are not bridged into one blob: its ON stripes come apart as
-    thin bars that are no lamp shape, so the lamps are looked for again along the other axis."""
-    other = "columns" if camera.readout_axis == "rows" else "rows"
-    boxes = [r.blob.bbox for r in reports]
-    boxes += [b.bbox for b in lamp_blobs(detect_blobs(gray, readout_axis=other), include_partial=False)]
-    votes = [stripe_axis(gray, box, camera.row_time_s)[0] for box in boxes]
-    n_other, n_own = votes.count(other), votes.count(camera.readout_axis)
-    return other if n_other > n_own else None
+    """The other axis when the frame's lamps are striped along it, else None (the lamps are
+    looked for again along the other axis: readout.lamps_readout_axis)."""
+    vote = lamps_readout_axis(gray, camera.row_time_s, {camera.readout_axis: [r.blob for r in reports]})
+    return vote.axis if vote.axis not in (None, camera.readout_axis) else None
 
 
 def _not_lamps_text(reports: list[LampReport]) -> str:
@@ -453,8 +474,25 @@ def locate(image, db, camera: CameraProfile, *, solver: str = "default", focal_p
                                           f"{camera.name!r} is {camera.width}x{camera.height} px{turned}")
     model, fix.focal_input = focal_input(camera, focal_px, path)
 
-    # detect
-    blobs = lamp_blobs(detect_blobs(gray, readout_axis=camera.readout_axis), include_partial=True)
+    # detect (an auto profile's readout axis first: nothing below may see "auto")
+    auto = camera.readout_axis == READOUT_AUTO
+    if auto:
+        vote = lamps_readout_axis(gray, camera.row_time_s)
+        if vote.axis is None:
+            stage("detect", t)
+            n = {axis: len(b) for axis, b in vote.blobs.items()}
+            if not any(n.values()):
+                return done(STATUS_NO_LAMPS, "no lamp-shaped bright blob in the frame (looked for along rows "
+                                             "and columns)")
+            return done(STATUS_READOUT_AXIS_UNKNOWN,
+                        f"the camera profile says readout_axis auto, but the frame's stripes do not tell "
+                        f"the axis: {vote.reason} ({n['rows']} lamp blob(s) along rows, {n['columns']} "
+                        f"along columns); no blinking lamp in view, or set readout_axis")
+        camera = camera.with_readout_axis(vote.axis)
+        fix.readout_axis_detected = vote.axis
+        blobs = vote.blobs[vote.axis]
+    else:
+        blobs = lamp_blobs(detect_blobs(gray, readout_axis=camera.readout_axis), include_partial=True)
     fix.lamps = [LampReport(b) for b in blobs]
     t = stage("detect", t)
 
@@ -468,12 +506,16 @@ def locate(image, db, camera: CameraProfile, *, solver: str = "default", focal_p
                                             "(focal_px, focal_px_prior or EXIF) to undistort with")
         K = camera.K(f_guess)
     rows = {}
+    background = frame_background(gray) if fix.lamps else None
     for k, rep in enumerate(fix.lamps):
         try:
-            rep.fit = fit_lamp(gray, rep.blob, readout_axis=camera.readout_axis, K=K, dist=dist, gamma=gamma)
-            rows[k] = row_profile(gray, rep.fit, readout_axis=camera.readout_axis, gamma=gamma)
+            fit = fit_lamp(gray, rep.blob, readout_axis=camera.readout_axis, K=K, dist=dist, gamma=gamma)
+            fit, outline = checked_fit(gray, fit, readout_axis=camera.readout_axis, gamma=gamma,
+                                       frame_background_dn=background)
+            rows[k] = row_profile(gray, fit, readout_axis=camera.readout_axis, gamma=gamma)
+            rep.fit, rep.outline = fit, outline
         except (FitError, ValueError, np.linalg.LinAlgError) as e:
-            rep.fit, rep.error = None, f"outline fit failed: {e}"
+            rep.fit, rep.error, rep.outline = None, f"outline fit failed: {e}", None
     t = stage("ellipse", t)
 
     # decode_id (the first lamp decoded measures the frame's row time, a tight prior for the rest)
@@ -519,9 +561,11 @@ def locate(image, db, camera: CameraProfile, *, solver: str = "default", focal_p
             rep.note = "duplicate_id"
         elif rep.partial:
             rep.note = "partial"
+        elif OUTLINE_FLAG in rep.fit.flags:
+            rep.note = OUTLINE_FLAG
     candidates = [r for r in fix.lamps if r.known and r.note is None]
     t = stage("lookup", t)
-    if not any(r.decode is not None and r.decode.ok for r in fix.lamps):
+    if not auto and not any(r.decode is not None and r.decode.ok for r in fix.lamps):
         other = _other_readout_axis(gray, camera, fix.lamps)
         if other is not None:
             fix.readout_axis_detected = other

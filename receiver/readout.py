@@ -13,6 +13,10 @@ even when two lamps blink in anti-phase); each band's mean per line goes to
 ``signal.tone.tone_period``.  The axis is the one with striped bands; bands that disagree
 with their median by more than ``agree`` are left out, and a frame whose striped bands mostly
 disagree has no tone.
+
+Per lamp instead of per band (``lamps_readout_axis``: what ``camera init --from-image``,
+``locate``'s ``readout_axis_mismatch`` and a profile's ``readout_axis: auto`` go by): the
+frame's lamp blobs, looked for along both axes, each vote with ``stripe_axis``.
 """
 from __future__ import annotations
 
@@ -21,6 +25,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .image.detect import Blob, detect_blobs, lamp_blobs
 from .signal import protocol
 from .signal.tone import ToneEstimate, stripe_contrast, tone_period
 
@@ -113,7 +118,7 @@ def stripe_axis(gray: np.ndarray, bbox, row_time_s: float) -> tuple[str | None, 
     mean averages ON and OFF stripes, leaving only the lamp's shape (signal.tone.stripe_contrast
     over three chips' worth of lines keeps the first and drops the second)."""
     u0, v0, u1, v1 = (int(x) for x in bbox)
-    crop = np.asarray(gray, dtype=np.float32)[v0:v1, u0:u1]
+    crop = np.asarray(gray)[v0:v1, u0:u1].astype(np.float32)     # crop first: not the whole frame
     if crop.size == 0:
         return None, float("nan")
     window = 3 * protocol.CHIP_S / row_time_s
@@ -125,3 +130,40 @@ def stripe_axis(gray: np.ndarray, bbox, row_time_s: float) -> tuple[str | None, 
     if ratio <= 1 / STRIPE_RATIO:
         return "columns", ratio
     return None, ratio
+
+
+@dataclass
+class AxisVote:
+    """Which way a frame's lamps are striped.  ``axis``: "rows", "columns" or None (no
+    striped lamp, or as many each way); ``counts``: striped blobs per axis; ``blobs``: the
+    lamp blobs (partial ones included) detected along each axis searched (always the winning
+    one); ``reason``: why no axis."""
+    axis: str | None
+    counts: dict
+    blobs: dict
+    reason: str | None = None
+
+
+def lamps_readout_axis(gray: np.ndarray, row_time_s: float, blobs: dict | None = None) -> AxisVote:
+    """The readout axis a frame's lamps say: lamp blobs found along either axis vote with
+    :func:`stripe_axis`; the axis with more votes wins.  Both axes are searched because
+    along the wrong one a lamp's OFF stripes are not bridged: its ON stripes come apart as
+    thin bars that are no lamp shape.  Only when the blobs of the first axis searched all
+    vote for that axis is the other not searched (a frame's lamps share one readout).
+    ``blobs``: lamp blobs already detected along an axis ({axis: [Blob]}), voted first and
+    not detected again; else rows first.  ``row_time_s`` only sets stripe_axis's window."""
+    found: dict[str, list[Blob]] = dict(blobs or {})
+    votes = []
+    for k, axis in enumerate(sorted(AXES, key=lambda a: (a not in found, a != "rows"))):
+        if axis not in found:
+            found[axis] = lamp_blobs(detect_blobs(gray, readout_axis=axis), include_partial=True)
+        own = [stripe_axis(gray, b.bbox, row_time_s)[0] for b in found[axis]]
+        votes += own
+        if k == 0 and own and all(v == axis for v in own):
+            break
+    counts = {axis: votes.count(axis) for axis in AXES}
+    if counts["rows"] == counts["columns"]:
+        why = ("no lamp blob is striped" if counts["rows"] == 0 else
+               f"as many lamp blobs striped along rows as along columns ({counts['rows']})")
+        return AxisVote(None, counts, found, why)
+    return AxisVote(max(AXES, key=counts.get), counts, found)

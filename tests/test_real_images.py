@@ -152,3 +152,33 @@ def test_locate_on_real_photos_finds_no_lamp_of_ours(tmp_path, image):
     j = fix.to_json()
     assert fix.status in ("no_lamps_found", "decode_failed", "one_lamp_only"), fix.message
     assert all(lamp["id"] is None for lamp in j["lamps"]) and j["row_time_us"] is None
+
+
+@pytest.mark.parametrize("turn", [False, True], ids=["stored", "turned"])
+@pytest.mark.parametrize("image", [GYROFLOW, Z9_8K, POSTER, *NO_BANDS], ids=lambda p: p.stem)
+def test_locate_with_readout_axis_auto_on_real_photos(tmp_path, image, turn):
+    """A profile with readout_axis auto follows each photo's stripes: the PWM-lit poster's
+    striped patches say rows, and columns once the photo is turned; the photos whose lamps
+    make no lamp-shaped blob say so.  Never an ID, a row time or a fix."""
+    import dataclasses
+    from receiver.camera.profile import default_profile
+    from receiver.lampdb import Lamp, LampDB
+    from receiver.locate import locate
+    gray = load_image(image)
+    if turn:
+        gray = np.ascontiguousarray(cv2.rotate(gray, cv2.ROTATE_90_CLOCKWISE))
+    h, w = gray.shape
+    profile = dataclasses.replace(default_profile(), width=w, height=h, cx=(w - 1) / 2, cy=(h - 1) / 2,
+                                  readout_axis="auto")
+    db = tmp_path / "lamps.db"
+    with LampDB(db) as d:
+        d.add(Lamp(17, (0, 0, 2.5), 0.0875))
+    fix = locate(gray, str(db), profile, focal_px=1000.0)
+    j = fix.to_json()
+    if image == POSTER:
+        assert fix.readout_axis_detected == ("columns" if turn else "rows")
+        assert fix.status in ("decode_failed", "one_lamp_only", "no_lamps_found"), fix.message
+    else:
+        assert fix.status in ("no_lamps_found", "readout_axis_unknown"), fix.message
+        assert fix.readout_axis_detected is None
+    assert all(lamp["id"] is None for lamp in j["lamps"]) and j["row_time_us"] is None

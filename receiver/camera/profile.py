@@ -33,7 +33,11 @@ which stored lines the rolling shutter reads one after the other:
   (stripes run along u);
 * ``"columns"``: the pixels were turned by 90 degrees when saved (by software that then
   dropped the orientation tag), so column u starts exposing at t0 + u * row_time
-  (stripes run along v).
+  (stripes run along v);
+* ``"auto"``: whichever of the two each frame's stripes say (photos from one camera stored
+  either way).  ``vlp locate`` resolves it once per frame, before anything measures
+  (receiver.readout.lamps_readout_axis) and reports ``readout_axis_detected``; code that
+  takes a profile with a fixed axis gets it from :meth:`CameraProfile.with_readout_axis`.
 
 ``readout_reversed`` (optional, default false): the readout runs toward decreasing line
 index, line k starting at t0 + (n_lines - 1 - k) * row_time, as in pixels turned by 180
@@ -48,6 +52,7 @@ degrees, or by 90 degrees clockwise, when saved.  ``vlp camera calibrate-rows`` 
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from dataclasses import dataclass
@@ -57,7 +62,9 @@ import numpy as np
 
 from ..geometry.conic import intrinsic_matrix
 
-READOUT_AXES = ("rows", "columns")
+READOUT_AXES = ("rows", "columns")                    # what a frame is measured along
+READOUT_AUTO = "auto"                                 # a profile's: follow each frame's stripes
+PROFILE_READOUT_AXES = READOUT_AXES + (READOUT_AUTO,)
 MAX_SIDE_PX = 100_000          # an image side beyond this is a typo, not a sensor
 _REQUIRED = ("width", "height", "cx", "cy", "row_time_us", "exposure_us")
 _OPTIONAL = ("name", "fy_over_fx", "distortion", "readout_axis", "readout_reversed", "gamma",
@@ -102,7 +109,16 @@ class CameraProfile:
     @property
     def n_lines(self) -> int:
         """Number of readout lines (rows, or columns for ``readout_axis='columns'``)."""
+        if self.readout_axis == READOUT_AUTO:
+            raise ProfileError(f"profile {self.name!r} has readout_axis auto: resolve it for the frame first")
         return self.height if self.readout_axis == "rows" else self.width
+
+    def with_readout_axis(self, axis: str) -> "CameraProfile":
+        """This profile with the readout axis of one frame ("rows" or "columns"), e.g. an
+        ``auto`` profile's, resolved from the frame's stripes."""
+        if axis not in READOUT_AXES:
+            raise ProfileError(f"a frame's readout axis is one of {READOUT_AXES}, got {axis!r}")
+        return dataclasses.replace(self, readout_axis=axis)
 
     def in_time_order(self, per_line: np.ndarray) -> np.ndarray:
         """Values per readout line, given in increasing line index, in exposure order
@@ -158,8 +174,8 @@ def validate_profile(p: CameraProfile) -> None:
     _positive("row_time", p.row_time_s)
     _positive("exposure", p.exposure_s)
     _positive("fy_over_fx", p.fy_over_fx)
-    if p.readout_axis not in READOUT_AXES:
-        raise ProfileError(f"readout_axis must be one of {READOUT_AXES}, got {p.readout_axis!r}")
+    if p.readout_axis not in PROFILE_READOUT_AXES:
+        raise ProfileError(f"readout_axis must be one of {PROFILE_READOUT_AXES}, got {p.readout_axis!r}")
     if not isinstance(p.readout_reversed, (bool, np.bool_)):
         raise ProfileError(f"readout_reversed must be true or false, got {p.readout_reversed!r}")
     if isinstance(p.gamma, bool) or not isinstance(p.gamma, (int, float, np.integer, np.floating)) \

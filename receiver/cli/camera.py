@@ -64,7 +64,7 @@ from pathlib import Path
 import numpy as np
 
 from ..signal import protocol
-from ..camera.profile import READOUT_AXES, CameraProfile, ProfileError, profile_from_dict
+from ..camera.profile import PROFILE_READOUT_AXES, READOUT_AUTO, CameraProfile, ProfileError, profile_from_dict
 from ..camera.exif import JpegError, focal_estimates, read_jpeg_info
 from ..signal.tone import MIN_CYCLES as MIN_TONE_CYCLES, tone_period
 
@@ -123,10 +123,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "distortion_coefficients, image_width, image_height)")
     p.add_argument("--row-time-us", type=float, help="row (line) time in us, if known")
     p.add_argument("--exposure-us", type=float, help="exposure time in us (default: EXIF ExposureTime)")
-    p.add_argument("--readout-axis", choices=READOUT_AXES,
-                   help="stored lines the rolling shutter reads in turn (default: rows, as a phone "
-                        "stores them whatever its EXIF orientation; columns only for pixels turned "
-                        "by 90 degrees when saved)")
+    p.add_argument("--readout-axis", choices=PROFILE_READOUT_AXES,
+                   help="stored lines the rolling shutter reads in turn (default: what the stripes "
+                        "of --from-image say, else rows, as a phone stores them whatever its EXIF "
+                        "orientation; columns for pixels turned by 90 degrees when saved; auto: "
+                        "`vlp locate` follows each frame's stripes)")
     p.add_argument("--gamma", type=float,
                    help="display gamma of the camera's JPEGs (default: none written, i.e. 1 = linear)")
     p.add_argument("--focal-px", type=float, help="calibrated focal length in px (overrides)")
@@ -231,8 +232,8 @@ def readout_axis_of_photo(path: str | Path, row_time_us: float | None) -> tuple[
     how it was found; None when the photo does not tell (no striped lamp, or lamps that
     disagree).  Lamps are looked for along both axes: along the wrong one a lamp's stripes
     are not bridged into one blob."""
-    from ..image.detect import ImageLoadError, detect_blobs, lamp_blobs, load_image
-    from ..readout import stripe_axis
+    from ..image.detect import ImageLoadError, load_image
+    from ..readout import lamps_readout_axis
     try:
         gray = load_image(path)
     except ImageLoadError:
@@ -240,13 +241,12 @@ def readout_axis_of_photo(path: str | Path, row_time_us: float | None) -> tuple[
     if min(gray.shape) < 16:
         return None, f"readout axis: {path} is too small to show stripes"
     row_time_s = (row_time_us or 11.0) * 1e-6       # only sets the stripe window: 3 chips of lines
-    votes = [stripe_axis(gray, b.bbox, row_time_s)[0]
-             for axis in ("rows", "columns") for b in lamp_blobs(detect_blobs(gray, readout_axis=axis))]
-    counts = {axis: votes.count(axis) for axis in ("rows", "columns")}
-    if counts["rows"] == counts["columns"]:
+    vote = lamps_readout_axis(gray, row_time_s)
+    counts = vote.counts
+    if vote.axis is None:
         return None, (f"readout axis: the photo's lamps do not tell ({counts['rows']} striped along "
                       f"rows, {counts['columns']} along columns)")
-    axis = max(counts, key=counts.get)
+    axis = vote.axis
     return axis, (f"readout axis {axis} from the stripes of the photo's lamps ({counts[axis]} blob(s) "
                   f"striped along {axis}, {counts['rows' if axis == 'columns' else 'columns']} along the other)")
 
@@ -439,6 +439,8 @@ def build_init_profile(*, image: str | None = None, opencv: str | None = None,
         lines.append(f"row time {row_time_us} us from --row-time-us")
     else:
         lines.append("no row time yet: run `vlp camera calibrate-rows IMAGES --camera OUT.json --write`")
+    if readout_axis == READOUT_AUTO:
+        lines.append("readout axis auto from --readout-axis: each frame's stripes decide it")
     if readout_axis is None and image:
         readout_axis, why = readout_axis_of_photo(image, row_time_us)
         lines.append(why)
@@ -720,6 +722,10 @@ def image_row_times(path: str | Path, profile: CameraProfile, exposure_s: float 
     gray, error = _load_frame(path, profile)
     if error:
         return ImageRowTimes(str(path), [], error)
+    if profile.readout_axis == READOUT_AUTO:
+        from ..readout import lamps_readout_axis
+        # unknown (no striped lamp): rows, and the hint below says if columns would do
+        profile = profile.with_readout_axis(lamps_readout_axis(gray, profile.row_time_s).axis or "rows")
     out = []
     for m in measure_lamps(gray, profile, gamma=gamma):
         c = tuple(float(x) for x in m.blob.centre_px)
@@ -1006,7 +1012,9 @@ def run_calibrate_rows(args) -> int:
     # Decodes tell the readout direction (a frame read backwards is never valid).
     reversed_found = _setting_found({e.readout_reversed for e in estimates if e.method == "decoded"},
                                     profile.readout_reversed, "decoded lamps", "readout_reversed")
-    axis_found = _setting_found(axes, profile.readout_axis, "stripes", "readout_axis")
+    # An auto profile stays auto: each frame's stripes decide.
+    axis_found = (None if profile.readout_axis == READOUT_AUTO
+                  else _setting_found(axes, profile.readout_axis, "stripes", "readout_axis"))
     if args.write and bad_input:
         _err(f"{path} not written: some images could not be measured (see above)")
     elif args.write:

@@ -8,6 +8,9 @@ Prints one JSON object per image on its own line (JSON Lines for several images)
 message, position_m, R_world_from_camera, euler_deg {pitch, roll, azimuth}, focal_px,
 focal_source, sigma, every lamp blob found (ellipse, decode result or reason, whether used),
 the measured row time and timing_ms per stage.  Without a pose the lamps are still listed.
+A lamp whose outline has lit or striped pixels outside it (its hotspot or core, not its
+rim: ``outline_check`` in its entry) is not used.  With ``readout_axis: auto`` in the
+profile each photo's stripes set the axis, reported as ``readout_axis_detected``.
 
 Pixels, the pose and the annotation are in the photo's stored raster (the sensor's), which
 is what the camera profile describes: the EXIF orientation tag is ignored, so portrait and

@@ -5,9 +5,10 @@
 
 Drawn: every lamp blob's fitted outline (the raw-image ellipse, so it sits on the lamp even
 with lens distortion), its ID or why it has none, the lamps the solver used in green (others
-orange, unknown IDs and failures red), and a text block with the status, position (m),
-pitch/roll/azimuth (deg), focal length (px) and its source.  Line widths and text scale with
-the image so a 12 MP frame stays readable when shown scaled down to a screen; the text block
+orange; unknown IDs, failures and outlines that failed their self-check red), and a text
+block with the status, position (m), pitch/roll/azimuth (deg), focal length (px) and its
+source.  Line widths and text scale with the image so a 12 MP frame stays readable when
+shown scaled down to a screen; the text block
 wraps to the frame's width, and lamp labels are placed so they overlap neither each other nor
 the text block (clusters of lamps stay readable).
 """
@@ -18,6 +19,8 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+
+from .outline_check import FLAG as OUTLINE_FLAG
 
 # BGR
 GREEN = (60, 220, 60)
@@ -56,6 +59,8 @@ def _lamp_label(rep) -> tuple[str, tuple]:
     if getattr(rep, "signal", None) == "tone":
         hz = rep.tone_hz
         return (f"tone {hz / 1e3:.2f} kHz" if math.isfinite(hz) else "steady tone"), ORANGE
+    if OUTLINE_FLAG in rep.fit.flags:
+        return f"{'no ID' if rep.id is None else f'ID {rep.id}'}: outline not the lamp (lit outside)", RED
     if rep.id is None:
         reason = rep.decode.reason if rep.decode is not None else "not decoded"
         return f"no ID: {reason}", RED

@@ -1,0 +1,211 @@
+"""Is a fitted outline the lamp?  A self-check on the pixels just outside it.
+
+A lamp's outline has the background outside it: only the lamp's faint veiling glare, a
+percent or two of its rim level.  An outline fitted to something inside the lamp does not:
+around a luminaire's hotspot lies the rest of its dimmer striped disc, around a small
+bulb's saturated core its striped glow.  So the check compares two thin rings of pixels:
+
+* outside: from ``RING_GAP_PX`` to ``RING_WIDTH_FRACTION`` of the semi-axes beyond the outline;
+* inside: the mirror image, just within it;
+
+on the same readout lines.  The inside ring says which lines are ON (a rolling shutter
+stripes a blinking lamp along its readout lines) and the lamp's ON level there; the
+outside ring's level on those ON lines, over the background, is the "lit" share.  The
+background is the lower of the frame's (a subsampled median) and the outside ring's own
+level on the OFF lines: around a hotspot the OFF stripes are as dark as the ceiling, and a
+frame filled by one lamp has no ceiling median to trust.  Beyond the outline's caps (its
+first and last readout lines) no line holds the inside ring: there the outside ring is whole
+lines, and their upper quartile stands for its ON level (an outline too short along the
+readout axis has lamp lines beyond its caps).
+
+A clipped inside (a saturated core) is held to a lower share: its true level is unknown,
+and a lamp's glare is a couple of DN, while a bulb's glass around its core is tens.
+
+Only a few pixels per line and ring are read (``SAMPLES_PER_SIDE`` on each side, on at most
+``MAX_LINES`` lines), so the check costs a small fraction of a millisecond per lamp.
+
+Coordinates: pixels, (0, 0) at the centre of the top-left pixel, u right, v down; the
+outline is the raw-image conic (``EllipseFit.conic_image``).  Levels are DN, linearised with
+the JPEG's display gamma as the outline fit does.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+RING_GAP_PX = 3.0            # the blur and the sub-pixel edge stay inside this gap
+RING_WIDTH_FRACTION = 0.15   # of the semi-axes: the outer ring's far edge
+MIN_RING_PX = 3.0            # the ring is at least this wide on a small bulb
+SAMPLES_PER_SIDE = 4         # pixels read per readout line on each side of each ring
+# The outside's ON level over the background, as a share of the inside's, that flags the
+# outline.  Measured on simulated frames: the true outline 0.000-0.019 (default and
+# real-luminaire presets, 200 lamps), up to 0.07 around a bulb whose core (1-4x full scale)
+# glares; an outline on a luminaire's hotspot (1x-8x) or a bulb's core 0.26-1.0.
+MAX_LIT_SHARE = 0.15
+# A clipped inside hides how bright the lamp is: then the share is of full scale.  True lamps
+# up to 3x overexposed: <= 0.009 (a 2 DN glare); a bulb's clipped core inside its 5-40 DN
+# striped glass (simulate.bulb_options): 0.033-0.083.
+SATURATED_DN = 250.0
+MAX_LIT_SHARE_SATURATED = 0.02
+MIN_LIT_DN = 1.5             # below this the outside is background whatever the share (JPEG steps)
+MIN_LINES = 6                # fewer lines on both rings: nothing to check
+MAX_LINES = 240              # a larger lamp is read on every 2nd, 3rd, ... line: ~100 ON and
+                             # ~100 OFF lines still, and the cost stays bounded
+FRAME_STEP = 32              # frame background: median of every 32nd pixel of every 32nd row
+
+FLAG = "outline_not_lamp"
+
+
+@dataclass(frozen=True)
+class OutlineCheck:
+    """``ok``: nothing lit or striped outside the outline.  ``lit_share``: the outside ring's
+    ON-line level over the background, over the inside ring's (nan: not checked);
+    ``stripe_dn``: the outside ring's ON minus OFF level (DN); ``inside_dn``: the inside
+    ring's ON level over the background (DN); ``lines``: readout lines compared;
+    ``reason``: why it is flagged (None if ok)."""
+
+    ok: bool
+    lit_share: float = math.nan
+    stripe_dn: float = math.nan
+    inside_dn: float = math.nan
+    lines: int = 0
+    reason: str | None = None
+
+
+def frame_background(gray: np.ndarray, step: int = FRAME_STEP) -> float:
+    """The frame's background level (DN, stored values): the median of a sparse grid of
+    pixels.  Once per frame; lamps cover far less than half of a ceiling photo."""
+    return float(np.median(np.asarray(gray)[step // 2::step, step // 2::step]))
+
+
+def ring_scales(minor_px: float) -> tuple[float, float]:
+    """(near, far) scale factors of the outline that bound the outside ring: RING_GAP_PX
+    beyond it at the minor semi-axis ``minor_px``, to RING_WIDTH_FRACTION beyond (and at least
+    MIN_RING_PX wider)."""
+    near = 1.0 + RING_GAP_PX / minor_px
+    return near, max(1.0 + RING_WIDTH_FRACTION, near + MIN_RING_PX / minor_px)
+
+
+def _centred_form(q: np.ndarray):
+    """(centre (2,), m (2, 2)) with the ellipse q as (p - c)^T m (p - c) = 1 (pixels); in
+    closed form (2 x 2), a tenth of the time of the linear-algebra calls."""
+    q = np.asarray(q, float)
+    a, b, c = float(q[0, 0]), 0.5 * float(q[0, 1] + q[1, 0]), float(q[1, 1])
+    d, e = 0.5 * float(q[0, 2] + q[2, 0]), 0.5 * float(q[1, 2] + q[2, 1])
+    det = a * c - b * b
+    if not det > 0:
+        raise ValueError("the outline is not an ellipse")
+    cu, cv = (b * e - c * d) / det, (b * d - a * e) / det               # where the gradient vanishes
+    k = -(d * cu + e * cv + float(q[2, 2]))                               # minus the value at the centre
+    if not k * a > 0:
+        raise ValueError("the outline is not a real ellipse")
+    return np.array([cu, cv]), np.array([[a, b], [b, c]]) / k
+
+
+_T = (np.arange(SAMPLES_PER_SIDE) + 0.5) / SAMPLES_PER_SIDE
+_SIDE_T = np.concatenate([_T, _T])                       # where between a ring's bounds
+_SIDE_SIGN = np.repeat([-1.0, 1.0], SAMPLES_PER_SIDE)    # which side of the centre
+
+
+def _ring_levels(gray, lut, lines, d_line, centre_across, m, scales, axis) -> np.ndarray:
+    """(lines, rings) mean linearised level of each ring on each line, both sides, from
+    SAMPLES_PER_SIDE pixels per side; ``scales``: (rings, 2) scale factors of the outline
+    that bound each ring.  ``lines`` must lie within the line extent of every scale.
+    Samples beyond the frame read its border pixels (a lamp that close to the border is cut
+    by it, and a cut lamp is not used for a pose)."""
+    maa, mal, mll = m[axis, axis], m[0, 1], m[1 - axis, 1 - axis]
+    d = d_line[:, None, None]
+    half = np.sqrt(np.maximum((mal * mal - maa * mll) * d * d + maa * np.square(scales), 0.0)) / maa
+    h0 = half[..., :1]                                    # (lines, rings, 1): each ring's near bound
+    across = (centre_across - (mal / maa) * d) + _SIDE_SIGN * (h0 + _SIDE_T * (half[..., 1:] - h0))
+    height, width = gray.shape
+    idx = np.clip(np.rint(across), 0, (width if axis == 0 else height) - 1).astype(np.intp)
+    if gray.flags.c_contiguous:              # one flat gather: a fifth of the time of 2-D indexing
+        flat = idx + (lines * width)[:, None, None] if axis == 0 else idx * width + lines[:, None, None]
+        values = gray.ravel().take(flat)
+    else:
+        values = gray[lines[:, None, None], idx] if axis == 0 else gray[idx, lines[:, None, None]]
+    if lut is None:
+        return values.sum(axis=2, dtype=np.int64) / values.shape[2]
+    return lut[values].mean(axis=2)
+
+
+def _median(x: np.ndarray) -> float:
+    """np.median of a non-empty 1-D array, without its generic overhead (a few hundred values)."""
+    h = len(x) // 2
+    part = np.partition(x, [h - 1, h] if len(x) > 1 else [h])
+    return float(part[h] if len(x) % 2 else 0.5 * (part[h - 1] + part[h]))
+
+
+def _beyond_caps_on_level(gray, lut, c_line, centre_across, m, d_near, d_far, far, axis) -> float:
+    """The ON level beyond the outline's caps (-inf if those lines are outside the frame):
+    the lines ``d_near``..``d_far`` from the centre on either side hold no inside ring, so the
+    outside ring there (the chord of the ``far`` scale) is whole lines, and their upper
+    quartile stands for the level of their ON lines."""
+    caps = np.concatenate([np.arange(math.ceil(c_line - d_far), math.floor(c_line - d_near) + 1),
+                           np.arange(math.ceil(c_line + d_near), math.floor(c_line + d_far) + 1)])
+    caps = caps[(caps >= 0) & (caps < gray.shape[axis])]
+    if not len(caps):
+        return -math.inf
+    cap = _ring_levels(gray, lut, caps, caps - c_line, centre_across, m, np.array([[0.0, far]]), axis)[:, 0]
+    k = int(0.75 * (len(caps) - 1))
+    return float(np.partition(cap, k)[k])
+
+
+def check_outline(gray: np.ndarray, conic_image: np.ndarray, *, readout_axis: str = "rows",
+                  gamma: float = 1.0, frame_background_dn: float | None = None,
+                  clipped: bool = False) -> OutlineCheck:
+    """Check that nothing lit or striped lies just outside the outline ``conic_image`` (raw
+    image pixels) on a uint8 frame (see the module docstring).  ``readout_axis``: "rows" or
+    "columns" (resolved, not "auto").  ``frame_background_dn``: :func:`frame_background` of
+    the frame, in stored DN (computed here if not given).  ``clipped``: the outline's fit
+    found its plateau clipped (``EllipseFit.saturated``); a clipped inside ring counts as
+    clipped too."""
+    if readout_axis not in ("rows", "columns"):
+        raise ValueError(f"readout_axis must be 'rows' or 'columns', got {readout_axis!r}")
+    centre, m = _centred_form(conic_image)
+    axis = 0 if readout_axis == "rows" else 1            # index of the across coordinate in (u, v)
+    tr, det = m[0, 0] + m[1, 1], m[0, 0] * m[1, 1] - m[0, 1] ** 2
+    minor = 1.0 / math.sqrt(0.5 * tr + math.sqrt(max(0.25 * tr * tr - det, 0.0)))   # largest eigenvalue
+    near, far = ring_scales(minor)
+    inner_lo = max(2.0 - far, 0.5)
+    extent = math.sqrt(m[axis, axis] / det)              # the outline's half extent in lines
+    # Lines where the inside ring is two pieces: within the line extent of its inner scale.
+    half_extent = inner_lo * extent
+    c_line = float(centre[1 - axis])
+    first = max(math.ceil(c_line - half_extent), 0)
+    last = min(math.floor(c_line + half_extent), gray.shape[axis] - 1)
+    lines = np.arange(first, last + 1, max(1, math.ceil((last + 1 - first) / MAX_LINES)))
+    if len(lines) < MIN_LINES:
+        return OutlineCheck(True, lines=len(lines))
+    lut = (255.0 * (np.arange(256) / 255.0) ** gamma) if gamma != 1.0 else None
+    levels = _ring_levels(gray, lut, lines, lines - c_line, float(centre[axis]), m,
+                          np.array([[2.0 - near, inner_lo], [near, far]]), axis)
+    inner, outer = levels[:, 0], levels[:, 1]
+    k10, k90 = int(0.1 * (len(inner) - 1)), int(0.9 * (len(inner) - 1))
+    lo, hi = np.partition(inner, [k10, k90])[[k10, k90]]
+    on = inner >= 0.5 * (lo + hi)
+    off = ~on if not on.all() else on
+    out_on, out_off = _median(outer[on]), _median(outer[off])
+    frame_bg = frame_background(gray) if frame_background_dn is None else frame_background_dn
+    frame_bg = min(max(float(frame_bg), 0.0), 255.0)
+    bg = min(frame_bg if lut is None else float(255.0 * (frame_bg / 255.0) ** gamma), out_off)
+    out_on = max(out_on, _beyond_caps_on_level(gray, lut, c_line, float(centre[axis]), m, extent * near,
+                                               extent * far, far, axis))
+    inside_on = _median(inner[on])
+    on_levels = inner[on]
+    k = int(0.9 * (len(on_levels) - 1))
+    # clipped: a tenth of the inside ring's ON lines at full scale (its median may not be)
+    saturated = clipped or np.partition(on_levels, k)[k] >= (SATURATED_DN if lut is None else lut[int(SATURATED_DN)])
+    inside = inside_on - bg
+    lit = out_on - bg
+    share = lit / inside if inside > 0 else math.inf
+    stripe = out_on - out_off
+    result = dict(lit_share=share, stripe_dn=stripe, inside_dn=inside, lines=int(len(inner)))
+    if lit >= MIN_LIT_DN and share > (MAX_LIT_SHARE_SATURATED if saturated else MAX_LIT_SHARE):
+        return OutlineCheck(False, reason=f"lit pixels outside the outline ({lit:.1f} DN over the background, "
+                                          f"{share:.0%} of the {inside:.1f} DN inside, stripes {stripe:.1f} DN): "
+                                          f"a hotspot or a core, not the lamp's rim", **result)
+    return OutlineCheck(True, **result)
