@@ -109,16 +109,15 @@ def time_tracking(n_frames: int, seed: int) -> dict:
     db = C.MemoryDB([Lamp(i, np.array(c), LAMP_RADIUS_M) for i, c in walk.TEN_LAMPS])
     frames = list(walk.render_walk(walk.walk_by_name("paper", seed), walk.TEN_LAMPS, profile, 3000.0, 30,
                                    seed=seed, n_frames=n_frames))
-    out = {}
-    for name, windows in (("full_frame", False), ("tracked", True)):
-        tracker = Tracker(db, profile, windows=windows)
-        ms = []
-        for t, image, _ in frames:
+    trackers = {"full_frame": Tracker(db, profile, windows=False), "tracked": Tracker(db, profile, windows=True)}
+    ms = {name: [] for name in trackers}
+    for t, image, _ in frames:          # both on each frame in turn: a load that changes hits both
+        for name, tracker in trackers.items():
             t0 = time.perf_counter()
             tracked = tracker.update(image, t)
-            if tracked.measured == ("windows" if windows else "frame"):
-                ms.append(1e3 * (time.perf_counter() - t0))
-        out[name] = {"median_ms": float(np.median(ms)) if ms else float("nan"), "frames": len(ms)}
+            if tracked.measured == ("windows" if tracker.windows else "frame"):
+                ms[name].append(1e3 * (time.perf_counter() - t0))
+    out = {name: {"median_ms": float(np.median(v)) if v else float("nan"), "frames": len(v)} for name, v in ms.items()}
     out["tracked_over_full_frame"] = out["tracked"]["median_ms"] / out["full_frame"]["median_ms"]
     return out
 

@@ -261,6 +261,40 @@ def test_a_window_whose_id_does_not_confirm_ends_the_fast_path(paper_frames):
     assert measure_windows(image, swapped, t, PROFILE, confirm=True) is None
 
 
+def test_an_auto_profile_follows_the_streams_readout_axis(paper_frames):
+    """readout_axis "auto": the first frame whose stripes tell the axis sets it for the track;
+    the same frames stored turned a quarter (a portrait phone) are read along columns."""
+    import dataclasses
+    auto = dataclasses.replace(PROFILE, readout_axis="auto")
+    portrait = dataclasses.replace(default_profile(1512, 2016, focal_px=F), readout_axis="auto")
+    for profile, stored, axis in ((auto, lambda im: im, "rows"), (portrait, lambda im: np.ascontiguousarray(np.rot90(im)), "columns")):
+        tr = Tracker(DB, profile, motion_model=False)          # the frames were taken at rest
+        out = [tr.update(stored(image), t) for t, image, _ in paper_frames]
+        assert tr.camera.readout_axis == axis
+        assert sum(fr.fix.ok for fr in out) >= len(out) - 1
+        assert sum(fr.measured == "windows" for fr in out) >= len(out) - 3
+
+
+def test_a_window_whose_outline_fails_its_self_check_is_not_used(paper_frames):
+    """A tracked lamp whose window holds a bright ring around the expected outline (a reflection,
+    a lamp behind it): its fit has lit pixels outside, so the window drops it and the frame falls
+    back to the full frame (fewer than two lamps are left for the fast path here)."""
+    from receiver.track.windows import measure_windows
+    tr = Tracker(DB, PROFILE, motion_model=False)
+    for t, image, _ in paper_frames[:3]:
+        tr.update(image, t)
+    t, image, _ = paper_frames[3]
+    expected = dict(tr._expected)
+    assert measure_windows(image, expected, t, PROFILE, confirm=False).ok
+    lit = image.copy()
+    for exp in expected.values():
+        centre, axes, angle = exp.report.image_ellipse()
+        centre = np.asarray(centre) + exp.velocity_px_s * (t - exp.t_s)
+        size = (int(max(axes) * 1.12), int(max(axes) * 1.12))
+        cv2.ellipse(lit, (int(centre[0]), int(centre[1])), size, 0, 0, 360, 255, 6)
+    assert measure_windows(lit, expected, t, PROFILE, confirm=False) is None
+
+
 def test_the_passes_calibrations_are_pooled_by_their_sigmas():
     from receiver.track.focal import FocalEstimate
     pooled = T._pooled([FocalEstimate(1400.0, 20.0, 8, 5, "stream"), FocalEstimate(1500.0, 10.0, 8, 5, "stream")])

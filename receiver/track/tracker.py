@@ -33,7 +33,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from scipy.interpolate import CubicSpline
 
-from ..camera.profile import CameraProfile
+from ..camera.profile import READOUT_AUTO, READOUT_AXES, CameraProfile
 from ..geometry.attitude import rotation_from_euler, tilt_from_rotation, wrap_angle
 from ..locate import STATUS_UNREADABLE, Fix, _r, _to_gray, locate, solve_fix
 from ..pose import FOCAL_ESTIMATED, CameraModel, InstallationPrior
@@ -128,7 +128,7 @@ def _conic_centre(q: np.ndarray) -> np.ndarray:
 def _pooled(calibrations: list[FocalEstimate]) -> FocalEstimate:
     """The passes' calibrations pooled (inverse-variance mean; the sigma of the best one, as
     they share most of their frames).  One pass's calibration scatters by its own sigma (a few
-    %, eight frames): iterating on the last one alone wanders."""
+    %, focal.MAX_FRAMES frames): iterating on the last one alone wanders."""
     w = np.array([1.0 / c.sigma_px ** 2 for c in calibrations])
     f = float(np.sum(w * [c.focal_px for c in calibrations]) / np.sum(w))
     best = min(calibrations, key=lambda c: c.sigma_px)
@@ -348,8 +348,8 @@ class Tracker:
 
         def adjust(observations):
             raw.extend(observations)
-            if not self.motion_model:
-                return observations
+            if not self.motion_model or camera.readout_axis == READOUT_AUTO:
+                return observations        # (the line times need the axis: known from the next frame)
             # Each lamp's own path across the image, from its last frames: the camera's rates
             # from the track would need f and a pose, and lag a flick by a frame.
             out = []
@@ -373,6 +373,10 @@ class Tracker:
         if fix is None:
             self._windowed = 0
             fix = locate(frame, self.db, camera, solver_options=self._solver_options(), adjust_observations=adjust)
+            if self.camera.readout_axis == READOUT_AUTO and fix.readout_axis_detected in READOUT_AXES:
+                # One phone reads out along one axis for a whole video: the first frame whose
+                # stripes tell it sets it for the rest.
+                self.camera = self.camera.with_readout_axis(fix.readout_axis_detected)
         if source is not None:
             fix.source = source
         if camera is not self.camera:

@@ -20,6 +20,8 @@ import numpy as np
 from ..camera.profile import CameraProfile
 from ..geometry.conic import conic_to_ellipse, ellipse_to_conic
 from ..image.ellipse import FitError, fit_lamp, row_profile
+from ..image.measure import checked_fit
+from ..image.outline_check import frame_background
 from ..locate import SIGNAL_OOK, STATUS_OK, Fix, LampReport, focal_input, solve_fix
 from ..signal.decoder import decode_rows
 
@@ -97,13 +99,16 @@ def measure_windows(gray: np.ndarray, expected: dict, t: float, camera: CameraPr
                     solver_options: dict | None = None, adjust_observations=None, source: str = "<array>") -> Fix | None:
     """A Fix of the frame from the expected lamps' windows, or None if the fast path cannot
     stand in for the full frame (an ID does not confirm, or fewer than two lamps are left once
-    those whose window leaves the frame or whose fit fails are dropped)."""
+    those whose window leaves the frame, whose fit fails or whose outline fails its self-check
+    (image.outline_check) are dropped).  ``camera``: a profile with its readout axis resolved
+    (not "auto")."""
     t_start = time.perf_counter()
     fix = Fix(status=STATUS_OK, source=source, image_size=(int(gray.shape[1]), int(gray.shape[0])))
     height, width = gray.shape
     dist = camera.dist_coeffs()
     model, fix.focal_input = focal_input(camera, None, None)
     K = camera.K(model.focal_px or model.focal_px_prior) if dist is not None else None
+    background = None
     for lamp_id, exp in expected.items():
         shift = exp.velocity_px_s * (t - exp.t_s)
         win = window_for(exp.report, shift, width, height)
@@ -111,9 +116,15 @@ def measure_windows(gray: np.ndarray, expected: dict, t: float, camera: CameraPr
             continue            # leaving the frame: the other lamps may still do
         rep = LampReport(win, id=lamp_id, lamp=exp.report.lamp, known=True, used=True, signal=SIGNAL_OOK)
         rep.fit = _fit_in(gray, win, exp.report, exp.outline_at(t), dict(readout_axis=camera.readout_axis, K=K, dist=dist,
-                                                       gamma=camera.gamma))
+                                                                          gamma=camera.gamma))
         if rep.fit is None:
             continue
+        if background is None:
+            background = frame_background(gray)
+        rep.fit, rep.outline = checked_fit(gray, rep.fit, readout_axis=camera.readout_axis, gamma=camera.gamma,
+                                           frame_background_dn=background)
+        if rep.outline is not None and not rep.outline.ok:
+            continue            # lit or striped outside it: not this lamp's outline (the full frame decides)
         if confirm:
             rp = row_profile(gray, rep.fit, readout_axis=camera.readout_axis, gamma=camera.gamma)
             rep.decode = decode_rows(camera.in_time_order(rp.profile), camera.row_time_s, camera.exposure_s,
