@@ -22,6 +22,8 @@ from pathlib import Path
 
 from hil_sim import edges, serve
 from hil_sim.lamp import BuildError, LampError, SimLamp, firmware_path, harness_path
+from receiver.cli.waveform import _write_keeping_the_old_on_failure as write_keeping_the_old
+from receiver.lampdb import parse_decimal, parse_lamp_id
 
 MAX_SECONDS = 600.0
 # Lamps provision one at a time: set-id holds the database's write lock while it talks to
@@ -29,24 +31,31 @@ MAX_SECONDS = 600.0
 _provision_lock = threading.Lock()
 
 
+# ASCII digits only, as everywhere numbers enter: int() and float() would take "1_7", " 17"
+# or full-width digits.
 def _lamp_id(text: str) -> int:
     try:
-        value = int(text, 10)
+        return parse_lamp_id(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"lamp ID must be an integer 0..255, got {text!r}")
-    if not 0 <= value <= 255:
-        raise argparse.ArgumentTypeError(f"lamp ID must be 0..255, got {value}")
-    return value
+        raise argparse.ArgumentTypeError(f"lamp ID must be 0..255 in ASCII digits, got {text!r}") from None
 
 
 def _seconds(text: str) -> float:
     try:
-        value = float(text)
+        value = parse_decimal(text, "--seconds")
     except ValueError:
-        raise argparse.ArgumentTypeError(f"--seconds wants a number, got {text!r}")
+        raise argparse.ArgumentTypeError(f"--seconds wants a number in ASCII decimal, got {text!r}") from None
     if not 0 < value <= MAX_SECONDS:
         raise argparse.ArgumentTypeError(f"--seconds must be in (0, {MAX_SECONDS:g}], got {value:g}")
     return value
+
+
+def _at(text: str) -> str:
+    """X,Y,Z checked now as tools/provision.py checks it (usage error, exit 2), before any
+    build or lamp; passed on as written."""
+    from tools.provision import _position
+    _position(text)
+    return text
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -61,7 +70,7 @@ def build_parser() -> argparse.ArgumentParser:
     rec.add_argument("--vcd", required=True, metavar="OUT.vcd",
                      help="VCD output; with several --id it must contain {id}")
     rec.add_argument("--db", metavar="PATH", help="lamp database for tools/provision.py (with --at)")
-    rec.add_argument("--at", action="append", default=[], metavar="X,Y,Z",
+    rec.add_argument("--at", type=_at, action="append", default=[], metavar="X,Y,Z",
                      help="lamp position in metres, one per --id, in the same order")
     rec.add_argument("--workdir", metavar="DIR",
                      help="keep each lamp's EEPROM and logs in DIR/lamp<ID> (default: a temp dir)")
@@ -71,6 +80,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _log(lamp_id: int, msg: str) -> None:
     print(f"[lamp {lamp_id:3d}] {msg}", flush=True)
+
+
+class _RecordingFailed(Exception):
+    """A recording that did not carry its lamp's ID; its text is the reason."""
 
 
 def record_one(lamp_id: int, seconds: float, vcd: Path, workdir: Path, db: str | None,
@@ -99,35 +112,46 @@ def record_one(lamp_id: int, seconds: float, vcd: Path, workdir: Path, db: str |
         lamp.stop()
         _log(lamp_id, f"provisioned ({lamp.result.eeprom_writes} EEPROM byte writes); power cycle")
         vcd.parent.mkdir(parents=True, exist_ok=True)
-        lamp.power_cycle(vcd=vcd, port=None, seconds=seconds, progress=True)
-        _log(lamp_id, f"recording {seconds:g} s of simulated time")
-        deadline = time.monotonic() + 60 + 20 * seconds
-        shown = 0
-        while lamp.running and time.monotonic() < deadline:
-            try:
-                lamp.wait(timeout=1.0)
-            except LampError:
-                pass
-            ticks = [e for e in lamp.events if e.startswith("TIME ")]
-            if len(ticks) > shown:
-                shown = len(ticks)
-                _log(lamp_id, f"  {shown} of {seconds:g} s recorded")
-        result = lamp.wait(timeout=max(0.0, deadline - time.monotonic()))
-        if result.kind != "DONE":
-            return f"recording ended with {result.line or result.returncode}"
-        cycles, levels = lamp.read_edges()
-        try:
-            start = edges.find_sync(cycles, levels, lamp_id)
-        except ValueError:
-            return f"the recorded waveform carries no frame of ID {lamp_id}"
-        _log(lamp_id, f"done in {time.monotonic() - t0:.1f} s wall: {len(cycles)} edges, first "
-                      f"frame at {start / 16e6 * 1e3:.3f} ms -> {vcd}")
+        # Into a temporary file, renamed over --vcd only once the recording carries the ID:
+        # a failed run leaves an existing VCD as it was (as `vlp waveform` does).
+        write_keeping_the_old(vcd, lambda path: _record(lamp, lamp_id, seconds, Path(path)))
+        _log(lamp_id, f"done in {time.monotonic() - t0:.1f} s wall -> {vcd}")
         return None
-    except (LampError, OSError) as exc:
+    except (_RecordingFailed, LampError, OSError) as exc:
         return str(exc)
     finally:
         if lamp is not None and lamp.running:
             lamp.stop()
+
+
+def _record(lamp: SimLamp, lamp_id: int, seconds: float, vcd: Path) -> None:
+    """Power the provisioned lamp on and record ``seconds`` of simulated time into ``vcd``;
+    _RecordingFailed unless it ran to the end and its waveform carries ``lamp_id``."""
+    lamp.power_cycle(vcd=vcd, port=None, seconds=seconds, progress=True)
+    _log(lamp_id, f"recording {seconds:g} s of simulated time")
+    deadline = time.monotonic() + 60 + 20 * seconds
+    shown = 0
+    while lamp.running and time.monotonic() < deadline:
+        try:
+            lamp.wait(timeout=1.0)
+        except LampError:
+            pass
+        ticks = [e for e in lamp.events if e.startswith("TIME ")]
+        if len(ticks) > shown:
+            shown = len(ticks)
+            _log(lamp_id, f"  {shown} of {seconds:g} s recorded")
+    result = lamp.wait(timeout=max(0.0, deadline - time.monotonic()))
+    if result.kind != "DONE":
+        raise _RecordingFailed(f"recording ended with {result.line or result.returncode}")
+    if result.returncode != 0:          # it ran to the end but could not save its files
+        said = lamp.stderr_text().strip().splitlines()
+        raise _RecordingFailed(said[-1] if said else f"lamp_sim exited {result.returncode}")
+    cycles, levels = lamp.read_edges()
+    try:
+        start = edges.find_sync(cycles, levels, lamp_id)
+    except ValueError:
+        raise _RecordingFailed(f"the recorded waveform carries no frame of ID {lamp_id}") from None
+    _log(lamp_id, f"{len(cycles)} edges, first frame at {start / 16e6 * 1e3:.3f} ms")
 
 
 def cmd_record(args) -> int:

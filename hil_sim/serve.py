@@ -56,8 +56,7 @@ class Bench:
             for k, lamp in enumerate(self.lamps):
                 if lamp.running or stop.is_set():
                     continue
-                how = lamp.result.line if lamp.result else "ended"
-                _log(f"lamp {k + 1}: {how}; powering up again on {lamp.url}")
+                _log(f"lamp {k + 1}: {_how_it_ended(lamp.result)}; powering up again on {lamp.url}")
                 if self._cut_pending[k]:
                     self._cut_pending[k] = False
                     lamp.cut_after_eeprom_writes = None
@@ -70,6 +69,18 @@ class Bench:
                     lamp.stop()
                 except LampError as e:
                     _log(f"lamp at {lamp.url}: {e}")
+
+
+def _how_it_ended(result) -> str:
+    """A lamp_sim run's end in words: its status line, else how the process ended (a
+    ``kill -9`` leaves no line)."""
+    if result is None:
+        return "ended"
+    if result.line:
+        return result.line
+    if result.returncode < 0:
+        return f"killed by {signal.Signals(-result.returncode).name}"
+    return f"exited {result.returncode} without a status line"
 
 
 def run(args) -> int:

@@ -34,8 +34,8 @@ Readers open the file read-only (``create=False``): they never create, upgrade o
 it.  A new file appears only with its first committed write: ``write_transaction`` builds
 it under a temporary name and links it into place after the COMMIT, so a provisioning run
 that fails leaves no empty database behind; creators of one new file take turns (a flock on
-its directory), and the next creator removes what a killed one left.  A path that is not a
-regular file (a FIFO, /dev/null) is refused by name.
+its directory), and the next writer removes what a killed one left, once provably stale.
+A path that is not a regular file (a FIFO, /dev/null) is refused by name.
 
 Errors are named: a damaged file raises ``CorruptDatabaseError``, a row written around vlp
 that is not a valid lamp ``BadRowError``, a full disk or read-only directory a LampDBError
@@ -57,6 +57,8 @@ import re
 import secrets
 import sqlite3
 import stat
+import struct
+import sys
 import time
 import urllib.parse
 from contextlib import contextmanager
@@ -73,6 +75,12 @@ POSITION_TOLERANCE_M = 0.01
 # Long enough for another station to finish a provisioning run (a few seconds of
 # serial I/O inside its transaction, see tools/provision.py).
 BUSY_TIMEOUT_S = 30.0
+# A creator's temporary file (see write_transaction) is removed as stale only when it has
+# not changed for this long *and* no process holds an SQLite lock on it: SQLite's own test
+# for a hot journal, plus an age for the instants in which a live creator that takes no
+# creation lock (an older vlp) holds no SQLite lock (from creating the empty file until
+# its write transaction begins: SQLite locks a file only inside a transaction).
+STALE_TEMPORARY_S = 60.0
 # Physical ranges: a number outside them is a typo or a unit mix-up (mm for m), not a lamp.
 POSITION_LIMIT_M = 10_000.0         # |x|, |y|, |z|: 10 km around the origin
 RADIUS_MAX_M = 10.0
@@ -196,8 +204,12 @@ def utc_now_iso() -> str:
 # -- text and numbers -------------------------------------------------------------------
 
 # Unicode category Cc: the C0 controls, DEL and the C1 controls (U+0080..U+009F; \x9b is
-# a terminal's CSI as ESC [ is).  None of them belongs in a one-line label.
-_CONTROL = re.compile(r"[\x00-\x1f\x7f-\x9f]")
+# a terminal's CSI as ESC [ is).  None of them belongs in a one-line label.  Nor do the
+# line and paragraph separators (U+2028, U+2029), the bidirectional embeddings, overrides
+# and isolates, which make a printed line read other than it is stored ("Trojan Source",
+# U+202A..U+202E, U+2066..U+2069), or a lone surrogate (an undecodable byte of a command
+# line argument; SQLite cannot store it).
+_CONTROL = re.compile("[\x00-\x1f\x7f-\x9f\u2028\u2029\u202a-\u202e\u2066-\u2069\ud800-\udfff]")
 
 
 def has_control_characters(text: str) -> bool:
@@ -428,19 +440,20 @@ def _sqlite_errors(method):
     return wrapper
 
 
-def _create_empty(path: Path) -> bool:
+def _create_empty(path: Path, *, named: Path | None = None) -> bool:
     """Create ``path`` as an empty file (the umask applies, as for any new file); False if
     it exists already.  Done here rather than by SQLite for the errno: SQLite says only
-    "unable to open database file" for a read-only or missing directory."""
+    "unable to open database file" for a read-only or missing directory.  Errors name
+    ``named`` (the database a temporary file is for), else ``path``."""
     try:
         fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
     except FileExistsError:
         return False
     except FileNotFoundError:
-        raise LampDBError(f"cannot create the lamp database {path}: the directory "
+        raise LampDBError(f"cannot create the lamp database {named or path}: the directory "
                           f"{path.parent} does not exist") from None
     except OSError as e:
-        raise LampDBError(f"cannot create the lamp database {path}: {e.strerror} "
+        raise LampDBError(f"cannot create the lamp database {named or path}: {e.strerror} "
                           f"(is the directory {path.parent} read-only?)") from None
     os.close(fd)
     return True
@@ -513,7 +526,8 @@ class LampDB:
         # files behind (it may not delete them), a read-write one removes them on close.
         # isolation_level=None: no implicit transactions, we open them ourselves.
         mode = "mode=ro&immutable=1" if immutable else "mode=rw"
-        uri = f"file:{urllib.parse.quote(str(self.path.absolute()))}?{mode}"
+        # From the file name's bytes: a name that is not UTF-8 is a valid file name too.
+        uri = f"file:{urllib.parse.quote(os.fsencode(self.path.absolute()))}?{mode}"
         try:
             return sqlite3.connect(uri, uri=True, timeout=self.busy_timeout_s, isolation_level=None)
         except sqlite3.Error as e:
@@ -829,9 +843,14 @@ def write_transaction(path: str | Path, *, busy_timeout_s: float = BUSY_TIMEOUT_
     Creators of the same new file take turns: each holds an exclusive flock on the
     directory from before its temporary file exists until it is linked (or removed), so a
     second provisioning station waits, then finds the file and checks its conflicts
-    against the first one's rows, before it touches its lamp.  That lock also tells a
-    temporary file left by a killed creator (``kill -9``, a power cut) from a live one:
-    while we hold it every ``.NAME.XXXXXXXX.new`` is stale, and is removed.
+    against the first one's rows, before it touches its lamp.  Where the directory cannot
+    be locked (NFS without lock support: flock fails with ENOLCK or EOPNOTSUPP) creators
+    do not wait for each other, and the merge below keeps the rules.
+
+    Every writer of ``path`` removes the ``.NAME.XXXXXXXX.new`` files that creators killed
+    mid-write (``kill -9``, a power cut) left, once they are provably stale
+    (``_is_stale_temporary``): a live creator's file, even one of an older vlp that takes
+    no creation lock, is never touched.  Readers leave them: they change no file.
 
     If a program that does not take that lock (an older vlp, the sqlite3 shell) created
     ``path`` meanwhile, the new rows are added to that file in one transaction, conflicts
@@ -839,18 +858,23 @@ def write_transaction(path: str | Path, *, busy_timeout_s: float = BUSY_TIMEOUT_
     replaces those lamps as ``add(force=True)`` does."""
     path = Path(path)
     if os.path.lexists(path):
+        with _creation_lock(path, busy_timeout_s, wait=False) as locked:
+            if locked:                    # a creator holding it cleans up for itself
+                _remove_stale_temporaries(path)
         with LampDB(path, busy_timeout_s=busy_timeout_s) as db, db.transaction():
             yield db
         return
-    with _creation_lock(path, busy_timeout_s) as locked:
-        if locked:
-            _remove_stale_temporaries(path)
+    with _creation_lock(path, busy_timeout_s):
+        _remove_stale_temporaries(path)
         if os.path.lexists(path):         # created by the station we waited for
             with LampDB(path, busy_timeout_s=busy_timeout_s) as db, db.transaction():
                 yield db
             return
-        tmp = _new_temporary(path)
+        tmp = None
         try:
+            # Inside the try: a Ctrl-C or SIGTERM (KeyboardInterrupt) right after the file
+            # appears must still remove it.
+            tmp = _new_temporary(path)
             with LampDB(tmp, busy_timeout_s=busy_timeout_s) as new:
                 with new.transaction():
                     yield new
@@ -865,14 +889,16 @@ def write_transaction(path: str | Path, *, busy_timeout_s: float = BUSY_TIMEOUT_
             except OSError as e:
                 raise LampDBError(f"cannot create the lamp database {path}: {e.strerror}") from None
         finally:
-            _remove(tmp)
+            if tmp is not None:
+                _remove(tmp)
 
 
 @contextmanager
-def _creation_lock(path: Path, timeout_s: float) -> Iterator[bool]:
+def _creation_lock(path: Path, timeout_s: float, *, wait: bool = True) -> Iterator[bool]:
     """Hold an exclusive flock on ``path``'s directory (True), waiting up to ``timeout_s``
     as SQLite waits for its own lock; False where the directory cannot be locked (not
-    readable, a file system without flock): creation then relies on the merge."""
+    readable, a file system without flock): creation then relies on the merge.  With
+    ``wait=False``, False at once if another creator holds it."""
     try:
         fd = os.open(path.parent, os.O_RDONLY | os.O_DIRECTORY)
     except OSError:
@@ -886,6 +912,9 @@ def _creation_lock(path: Path, timeout_s: float) -> Iterator[bool]:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
                 break
             except BlockingIOError:
+                if not wait:
+                    locked = False
+                    break
                 if time.monotonic() >= deadline:
                     raise LampDBError(f"cannot create {path}: another program has been creating a lamp "
                                       f"database in {path.parent} for more than {timeout_s:g} s") from None
@@ -903,23 +932,74 @@ def _temporary_name(path: Path) -> re.Pattern:
 
 
 def _remove_stale_temporaries(path: Path) -> None:
-    """Remove what creators of ``path`` that died left behind (call holding _creation_lock)."""
+    """Remove what creators of ``path`` that died left behind: the temporary files that
+    ``_is_stale_temporary`` proves stale, with their -wal and -shm."""
     pattern = _temporary_name(path)
     try:
         names = os.listdir(path.parent)
     except OSError:
         return
     for name in names:
-        if pattern.fullmatch(name):
-            _remove(path.parent / name)
+        tmp = path.parent / name
+        if pattern.fullmatch(name) and _is_stale_temporary(tmp, time.time()):
+            _remove(tmp)
+
+
+def _is_stale_temporary(tmp: Path, now_s: float) -> bool:
+    """True if no creator can still be using ``tmp``: none of its files (itself, -wal,
+    -shm) changed in the last STALE_TEMPORARY_S seconds (``now_s``: Unix time, s) and no
+    process holds a lock on any of them.  Whatever cannot be checked counts as in use.
+
+    The age is checked first, so a fresh file is never even opened: closing a file
+    releases every POSIX lock this process holds on it, SQLite's included."""
+    files = [tmp, Path(f"{tmp}-wal"), Path(f"{tmp}-shm")]
+    for f in files:
+        try:
+            if os.stat(f).st_mtime > now_s - STALE_TEMPORARY_S:
+                return False
+        except FileNotFoundError:
+            continue
+        except OSError:
+            return False
+    return not any(_locked_by_anyone(f) for f in files)
+
+
+# struct flock on Linux: short l_type, short l_whence, off_t l_start, off_t l_len, pid_t l_pid.
+_FLOCK = struct.Struct("hhqqi4x")
+
+
+def _locked_by_anyone(path: Path) -> bool:
+    """Whether any process, this one included, holds a POSIX or OFD lock on ``path`` (as an
+    SQLite connection does on its database and -shm files while it has them open): an
+    F_OFD_GETLK query for a write lock on the whole file.  True where that cannot be
+    asked (not Linux, a file system without locks): unknown counts as in use."""
+    if not sys.platform.startswith("linux") or not hasattr(fcntl, "F_OFD_GETLK"):
+        return True
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except FileNotFoundError:
+        return False
+    except OSError:
+        return True
+    try:
+        answer = fcntl.fcntl(fd, fcntl.F_OFD_GETLK, _FLOCK.pack(fcntl.F_WRLCK, os.SEEK_SET, 0, 0, 0))
+        return _FLOCK.unpack(answer)[0] != fcntl.F_UNLCK
+    except OSError:
+        return True
+    finally:
+        os.close(fd)
 
 
 def _new_temporary(path: Path) -> Path:
     """A new empty file next to ``path`` (same directory: os.link needs one file system)."""
     for _ in range(100):
         tmp = path.parent / f".{path.name}.{secrets.token_hex(4)}.new"
-        if _create_empty(tmp):
-            return tmp
+        try:
+            if _create_empty(tmp, named=path):
+                return tmp
+        except KeyboardInterrupt:       # between creating the file and handing it over
+            _remove(tmp)
+            raise
     raise LampDBError(f"cannot create a temporary file next to {path}")
 
 

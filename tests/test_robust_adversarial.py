@@ -164,19 +164,117 @@ def set_id_creating(tmp_path, db):
                 run.kill()
 
 
+def age(directory: Path, seconds: float) -> None:
+    """Make every file in ``directory`` look last changed ``seconds`` ago."""
+    then = time.time() - seconds
+    for p in directory.iterdir():
+        os.utime(p, (then, then))
+
+
+def import_one(capsys, tmp_path, db: Path, lamp_id: int) -> None:
+    csv = tmp_path / f"l{lamp_id}.csv"
+    csv.write_text(f"id,x,y,z,radius\n{lamp_id},{lamp_id},2,2.5,0.1\n")
+    code, out, err = vlp(capsys, "db", "import", str(csv), "--db", str(db))
+    assert code == 0, err
+    csv.unlink()
+
+
 def test_a_creator_killed_mid_write_leaves_nothing_the_next_writer_keeps(capsys, tmp_path):
     db = tmp_path / "lamps.db"
     with set_id_creating(tmp_path, db) as run:
         run.kill()                                        # kill -9: no clean-up runs
         run.wait(timeout=10)
-    assert temporaries(tmp_path)                          # what a SIGKILL leaves
+    left = temporaries(tmp_path)
+    assert left                                           # what a SIGKILL leaves
     code, _, err = vlp(capsys, "db", "list", "--db", str(db))
     assert code == db_cli.EXIT_DB and "no lamp database at" in err   # never taken for the DB
-    csv = tmp_path / "l.csv"
-    csv.write_text("id,x,y,z,radius\n3,1,2,2.5,0.1\n")
-    code, out, err = vlp(capsys, "db", "import", str(csv), "--db", str(db))
-    assert code == 0, err
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["l.csv", "lamps.db"]
+    # Unlocked but just written: not yet provably stale (a live creator of an older vlp
+    # holds no lock either, in the instant before its transaction), so it is kept ...
+    import_one(capsys, tmp_path, db, 3)
+    assert temporaries(tmp_path) == left
+    code, _, err = vlp(capsys, "db", "list", "--db", str(db))     # readers change no file
+    assert code == 0 and temporaries(tmp_path) == left, err
+    # ... and the next writer of the now existing DB removes it once it is.
+    age(tmp_path, lampdb.STALE_TEMPORARY_S + 1)
+    import_one(capsys, tmp_path, db, 4)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["lamps.db"]
+
+
+# An older vlp, which creates a new DB without the directory lock and cleans up nothing.
+_OLD_CREATOR = """
+import sys
+from contextlib import contextmanager
+from receiver import lampdb
+
+@contextmanager
+def no_lock(path, timeout_s, wait=True):
+    yield False
+
+lampdb._creation_lock = no_lock
+lampdb._remove_stale_temporaries = lambda path: None
+with lampdb.write_transaction(sys.argv[1]) as db:
+    db.add(lampdb.Lamp(1, [0, 0, 2.5], 0.1))
+    print("inside", flush=True)
+    sys.stdin.readline()              # a lamp being programmed, for as long as the test likes
+print(sorted(l.id for l in lampdb.LampDB(sys.argv[1], readonly=True).all()))
+"""
+
+
+def test_a_live_creator_without_the_lock_keeps_its_temporary_file(capsys, tmp_path):
+    # Before: a new creator took every .lamps.db.XXXXXXXX.new for stale while it held the
+    # directory lock, and removed the older vlp's live one: that run then failed at its
+    # link, after programming its lamp.  Its SQLite lock now proves it live, however old.
+    db = tmp_path / "lamps.db"
+    old = subprocess.Popen([PY, "-c", _OLD_CREATOR, str(db)], cwd=ROOT, stdin=subprocess.PIPE,
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert old.stdout.readline() == "inside\n", old.stderr.read()
+        age(tmp_path, lampdb.STALE_TEMPORARY_S + 1)    # only its lock says it is live
+        left = temporaries(tmp_path)
+        import_one(capsys, tmp_path, db, 2)            # creates lamps.db, cleaning up first
+        assert temporaries(tmp_path) == left
+        out, err = old.communicate("go\n", timeout=60)
+    finally:
+        if old.poll() is None:
+            old.kill()
+    assert old.returncode == 0, err
+    assert out == "[1, 2]\n"                          # its row merged into the new file
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["lamps.db"]
+
+
+@pytest.mark.parametrize("seconds_ago, stale", [(0, False), (lampdb.STALE_TEMPORARY_S - 5, False),
+                                                (lampdb.STALE_TEMPORARY_S + 5, True)])
+def test_an_unlocked_temporary_file_is_stale_only_once_old(tmp_path, seconds_ago, stale):
+    # A 0-byte file: a creator of an older vlp between creating it and its first statement.
+    tmp = tmp_path / ".l.db.0123abcd.new"
+    tmp.write_bytes(b"")
+    age(tmp_path, seconds_ago)
+    with lampdb.write_transaction(tmp_path / "l.db") as d:
+        d.add(Lamp(1, [0, 0, 3], 0.1))
+    assert tmp.exists() != stale
+
+
+@pytest.mark.parametrize("code", [errno.ENOLCK, errno.EOPNOTSUPP])
+def test_creating_where_flock_fails_relies_on_the_merge(capsys, tmp_path, monkeypatch, code):
+    # NFS without lock support: flock raises ENOLCK or EOPNOTSUPP.  Creation still works,
+    # and a file another creator made meanwhile gets the rows merged, conflicts refused.
+    def no_flock(fd, op):
+        raise OSError(code, os.strerror(code))
+
+    monkeypatch.setattr(lampdb.fcntl, "flock", no_flock)
+    db = tmp_path / "lamps.db"
+    import_one(capsys, tmp_path, db, 2)
+    other = tmp_path / "other.db"
+    with pytest.raises(lampdb.ConflictError, match="lamp ID 1 is already in the database"):
+        with lampdb.write_transaction(other) as d:
+            d.add(Lamp(1, [0, 0, 3], 0.1))
+            with LampDB(other) as meanwhile:               # the other creator
+                meanwhile.add(Lamp(1, [5, 0, 3], 0.1))
+    with LampDB(other, readonly=True) as d:
+        assert [(l.id, l.position_m.tolist()) for l in d.all()] == [(1, [5.0, 0.0, 3.0])]
+    with LampDB(db, readonly=True) as d:
+        assert [l.id for l in d.all()] == [2]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["lamps.db", "other.db"]
 
 
 def test_sigterm_during_set_id_rolls_back_and_leaves_no_file(tmp_path):
@@ -483,3 +581,299 @@ def test_the_harness_field_parser_refuses_a_repeated_key():
     assert fields("READY,fw=1.0.0,proto=1,id=17") == {"": "READY", "fw": "1.0.0", "proto": "1", "id": "17"}
     with pytest.raises(FieldError, match=r"'id' appears twice \(id=5, id=7\)"):
         fields("READY,fw=1.0.0,proto=1,id=5,id=7")
+
+
+# -- a fourth pass: what the same list, tried again with variations, still found ---------------
+
+@pytest.mark.parametrize("flag, value", [("--timeout", "1e10"), ("--timeout", "3601"),
+                                         ("--banner-timeout", "1e10")])
+def test_a_wait_too_long_to_mean_anything_is_a_usage_error(capsys, flag, value):
+    # Before: --timeout 1e10 was an OverflowError traceback from select() (exit 1).
+    with FakeLamp(lamp_id=3) as lamp:
+        code, out, err = run_tool(capsys, "--port", lamp.url, *FAST, flag, value, "get-id")
+        assert lamp.requests == []
+    assert code == provision.EXIT_USAGE and "Traceback" not in err, err
+    assert f"argument {flag}: must be a" in err and "number of seconds" in err and "up to 3600" in err
+
+
+@pytest.mark.parametrize("url", ["socket://127.0.0.1:99999", "socket://127.0.0.1", "socket://127.0.0.1:0",
+                                 "socket://127.0.0.1:5000?bogus=1", "socket://127.0.0.1:5000\udcff"])
+def test_a_malformed_socket_url_is_a_usage_error_that_says_what_a_url_is(capsys, url):
+    # pyserial called these "'debug|info|warning|error'" or "'<=' not supported between
+    # instances of 'int' and 'NoneType'" (exit 3, "is the bridge listening?").
+    code, _, err = run_tool(capsys, "--port", url, *FAST, "get-id")
+    assert code == provision.EXIT_USAGE, err
+    assert "a socket:// URL is socket://HOST:PORT with PORT 1..65535" in err
+    assert "debug|info|warning|error'" not in err and "NoneType" not in err
+
+
+@pytest.mark.parametrize("text", ["line\u2028break", "x\u202eevil"])
+def test_csv_text_that_would_break_or_reorder_a_printed_line_is_refused(capsys, tmp_path, text):
+    csv = tmp_path / "l.csv"
+    csv.write_text(f"id,x,y,z,radius,label\n3,1,2,2.5,0.1,{text}\n", encoding="utf-8")
+    code, _, err = vlp(capsys, "db", "import", str(csv), "--db", str(tmp_path / "l.db"))
+    assert code == db_cli.EXIT_BAD_INPUT and "l.csv:2: label must be one line of text" in err, err
+    assert lampdb.escape_controls(text) == text.encode("unicode_escape").decode()   # as listed
+
+
+def test_a_database_name_that_is_not_utf8_is_a_file_name_like_any_other(capsys, tmp_path):
+    # Before: `vlp db import --db $'\xff.db'` was a UnicodeEncodeError traceback (the SQLite
+    # URI was built from the str); list and provisioning the same.
+    # (pytest's capture, like a UTF-8 terminal's stdout, refuses surrogates: that is checked too)
+    db = tmp_path / os.fsdecode(b"\xff.db")
+    import_one(capsys, tmp_path, db, 3)
+    assert os.listdir(os.fsencode(tmp_path)) == [b"\xff.db"]
+    code, out, err = vlp(capsys, "db", "list", "--db", str(db))
+    assert code == 0 and "1 lamp(s) in" in out, err
+    with FakeLamp(lamp_id=None) as lamp:
+        code, _, err = run_tool(capsys, "--port", lamp.url, *FAST, "set-id", "4", "--at", "0,0,2.5",
+                                "--db", str(db))
+    assert code == 0, err
+    with LampDB(db, readonly=True) as d:
+        assert [l.id for l in d.all()] == [3, 4]
+
+
+def test_a_missing_directory_names_the_database_not_its_temporary_file(capsys, tmp_path):
+    # Before: "cannot create the lamp database /x/.l.db.d8303151.new: the directory /x does
+    # not exist" (a file name the user never gave).
+    db = tmp_path / "nodir" / "l.db"
+    with FakeLamp(lamp_id=None) as lamp:
+        code, _, err = run_tool(capsys, "--port", lamp.url, *FAST, "set-id", "4", "--at", "0,0,2.5",
+                                "--db", str(db))
+        assert lamp.lamp_id is None
+    assert code == provision.EXIT_DB_ERROR, err
+    assert f"cannot create the lamp database {db}: the directory {db.parent} does not exist" in err
+    assert ".new" not in err
+
+
+@pytest.mark.parametrize("argv", [
+    ["waveform", "--id", "17", "--seconds", "1_0"],
+    ["waveform", "--id", "17", "--seconds", "\uff10.01"],
+    ["waveform", "--id", "17", "--seconds", "0.01", "--clock-error-ppm", " 5"],
+    ["decode-waveform", "VCD", "--row-time-us", "1_1", "--rows", "260"],
+    ["decode-waveform", "VCD", "--row-time-us", "11", "--rows", "\uff12\uff16\uff10"],
+    ["decode-waveform", "VCD", "--row-time-us", "11", "--rows", "260", "--trials", "1_0"],
+    ["decode-waveform", "VCD", "--row-time-us", "11", "--rows", "260", "--seed", " 1"],
+])
+def test_vlp_numbers_are_ascii_decimals(tmp_path, vcd17, argv):
+    # Before: float()/int() read "1_0" as 10 and full-width digits as digits (row 5).
+    argv = [str(vcd17) if a == "VCD" else a for a in argv]
+    if argv[0] == "waveform":
+        argv += ["--vcd", str(tmp_path / "w.vcd")]
+    run = run_main(cli.main, argv, timeout_s=20)
+    assert run.exception is None and run.code == 2, (run.exception, run.out, run.err)
+    assert "ASCII" in run.err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_vlp_numbers_still_take_what_the_range_checks_name(tmp_path, vcd17):
+    run = run_main(cli.main, ["waveform", "--id", "17", "--seconds", "nan", "--vcd", str(tmp_path / "w.vcd")])
+    assert run.code == 2 and "--seconds must be in (0, 100], got nan" in run.out
+    run = run_main(cli.main, ["decode-waveform", str(vcd17), "--row-time-us", "+11.0", "--rows", "+260",
+                              "--trials", "2", "--expect", "17"], timeout_s=30)
+    assert run.exception is None and run.code == 0 and "success rate 1.0000 (2/2)" in run.out, run.out
+
+
+@pytest.mark.parametrize("extra, words", [
+    (["--id", "1_7", "--seconds", "0.01"], "argument --id: lamp ID must be 0..255 in ASCII digits"),
+    (["--id", "\uff11\uff17", "--seconds", "0.01"], "in ASCII digits"),
+    (["--id", "17", "--seconds", "0.0_1"], "argument --seconds: --seconds wants a number in ASCII decimal"),
+    (["--id", "17", "--seconds", "\uff10.01"], "in ASCII decimal"),
+])
+def test_hil_sim_record_numbers_are_ascii_decimals(capsys, tmp_path, extra, words):
+    from hil_sim.__main__ import main as hil_sim_main
+    code = hil_sim_main(["record", *extra, "--vcd", str(tmp_path / "l.vcd")])
+    assert code == 2 and words in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_hil_sim_record_that_cannot_write_its_vcd_fails(capsys, tmp_path):
+    # Before: lamp_sim ignored the failed writes to /dev/full, and record said "1 of 1 lamps
+    # recorded", exit 0, with no VCD anywhere.
+    from hil_sim.__main__ import main as hil_sim_main
+    code = hil_sim_main(["record", "--id", "17", "--seconds", "0.01", "--vcd", "/dev/full",
+                         "--workdir", str(tmp_path)])
+    out = capsys.readouterr().out
+    assert code == 1 and "0 of 1 lamps recorded" in out, out
+    assert "FAILED: lamp_sim: cannot write the VCD: No space left on device" in out
+
+
+def test_db_export_to_dash_writes_standard_output(capsys, tmp_path):
+    # Before: `vlp db export -` wrote a file named "-" (import - reads standard input).
+    db = tmp_path / "l.db"
+    import_one(capsys, tmp_path, db, 3)
+    code, out, err = vlp(capsys, "db", "export", "-", "--db", str(db))
+    assert code == 0, err
+    assert out.splitlines()[1].startswith("3,3.0,2.0,2.5,0.1")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["l.db"]
+
+
+def test_serve_says_how_a_killed_lamp_ended(tmp_path):
+    # Before: "lamp 1: ; powering up again" (a kill -9 leaves no status line to quote).
+    port = free_ports(1)
+    serve = start_serve(1, port, tmp_path / "eeprom", "--erase")
+    try:
+        lamp_sim = subprocess.run(["pgrep", "-P", str(serve.pid), "lamp_sim"], capture_output=True,
+                                  text=True).stdout.split()
+        assert len(lamp_sim) == 1, lamp_sim
+        os.kill(int(lamp_sim[0]), signal.SIGKILL)
+        wait_until(lambda: any("powering up again" in line for line in serve.lines), what="the restart")
+    finally:
+        serve.send_signal(signal.SIGINT)
+        serve.wait(timeout=30)
+    said = [line for line in serve.lines if "powering up again" in line]
+    assert said == [f"lamp 1: killed by SIGKILL; powering up again on socket://127.0.0.1:{port}\n"], said
+
+
+# -- boundaries a fourth mutation pass found unguarded ------------------------------------------
+
+def test_lamps_exactly_one_centimetre_apart_are_not_a_conflict(tmp_path):
+    # A plant of `<=` for `<` in find_conflicts passed every test.  The rule is "closer than
+    # 1 cm": 0.01 - 0 is exactly 0.01, so this pair sits on the boundary to the bit.
+    with LampDB(tmp_path / "l.db") as d:
+        d.add(Lamp(1, [0, 0, 3], 0.1))
+        d.add(Lamp(2, [0.01, 0, 3], 0.1))
+        with pytest.raises(lampdb.ConflictError, match="within 1 cm"):
+            d.add(Lamp(3, [0.0099, 0, 3], 0.1))
+    rows = lampdb.parse_csv("id,x,y,z,radius\n1,0,0,3,0.1\n2,0.01,0,3,0.1\n")
+    assert [lamp.id for _, lamp in rows] == [1, 2]
+
+
+@pytest.mark.parametrize("axis", [0, 1, 2])
+@pytest.mark.parametrize("first, second", [(0.009, 0.015), (0.015, 0.009)])
+def test_the_position_index_compares_the_cells_on_both_sides(tmp_path, axis, first, second):
+    # A plant that searched only the cells at +0 and +1 on each axis passed every test: a lamp
+    # 6 mm away in the 1 cm cell below was never compared.
+    def at(offset):
+        p = [1.0, 1.0, 3.0]
+        p[axis] += offset
+        return p
+
+    text = "id,x,y,z,radius\n" + "".join(f"{i},{','.join(map(str, at(o)))},0.1\n"
+                                         for i, o in ((1, first), (2, second)))
+    with pytest.raises(lampdb.CSVError, match="same position"):
+        lampdb.parse_csv(text)
+    with LampDB(tmp_path / "l.db") as d:
+        d.add(Lamp(1, at(first), 0.1))
+        with pytest.raises(lampdb.CSVConflictError, match="within 1 cm"):
+            d.import_rows([(2, Lamp(2, at(second), 0.1))])
+
+
+@pytest.mark.parametrize("bad", [lampdb.MAX_REPORTED_ERRORS, lampdb.MAX_REPORTED_ERRORS + 1])
+def test_the_count_of_errors_left_out_appears_only_when_some_were(bad):
+    # A plant of `>=` for `>` printed "... and 0 more" under exactly 20 errors; it passed.
+    text = "id,x,y,z,radius\n" + "".join(f"{i},x,0,3,0.1\n" for i in range(bad))
+    with pytest.raises(lampdb.CSVError) as e:
+        lampdb.parse_csv(text, "p.csv")
+    lines = str(e.value).splitlines()
+    assert sum(line.startswith("p.csv:") for line in lines) == lampdb.MAX_REPORTED_ERRORS
+    assert [line for line in lines if "more" in line] == ([] if bad == lampdb.MAX_REPORTED_ERRORS
+                                                          else ["... and 1 more"])
+
+
+def test_a_temporary_file_is_live_while_any_of_its_files_changed_lately(tmp_path):
+    # A plant that looked at the age of the main file only passed every test; a creator
+    # writes its rows to the -wal, and the main file keeps the schema's time.
+    tmp = tmp_path / ".l.db.0123abcd.new"
+    tmp.write_bytes(b"")
+    wal = Path(f"{tmp}-wal")
+    wal.write_bytes(b"")
+    age(tmp_path, lampdb.STALE_TEMPORARY_S + 5)
+    assert lampdb._is_stale_temporary(tmp, time.time())
+    os.utime(wal)                                        # just written
+    assert not lampdb._is_stale_temporary(tmp, time.time())
+
+
+_READER = """
+import sqlite3, sys
+conn = sqlite3.connect(sys.argv[1], isolation_level=None)
+conn.execute("BEGIN")
+conn.execute("SELECT * FROM lamps").fetchall()           # a read transaction: read locks only
+print("reading", flush=True)
+sys.stdin.readline()
+"""
+
+
+def test_a_temporary_file_with_a_reader_in_it_is_live(tmp_path):
+    # A plant that counted write locks only passed every test.  A creator holds only read
+    # locks while it reads its rows back after the COMMIT (write_transaction, before the link).
+    tmp = tmp_path / ".l.db.0123abcd.new"
+    with LampDB(tmp) as d:
+        d.add(Lamp(1, [0, 0, 3], 0.1))
+    reader = subprocess.Popen([PY, "-c", _READER, str(tmp)], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                              text=True)
+    try:
+        assert reader.stdout.readline() == "reading\n"
+        age(tmp_path, lampdb.STALE_TEMPORARY_S + 5)
+        assert not lampdb._is_stale_temporary(tmp, time.time())
+        reader.communicate("done\n", timeout=30)
+    finally:
+        if reader.poll() is None:
+            reader.kill()
+    age(tmp_path, lampdb.STALE_TEMPORARY_S + 5)
+    assert lampdb._is_stale_temporary(tmp, time.time())
+
+
+def test_a_fast_lamp_clock_makes_every_chip_longer_by_its_ppm(tmp_path):
+    # A plant of (1 - ppm) for (1 + ppm) passed every test: --clock-error-ppm +1e4 made the
+    # chips 1 % shorter, not longer as the help says.
+    from receiver.signal.vcd import read_vcd
+    edges = {}
+    for ppm in ("0", "10000"):
+        path = tmp_path / f"w{ppm}.vcd"
+        assert cli.main(["waveform", "--id", "none", "--seconds", "0.01", "--clock-error-ppm", ppm,
+                         "--vcd", str(path)]) == 0
+        times = read_vcd(path).times_s
+        edges[ppm] = times[times > 0][:50]
+    assert edges["10000"] / edges["0"] == pytest.approx(1.01, rel=1e-9)
+
+
+def test_decode_waveform_takes_a_lamp_image_of_exactly_the_pixel_limit():
+    # A plant of `>=` for `>` at MAX_PIXELS passed every test.
+    import argparse
+    from receiver.cli import decode_waveform as dw
+    parser = argparse.ArgumentParser()
+    dw.add_arguments(parser)
+    rows = 1000
+    args = parser.parse_args(["w.vcd", "--row-time-us", "11", "--rows", str(rows), "--trials", "1",
+                              "--columns", str(dw.MAX_PIXELS // rows)])
+    assert args.rows * args.columns == dw.MAX_PIXELS and dw._check(args) is None
+    args.rows += 1
+    assert "too large to simulate" in dw._check(args)
+
+
+def test_the_longest_wait_and_the_highest_tcp_port_are_accepted(capsys):
+    # Plants of `<` for `<=` at --timeout 3600 and at port 65535 passed every test.
+    with FakeLamp(lamp_id=3) as lamp:
+        code, out, err = run_tool(capsys, "--port", lamp.url, "--timeout", "3600", "--banner-timeout", "3600",
+                                  "get-id")
+    assert (code, out.strip()) == (0, "3"), err
+    code, _, err = run_tool(capsys, "--port", "socket://127.0.0.1:65535", "--timeout", "0.2",
+                            "--retries", "0", "--banner-timeout", "0", "get-id")
+    assert code == provision.EXIT_NO_DEVICE and "cannot open socket://127.0.0.1:65535" in err, err
+
+
+def test_serve_stops_cleanly_on_sigterm(tmp_path):
+    # The help promises exit 0 on Ctrl-C or SIGTERM; a plant that handled SIGINT only passed
+    # every test (SIGTERM then killed serve: exit -15, without stopping its lamps).
+    serve = start_serve(1, free_ports(1), tmp_path / "eeprom", "--erase")
+    try:
+        serve.send_signal(signal.SIGTERM)
+        assert serve.wait(timeout=30) == 0
+    finally:
+        if serve.poll() is None:
+            serve.kill()
+    wait_until(lambda: serve.lines[-1:] == ["stopped\n"], timeout_s=10, what="serve's last line")
+
+
+def test_two_valid_firmware_records_with_one_sequence_number_give_slot_a(firmware_build):
+    # A plant of `>= 0` for `> 0` in vlp_record_load (a tie then picked slot B) passed every
+    # test.  The firmware never writes a tie, but a hand-made or copied EEPROM image can
+    # hold one; docs/protocol.md §3 says slot A.
+    from test_firmware_host import erased, load, load_lib, record_bytes
+    lib = load_lib(firmware_build / "host" / "libvlpfw.so")
+    image = erased()
+    image[0:8], image[16:24] = record_bytes(7, 1), record_bytes(7, 2)
+    assert load(lib, image) == (1, 7)
+    image[16:24] = record_bytes(8, 2)                    # and the newer one wins otherwise
+    assert load(lib, image) == (2, 8)

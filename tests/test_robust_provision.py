@@ -105,7 +105,12 @@ def test_a_bad_banner_or_info_says_which_field_and_what_it_held(capsys, source, 
 
 # -- rows 7 and 9: control characters in --label ------------------------------------------
 
-@pytest.mark.parametrize("label", ["hall\x1b[2J", "two\nlines", "csi\x9bX", "tab\there"])
+@pytest.mark.parametrize("label", ["hall\x1b[2J", "two\nlines", "csi\x9bX", "tab\there",
+                                   # issue 13, fourth pass: an undecodable byte ($'a\xffb') programmed
+                                   # the lamp, then failed to record it (UnicodeEncodeError traceback);
+                                   # U+2028 (a line break) and the bidi overrides and isolates (a line
+                                   # printed other than stored) were recorded
+                                   "a\udcffb", "line\u2028break", "x\u202eevil", "iso\u2066late"])
 def test_a_label_with_control_characters_is_a_usage_error(capsys, tmp_path, label):
     with FakeLamp(lamp_id=None) as lamp:
         code, _, err = run_tool(capsys, "--port", lamp.url, *FAST, "set-id", "7", "--at", "0,0,3",

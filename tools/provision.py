@@ -79,6 +79,9 @@ MAX_LINE_BYTES = 256                # longer runs without "\n" are noise, droppe
 # A lamp that lost its power (or its cable) during SETID is looked for again this long
 # (hil_sim serve powers a cut lamp up again within a second; a person replugs a cable).
 RECONNECT_S = 10.0
+# Upper bound of --timeout and --banner-timeout: a lamp answers in milliseconds, so more
+# than an hour is a typo (ms for s); and beyond ~1e9 s select() cannot wait at all.
+MAX_WAIT_S = 3600.0
 
 EXIT_OK = 0
 EXIT_USAGE = 2
@@ -649,11 +652,15 @@ def _radius(text: str) -> float:
     return value
 
 
-def _positive(text: str) -> float:
-    value = _decimal(text)
-    if value is None or not value > 0:
-        raise argparse.ArgumentTypeError(f"must be a positive number, got {text!r}")
-    return value
+def _seconds(*, zero_ok: bool):
+    """An argparse type: seconds, an ASCII decimal > 0 (>= 0 if ``zero_ok``), up to MAX_WAIT_S."""
+    def parse(text: str) -> float:
+        value = _decimal(text)
+        if value is None or not (0 <= value <= MAX_WAIT_S) or (value == 0 and not zero_ok):
+            what = "a number of seconds >= 0" if zero_ok else "a positive number of seconds"
+            raise argparse.ArgumentTypeError(f"must be {what} up to {MAX_WAIT_S:g}, got {text!r}")
+        return value
+    return parse
 
 
 def _positive_int(text: str) -> int:
@@ -675,6 +682,24 @@ def _non_negative(text: str) -> float:
     return value
 
 
+# pyserial's socket:// URL, as its from_url() takes it.  It misreports a missing or
+# out-of-range port or an unknown option (as "'debug|info|warning|error'", or "'<=' not
+# supported between instances of 'int' and 'NoneType'"): checked here instead.
+_SOCKET_URL = re.compile(r"socket://(?:\[[0-9A-Fa-f:.]*\]|[^:/?#\[\]]*):(?P<port>[0-9]{1,5})"
+                         r"(?:\?logging=(?:debug|info|warning|error))?", re.IGNORECASE)
+
+
+def _port(text: str) -> str:
+    """A port as given; a socket:// URL must be socket://HOST:PORT[?logging=LEVEL]."""
+    if text[:9].lower() == "socket://":
+        m = _SOCKET_URL.fullmatch(text)
+        if m is None or not 1 <= int(m["port"]) <= 65535:
+            raise argparse.ArgumentTypeError(
+                f"a socket:// URL is socket://HOST:PORT with PORT 1..65535, optionally "
+                f"?logging=debug|info|warning|error; got {text!r}")
+    return text
+
+
 def _label(text: str) -> str:
     """One line of text: a control character would end up in the database and, printed,
     could drive the terminal of whoever lists it."""
@@ -688,16 +713,16 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="provision.py", description=__doc__.splitlines()[0], epilog=EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--port", "-p", required=True, action="append",
+    parser.add_argument("--port", "-p", required=True, action="append", type=_port,
                         help="serial device (/dev/ttyUSB0, COM3) or pyserial URL (socket://HOST:PORT); "
                              "batch takes several")
     parser.add_argument("--baud", "-b", type=_positive_int, default=115200,
                         help="baud rate (default %(default)s, what the firmware uses)")
-    parser.add_argument("--timeout", type=_positive, default=1.0, metavar="S",
+    parser.add_argument("--timeout", type=_seconds(zero_ok=False), default=1.0, metavar="S",
                         help="seconds to wait for each reply (default %(default)s)")
     parser.add_argument("--retries", type=_non_negative_int, default=3, metavar="N",
                         help="further attempts after a failed request (default %(default)s)")
-    parser.add_argument("--banner-timeout", type=_non_negative, default=3.0, metavar="S",
+    parser.add_argument("--banner-timeout", type=_seconds(zero_ok=True), default=3.0, metavar="S",
                         help="seconds to wait for the READY banner after opening the port "
                              "(board reset); 0 skips the wait (default %(default)s)")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -779,6 +804,10 @@ def main(argv=None) -> int:
     def log(msg: str) -> None:
         print(msg, file=sys.stderr, flush=True)
 
+    # A file name that is not UTF-8 (--db $'\xff.db': os.fsdecode's surrogates) prints escaped,
+    # as Python prints it on stderr, rather than as a UnicodeEncodeError after the lamp is set.
+    if hasattr(sys.stdout, "reconfigure"):
+        sys.stdout.reconfigure(errors="backslashreplace")
     restore = _terminate_as_interrupt()
     try:
         return COMMANDS[args.command](args, log)

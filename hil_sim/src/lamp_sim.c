@@ -237,7 +237,7 @@ static int finish(const options_t *o, const char *word, const char *reason, int 
 	int bad = eeprom_store_save(&eeprom);
 	if (o->flash_file)
 		bad |= flash_file_save(avr, o->flash_file);
-	led_trace_close(&led, now);
+	bad |= led_trace_close(&led, now);
 	uart_bridge_close(&uart);
 	printf("%s%s%s eeprom_writes=%" PRIu64 " cycle=%" PRIu64 " edges=%" PRIu64 " snapped=%" PRIu64
 	       " uart_in=%" PRIu64 " uart_out=%" PRIu64 " wall_s=%.3f\n",

@@ -17,6 +17,8 @@
 #include "led_trace.h"
 #include <simavr/avr_ioport.h>
 #include <simavr/avr_timer.h>
+#include <errno.h>
+#include <stdio.h>
 #include <string.h>
 
 #define TCCR1A_ADDR 0x80
@@ -143,18 +145,32 @@ void led_trace_mcu_reset(led_trace_t *t, uint64_t total_cycle)
 		t->pin_irq->value = 0;
 }
 
-void led_trace_close(led_trace_t *t, uint64_t total_cycle)
+/* Closes f; -1 (with a message naming `what`) if any write to it failed: a full disk or
+ * /dev/full shows only here, when the buffer is written out. */
+static int close_checked(FILE *f, const char *what)
 {
+	int failed = ferror(f);
+	if (fclose(f))
+		failed = 1;
+	if (failed)
+		fprintf(stderr, "lamp_sim: cannot write the %s: %s\n", what, strerror(errno));
+	return failed ? -1 : 0;
+}
+
+int led_trace_close(led_trace_t *t, uint64_t total_cycle)
+{
+	int bad = 0;
 	if (t->vcd) {
 		fprintf(t->vcd, "#%llu\n", (unsigned long long)cycle_to_ns(t, total_cycle));
-		fclose(t->vcd);
+		bad |= close_checked(t->vcd, "VCD");
 		t->vcd = NULL;
 	}
 	if (t->edges) {
 		fprintf(t->edges, "# end %llu\n", (unsigned long long)total_cycle);
-		fclose(t->edges);
+		bad |= close_checked(t->edges, "edge list");
 		t->edges = NULL;
 	}
+	return bad;
 }
 
 void led_trace_flush(led_trace_t *t)

@@ -27,6 +27,6 @@ int led_trace_open(led_trace_t *t, avr_t *avr, char port, int pin,
 void led_trace_mcu_reset(led_trace_t *t, uint64_t total_cycle);
 /* Pushes buffered edges to the files (lets readers follow a live run). */
 void led_trace_flush(led_trace_t *t);
-/* Writes the end time stamp and closes the files. */
-void led_trace_close(led_trace_t *t, uint64_t total_cycle);
+/* Writes the end time stamp and closes the files.  Returns 0, or -1 if a write failed. */
+int led_trace_close(led_trace_t *t, uint64_t total_cycle);
 #endif

@@ -1,7 +1,7 @@
 """`vlp db`: import, export and list the lamp database (receiver/lampdb.py).
 
     vlp db import lamps.csv [--force]     add lamps from CSV (all or nothing)
-    vlp db export [OUT.csv]               write all lamps as CSV (stdout without OUT)
+    vlp db export [OUT.csv]               write all lamps as CSV (stdout without OUT, or -)
     vlp db list                           print a table of the lamps
     ... --db PATH                         the database file (default lamps.db)
 """
@@ -43,7 +43,9 @@ written and keeps its permissions); it refuses to replace anything that is not a
 file (a device, a FIFO, a directory): use standard output for those (vlp db export > OUT).
 Text cells that start with = + - @ or ' are written with a leading ' so that a spreadsheet
 does not run them as formulas; import removes it again, so the round trip is exact.
-list and export open the database read-only: they never create or change a file.
+list and export open the database read-only: they never create or change a file.  import
+also removes what a creator of the database that was killed mid-write left beside it
+(.NAME.XXXXXXXX.new and its -wal, -shm), once no process holds it and it is a minute old.
 
 exit codes:
   0  success
@@ -78,7 +80,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
     p = actions.add_parser("export", help="write all lamps as CSV", epilog=EPILOG,
                            formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("out", nargs="?", metavar="OUT.csv", help="output file (default: standard output)")
+    p.add_argument("out", nargs="?", metavar="OUT.csv", help="output file (default or -: standard output)")
     p.add_argument("--db", **db_opt)
 
     p = actions.add_parser("list", help="print a table of the lamps", epilog=EPILOG,
@@ -91,6 +93,10 @@ def _err(msg: str) -> None:
 
 
 def run(args) -> int:
+    # A file name that is not UTF-8 (--db $'\xff.db': os.fsdecode's surrogates) prints escaped,
+    # as Python prints it on stderr, rather than as a UnicodeEncodeError after the import.
+    if hasattr(sys.stdout, "reconfigure"):
+        sys.stdout.reconfigure(errors="backslashreplace")
     try:
         if args.db_action == "import":
             return _import(args)
@@ -143,7 +149,7 @@ _KINDS = {stat.S_IFCHR: "a character device", stat.S_IFBLK: "a block device", st
 def _export(args) -> int:
     with lampdb.LampDB(args.db, readonly=True) as db:
         lamps = db.all()
-    if args.out is None:
+    if args.out in (None, "-"):           # "-" is standard output, as it is stdin for import
         return _export_to_stdout(lamps)
     out = Path(args.out)
     try:

@@ -23,6 +23,7 @@ from ..signal import protocol
 from ..signal.decoder import decode_rows
 from ..signal.rolling_shutter import disc_columns, render_row_profile
 from ..signal.vcd import VcdError, parse_vcd_file
+from .numbers import ascii_float, ascii_int
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -35,31 +36,31 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                 "130 interrupted.")
     p.add_argument("vcd", help="VCD file with the LED drive (from `vlp waveform` or the harness)")
     p.add_argument("--wire", default="led", help="name of the LED wire in the VCD (default led)")
-    p.add_argument("--row-time-us", type=float, required=True, help="true camera row time, us")
-    p.add_argument("--exposure-us", type=float, default=1e6 / 12000,
+    p.add_argument("--row-time-us", type=ascii_float, required=True, help="true camera row time, us")
+    p.add_argument("--exposure-us", type=ascii_float, default=1e6 / 12000,
                    help="exposure, us (default 1/12000 s = 83.3 us)")
-    p.add_argument("--rows", type=int, required=True, help="rows of the lamp image")
-    p.add_argument("--columns", type=float, default=None,
+    p.add_argument("--rows", type=ascii_int, required=True, help="rows of the lamp image")
+    p.add_argument("--columns", type=ascii_float, default=None,
                    help="width of the lamp image in columns at its widest row (default = rows)")
-    p.add_argument("--trials", type=int, default=100, help="random phases to decode (default 100)")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    p.add_argument("--prior-error", type=float, default=0.0,
+    p.add_argument("--trials", type=ascii_int, default=100, help="random phases to decode (default 100)")
+    p.add_argument("--seed", type=ascii_int, default=0, help="random seed (default 0)")
+    p.add_argument("--prior-error", type=ascii_float, default=0.0,
                    help="the decoder's row-time prior is off by up to this fraction (uniform, "
                         "true = prior * (1 + err)); default 0")
-    p.add_argument("--tolerance", type=float, default=0.2,
+    p.add_argument("--tolerance", type=ascii_float, default=0.2,
                    help="row-time tolerance given to the decoder (default 0.2)")
-    p.add_argument("--gain-dn", type=float, default=180.0,
+    p.add_argument("--gain-dn", type=ascii_float, default=180.0,
                    help="lamp on minus off, DN (default 180)")
-    p.add_argument("--ambient-dn", type=float, default=20.0, help="background, DN (default 20)")
-    p.add_argument("--read-noise-dn", type=float, default=2.0, help="read noise, DN (default 2)")
-    p.add_argument("--electrons-per-dn", type=float, default=4.0,
+    p.add_argument("--ambient-dn", type=ascii_float, default=20.0, help="background, DN (default 20)")
+    p.add_argument("--read-noise-dn", type=ascii_float, default=2.0, help="read noise, DN (default 2)")
+    p.add_argument("--electrons-per-dn", type=ascii_float, default=4.0,
                    help="shot noise scale (default 4)")
-    p.add_argument("--start-us", type=float, default=0.0,
+    p.add_argument("--start-us", type=ascii_float, default=0.0,
                    help="ignore the recording before this time (e.g. the lamp's boot), us")
     p.add_argument("--expect", default=None,
                    help="expected ID (or 'none'): success = decoding exactly that; default: "
                         "success = any ID, and all decodes must agree")
-    p.add_argument("--min-rate", type=float, default=0.9,
+    p.add_argument("--min-rate", type=ascii_float, default=0.9,
                    help="exit 0 only when the success rate is at least this (default 0.9)")
 
 

@@ -15,6 +15,7 @@ import sys
 from pathlib import Path
 
 from ..signal import protocol
+from .numbers import ascii_float
 from ..signal.vcd import write_vcd
 
 
@@ -33,9 +34,9 @@ def _lamp_id(text: str) -> int | None:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--id", type=_lamp_id, required=True,
                    help="lamp ID 0..255, or 'none' for the unprovisioned idle square wave")
-    p.add_argument("--seconds", type=float, default=0.1, help="recording length in s (default 0.1)")
+    p.add_argument("--seconds", type=ascii_float, default=0.1, help="recording length in s (default 0.1)")
     p.add_argument("--vcd", required=True, help="output VCD file (timescale 1 ns, wire 'led')")
-    p.add_argument("--clock-error-ppm", type=float, default=0.0,
+    p.add_argument("--clock-error-ppm", type=ascii_float, default=0.0,
                    help="lamp oscillator error in ppm: chips last 50 us * (1 + ppm/1e6)")
 
 
