@@ -21,6 +21,7 @@ from receiver.cli import main
 from receiver.eval import common as C
 from receiver.eval import MULTI_INSTALLATION, bound, decode, focal, static
 from receiver.eval import installations as I
+from receiver.eval import rebound
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -188,11 +189,16 @@ def test_posture_focal_dynamic_numbers(reports):
     for seed, fp in zip(d["installations"]["seeds"], d["installations"]["phones_px"]):
         assert {r["truth"]["focal_px"] for r in _first(all_records, seed)} == {fp}
     records = _first(all_records)
-    assert len(records) == 3 and set(d["solvers"]) == {C.PAPER, C.OURS, "ours-2", C.OURS_PRIOR, C.OURS_CALIBRATED}
+    assert len(records) == 3 and set(d["solvers"]) == {C.PAPER_F0, C.PAPER, C.OURS, "ours-2", C.OURS_PRIOR,
+                                                       C.OURS_CALIBRATED}
+    # The paper method's f0 as published: each walk's phone, one level photo (all ten lamps in
+    # view) below the lamps' centre: within 1 % of its f (measured 0.998-1.004 at seeds 0-2).
+    for lv, fp in zip(d["installations"]["level_photos"], d["installations"]["phones_px"]):
+        assert lv["true_px"] == fp and lv["lamps"] == 10 and abs(lv["f0_px"] / fp - 1) < 0.01
     # The walk is near level (tilt ~2 deg): ours alone has no f there and says so on every
     # frame; with a prior or the calibrated f every frame is fixed.  Measured (m): paper
     # 0.20-0.25, ours + prior 0.021-0.046, ours + calibrated f 0.0045-0.0097.
-    for name, max_m in ((C.PAPER, 0.75), (C.OURS, 0.0), ("ours-2", 0.0), (C.OURS_PRIOR, 0.15),
+    for name, max_m in ((C.PAPER_F0, 0.75), (C.PAPER, 0.75), (C.OURS, 0.0), ("ours-2", 0.0), (C.OURS_PRIOR, 0.15),
                         (C.OURS_CALIBRATED, 0.03)):
         v = d["solvers"][name]
         _consistent(v["e3d_m"], records, name, v["failed"], max_m)
@@ -267,6 +273,28 @@ def _median_range_cm(values: list) -> str:
     return f"{50 * (a + b):.2f} ({100 * (a + 0.1 * (b - a)):.2f}-{100 * (b - 0.1 * (b - a)):.2f})"
 
 
+def _median_range(values: list, nd: int = 2, scale: float = 100.0) -> str:
+    """median (10-90 %) of the finite ones of one or two values, written out as _median_range_cm."""
+    v = sorted(x for x in values if x is not None and np.isfinite(x))
+    a, b = v[0], v[-1]
+    return f"{scale * (a + b) / 2:.{nd}f} ({scale * (a + 0.1 * (b - a)):.{nd}f}-{scale * (b - 0.1 * (b - a)):.{nd}f})"
+
+
+def _bound_from_records(out: Path, name: str) -> list[dict]:
+    """Per installation, the bound model's efficient solver recomputed here from the run's records
+    (their true poses, phones and seeds) with the edge noise the run measured."""
+    s = _summary(out, name)
+    inst = s["installations"]
+    noise = inst.get("edge_noise") or s["edge_noise"]
+    nominal, metrics = rebound.EXPERIMENTS[name]
+    runs = rebound.runs_from_records(_records(out, name), inst["seeds"], inst["frames_per_installation"], nominal)
+    got = [metrics(r, noise["lit_share"] / noise["sigma_px"] ** 2, 1) for r in runs]
+    # What the experiment recorded as it ran is what its records give.
+    for g, m in zip(got, inst["per_installation"]):
+        assert {k: float("nan") if m[k] is None else m[k] for k in g} == pytest.approx(g, nan_ok=True)
+    return got
+
+
 def test_readme_headline_table(reports):
     out, _ = reports
     readme = (out / "README.md").read_text()
@@ -306,21 +334,55 @@ def test_readme_headline_table(reports):
     key = f"static, one phone per installation with f calibrated from 4 photos: mean / max 3-D error per point (cm){over_cal} (quick)"
     assert rows[key][1].startswith(_median_range_cm(_grid_means(ca, C.OURS_CALIBRATED)) + " / ")
     key = ("third lamp in view, f per photo: mean / max 3-D error per point (cm); mean pitch / roll / azimuth error (°); "
-           f"median abs f error, tilt > 10° (%){over_cal}; paper method: f0 per photo (quick)")
+           f"median abs f error, tilt > 10° (%){over_cal} (quick)")
     assert rows[key][1].startswith(_median_range_cm(_grid_means(tl, C.OURS)) + " / ")
-    assert rows[key][2].startswith(_median_range_cm(_grid_means(tl, C.PAPER)) + " / ")
-    key = key.replace("f per photo", "f calibrated").replace("; paper method: f0 per photo", "")
+    assert rows[key][2].startswith(_median_range_cm(_grid_means(tl, C.PAPER_F0)) + " / ")    # f0 as published
+    assert rows[key.replace("f per photo", "paper method with f0 per photo")][2].startswith(
+        _median_range_cm(_grid_means(tl, C.PAPER)) + " / ")
+    # The bound column, recomputed from each experiment's records (the same installations and poses).
+    tl_bound = _bound_from_records(out, "third_lamp")
+    assert rows[key][3].startswith(" / ".join(_median_range([b[f"efficient|{k}_m"] for b in tl_bound])
+                                              for k in ("mean", "max")) + "; ")
+    assert rows[key][3].endswith(_median_range([b["efficient|focal_abs_tilted"] for b in tl_bound]))
+    key = key.replace("f per photo", "f calibrated")
     assert rows[key][1].startswith(_median_range_cm(_grid_means(tl, C.OURS_CALIBRATED)) + " / ")
+    assert rows[key][3].startswith(_median_range([b["efficient+f_known|mean_m"] for b in tl_bound]) + " / ")
+    assert rows[key][3].endswith("; n/a: f known")
+    ca_bound = _bound_from_records(out, "calibrated")
+    key = f"static, one phone per installation with f calibrated from 4 photos: mean / max 3-D error per point (cm){over_cal} (quick)"
+    assert rows[key][3] == (" / ".join(_median_range([b[f"efficient+f_known|{k}_m"] for b in ca_bound])
+                                       for k in ("mean", "max")) + "; f known (the calibration's error left out)")
+    po_bound = _bound_from_records(out, "posture")
+    for sweep in ("pitch", "roll", "azimuth"):
+        assert rows[f"posture: mean {sweep} error (°){over}"][3] == _median_range(
+            [b[f"efficient|{sweep}_deg"] for b in po_bound], 3, 1.0)
+    fo_bound = _bound_from_records(out, "focal")
+    assert rows[f"focal: median abs f error, tilt > 10° (%){over}"][3] == _median_range(
+        [b["efficient|median_abs_ef_tilt_gt_10"] for b in fo_bound])
+    assert rows[f"focal: median abs f error, tilt > 10°, ours + 5 % prior (%){over}"][3] == _median_range(
+        [b["efficient+prior|median_abs_ef_tilt_gt_10"] for b in fo_bound]) + " (5 % focal prior)"
     dy = _records(out, "dynamic")
     walk_medians = [float(np.median(_frame_e3d(_first(dy, seed), C.OURS_CALIBRATED))) for seed in (3, 4)]
     key = ("dynamic: median 3-D error, ours with f calibrated from photos (cm), median (10-90 %) over 2 walks, "
            "one per installation, 3 frames each (quick)")
     assert rows[key][1].startswith(_median_range_cm(walk_medians) + "; frames with a fix ")
+    paper_walks = [float(np.median(_frame_e3d(_first(dy, seed), C.PAPER_F0))) for seed in (3, 4)]
+    key0 = ("dynamic: median 3-D error along the walk (cm), median (10-90 %) over 2 walks, one per installation, "
+            "3 frames each (quick)")
+    assert rows[key0][2].startswith(_median_range_cm(paper_walks) + "; frames with a fix ")     # f0 as published
+    dy_bound = _bound_from_records(out, "dynamic")
+    assert rows[key][3] == (_median_range([b["efficient+f_known|median_m"] for b in dy_bound]) + "; frames with a fix "
+                            + _median_range([b["efficient+f_known|fixed_frames"] for b in dy_bound], 0, 1.0)
+                            + " of 3 (f known)")
+    # Every headline row of these experiments has a bound, or says why not.
+    for metric, cells in rows.items():
+        if metric.startswith(("posture", "focal", "static", "third lamp", "calibrated", "dynamic", "decode", "latency")):
+            assert cells[3] and cells[3] != "n/a", metric
     assert rows["latency: in-memory frame to fix, median (ms, one core) (quick)"][1:4] == [
-        f"{la['median_ms'][n]['pipeline']:.1f}" for n in (C.OURS, C.PAPER)] + [""]
+        f"{la['median_ms'][n]['pipeline']:.1f}" for n in (C.OURS, C.PAPER)] + ["n/a: the bound model has no decoder or timing"]
     assert rows["decode: both IDs right over the envelope (%) (quick)"][1] == "100.00 (75.75-100.00)"   # 12/12
-    # static 6, prior 4, calibrated 2, third lamp 2, posture 4, focal 3, decode 1, dynamic 3, latency 3
-    assert len(rows) == 28                       # every experiment's rows, none dropped
+    # static 6, prior 4, calibrated 2, third lamp 3, posture 4, focal 3, decode 1, dynamic 4, latency 3
+    assert len(rows) == 30                       # every experiment's rows, none dropped
     for name in ("static", "posture", "focal", "decode", "dynamic", "latency", "calibrated", "third_lamp", "prior"):
         assert f"({name}/report.md)" in readme
     assert main(["eval", "summary", "--out", str(out)]) == 0
@@ -556,7 +618,11 @@ def test_third_lamp_numbers(reports):
     assert s["frames"] == 6 and s["focal"]["photos"] == 4
     assert (s["installations"]["n"], s["installations"]["seeds"]) == (2, [3, 4])
     all_records = _records(out, "third_lamp")
-    assert all(set(r["variants"]) == {C.PAPER, C.OURS, C.OURS_CALIBRATED} for r in all_records)
+    assert all(set(r["variants"]) == {C.PAPER_F0, C.PAPER, C.OURS, C.OURS_CALIBRATED} for r in all_records)
+    # The paper method's f0 as published: once per phone, from its level photo (all three lamps in
+    # view, Eq. 22 on two of them): within 1.5 % of the phone's f (measured +0.5-0.7 %).
+    for lv, f in zip(s["level_photos"], s["installations"]["phones_px"]):
+        assert lv["true_px"] == f and lv["lamps"] == 3 and abs(lv["f0_px"] / f - 1) < 0.015
     assert all(len(r["truth"]["in_frame"]) == 3 for r in all_records)
     records = _first(all_records)           # the first installation: what "solvers" describes
     # mm of survey error over 0.6 m: measured 0.256 deg at --seed 3.
@@ -564,15 +630,16 @@ def test_third_lamp_numbers(reports):
     # Ours uses every whole lamp it identified (three on both fixed frames); the paper's rule
     # takes two.
     assert s["solvers"][C.OURS]["lamps_used"] == {"3": 2} == s["solvers"][C.OURS_CALIBRATED]["lamps_used"]
-    assert s["solvers"][C.PAPER]["lamps_used"] == {"2": 2}
+    assert s["solvers"][C.PAPER]["lamps_used"] == {"2": 2} == s["solvers"][C.PAPER_F0]["lamps_used"]
     assert all(len(r["variants"][C.PAPER]["used_ids"]) <= 2 for r in records)
     # Measured (m): paper 0.15-0.65, ours 0.038-0.30, calibrated f 0.017-0.022; mean angle errors
     # <= 1.48 deg (paper pitch), <= 0.98 (ours), <= 0.61 (calibrated).
-    for name, max_m, max_deg in ((C.PAPER, 2.0, 4.5), (C.OURS, 0.9, 3.0), (C.OURS_CALIBRATED, 0.07, 1.8)):
+    for name, max_m, max_deg in ((C.PAPER_F0, 2.0, 4.5), (C.PAPER, 2.0, 4.5), (C.OURS, 0.9, 3.0),
+                                 (C.OURS_CALIBRATED, 0.07, 1.8)):
         v = s["solvers"][name]
         _consistent(v["frame_e3d_m"], records, name, v["failed_frames"], max_m)
         assert all(0 <= a < max_deg for a in v["angle_mean_deg"].values()), (name, v["angle_mean_deg"])
-        # The 48.6 deg corner is beyond the decoder's envelope for all three.
+        # The 48.6 deg corner is beyond the decoder's envelope for all four.
         assert [st for st, _ in _failures(records, name)] == ["decode_failed"]
 
 

@@ -66,6 +66,8 @@ def test_headline_rows_have_the_summary_layout(quick, tmp_path):
     assert len(rows) == 7 and all(len(r) == 7 for r in rows)
     assert all(r[0].startswith("luminaire: ") and r[0].endswith("(quick)") for r in rows)
     assert rows[0][2] == "100.0 / 100.0" and rows[0][6] == "≥ 99.5"
+    from receiver.eval.summary import headline_rows
+    assert [r for r in headline_rows(tmp_path) if r[0].startswith("luminaire")] == rows    # in reports/README.md
 
 
 @pytest.mark.parametrize("axis", ["rows", "columns"])

@@ -79,6 +79,9 @@ TARGET_MAX_M = 0.06
 TARGET_ANGLE_RAD = math.radians(0.3)
 TARGET_FOCAL_REL = 0.005
 FOCAL_MIN_TILT_RAD = math.radians(10.0)
+# The efficient solver of the model on an experiment's own installations, as a variant name of
+# their ``variant|metric`` keys: f unknown, with the 5 % focal prior, f known.
+EFFICIENT, EFFICIENT_PRIOR, EFFICIENT_F_KNOWN = "efficient", "efficient+prior", "efficient+f_known"
 
 
 def true_tilt_sd_rad(realism: C.Realism) -> float:
@@ -458,31 +461,36 @@ def edge_noise(rows: list[dict]) -> dict:
 
 # ---------------------------------------------------------------- measured numbers
 
-def _measured(reports: Path, static_frames: int | None = None) -> dict:
-    """The headline numbers of the sibling experiments, where they have been run; the static
-    grid's only if its first installation had ``static_frames`` frames (the bound's own design:
-    a multi-installation run has fewer frames per point, hence other point means)."""
+def _measured(reports: Path, frames: dict | None = None) -> dict:
+    """The headline numbers of the sibling experiments (static, posture, focal: their first
+    installation), where they have been run; each only if that installation had as many frames
+    as the bound's own pose set of it (``frames``: experiment -> count; None: no check), since a
+    multi-installation run has fewer frames per installation, hence other poses and means."""
     import json
 
     def load(name):
         try:
-            return json.loads((reports / name / "summary.json").read_text())
+            s = json.loads((reports / name / "summary.json").read_text())
         except (OSError, ValueError):
             return None
+        per_installation = s.get("installations", {}).get("frames_per_installation", s.get("frames")) \
+            if isinstance(s.get("installations"), dict) else s.get("frames")
+        if s.get("quick") or (frames is not None and per_installation != frames.get(name)):
+            return None
+        return s
     out = {}
     s = load("static")
-    per_installation = (s or {}).get("installations", {}).get("frames_per_installation", (s or {}).get("frames"))
-    if s and not s.get("quick") and (static_frames is None or per_installation == static_frames):
+    if s:
         v = s["solvers"][C.OURS]["point_e3d_m"]
         out["static"] = {"mean": v["mean"], "max": v["max"], "points": s["points"][C.OURS],
                          "frame_e3d_median": s["solvers"][C.OURS]["frame_e3d_m"]["median"],
                          "prior_mean": s["solvers"][C.OURS_PRIOR]["point_e3d_m"]["mean"],
                          "prior_max": s["solvers"][C.OURS_PRIOR]["point_e3d_m"]["max"]}
     s = load("posture")
-    if s and not s.get("quick"):
+    if s:
         out["posture"] = {k: s["solvers"][C.OURS][k]["overall_deg"]["mean"] for k in ("pitch", "roll", "azimuth")}
     s = load("focal")
-    if s and not s.get("quick"):
+    if s:
         out["focal"] = {"ours": s["solvers"][C.OURS]["median_abs_ef_tilt_gt_10"],
                         "prior": s["solvers"][C.OURS_PRIOR]["median_abs_ef_tilt_gt_10"]}
     return out
@@ -637,7 +645,7 @@ def run(out: Path, *, quick: bool = False, workers: int = 2, seed: int = 0) -> d
     # 4. Sanity check: an efficient single-photo solver of this model on this very installation
     #    (and on many others drawn the way the simulation draws them).
     #    Compared on the grid points where ours has a fix (the experiment's means leave the others out).
-    measured = _measured(out.parent, len(static_jobs))
+    measured = _measured(out.parent, {k: len(v) for k, v in pose_sets.items()})
     n_points = len(real["static"]["points"])
     with_fix = np.array([p["e3d"] is not None for p in measured["static"]["points"]]) \
         if "static" in measured and len(measured["static"]["points"]) == n_points else np.ones(n_points, bool)
@@ -757,16 +765,23 @@ def _abs_mean_normal(mu: np.ndarray, sd: np.ndarray) -> np.ndarray:
     return sd * math.sqrt(2 / math.pi) * np.exp(-0.5 * (mu / sd) ** 2) + mu * (1 - 2 * ndtr(-mu / sd))
 
 
-def installation_frame_errors(F_data, g, b: dict, setting: Setting, theta: np.ndarray, infos):
-    """Per frame, the efficient single-photo solver on one installation ``theta`` (5 per lamp)
-    with the lens distortion (``g``): E|pitch|, E|roll|, E|azimuth| error (F, 3, rad) and the log f
-    error's mean and sd (F,) each."""
-    cov = b["cov"]
+def _efficient_moments(F_data, g, cov, setting: Setting, theta: np.ndarray):
+    """Per frame, the efficient single-photo solver (the MAP of this linear model, error
+    covariance ``cov`` = the bound) on one installation ``theta`` (5 per lamp) with the lens
+    distortion (``g``): the mean (F, n) and covariance (F, n, n) of its error over all
+    parameters (m, rad, log f)."""
     _, prior = _layout(setting)
     lam_theta = np.r_[np.zeros(N_POSE), prior[N_POSE:]]
     x = np.r_[np.zeros(N_POSE), theta[:F_data.shape[1] - N_POSE]]
     bias = -np.einsum("fij,fj->fi", cov, g + lam_theta * x)
-    indep = cov @ (F_data + np.diag(prior - lam_theta)) @ cov
+    return bias, cov @ (F_data + np.diag(prior - lam_theta)) @ cov
+
+
+def installation_frame_errors(F_data, g, b: dict, setting: Setting, theta: np.ndarray, infos):
+    """Per frame, the efficient single-photo solver on one installation ``theta`` (5 per lamp)
+    with the lens distortion (``g``): E|pitch|, E|roll|, E|azimuth| error (F, 3, rad) and the log f
+    error's mean and sd (F,) each."""
+    bias, indep = _efficient_moments(F_data, g, b["cov"], setting, theta)
     ej = np.array([i["euler_jac"] for i in infos])
     mu_e = np.einsum("fij,fj->fi", ej, bias[:, 3:6])
     # Clipped at 0: rounding in the unobservable directions of near-level (refused) photos.
@@ -1014,6 +1029,10 @@ def _conclusion(summary, real, fine, survey, ms, mp, mf) -> list[str]:
                    f"bound because of the installation this seed drew ({inst}): its grid mean is at the "
                    f"{san['this_installation_mean_percentile']:.0f}th percentile of installations drawn alike. Better "
                    "code will not close the gap; better information will.")
+    if not (ms and mp and mf):
+        out.append("- Where no measured number of ours stands here, that experiment ran over installations (another "
+                   "design than this one's seed-0 poses): its rows of reports/README.md hold ours beside this model's "
+                   "efficient solver on the very same installations and poses.")
     if mp and mf:
         out.append(f"- Angles and focal on their own experiments' frames: ours {f(mp['pitch'], 2)}/{f(mp['roll'], 2)}/"
                    f"{f(mp['azimuth'], 2)} ° vs {'/'.join(f(summary['this_installation']['posture_mean_abs_deg'][k], 2) for k in ('pitch', 'roll', 'azimuth'))} ° "
@@ -1062,6 +1081,91 @@ def measured_weight(scene: C.Scene, jobs: list[C.FrameJob], workers: int, n_fram
     return noise["lit_share"] / noise["sigma_px"] ** 2, noise
 
 
+def job_from_record(rec: dict) -> C.FrameJob:
+    """The frame job a record of :func:`receiver.eval.common.run_frame` was made from (its true
+    pose, phone, noise seed and tags): what the bound needs of a run that has been recorded."""
+    t = rec["truth"]
+    return C.FrameJob(rec["index"], tuple(t["position_m"]), *t["euler_rad"], focal_px=t["focal_px"], seed=rec["seed"],
+                      lamp_level=t["lamp_level"], tags=dict(rec["tags"]))
+
+
+def efficient_frames(scene: C.Scene, jobs: list[C.FrameJob], weight: float, focal_prior_rel: float | None = None,
+                     workers: int = 1, seed: int = 0) -> dict:
+    """The efficient single-photo solver of the bound model on one installation (``scene``: its
+    true tilts and survey errors, the lens distortion the receiver does not know, every lamp of
+    it) at the poses of ``jobs``, with the installation prior the simulator draws from and the
+    focal prior ``focal_prior_rel`` (None: f unknown, 0: f known, else a relative sd).  Per frame:
+    ``keep`` (not refused as "focal_unobservable"), ``tilt_rad``, ``abs_euler_rad`` (F, 3: E|pitch|,
+    E|roll|, E|azimuth| error), ``e3d_m`` (E|3-D error|), ``logf_mu`` / ``logf_sd`` (the log f
+    error's mean and sd); on a grid design (jobs tagged with their point) also ``points``, per
+    point the bound per photo (``e3d``) and the efficient solver's mean of the point's photos
+    (``efficient_e3d``), m."""
+    realism = scene.realism
+    poses = [_pose(j) for j in jobs]
+    lamps = [(t.centre_m, t.radius_m) for t in scene.installation.true_lamps]
+    chunks = [[(p, lamps, realism) for p in poses[s:s + 50]] for s in range(0, len(poses), 50)]
+    infos = [i for ch in C.run_tasks(f"{NAME}: Fisher information", _chunk_information, chunks, workers) for i in ch]
+    rng = np.random.default_rng([seed, 9001])
+    z3, z1 = rng.standard_normal((N_MC, 3)), rng.standard_normal(400)
+    F, g = assemble(infos, len(lamps), weight)
+    sd_f_images = np.sqrt(frame_bounds(F, Setting(len(lamps), 0.0, 0.0, None))[:, 6, 6])
+    setting = Setting(len(lamps), true_tilt_sd_rad(realism), realism.db_sigma_m, focal_prior_rel)
+    b = summarise_setting(F, infos, poses, setting, z3, z1, sd_f_images)
+    theta = installation_truth(scene.installation)
+    abs_e, mu_f, sd_f = installation_frame_errors(F, g, b, setting, theta, infos)
+    bias, indep = _efficient_moments(F, g, b["cov"], setting, theta)
+    out = {"setting": setting.label(), "poses": poses, "keep": b["keep"],
+           "tilt_rad": np.array([i["tilt_rad"] for i in infos]), "abs_euler_rad": abs_e,
+           "e3d_m": expected_norm(indep[:, :3, :3], z3, bias[:, :3]), "logf_mu": mu_f, "logf_sd": sd_f, "z1": z1}
+    if "points" in b:
+        model = point_mean_error_model(F, g, b, poses, setting)
+        ideal = _installation_points(model, theta, z3, b["points"])
+        out["points"] = [{**p, "efficient_e3d": q["e3d"]} for p, q in zip(b["points"], ideal)]
+    return out
+
+
+def grid_means(eff: dict, with_fix) -> dict:
+    """Grid mean and max (m) of :func:`efficient_frames` ``eff`` of a grid design over the points
+    where ``with_fix`` (per point, in order) is true, as the experiment averages only points with
+    a fix: the bound per photo (``bound_*``) and the efficient solver (``efficient_*``)."""
+    with_fix = list(with_fix)
+    per_photo = C.stats([p["e3d"] for p, w in zip(eff["points"], with_fix) if w])
+    this = C.stats([p["efficient_e3d"] for p, w in zip(eff["points"], with_fix) if w])
+    return {"bound_mean": per_photo["mean"], "bound_max": per_photo["max"],
+            "efficient_mean": this["mean"], "efficient_max": this["max"]}
+
+
+def frame_means(eff: dict) -> dict:
+    """The efficient solver over the frames it does not refuse: mean |pitch|, |roll|, |azimuth|
+    error (deg), median |f error| at tilt > 10 deg (fraction; NaN with f known or no such frame),
+    median 3-D error (m) and the number of frames kept."""
+    keep = eff["keep"]
+    # 1e-6 rad: a pose designed at exactly 10 deg stays out, as in the experiments' "> 10".
+    tilted = keep & (eff["tilt_rad"] > FOCAL_MIN_TILT_RAD + 1e-6)
+    known = not np.any(eff["logf_sd"] > 0)
+    f_err = np.abs(eff["logf_mu"][tilted, None] + eff["logf_sd"][tilted, None] * eff["z1"][None])
+    return {**{f"{k}_deg": float(np.degrees(eff["abs_euler_rad"][keep, j].mean())) if keep.any() else float("nan")
+               for j, k in enumerate(("pitch", "roll", "azimuth"))},
+            "focal_abs_tilted": float(np.median(f_err)) if tilted.any() and not known else float("nan"),
+            "median_m": C.stats(eff["e3d_m"][keep])["median"], "kept_frames": int(keep.sum())}
+
+
+def posture_means(eff: dict) -> dict:
+    """Mean |swept angle error| (deg) of the efficient solver as receiver.eval.posture takes it
+    (pitch over the pitch sweep, ...), frames it refuses left out."""
+    return _posture_means(eff["poses"], eff["keep"], eff["abs_euler_rad"])
+
+
+def with_bounds(runs: list[dict], quick: bool, workers: int, metrics) -> dict:
+    """Adds to every installation of ``runs`` (seed, scene, jobs, records) its bound numbers,
+    ``run["bound"] = metrics(run, weight, workers)``, with the edge noise measured on the first
+    installation's frames (``weight`` = lit share / sigma^2, 1/px^2); returns that noise."""
+    weight, noise = measured_weight(runs[0]["scene"], runs[0]["jobs"], workers, 1 if quick else 4)
+    for r in runs:
+        r["bound"] = metrics(r, weight, workers)
+    return noise
+
+
 def static_installation_bound(scene: C.Scene, jobs: list[C.FrameJob], weight: float, with_fix,
                               workers: int = 1, seed: int = 0) -> dict:
     """The bound for one installation of a static-grid design (``jobs``: its frames, tagged with
@@ -1070,22 +1174,7 @@ def static_installation_bound(scene: C.Scene, jobs: list[C.FrameJob], weight: fl
     installation's tilts and survey errors, with the lens distortion (``efficient_*``); grid
     mean and max (m) over the points where ``with_fix`` (per point, in order) is true, as the
     experiment averages only points with a fix."""
-    realism = scene.realism
-    poses = [_pose(j) for j in jobs]
-    lamps = [(t.centre_m, t.radius_m) for t in scene.installation.true_lamps][:2]
-    chunks = [[(p, lamps, realism) for p in poses[s:s + 50]] for s in range(0, len(poses), 50)]
-    infos = [i for ch in C.run_tasks(f"{NAME}: Fisher information", _chunk_information, chunks, workers) for i in ch]
-    rng = np.random.default_rng([seed, 9001])
-    z3, z1 = rng.standard_normal((N_MC, 3)), rng.standard_normal(400)
-    F, g = assemble(infos, 2, weight)
-    sd_f_images = np.sqrt(frame_bounds(F, Setting(2, 0.0, 0.0, None))[:, 6, 6])
-    setting = Setting(2, true_tilt_sd_rad(realism), realism.db_sigma_m, None)
-    b = summarise_setting(F, infos, poses, setting, z3, z1, sd_f_images)
-    model = point_mean_error_model(F, g, b, poses, setting)
-    ideal = _installation_points(model, installation_truth(scene.installation), z3, b["points"])
-    with_fix = list(with_fix)
-    per_photo = C.stats([p["e3d"] for p, w in zip(b["points"], with_fix) if w])
-    this = C.stats([p["e3d"] for p, w in zip(ideal, with_fix) if w])
-    return {"bound_mean": per_photo["mean"], "bound_max": per_photo["max"],
-            "efficient_mean": this["mean"], "efficient_max": this["max"], "setting": setting.label(),
-            "points_efficient_m": [p["e3d"] for p in ideal], "points_bound_m": [p["e3d"] for p in b["points"]]}
+    eff = efficient_frames(scene, jobs, weight, None, workers, seed)
+    return {**grid_means(eff, with_fix), "setting": eff["setting"],
+            "points_efficient_m": [p["efficient_e3d"] for p in eff["points"]],
+            "points_bound_m": [p["e3d"] for p in eff["points"]]}

@@ -75,19 +75,23 @@ def one_frame_per_point(jobs: list[C.FrameJob], n_orient: int) -> list[C.FrameJo
 
 def run_phones(name: str, seeds: list[int], variants: tuple[str, ...], n_cal: int, workers: int, phone_px,
                make_test, nominal=C.PAPER_LAMPS, pairs=None, spread_m: float = 1.5,
-               camera_z_m: float = static.CAMERA_Z) -> list[dict]:
+               camera_z_m: float = static.CAMERA_Z, level_xy=static.CENTRE_XY) -> list[dict]:
     """Each installation (``seeds``) with its phone (``phone_px(realism, seed)``, px): ``n_cal``
     calibration photos, `vlp camera calibrate-focal` on them, then ``make_test(scene, focal_px,
     seed)``'s frames through ``variants`` with that calibrated f (``pairs``, ``spread_m``, ``camera_z_m``:
-    where the photos are taken, :func:`calibration_jobs`).  The photos of all phones run
-    in one pool, then the frames of all (the workers stay busy across installations); only the
-    first installation keeps a JPEG.  Per installation: seed, scene, focal_px, cal, jobs, records."""
+    where the photos are taken, :func:`calibration_jobs`).  With the "paper method, f0 once"
+    variant, the phone's level photo 2 m below ``level_xy`` (m) gives its f0 (Eq. 22) first.  The
+    photos of all phones run in one pool, then the frames of all (the workers stay busy across
+    installations); only the first installation keeps a JPEG.  Per installation: seed, scene,
+    focal_px, level (the level photo, or None), cal, jobs, records."""
     from ..pose.focal_calibration import calibrate_focal
     from ..pose import CameraModel
     base = []
     for s in seeds:
         scene = C.paper_scene(s, variants, nominal=nominal)
-        base.append({"seed": s, "scene": scene, "focal_px": phone_px(scene.realism, s)})
+        base.append({"seed": s, "scene": scene, "focal_px": phone_px(scene.realism, s), "level": None})
+    if C.PAPER_F0 in variants:
+        I.with_level_f0(name, base, workers, level_xy, static.CEILING_Z)
     photo_tasks = [[(b["scene"], j) for j in calibration_jobs(b["scene"], b["focal_px"], b["seed"], n_cal, pairs,
                                                             spread_m, camera_z_m)] for b in base]
     for b, photos in zip(base, I.run_pooled(f"{name} (calibration photos)", observe, photo_tasks, workers)):
@@ -99,6 +103,16 @@ def run_phones(name: str, seeds: list[int], variants: tuple[str, ...], n_cal: in
                                                                   for b in base], workers)):
         b["records"] = records
     return base
+
+
+def bound_metrics(r: dict, weight: float, workers: int) -> dict:
+    """The bound model's efficient solver on installation ``r`` (its scene and frames) with f
+    known (the calibration's error left out: a lower bound for the calibrated f): grid mean and
+    max (m) over the points where ours with the calibrated f has a fix, variant "efficient+f_known"."""
+    from . import bound as B
+    eff = B.efficient_frames(r["scene"], r["jobs"], weight, 0.0, workers, r["seed"])
+    g = B.grid_means(eff, [p["n_ok"] > 0 for p in static.per_point(r["records"], C.OURS_CALIBRATED)])
+    return {f"{B.EFFICIENT_F_KNOWN}|mean_m": g["efficient_mean"], f"{B.EFFICIENT_F_KNOWN}|max_m": g["efficient_max"]}
 
 
 def focal_metrics(r: dict) -> dict:
@@ -191,9 +205,11 @@ def run(out: Path, *, quick: bool = False, workers: int = 2, seed: int = 0,
 
     t0 = time.monotonic()
     runs = run_phones(NAME, seeds, variants, n_cal, workers, phone, make_test)
+    from .bound import EFFICIENT_F_KNOWN, with_bounds
+    noise = with_bounds(runs, quick, workers, bound_metrics)
     for r in runs:
         r["summaries"] = {name: static.summarise(r["records"], name) for name in variants}
-        r["metrics"] = grid_metrics(r["summaries"]) | focal_metrics(r)
+        r["metrics"] = grid_metrics(r["summaries"]) | focal_metrics(r) | r["bound"]
     agg = I.aggregate([r["metrics"] for r in runs])
     elapsed = time.monotonic() - t0
 
@@ -240,7 +256,7 @@ def run(out: Path, *, quick: bool = False, workers: int = 2, seed: int = 0,
               "calibration": f"{n_cal} photos per phone from random places in the 3 m × 3 m area, camera tilted "
                              "10-45°, `vlp camera calibrate-focal` (receiver.pose.focal_calibration)",
               "test frames": f"{frames_text}; {len(records)} per installation"}
-    agg_table, per_table = installation_table(runs, agg, variants)
+    agg_table, per_table = installation_table(runs, agg, variants + (EFFICIENT_F_KNOWN,))
     text = C.report_header("One phone: focal length calibrated from photos, then located", NAME, seed, quick,
                            params, scene, sum(len(r["records"]) for r in runs) + n_cal * len(runs), elapsed,
                            installations)
@@ -248,6 +264,9 @@ def run(out: Path, *, quick: bool = False, workers: int = 2, seed: int = 0,
                        f"Median and 10-90 % range over the {installations} installations of each installation's "
                        "grid mean and max (3-D error of a point's mean position; points without a fix left out) "
                        "and of its phone's calibrated f error:", "", agg_table, "",
+                       "The efficient solver is the bound model's (receiver.eval.bound) on each installation's own "
+                       "lamps and the very same poses, told f exactly: a lower bound for any f calibrated to "
+                       "within a fraction of a percent.", "",
                        "Per installation:", "", per_table, "",
                        f"## Calibration: the first installation (seed {seed})", "", C.md_table(["", "value"], cal_rows), "",
                        "The tilts' common rotation about the line through the two lamps is not observable "
@@ -261,4 +280,4 @@ def run(out: Path, *, quick: bool = False, workers: int = 2, seed: int = 0,
                        C.status_table(records, scene.variants), "",
                        "![CDF](cdf.png)", ""])
     (out / "report.md").write_text(text)
-    return write_results(out, NAME, seed, quick, runs, elapsed, len(records))
+    return write_results(out, NAME, seed, quick, runs, elapsed, len(records), {"edge_noise": noise})

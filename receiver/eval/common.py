@@ -41,7 +41,11 @@ OURS_CALIBRATED = "ours+calibrated"
 LABELS = {PAPER: "paper method, f0 per photo (Eq. 22 on every photo)",
           PAPER_F0: "paper method, f0 once per phone (as published)", OURS: "ours",
           OURS_PRIOR: "ours + 5 % focal prior",
-          OURS_CALIBRATED: "ours, f calibrated from photos", "ours-2": "ours on the paper's two lamps"}
+          OURS_CALIBRATED: "ours, f calibrated from photos", "ours-2": "ours on the paper's two lamps",
+          # receiver.eval.bound's efficient solver on the same installations and poses.
+          "efficient": "efficient solver on the same installations (bound model)",
+          "efficient+prior": "efficient solver, 5 % focal prior (bound model)",
+          "efficient+f_known": "efficient solver, f known (bound model)"}
 
 
 def label(name: str) -> str:

@@ -5,7 +5,8 @@ goes in a straight line along x between the rows with the phone at hand height (
 face up, long side across the rows (azimuth 90 deg), with natural sway: a step-frequency bob and
 pitch wobble, a slower lateral sway and roll, small heading wiggle, plus jitter.  Per frame:
 the paper's method uses the two whole lamps nearest the image centre (so the group switches as
-the walker moves), ours uses every whole lamp in view, and "ours on the paper's two lamps" runs
+the walker moves), with f0 as published (Eq. 22 once per phone, on a level photo 2 m below the
+lamps' centre) and with f0 per photo, ours uses every whole lamp in view, and "ours on the paper's two lamps" runs
 our solver on exactly the paper's pair, to separate the solver from the lamp choice; "ours +
 prior" adds a 5 % focal prior as a phone app would have from EXIF (the phone is nearly level, so
 the images alone hardly fix f).
@@ -35,7 +36,8 @@ HAND_Z = 1.2
 WALK_X = (-0.3, 2.7)
 STEP_M = 0.05
 STRIDE_M = 0.7                 # one step: bob and pitch wobble
-VARIANTS = (C.PAPER, C.OURS, "ours-2", C.OURS_PRIOR, C.OURS_CALIBRATED)
+VARIANTS = (C.PAPER_F0, C.PAPER, C.OURS, "ours-2", C.OURS_PRIOR, C.OURS_CALIBRATED)
+LEVEL_XY = (float(np.mean(LAMP_X)), float(np.mean(ROW_Y)))    # the paper's level photo (f0), below the lamps' centre
 N_CALIBRATION = 12             # photos for `vlp camera calibrate-focal` (receiver/eval/calibrated.py)
 
 
@@ -119,6 +121,20 @@ def walk_summary(records: list[dict], name: str) -> dict:
             "n_lamps_used": C.stats([len(r["variants"][name]["used_ids"]) for r in records])}
 
 
+def bound_metrics(r: dict, weight: float, workers: int) -> dict:
+    """The bound model's efficient solver on walk ``r`` (its scene, all ten lamps, its frames):
+    the walk's median 3-D error (m) over the frames it does not refuse and how many those are,
+    f unknown ("efficient"), with the 5 % focal prior ("efficient+prior") and f known
+    ("efficient+f_known"), as the walk's own ``variant|metric`` keys."""
+    from . import bound as B
+    out = {}
+    for name, focal_prior in ((B.EFFICIENT, None), (B.EFFICIENT_PRIOR, r["scene"].prior_sigma_rel),
+                              (B.EFFICIENT_F_KNOWN, 0.0)):
+        f = B.frame_means(B.efficient_frames(r["scene"], r["jobs"], weight, focal_prior, workers, r["seed"]))
+        out |= {f"{name}|median_m": f["median_m"], f"{name}|fixed_frames": f["kept_frames"]}
+    return out
+
+
 def run(out: Path, *, quick: bool = False, workers: int = 2, seed: int = 0,
         installations: int = I.DEFAULT_INSTALLATIONS) -> dict:
     from .calibrated import run_phones
@@ -141,11 +157,15 @@ def run(out: Path, *, quick: bool = False, workers: int = 2, seed: int = 0,
     n_cal = 4 if quick else N_CALIBRATION
     t0 = time.monotonic()
     runs = run_phones(NAME, seeds, VARIANTS, n_cal, workers, phone, make_test,
-                      nominal=lamps(), pairs=pairs, spread_m=1.0, camera_z_m=HAND_Z)
+                      nominal=lamps(), pairs=pairs, spread_m=1.0, camera_z_m=HAND_Z, level_xy=LEVEL_XY)
+    from .bound import EFFICIENT, EFFICIENT_F_KNOWN, EFFICIENT_PRIOR, with_bounds
+    noise = with_bounds(runs, quick, workers, bound_metrics)
     for r in runs:
         r["summaries"] = {name: walk_summary(r["records"], name) for name in VARIANTS}
         r["metrics"] = {f"{n}|{k}": v for n, s in r["summaries"].items()
                         for k, v in (("median_m", s["e3d_m"]["median"]), ("fixed_frames", s["frames"] - s["failed"]))}
+        r["metrics"] |= r["bound"]
+    solvers = VARIANTS + (EFFICIENT, EFFICIENT_PRIOR, EFFICIENT_F_KNOWN)
     agg = I.aggregate([r["metrics"] for r in runs])
     elapsed = time.monotonic() - t0
     first = runs[0]
@@ -167,6 +187,9 @@ def run(out: Path, *, quick: bool = False, workers: int = 2, seed: int = 0,
               else "3 frames (quick)",
               "phone": f"hand height {HAND_Z} m, face up, azimuth 90° (long side across the rows), one focal "
                        f"length per walk (first: {jobs[0].focal_px:.0f} px, unknown to the solvers)",
+              "paper method's f0": f"as published: once per phone, Eq. 22 on a level photo 2 m below {LEVEL_XY} m "
+                                   f"(first walk: f0 / f = {first['level']['f0_px'] / first['focal_px']:.4f}); or Eq. "
+                                   "22 per photo",
               "calibrated f": f"first walk's phone: {cal.focal_px:.1f} px ± {cal.focal_sigma_px:.1f} from {cal.frames_used} photos "
                               f"of neighbouring lamps (`vlp camera calibrate-focal`), error "
                               f"{100 * (cal.focal_px / jobs[0].focal_px - 1):+.2f} %",
@@ -176,16 +199,19 @@ def run(out: Path, *, quick: bool = False, workers: int = 2, seed: int = 0,
     text = C.report_header("A walker under ten lamps (Figs. 7-8)", NAME, seed, quick, params, scene,
                            n_frames + n_cal * len(runs), elapsed, installations)
     agg_rows = [[C.LABELS[n], I.fmt_spread(agg[f"{n}|median_m"], 2, 100), I.fmt_spread(agg[f"{n}|fixed_frames"], 0)]
-                for n in VARIANTS]
+                for n in solvers]
     per_rows = [[r["seed"], f"{r['focal_px']:.0f}", f"{100 * (r['cal'].focal_px / r['focal_px'] - 1):+.2f}"]
-                + [C.fmt(r["metrics"][f"{n}|median_m"], 1, 100) for n in VARIANTS] for r in runs]
+                + [C.fmt(r["metrics"][f"{n}|median_m"], 1, 100) for n in solvers] for r in runs]
     text += "\n".join([
         "## Over installations", "",
         f"Median and 10-90 % range over the {installations} walks (one per installation) of each walk's median "
         f"3-D error (cm) and of its frames with a fix (of {len(records)}):", "",
         C.md_table(["solver", "median 3-D per walk (cm)", "frames with a fix"], agg_rows), "",
+        "The efficient solvers are the bound model's (receiver.eval.bound) on each walk's own ten lamps and the very "
+        "same poses, using every lamp whole in view; \"frames with a fix\" for them: the frames they would not "
+        "refuse as focal_unobservable.", "",
         "Per installation (median 3-D error of the walk, cm):", "",
-        C.md_table(["seed", "phone f (px)", "calibrated f error (%)"] + [C.LABELS[n] for n in VARIANTS], per_rows), "",
+        C.md_table(["seed", "phone f (px)", "calibrated f error (%)"] + [C.LABELS[n] for n in solvers], per_rows), "",
         f"## Results: the first installation (seed {seed})", "",
         C.md_table(["solver", "median 3-D (cm)", "mean 3-D", "max 3-D", "median horizontal", "median |dz|",
                     "lamps used (mean)", "frames without fix"], rows), "",
@@ -197,7 +223,8 @@ def run(out: Path, *, quick: bool = False, workers: int = 2, seed: int = 0,
           "group_switches": switches, "solvers": summaries,
           "installations": {"n": installations, "seeds": seeds, "frames_per_installation": len(records),
                             "phones_px": [r["focal_px"] for r in runs],
-                            "calibrated_px": [r["cal"].focal_px for r in runs],
+                            "calibrated_px": [r["cal"].focal_px for r in runs], "edge_noise": noise,
+                            "level_photos": [r["level"] for r in runs],
                             "per_installation": [r["metrics"] | {"seed": r["seed"]} for r in runs],
                             "aggregate": agg}}
     C.write_json(out / "summary.json", js)

@@ -150,6 +150,16 @@ def _ablation_figure(path: Path, ablation: dict) -> None:
     C.save_figure(fig, path)
 
 
+def bound_metrics(r: dict, weight: float, workers: int) -> dict:
+    """The bound model's efficient solver on installation ``r`` (its scene and frames): median |f
+    error| at tilt > 10 deg (fraction), f unknown (variant "efficient", frames it refuses left out)
+    and with the 5 % focal prior ("efficient+prior", beside ours + prior)."""
+    from . import bound as B
+    return {f"{name}|median_abs_ef_tilt_gt_10":
+            B.frame_means(B.efficient_frames(r["scene"], r["jobs"], weight, prior, workers, r["seed"]))["focal_abs_tilted"]
+            for name, prior in ((B.EFFICIENT, None), (B.EFFICIENT_PRIOR, r["scene"].prior_sigma_rel))}
+
+
 def run(out: Path, *, quick: bool = False, workers: int = 2, seed: int = 0,
         installations: int = I.DEFAULT_INSTALLATIONS) -> dict:
     out = C.output_dir(out)
@@ -159,11 +169,13 @@ def run(out: Path, *, quick: bool = False, workers: int = 2, seed: int = 0,
     runs = static.run_installations(
         NAME, seeds, variants, quick, workers, 1,
         make=lambda sc, s, f: make_jobs(sc.realism, sc.installation.true_lamps, s, quick, installations, f))
+    from .bound import EFFICIENT, EFFICIENT_PRIOR, with_bounds
+    noise = with_bounds(runs, quick, workers, bound_metrics)
     inst = []
     for r in runs:
         m = {f"{n}|median_abs_ef_tilt_gt_10": summarise(r["records"], n)["median_abs_ef_tilt_gt_10"] for n in variants}
-        r["metrics"] = m
-        inst.append(m | {"seed": r["seed"]})
+        r["metrics"] = m | r["bound"]
+        inst.append(r["metrics"] | {"seed": r["seed"]})
     agg = I.aggregate([r["metrics"] for r in runs])
     # The first installation in detail: the ablation re-renders its tilted frames (tilt > 10 deg,
     # where f is meant to be observable) with one imperfection removed at a time.
@@ -228,10 +240,13 @@ def run(out: Path, *, quick: bool = False, workers: int = 2, seed: int = 0,
               "prior (ours + prior)": f"mean = true f × (1 + {scene.prior_sigma_rel} N(0,1)), σ = {scene.prior_sigma_rel:.0%}",
               "ablation": "the frames with tilt > 10° again, one imperfection removed at a time: "
                           + "; ".join(f"{k}: {v}" for k, v in ABLATIONS.items()) + " (paper and ours only)"}
-    agg_rows = [[C.label(n), I.fmt_spread(agg[f"{n}|median_abs_ef_tilt_gt_10"], 2, 100)] for n in variants]
+    agg_rows = [[C.label(n), I.fmt_spread(agg[f"{n}|median_abs_ef_tilt_gt_10"], 2, 100)]
+                for n in variants + (EFFICIENT, EFFICIENT_PRIOR)]
     per_rows = [[r["seed"], ", ".join(f"{x['tilt_deg']:.2f}" for x in r["scene"].installation.summary()),
                  f"{r['focal_px']:.0f}", C.fmt(r["level"]["f0_px"] / r["focal_px"], 3)]
-                + [C.fmt(r["metrics"][f"{n}|median_abs_ef_tilt_gt_10"], 2, 100) for n in variants] for r in runs]
+                + [C.fmt(r["metrics"][f"{n}|median_abs_ef_tilt_gt_10"], 2, 100)
+                   for n in variants + (EFFICIENT, EFFICIENT_PRIOR)]
+                for r in runs]
     text = C.report_header("Focal length against tilt (Section IV-B3)", NAME, seed, quick, params, scene,
                            frames, elapsed, installations)
     text += "\n".join([
@@ -240,8 +255,11 @@ def run(out: Path, *, quick: bool = False, workers: int = 2, seed: int = 0,
         "|f error| at tilt > 10° (%):", "",
         C.md_table(["solver", "median abs f error, tilt > 10° (%)"], agg_rows), "",
         "Per installation (median |f error| at tilt > 10°, %):", "",
-        C.md_table(["seed", "lamp tilts (°)", "phone f (px)", "level-photo f0 / f"] + [C.label(n) for n in variants],
-                   per_rows), "",
+        C.md_table(["seed", "lamp tilts (°)", "phone f (px)", "level-photo f0 / f"]
+                   + [C.label(n) for n in variants + (EFFICIENT, EFFICIENT_PRIOR)], per_rows), "",
+        "The efficient solvers are the bound model's (receiver.eval.bound, the installation prior the simulator "
+        "draws from; f unknown, or the 5 % focal prior of ours + prior) on each installation's own lamps and the "
+        "very same poses; frames they would refuse as focal_unobservable are left out.", "",
         f"## Results: the first installation (seed {seed})", "",
         "Median |f error| over the frames with tilt > 10° (target ≤ 0.5 %) and median 3-D error:", "",
         C.md_table(["solver", "median abs f error, tilt > 10° (%)", "median 3-D error (cm)"], head_rows), "",
@@ -262,6 +280,7 @@ def run(out: Path, *, quick: bool = False, workers: int = 2, seed: int = 0,
     (out / "report.md").write_text(text)
     summary = {"experiment": NAME, "seed": seed, "quick": quick, "frames": frames, "elapsed_s": elapsed,
                "installations": {"n": installations, "seeds": seeds, "frames_per_installation": len(records),
+                                 "edge_noise": noise,
                                  "phones_px": [r["focal_px"] for r in runs],
                                  "level_photos": [r["level"] for r in runs], "per_installation": inst,
                                  "aggregate": agg},

@@ -118,6 +118,17 @@ def level_photo_f0(args) -> dict:
     return out
 
 
+def with_level_f0(name: str, base: list[dict], workers: int, centre_xy, ceiling_z: float) -> None:
+    """The paper's f0 for every installation of ``base`` (seed, scene, focal_px): its phone's
+    level photo below ``centre_xy`` (m, :func:`level_photo_job`) into ``b["level"]``, and the
+    scene told that f0 for the "paper method, f0 once" variant."""
+    tasks = [(b["scene"], level_photo_job(b["scene"].realism, b["focal_px"], b["seed"], centre_xy, ceiling_z))
+             for b in base]
+    for b, lv in zip(base, C.run_tasks(f"{name}: level photos", level_photo_f0, tasks, workers)):
+        b["level"] = lv
+        b["scene"] = replace(b["scene"], paper_f0_px=lv["f0_px"])
+
+
 def tilt_max_for_sd(tilt_sd_deg: float) -> float:
     """The simulator's ``lamp_tilt_max_deg`` (uniform over a cap) whose per-component sd is
     ``tilt_sd_deg``: the cap's radius is twice the sd (receiver.eval.bound.true_tilt_sd_rad)."""

@@ -542,7 +542,8 @@ def headline_rows(reports: Path) -> list[list[str]]:
     ax, ob, ids, pose = s["axis"], s["outline_big"], s["ids_in_budget"], s["pose"]
 
     def row(metric, ours, target):
-        return [f"luminaire: {metric}{q}", setting, ours, "-", "", "not measured", target]
+        return [f"luminaire: {metric}{q}", setting, ours, "-", "n/a: the bound model has no image model",
+                "not measured", target]
     return [
         row("readout axis right, rows / columns (% of frames)",
             f"{C.fmt(100 * ax['rows']['rate'], 1)} / {C.fmt(100 * ax['columns']['rate'], 1)}", "≥ 99.5"),

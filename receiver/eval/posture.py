@@ -132,6 +132,14 @@ def installation_metrics(summaries: dict) -> dict:
     return {f"{n}|{sw}_deg": s[sw]["overall_deg"]["mean"] for n, s in summaries.items() for sw in _KEY}
 
 
+def bound_metrics(r: dict, weight: float, workers: int) -> dict:
+    """The bound model's efficient solver on installation ``r`` (its scene and frames), f unknown:
+    mean |swept angle error| (deg) as :func:`installation_metrics` keys of variant "efficient"."""
+    from . import bound as B
+    eff = B.efficient_frames(r["scene"], r["jobs"], weight, None, workers, r["seed"])
+    return {f"{B.EFFICIENT}|{sw}_deg": v for sw, v in B.posture_means(eff).items()}
+
+
 def run(out: Path, *, quick: bool = False, workers: int = 2, seed: int = 0,
         installations: int = I.DEFAULT_INSTALLATIONS) -> dict:
     out = C.output_dir(out)
@@ -140,9 +148,11 @@ def run(out: Path, *, quick: bool = False, workers: int = 2, seed: int = 0,
     t0 = time.monotonic()
     runs = static.run_installations(NAME, seeds, variants, quick, workers, 1,
                                     make=lambda sc, s, f: make_jobs(sc, s, quick, installations, focal_px=f))
+    from .bound import EFFICIENT, with_bounds
+    noise = with_bounds(runs, quick, workers, bound_metrics)
     for r in runs:
         r["summaries"] = {name: summarise(r["records"], name) for name in variants}
-        r["metrics"] = installation_metrics(r["summaries"])
+        r["metrics"] = installation_metrics(r["summaries"]) | r["bound"]
     agg = I.aggregate([r["metrics"] for r in runs])
     elapsed = time.monotonic() - t0
     scene, records, summaries = runs[0]["scene"], runs[0]["records"], runs[0]["summaries"]
@@ -168,11 +178,12 @@ def run(out: Path, *, quick: bool = False, workers: int = 2, seed: int = 0,
             per_angle_rows.append([sweep, f"{a:.0f}"] + [C.fmt(s[sweep]["per_angle"][a]["mean"], 3)
                                                          for s in summaries.values()])
     sw, n_points, n_images, az_points, az_images = design(quick, installations)
-    agg_rows = [[C.label(n)] + [I.fmt_spread(agg[f"{n}|{k}_deg"], 3) for k in _KEY] for n in variants]
+    agg_rows = [[C.label(n)] + [I.fmt_spread(agg[f"{n}|{k}_deg"], 3) for k in _KEY] for n in variants + (EFFICIENT,)]
     agg_rows.append(["paper, published (Table II)", "1.58", "0.89", "0.67"])
     per_rows = [[r["seed"], ", ".join(f"{x['tilt_deg']:.2f}" for x in r["scene"].installation.summary()),
                  f"{r['focal_px']:.0f}", C.fmt(r["level"]["f0_px"] / r["focal_px"], 3)]
-                + [" / ".join(C.fmt(r["metrics"][f"{n}|{k}_deg"], 3) for k in _KEY) for n in variants] for r in runs]
+                + [" / ".join(C.fmt(r["metrics"][f"{n}|{k}_deg"], 3) for k in _KEY) for n in variants + (EFFICIENT,)]
+                for r in runs]
     params = {"installations": f"{installations} (seeds {seeds[0]}-{seeds[-1]}): each its own lamp tilts, survey "
                                "errors, poses, noise and phone",
               "sweep": f"{list(sw)} deg, pitch (roll 0) then roll (pitch 0)",
@@ -189,7 +200,10 @@ def run(out: Path, *, quick: bool = False, workers: int = 2, seed: int = 0,
                        C.md_table(["solver", "pitch", "roll", "azimuth"], agg_rows), "",
                        "Per installation (pitch / roll / azimuth, °):", "",
                        C.md_table(["seed", "lamp tilts (°)", "phone f (px)", "level-photo f0 / f"]
-                                  + [C.label(n) for n in variants], per_rows), "",
+                                  + [C.label(n) for n in variants + (EFFICIENT,)], per_rows), "",
+                       "The efficient solver is the bound model's (receiver.eval.bound, f unknown, the installation "
+                       "prior the simulator draws from) on each installation's own lamps and the very same poses; "
+                       "frames it would refuse as focal_unobservable are left out.", "",
                        f"## Results: the first installation (seed {seed})", "",
                        "Absolute error of the swept angle over all its frames:", "", table, "",
                        "![angle errors](angle_errors.png)", "", "![CDF](cdf.png)", "",
@@ -205,6 +219,7 @@ def run(out: Path, *, quick: bool = False, workers: int = 2, seed: int = 0,
                "solvers": {n: {sw: {k: v for k, v in s[sw].items() if k != "all_deg"} for sw in _KEY}
                            | {"all_frames_deg": s["all_frames_deg"]} for n, s in summaries.items()},
                "installations": {"n": installations, "seeds": seeds, "frames_per_installation": len(records),
+                                 "edge_noise": noise,
                                  "phones_px": [r["focal_px"] for r in runs],
                                  "level_photos": [r["level"] for r in runs],
                                  "per_installation": [r["metrics"] | {"seed": r["seed"]} for r in runs],

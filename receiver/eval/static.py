@@ -184,11 +184,7 @@ def run_installations(name: str, seeds: list[int], variants: tuple[str, ...], qu
             scene = replace(scene, installation_priors=dict(installation_priors))
         base.append({"seed": s, "scene": scene, "focal_px": I.phone_focal_px(scene.realism, s), "level": None})
     if C.PAPER_F0 in variants:
-        tasks = [(b["scene"], I.level_photo_job(b["scene"].realism, b["focal_px"], b["seed"], CENTRE_XY, CEILING_Z))
-                 for b in base]
-        for b, lv in zip(base, C.run_tasks(f"{name}: level photos", I.level_photo_f0, tasks, workers)):
-            b["level"] = lv
-            b["scene"] = replace(b["scene"], paper_f0_px=lv["f0_px"])
+        I.with_level_f0(name, base, workers, CENTRE_XY, CEILING_Z)
     for k, b in enumerate(base):
         b["jobs"] = I.installation_jobs(b, make(b["scene"], b["seed"], b["focal_px"]), k == 0)
     for b, records in zip(base, I.run_pooled(name, C.run_frame, [[(b["scene"], j) for j in b["jobs"]]
@@ -216,11 +212,11 @@ def with_bound(runs: list[dict], quick: bool, workers: int, name: str = C.OURS) 
     the points where variant ``name`` has a fix, with the edge noise measured on the first
     installation's frames; returns that noise."""
     from . import bound as B
-    weight, noise = B.measured_weight(runs[0]["scene"], runs[0]["jobs"], workers, 1 if quick else 4)
-    for r in runs:
+
+    def metrics(r, weight, workers):
         fixed = [p["n_ok"] > 0 for p in per_point(r["records"], name)]
-        r["bound"] = B.static_installation_bound(r["scene"], r["jobs"], weight, fixed, workers, r["seed"])
-    return noise
+        return B.static_installation_bound(r["scene"], r["jobs"], weight, fixed, workers, r["seed"])
+    return B.with_bounds(runs, quick, workers, metrics)
 
 
 def installation_rows(runs: list[dict], agg: dict, names: tuple[str, ...]) -> tuple[str, str]:

@@ -8,6 +8,7 @@ from pathlib import Path
 from . import EXPERIMENTS
 from .common import OURS, OURS_CALIBRATED, OURS_PRIOR, PAPER, PAPER_F0, fmt, md_table
 from .installations import fmt_spread
+from .luminaire import headline_rows as luminaire_rows
 
 
 def _load(reports: Path, name: str) -> dict | None:
@@ -27,6 +28,9 @@ def _get(d, *keys):
 
 
 MATCHED = "tilt ≤ 1° (sd 0.5°), survey 3 mm; our prior matched"
+# receiver.eval.bound's efficient solver on an experiment's own installations (its variant names there).
+EFFICIENT, EFFICIENT_PRIOR, EFFICIENT_F_KNOWN = "efficient", "efficient+prior", "efficient+f_known"
+SAME_BOUND = "as in the row above (same installations and poses)"
 SINGLE = "seed 0 only; tilt ≤ 1°, survey 3 mm; our prior matched"
 
 
@@ -57,17 +61,19 @@ def _static_rows(s: dict) -> list[list[str]]:
         rows.append([f"static: {label} 3-D error per point (cm){over}{q}", MATCHED, _spread(s, f"{OURS}|{key}_m"),
                      _spread(s, f"{PAPER_F0}|{key}_m"), _spread(s, f"bound|efficient_{key}_m"), published, target])
     rows.append([f"static: mean / max 3-D error per point, paper method with f0 per photo (cm){over}{q}", MATCHED,
-                 "-", _spread(s, f"{PAPER}|mean_m") + " / " + _spread(s, f"{PAPER}|max_m"), "-", "7.91 / 16.08", ""])
+                 "-", _spread(s, f"{PAPER}|mean_m") + " / " + _spread(s, f"{PAPER}|max_m"),
+                 SAME_BOUND.replace("row above", "rows above"), "7.91 / 16.08", ""])
     rows.append([f"static: near-centre / grid mean 3-D error{over}{q}", MATCHED,
-                 _spread(s, f"{OURS}|near_ratio", 2, 1.0), _spread(s, f"{PAPER_F0}|near_ratio", 2, 1.0), "",
+                 _spread(s, f"{OURS}|near_ratio", 2, 1.0), _spread(s, f"{PAPER_F0}|near_ratio", 2, 1.0),
+                 "n/a: not derived from the bound's points",
                  "largest errors near the centre", "≤ 1.5"])
     rows.append([f"static: mean / max 3-D error per point, ours + 5 % focal prior (cm){over}{q}", MATCHED,
-                 _spread(s, f"{OURS_PRIOR}|mean_m") + " / " + _spread(s, f"{OURS_PRIOR}|max_m"), "-", "-", "-",
-                 "≤ 2 / ≤ 6"])
+                 _spread(s, f"{OURS_PRIOR}|mean_m") + " / " + _spread(s, f"{OURS_PRIOR}|max_m"), "-",
+                 "n/a: the static bound was run without a focal prior", "-", "≤ 2 / ≤ 6"])
     per = s["installations"].get("frames_per_installation")
     rows.append([f"static: frames without a fix, of {per} per installation{over}{q}", MATCHED,
-                 _spread(s, f"{OURS}|failed_frames", 0, 1.0), _spread(s, f"{PAPER_F0}|failed_frames", 0, 1.0), "",
-                 "n/a", ""])
+                 _spread(s, f"{OURS}|failed_frames", 0, 1.0), _spread(s, f"{PAPER_F0}|failed_frames", 0, 1.0),
+                 "n/a: a count of the solvers' failures", "n/a", ""])
     return rows
 
 
@@ -104,11 +110,13 @@ def _calibrated_rows(s: dict) -> list[list[str]]:
     over = f", median (10-90 %) over {inst['n']} installations, {inst['frames_per_installation']} frames each"
     return [[f"static, one phone per installation with f calibrated from {photos} photos: mean / max 3-D error "
              f"per point (cm){over}{q}", MATCHED,
-             _spread(s, f"{OURS_CALIBRATED}|mean_m") + " / " + _spread(s, f"{OURS_CALIBRATED}|max_m"), "-", "", "-",
-             "≤ 2 / ≤ 6"],
+             _spread(s, f"{OURS_CALIBRATED}|mean_m") + " / " + _spread(s, f"{OURS_CALIBRATED}|max_m"), "-",
+             _spread(s, f"{EFFICIENT_F_KNOWN}|mean_m") + " / " + _spread(s, f"{EFFICIENT_F_KNOWN}|max_m")
+             + "; f known (the calibration's error left out)", "-", "≤ 2 / ≤ 6"],
             [f"calibrated: abs f error after `vlp camera calibrate-focal` (%), median (10-90 %) over {inst['n']} "
              f"installations{q}", MATCHED,
-             _spread(s, "focal|abs_error"), "-", "", "-", "≤ 0.5"]]
+             _spread(s, "focal|abs_error"), "-", "n/a: the bound model has no calibration step (it takes f known)",
+             "-", "≤ 0.5"]]
 
 
 def _third_lamp_rows(s: dict) -> list[list[str]]:
@@ -128,16 +136,23 @@ def _third_lamp_rows(s: dict) -> list[list[str]]:
     inst = s["installations"]
     over = f", median (10-90 %) over {inst['n']} installations, {inst['frames_per_installation']} frames each"
 
-    def spread(n):
+    def spread(n, focal=True):
         return (_spread(s, f"{n}|mean_m") + " / " + _spread(s, f"{n}|max_m") + "; "
                 + " / ".join(_spread(s, f"{n}|{k}_deg", 3, 1.0) for k in ("pitch", "roll", "az")) + "; "
-                + _spread(s, f"{n}|focal_abs_tilted"))
-    for name, label in ((OURS, "f per photo"), (OURS_CALIBRATED, "f calibrated")):
-        rows.append([f"third lamp in view, {label}: mean / max 3-D error per point (cm); mean pitch / roll / "
-                     f"azimuth error (°); median abs f error, tilt > 10° (%){over}"
-                     + ("; paper method: f0 per photo" if name == OURS else "") + q, MATCHED,
-                     spread(name), "-" if name == OURS_CALIBRATED else spread(PAPER), "", "-",
-                     "≤ 2 / ≤ 6; ≤ 0.3; ≤ 0.5"])
+                + (_spread(s, f"{n}|focal_abs_tilted") if focal else "n/a: f known"))
+    agg = inst["aggregate"]
+    metric = ("mean / max 3-D error per point (cm); mean pitch / roll / azimuth error (°); median abs f error, "
+              f"tilt > 10° (%){over}")
+    f0_once = f"{PAPER_F0}|mean_m" in agg             # summaries since the paper method got f0 as published
+    for name, label, bound in ((OURS, "f per photo", EFFICIENT), (OURS_CALIBRATED, "f calibrated", EFFICIENT_F_KNOWN)):
+        paper = "-" if name == OURS_CALIBRATED else spread(PAPER_F0 if f0_once else PAPER)
+        rows.append([f"third lamp in view, {label}: {metric}"
+                     + ("; paper method: f0 per photo" if name == OURS and not f0_once else "") + q, MATCHED,
+                     spread(name), paper,
+                     spread(bound, name == OURS) if f"{bound}|mean_m" in agg else "", "-", "≤ 2 / ≤ 6; ≤ 0.3; ≤ 0.5"])
+    if f0_once:
+        rows.append([f"third lamp in view, paper method with f0 per photo: {metric}{q}", MATCHED, "-", spread(PAPER),
+                     "as in the f per photo row (same installations and poses)", "-", ""])
     return rows
 
 
@@ -162,12 +177,19 @@ def _dynamic_rows(s: dict) -> list[list[str]]:
         """The walks' median errors (cm), and their frames with a fix (near level: f often unobservable)."""
         return (_spread(s, f"{name}|median_m") + "; frames with a fix " + _spread(s, f"{name}|fixed_frames", 0, 1.0)
                 + f" of {per}")
-    return [[f"dynamic: median 3-D error along the walk (cm){over}{q}", MATCHED, walk(OURS), walk(PAPER), "",
-             "\"roughly close\"", ""],
-            [f"dynamic: median 3-D error, ours + 5 % focal prior (cm){over}{q}", MATCHED, walk(OURS_PRIOR), "-", "",
-             "-", ""],
+    def bound(name, note=""):
+        """The efficient solver's walks (frames with a fix: those it would not refuse)."""
+        return walk(name) + note if f"{name}|median_m" in inst["aggregate"] else ""
+    f0_once = f"{PAPER_F0}|median_m" in inst["aggregate"]      # summaries since the paper method got f0 as published
+    per_photo = ([[f"dynamic: median 3-D error along the walk, paper method with f0 per photo (cm){over}{q}", MATCHED,
+                   "-", walk(PAPER), SAME_BOUND.replace("row above", "first dynamic row"), "\"roughly close\"", ""]]
+                 if f0_once else [])
+    return [[f"dynamic: median 3-D error along the walk (cm){over}{q}", MATCHED, walk(OURS),
+             walk(PAPER_F0 if f0_once else PAPER), bound(EFFICIENT), "\"roughly close\"", ""], *per_photo,
+            [f"dynamic: median 3-D error, ours + 5 % focal prior (cm){over}{q}", MATCHED, walk(OURS_PRIOR), "-",
+             bound(EFFICIENT_PRIOR, " (5 % focal prior)"), "-", ""],
             [f"dynamic: median 3-D error, ours with f calibrated from photos (cm){over}{q}", MATCHED,
-             walk(OURS_CALIBRATED), "-", "", "-", ""]]
+             walk(OURS_CALIBRATED), "-", bound(EFFICIENT_F_KNOWN, " (f known)"), "-", ""]]
 
 
 def headline_rows(reports: Path) -> list[list[str]]:
@@ -196,7 +218,7 @@ def headline_rows(reports: Path) -> list[list[str]]:
             if multi:
                 rows.append([f"posture: mean {sweep} error (°){over}{q}", MATCHED,
                              _spread(s, f"{OURS}|{sweep}_deg", 3, 1.0), _spread(s, f"{PAPER_F0}|{sweep}_deg", 3, 1.0),
-                             "", published, "≤ 0.3"])
+                             _spread(s, f"{EFFICIENT}|{sweep}_deg", 3, 1.0), published, "≤ 0.3"])
             else:
                 rows.append([f"posture: mean {sweep} error (°){q}",
                              fmt(_get(s, "solvers", OURS, sweep, "overall_deg", "mean"), 3),
@@ -204,7 +226,8 @@ def headline_rows(reports: Path) -> list[list[str]]:
         if multi:
             rows.append([f"posture: mean pitch / roll / azimuth error, paper method with f0 per photo (°){over}{q}",
                          MATCHED, "-", " / ".join(_spread(s, f"{PAPER}|{k}_deg", 3, 1.0)
-                                                  for k in ("pitch", "roll", "azimuth")), "", "1.58 / 0.89 / 0.67", ""])
+                                                  for k in ("pitch", "roll", "azimuth")),
+                         SAME_BOUND.replace("row above", "three rows above"), "1.58 / 0.89 / 0.67", ""])
     s = _load(reports, "focal")
     if s:
         q = " (quick)" if s.get("quick") else ""
@@ -212,11 +235,12 @@ def headline_rows(reports: Path) -> list[list[str]]:
             over = f", median (10-90 %) over {_n_inst(s)} installations"
             key = "median_abs_ef_tilt_gt_10"
             rows.append([f"focal: median abs f error, tilt > 10° (%){over}{q}", MATCHED, _spread(s, f"{OURS}|{key}"),
-                         _spread(s, f"{PAPER_F0}|{key}"), "", "not measured", "≤ 0.5"])
+                         _spread(s, f"{PAPER_F0}|{key}"), _spread(s, f"{EFFICIENT}|{key}"), "not measured", "≤ 0.5"])
             rows.append([f"focal: median abs f error, tilt > 10°, paper method with f0 per photo (%){over}{q}", MATCHED,
-                         "-", _spread(s, f"{PAPER}|{key}"), "", "not measured", ""])
+                         "-", _spread(s, f"{PAPER}|{key}"), SAME_BOUND, "not measured", ""])
             rows.append([f"focal: median abs f error, tilt > 10°, ours + 5 % prior (%){over}{q}", MATCHED,
-                         _spread(s, f"{OURS_PRIOR}|{key}"), "-", "", "-", "≤ 0.5"])
+                         _spread(s, f"{OURS_PRIOR}|{key}"), "-", _spread(s, f"{EFFICIENT_PRIOR}|{key}")
+                         + " (5 % focal prior)", "-", "≤ 0.5"])
         else:
             rows.append([f"focal: median abs f error, tilt > 10° (%){q}",
                          fmt(_get(s, "solvers", OURS, "median_abs_ef_tilt_gt_10"), 2, 100),
@@ -234,6 +258,10 @@ def headline_rows(reports: Path) -> list[list[str]]:
     s = _load(reports, "dynamic")
     if s:
         rows += _dynamic_rows(s)
+    s = _load(reports, "track")
+    if s:
+        rows += _track_rows(s)
+    rows += luminaire_rows(reports)
     s = _load(reports, "latency")
     if s:
         q = " (quick)" if s.get("quick") else ""
@@ -247,6 +275,33 @@ def headline_rows(reports: Path) -> list[list[str]]:
     return [row if len(row) == 7 else _with_setting(row) for row in rows]
 
 
+def _track_rows(s: dict) -> list[list[str]]:
+    """vlp track over a walk (one installation, seed as run): the smoothed track against
+    per-frame locate on the same frames, and the turning walk with and without the motion model."""
+    q = " (quick)" if s.get("quick") else ""
+    setting = f"tilt ≤ 1°, survey 3 mm; our prior matched; one installation and walk (seed {s.get('seed', 0)})"
+    no_bound = "n/a: the bound model is one photo's"
+
+    def cells(v: dict, focal: bool = True) -> str:
+        text = (f"{fmt(v['own_fix_share'], 1, 100)} %; {fmt(v['median_3d_m'], 2, 100)} / "
+                f"{fmt(v['p95_3d_m'], 2, 100)}; {fmt(v['median_attitude_deg'], 3)}")
+        return text + (f"; {fmt(v['focal_error_rel'], 2, 100)}" if focal else "")
+    near, turning = s["walks"].get("near-level", {}), s["walks"].get("turning", {})
+    rows = []
+    if near:
+        rows.append([f"track, near-level walk, f unknown (no prior, no calibration): own fixes; median / p95 3-D "
+                     f"error (cm); median attitude error (°); f error (%), after the first second{q}", setting,
+                     cells(near["track, smoothed"]) + f" (per-frame locate: {cells(near['per-frame locate'], False)})",
+                     "-", no_bound, "-", "≥ 98 %; ≤ 1 / ≤ 3; ≤ 0.2; ≤ 0.5"])
+    if turning:
+        rows.append([f"track, turning walk, f known: own fixes; median / p95 3-D error (cm); median attitude error "
+                     f"(°), with the motion model (without it){q}", setting,
+                     f"{cells(turning['track, smoothed'], False)} "
+                     f"({cells(turning['track, smoothed, no motion model'], False)})",
+                     "-", no_bound, "-", "median halved by the motion model"])
+    return rows
+
+
 def _with_setting(row: list[str]) -> list[str]:
     """A single-installation row [metric, ours, paper, published, target] in the 7-column table."""
     metric = row[0]
@@ -254,7 +309,8 @@ def _with_setting(row: list[str]) -> list[str]:
         setting = "seed 0 only (does not depend on the installation)"
     else:
         setting = SINGLE
-    return [metric, setting, row[1], row[2], "", row[3], row[4]]
+    bound = "n/a: the bound model has no decoder or timing" if metric.startswith(("decode", "latency")) else ""
+    return [metric, setting, row[1], row[2], bound, row[3], row[4]]
 
 
 def write_readme(reports: Path) -> Path:
@@ -271,7 +327,11 @@ def write_readme(reports: Path) -> Path:
         "docs/simulation.md and in each report. Rows over installations give the median and, in brackets, "
         "the 10-90 % range over that many installations (each its own lamp tilts, survey errors and phone; "
         "docs/simulation.md, Installations); the **bound** column is the efficient solver of the Cramér–Rao "
-        "model (reports/bound) on the very same installations and poses. Every row states the simulated "
+        "model (receiver/eval/bound.py, reports/bound) on the very same installations and poses, told what the "
+        "row's solver is told about f (nothing, unless the cell says \"5 % focal prior\" or \"f known\": the "
+        "calibrated rows' bound takes f as known exactly, the calibration's error (its own row) left out, so it "
+        "is a lower bound for them), the frames it would refuse as focal-unobservable left out and grid means over "
+        "the points where ours has a fix; \"n/a: ...\" says why a row has none. Every row states the simulated "
         "installation and the installation prior ours was told.", "",
         *_run_times(reports),
         md_table(["metric", "simulated installation; our prior", "ours", "paper method (measured here; f0 as "
@@ -348,7 +408,8 @@ def _bound(reports: Path) -> list[str]:
             "[bound/report.md](bound/report.md).", "",
             md_table(["metric", "bound per photo (as averaged by the experiment)", "bound, any estimator of a point's "
                       "photos", "efficient solver, this installation", "ours (as measured when the bound ran: seed 0, "
-                      "one installation)", "target"], rows), ""]
+                      "one installation of the bound's design; n/a where the experiment ran over installations, "
+                      "whose own bound column is in the headline table)", "target"], rows), ""]
 
 
 def _below(values, limit: float) -> str:
@@ -434,6 +495,8 @@ def _run_times(reports: Path) -> list[str]:
             frames = sum(frames.values()) if isinstance(frames, dict) else frames
             n = _n_inst(s) if ("installations" in s) else 1
             what = ([f"{frames} frames"] if frames else []) + [f"{n} installation{'s' if n > 1 else ''}"]
+            later = (s.get("bound_from_records") or {}).get("elapsed_s")
+            what += [f"+ {later / 60:.1f} min for its bound column, added from its records"] if later else []
             parts.append(f"{name} {s['elapsed_s'] / 60:.1f} min ({', '.join(what)}{', quick' if s.get('quick') else ''})")
     if not parts:
         return []

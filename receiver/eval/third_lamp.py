@@ -7,7 +7,10 @@ off the pair's line and a calibrated focal length. This experiment measures exac
 rendered JPEGs with the same realism: a third lamp at ``THIRD_LAMP`` (the bound's), the static
 grid's 49 points with all three lamps whole in view, located with f unknown per photo ("ours")
 and with f calibrated once from photos (`vlp camera calibrate-focal`, as reports/calibrated).
-The paper's method runs on the same frames (its rule uses two of the lamps; f0 by Eq. 22 per photo).
+The paper's method runs on the same frames (its rule uses two of the lamps), with f0 as published
+(Eq. 22 once per phone, on a level photo below the lamps' centroid) and with f0 per photo.
+The bound model's efficient solver (receiver.eval.bound) runs on the same installations and poses,
+f unknown and f known.
 
 Over several installations (``--installations N``, receiver.eval.installations) every installation
 has its own lamp tilts, survey errors and phone (calibrated from its own photos) and one grid
@@ -82,10 +85,27 @@ def installation_metrics(summaries: dict) -> dict:
     return out
 
 
+def bound_metrics(r: dict, weight: float, workers: int) -> dict:
+    """The bound model's efficient solver on installation ``r`` (its scene, three lamps, frames),
+    f unknown (variant "efficient", beside ours with f per photo) and f known ("efficient+f_known",
+    beside ours with the calibrated f): :func:`installation_metrics` keys, grid means over the
+    points where the ours variant beside it has a fix."""
+    from . import bound as B
+    out = {}
+    for name, focal_prior, ours in ((B.EFFICIENT, None, C.OURS), (B.EFFICIENT_F_KNOWN, 0.0, C.OURS_CALIBRATED)):
+        eff = B.efficient_frames(r["scene"], r["jobs"], weight, focal_prior, workers, r["seed"])
+        g = B.grid_means(eff, [p["n_ok"] > 0 for p in static.per_point(r["records"], ours)])
+        f = B.frame_means(eff)
+        out |= {f"{name}|mean_m": g["efficient_mean"], f"{name}|max_m": g["efficient_max"],
+                f"{name}|pitch_deg": f["pitch_deg"], f"{name}|roll_deg": f["roll_deg"],
+                f"{name}|az_deg": f["azimuth_deg"], f"{name}|focal_abs_tilted": f["focal_abs_tilted"]}
+    return out
+
+
 def run(out: Path, *, quick: bool = False, workers: int = 2, seed: int = 0,
         installations: int = I.DEFAULT_INSTALLATIONS) -> dict:
     out = C.output_dir(out)
-    variants = (C.PAPER, C.OURS, C.OURS_CALIBRATED)
+    variants = (C.PAPER_F0, C.PAPER, C.OURS, C.OURS_CALIBRATED)
     seeds = I.installation_seeds(seed, installations)
     design = calibrated.frames_design(quick, installations)
     n_cal = 4 if quick else calibrated.N_CALIBRATION
@@ -97,12 +117,15 @@ def run(out: Path, *, quick: bool = False, workers: int = 2, seed: int = 0,
 
     t0 = time.monotonic()
     runs = calibrated.run_phones(NAME, seeds, variants, n_cal, workers, I.phone_focal_px, make_test,
-                                 nominal=LAMPS, pairs=[(0, 1), (0, 2), (1, 2)])
+                                 nominal=LAMPS, pairs=[(0, 1), (0, 2), (1, 2)], level_xy=AIM_XY)
+    from .bound import EFFICIENT, EFFICIENT_F_KNOWN, with_bounds
+    noise = with_bounds(runs, quick, workers, bound_metrics)
     for r in runs:
         r["summaries"] = {name: static.summarise(r["records"], name) | frame_summary(r["records"], name)
                           for name in variants}
-        r["metrics"] = (installation_metrics(r["summaries"]) | calibrated.focal_metrics(r)
+        r["metrics"] = (installation_metrics(r["summaries"]) | calibrated.focal_metrics(r) | r["bound"]
                         | {"survey_rotation_deg": math.degrees(C.survey_rotation_rad(r["scene"].installation))})
+    solvers = variants + (EFFICIENT, EFFICIENT_F_KNOWN)
     agg = I.aggregate([r["metrics"] for r in runs])
     elapsed = time.monotonic() - t0
 
@@ -127,13 +150,13 @@ def run(out: Path, *, quick: bool = False, workers: int = 2, seed: int = 0,
     agg_rows = [[C.LABELS[n]] + [I.fmt_spread(agg.get(f"{n}|{k}"), 2, 100) for k in ("mean_m", "max_m")]
                 + [I.fmt_spread(agg.get(f"{n}|{k}_deg"), 3) for k in ("pitch", "roll", "az")]
                 + [I.fmt_spread(agg.get(f"{n}|focal_abs_tilted"), 2, 100), I.fmt_spread(agg.get(f"{n}|failed_frames"), 0)]
-                for n in variants]
+                for n in solvers]
     agg_rows.append(["target", "≤ 2", "≤ 6", "≤ 0.3", "≤ 0.3", "≤ 0.3", "≤ 0.5", ""])
     per_rows = [[r["seed"], ", ".join(f"{x['tilt_deg']:.2f}" for x in r["scene"].installation.summary()),
                  f"{r['focal_px']:.0f}", f"{100 * (r['cal'].focal_px / r['focal_px'] - 1):+.2f}",
                  f"{r['metrics']['survey_rotation_deg']:+.3f}"]
                 + [f"{C.fmt(r['metrics'][f'{n}|mean_m'], 1, 100)} / {C.fmt(r['metrics'][f'{n}|max_m'], 1, 100)}"
-                   for n in variants] for r in runs]
+                   for n in solvers] for r in runs]
     frames_text = {"quick": "the quick grid, one frame per point",
                    "full": f"{N_ORIENTATIONS} orientations x {IMAGES_PER_ORIENTATION} frames per point",
                    "one per point": f"one frame per point (its {N_ORIENTATIONS} orientations taken in turn over "
@@ -161,7 +184,12 @@ def run(out: Path, *, quick: bool = False, workers: int = 2, seed: int = 0,
                     "failed frames"], agg_rows), "",
         "Per installation:", "",
         C.md_table(["seed", "lamp tilts (°)", "phone f (px)", "calibrated f error (%)", "survey rotation (°)"]
-                   + [f"{C.LABELS[n]}: mean / max (cm)" for n in variants], per_rows), "",
+                   + [f"{C.LABELS[n]}: mean / max (cm)" for n in solvers], per_rows), "",
+        "The efficient solvers are the bound model's (receiver.eval.bound) on each installation's own three lamps "
+        "and the very same poses, f unknown (beside ours, f per photo) and told f exactly (beside ours, f "
+        "calibrated); frames they would refuse as focal_unobservable are left out, and the grid means take the "
+        "points where the ours variant beside them has a fix. The paper method's f0 as published comes from one "
+        f"level photo per phone, {I.LEVEL_PHOTO_HEIGHT_M:g} m below the lamps' centroid (Eq. 22).", "",
         f"## Static grid with three lamps: the first installation (seed {seed})", "",
         "3-D error of each point's mean position (cm, as reports/static averages); angle errors per frame "
         "(mean, °, the posture targets); focal error per frame (median, %, tilt > 10°):", "",
@@ -177,4 +205,5 @@ def run(out: Path, *, quick: bool = False, workers: int = 2, seed: int = 0,
         "Solver status over the first installation's frames:", "", C.status_table(records, scene.variants), ""])
     (out / "report.md").write_text(text)
     return calibrated.write_results(out, NAME, seed, quick, runs, elapsed, len(records),
-                                    {"survey_rotation_deg": math.degrees(C.survey_rotation_rad(scene.installation))})
+                                    {"survey_rotation_deg": math.degrees(C.survey_rotation_rad(scene.installation)),
+                                     "edge_noise": noise, "level_photos": [r["level"] for r in runs]})
