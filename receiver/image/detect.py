@@ -309,8 +309,14 @@ def _components(mask: np.ndarray, min_area: float):
     return [c for _, c in found]
 
 
+# The least margin (px) of a blob's search box around its region: the outline fit samples the
+# background 4..16 px outside the edge (receiver.image.ellipse._OUTER), and a box that leaves
+# no room for them gives a small lamp no edge points at all.
+BOX_MARGIN_PX = 20.0
+
+
 def detect_blobs(gray: np.ndarray, *, scale: int = 4, readout_axis: str = "rows",
-                 max_gap_px: float = 32.0, min_radius_px: float = 20.0,
+                 max_gap_px: float = 32.0, min_radius_px: float = 8.0,
                  max_area_frac: float = 0.25, min_fill: float = 0.92, max_aspect: float = 3.0,
                  max_outline_residual: float = 0.03, threshold_dn: float | None = None) -> list[Blob]:
     """Bright blobs of a uint8 grayscale frame, largest first, each flagged (see :class:`Blob`).
@@ -369,7 +375,7 @@ def detect_blobs(gray: np.ndarray, *, scale: int = 4, readout_axis: str = "rows"
                 flags.add("not_elliptical")
             if a > max_aspect * b:
                 flags.add("elongated")
-        margin = max(8.0, 0.2 * max(w, h) * scale)
+        margin = max(BOX_MARGIN_PX, 0.2 * max(w, h) * scale)
         bbox = (max(int(np.floor(x * scale - margin)), 0), max(int(np.floor(y * scale - margin)), 0),
                 min(int(np.ceil((x + w) * scale + margin)), width),
                 min(int(np.ceil((y + h) * scale + margin)), height))

@@ -6,7 +6,8 @@ scaled by the line's on-fraction.  Each *lit* line therefore crosses the outline
 sub-pixel points: where the line's values pass half-way between the local background
 and the lamp's level at its rim (linear interpolation between the two pixel centres that
 bracket that level).  Both levels are sampled on the line at fixed distances from the edge
-*along the outline's normal* (4..10 px outside, 3..9 px inside), and both are extrapolated
+*along the outline's normal* (4..10 px outside, 3..9 px inside, or up to 0.3 of the half chord
+on a small lamp), and both are extrapolated
 to the edge with slopes measured on the lamp itself (inside: the diffuser's falloff toward
 its rim; outside: the veiling glare).  Otherwise the points near the caps (where the outline
 runs obliquely to the lines) come out too far out and all points too far in, a shape and
@@ -198,15 +199,11 @@ def _line_extent(q: np.ndarray) -> tuple[float, float]:
 
 @dataclass
 class _Region:
-    """A lamp's search box in readout coordinates: a[line - l0, across - c0].
-
-    ``integral``: cv2.integral of ``a`` (lines + 1, across + 1), float64, for chord sums.
-    """
+    """A lamp's search box in readout coordinates: a[line - l0, across - c0]."""
 
     a: np.ndarray          # float32, lines x across
     l0: int
     c0: int
-    integral: np.ndarray
 
 
 def _region(gray: np.ndarray, bbox, readout_axis: str, gamma: float) -> _Region:
@@ -218,10 +215,8 @@ def _region(gray: np.ndarray, bbox, readout_axis: str, gamma: float) -> _Region:
         roi, l0, c0 = np.ascontiguousarray(roi.T), u0, v0
     if gamma != 1.0:
         lut = (255.0 * (np.arange(256) / 255.0) ** gamma).astype(np.float32)
-        a = lut[roi]
-        return _Region(a, l0, c0, cv2.integral(a, sdepth=cv2.CV_64F))
-    # Whole DN: the integral of the uint8 pixels has the same (exact) sums, in a third of the time.
-    return _Region(roi.astype(np.float32), l0, c0, cv2.integral(roi, sdepth=cv2.CV_64F))
+        return _Region(lut[roi], l0, c0)
+    return _Region(roi.astype(np.float32), l0, c0)
 
 
 def _chord_sums(integral: np.ndarray, rows: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
@@ -322,9 +317,32 @@ _SIDE_OFFSETS = np.concatenate([_INNER, -_OUTER])
 # background.  A centre 8x the rim (luminaire hotspot) and a 30 % diffuser falloff leave the
 # rim at ~9 % of the centre; 5 % stays below it.
 FIRST_PASS_FRACTION = 0.05
+# ... or within this share of its rim level, if that is lower: a saturated LED core (a bulb, a
+# luminaire's LED board) is 10-20x the rim, and 5 % of it is the rim's own level.
+RIM_FRACTION = 0.3
+# Normal distances (px) inside an edge where a line's rim level is sampled (as the plateau).
+_RIM = np.arange(3, 10)
 
 
-def _first_pass_chords(reg: _Region, centre_local, blob_lines, min_contrast_dn: float, step: int = 1):
+def _rim_level(a: np.ndarray, rows: np.ndarray, left: np.ndarray, right: np.ndarray, c: int) -> np.ndarray:
+    """Each row's level (DN) 3..9 px inside its chord ends ``left`` / ``right`` (the last dark
+    pixel on either side; -1 / ``a.shape[1]`` where the row runs off the region), never past
+    the centre column ``c``: the mean of both sides, or the side that is inside the region.
+    Not the centre's level: that is a hotspot's or a saturated core's, which do not stripe
+    with the rim."""
+    nc = a.shape[1]
+    lv = _gather(a, rows, np.minimum(left[:, None] + _RIM, c)).mean(axis=1)
+    rv = _gather(a, rows, np.maximum(right[:, None] - _RIM, c)).mean(axis=1)
+    return np.where(left < 0, rv, np.where(right >= nc, lv, 0.5 * (lv + rv)))
+
+
+# A line's lit chord shorter than this share of the blob's chord there ends at a saturated
+# core that stays lit while the rim is OFF (a core is at most ~0.35 of the lamp's radius).
+MIN_CHORD_SHARE = 0.5
+
+
+def _first_pass_chords(reg: _Region, centre_local, blob_lines, min_contrast_dn: float, step: int = 1,
+                       blob_q: np.ndarray | None = None):
     """(rows, guess_l, guess_r, interior) without an outline: each row searched outward from
     ``centre_local`` for the first pixel that is back near the background (the region's
     border columns): within FIRST_PASS_FRACTION of the row's level at the centre, or
@@ -332,7 +350,8 @@ def _first_pass_chords(reg: _Region, centre_local, blob_lines, min_contrast_dn: 
     than its rim, and half its level then lies on the hotspot's edge, not the lamp's.  The
     guess lands a pixel or two outside the half-level edge, which the next passes refine.
     A lamp cut by the frame border has only one side on some rows: a missing side is NaN.
-    ``step``: search every step-th row only."""
+    ``step``: search every step-th row only.  ``blob_q``: the detected blob's ellipse (local
+    conic); rows whose lit chord is under MIN_CHORD_SHARE of its chord are not lit."""
     a = reg.a
     nl, nc = a.shape
     lmin, lmax = blob_lines
@@ -344,22 +363,49 @@ def _first_pass_chords(reg: _Region, centre_local, blob_lines, min_contrast_dn: 
     else:
         block = a[rows[0]:rows[-1] + 1] if len(rows) else a[:0]     # the rows, without a copy
     level_row = block[:, max(c - 3, 0):c + 4].mean(axis=1)
-    near_bg = bg + np.maximum(FIRST_PASS_FRACTION * (level_row - bg), min_contrast_dn)
-    below = block < near_bg[:, None]
-    k_left = _first_true(below[:, :c][:, ::-1])
-    k_right = _first_true(below[:, c + 1:])
-    left = np.where(k_left >= 0, c - 1 - k_left, -1)               # last dark px left of c
-    right = np.where(k_right >= 0, c + 1 + k_right, nc)             # first dark px right of c
-    ok = ((left >= 0) | (right < nc)) & (level_row - bg > min_contrast_dn)
+
+    def ends(sub, near_bg):
+        """(last dark px left of c, first dark px right of c) of the rows ``sub`` of the
+        block below ``near_bg`` (per row)."""
+        below = sub < near_bg[:, None]
+        k_left = _first_true(below[:, :c][:, ::-1])
+        k_right = _first_true(below[:, c + 1:])
+        return np.where(k_left >= 0, c - 1 - k_left, -1), np.where(k_right >= 0, c + 1 + k_right, nc)
+
+    def rim_of(sub, idx, left, right):
+        """The rows' rim level over the background, 0 where the lit chord is short (a core)."""
+        rim = _rim_level(sub, np.arange(len(sub)), left, right, c) - bg
+        if blob_q is None:
+            return rim
+        lo, hi = _chord(blob_q, rows[idx].astype(float))
+        short = (np.minimum(right, nc) - np.maximum(left, -1) - 1) < MIN_CHORD_SHARE * (hi - lo)
+        return np.where(short, 0.0, rim)          # a NaN chord (outside the blob) compares False
+
+    centre_level = FIRST_PASS_FRACTION * (level_row - bg)
+    left, right = ends(block, bg + np.maximum(centre_level, min_contrast_dn))
+    rim = rim_of(block, np.arange(len(block)), left, right)
+    # Lines whose rim is far below the centre (a saturated core, which also stops the search at
+    # the core's edge on lines whose rim is OFF) are searched again at their rim level, taken
+    # where they first come back to within min_contrast_dn of the background.
+    redo = np.flatnonzero((RIM_FRACTION * rim < centre_level) & (level_row - bg > min_contrast_dn))
+    if redo.size:
+        sub = block[redo]
+        rim_redo = rim_of(sub, redo, *ends(sub, np.full(len(redo), bg + min_contrast_dn)))
+        near_bg = bg + np.maximum(np.minimum(centre_level[redo], RIM_FRACTION * rim_redo), min_contrast_dn)
+        left[redo], right[redo] = ends(sub, near_bg)
+        rim[redo] = rim_redo
+    # a line is as lit as its rim: a saturated core stays bright on lines whose rim is OFF
+    ok = ((left >= 0) | (right < nc)) & (level_row - bg > min_contrast_dn) & (rim > min_contrast_dn)
     guess_l = np.where(left >= 0, left + 0.5, np.nan)
     guess_r = np.where(right < nc, right - 0.5, np.nan)
-    return rows[ok], guess_l[ok], guess_r[ok], level_row[ok] - bg
+    return rows[ok], guess_l[ok], guess_r[ok], rim[ok]
 
 
 def _predicted_chords(reg: _Region, q_local: np.ndarray, cap_fraction: float):
     """(rows, guess_l, guess_r, interior) where the previous fit ``q_local`` predicts each
-    row's chord ends; ``interior``: the chord's mean level 3 px in from its ends minus the
-    background 4..10 px outside."""
+    row's chord ends; ``interior``: the chord's rim level (3..9 px in from its ends) minus the
+    background 4..10 px outside.  Not the chord's mean: a saturated core keeps that high on
+    lines whose rim is OFF, and the lit lines next to it would look dim beside them."""
     a = reg.a
     nl, nc = a.shape
     lmin, lmax = _line_extent(q_local)
@@ -368,13 +414,15 @@ def _predicted_chords(reg: _Region, q_local: np.ndarray, cap_fraction: float):
     guess_l, guess_r = _chord(q_local, rows.astype(float))
     ok = np.isfinite(guess_l) & (guess_r - guess_l > 8)
     rows, guess_l, guess_r = rows[ok], guess_l[ok], guess_r[ok]
-    lo = np.clip(np.ceil(guess_l + 3).astype(int), 0, nc)
-    hi = np.clip(np.floor(guess_r - 3).astype(int) + 1, 0, nc)
-    n = np.maximum(hi - lo, 1)
-    bg = _side_samples(a, np.concatenate([rows, rows]), np.concatenate([guess_l, guess_r]),
-                       np.repeat([1.0, -1.0], len(rows)), -np.arange(4, 11)).mean(axis=1)
-    bg_mean = 0.5 * (bg[:len(rows)] + bg[len(rows):])
-    return rows, guess_l, guess_r, _chord_sums(reg.integral, rows, lo, hi) / n - bg_mean
+    n = len(rows)
+    side = _side_samples(a, np.concatenate([rows, rows]), np.concatenate([guess_l, guess_r]),
+                         np.repeat([1.0, -1.0], n), np.concatenate([_RIM, -np.arange(4, 11)]))
+    rim, bg = side[:, :len(_RIM)].mean(axis=1), side[:, len(_RIM):].mean(axis=1)
+    return rows, guess_l, guess_r, 0.5 * (rim[:n] + rim[n:]) - 0.5 * (bg[:n] + bg[n:])
+
+
+# The plateau beside an edge is sampled no deeper than this share of the half chord.
+SMALL_PLATEAU_SHARE = 0.3
 
 
 def _edge_crossings(a, r, g, inw, st, gr, room, min_contrast_dn: float, half_window: int):
@@ -386,6 +434,12 @@ def _edge_crossings(a, r, g, inw, st, gr, room, min_contrast_dn: float, half_win
     inner = samples[:, :len(_INNER)]                  # normal distance 3..15 px inside
     outer = samples[:, len(_INNER):]                  # normal distance 4..16 px outside
     plateau = inner[:, :7].mean(axis=1)
+    # A small lamp's plateau is sampled nearer its edge: 3..9 px inside a 10-30 px disc is its
+    # centre, and a hotspot there put the half-level high and the outline 10-30 % small.
+    near = _INNER[None, :7] <= np.maximum(SMALL_PLATEAU_SHARE * room, 3.0)[:, None]
+    small = (room > 0) & ~near[:, -1]
+    if np.any(small):
+        plateau[small] = (inner[small, :7] * near[small]).sum(axis=1) / near[small].sum(axis=1)
     bgl = outer[:, :7].mean(axis=1)
     contrast = plateau - bgl
     # The plateau 3..9 px inside (6 px on average) is not the level at the rim: a diffuser is
@@ -421,11 +475,13 @@ def _edge_crossings(a, r, g, inw, st, gr, room, min_contrast_dn: float, half_win
 
 def _edge_pass(reg: _Region, q_local: np.ndarray | None, centre_local, blob_lines, *,
                lit_fraction: float, min_contrast_dn: float, cap_fraction: float,
-               half_window: int, stats: EdgeStats, resample: bool = False) -> np.ndarray:
+               half_window: int, stats: EdgeStats, resample: bool = False,
+               blob_q: np.ndarray | None = None) -> np.ndarray:
     """Edge points (N, 2) as (across, line) array indices, from one pass over the region.
 
     Without ``q_local`` (first pass) every row is searched outward from ``centre_local``;
-    with it, the previous fit predicts where each row's chord ends.  Both ends of all rows
+    with it, the previous fit predicts where each row's chord ends (``blob_q``: the detected
+    blob's ellipse, for the first pass: see _first_pass_chords).  Both ends of all rows
     are handled as one batch: the left ends (rising, inward +1), then the right ends.
     ``resample``: the levels are taken again beside the crossings found (not the guesses)
     and the crossings searched again within 3 px: what a second pass would give, when the
@@ -434,7 +490,8 @@ def _edge_pass(reg: _Region, q_local: np.ndarray | None, centre_local, blob_line
     a = reg.a
     nc = a.shape[1]
     if q_local is None:
-        rows, guess_l, guess_r, interior = _first_pass_chords(reg, centre_local, blob_lines, min_contrast_dn)
+        rows, guess_l, guess_r, interior = _first_pass_chords(reg, centre_local, blob_lines, min_contrast_dn,
+                                                              blob_q=blob_q)
     else:
         rows, guess_l, guess_r, interior = _predicted_chords(reg, q_local, cap_fraction)
     stats.lines_total = len(rows)
@@ -541,7 +598,7 @@ def _conic_to_local(q_image: np.ndarray, reg: _Region, readout_axis: str) -> np.
 PREDICTION_TOLERANCE_PX = 0.25
 PREDICTED_SHAPE_TOLERANCE_PX = 2.0
 # Every this many lines, the chords that put a predicted outline where the lamp is now.
-RECENTRE_STEP = 4
+RECENTRE_STEP = 8
 # How far (px along a line) the first pass from a predicted outline looks for the edge.
 PREDICTED_HALF_WINDOW = 8
 
@@ -555,7 +612,8 @@ def _recentred(reg: _Region, q_local: np.ndarray, min_contrast_dn: float) -> np.
     unbiased), and the predicted shape is kept."""
     centre, axes, angle = conic_to_ellipse(q_local)
     lmin, lmax = _line_extent(q_local)
-    rows, guess_l, guess_r, _ = _first_pass_chords(reg, centre, (lmin, lmax), min_contrast_dn, RECENTRE_STEP)
+    rows, guess_l, guess_r, _ = _first_pass_chords(reg, centre, (lmin, lmax), min_contrast_dn, RECENTRE_STEP,
+                                                   blob_q=q_local)
     both = np.isfinite(guess_l) & np.isfinite(guess_r)
     pts = np.concatenate([np.column_stack([guess_l[both], rows[both]]),
                           np.column_stack([guess_r[both], rows[both]])])
@@ -615,8 +673,12 @@ def fit_lamp(gray: np.ndarray, blob, *, readout_axis: str = "rows", K: np.ndarra
     opts = dict(lit_fraction=lit_fraction, min_contrast_dn=min_contrast_dn,
                 cap_fraction=cap_fraction, stats=stats)
     if predicted is None:
+        blob_q = None
+        if hasattr(blob, "semi_axes_px") and np.all(np.isfinite(blob.semi_axes_px)):
+            blob_q = _conic_to_local(ellipse_to_conic(np.asarray(blob.centre_px, float), np.asarray(blob.semi_axes_px, float),
+                                                      float(getattr(blob, "angle_rad", 0.0))), reg, readout_axis)
         pts = _edge_pass(reg, None, centre_local, (centre_local[1] - half, centre_local[1] + half),
-                         half_window=3, **opts)
+                         half_window=3, blob_q=blob_q, **opts)
         pts = pts[np.all(np.isfinite(pts), axis=1)]
         q = fit_ellipse_direct(pts)
     else:
@@ -669,6 +731,65 @@ def fit_lamp(gray: np.ndarray, blob, *, readout_axis: str = "rows", K: np.ndarra
                       saturated=saturated, flags=frozenset(flags))
 
 
+# Pixels at or above this (JPEG DN) are clipped: they hold no stripe.
+SATURATED_DN = 250
+# Clipped pixels that all lie within this share of the outline's radius are a lamp's core (an
+# LED board, a bulb's LED) inside a striped rim, not a clipped striped lamp.
+CORE_MAX_SHARE = 0.75
+# A core's blooming edge (px) beyond its clipped pixels.
+CORE_EDGE_PX = 3
+# A lamp whose brightest pixels are this many times its rim has a hotspot; its lines are
+# measured outside this share of the radius (a hotspot of e^-1/2 radius 0.3 is 1.5x the rim
+# level at 0.7, 8x at the centre).
+HOTSPOT_RATIO = 2.5
+HOTSPOT_SHARE = 0.7
+
+
+def _core_share(block: np.ndarray, q_rc: np.ndarray, lines: np.ndarray, a0: int) -> float | None:
+    """The share of the outline's radius (``q_rc``: its conic in (across, line) coordinates)
+    that a lamp's saturated core fills, or None if the lamp has no core.  ``block``: uint8,
+    lines x across; line k is readout line ``lines[k]``, column j is across position a0 + j.
+
+    The core is the outline scaled down to hold every clipped pixel, plus CORE_EDGE_PX for its
+    blooming edge: on ON lines it clips, on partly exposed ones it is bright but not clipped,
+    and either way its level is not the rim's on-fraction."""
+    if int(block.max()) < SATURATED_DN:
+        return None
+    k, j = np.nonzero(block >= SATURATED_DN)
+    centre, axes, angle = conic_to_ellipse(q_rc)
+    c, s = math.cos(angle), math.sin(angle)
+    du, dv = a0 + j - centre[0], lines[k] - centre[1]
+    rho = np.hypot((c * du + s * dv) / axes[0], (-s * du + c * dv) / axes[1])
+    share = float(np.percentile(rho, 99)) + CORE_EDGE_PX / float(min(axes))
+    return share if share <= CORE_MAX_SHARE else None
+
+
+def _hotspot_share(block: np.ndarray, fit: EllipseFit, background_dn: float) -> float | None:
+    """HOTSPOT_SHARE if the lamp's brightest pixels are over HOTSPOT_RATIO times its rim
+    (``fit.plateau_dn``, both over ``background_dn``), else None.  A hotspot makes the ON lines
+    through the centre several times brighter than the others, a shading the decoder's one gain
+    cannot fit and an envelope over the stripes follows only where a frame has long ON runs."""
+    rim = fit.plateau_dn - background_dn
+    if not rim > 0:
+        return None
+    step = max(1, min(block.shape) // 64)           # ~4000 pixels at most: a lamp's hotspot is large
+    sample = block[::step, ::step].ravel()
+    k = int(0.995 * (sample.size - 1))
+    peak = float(np.partition(sample, k)[k]) - background_dn
+    return HOTSPOT_SHARE if peak > HOTSPOT_RATIO * rim else None
+
+
+def _centre_chords(q_rc: np.ndarray, share: float, lines: np.ndarray, a0: int):
+    """(lo, hi) across-index ranges [lo, hi) of a block starting at across position ``a0``
+    that the outline ``q_rc`` ((across, line) coordinates) scaled by ``share`` about its centre
+    covers on each of ``lines`` (empty where it misses)."""
+    centre, axes, angle = conic_to_ellipse(q_rc)
+    lo, hi = _chord(ellipse_to_conic(centre, axes * share, angle), lines.astype(float))
+    lo = np.ceil(np.nan_to_num(lo, nan=0.0)).astype(int) - a0
+    hi = np.floor(np.nan_to_num(hi, nan=-1.0)).astype(int) + 1 - a0
+    return lo, np.maximum(hi, lo)
+
+
 def row_profile(gray: np.ndarray, fit: EllipseFit, *, readout_axis: str = "rows",
                 shrink_px: float = 3.0, gamma: float = 1.0,
                 background_dn: float | None = None) -> RowProfile:
@@ -676,13 +797,15 @@ def row_profile(gray: np.ndarray, fit: EllipseFit, *, readout_axis: str = "rows"
 
     Uses ``fit.conic_image`` (raw image coordinates), so it works with distortion.
     The background (``fit.background_dn`` unless given) is subtracted.  Lines whose
-    shrunk chord holds no pixel centre (the very caps) are left out at both ends.
+    shrunk chord holds no pixel centre (the very caps) are left out at both ends.  A saturated
+    core's pixels, or a hotspot's, are left out of every line (_core_share, _hotspot_share).
     """
     height, width = gray.shape
     centre, axes, angle = conic_to_ellipse(fit.conic_image)
     shrunk = np.maximum(axes - shrink_px, 1.0)
     q = ellipse_to_conic(centre, shrunk, angle)
     q_rc = q if readout_axis == "rows" else _SWAP @ q @ _SWAP
+    q_full = fit.conic_image if readout_axis == "rows" else _SWAP @ fit.conic_image @ _SWAP
     lo_line, hi_line = _line_extent(q_rc)
     n_lines = height if readout_axis == "rows" else width
     lines = np.arange(max(int(np.ceil(lo_line)), 0), min(int(np.floor(hi_line)) + 1, n_lines))
@@ -700,12 +823,20 @@ def row_profile(gray: np.ndarray, fit: EllipseFit, *, readout_axis: str = "rows"
         block = gray[lines[0]:lines[-1] + 1, a0:a1]
     else:
         block = np.ascontiguousarray(gray[a0:a1, lines[0]:lines[-1] + 1].T)
+    bg = fit.background_dn if background_dn is None else background_dn
+    share = _core_share(block, q_full, lines, a0)      # clipping: in JPEG DN
     if gamma != 1.0:
         block = (255.0 * (np.arange(256) / 255.0) ** gamma)[block]      # linear light, as in _region
+    if share is None and np.isfinite(bg):
+        share = _hotspot_share(block, fit, bg)           # levels: in the fit's (linear) units
     n = np.maximum(c_hi - c_lo, 0)
-    sums = _chord_sums(cv2.integral(block, sdepth=cv2.CV_64F), np.arange(len(lines)),
-                       np.clip(c_lo - a0, 0, a1 - a0), np.clip(c_hi - a0, 0, a1 - a0))
-    bg = fit.background_dn if background_dn is None else background_dn
+    idx, lo_b, hi_b = np.arange(len(lines)), np.clip(c_lo - a0, 0, a1 - a0), np.clip(c_hi - a0, 0, a1 - a0)
+    integral = cv2.integral(block, sdepth=cv2.CV_64F)
+    sums = _chord_sums(integral, idx, lo_b, hi_b)
+    if share is not None:                 # the part of each line's chord that the centre covers
+        lo_c, hi_c = _centre_chords(q_full, share, lines, a0)
+        lo_c, hi_c = np.clip(lo_c, lo_b, hi_b), np.clip(hi_c, lo_b, hi_b)
+        n, sums = n - (hi_c - lo_c), sums - _chord_sums(integral, idx, lo_c, hi_c)
     prof = np.where(n > 0, sums / np.maximum(n, 1), 0.0) - (bg if np.isfinite(bg) else 0.0)
     return RowProfile(profile=np.where(n > 0, prof, 0.0), weights=n.astype(float),
                       first_line=int(lines[0]), readout_axis=readout_axis,

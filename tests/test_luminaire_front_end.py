@@ -1,0 +1,116 @@
+"""The front end (detect_blobs, fit_lamp) on the real-luminaire cases of issue 11 that
+``vlp eval luminaire`` showed failing: small rendered frames, one lamp each, outline against
+the renderer's true ellipse."""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from receiver.camera.profile import default_profile
+from receiver.image.detect import detect_blobs, lamp_blobs
+from receiver.image.ellipse import fit_lamp
+from receiver.simulate import SimLamp, bulb_options, render
+
+LAMP = [SimLamp(17, (0.0, 0.0, 2.5))]
+
+
+def profile_along(axis: str):
+    return dataclasses.replace(default_profile(), readout_axis=axis)
+
+
+def outline_errors(gray, truth, axis: str):
+    """(centre error px, largest relative semi-axis error) of the outline fitted to the
+    blob nearest the frame's one lamp."""
+    e = truth["lamps"][0]["ellipse"]
+    c = np.asarray(e["centre_px"])
+    blobs = lamp_blobs(detect_blobs(gray, readout_axis=axis))
+    blob = min(blobs, key=lambda b: np.hypot(*(np.asarray(b.centre_px) - c)))
+    fit = fit_lamp(gray, blob, readout_axis=axis)
+    true_axes = np.sort(np.asarray(e["semi_axes_px"]))
+    return (float(np.hypot(*(fit.centre_px - c))),
+            float(np.max(np.abs(np.sort(fit.semi_axes_px) - true_axes) / true_axes)))
+
+
+@pytest.mark.parametrize("axis", ["rows", "columns"])
+@pytest.mark.parametrize("core_level, core_radius", [(1.8, 0.27), (1.3, 0.2)])
+def test_outline_of_a_luminaire_with_a_saturated_core_is_its_rim(axis, core_level, core_radius):
+    """A saturated LED core (1.3-1.8x full scale, a fifth to a quarter of the radius, 10-20x
+    the 12 DN rim) stays lit on lines whose rim is OFF.  The first edge guess took 5 % of the
+    centre's level as "back near the background", which is the rim's own level: the fit failed
+    ("need at least 6 edge points") or landed on the core.  Now each line is searched at its rim
+    level and lines whose lit chord is the core alone are skipped.  Measured (seeds 1-3, ~170 px
+    across): centre error <= 0.05 px, semi-axes <= 0.2 %."""
+    for seed in (1, 2, 3):
+        gray, truth = render(LAMP, profile_along(axis), 2000.0, (0.0, 0.0, 0.5), seed=seed,
+                             options=bulb_options(clutter=False, core_level=core_level,
+                                                  core_radius=core_radius))
+        centre_err, axes_err = outline_errors(gray, truth, axis)
+        assert centre_err < 0.1 and axes_err < 0.004, (seed, centre_err, axes_err)
+
+
+# IDs whose frames hold long runs of alternating chips (the hotspot case failed on them)
+HOTSPOT_IDS = (80, 119, 163, 241)
+
+
+@pytest.fixture(scope="module")
+def one_lamp_db(tmp_path_factory):
+    from receiver.lampdb import Lamp, LampDB
+    path = tmp_path_factory.mktemp("front_end") / "lamps.db"
+    with LampDB(path) as d:
+        for lamp_id in (LAMP[0].lamp_id,) + HOTSPOT_IDS:
+            d.add(Lamp(lamp_id, (0.0, 0.0, 2.5 + lamp_id), 0.0875))
+    return str(path)
+
+
+@pytest.mark.parametrize("axis", ["rows", "columns"])
+def test_id_of_a_luminaire_with_a_saturated_core(one_lamp_db, axis):
+    """The core adds a clipped level to the lines it crosses, the same on ON and OFF lines,
+    which buried the rim's stripes in each line's mean ("no_stripes"); the row profile now
+    leaves the core out (its saturated pixels closed across the lines where an OFF stretch
+    left it just below clipping, and widened by its blooming edge)."""
+    from receiver.locate import locate
+    profile = profile_along(axis)
+    ids = []
+    for seed in (1, 2, 3):
+        gray, _ = render(LAMP, profile, 2000.0, (0.0, 0.0, 0.5), seed=seed,
+                         options=bulb_options(clutter=False, core_level=1.8, core_radius=0.27))
+        fix = locate(gray, one_lamp_db, profile, focal_px=2000.0)
+        ids += [r.id for r in fix.lamps if r.fit is not None]
+    assert ids == [17, 17, 17]
+
+
+@pytest.mark.parametrize("axis", ["rows", "columns"])
+def test_id_of_a_luminaire_with_an_8x_hotspot(one_lamp_db, axis):
+    """A hotspot 8x the rim (not clipped: rims of 5-20 DN) makes the ON lines through the
+    centre 3-6x brighter than the others.  Dividing the stripes' upper envelope out did not
+    flatten it where a frame has no long ON run ("no_stripes", "residual_too_high"); the row
+    profile now measures such a lamp's lines outside 0.7 of its radius, where the hotspot is
+    under 1.5x the rim."""
+    from receiver.locate import locate
+    from receiver.simulate import real_luminaire_options
+    profile = profile_along(axis)
+    ids = []
+    for seed, lamp_id in enumerate(HOTSPOT_IDS):
+        gray, _ = render([SimLamp(lamp_id, LAMP[0].centre_m)], profile, 2000.0, (0.0, 0.0, 1.6), seed=seed,
+                         options=real_luminaire_options(clutter=False, hotspot_gain=8.0))
+        fix = locate(gray, one_lamp_db, profile, focal_px=2000.0)
+        ids += [r.id for r in fix.lamps if r.fit is not None]
+    assert ids == list(HOTSPOT_IDS)
+
+
+@pytest.mark.parametrize("axis", ["rows", "columns"])
+@pytest.mark.parametrize("diameter_px, hotspot", [(24.0, 1.0), (32.0, 6.0), (40.0, 4.0)])
+def test_small_discs_are_found_and_outlined_at_their_rim(axis, diameter_px, hotspot):
+    """Discs 20-40 px across: detect_blobs called them "too_small" (radius under 20 px), and
+    their 8 px search box left no room for the background samples 4..16 px outside the edge;
+    a hotspot then pulled the outline in (the plateau was sampled 3..9 px inside, i.e. at the
+    centre).  Measured (seeds 1-2): semi-axes within ~5 %, centre within ~0.5 px."""
+    from receiver.simulate import real_luminaire_options
+    distance = 2000.0 * 0.175 / diameter_px
+    for seed in (1, 2):
+        gray, truth = render(LAMP, profile_along(axis), 2000.0, (0.0, 0.0, 2.5 - distance), seed=seed,
+                             options=real_luminaire_options(clutter=False, hotspot_gain=hotspot))
+        centre_err, axes_err = outline_errors(gray, truth, axis)
+        assert centre_err < 1.0 and axes_err < 0.1, (seed, centre_err, axes_err)
