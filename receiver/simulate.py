@@ -31,6 +31,7 @@ box; a 4032x3024 frame takes 0.3-1 s on a shared 2-core VM, mostly the full-fram
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -176,6 +177,15 @@ def bulb_options(**changes) -> RenderOptions:
                                      "glare_fraction": 0.08, "glare_sigma_px": 4.0, **changes})
 
 
+def _number(value) -> float:
+    """A finite JSON number (int or float, not bool); text such as "1_0" is refused, as
+    float() would read it as 10."""
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) \
+            or not math.isfinite(value):
+        raise ValueError(f"lamp geometry must be finite numbers, got {value!r}")
+    return float(value)
+
+
 def as_sim_lamps(lamps) -> list[SimLamp]:
     """Accept SimLamp, ``lampdb.Lamp`` (``id``, ``position_m``, ``radius_m``), dicts with
     those keys (or ``centre_m``), or tuples ``(id, (x, y, z)[, radius_m])``."""
@@ -187,8 +197,8 @@ def as_sim_lamps(lamps) -> list[SimLamp]:
             centre = lamp.get("centre_m", lamp.get("position_m"))
             if centre is None:
                 raise ValueError(f"lamp {lamp!r} has no centre_m/position_m")
-            out.append(SimLamp(lamp.get("id", lamp.get("lamp_id")), tuple(map(float, centre)),
-                               float(lamp.get("radius_m", LAMP_RADIUS_M))))
+            out.append(SimLamp(lamp.get("id", lamp.get("lamp_id")), tuple(map(_number, centre)),
+                               _number(lamp.get("radius_m", LAMP_RADIUS_M))))
         elif hasattr(lamp, "position_m"):
             out.append(SimLamp(int(lamp.id), tuple(map(float, lamp.position_m)), float(lamp.radius_m)))
         else:

@@ -19,6 +19,8 @@ import math
 import sys
 from pathlib import Path
 
+from .numbers import ascii_float
+
 EXIT_OK, EXIT_WRITE, EXIT_BAD_INPUT, EXIT_TOO_FEW = 0, 1, 3, 4
 
 
@@ -32,7 +34,7 @@ def add_parser(sub) -> None:
     c.add_argument("images", nargs="+", metavar="IMAGE", help="photos (same camera mode), three or more")
     c.add_argument("--camera", required=True, metavar="camera.json", help="camera profile")
     c.add_argument("--db", default="lamps.db", metavar="PATH", help="lamp database (default: lamps.db)")
-    c.add_argument("--gamma", type=float, default=None,
+    c.add_argument("--gamma", type=ascii_float, default=None,
                    help="display gamma of the JPEGs (default: the profile's)")
     c.add_argument("--write", action="store_true", help="write the fitted focal_px into the profile")
 

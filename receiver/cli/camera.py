@@ -67,6 +67,7 @@ from ..signal import protocol
 from ..camera.profile import PROFILE_READOUT_AXES, READOUT_AUTO, CameraProfile, ProfileError, profile_from_dict
 from ..camera.exif import JpegError, focal_estimates, read_jpeg_info
 from ..signal.tone import MIN_CYCLES as MIN_TONE_CYCLES, tone_period
+from .numbers import ascii_float
 
 EXIT_OK = 0
 EXIT_WRITE = 1
@@ -121,16 +122,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--from-opencv", metavar="CALIB",
                    help="OpenCV calibration output (.yml/.yaml/.xml/.json with camera_matrix, "
                         "distortion_coefficients, image_width, image_height)")
-    p.add_argument("--row-time-us", type=float, help="row (line) time in us, if known")
-    p.add_argument("--exposure-us", type=float, help="exposure time in us (default: EXIF ExposureTime)")
+    p.add_argument("--row-time-us", type=ascii_float, help="row (line) time in us, if known")
+    p.add_argument("--exposure-us", type=ascii_float, help="exposure time in us (default: EXIF ExposureTime)")
     p.add_argument("--readout-axis", choices=PROFILE_READOUT_AXES,
                    help="stored lines the rolling shutter reads in turn (default: what the stripes "
                         "of --from-image say, else rows, as a phone stores them whatever its EXIF "
                         "orientation; columns for pixels turned by 90 degrees when saved; auto: "
                         "`vlp locate` follows each frame's stripes)")
-    p.add_argument("--gamma", type=float,
+    p.add_argument("--gamma", type=ascii_float,
                    help="display gamma of the camera's JPEGs (default: none written, i.e. 1 = linear)")
-    p.add_argument("--focal-px", type=float, help="calibrated focal length in px (overrides)")
+    p.add_argument("--focal-px", type=ascii_float, help="calibrated focal length in px (overrides)")
     p.add_argument("--name", help="profile name (default: EXIF make/model and size)")
     p.add_argument("--force", action="store_true", help="overwrite OUT.json if it exists")
 
@@ -142,17 +143,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     c.add_argument("images", nargs="+", metavar="IMAGE", help="photos (same camera mode)")
     c.add_argument("--camera", required=True, metavar="camera.json", help="camera profile")
     c.add_argument("--write", action="store_true", help="write the measured row time into the profile")
-    c.add_argument("--search-us", nargs=2, type=float, metavar=("LO", "HI"),
+    c.add_argument("--search-us", nargs=2, type=ascii_float, metavar=("LO", "HI"),
                    help="row-time search range in us (default: the profile's row time +-30 %%, "
                         "or 5..40 us when it has none)")
-    c.add_argument("--gamma", type=float, default=None,
+    c.add_argument("--gamma", type=ascii_float, default=None,
                    help="display gamma of the JPEGs, undone before decoding (default: the "
                         "profile's gamma, else 1 = linear)")
-    c.add_argument("--tone-hz", type=float, metavar="F",
+    c.add_argument("--tone-hz", type=ascii_float, metavar="F",
                    help="the photos show a light blinking a steady square wave of F Hz (an "
                         "unprovisioned lamp: 10000, an Arduino LED): the row time is 1 / (F x the "
                         "stripe period), and the stripes also tell the readout axis")
-    c.add_argument("--clock-tolerance", type=float, default=0.005,
+    c.add_argument("--clock-tolerance", type=ascii_float, default=0.005,
                    help="lamp clock tolerance (fraction, uniform) added to the uncertainty "
                         "(default: 0.005, a ceramic resonator; 0 for crystals)")
 

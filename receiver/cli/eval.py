@@ -26,6 +26,7 @@ from pathlib import Path
 
 from ..eval import EXPERIMENTS, MULTI_INSTALLATION as MULTI
 from ..eval.installations import DEFAULT_INSTALLATIONS
+from .numbers import ascii_int, range_error
 
 EXIT_OK = 0
 EXIT_FAILED = 1
@@ -38,9 +39,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, metavar="DIR",
                         help="output directory (for all/summary: the reports directory)")
     parser.add_argument("--quick", action="store_true", help="a tiny run (a handful of frames), for tests")
-    parser.add_argument("--workers", type=int, default=2, help="worker processes (default: %(default)s)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of poses, noise and installation (default: 0)")
-    parser.add_argument("--installations", type=int, default=None, metavar="N",
+    parser.add_argument("--workers", type=ascii_int, default=2, help="worker processes (default: %(default)s)")
+    parser.add_argument("--seed", type=ascii_int, default=0, help="seed of poses, noise and installation (default: 0)")
+    parser.add_argument("--installations", type=ascii_int, default=None, metavar="N",
                         help="installations (lamp tilts and survey errors, seeds SEED..SEED+N-1) of the experiments "
                              "that take several: " + ", ".join(MULTI) + f" (default: {DEFAULT_INSTALLATIONS})")
 
@@ -52,6 +53,9 @@ def run(args) -> int:
         return EXIT_BAD_INPUT
     if args.installations is not None and args.installations < 1:
         print(f"vlp eval: --installations must be at least 1, got {args.installations}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    if bad := range_error("--seed", args.seed, 0):
+        print(f"vlp eval: {bad}", file=sys.stderr)
         return EXIT_BAD_INPUT
     out = Path(args.out)
     if out.exists() and not out.is_dir():

@@ -38,6 +38,8 @@ import os
 import sys
 from pathlib import Path
 
+from .numbers import ascii_float
+
 EXIT_OK = 0
 EXIT_NOT_LOCATED = 1
 EXIT_USAGE = 2
@@ -52,9 +54,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--camera", required=True, metavar="CAMERA.json", help="camera profile JSON")
     parser.add_argument("--solver", choices=("default", "paper"), default="default",
                         help="pose solver (default: %(default)s)")
-    parser.add_argument("--focal-px", type=float, default=None,
+    parser.add_argument("--focal-px", type=ascii_float, default=None,
                         help="known focal length in pixels (overrides the profile)")
-    parser.add_argument("--gamma", type=float, default=None,
+    parser.add_argument("--gamma", type=ascii_float, default=None,
                         help="display gamma of the JPEGs, undone before measuring (default: the "
                              "profile's gamma, else 1 = linear)")
     parser.add_argument("--annotate", metavar="OUT.png",

@@ -2,8 +2,9 @@
 
 Python's float() and int() also take "1_0", " 10" and full-width or Arabic-Indic digits, so
 ``--seconds 1_0`` would quietly record ten seconds (issue 13, row 5).  These types read the
-text only; each command still checks its own ranges, so "nan" and "inf" pass through to
-those checks, which name the flag and its range.
+text only; each command still checks its own ranges (``range_error``), so "nan" and "inf"
+pass through to those checks, which name the flag and its range and exit with the command's
+own bad-input code.
 """
 from __future__ import annotations
 

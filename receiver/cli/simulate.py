@@ -19,7 +19,8 @@ import sys
 
 from .. import simulate
 from ..camera.profile import ProfileError, default_profile, load_profile
-from ..lampdb import LampDBError
+from ..lampdb import POSITION_LIMIT_M, RADIUS_MAX_M, LampDBError, parse_decimal, parse_lamp_id
+from .numbers import ascii_float, ascii_int, range_error
 
 EXIT_OK = 0
 EXIT_WRITE = 1
@@ -34,7 +35,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("out", metavar="OUT.jpg", help="image to write (JPEG; .png also works)")
     parser.add_argument("--profile", metavar="PROFILE.json",
                         help="camera profile (default: 4032x3024, row time 11 us, exposure 83 us)")
-    parser.add_argument("--focal-px", type=float, default=None,
+    parser.add_argument("--focal-px", type=ascii_float, default=None,
                         help="focal length in pixels (default: the profile's, else 3000)")
     src = parser.add_mutually_exclusive_group()
     src.add_argument("--lamp", nargs=4, action="append", metavar=("ID", "X", "Y", "Z"),
@@ -42,16 +43,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     src.add_argument("--lamps", metavar="LAMPS.json",
                      help='JSON list of {"id": .., "position_m": [x, y, z], "radius_m": ..}')
     src.add_argument("--db", metavar="LAMPS.db", help="take every lamp from a lamp database")
-    parser.add_argument("--radius", type=float, default=simulate.LAMP_RADIUS_M,
+    parser.add_argument("--radius", type=ascii_float, default=simulate.LAMP_RADIUS_M,
                         help="lamp radius in metres for --lamp (default: %(default)s)")
-    parser.add_argument("--position", nargs=3, type=float, default=(0.3, 0.0, 0.5),
+    parser.add_argument("--position", nargs=3, type=ascii_float, default=(0.3, 0.0, 0.5),
                         metavar=("X", "Y", "Z"), help="camera optical centre, metres (default: 0.3 0 0.5)")
-    parser.add_argument("--pitch", type=float, default=0.0, help="degrees (docs/conventions.md)")
-    parser.add_argument("--roll", type=float, default=0.0, help="degrees")
-    parser.add_argument("--azimuth", type=float, default=0.0, help="degrees")
-    parser.add_argument("--seed", type=int, default=0, help="random seed (clock phases, clutter, noise)")
-    parser.add_argument("--quality", type=int, default=90, help="JPEG quality (default: %(default)s)")
-    parser.add_argument("--gamma", type=float, default=1.0, help="display gamma of the output (default: linear)")
+    parser.add_argument("--pitch", type=ascii_float, default=0.0, help="degrees (docs/conventions.md)")
+    parser.add_argument("--roll", type=ascii_float, default=0.0, help="degrees")
+    parser.add_argument("--azimuth", type=ascii_float, default=0.0, help="degrees")
+    parser.add_argument("--seed", type=ascii_int, default=0, help="random seed (clock phases, clutter, noise)")
+    parser.add_argument("--quality", type=ascii_int, default=90, help="JPEG quality (default: %(default)s)")
+    parser.add_argument("--gamma", type=ascii_float, default=1.0, help="display gamma of the output (default: linear)")
     parser.add_argument("--no-clutter", action="store_true", help="no window or reflection")
     parser.add_argument("--preset", choices=tuple(PRESETS), default="default",
                         help="image model: our flat bright disc (default), or what real LED "
@@ -65,14 +66,29 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "python -m hil_sim record) instead of the encoder; repeatable")
 
 
+def _range_error(args) -> str | None:
+    """The first numeric argument out of its range, as a message naming it; None if all fit."""
+    checks = [("--quality", args.quality, 1, 100), ("--seed", args.seed, 0, None),
+              ("--gamma", args.gamma, 0, None, True), ("--focal-px", args.focal_px, 0, None, True),
+              ("--radius", args.radius, 0, RADIUS_MAX_M, True)]
+    checks += [("--position", v, -POSITION_LIMIT_M, POSITION_LIMIT_M) for v in args.position]
+    checks += [(f"--{name}", getattr(args, name), -360, 360) for name in ("pitch", "roll", "azimuth")]
+    return next((msg for flag, value, low, high, *open_ in checks
+                 if (msg := range_error(flag, value, low, high, low_open=bool(open_)))), None)
+
+
 def _lamps(args):
     if args.lamp:
         out = []
         for lamp_id, x, y, z in args.lamp:
             try:
-                out.append(simulate.SimLamp(int(lamp_id), (float(x), float(y), float(z)), args.radius))
-            except ValueError:
-                raise ValueError(f"--lamp wants an integer ID and three numbers, got {lamp_id} {x} {y} {z}")
+                centre = tuple(parse_decimal(v, "--lamp coordinate") for v in (x, y, z))
+                out.append(simulate.SimLamp(parse_lamp_id(lamp_id), centre, args.radius))
+            except ValueError as e:
+                raise ValueError(f"--lamp wants an ID 0..255 and three numbers in metres, got "
+                                 f"{lamp_id} {x} {y} {z} ({e})") from None
+            if any(abs(v) > POSITION_LIMIT_M for v in centre):
+                raise ValueError(f"--lamp {lamp_id}: its centre must be within +-{POSITION_LIMIT_M:g} m")
         return out
     if args.lamps:
         with open(args.lamps) as fh:
@@ -90,21 +106,24 @@ def _recordings(specs: list[str]) -> dict:
     out = {}
     for spec in specs:
         lamp_id, sep, path = spec.partition("=")
-        if not sep or not lamp_id.strip().isdigit():
+        try:
+            lamp_id = parse_lamp_id(lamp_id)
+        except ValueError:
+            raise ValueError(f"--vcd wants ID=FILE.vcd with an ID 0..255, got {spec!r}") from None
+        if not sep:
             raise ValueError(f"--vcd wants ID=FILE.vcd, got {spec!r}")
-        out[int(lamp_id)] = read_vcd(path)
+        out[lamp_id] = read_vcd(path)
     return out
 
 
 def run(args) -> int:
     try:
+        bad = _range_error(args)
+        if bad:
+            raise ValueError(bad)
         profile = load_profile(args.profile) if args.profile else default_profile()
         focal = args.focal_px or profile.best_focal_px() or 3000.0
         lamps = simulate.as_sim_lamps(_lamps(args))
-        if not 1 <= args.quality <= 100:
-            raise ValueError(f"--quality must be 1..100, got {args.quality}")
-        if not (math.isfinite(args.gamma) and args.gamma > 0):
-            raise ValueError(f"--gamma must be a positive number, got {args.gamma}")
         import cv2
         if not cv2.haveImageWriter(str(args.out)):     # checked before minutes of rendering
             raise ValueError(f"{args.out}: not an image name OpenCV can write (end it with .jpg or .png)")

@@ -22,6 +22,8 @@ import json
 import math
 import sys
 
+from .numbers import ascii_float, ascii_int, range_error
+
 EXIT_OK = 0
 EXIT_WRITE = 1
 EXIT_USAGE = 2
@@ -35,13 +37,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     src.add_argument("--walk", choices=tuple(WALKS), default="near-level", help="a built-in walk (default: %(default)s)")
     src.add_argument("--trajectory", metavar="TRAJ.csv", help="the camera's trajectory as a CSV")
     parser.add_argument("--profile", metavar="PROFILE.json", help="camera profile (default: 2016x1512, 11 us rows)")
-    parser.add_argument("--focal-px", type=float, default=None, help="focal length (default: the profile's, else 1500)")
+    parser.add_argument("--focal-px", type=ascii_float, default=None, help="focal length (default: the profile's, else 1500)")
     lamps = parser.add_mutually_exclusive_group()
     lamps.add_argument("--db", metavar="LAMPS.db", help="take every lamp from a lamp database")
     lamps.add_argument("--lamps", metavar="LAMPS.json", help='JSON list of {"id": .., "position_m": [x, y, z]}')
-    parser.add_argument("--fps", type=float, default=30.0, help="frame rate (default: %(default)s)")
-    parser.add_argument("--frames", type=int, default=None, help="at most this many frames")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the walk's sway, clock phases and noise")
+    parser.add_argument("--fps", type=ascii_float, default=30.0, help="frame rate (default: %(default)s)")
+    parser.add_argument("--frames", type=ascii_int, default=None, help="at most this many frames")
+    parser.add_argument("--seed", type=ascii_int, default=0, help="seed of the walk's sway, clock phases and noise")
     parser.add_argument("--no-motion", action="store_true", help="render each frame from one pose (no rolling-shutter motion)")
     parser.add_argument("--write-trajectory", metavar="TRAJ.csv", help="also write the walk, sampled at 100 Hz, as CSV")
 
@@ -63,6 +65,8 @@ def run(args) -> int:
         return _error(EXIT_USAGE, f"--frames must be at least 1, got {args.frames}")
     if args.focal_px is not None and not (math.isfinite(args.focal_px) and args.focal_px > 0):
         return _error(EXIT_USAGE, f"--focal-px must be a positive number, got {args.focal_px}")
+    if bad := range_error("--seed", args.seed, 0):
+        return _error(EXIT_USAGE, bad)
     if args.out[-4:].lower() not in walk.CODECS:
         return _error(EXIT_USAGE, f"{args.out}: the video must end in {', '.join(walk.CODECS)}")
     try:

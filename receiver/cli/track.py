@@ -39,6 +39,8 @@ import os
 import sys
 from pathlib import Path
 
+from .numbers import ascii_float
+
 EXIT_OK = 0
 EXIT_NO_TRACK = 1
 EXIT_USAGE = 2
@@ -50,7 +52,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("inputs", nargs="+", metavar="INPUT", help="a video file, or image files in time order")
     parser.add_argument("--db", required=True, metavar="LAMPS.db", help="lamp database")
     parser.add_argument("--camera", required=True, metavar="CAMERA.json", help="camera profile")
-    parser.add_argument("--fps", type=float, default=None, help="frame rate of image files (frame k at k/fps s)")
+    parser.add_argument("--fps", type=ascii_float, default=None, help="frame rate of image files (frame k at k/fps s)")
     parser.add_argument("--times", metavar="TIMES.csv", help="image files' times: file,t_s per line")
     parser.add_argument("--out", metavar="TRACK.jsonl", help="where the JSON lines go (default: stdout)")
     parser.add_argument("--causal", action="store_true",

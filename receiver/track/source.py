@@ -18,6 +18,7 @@ import cv2
 import numpy as np
 
 from ..image.detect import ImageLoadError, load_image
+from ..lampdb import parse_decimal
 
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mkv", ".mov", ".mjpeg", ".mjpg", ".m4v")
 
@@ -48,12 +49,14 @@ def read_times(path: str | Path) -> dict[str, float]:
             for n, row in enumerate(csv.reader(fh), 1):
                 if not row or n == 1 and row[:2] == ["file", "t_s"]:
                     continue
+                # ASCII decimal only (float() takes "1_0" and full-width digits); spaces
+                # around a cell are a CSV habit, not part of the number.
                 try:
-                    name, t = row[0].strip(), float(row[1])
-                except (IndexError, ValueError):
+                    name, t = row[0].strip(), parse_decimal(row[1].strip(" \t"), "t_s")
+                except IndexError:
                     raise SourceError(f"{path}: line {n}: want file,t_s (seconds), got {','.join(row)!r}") from None
-                if not math.isfinite(t):
-                    raise SourceError(f"{path}: line {n}: t_s {row[1]!r} is not a finite number")
+                except ValueError as e:
+                    raise SourceError(f"{path}: line {n}: {e}") from None
                 out[name] = t
     except (OSError, UnicodeDecodeError, csv.Error) as e:
         raise SourceError(f"{path}: cannot read the times: {e}") from None
