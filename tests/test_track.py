@@ -326,3 +326,11 @@ def test_vlp_eval_track_quick(tmp_path):
     assert walks["turning"]["track, smoothed"]["own_fix_share"] > walks["turning"]["track, smoothed, no motion model"]["own_fix_share"]
     for name in ("report.md", "track.png", "focal.png"):
         assert (tmp_path / "track" / name).stat().st_size > 0
+    # reports/README.md's headline rows come from the same summary
+    from receiver.eval.summary import headline_rows
+    rows = {r[0]: r for r in headline_rows(tmp_path) if r[0].startswith("track")}
+    assert len(rows) == 2 and all(len(r) == 7 for r in rows.values())
+    turning = next(r for m, r in rows.items() if "turning" in m)
+    smoothed, bare = walks["turning"]["track, smoothed"], walks["turning"]["track, smoothed, no motion model"]
+    assert turning[2].startswith(f"{100 * smoothed['own_fix_share']:.1f} %; {100 * smoothed['median_3d_m']:.2f} / ")
+    assert f"({100 * bare['own_fix_share']:.1f} %; {100 * bare['median_3d_m']:.2f} / " in turning[2]

@@ -48,7 +48,7 @@ MAX_COAST_S = 0.5
 POSITION_ACCEL_PSD = 4.0        # (m/s^2)^2/Hz: a hand-held phone's sway and steps
 ANGLE_ACCEL_PSD = 400.0         # (rad/s^2)^2/Hz: wrist tilts of ~10 deg within 0.3 s
 MAX_GAP_FOR_IMAGE_VELOCITY_S = 0.1   # a lamp's image path only from frames this close
-SMOOTHING_PASSES = 6
+SMOOTHING_PASSES = 10
 REFRESH_FRAMES = 30             # the causal track re-smooths its recent past this often ...
 REFRESH_WINDOW_S = 3.0          # ... over this much of it, for f ...
 MAX_ADOPTED_SIGMA_REL = 0.02    # ... taken if at least this good (and from more than MIN_EVENTS tilts:
@@ -453,7 +453,8 @@ class Tracker:
         centre in the frames before and after: no f or pose needed), with the causal track's
         focal length as the prior; each further pass undoes the camera's motion along cubic
         splines through the previous pass's fixes, with f calibrated on the previous pass's
-        tilted frames and pooled over the passes (one pass's calibration scatters by a few %)."""
+        tilted frames and pooled over the later half of the passes (one pass's calibration
+        scatters by a few %; the first ones are biased by the motion they could not undo)."""
         return self._smooth(self.frames, self.focal.estimate, passes)
 
     def _smooth(self, previous: list[TrackedFrame], est: FocalEstimate | None, passes: int) -> list[TrackedFrame]:
@@ -466,7 +467,10 @@ class Tracker:
                 new = self._calibrated(best, None)
                 if new is not None:
                     calibrations.append(new)
-                    est = _pooled(calibrations)
+                    # The later half only: the first passes' motion was undone less well (each
+                    # lamp's image path, then splines through poses of a wrong f), and their
+                    # calibrations are off by percents where the later ones agree within 0.3 %.
+                    est = _pooled(calibrations[len(calibrations) // 2:])
             if est is None:
                 break
             poses = _pose_paths(best) if self.motion_model else None
