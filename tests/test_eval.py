@@ -20,7 +20,6 @@ from receiver.geometry.attitude import rotation_from_euler
 from receiver.cli import main
 from receiver.eval import common as C
 from receiver.eval import MULTI_INSTALLATION, bound, decode, focal, static
-from receiver.eval import installations as I
 from receiver.eval import rebound
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -998,7 +998,7 @@ def _all_targets_tilt(rows: list[dict]) -> float | None:
 def _conclusion(summary, real, fine, survey, ms, mp, mf) -> list[str]:
     """Plain sentences, from the numbers."""
     f = C.fmt
-    cmp, luck = summary["compared"], summary["installation_spread"]
+    cmp = summary["compared"]
     post = summary["realistic"]["posture_mean_abs_deg"]
     foc = summary["realistic"]["focal_median_abs_f_tilt_gt_10"]
     out_of_reach = [name for name, v, t in (("mean 3-D", cmp["per_photo"]["mean"], TARGET_MEAN_M),

@@ -106,7 +106,7 @@ def _ellipse_eigenvector(m):
 
     The eigenvalues are the roots of the characteristic cubic (trigonometric form, three real
     roots) and each eigenvector the largest cross product of two rows of m - lambda I: on
-    Python floats, a tenth of numpy.linalg.eig's time, which is kept for complex or repeated
+    Python floats, less than half of numpy.linalg.eig's time, which is kept for complex or repeated
     roots."""
     (a, b, c), (d, e, f), (g, h, i) = m
     tr = a + e + i
