@@ -84,6 +84,7 @@ STALE_TEMPORARY_S = 60.0
 # Physical ranges: a number outside them is a typo or a unit mix-up (mm for m), not a lamp.
 POSITION_LIMIT_M = 10_000.0         # |x|, |y|, |z|: 10 km around the origin
 RADIUS_MAX_M = 10.0
+RADIUS_MIN_M = 1e-4                 # a tenth of a millimetre: below it a radius is a typo (1e-300)
 SURVEY_SIGMA_MAX_M = 10.0
 TILT_SIGMA_MAX_DEG = 90.0
 MAX_REPORTED_ERRORS = 20            # bad CSV rows listed in a message; the rest are counted
@@ -251,7 +252,8 @@ def parse_lamp_id(text: str) -> int:
 LIMITS = {
     "position": (lambda v: abs(v) <= POSITION_LIMIT_M,
                  f"within +-{POSITION_LIMIT_M:g} m (10 km) of the origin"),
-    "radius": (lambda v: 0 < v <= RADIUS_MAX_M, f"a positive number of metres up to {RADIUS_MAX_M:g}"),
+    "radius": (lambda v: RADIUS_MIN_M <= v <= RADIUS_MAX_M,
+               f"a positive number of metres, from {RADIUS_MIN_M:g} up to {RADIUS_MAX_M:g}"),
     "survey_sigma_m": (lambda v: 0 <= v <= SURVEY_SIGMA_MAX_M,
                        f"empty or a non-negative number of metres up to {SURVEY_SIGMA_MAX_M:g}"),
     "tilt_sigma_deg": (lambda v: 0 <= v <= TILT_SIGMA_MAX_DEG,
@@ -485,6 +487,12 @@ class LampDB:
         self.busy_timeout_s = busy_timeout_s
         self._columns = _COLUMNS
         if not create and not self.path.exists():
+            if self.path.is_symlink():
+                try:
+                    os.stat(self.path)
+                except OSError as e:        # a loop, or a link to a missing file
+                    raise LampDBError(f"{self.path} is a symbolic link that cannot be followed: "
+                                      f"{e.strerror}") from None
             raise LampDBError(f"no lamp database at {self.path} (create one with "
                               f"`vlp db import LAMPS.csv` or tools/provision.py set-id --at)")
         if self.path.is_dir():

@@ -877,3 +877,22 @@ def test_two_valid_firmware_records_with_one_sequence_number_give_slot_a(firmwar
     assert load(lib, image) == (1, 7)
     image[16:24] = record_bytes(8, 2)                    # and the newer one wins otherwise
     assert load(lib, image) == (2, 8)
+
+
+def test_a_symlink_loop_or_dangling_link_is_named_not_called_missing(capsys, tmp_path):
+    loop, dangling = tmp_path / "loop.db", tmp_path / "dangling.db"
+    loop.symlink_to(loop.name)
+    dangling.symlink_to(tmp_path / "gone.db")
+    for link, why in ((loop, "Too many levels of symbolic links"), (dangling, "No such file")):
+        code, _, err = vlp(capsys, "db", "list", "--db", str(link))
+        assert code == db_cli.EXIT_DB and "symbolic link that cannot be followed" in err and why in err, err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["dangling.db", "loop.db"]      # nothing created
+
+
+@pytest.mark.parametrize("radius", ["1e-300", "0.00001"])
+def test_a_radius_below_a_tenth_of_a_millimetre_is_refused(capsys, tmp_path, radius):
+    csv = tmp_path / "lamps.csv"
+    csv.write_text(f"id,x,y,z,radius\n5,0,0,2.5,{radius}\n")
+    code, _, err = vlp(capsys, "db", "import", str(csv), "--db", str(tmp_path / "lamps.db"))
+    assert code != 0 and "radius must be" in err and "0.0001" in err, err
+    assert not (tmp_path / "lamps.db").exists()

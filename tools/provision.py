@@ -99,7 +99,7 @@ next board.  The database is the state: run the same command again to resume.  A
 already has an ID is skipped unless --force."""
 
 EPILOG = """\
-numbers are ASCII decimals: ID 0..255, positions within +-10000 m, 0 < radius <= 10 m; a
+numbers are ASCII decimals: ID 0..255, positions within +-10000 m, 0.0001 <= radius <= 10 m; a
 label is one line of text without control characters.
 
 exit codes:

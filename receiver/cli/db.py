@@ -34,7 +34,7 @@ Import is all or nothing: every bad row is reported with its line number and the
 database is left unchanged.  A lamp ID that is already in the database, or a position
 within {lampdb.POSITION_TOLERANCE_M * 100:g} cm of another lamp, is refused unless --force, which replaces those lamps.
 Numbers are plain ASCII decimals (no 1_000, no other digits than 0-9): positions within
-+-{lampdb.POSITION_LIMIT_M:g} m, 0 < radius <= {lampdb.RADIUS_MAX_M:g} m.  Text (label, firmware_version) may not hold
++-{lampdb.POSITION_LIMIT_M:g} m, {lampdb.RADIUS_MIN_M:g} <= radius <= {lampdb.RADIUS_MAX_M:g} m.  Text (label, firmware_version) may not hold
 control characters.  The first {lampdb.MAX_REPORTED_ERRORS} bad rows are listed, the rest counted.
 A CSV source may be a file, a FIFO or a shell's <(...); "-" is standard input.
 
