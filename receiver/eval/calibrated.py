@@ -97,12 +97,7 @@ def run_phones(name: str, seeds: list[int], variants: tuple[str, ...], n_cal: in
     for b, photos in zip(base, I.run_pooled(f"{name} (calibration photos)", observe, photo_tasks, workers)):
         b["cal"] = calibrate_focal(photos, CameraModel.from_profile(b["scene"].realism.receiver_profile()))
         b["scene"] = replace(b["scene"], calibrated_focal_px=b["cal"].focal_px)
-    for k, b in enumerate(base):
-        b["jobs"] = I.installation_jobs(b, make_test(b["scene"], b["focal_px"], b["seed"]), k == 0)
-    for b, records in zip(base, I.run_pooled(name, C.run_frame, [[(b["scene"], j) for j in b["jobs"]]
-                                                                  for b in base], workers)):
-        b["records"] = records
-    return base
+    return I.run_frames(name, base, lambda b: make_test(b["scene"], b["focal_px"], b["seed"]), workers)
 
 
 def bound_metrics(r: dict, weight: float, workers: int) -> dict:

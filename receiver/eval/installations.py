@@ -84,6 +84,17 @@ def installation_jobs(b: dict, jobs: list[C.FrameJob], first: bool) -> list[C.Fr
     return [replace(j, keep_jpeg=j.keep_jpeg and first, tags=j.tags | {"installation": b["seed"]}) for j in jobs]
 
 
+def run_frames(name: str, base: list[dict], make_jobs, workers: int) -> list[dict]:
+    """Each installation ``b`` of ``base`` gets its frame jobs (``make_jobs(b)``, tagged by
+    installation_jobs) and their records, all run in one pool; returns ``base``."""
+    for k, b in enumerate(base):
+        b["jobs"] = installation_jobs(b, make_jobs(b), k == 0)
+    for b, records in zip(base, run_pooled(name, C.run_frame, [[(b["scene"], j) for j in b["jobs"]]
+                                                               for b in base], workers)):
+        b["records"] = records
+    return base
+
+
 def level_photo_job(realism: C.Realism, focal_px: float, seed: int, centre_xy, ceiling_z: float) -> C.FrameJob:
     """The paper's one-time calibration photo: the phone level (pitch = roll = 0), azimuth 0,
     ``LEVEL_PHOTO_HEIGHT_M`` below the lamps' midpoint ``centre_xy`` (m)."""

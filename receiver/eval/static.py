@@ -185,12 +185,7 @@ def run_installations(name: str, seeds: list[int], variants: tuple[str, ...], qu
         base.append({"seed": s, "scene": scene, "focal_px": I.phone_focal_px(scene.realism, s), "level": None})
     if C.PAPER_F0 in variants:
         I.with_level_f0(name, base, workers, CENTRE_XY, CEILING_Z)
-    for k, b in enumerate(base):
-        b["jobs"] = I.installation_jobs(b, make(b["scene"], b["seed"], b["focal_px"]), k == 0)
-    for b, records in zip(base, I.run_pooled(name, C.run_frame, [[(b["scene"], j) for j in b["jobs"]]
-                                                                  for b in base], workers)):
-        b["records"] = records
-    return base
+    return I.run_frames(name, base, lambda b: make(b["scene"], b["seed"], b["focal_px"]), workers)
 
 
 def installation_metrics(summaries: dict, bound: dict | None = None) -> dict:

@@ -50,23 +50,33 @@ def is_real_ellipse(q: np.ndarray) -> bool:
     return det2 > 0 and (a + c) * det3 < 0
 
 
+def conic_centre_value(q: np.ndarray) -> tuple[float, float, float] | None:
+    """(u, v, value): the centre of conic q (3, 3, any scale or sign) and q's value there; None
+    if its quadratic part is singular (no centre).  On Python floats: called for every outline
+    several times per frame, where numpy's 2x2 solve costs ten times the arithmetic."""
+    (a, b, d), (b2, c, e), (d2, e2, f) = np.asarray(q, dtype=float).tolist()
+    b, d, e = 0.5 * (b + b2), 0.5 * (d + d2), 0.5 * (e + e2)
+    det2 = a * c - b * b
+    if det2 == 0:
+        return None
+    u = (b * e - c * d) / det2
+    v = (b * d - a * e) / det2
+    # the full form: stationary at the centre, so the centre's rounding does not reach it
+    # (d u + e v + f would lose digits far from the origin)
+    return u, v, a * u * u + 2.0 * b * u * v + c * v * v + 2.0 * (d * u + e * v) + f
+
+
 def conic_to_ellipse(q: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
     """(centre_px (2,), semi_axes_px (major, minor), angle_rad of the major axis from +u toward +v).
 
     Raises ValueError if ``q`` is not a real ellipse.
     """
-    # Closed form on Python floats: called for every outline several times per frame, where
-    # numpy's 2x2 solve and eigh cost ten times the arithmetic.
-    (a, b, d), (b2, c, e), (d2, e2, f) = np.asarray(q, dtype=float).tolist()
-    b, d, e = 0.5 * (b + b2), 0.5 * (d + d2), 0.5 * (e + e2)
+    (a, b, _), (b2, c, _), _ = np.asarray(q, dtype=float).tolist()
+    b = 0.5 * (b + b2)
     det2 = a * c - b * b
     if det2 <= 0:
         raise ValueError("conic is not an ellipse")
-    u = (b * e - c * d) / det2
-    v = (b * d - a * e) / det2
-    # the conic's value at the centre, as the full form: stationary there, so the centre's
-    # rounding does not reach it (d u + e v + f would lose digits far from the origin)
-    k = a * u * u + 2.0 * b * u * v + c * v * v + 2.0 * (d * u + e * v) + f
+    u, v, k = conic_centre_value(q)
     p, r, s = -a / k, -b / k, -c / k       # the quadratic part scaled to 1 on the outline
     large = 0.5 * (p + s) + math.hypot(0.5 * (p - s), r)
     small = det2 / (k * k) / large         # the product of the two: no cancellation when elongated

@@ -32,7 +32,7 @@ import cv2
 import numpy as np
 from scipy.ndimage import maximum_filter1d
 
-from ..geometry.conic import conic_to_ellipse, ellipse_to_conic
+from ..geometry.conic import conic_centre_value, conic_to_ellipse, ellipse_to_conic
 
 _SWAP = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
 
@@ -147,14 +147,8 @@ def normalise_conic(q: np.ndarray) -> np.ndarray:
     """``q`` symmetrised, scaled to unit Frobenius norm and signed negative inside."""
     q = 0.5 * (q + q.T)
     q = q / np.linalg.norm(q)
-    # the sign from the value at the centre, on Python floats (numpy's 2x2 solve costs more
-    # than the rest of a refit)
-    (a, b, d), (_, c, e), (_, _, f) = q.tolist()
-    det2 = a * c - b * b
-    if det2 == 0:
-        return q
-    u, v = (b * e - c * d) / det2, (b * d - a * e) / det2
-    return -q if a * u * u + 2.0 * b * u * v + c * v * v + 2.0 * (d * u + e * v) + f > 0 else q
+    centre = conic_centre_value(q)
+    return -q if centre is not None and centre[2] > 0 else q
 
 
 def sampson_distance(q: np.ndarray, points: np.ndarray) -> np.ndarray:

@@ -21,8 +21,8 @@ from ..pose.focal_calibration import CalibrationError, calibrate_focal
 MIN_TILT_RAD = math.radians(5.0)    # frames less tilted than this hardly inform f
 EVENT_GAP_S = 0.2                   # tilted frames further apart in time are separate tilts
 MIN_EVENTS = 2
-# Eight frames scattered f by 1-5 % on the near-level walks (seeds 0-2), 24 by 1.0-1.7 %: the edge
-# noise of one tilt's few frames is still part of the error.
+# Eight frames left the smoothed f 1-5 % off on the near-level walks (seeds 0-2, six smoothing
+# passes), 24 frames 1.0-1.7 %: the edge noise of one tilt's few frames is part of the error.
 MAX_FRAMES = 24
 
 
