@@ -154,9 +154,7 @@ def write_results(out: Path, name: str, seed: int, quick: bool, runs: list[dict]
 def installation_table(runs: list[dict], agg: dict, names: tuple[str, ...]) -> tuple[str, str]:
     """Markdown: the median (10-90 %) table of ``names`` (grid mean, max, failed frames) with the
     calibration's f error, and one row per installation."""
-    rows = [[C.label(n)] + [I.fmt_spread(agg.get(f"{n}|{k}"), 2, 100) for k in ("mean_m", "max_m")]
-            + [I.fmt_spread(agg.get(f"{n}|near_ratio"), 2), I.fmt_spread(agg.get(f"{n}|failed_frames"), 0)]
-            for n in names]
+    rows = static.solver_rows(agg, names)
     rows.append(["calibrated f: abs error (%)", I.fmt_spread(agg.get("focal|abs_error"), 2, 100), "", "", ""])
     table = C.md_table(["solver", "mean 3-D per point (cm)", "max 3-D per point (cm)", "near-centre / grid mean",
                         "failed frames"], rows)

@@ -214,12 +214,17 @@ def with_bound(runs: list[dict], quick: bool, workers: int, name: str = C.OURS) 
     return B.with_bounds(runs, quick, workers, metrics)
 
 
+def solver_rows(agg: dict, names) -> list[list[str]]:
+    """Per solver in ``names``: grid mean, max (cm), near-centre ratio and failed frames, median
+    (10-90 %) over installations, as in the reports' installation tables."""
+    return [[C.label(n)] + [I.fmt_spread(agg.get(f"{n}|{k}"), 2, 100) for k in ("mean_m", "max_m")]
+            + [I.fmt_spread(agg.get(f"{n}|near_ratio"), 2), I.fmt_spread(agg.get(f"{n}|failed_frames"), 0)]
+            for n in names]
+
+
 def installation_rows(runs: list[dict], agg: dict, names: tuple[str, ...]) -> tuple[str, str]:
     """Markdown: the median (10-90 %) table of ``names`` and the bound, and one row per installation."""
-    rows = []
-    for n in names:
-        rows.append([C.label(n)] + [I.fmt_spread(agg.get(f"{n}|{k}"), 2, 100) for k in ("mean_m", "max_m")]
-                    + [I.fmt_spread(agg.get(f"{n}|near_ratio"), 2), I.fmt_spread(agg.get(f"{n}|failed_frames"), 0)])
+    rows = solver_rows(agg, names)
     if "bound|efficient_mean_m" in agg:
         rows.append(["efficient solver on the same installations (bound model)"]
                     + [I.fmt_spread(agg[f"bound|efficient_{k}_m"], 2, 100) for k in ("mean", "max")] + ["", ""])
