@@ -64,7 +64,7 @@ from .lampdb import Lamp, LampDB, UnknownLampError
 from .readout import lamps_readout_axis, tone_frequency_hz
 from .signal import protocol
 from .signal.shading import MIN_SHADING_RATIO, flatten_shading, well_measured_lines
-from .signal.tone import ToneEstimate, stripe_contrast, tone_period
+from .signal.tone import ToneEstimate, still_share, stripe_contrast, tone_period
 from .pose import (STATUS_LAMP_DISTANCE_MISMATCH, STATUS_NO_SOLUTION, CameraModel, LampObservation, PoseResult,
                    solve_pose)
 
@@ -74,6 +74,17 @@ SIGNAL_STEADY = "not_blinking"     # no stripes: a window, a fluorescent tube, a
 SIGNAL_TONE = "tone"               # a steady square wave: another system, an unprovisioned lamp
 # signal.tone.stripe_contrast of a blinking lamp is ~0.5, of a steady light a few 0.01.
 MIN_STRIPE_CONTRAST = 0.12
+# A tone repeats itself one period on (signal.tone corr: a square-wave lamp 0.99+); a run of one
+# rhythm inside our frames (equal or alternating Manchester bits), alone on a small lamp of
+# ours, passes for a few periods of a tone but repeats less well (0.6-0.95): it stays "ook".
+MIN_TONE_CORR = 0.9
+# Every frame of ours holds its SYNC's edges (whatever the exposure does to the Manchester chips),
+# so any stretch of a frame and a sync holds an edge: a striped blob still for longer over a
+# quarter of its lines or more (signal.tone.still_share; our lamps and tones: 0, the windows
+# that reached this in the real-luminaire eval: 0.55-0.74) is a steady light whose own shape
+# makes the few edges, such as a window's panes and mullions in an outline too large for it.
+STILL_CHIPS = protocol.FRAME_CHIPS + len(protocol.SYNC)
+MAX_STILL_SHARE = 0.25
 
 # Statuses of this module (the solver adds its own: receiver.pose STATUS_*).
 STATUS_OK = "ok"
@@ -333,7 +344,9 @@ def _median_row_time(reports: list[LampReport]) -> float:
 def _classify_signal(rep: LampReport, rp, row_time_s: float) -> None:
     """Why an outlined blob did not decode, from its row profile: no stripes at all (a steady
     light, "not_blinking"), a steady square wave ("tone": another system's beacon, an
-    unprovisioned lamp), or stripes that are not a valid frame ("ook": a lamp that failed)."""
+    unprovisioned lamp), or stripes that are not a valid frame ("ook": a lamp that failed).
+    Stripes over only a few of its lines, the rest still, are a steady light's own shape (a
+    window's mullions): "not_blinking" too."""
     y = np.asarray(rp.profile, float)[well_measured_lines(rp.weights)]
     rep.row_time_s = row_time_s
     # A window of three chips keeps the stripes whole and averages out slow shading.
@@ -341,8 +354,12 @@ def _classify_signal(rep: LampReport, rp, row_time_s: float) -> None:
         rep.signal = SIGNAL_STEADY
         return
     tone = tone_period(y)
-    if tone.ok:
+    if tone.ok and tone.corr >= MIN_TONE_CORR:
         rep.signal, rep.tone = SIGNAL_TONE, tone
+        return
+    # After the tone: a slow one (under ~300 Hz) is still between its edges too.
+    if still_share(y, STILL_CHIPS * protocol.CHIP_S / row_time_s) > MAX_STILL_SHARE:
+        rep.signal = SIGNAL_STEADY
         return
     rep.signal = SIGNAL_OOK
 

@@ -11,10 +11,21 @@ a blinking lamp that is not sending frames.
     if est.ok:
         row_time_s = 1 / (tone_hz * est.period_lines)
 
-The estimate is the mean spacing of the rising crossings of the profile through its running
-mean over one period (a moving average of exactly one period removes the lamp's shape and
-keeps the whole tone), fitted by least squares over every period in view: sub-line accurate
-with a few periods, unbiased by exposure, duty cycle and a slowly varying envelope.
+The estimate is the mean spacing of the crossings of the profile through its running mean
+over one period (a moving average of exactly one period removes the lamp's shape and keeps
+the whole tone; next to an end, the period next to the end), rising and falling ones on grids
+of one spacing, fitted by least squares over every period in view: sub-line accurate with a
+few periods, unbiased by exposure, duty cycle and a slowly varying envelope.  Three periods
+in view are enough: every crossing up to both ends counts.
+
+Our own lamps' frames hold runs of one rhythm (equal Manchester bits are chips 1 0 1 0 ..,
+alternating bits 1 0 0 1 1 0 0 1 ..): a few periods of one, alone on a small lamp, can pass
+for a tone here, though such a piece repeats itself one period on less well (correlation
+0.6-0.95) than a square-wave lamp (0.99+; real photos' bands from 0.6).  Where a blob may be
+one of ours, receiver.locate asks for more (MIN_TONE_CORR).
+
+``stripe_contrast`` says how striped a profile is; ``still_share`` how much of it holds no
+edge for a while (a steady light whose own shape makes a few edges: a window's mullions).
 """
 from __future__ import annotations
 
@@ -28,13 +39,14 @@ MIN_PERIOD_LINES = 3.0  # a shorter period is below what the crossings can resol
 MIN_CORR = 0.6          # the tone correlates with itself one period later
 MAX_HALF_CORR = -0.2    # ... and against itself half a period later
 MAX_JITTER = 0.08       # RMS deviation of the crossings from the fitted grid, in periods
+EDGE_DEPTH = 0.25       # a stripe edge: a change by this share of the profile's 10-90 % spread
 
 
 @dataclass(frozen=True)
 class ToneEstimate:
     """``period_lines``: stripe period in readout lines (nan when there is no tone, with
-    ``reason``); ``cycles``: periods spanned by the crossings; ``corr`` / ``half_corr``: the
-    high-passed profile's correlation with itself one and a half period later;
+    ``reason``); ``cycles``: periods in view (the profile's lines over the period); ``corr`` /
+    ``half_corr``: the high-passed profile's correlation with itself one and a half period later;
     ``jitter``: RMS crossing deviation from the fitted grid, in periods."""
 
     period_lines: float
@@ -80,6 +92,21 @@ def _high_pass(y: np.ndarray, period: float) -> np.ndarray:
     return y - np.convolve(yp, kernel, mode="same")[pad:-pad]
 
 
+def _minus_period_mean(y: np.ndarray, period: float) -> np.ndarray:
+    """y minus its mean over one period around each line (the last tap weighs the fraction),
+    within half a period of an end over the period next to that end: the mean of a periodic
+    signal over any whole period is its mean, so the tone stays whole up to both ends and
+    every crossing in view counts."""
+    n_full = int(period)
+    kernel = np.r_[np.ones(n_full), period - n_full] / period
+    if len(kernel) > len(y):
+        return y - np.mean(y)
+    inside = np.convolve(y, kernel, mode="valid")
+    lead = (len(kernel) - 1) // 2
+    mean = np.r_[np.full(lead, inside[0]), inside, np.full(len(y) - lead - len(inside), inside[-1])]
+    return y - mean
+
+
 def _corr(h: np.ndarray, lag: float) -> float:
     n = len(h)
     i = np.arange(0, int(n - 1 - lag))
@@ -101,6 +128,8 @@ def _on_grid(x: np.ndarray, period: float) -> tuple[np.ndarray, np.ndarray]:
     """The crossings that sit on a grid of ``period`` (phase by their circular mean, within a
     quarter period; one per cycle, the nearest), and their cycle numbers from 0.  Noise can
     add a crossing on a falling edge or at a plateau; it is off the grid and left out."""
+    if len(x) == 0:
+        return x, x
     phase = np.angle(np.mean(np.exp(2j * np.pi * x / period))) / (2 * np.pi)
     u = x / period - phase
     cycle = np.round(u)
@@ -129,32 +158,34 @@ def tone_period(profile, *, min_cycles: float = MIN_CYCLES) -> ToneEstimate:
     if not math.isfinite(period) or period > n / min_cycles:
         return ToneEstimate(float("nan"), reason=f"fewer than {min_cycles:g} stripe periods")
     for _ in range(3):          # crossings -> period -> high-pass with that period -> ...
-        h = _high_pass(y, period)
-        x = rising_crossings(h)
-        # Within half a period of the ends the moving average runs past the data.
-        x = x[(x >= 0.5 * period) & (x <= n - 1 - 0.5 * period)]
-        if len(x) < 2:
+        h = _minus_period_mean(y, period)
+        # Rising and falling crossings: each kind on its own grid (the duty cycle sets the
+        # offset between them), one spacing for both.
+        rise, r_cycle = _on_grid(rising_crossings(h), period)
+        fall, f_cycle = _on_grid(rising_crossings(-h), period)
+        if len(rise) < 2 or len(fall) < 2:
             return ToneEstimate(float("nan"), reason="no regular stripes")
-        x, cycle = _on_grid(x, period)
-        if len(x) < 2 or cycle[-1] < 1:
+        x, cycle = np.r_[rise, fall], np.r_[r_cycle, f_cycle]
+        kind = np.r_[np.zeros(len(rise)), np.ones(len(fall))]
+        design = np.column_stack([cycle, 1 - kind, kind])
+        coef = np.linalg.lstsq(design, x, rcond=None)[0]
+        if not coef[0] > 0:
             return ToneEstimate(float("nan"), reason="no regular stripes")
-        slope, offset = np.polyfit(cycle, x, 1)
-        if not slope > 0:
-            return ToneEstimate(float("nan"), reason="no regular stripes")
-        converged = abs(slope / period - 1) < 1e-6
-        period = float(slope)
+        converged = abs(coef[0] / period - 1) < 1e-6
+        period = float(coef[0])
         if converged:
             break
-    jitter = float(np.sqrt(np.mean((x - (offset + slope * cycle)) ** 2))) / period
-    cycles = float(cycle[-1])
+    jitter = float(np.sqrt(np.mean((x - design @ coef) ** 2))) / period
+    cycles = n / period
     corr, half = _corr(h, period), _corr(h, 0.5 * period)
     est = dict(period_lines=period, cycles=cycles, corr=corr, half_corr=half, jitter=jitter)
     if cycles < min_cycles:
         return ToneEstimate(**{**est, "period_lines": float("nan")},
-                            reason=f"stripes over {cycles:.0f} period(s) only, {min_cycles:g} needed")
-    if len(x) < 0.8 * (cycles + 1):
+                            reason=f"stripes over {cycles:.1f} period(s) only, {min_cycles:g} needed")
+    # One rising and one falling crossing per period in view (one of each may fall off an end).
+    if len(x) < 0.8 * 2 * math.floor(cycles):
         return ToneEstimate(**{**est, "period_lines": float("nan")},
-                            reason=f"no regular stripes ({len(x)} crossings for {cycles:.0f} periods)")
+                            reason=f"no regular stripes ({len(x)} crossings over {cycles:.1f} periods)")
     if not (corr >= MIN_CORR and half <= MAX_HALF_CORR and jitter <= MAX_JITTER):
         return ToneEstimate(**{**est, "period_lines": float("nan")},
                             reason=f"not a steady tone (correlation {corr:.2f} one period on, {half:.2f} "
@@ -173,3 +204,25 @@ def stripe_contrast(profile, window_lines: float) -> float:
     if y.size < 3 or not mean > 0:
         return float("nan")
     return float(np.std(_high_pass(y, min(float(window_lines), y.size / 2)))) / mean
+
+
+def still_share(profile, window_lines: float) -> float:
+    """The share of a profile's lines (brightness per readout line) with no stripe edge within
+    the ``window_lines`` around them (near an end: the ``window_lines`` next to it): the
+    profile's range there is below EDGE_DEPTH of its 10-90 % spread.  A light that changes
+    within every ``window_lines`` is still nowhere (0); a steady light whose own shape makes a
+    few edges far apart (a window's panes and mullions, the border of a lit region) is still
+    over most of its lines.  nan for an empty profile."""
+    y = np.asarray(profile, dtype=float)
+    y = y[np.isfinite(y)]
+    if y.size == 0:
+        return float("nan")
+    spread = float(np.quantile(y, 0.9) - np.quantile(y, 0.1))
+    if not spread > 0:
+        return 1.0
+    # The stretch around each line, or the one next to an end: never shorter near the ends.
+    size = min(max(int(round(window_lines)), 1), y.size)
+    windows = np.lib.stride_tricks.sliding_window_view(y, size)
+    ranges = windows.max(axis=1) - windows.min(axis=1)
+    start = np.clip(np.arange(y.size) - size // 2, 0, y.size - size)
+    return float(np.mean(ranges[start] < EDGE_DEPTH * spread))
