@@ -21,7 +21,8 @@ Stages, one direction only (each timed in ``fix.timing_ms``):
 Pixels and the pose refer to the stored raster: the pose is in the sensor's camera frame
 whatever the EXIF orientation tag says (docs/conventions.md).
 
-Lamps used: only whole lamps (a partial outline is an arc, its fit is not trusted) whose
+Lamps used: whole lamps (a lamp cut by the frame border only to make up two, when at least
+MIN_PARTIAL_ARC of its outline is in the frame and that part passes the self-check) whose
 outline passed its self-check (an outline on a luminaire's hotspot or a bulb's core has the
 rest of the lamp lit outside it: note "outline_not_lamp") with an ID that decoded once in the
 frame and is in the database.  The paper solver gets the two nearest the principal point (as
@@ -59,7 +60,7 @@ from .image.detect import (Blob, EmptyImageError, ImageLoadError, ImageNotFoundE
                            UnreadableImageError, detect_blobs, lamp_blobs, load_image)
 from .image.ellipse import EllipseFit, FitError, fit_lamp, row_profile
 from .image.measure import checked_fit
-from .image.outline_check import FLAG as OUTLINE_FLAG, OutlineCheck, frame_background
+from .image.outline_check import FLAG as OUTLINE_FLAG, OutlineCheck, check_outline, frame_background
 from .lampdb import Lamp, LampDB, UnknownLampError
 from .readout import lamps_readout_axis, tone_frequency_hz
 from .signal import protocol
@@ -119,6 +120,11 @@ _LOAD_STATUS = ((EmptyImageError, STATUS_EMPTY), (TruncatedImageError, STATUS_TR
 # solver's 3 % because the paper's focal search leaves f (and so the scale) a few % off;
 # a wrong or moved lamp at the paper's 0.6 m spacing is off by far more (20 cm = 33 %).
 PAPER_DISTANCE_TOL_REL = 0.10
+
+# A lamp cut by the frame border stands in for a missing whole one when at least this share of
+# its outline is in the frame: its arc's fit then agrees with the whole outline to ~1 px in the
+# near-level walk (receiver.eval.track) and the solver's covariance grows with the missing arc.
+MIN_PARTIAL_ARC = 0.5
 
 STAGES = ("decode_jpeg", "detect", "ellipse", "decode_id", "lookup", "solve", "total")
 
@@ -406,6 +412,42 @@ def _no_pose_status(all_reports: list[LampReport]) -> tuple[str, str]:
     return STATUS_FIT_FAILED, "; ".join(r.error for r in whole if r.error) or "no lamp outline could be fitted"
 
 
+def visible_arc(conic_image: np.ndarray, width: int, height: int, samples: int = 360) -> float:
+    """The share of the outline ``conic_image`` (raw image pixels) that lies inside a
+    ``width`` x ``height`` frame, by equal steps of the ellipse's parameter."""
+    (cu, cv), (a, b), angle = conic_to_ellipse(conic_image)
+    s = np.linspace(0.0, 2 * math.pi, samples, endpoint=False)
+    ca, sa = math.cos(angle), math.sin(angle)
+    u = cu + a * np.cos(s) * ca - b * np.sin(s) * sa
+    v = cv + a * np.cos(s) * sa + b * np.sin(s) * ca
+    return float(np.mean((u >= 0) & (u <= width - 1) & (v >= 0) & (v <= height - 1)))
+
+
+def _partial_stand_ins(gray: np.ndarray, reports: list[LampReport], wanted: int, camera: CameraProfile,
+                       gamma: float, background: float | None) -> list[LampReport]:
+    """Up to ``wanted`` lamps cut by the frame border to make up the two a fix needs: decoded,
+    known, at least MIN_PARTIAL_ARC of their outline in the frame and passing the outline
+    self-check on that part (a loose arc fit leaves the lamp's lit pixels outside it).  The
+    solver weighs each lamp's edge points by what they constrain, so an arc counts for less.
+    Most visible first; each gets note None (usable) and keeps its "partial" flag."""
+    h, w = gray.shape
+    found = []
+    for rep in reports:
+        if rep.note != "partial" or not rep.known:
+            continue
+        arc = visible_arc(rep.fit.conic_image, w, h)
+        if arc < MIN_PARTIAL_ARC:
+            continue
+        check = check_outline(gray, rep.fit.conic_image, readout_axis=camera.readout_axis, gamma=gamma,
+                              frame_background_dn=background, clipped=rep.fit.saturated)
+        if check.ok:
+            found.append((arc, rep, check))
+    found.sort(key=lambda x: -x[0])
+    for _, rep, check in found[:wanted]:
+        rep.note, rep.outline = None, check
+    return [rep for _, rep, _ in found[:wanted]]
+
+
 def _other_readout_axis(gray: np.ndarray, camera: CameraProfile, reports: list[LampReport]) -> str | None:
     """The other axis when the frame's lamps are striped along it, else None (the lamps are
     looked for again along the other axis: readout.lamps_readout_axis)."""
@@ -581,6 +623,8 @@ def locate(image, db, camera: CameraProfile, *, solver: str = "default", focal_p
         elif OUTLINE_FLAG in rep.fit.flags:
             rep.note = OUTLINE_FLAG
     candidates = [r for r in fix.lamps if r.known and r.note is None]
+    if len(candidates) < 2:
+        candidates += _partial_stand_ins(gray, fix.lamps, 2 - len(candidates), camera, gamma, background)
     t = stage("lookup", t)
     if not auto and not any(r.decode is not None and r.decode.ok for r in fix.lamps):
         other = _other_readout_axis(gray, camera, fix.lamps)

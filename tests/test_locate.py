@@ -23,7 +23,7 @@ from receiver.cli import SUBCOMMANDS
 from receiver.cli import main as cli_main
 from receiver.image.detect import load_image
 from receiver.lampdb import Lamp, LampDB
-from receiver.locate import STAGES, locate
+from receiver.locate import STAGES, locate, visible_arc
 from receiver.simulate import RenderOptions, SimLamp, lamp_geometry, simulate_to_files
 
 PROFILE = default_profile()            # 4032 x 3024, 11 us / 83 us, no focal length
@@ -304,8 +304,9 @@ def bad_inputs(tmp_path_factory, good_frame):
     render_jpeg(d / "one.jpg", PAPER_LAMPS[:1], 3000.0, (0.1, 0.0, 0.5), np.radians([3, -2, 10]), seed=21)
     render_jpeg(d / "unknown.jpg", [SimLamp(17, (0.0, 0.0, 2.5)), SimLamp(99, (0.6, 0.0, 2.5))], 3000.0,
                 (0.3, 0.0, 0.5), np.radians([4, 3, 0]), seed=22)
-    # Identity attitude, camera 0.716 m left of the lamps: lamp 42 straddles the right border.
-    truth = render_jpeg(d / "partial.jpg", PAPER_LAMPS, 3000.0, (-0.716, 0.0, 0.5), np.zeros(3), seed=23)
+    # Camera 0.88 m left of the lamps: lamp 42 straddles the right border, a third of its
+    # outline in the frame (too little to stand in for a whole lamp).
+    truth = render_jpeg(d / "partial.jpg", PAPER_LAMPS, 3000.0, (-0.88, 0.0, 0.5), np.radians([3, -2, 0]), seed=23)
     assert [l["in_frame"] for l in truth["lamps"]] == ["full", "partial"]
     return {"unreadable": (d / "unreadable.jpg", "unreadable_image"),
             "truncated": (d / "truncated.jpg", "truncated_image"),
@@ -324,6 +325,21 @@ def test_bad_input_gives_its_status_and_exit_1(case, bad_inputs, db_path, camera
     code, out = _cli(capsys, path, "--db", db_path, "--camera", camera_json)
     assert code == 1 and len(out) == 1
     assert out[0]["status"] == status and out[0]["message"] and out[0]["position_m"] is None
+
+
+@pytest.mark.parametrize("x_m, arc", [(-0.80, (0.6, 0.75)), (-0.84, (0.5, 0.6))])
+def test_a_lamp_mostly_in_the_frame_stands_in_for_a_whole_one(tmp_path, db_path, x_m, arc):
+    # Lamp 42 cut by the right border with two thirds / half of its outline in the frame:
+    # its arc and the whole lamp 17 give the fix (measured 0.6 / 1.5 mm, 0.014 / 0.036 deg).
+    truth = render_jpeg(tmp_path / "cut.jpg", PAPER_LAMPS, 3000.0, (x_m, 0.0, 0.5), np.radians([3, -2, 0]), seed=23)
+    assert [l["in_frame"] for l in truth["lamps"]] == ["full", "partial"]
+    fix = locate(tmp_path / "cut.jpg", db_path, PROFILE, focal_px=3000.0)
+    assert fix.status == "ok"
+    cut = [r for r in fix.lamps if r.id == 42]
+    assert len(cut) == 1 and cut[0].used and cut[0].partial and cut[0].outline.ok
+    assert arc[0] <= visible_arc(cut[0].fit.conic_image, PROFILE.width, PROFILE.height) < arc[1]
+    position_error, angle_error, _ = pose_errors(fix, truth)
+    assert position_error < 0.004 and angle_error < 0.1
 
 
 def test_without_a_pose_every_lamp_is_still_reported(bad_inputs, db_path, camera_json, capsys):

@@ -492,7 +492,7 @@ def report_text(s: dict, seed: int, quick: bool, elapsed: float) -> str:
                      "; ".join(f"{k[:60]} ×{n}" for k, n in v["fit_failures"].items()) or "-"]
                     for case, v in s["cases"].items()]), "",
         "Border-cut lamps: " f"{s['partial']['found']}/{s['partial']['lamps']} found, "
-        f"{s['partial']['flagged_partial']} flagged partial (never used for a pose).", "",
+        f"{s['partial']['flagged_partial']} flagged partial (a pose uses one only to make up two lamps, with half its outline in the frame: locate.MIN_PARTIAL_ARC).", "",
         "## Clutter: what locate called it", "",
         C.md_table(["kind", "items", "signal reported (count)"],
                    [[k, v["items"], ", ".join(f"{sig} {n}" for sig, n in sorted(v["signals"].items(), key=str))]

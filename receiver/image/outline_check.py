@@ -113,23 +113,30 @@ def _ring_levels(gray, lut, lines, d_line, centre_across, m, scales, axis) -> np
     """(lines, rings) mean linearised level of each ring on each line, both sides, from
     SAMPLES_PER_SIDE pixels per side; ``scales``: (rings, 2) scale factors of the outline
     that bound each ring.  ``lines`` must lie within the line extent of every scale.
-    Samples beyond the frame read its border pixels (a lamp that close to the border is cut
-    by it, and a cut lamp is not used for a pose)."""
+    Samples beyond the frame are left out (a lamp cut by the border: its outline runs on
+    outside the frame); a ring with no sample in the frame on a line is NaN there."""
     maa, mal, mll = m[axis, axis], m[0, 1], m[1 - axis, 1 - axis]
     d = d_line[:, None, None]
     half = np.sqrt(np.maximum((mal * mal - maa * mll) * d * d + maa * np.square(scales), 0.0)) / maa
     h0 = half[..., :1]                                    # (lines, rings, 1): each ring's near bound
     across = (centre_across - (mal / maa) * d) + _SIDE_SIGN * (h0 + _SIDE_T * (half[..., 1:] - h0))
     height, width = gray.shape
-    idx = np.clip(np.rint(across), 0, (width if axis == 0 else height) - 1).astype(np.intp)
+    size = width if axis == 0 else height
+    rounded = np.rint(across)
+    inside = (rounded >= 0) & (rounded <= size - 1)
+    idx = np.clip(rounded, 0, size - 1).astype(np.intp)
     if gray.flags.c_contiguous:              # one flat gather: a fifth of the time of 2-D indexing
         flat = idx + (lines * width)[:, None, None] if axis == 0 else idx * width + lines[:, None, None]
         values = gray.ravel().take(flat)
     else:
         values = gray[lines[:, None, None], idx] if axis == 0 else gray[idx, lines[:, None, None]]
-    if lut is None:
-        return values.sum(axis=2, dtype=np.int64) / values.shape[2]
-    return lut[values].mean(axis=2)
+    if inside.all():
+        if lut is None:
+            return values.sum(axis=2, dtype=np.int64) / values.shape[2]
+        return lut[values].mean(axis=2)
+    levels = (values.astype(float) if lut is None else lut[values]) * inside
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return levels.sum(axis=2) / inside.sum(axis=2)
 
 
 def _median(x: np.ndarray) -> float:
@@ -150,7 +157,10 @@ def _beyond_caps_on_level(gray, lut, c_line, centre_across, m, d_near, d_far, fa
     if not len(caps):
         return -math.inf
     cap = _ring_levels(gray, lut, caps, caps - c_line, centre_across, m, np.array([[0.0, far]]), axis)[:, 0]
-    k = int(0.75 * (len(caps) - 1))
+    cap = cap[np.isfinite(cap)]
+    if not len(cap):
+        return -math.inf
+    k = int(0.75 * (len(cap) - 1))
     return float(np.partition(cap, k)[k])
 
 
@@ -183,6 +193,9 @@ def check_outline(gray: np.ndarray, conic_image: np.ndarray, *, readout_axis: st
     lut = (255.0 * (np.arange(256) / 255.0) ** gamma) if gamma != 1.0 else None
     levels = _ring_levels(gray, lut, lines, lines - c_line, float(centre[axis]), m,
                           np.array([[2.0 - near, inner_lo], [near, far]]), axis)
+    levels = levels[np.isfinite(levels).all(axis=1)]        # (lines whose rings are in the frame)
+    if len(levels) < MIN_LINES:
+        return OutlineCheck(True, lines=len(levels))
     inner, outer = levels[:, 0], levels[:, 1]
     k10, k90 = int(0.1 * (len(inner) - 1)), int(0.9 * (len(inner) - 1))
     lo, hi = np.partition(inner, [k10, k90])[[k10, k90]]
