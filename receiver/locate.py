@@ -65,7 +65,7 @@ from .lampdb import Lamp, LampDB, UnknownLampError
 from .readout import lamps_readout_axis, tone_frequency_hz
 from .signal import protocol
 from .signal.shading import MIN_SHADING_RATIO, flatten_shading, well_measured_lines
-from .signal.tone import ToneEstimate, still_share, stripe_contrast, tone_period
+from .signal.tone import MIN_TONE_CORR, ToneEstimate, still_share, stripe_contrast, tone_period
 from .pose import (STATUS_LAMP_DISTANCE_MISMATCH, STATUS_NO_SOLUTION, CameraModel, LampObservation, PoseResult,
                    solve_pose)
 
@@ -75,10 +75,6 @@ SIGNAL_STEADY = "not_blinking"     # no stripes: a window, a fluorescent tube, a
 SIGNAL_TONE = "tone"               # a steady square wave: another system, an unprovisioned lamp
 # signal.tone.stripe_contrast of a blinking lamp is ~0.5, of a steady light a few 0.01.
 MIN_STRIPE_CONTRAST = 0.12
-# A tone repeats itself one period on (signal.tone corr: a square-wave lamp 0.99+); a run of one
-# rhythm inside our frames (equal or alternating Manchester bits), alone on a small lamp of
-# ours, passes for a few periods of a tone but repeats less well (0.6-0.95): it stays "ook".
-MIN_TONE_CORR = 0.9
 # Every frame of ours holds its SYNC's edges (whatever the exposure does to the Manchester chips),
 # so any stretch of a frame and a sync holds an edge: a striped blob still for longer over a
 # quarter of its lines or more (signal.tone.still_share; our lamps and tones: 0, the windows

@@ -66,7 +66,7 @@ import numpy as np
 from ..signal import protocol
 from ..camera.profile import PROFILE_READOUT_AXES, READOUT_AUTO, CameraProfile, ProfileError, profile_from_dict
 from ..camera.exif import JpegError, focal_estimates, read_jpeg_info
-from ..signal.tone import MIN_CYCLES as MIN_TONE_CYCLES, tone_period
+from ..signal.tone import MIN_CYCLES as MIN_TONE_CYCLES, MIN_TONE_CORR, tone_period
 from .numbers import ascii_float
 
 EXIT_OK = 0
@@ -668,7 +668,7 @@ def lamp_row_time(rows, exposure_s: float | None, search_s: tuple[float, float],
     # A square wave repeats at every multiple of its period, so its autocorrelation would
     # pass for a frame repeat: a steady tone is named, not measured as frames.
     tone = tone_period(_prepare(y, w))
-    if tone.ok:
+    if tone.ok and tone.corr >= MIN_TONE_CORR:
         return LampRowTime(centre_px, n_lines, float("nan"), None, float("nan"), None, per.corr,
                            f"tone: steady stripes every {tone.period_lines:.2f} lines, not lamp frames "
                            f"(another system's beacon, or an unprovisioned lamp: 10 kHz); "

@@ -22,7 +22,7 @@ Our own lamps' frames hold runs of one rhythm (equal Manchester bits are chips 1
 alternating bits 1 0 0 1 1 0 0 1 ..): a few periods of one, alone on a small lamp, can pass
 for a tone here, though such a piece repeats itself one period on less well (correlation
 0.6-0.95) than a square-wave lamp (0.99+; real photos' bands from 0.6).  Where a blob may be
-one of ours, receiver.locate asks for more (MIN_TONE_CORR).
+one of ours, receiver.locate and calibrate-rows ask for more (MIN_TONE_CORR).
 
 ``stripe_contrast`` says how striped a profile is; ``still_share`` how much of it holds no
 edge for a while (a steady light whose own shape makes a few edges: a window's mullions).
@@ -39,6 +39,11 @@ MIN_PERIOD_LINES = 3.0  # a shorter period is below what the crossings can resol
 MIN_CORR = 0.6          # the tone correlates with itself one period later
 MAX_HALF_CORR = -0.2    # ... and against itself half a period later
 MAX_JITTER = 0.08       # RMS deviation of the crossings from the fitted grid, in periods
+# Where a blob may be one of ours (receiver.locate, calibrate-rows), a tone must repeat itself
+# one period on at least this well (corr: a square-wave lamp 0.99+): a run of one rhythm inside
+# our frames (equal or alternating Manchester bits), alone on a small lamp of ours, passes for a
+# few periods of a tone but repeats less well (0.6-0.95).
+MIN_TONE_CORR = 0.9
 EDGE_DEPTH = 0.25       # a stripe edge: a change by this share of the profile's 10-90 % spread
 
 
