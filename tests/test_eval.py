@@ -654,6 +654,20 @@ def test_cli_runs_blas_on_one_thread_unless_told(monkeypatch, tmp_path, user_val
     assert os.environ["OPENBLAS_NUM_THREADS"] == (user_value or "1")
 
 
+def test_a_readme_not_written_by_vlp_eval_is_never_overwritten(tmp_path, capsys):
+    mine = "# My notes\n\nnot a headline table\n"
+    (tmp_path / "README.md").write_text(mine)
+    assert main(["eval", "summary", "--out", str(tmp_path)]) == 3
+    assert "not written by vlp eval" in capsys.readouterr().err
+    # An experiment run into a subdirectory still runs; only its headline table is skipped.
+    assert main(["eval", "track", "--quick", "--out", str(tmp_path / "track")]) == 0
+    assert "headline table not written" in capsys.readouterr().err
+    assert (tmp_path / "README.md").read_text() == mine and (tmp_path / "track" / "report.md").exists()
+    (tmp_path / "README.md").unlink()
+    assert main(["eval", "summary", "--out", str(tmp_path)]) == 0      # ours is rebuilt as before
+    assert main(["eval", "summary", "--out", str(tmp_path)]) == 0
+
+
 def test_survey_rotation_is_the_turn_of_the_database_layout():
     true = [simulate.SimLamp(i, c, simulate.LAMP_RADIUS_M, (0.0, 0.0, -1.0))
             for i, c in ((1, (0.0, 0.0, 2.5)), (2, (0.6, 0.0, 2.5)), (3, (0.3, 0.6, 2.5)))]

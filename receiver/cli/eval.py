@@ -12,7 +12,8 @@
     vlp eval summary --out reports/                  # rebuild reports/README.md only
 
 Writes report.md, PNG figures, summary.json and records.json into --out, then rebuilds the
-headline table README.md in the parent directory (in --out itself for `all` and `summary`).
+headline table README.md in the parent directory (in --out itself for `all` and `summary`),
+unless a README.md there was not written by vlp eval (it is never overwritten).
 Progress goes to stderr.  Exit codes: 0 done, 2 bad arguments (argparse), 3 bad value,
 1 the experiment failed.
 """
@@ -47,7 +48,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args) -> int:
-    from ..eval.summary import write_readme
+    from ..eval.summary import ForeignReadmeError, write_readme
     if args.workers < 1:
         print(f"vlp eval: --workers must be at least 1, got {args.workers}", file=sys.stderr)
         return EXIT_BAD_INPUT
@@ -62,7 +63,11 @@ def run(args) -> int:
         print(f"vlp eval: --out {out} exists and is not a directory", file=sys.stderr)
         return EXIT_BAD_INPUT
     if args.experiment == "summary":
-        print(f"wrote {write_readme(out)}")
+        try:
+            print(f"wrote {write_readme(out)}")
+        except ForeignReadmeError as e:
+            print(f"vlp eval: {e}", file=sys.stderr)
+            return EXIT_BAD_INPUT
         return EXIT_OK
     names = EXPERIMENTS if args.experiment == "all" else (args.experiment,)
     for name in names:
@@ -81,6 +86,8 @@ def run(args) -> int:
             print(f"vlp eval: {name} failed: {e}", file=sys.stderr)
             return EXIT_FAILED
         print(f"wrote {target / 'report.md'}")
-    readme = write_readme(out if args.experiment == "all" else out.parent)
-    print(f"wrote {readme}")
+    try:
+        print(f"wrote {write_readme(out if args.experiment == 'all' else out.parent)}")
+    except ForeignReadmeError as e:
+        print(f"vlp eval: headline table not written: {e}", file=sys.stderr)
     return EXIT_OK
