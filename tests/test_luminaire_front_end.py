@@ -114,3 +114,116 @@ def test_small_discs_are_found_and_outlined_at_their_rim(axis, diameter_px, hots
                              options=real_luminaire_options(clutter=False, hotspot_gain=hotspot))
         centre_err, axes_err = outline_errors(gray, truth, axis)
         assert centre_err < 1.0 and axes_err < 0.1, (seed, centre_err, axes_err)
+
+
+def fitted_or_refused(gray, truth, axis: str):
+    """(fitted semi-axes over the true ones (sorted), None) for the outline of the frame's one
+    lamp, or (None, the FitError's message) if fit_lamp refused it; (None, None): no blob."""
+    from receiver.image.ellipse import FitError
+    e = truth["lamps"][0]["ellipse"]
+    c = np.asarray(e["centre_px"])
+    blobs = lamp_blobs(detect_blobs(gray, readout_axis=axis))
+    if not blobs:
+        return None, None
+    blob = min(blobs, key=lambda b: np.hypot(*(np.asarray(b.centre_px) - c)))
+    try:
+        fit = fit_lamp(gray, blob, readout_axis=axis)
+    except FitError as err:
+        return None, str(err)
+    return np.sort(fit.semi_axes_px) / np.sort(np.asarray(e["semi_axes_px"])), None
+
+
+@pytest.mark.parametrize("axis", ["rows", "columns"])
+def test_a_40_px_ring_lamp_is_never_outlined_on_its_ring(axis):
+    """A 40 px luminaire with a bright annulus at 0.69 of its radius (3.3x the diffuser): the
+    rim level was sampled 3..6 px inside the edge, i.e. on the annulus, the half-level put the
+    outline on the annulus' outer flank and each pass moved it farther in: semi-axes 0.70-0.80
+    of the truth, never flagged (issue 11, luminaire eval job 268).  Now the edge is the
+    outermost place that reaches half of its own level 3..5 px further in, and an outline that
+    still ends well inside the lines' light is refused with a reason.  Measured (seeds 1-3):
+    refused ("... not the rim") on every frame; an outline, where given, must be the rim."""
+    from receiver.simulate import ring_luminaire_options
+    distance = 2000.0 * 0.175 / 40.0
+    for seed in (1, 2, 3):
+        gray, truth = render(LAMP, profile_along(axis), 2000.0, (0.0, 0.0, 2.5 - distance), seed=seed,
+                             options=ring_luminaire_options(clutter=False, ring_leds=0, ring_gain=3.3,
+                                                            ring_radius=0.69))
+        ratios, refused = fitted_or_refused(gray, truth, axis)
+        if ratios is not None:
+            assert np.all(np.abs(ratios - 1) < 0.1), (seed, ratios)
+        else:
+            assert refused is not None and "not the rim" in refused, (seed, refused)
+
+
+@pytest.mark.parametrize("axis", ["rows", "columns"])
+def test_small_bulbs_are_outlined_at_their_glass_never_at_their_core(axis):
+    """Bulbs 30-40 px across (a saturated core of 0.2-0.3 radii inside a 5-15 DN striped glass):
+    one line whose first-pass chord ended at the core set the "lit" level of all lines to the
+    core's, so the glass lines looked dark and the fit failed ("need at least 6 edge points",
+    59 of 80 bulbs in the luminaire eval) or outlined the core.  The brightest lines now count
+    at most twice the upper quartile, and a chord that ends at a core (under 0.7 of the blob's)
+    is not lit.  Measured (seeds 1-3): all found bulbs outlined (5 along rows, 6 along columns),
+    within 4.3 % of the glass; before, none."""
+    from receiver.simulate import bulb_options
+    outlined = 0
+    for diameter_px, core in ((40.0, {}), (30.0, {"core_level": 1.6, "core_radius": 0.2})):
+        distance = 2000.0 * 0.175 / diameter_px
+        for seed in (1, 2, 3):
+            gray, truth = render(LAMP, profile_along(axis), 2000.0, (0.0, 0.0, 2.5 - distance), seed=seed,
+                                 options=bulb_options(clutter=False, **core))
+            ratios, _ = fitted_or_refused(gray, truth, axis)
+            if ratios is not None:
+                assert np.all(np.abs(ratios - 1) < 0.06), (diameter_px, seed, ratios)
+                outlined += 1
+    assert outlined >= 5, outlined
+
+
+@pytest.mark.parametrize("axis", ["rows", "columns"])
+def test_small_hotspot_disc_gives_its_rim_or_no_outline(axis):
+    """A 22 px disc with an 8x hotspot lit on a few lines through its centre: the outline came
+    out on the hotspot (semi-axes 0.7 of the truth, eval jobs 90, 181).  Now it is its rim or
+    refused; measured (seeds 1-3): refused or not found on every frame."""
+    from receiver.simulate import real_luminaire_options
+    distance = 2000.0 * 0.175 / 22.0
+    for seed in (1, 2, 3):
+        gray, truth = render(LAMP, profile_along(axis), 2000.0, (0.0, 0.0, 2.5 - distance), seed=seed,
+                             options=real_luminaire_options(clutter=False, hotspot_gain=8.0))
+        ratios, _ = fitted_or_refused(gray, truth, axis)
+        assert ratios is None or np.min(ratios) > 0.9, (seed, ratios)
+
+
+def test_a_120_px_disc_with_an_8x_hotspot_is_outlined_within_0_3_percent():
+    """A 120 px disc with an 8x hotspot: its rim level was taken 3..9 px inside the edge and
+    extrapolated to the edge with a slope the hotspot steepens, which put the outline outward
+    by up to 0.4 % (0.2 % on average).  Now the level is taken 3..5 px inside each candidate
+    position: measured (seeds 1-4, both axes) at most 0.28 %, +0.16 % on average (was 0.40 %,
+    +0.21 %)."""
+    from receiver.simulate import real_luminaire_options
+    distance = 2000.0 * 0.175 / 120.0
+    errors = []
+    for axis in ("rows", "columns"):
+        for seed in (1, 2, 3, 4):
+            gray, truth = render(LAMP, profile_along(axis), 2000.0, (0.0, 0.0, 2.5 - distance), seed=seed,
+                                 options=real_luminaire_options(clutter=False, hotspot_gain=8.0))
+            ratios, refused = fitted_or_refused(gray, truth, axis)
+            assert ratios is not None, (axis, seed, refused)
+            errors.append(ratios - 1)
+    errors = np.array(errors)
+    assert np.max(np.abs(errors)) < 0.003 and abs(float(np.mean(errors))) < 0.0018, errors
+
+
+@pytest.mark.parametrize("axis", ["rows", "columns"])
+def test_small_bright_lamps_are_not_refused_as_inside_their_light(axis):
+    """The refusal of an outline that ends inside its lines' light (a hotspot's, a ring's) must
+    allow for how far outside the rim the first pass's guesses land: 5 % of a bright lamp's
+    level lies 1.6 px out in the blur (2.4-2.7 px to the guesses, measured on the default
+    preset at 16-40 px), against 0.5 px at a dim rim's 30 %.  A fixed 2 px allowance refused
+    these lamps; every one is outlined within 5 %."""
+    from receiver.simulate import RenderOptions
+    for diameter_px in (16.0, 24.0, 40.0):
+        distance = 2000.0 * 0.175 / diameter_px
+        for seed in (1, 2):
+            gray, truth = render(LAMP, profile_along(axis), 2000.0, (0.0, 0.0, 2.5 - distance), seed=seed,
+                                 options=RenderOptions())
+            ratios, refused = fitted_or_refused(gray, truth, axis)
+            assert ratios is not None and np.all(np.abs(ratios - 1) < 0.05), (diameter_px, seed, ratios, refused)

@@ -5,14 +5,19 @@ exposure window, so along a line the lamp is just a bright chord whose brightnes
 scaled by the line's on-fraction.  Each *lit* line therefore crosses the outline at two
 sub-pixel points: where the line's values pass half-way between the local background
 and the lamp's level at its rim (linear interpolation between the two pixel centres that
-bracket that level).  Both levels are sampled on the line at fixed distances from the edge
-*along the outline's normal* (4..10 px outside, 3..9 px inside, or up to 0.3 of the half chord
-on a small lamp), and both are extrapolated
-to the edge with slopes measured on the lamp itself (inside: the diffuser's falloff toward
-its rim; outside: the veiling glare).  Otherwise the points near the caps (where the outline
-runs obliquely to the lines) come out too far out and all points too far in, a shape and
-size bias of 0.02-0.04 px that dominated the pose error (scripts/calibrate_sigma.py).  Dark and half-lit lines are skipped.  The points
-are then fitted with a Hartley-normalised Halir–Flusser direct ellipse fit.
+bracket that level).  Both levels are sampled on the line at fixed distances *along the
+outline's normal*: the background 4..10 px outside the guessed edge, the rim level 3..5 px
+inside each candidate position (or up to 0.3 of the half chord on a small lamp), and both are
+extrapolated to the edge with slopes measured on the lamp itself (inside: the diffuser's
+falloff toward its rim; outside: the veiling glare).  Otherwise the points near the caps
+(where the outline runs obliquely to the lines) come out too far out and all points too far
+in, a shape and size bias of 0.02-0.04 px that dominated the pose error
+(scripts/calibrate_sigma.py).  Of the positions that pass half of their own level, the
+outermost is the edge: the outline does not depend on what lies further in (a hotspot 8x
+the rim, an LED ring at 0.6-0.85 radii, a bulb's saturated core).  An outline that still ends
+well inside where its lines' light does is refused (FitError): no outline is better than one
+on the hotspot.  Dark and half-lit lines are skipped.  The points are then fitted with a
+Hartley-normalised Halir–Flusser direct ellipse fit.
 
 Why not contours: ``findContours`` returns centres of boundary pixels, which sit about
 half a pixel inside the half-level isophote and shrink both semi-axes by ~0.47 px; and a
@@ -27,6 +32,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from statistics import NormalDist
 
 import cv2
 import numpy as np
@@ -223,27 +229,8 @@ def _gather(a: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
 
     One flat take: half the time of the 2-D fancy index."""
     nc = a.shape[1]
-    return np.take(a.ravel(), rows[:, None] * nc + np.clip(cols, 0, nc - 1))
-
-
-def _crossings(a, rows, guess, level, rising: np.ndarray, half_window: int) -> np.ndarray:
-    """Sub-pixel across-position (array index units) where each row's values pass ``level``
-    nearest to ``guess``: rising (dark -> bright, left edge) where ``rising`` (N,) is True,
-    else falling (right edge)."""
-    base = np.floor(guess).astype(int) - half_window
-    cols = base[:, None] + np.arange(2 * half_window + 2)[None, :]
-    w = _gather(a, rows, cols)
-    below = w < level[:, None]
-    # rising: below, then not; falling: not, then below (a NaN level is never crossed)
-    hit = (below[:, :-1] != below[:, 1:]) & (below[:, :-1] == rising[:, None])
-    dist = np.abs(np.arange(2 * half_window + 1)[None, :] + 0.5 - (guess - base)[:, None])
-    dist = np.where(hit, dist, np.inf)
-    k = np.argmin(dist, axis=1)
-    n = np.arange(len(k))
-    ok = np.isfinite(dist[n, k]) & (cols[:, 0] >= 0) & (cols[:, -1] < a.shape[1])
-    w0, w1 = w[n, k], w[n, k + 1]
-    x = base + k + (level - w0) / np.where(w1 != w0, w1 - w0, np.nan)
-    return np.where(ok, x, np.nan)
+    # the ufuncs rather than np.clip, whose wrapper costs more than the clipping on ~1000 values
+    return np.take(a.ravel(), rows[:, None] * nc + np.minimum(np.maximum(cols, 0), nc - 1))
 
 
 def _side_samples(a, rows, x_edge, inward, offsets, stretch=None):
@@ -298,6 +285,10 @@ class EdgeStats:
     # (plateau, background) DN of the last pass's good points; the levels above are their
     # medians, taken once after the last pass (fit_lamp) rather than after every pass
     edge_levels: tuple | None = None
+    # (rows, left, right, offset) of the first pass's lines with light on them (lit or partly
+    # exposed): where each comes back near the background on either side (NaN: that side is
+    # cut off), and how far outside the rim (px) that is expected to be
+    lit_extent: tuple | None = None
 
 
 # Normal distances (px) of the samples beside an edge: the plateau and the inner slope 3..15
@@ -305,6 +296,13 @@ class EdgeStats:
 _INNER = np.arange(3, 16)
 _OUTER = np.arange(4, 17)
 _SIDE_OFFSETS = np.concatenate([_INNER, -_OUTER])
+# Normal distances (px) inside a candidate edge position where the level it must reach half
+# of is sampled: past the blur (a PSF of ~1 px has risen to 99.9 % at 3 px), and no deeper, so
+# that a hotspot or an LED ring a few px further in does not lift it (see _outermost_crossings).
+_EDGE_LEVEL = np.array([3, 4, 5])
+_MEAN7 = np.full(7, 1.0 / 7.0, dtype=np.float32)
+# least-squares slope over 13 samples 1 px apart: t / (t . t), t centred (so no mean to take off)
+_SLOPE13 = (np.arange(13) - 6.0) / float(np.sum((np.arange(13) - 6.0) ** 2))
 
 
 # First-pass edge guess: where a row falls within this share of its centre level of the
@@ -325,19 +323,20 @@ def _rim_level(a: np.ndarray, rows: np.ndarray, left: np.ndarray, right: np.ndar
     Not the centre's level: that is a hotspot's or a saturated core's, which do not stripe
     with the rim."""
     nc = a.shape[1]
-    lv = _gather(a, rows, np.minimum(left[:, None] + _RIM, c)).mean(axis=1)
-    rv = _gather(a, rows, np.maximum(right[:, None] - _RIM, c)).mean(axis=1)
+    lv = _gather(a, rows, np.minimum(left[:, None] + _RIM, c)) @ _MEAN7      # the means of 7 samples
+    rv = _gather(a, rows, np.maximum(right[:, None] - _RIM, c)) @ _MEAN7
     return np.where(left < 0, rv, np.where(right >= nc, lv, 0.5 * (lv + rv)))
 
 
 # A line's lit chord shorter than this share of the blob's chord there ends at a saturated
-# core that stays lit while the rim is OFF (a core is at most ~0.35 of the lamp's radius).
-MIN_CHORD_SHARE = 0.5
+# core that stays lit while the rim is OFF (a core is at most ~0.35 of the lamp's radius; its
+# blooming edge makes it ~0.5 of a 20-50 px bulb's, whose lines then looked lit at the core's level).
+MIN_CHORD_SHARE = 0.7
 
 
 def _first_pass_chords(reg: _Region, centre_local, blob_lines, min_contrast_dn: float, step: int = 1,
                        blob_q: np.ndarray | None = None):
-    """(rows, guess_l, guess_r, interior) without an outline: each row searched outward from
+    """(rows, guess_l, guess_r, interior, threshold) without an outline: each row searched outward from
     ``centre_local`` for the first pixel that is back near the background (the region's
     border columns): within FIRST_PASS_FRACTION of the row's level at the centre, or
     ``min_contrast_dn``.  Not half-way: a luminaire's centre can be several times brighter
@@ -345,7 +344,8 @@ def _first_pass_chords(reg: _Region, centre_local, blob_lines, min_contrast_dn: 
     guess lands a pixel or two outside the half-level edge, which the next passes refine.
     A lamp cut by the frame border has only one side on some rows: a missing side is NaN.
     ``step``: search every step-th row only.  ``blob_q``: the detected blob's ellipse (local
-    conic); rows whose lit chord is under MIN_CHORD_SHARE of its chord are not lit."""
+    conic); rows whose lit chord is under MIN_CHORD_SHARE of its chord are not lit.
+    ``threshold``: each row's "near the background" level over the background (DN)."""
     a = reg.a
     nl, nc = a.shape
     lmin, lmax = blob_lines
@@ -376,7 +376,8 @@ def _first_pass_chords(reg: _Region, centre_local, blob_lines, min_contrast_dn: 
         return np.where(short, 0.0, rim)          # a NaN chord (outside the blob) compares False
 
     centre_level = FIRST_PASS_FRACTION * (level_row - bg)
-    left, right = ends(block, bg + np.maximum(centre_level, min_contrast_dn))
+    threshold = np.maximum(centre_level, min_contrast_dn)
+    left, right = ends(block, bg + threshold)
     rim = rim_of(block, np.arange(len(block)), left, right)
     # Lines whose rim is far below the centre (a saturated core, which also stops the search at
     # the core's edge on lines whose rim is OFF) are searched again at their rim level, taken
@@ -385,14 +386,14 @@ def _first_pass_chords(reg: _Region, centre_local, blob_lines, min_contrast_dn: 
     if redo.size:
         sub = block[redo]
         rim_redo = rim_of(sub, redo, *ends(sub, np.full(len(redo), bg + min_contrast_dn)))
-        near_bg = bg + np.maximum(np.minimum(centre_level[redo], RIM_FRACTION * rim_redo), min_contrast_dn)
-        left[redo], right[redo] = ends(sub, near_bg)
+        threshold[redo] = np.maximum(np.minimum(centre_level[redo], RIM_FRACTION * rim_redo), min_contrast_dn)
+        left[redo], right[redo] = ends(sub, bg + threshold[redo])
         rim[redo] = rim_redo
     # a line is as lit as its rim: a saturated core stays bright on lines whose rim is OFF
     ok = ((left >= 0) | (right < nc)) & (level_row - bg > min_contrast_dn) & (rim > min_contrast_dn)
     guess_l = np.where(left >= 0, left + 0.5, np.nan)
     guess_r = np.where(right < nc, right - 0.5, np.nan)
-    return rows[ok], guess_l[ok], guess_r[ok], rim[ok]
+    return rows[ok], guess_l[ok], guess_r[ok], rim[ok], threshold[ok]
 
 
 def _predicted_chords(reg: _Region, q_local: np.ndarray, cap_fraction: float):
@@ -411,7 +412,7 @@ def _predicted_chords(reg: _Region, q_local: np.ndarray, cap_fraction: float):
     n = len(rows)
     side = _side_samples(a, np.concatenate([rows, rows]), np.concatenate([guess_l, guess_r]),
                          np.repeat([1.0, -1.0], n), np.concatenate([_RIM, -np.arange(4, 11)]))
-    rim, bg = side[:, :len(_RIM)].mean(axis=1), side[:, len(_RIM):].mean(axis=1)
+    rim, bg = side[:, :len(_RIM)] @ _MEAN7, side[:, len(_RIM):] @ _MEAN7      # 7 samples each
     return rows, guess_l, guess_r, 0.5 * (rim[:n] + rim[n:]) - 0.5 * (bg[:n] + bg[n:])
 
 
@@ -427,18 +428,18 @@ def _edge_crossings(a, r, g, inw, st, gr, room, min_contrast_dn: float, half_win
     samples = _side_samples(a, r, g, inw, _SIDE_OFFSETS, st)
     inner = samples[:, :len(_INNER)]                  # normal distance 3..15 px inside
     outer = samples[:, len(_INNER):]                  # normal distance 4..16 px outside
-    plateau = inner[:, :7].mean(axis=1)
+    plateau = inner[:, :7] @ _MEAN7                  # BLAS products: a strided mean costs 3x
     # A small lamp's plateau is sampled nearer its edge: 3..9 px inside a 10-30 px disc is its
     # centre, and a hotspot there put the half-level high and the outline 10-30 % small.
     near = _INNER[None, :7] <= np.maximum(SMALL_PLATEAU_SHARE * room, 3.0)[:, None]
     small = (room > 0) & ~near[:, -1]
     if np.any(small):
         plateau[small] = (inner[small, :7] * near[small]).sum(axis=1) / near[small].sum(axis=1)
-    bgl = outer[:, :7].mean(axis=1)
+    bgl = outer[:, :7] @ _MEAN7
     contrast = plateau - bgl
-    # The plateau 3..9 px inside (6 px on average) is not the level at the rim: a diffuser is
-    # dimmer toward its rim, which put the half-level too high and every point ~0.02 px inside
-    # the outline (simulation: 12 % centre-to-rim falloff).  Model: plateau - background
+    # The level 3..5 px inside (4 px on average, _EDGE_LEVEL) is not the level at the rim: a
+    # diffuser is dimmer toward its rim, which put the half-level too high and every point
+    # ~0.02 px inside the outline (simulation: 12 % centre-to-rim falloff).  Model: plateau - background
     # = rim level x (1 + k (rho^2 at the rim - rho^2)), i.e. a relative slope k |grad rho^2| per px
     # of normal distance, with one k per lamp (the stripes scale a line, not the shape of its
     # profile; |grad rho^2| carries the ellipse's changing scale around the outline).  k is the
@@ -452,19 +453,79 @@ def _edge_crossings(a, r, g, inw, st, gr, room, min_contrast_dn: float, half_win
     far_out = g - 16 * inw * st
     long_ok = (15 * st < room) & (far_out >= 0) & (far_out <= nc - 1)
     use = long_ok & (contrast > min_contrast_dn) & (gr > 0)
-    t = np.arange(3, 16, dtype=float) - 9.0
-    inner_u, outer_u, contrast_u = inner[use], outer[use], contrast[use]
-    slope = (inner_u - inner_u.mean(axis=1, keepdims=True)) @ t / (t @ t)   # DN per px inward
-    ks = slope / (contrast_u * gr[use])
-    slope_out = (outer_u - outer_u.mean(axis=1, keepdims=True)) @ t / (t @ t)   # DN per px outward
-    kbs = slope_out / contrast_u
-    # min/max as np.clip, without its overhead on a scalar
-    k = float(min(max(_median(ks), -1.0), 1.0)) if len(ks) >= 10 else 0.0
-    kb = float(min(max(_median(kbs), -0.05), 0.05)) if len(kbs) >= 10 else 0.0
-    rim = plateau - 6.0 * k * gr * contrast       # extrapolated to normal distance 0
+    k = kb = 0.0
+    if np.count_nonzero(use) >= 10:        # (the first pass has no outline, hence no gr: none)
+        inner_u, outer_u, contrast_u = inner[use], outer[use], contrast[use]
+        ks = inner_u @ _SLOPE13 / (contrast_u * gr[use])      # slope (DN per px inward) / contrast
+        kbs = outer_u @ _SLOPE13 / contrast_u                 # DN per px outward
+        # min/max as np.clip, without its overhead on a scalar
+        k = float(min(max(_median(ks), -1.0), 1.0))
+        kb = float(min(max(_median(kbs), -0.05), 0.05))
+    # a small lamp's edge level, too, is sampled no deeper than SMALL_PLATEAU_SHARE of its half
+    # chord (a side without the other, NaN room, keeps all of _EDGE_LEVEL)
+    near_edge, lever = None, float(_EDGE_LEVEL.mean())
+    if np.any(SMALL_PLATEAU_SHARE * room < _EDGE_LEVEL[-1]):
+        near_edge = ~(_EDGE_LEVEL[None, :] > np.maximum(SMALL_PLATEAU_SHARE * room, _EDGE_LEVEL[0])[:, None])
+        lever = (_EDGE_LEVEL[None, :] * near_edge).sum(axis=1) / near_edge.sum(axis=1)
     bg0 = bgl - 7.0 * kb * contrast
-    x = _crossings(a, r, g, 0.5 * (rim + bg0), inw > 0, half_window)
+    x = _outermost_crossings(a, r, g, inw, st, near_edge, lever * k * gr * contrast, bg0,
+                             min_contrast_dn, half_window)
     return x, plateau, bgl, contrast
+
+
+def _outermost_crossings(a, r, g, inw, st, near, slope_dn, bg0, min_contrast_dn: float,
+                         half_window: int) -> np.ndarray:
+    """Sub-pixel across-position (array index units) of each row's outermost edge within
+    ``half_window`` px of ``g``: coming in from the background (against ``inw``), the first
+    place where the row reaches half-way from ``bg0`` to its own level _EDGE_LEVEL px further in
+    along the normal (stretch ``st``; only the offsets ``near`` (N, len(_EDGE_LEVEL)) count, all
+    if None), that level less ``slope_dn`` (the falloff from the edge to where it is sampled),
+    linearly interpolated between the two pixel centres that bracket it.  NaN if none.
+
+    The level is taken beside each candidate position rather than beside the guess, and the
+    outermost solution is kept: a half-level from a fixed plateau, or the crossing nearest a
+    guess that lies inside the rim, follows any brighter structure inward - a hotspot, an LED
+    ring 0.6-0.85 radii in, a bulb's core - and each pass, sampling its plateau beside the last
+    outline, moved the outline farther onto it.  Positions whose own level is within
+    ``min_contrast_dn`` of the background (the background itself) are not candidates."""
+    nc = a.shape[1]
+    inw_i = inw.astype(int)
+    # columns (N, positions, 1 + len(_EDGE_LEVEL)): each candidate position, outside -> inside,
+    # then where its level is sampled; one flat take for all of them
+    pos = np.rint(g).astype(int)[:, None] + inw_i[:, None] * np.arange(-(half_window + 1), half_window + 2)
+    depth = np.zeros((len(r), 1 + len(_EDGE_LEVEL)), int)
+    np.rint((inw * st)[:, None] * _EDGE_LEVEL, out=depth[:, 1:], casting="unsafe")
+    cols = pos[:, :, None] + depth[:, None, :]
+    np.maximum(cols, 0, out=cols)
+    np.minimum(cols, nc - 1, out=cols)
+    cols += (r * nc)[:, None, None]
+    v = a.ravel().take(cols)
+    # the mean level over the offsets that count (a sum over a short last axis is slow in numpy)
+    if near is None:
+        lev = v[:, :, 1].copy()
+        for j in range(2, 1 + len(_EDGE_LEVEL)):
+            lev += v[:, :, j]
+        lev *= 1.0 / len(_EDGE_LEVEL)
+    else:
+        weights = near / near.sum(axis=1, keepdims=True)
+        lev = v[:, :, 1] * weights[:, None, 0]
+        for j in range(1, len(_EDGE_LEVEL)):
+            lev += v[:, :, 1 + j] * weights[:, None, j]
+    lev -= (slope_dn + bg0)[:, None]                  # the level over the background at the edge
+    h = v[:, :, 0] - bg0[:, None] - 0.5 * lev
+    ok = (lev > min_contrast_dn) & (pos >= 0) & (pos <= nc - 1)
+    hit = (h[:, :-1] < 0) & (h[:, 1:] >= 0) & ok[:, :-1] & ok[:, 1:]
+    k = _first_true(hit)
+    n = np.arange(len(r))
+    kk = np.maximum(k, 0)
+    h0, h1 = h[n, kk], h[n, kk + 1]
+    x = pos[n, kk] + inw * h0 / np.where(k >= 0, h0 - h1, -1.0)      # h0 < 0 <= h1 at a hit
+    return np.where(k >= 0, x, np.nan)
+
+
+# See _edge_pass: the brightest lines that set the lit level are at most this many times the
+# upper quartile of the lines' levels.
+LIT_CAP = 2.0
 
 
 def _edge_pass(reg: _Region, q_local: np.ndarray | None, centre_local, blob_lines, *,
@@ -484,27 +545,42 @@ def _edge_pass(reg: _Region, q_local: np.ndarray | None, centre_local, blob_line
     a = reg.a
     nc = a.shape[1]
     if q_local is None:
-        rows, guess_l, guess_r, interior = _first_pass_chords(reg, centre_local, blob_lines, min_contrast_dn,
+        rows, guess_l, guess_r, interior, threshold = _first_pass_chords(reg, centre_local, blob_lines,
+                                                                         min_contrast_dn,
                                                               blob_q=blob_q)
     else:
         rows, guess_l, guess_r, interior = _predicted_chords(reg, q_local, cap_fraction)
     stats.lines_total = len(rows)
+    if q_local is None and len(rows):
+        # how far outside the rim the guesses land: where a blurred edge (PSF ~1 px) has fallen
+        # to the threshold's share of the rim level (1.6 px at the default preset's 5 %, 0.5 px
+        # at a dim rim's 30 %), to the nearest pixel boundary
+        share = min(max(float(_median(threshold / interior)), 0.02), 0.5)
+        stats.lit_extent = (rows, guess_l, guess_r, NormalDist().inv_cdf(1.0 - share))
     if len(rows) == 0:
         return np.empty((0, 2))
     # Lit rows: within lit_fraction of the brightest rows nearby (the envelope follows the
     # diffuser falloff and the short chords near the caps).
-    env = maximum_filter1d(interior, size=61, mode="nearest")
+    # A line whose chord ended at a saturated core rather than at the rim has the core's level:
+    # capped at LIT_CAP times the upper quartile, one such line does not make the lamp's rim
+    # lines look dark beside it (a small bulb's glass then gave no edge points at all).
+    k = int(0.75 * (len(interior) - 1))
+    cap = LIT_CAP * float(np.partition(interior, k)[k])
+    env = maximum_filter1d(np.minimum(interior, cap), size=61, mode="nearest")
     lit = interior >= lit_fraction * env
     rows, guess_l, guess_r = rows[lit], guess_l[lit], guess_r[lit]
     stats.lines_lit = len(rows)
     rows2 = np.concatenate([rows, rows])
     guess = np.concatenate([guess_l, guess_r])
     inward = np.repeat([1.0, -1.0], len(rows))
+    # half the chord (px along the line; NaN where a side is missing), in the first pass too: a
+    # small lamp's plateau is sampled near its edge from the start, else a hotspot 3..9 px in
+    # puts the half-level on it and the next passes stay there
+    room = np.tile(0.5 * (guess_r - guess_l), 2)
     if q_local is None:
-        stretch, grad, room = np.ones(len(guess)), np.zeros(len(guess)), np.zeros(len(guess))
+        stretch, grad = np.ones(len(guess)), np.zeros(len(guess))
     else:
         stretch, grad = _outline_normal(q_local, np.nan_to_num(guess), rows2.astype(float))
-        room = np.tile(0.5 * (guess_r - guess_l), 2)          # half the chord (px along the line)
     # the background samples (4..10 px outside along the normal) must lie inside the region too
     far_bg = guess - 10 * inward * stretch
     have = np.isfinite(guess) & (far_bg >= 0) & (far_bg <= nc - 1)
@@ -606,7 +682,7 @@ def _recentred(reg: _Region, q_local: np.ndarray, min_contrast_dn: float) -> np.
     unbiased), and the predicted shape is kept."""
     centre, axes, angle = conic_to_ellipse(q_local)
     lmin, lmax = _line_extent(q_local)
-    rows, guess_l, guess_r, _ = _first_pass_chords(reg, centre, (lmin, lmax), min_contrast_dn, RECENTRE_STEP,
+    rows, guess_l, guess_r, _, _ = _first_pass_chords(reg, centre, (lmin, lmax), min_contrast_dn, RECENTRE_STEP,
                                                    blob_q=q_local)
     both = np.isfinite(guess_l) & np.isfinite(guess_r)
     pts = np.concatenate([np.column_stack([guess_l[both], rows[both]]),
@@ -623,6 +699,41 @@ def _ellipse_moved_px(qa: np.ndarray, qb: np.ndarray) -> float:
     cb, ab, tb = conic_to_ellipse(qb)
     turn = abs((ta - tb + 0.5 * np.pi) % np.pi - 0.5 * np.pi)
     return float(max(np.hypot(*(ca - cb)), np.max(np.abs(aa - ab)), turn * abs(aa[0] - aa[1])))
+
+
+# The fitted outline may lie at most this far inside where its lines come back near the
+# background (the first pass's guesses, beyond the distance they are expected to land outside
+# the rim: EdgeStats.lit_extent), as the upper quartile over the ends of the lines with light on
+# them: px, or this share of its minor semi-axis if that is more.  Farther in, it is the
+# outline of a hotspot, an LED ring or a core inside the lamp (luminaire eval frames, seeds
+# 0-1: outlines within 10 % of the truth <= 0.12 of the minor semi-axis (99th percentile);
+# outlines on a hotspot, a ring or a core >= 0.18 and >= 1.9 px; default preset, 16-40 px
+# across: <= 2.7 px, expected 1.6 + 1.5).
+MAX_INSET_PX = 1.5
+MAX_INSET_SHARE = 0.15
+
+
+def _check_lit_extent(q_local: np.ndarray, lit_extent) -> None:
+    """FitError if the outline ``q_local`` lies farther inside the lamp's lit extent
+    (``EdgeStats.lit_extent``) than MAX_INSET_PX / MAX_INSET_SHARE.  Whatever the lamp's
+    luminance shape, its light ends at its rim: an outline that ends well before its light
+    does is not the rim, and no outline is better than one on the hotspot."""
+    if lit_extent is None:
+        return
+    rows, left, right, guess_offset = lit_extent
+    lo, hi = _chord(q_local, rows.astype(float))
+    # a line the outline misses altogether has its whole lit chord outside the outline
+    lo, hi = np.where(np.isfinite(lo), lo, right), np.where(np.isfinite(hi), hi, left)
+    inset = np.concatenate([lo - left, right - hi])
+    inset = inset[np.isfinite(inset)]
+    if not len(inset):
+        return
+    k = int(0.75 * (len(inset) - 1))
+    q75 = float(np.partition(inset, k)[k])
+    minor = float(min(conic_to_ellipse(q_local)[1]))
+    if q75 > max(MAX_INSET_PX + guess_offset, MAX_INSET_SHARE * minor):
+        raise FitError(f"the outline ends {q75:.1f} px inside where the lamp's light does (upper quartile): "
+                       f"a hotspot, an LED ring or a core, not the rim")
 
 
 def fit_lamp(gray: np.ndarray, blob, *, readout_axis: str = "rows", K: np.ndarray | None = None,
@@ -648,7 +759,9 @@ def fit_lamp(gray: np.ndarray, blob, *, readout_axis: str = "rows", K: np.ndarra
     the lamp's centre, it replaces the first pass over every line; passes (up to three) stop
     once a fit lands within PREDICTION_TOLERANCE_PX of its guide (the side samples are placed
     from the guess, and a guess that close moves the points by ~0.001 px).
-    Raises FitError if too few points remain.
+    Raises FitError if too few points remain, or (without ``predicted``) if the outline ends
+    well inside where its lines' light does: a hotspot's, an LED ring's or a core's outline
+    (_check_lit_extent), which is worse than none.
     """
     if readout_axis not in ("rows", "columns"):
         raise ValueError(f"readout_axis must be 'rows' or 'columns', got {readout_axis!r}")
@@ -699,6 +812,8 @@ def fit_lamp(gray: np.ndarray, blob, *, readout_axis: str = "rows", K: np.ndarra
         stats.plateau_dn = float(_median(plateau))
         stats.saturated_fraction = float(np.mean(plateau >= saturation))
         stats.background_dn = float(_median(background))
+    if predicted is None:
+        _check_lit_extent(q, stats.lit_extent)
     q_image = _conic_from_local(q, reg, readout_axis)
     pts_img = _to_image(pts, reg, readout_axis)
     if dist is not None:
