@@ -6,12 +6,15 @@ and calibrated jointly (receiver.pose.focal_calibration: one f, each frame's pos
 tilt), which separates f from the lamps' tilts as `vlp camera calibrate-focal` does for photos.
 Frames of one tilt (a wrist flick lasts a few frames) see the same lamps from nearly the same
 place and so share their error: the calibration waits for MIN_EVENTS separate tilts and
-takes at most MAX_FRAMES frames, spread over the tilts and their lamps.
+takes at most MAX_FRAMES frames, spread over the tilts and their lamps.  Its reported sigma
+counts the tilts, not the frames (:func:`tilt_sigma`); the track's solves keep the
+calibration's own sigma as their prior (FocalEstimate.prior_sigma_px).
 """
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -26,14 +29,42 @@ MIN_EVENTS = 2
 MAX_FRAMES = 24
 
 
+class _Frame(NamedTuple):
+    """A tilted frame as offered to :meth:`StreamFocal.add`: t s, tilt rad, its own f and sigma px."""
+
+    t: float
+    tilt_rad: float
+    observations: list
+    single_focal_px: float
+    single_sigma_px: float
+    event: int                      # which tilt (1, 2, ...) the frame belongs to
+
+
+def tilt_sigma(sigma_px: float, frames: int, events: int) -> float:
+    """The calibration's sigma (px) for ``frames`` frames from ``events`` tilts.  The joint
+    calibration treats every frame's edge noise as independent, but frames of one tilt share
+    the error of their view (the motion left in them, the lamps' tilts seen from one place):
+    the effective sample size is the number of tilts, so the sigma grows by sqrt(frames/tilts)."""
+    return sigma_px * math.sqrt(max(frames, 1) / max(min(events, frames), 1))
+
+
 @dataclass(frozen=True)
 class FocalEstimate:
-    """f (px) and its 1-sigma, from ``frames`` frames of ``events`` separate tilts."""
+    """f (px) and its 1-sigma, from ``frames`` frames of ``events`` separate tilts.
+    ``fit_sigma_px``: a joint calibration's own sigma (every frame independent), narrower."""
     focal_px: float
     sigma_px: float
     frames: int
     events: int
     source: str          # "stream" (joint calibration), "frames" (single-frame mean), "profile"
+    fit_sigma_px: float | None = None
+
+    @property
+    def prior_sigma_px(self) -> float:
+        """The sigma of f as the track's solves take it: the fit's own where there is one.
+        The smoothing passes are held by this prior; one as wide as sigma_px lets their fixes
+        follow each frame's own f and the passes wander (near-level walk, seed 0: f -22 %)."""
+        return self.sigma_px if self.fit_sigma_px is None else self.fit_sigma_px
 
 
 class StreamFocal:
@@ -43,7 +74,7 @@ class StreamFocal:
                  start: FocalEstimate | None = None):
         self.camera, self.installation = camera, installation
         self.estimate: FocalEstimate | None = start
-        self._frames: list[tuple[float, float, list[LampObservation], float, float]] = []
+        self._frames: list[_Frame] = []
         self._events = 0
         self._last_t = -math.inf
         self._calibrated_with = 0
@@ -56,19 +87,18 @@ class StreamFocal:
         ones before it are complete)."""
         if tilt_rad < MIN_TILT_RAD or len(observations) < 2:
             return False
-        if self._adopted:
-            self._frames.append((t, tilt_rad, observations, single_focal_px, single_sigma_px))
-            self._events += t - self._last_t > EVENT_GAP_S
-            self._last_t = t
-            return False
         new_event = t - self._last_t > EVENT_GAP_S
         self._last_t = t
+        if self._adopted:
+            self._events += new_event
+            self._frames.append(_Frame(t, tilt_rad, observations, single_focal_px, single_sigma_px, self._events))
+            return False
         if new_event and self._events >= MIN_EVENTS and self.calibrate():
             self._events += 1
-            self._frames.append((t, tilt_rad, observations, single_focal_px, single_sigma_px))
+            self._frames.append(_Frame(t, tilt_rad, observations, single_focal_px, single_sigma_px, self._events))
             return True
         self._events += new_event
-        self._frames.append((t, tilt_rad, observations, single_focal_px, single_sigma_px))
+        self._frames.append(_Frame(t, tilt_rad, observations, single_focal_px, single_sigma_px, self._events))
         # One tilt's frames share their errors (and a fast one can be far off): no estimate
         # before MIN_EVENTS of them.
         if self._events >= MIN_EVENTS and (self.estimate is None or self.estimate.source == "frames"):
@@ -89,23 +119,26 @@ class StreamFocal:
         """Calibrate jointly on the frames so far (MIN_EVENTS tilts at least); True if it did."""
         if self._adopted or self._events < MIN_EVENTS or len(self._frames) <= self._calibrated_with:
             return False
+        chosen = self._chosen()
         try:
-            cal = calibrate_focal([fr[2] for fr in self._chosen()], self.camera, installation=self.installation)
+            cal = calibrate_focal([fr.observations for fr in chosen], self.camera, installation=self.installation)
         except (CalibrationError, ValueError, np.linalg.LinAlgError):
             return False
         if not (np.isfinite(cal.focal_px) and cal.focal_sigma_px > 0):
             return False
         self._calibrated_with = len(self._frames)
-        self.estimate = FocalEstimate(cal.focal_px, cal.focal_sigma_px, cal.frames_used, self._events, "stream")
+        sigma = tilt_sigma(cal.focal_sigma_px, cal.frames_used, len({fr.event for fr in chosen}))
+        self.estimate = FocalEstimate(cal.focal_px, sigma, cal.frames_used, self._events, "stream",
+                                      cal.focal_sigma_px)
         return True
 
     def _chosen(self) -> list:
         """At most MAX_FRAMES frames, the most tilted first, one per (tilt, lamp set) before
         any second one."""
-        order = sorted(self._frames, key=lambda fr: -fr[1])
+        order = sorted(self._frames, key=lambda fr: -fr.tilt_rad)
         seen, first, rest = set(), [], []
         for fr in order:
-            key = (round(fr[0] / EVENT_GAP_S), tuple(sorted(str(o.lamp_id) for o in fr[2])))
+            key = (round(fr.t / EVENT_GAP_S), tuple(sorted(str(o.lamp_id) for o in fr.observations)))
             (rest if key in seen else first).append(fr)
             seen.add(key)
         return (first + rest)[:MAX_FRAMES]
@@ -113,8 +146,8 @@ class StreamFocal:
     def _frame_mean(self) -> bool:
         """Before the joint calibration: the frames' own estimates, inverse-variance weighted,
         widened by their spread (they share the lamps' tilt errors) and to at least 2 %."""
-        f = np.array([fr[3] for fr in self._frames], float)
-        s = np.array([fr[4] for fr in self._frames], float)
+        f = np.array([fr.single_focal_px for fr in self._frames], float)
+        s = np.array([fr.single_sigma_px for fr in self._frames], float)
         ok = np.isfinite(f) & np.isfinite(s) & (s > 0)
         if not np.any(ok):
             return False

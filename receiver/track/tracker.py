@@ -51,8 +51,8 @@ MAX_GAP_FOR_IMAGE_VELOCITY_S = 0.1   # a lamp's image path only from frames this
 SMOOTHING_PASSES = 10
 REFRESH_FRAMES = 30             # the causal track re-smooths its recent past this often ...
 REFRESH_WINDOW_S = 3.0          # ... over this much of it, for f ...
-MAX_ADOPTED_SIGMA_REL = 0.02    # ... taken if at least this good (and from more than MIN_EVENTS tilts:
-                                # two tilts in a short window can agree on a wrong f)
+MAX_ADOPTED_SIGMA_REL = 0.02    # ... taken if at least this good (its prior_sigma_px; and from more
+                                # than MIN_EVENTS tilts: two tilts in a short window can agree on a wrong f)
 MIN_RUN = 4                     # tracked frames in a row for a spline through their poses
 REDETECT_EVERY = 15             # a full frame at least this often: lamps come into view
 MIN_POSITION_SIGMA_M = 0.002    # a fix is never trusted below this (survey, lamp tilt)
@@ -126,12 +126,12 @@ def _conic_centre(q: np.ndarray) -> np.ndarray:
 
 
 def _pooled(calibrations: list[FocalEstimate]) -> FocalEstimate:
-    """The passes' calibrations pooled (inverse-variance mean; the sigma of the best one, as
-    they share most of their frames).  One pass's calibration scatters by its own sigma (a few
-    %, focal.MAX_FRAMES frames): iterating on the last one alone wanders."""
-    w = np.array([1.0 / c.sigma_px ** 2 for c in calibrations])
+    """The passes' calibrations pooled (inverse-variance mean by their prior sigmas; the sigmas
+    of the best one, as they share most of their frames).  One pass's calibration scatters by
+    its own sigma (a few %, focal.MAX_FRAMES frames): iterating on the last one alone wanders."""
+    w = np.array([1.0 / c.prior_sigma_px ** 2 for c in calibrations])
     f = float(np.sum(w * [c.focal_px for c in calibrations]) / np.sum(w))
-    best = min(calibrations, key=lambda c: c.sigma_px)
+    best = min(calibrations, key=lambda c: c.prior_sigma_px)
     return replace(best, focal_px=f)
 
 
@@ -320,7 +320,7 @@ class Tracker:
         est = self.focal.estimate
         if est is None or est.source == "profile" and self.camera.focal_px is not None:
             return self.camera
-        return replace(self.camera, focal_px=None, focal_px_prior=(est.focal_px, est.sigma_px))
+        return replace(self.camera, focal_px=None, focal_px_prior=(est.focal_px, est.prior_sigma_px))
 
     def _solver_options(self) -> dict:
         return {} if self.installation is None else {"installation": self.installation}
@@ -402,7 +402,7 @@ class Tracker:
         self._refreshed_at = len(self.frames)
         window = [fr for fr in self.frames if fr.t_s > t - REFRESH_WINDOW_S]
         est = self._smooth(window, self.focal.estimate, SMOOTHING_PASSES)[-1].focal
-        if est is not None and est.source == "stream" and est.sigma_px <= MAX_ADOPTED_SIGMA_REL * est.focal_px:
+        if est is not None and est.source == "stream" and est.prior_sigma_px <= MAX_ADOPTED_SIGMA_REL * est.focal_px:
             self.focal.adopt(est)
 
     def _fast_path_open(self, t: float) -> bool:
@@ -498,7 +498,7 @@ class Tracker:
         if self.camera.focal_px is not None or est is None:
             model = CameraModel.from_profile(self.camera)
         else:
-            model = CameraModel.from_profile(replace(self.camera, focal_px_prior=(est.focal_px, est.sigma_px)))
+            model = CameraModel.from_profile(replace(self.camera, focal_px_prior=(est.focal_px, est.prior_sigma_px)))
         track, out = _Track(), []
         for k, fr in enumerate(previous):
             fix, corrected = fr.fix, None
