@@ -314,6 +314,22 @@ def test_what_the_stream_learned_goes_into_the_profile_as_a_prior():
     assert Tracker(DB, learned).focal.estimate.focal_px == pytest.approx(1503.46)   # the next run starts there
 
 
+def test_the_stream_measures_the_row_time_and_the_profile_learns_it(paper_frames):
+    from dataclasses import replace
+    off = replace(PROFILE, row_time_s=11.4e-6)                # the profile's row time 3.6 % off
+    tr = Tracker(DB, off)
+    for t, image, _ in paper_frames:
+        tr.update(image, t)
+    assert tr.camera.row_time_s == pytest.approx(11.0e-6, rel=1e-4)
+    learned = tr.learned_profile()
+    assert learned.row_time_s == pytest.approx(11.0e-6, rel=1e-4) and learned.focal_px == F
+    # A profile that had it right learns nothing (f is known too).
+    same = Tracker(DB, PROFILE)
+    for t, image, _ in paper_frames[:T.ROW_TIME_FRAMES]:
+        same.update(image, t)
+    assert same.camera.row_time_s == pytest.approx(11.0e-6, rel=1e-4) and same.learned_profile() is None
+
+
 def test_vlp_eval_track_quick(tmp_path):
     run = subprocess.run(VLP + ["eval", "track", "--quick", "--out", str(tmp_path / "track")],
                          capture_output=True, text=True)

@@ -22,7 +22,8 @@ camera's motion during each readout is undone (--no-motion-model to compare): on
 walk it halves the error and turns ~10 % of frames with a fix into 86-100 %.
 
 --write-profile stores the focal length learned from the stream in the --camera file as its
-``focal_px_prior`` (mean, sigma), so the next run starts calibrated.  --annotate-video writes
+``focal_px_prior`` (mean, sigma), and the row time its lamps measured if it differs from the
+file's, so the next run starts calibrated.  --annotate-video writes
 each frame with its lamps and the tracked pose drawn on it (codec by suffix: .avi MJPEG,
 .mkv FFV1, .mp4 MPEG-4).  Progress goes to stderr.
 
@@ -131,7 +132,8 @@ def run(args) -> int:
     if args.write_profile:
         learned = tracker.learned_profile()
         if learned is None:
-            print("vlp track: the stream did not fix the focal length; --camera left as it was", file=sys.stderr)
+            print("vlp track: the stream did not fix the focal length and measured the profile's row time; "
+                  "--camera left as it was", file=sys.stderr)
         else:
             tmp = Path(args.camera).with_suffix(".json.tmp")
             try:
@@ -139,8 +141,13 @@ def run(args) -> int:
                 os.replace(tmp, args.camera)
             except OSError as e:
                 return _error(EXIT_WRITE, f"--write-profile {args.camera}: {e.strerror or e}")
-            f, s = learned.focal_px_prior
-            print(f"vlp track: wrote focal_px_prior {f:.1f} +- {s:.1f} px to {args.camera}", file=sys.stderr)
+            wrote = []
+            if learned.focal_px_prior != profile.focal_px_prior:
+                f, s = learned.focal_px_prior
+                wrote.append(f"focal_px_prior {f:.1f} +- {s:.1f} px")
+            if learned.row_time_s != profile.row_time_s:
+                wrote.append(f"row_time_us {learned.row_time_s * 1e6:.4f} (was {profile.row_time_s * 1e6:.4f})")
+            print(f"vlp track: wrote {', '.join(wrote)} to {args.camera}", file=sys.stderr)
     return code
 
 

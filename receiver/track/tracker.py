@@ -57,6 +57,8 @@ MIN_RUN = 4                     # tracked frames in a row for a spline through t
 REDETECT_EVERY = 15             # a full frame at least this often: lamps come into view
 MIN_POSITION_SIGMA_M = 0.002    # a fix is never trusted below this (survey, lamp tilt)
 MIN_ANGLE_SIGMA_RAD = math.radians(0.05)
+ROW_TIME_FRAMES = 5             # frames with a decoded lamp before their row time replaces the profile's
+ROW_TIME_CHANGE_REL = 1e-3      # --write-profile stores the row time if it moved by more (decoder: ~1e-5)
 
 # How a frame was used (TrackedFrame.use).
 USE_STARTED = "started"         # the first fix of a (new) track
@@ -186,6 +188,12 @@ def _pose_paths(frames: list[TrackedFrame]) -> list:
     return out
 
 
+def _calibrates(fix: Fix) -> bool:
+    """Does this fix take part in the stream's focal calibration?  Not with a lamp cut by the
+    frame border: its arc's ellipse is good for a pose but biases f (the ellipse's size)."""
+    return fix.ok and not any(r.used and r.partial for r in fix.lamps)
+
+
 def _measurement(fix: Fix) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """(position, its covariance, Euler angles, their covariance) of an ok fix, sigmas floored."""
     sp = np.maximum(np.nan_to_num(fix.sigma_position_m, nan=1.0), MIN_POSITION_SIGMA_M)
@@ -312,6 +320,8 @@ class Tracker:
         self._expected: dict = {}         # lamp ID -> windows.Expected for the next frame
         self._windowed = 0                # frames measured in windows since the last full frame
         self._refreshed_at = 0            # len(self.frames) at the last fixed-lag focal refresh
+        self._row_times: list[float] = []  # each frame's row time measured by its decoded lamps (s)
+        self.profile_row_time_s = camera.row_time_s
         self.windows = windows
 
     # ------------------------------------------------------------ one frame
@@ -379,13 +389,14 @@ class Tracker:
                 self.camera = self.camera.with_readout_axis(fix.readout_axis_detected)
         if source is not None:
             fix.source = source
-        if camera is not self.camera:
+        self._learn_row_time(fix)
+        if camera.focal_px_prior != self.camera.focal_px_prior:
             fix.focal_input = {"kind": "prior", "from": "track"}
         self._remember(fix, raw, t)
         out = TrackedFrame(index, t, fix, USE_LOST, motion_corrected=how[0] if how else None,
                            raw_observations=raw, measured=measured)
         self._track.use(out, fix)
-        if fix.ok and self.camera.focal_px is None:
+        if _calibrates(fix) and self.camera.focal_px is None:
             self.focal.add(t, fix.observations, tilt_from_rotation(fix.R_world_from_camera),
                            fix.focal_px if fix.focal_source == FOCAL_ESTIMATED else math.nan,
                            fix.sigma_focal_px)
@@ -404,6 +415,15 @@ class Tracker:
         est = self._smooth(window, self.focal.estimate, SMOOTHING_PASSES)[-1].focal
         if est is not None and est.source == "stream" and est.sigma_px <= MAX_ADOPTED_SIGMA_REL * est.focal_px:
             self.focal.adopt(est)
+
+    def _learn_row_time(self, fix: Fix) -> None:
+        """The row time is the phone's, the same in every frame: after ROW_TIME_FRAMES frames
+        whose lamps decoded, the median of their measurements (each ~1e-5 relative) replaces
+        the profile's in the line times of the motion model and in the decoder's prior."""
+        if math.isfinite(fix.row_time_s):
+            self._row_times.append(fix.row_time_s)
+        if len(self._row_times) >= ROW_TIME_FRAMES:
+            self.camera = replace(self.camera, row_time_s=float(np.median(self._row_times)))
 
     def _fast_path_open(self, t: float) -> bool:
         """Can this frame be measured in windows around the expected lamps?"""
@@ -483,7 +503,7 @@ class Tracker:
         """f calibrated on the tilted frames of a pass (``est`` if they do not fix it)."""
         focal = StreamFocal(self.focal.camera, self.installation)
         for fr in frames:
-            if fr.fix.ok:
+            if _calibrates(fr.fix):
                 focal.add(fr.t_s, fr.fix.observations, tilt_from_rotation(fr.fix.R_world_from_camera),
                           fr.fix.focal_px if fr.fix.focal_source == FOCAL_ESTIMATED else math.nan,
                           fr.fix.sigma_focal_px)
@@ -534,9 +554,14 @@ class Tracker:
         return new
 
     def learned_profile(self) -> CameraProfile | None:
-        """The camera profile with the stream's focal length stored as its prior (mean, sigma),
-        or None if the stream did not fix f."""
+        """The camera profile with what the stream learned: its focal length as the prior
+        (mean, sigma) and its row time where it moved by more than ROW_TIME_CHANGE_REL from the
+        profile's; None if it learned neither."""
         est = self.focal.estimate
-        if est is None or est.source == "profile":
+        learned_f = est is not None and est.source != "profile"
+        learned_row = abs(self.camera.row_time_s / self.profile_row_time_s - 1) > ROW_TIME_CHANGE_REL
+        if not (learned_f or learned_row):
             return None
-        return replace(self.camera, focal_px_prior=(round(est.focal_px, 2), round(est.sigma_px, 2)))
+        out = replace(self.camera, row_time_s=round(self.camera.row_time_s * 1e6, 4) * 1e-6 if learned_row
+                      else self.profile_row_time_s)
+        return replace(out, focal_px_prior=(round(est.focal_px, 2), round(est.sigma_px, 2))) if learned_f else out
