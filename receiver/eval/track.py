@@ -40,23 +40,34 @@ def _angle_deg(Ra, Rb) -> float:
     return float(np.degrees(np.arccos(np.clip(c, -1, 1))))
 
 
-def _frame_errors(position, R, truth) -> tuple[float, float]:
+def _tilt_azimuth_deg(Ra, Rb) -> tuple[float, float]:
+    """The rotation from Rb to Ra (world side) split into its tilt (about a horizontal axis)
+    and its azimuth (about world z), degrees."""
+    d = np.asarray(Ra) @ np.asarray(Rb).T
+    w = 0.5 * np.array([d[2, 1] - d[1, 2], d[0, 2] - d[2, 0], d[1, 0] - d[0, 1]])
+    return float(np.degrees(np.hypot(w[0], w[1]))), float(np.degrees(abs(w[2])))
+
+
+def _frame_errors(position, R, truth) -> tuple[float, float, float, float]:
+    """(3-D error m, attitude error deg, its tilt and azimuth parts deg), NaN without a fix."""
     cam = truth["camera"]
     if not np.all(np.isfinite(position)):
-        return math.nan, math.nan
+        return math.nan, math.nan, math.nan, math.nan
     return (float(np.linalg.norm(np.asarray(position) - cam["position_m"])),
-            _angle_deg(R, cam["R_world_from_camera"]))
+            _angle_deg(R, cam["R_world_from_camera"]), *_tilt_azimuth_deg(R, cam["R_world_from_camera"]))
 
 
-def _summary(times, own, errors, focal_px, settle_s: float) -> dict:
+def _summary(times, own, errors, focal, settle_s: float) -> dict:
+    """``focal``: the final FocalEstimate of a stream that learned f, else None."""
     late = np.asarray(times) > times[0] + settle_s
     own = np.asarray(own, bool)
-    e3 = np.array([e for e, o, l in zip(errors, own, late) if o and l and np.isfinite(e[0])]).reshape(-1, 2)
+    e = np.array([e for e, o, l in zip(errors, own, late) if o and l and np.isfinite(e[0])]).reshape(-1, 4)
+    med = (lambda k: float(np.median(e[:, k])) if len(e) else math.nan)
     return {"frames": int(late.sum()), "own_fix_share": float(own[late].mean()) if late.any() else math.nan,
-            "median_3d_m": float(np.median(e3[:, 0])) if len(e3) else math.nan,
-            "p95_3d_m": float(np.percentile(e3[:, 0], 95)) if len(e3) else math.nan,
-            "median_attitude_deg": float(np.median(e3[:, 1])) if len(e3) else math.nan,
-            "focal_error_rel": (focal_px / FOCAL_PX - 1) if focal_px is not None else math.nan}
+            "median_3d_m": med(0), "p95_3d_m": float(np.percentile(e[:, 0], 95)) if len(e) else math.nan,
+            "median_attitude_deg": med(1), "median_tilt_deg": med(2), "median_azimuth_deg": med(3),
+            "focal_error_rel": (focal.focal_px / FOCAL_PX - 1) if focal is not None else math.nan,
+            "focal_sigma_rel": (focal.sigma_px / FOCAL_PX) if focal is not None else math.nan}
 
 
 def _run_walk(name: str, scene: C.Scene, known_f: bool, seed: int, n_frames: int | None, progress):
@@ -89,8 +100,7 @@ def _run_walk(name: str, scene: C.Scene, known_f: bool, seed: int, n_frames: int
         for key, tracked in variants.items():
             errs = [_frame_errors(fr.position_m, fr.R_world_from_camera, tr) for fr, tr in zip(tracked, truths)]
             f = tracked[-1].focal
-            out[key] = _summary(times, [fr.use in OWN_FIX for fr in tracked], errs,
-                                None if known_f or f is None else f.focal_px, settle)
+            out[key] = _summary(times, [fr.use in OWN_FIX for fr in tracked], errs, None if known_f else f, settle)
             series[key] = [fr.position_m.tolist() for fr in tracked]
             series[key + " f"] = [math.nan if fr.focal is None else fr.focal.focal_px for fr in tracked]
     return out, series
@@ -150,7 +160,8 @@ def run(out: Path, *, quick: bool = False, workers: int = 1, seed: int = 0) -> d
         for key, s in variants.items():
             rows.append([name, key, C.fmt(100 * s["own_fix_share"], 1), C.fmt(s["median_3d_m"], 2, 100),
                          C.fmt(s["p95_3d_m"], 2, 100), C.fmt(s["median_attitude_deg"], 3),
-                         C.fmt(100 * s["focal_error_rel"], 2)])
+                         f'{C.fmt(s["median_tilt_deg"], 3)} / {C.fmt(s["median_azimuth_deg"], 3)}',
+                         C.fmt(100 * s["focal_error_rel"], 2), C.fmt(100 * s["focal_sigma_rel"], 2)])
     text = "\n".join([
         "# Tracking over a walk: `vlp track` against per-frame `vlp locate`", "",
         f"Reproduce: `vlp eval {NAME} --out reports/{NAME}/ --seed {seed}" + (" --quick" if quick else "")
@@ -160,7 +171,9 @@ def run(out: Path, *, quick: bool = False, workers: int = 1, seed: int = 0) -> d
         "## Realism (docs/simulation.md)", "", C.realism_table(scene.realism, scene.installation), "",
         "## Results", "",
         C.md_table(["walk", "receiver", "own fix (%)", "median 3-D (cm)", "p95 3-D (cm)",
-                    "median attitude (°)", "f error (%)"], rows), "",
+                    "median attitude (°)", "its tilt / azimuth (°)", "f error (%)", "f sigma (%)"], rows), "",
+        f"The database's layout is turned by {abs(math.degrees(C.survey_rotation_rad(scene.installation))):.3f}° "
+        "against the true one (common.survey_rotation_rad): an azimuth error every fix inherits.", "",
         "![tracks](track.png)", "", "![f against time](focal.png)" if "near-level" in series else "", ""])
     (out / "report.md").write_text(text)
     js = {"experiment": NAME, "seed": seed, "quick": quick, "elapsed_s": elapsed, "walks": walks}
