@@ -8,8 +8,9 @@
 Per frame (``update``): a frame that continues the track is measured only in windows around
 the lamps it expects (receiver.track.windows; the whole frame every REDETECT_EVERY frames and
 whenever that fails), else through ``receiver.locate``; either way with the focal length the
-stream has learned so far as a prior (receiver.track.focal) and with each lamp's motion during
-the readout undone (its image path extrapolated from its last frames, receiver.track.motion).
+stream has learned so far as a prior (receiver.track.focal), the row time its decoded lamps
+measured (after ROW_TIME_FRAMES frames) and each lamp's motion during the readout undone (its
+image path extrapolated from its last frames, receiver.track.motion).
 The fix is checked against the track's prediction (squared Mahalanobis distance of position and
 of attitude, each against GATE_D2): a fix that disagrees is an outlier, reported and not fused;
 OUTLIERS_TO_RESTART in a row mean the camera really is elsewhere (a jump) and the track
