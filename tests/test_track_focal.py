@@ -11,7 +11,7 @@ from receiver.track import Tracker
 from receiver.track import focal as FOC
 from receiver.track.focal import FocalEstimate, StreamFocal, tilt_sigma
 
-from test_track import DB, PROFILE
+from test_track import DB, PROFILE, paper_frames  # noqa: F401 (a fixture)
 
 UNKNOWN = replace(PROFILE, focal_px=None)
 
@@ -64,3 +64,29 @@ def test_a_refresh_is_adopted_by_its_fit_and_reported_by_its_tilts(monkeypatch):
     assert tr.focal.estimate is good and good.sigma_px == pytest.approx(0.03 * 1505.0, rel=0.03)
     assert tr._camera_now().focal_px_prior == (1505.0, fit)         # the next frames' prior
     assert tr.learned_profile().focal_px_prior == (1505.0, round(good.sigma_px, 2))   # what is reported
+
+
+def test_a_background_refresh_leaves_update_free_and_is_taken_after_it_is_done(monkeypatch, paper_frames):
+    import threading
+    tr = Tracker(DB, UNKNOWN, background_refresh=True)
+    causal = FocalEstimate(1800.0, 90.0, 8, 2, "stream")
+    tr.focal.estimate = causal
+    fit = 0.01 * 1505.0
+    good = FocalEstimate(1505.0, tilt_sigma(fit, 24, 5), 24, 5, "stream", fit)
+    release, calls = threading.Event(), []
+
+    def slow_smooth(frames, est, passes):        # a refresh that takes until it is released
+        calls.append(est)
+        release.wait(30)
+        return [SimpleNamespace(focal=good)]
+
+    monkeypatch.setattr(tr, "_smooth", slow_smooth)
+    tr._refresh_focal(1.0)                       # returns at once: the refresh runs in its thread
+    assert tr._refresh is not None and not tr._refresh.done() and tr.focal.estimate is causal
+    (t, image, _), (t2, image2, _) = paper_frames[:2]
+    tr.update(image, t)                          # a frame while it runs: the old f
+    assert tr.focal.estimate is causal and calls == [causal]
+    release.set()
+    tr._refresh.result(timeout=30)
+    assert tr.focal.estimate is causal           # done, but taken only by the next frame ...
+    assert tr.update(image2, t2).focal is good and tr._refresh is None   # ... which uses it

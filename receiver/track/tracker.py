@@ -29,6 +29,7 @@ readout line's exposure start); positions m, angles rad, f px.
 from __future__ import annotations
 
 import math
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -300,10 +301,14 @@ class Tracker:
     the CameraProfile of the frames; ``installation``: the solver's installation prior;
     ``motion_model``: undo the motion during the readout (False: treat each frame as taken at
     rest); ``windows``: measure a tracked frame only around the lamps it expects (windows.py),
-    the whole frame every REDETECT_EVERY frames and whenever that fails."""
+    the whole frame every REDETECT_EVERY frames and whenever that fails; ``background_refresh``:
+    run the causal track's fixed-lag refresh in a thread, for a live stream: ``update`` then
+    keeps its usual time (a refresh takes seconds: 3-11 s on the near-level walk) and the first
+    ``update`` after the refresh is done takes its f (so the track then depends on timing; off,
+    the refresh runs inside the ``update`` that starts it and the track is reproducible)."""
 
     def __init__(self, db, camera: CameraProfile, *, installation: InstallationPrior | None = None,
-                 motion_model: bool = True, windows: bool = True):
+                 motion_model: bool = True, windows: bool = True, background_refresh: bool = False):
         self.db, self.camera = db, camera
         self.installation = installation
         self.motion_model = motion_model
@@ -324,6 +329,8 @@ class Tracker:
         self._row_times: list[float] = []  # each frame's row time measured by its decoded lamps (s)
         self.profile_row_time_s = camera.row_time_s
         self.windows = windows
+        self._refresher = ThreadPoolExecutor(1, thread_name_prefix="vlp-refresh") if background_refresh else None
+        self._refresh: Future | None = None     # a refresh running in the background
 
     # ------------------------------------------------------------ one frame
 
@@ -402,18 +409,29 @@ class Tracker:
                            fix.focal_px if fix.focal_source == FOCAL_ESTIMATED else math.nan,
                            fix.sigma_focal_px)
         self.frames.append(out)
-        if (self.camera.focal_px is None and len(self.frames) - self._refreshed_at >= REFRESH_FRAMES
-                and self.focal.events > MIN_EVENTS):
+        if self._refresh is not None and self._refresh.done():
+            refresh, self._refresh = self._refresh, None
+            self._adopt(refresh.result())
+        if (self._refresh is None and self.camera.focal_px is None
+                and len(self.frames) - self._refreshed_at >= REFRESH_FRAMES and self.focal.events > MIN_EVENTS):
             self._refresh_focal(t)
         out.focal = self.focal.estimate
         return out
 
     def _refresh_focal(self, t: float) -> None:
         """The fixed-lag part of the causal track: the last REFRESH_WINDOW_S smoothed (as
-        :meth:`smoothed` does the whole stream) for its focal length, used from the next frame."""
+        :meth:`smoothed` does the whole stream) for its focal length, used from the next frame
+        (in the background: from the first frame after it is done)."""
         self._refreshed_at = len(self.frames)
         window = [fr for fr in self.frames if fr.t_s > t - REFRESH_WINDOW_S]
-        est = self._smooth(window, self.focal.estimate, SMOOTHING_PASSES)[-1].focal
+        if self._refresher is None:
+            self._adopt(self._smooth(window, self.focal.estimate, SMOOTHING_PASSES))
+        else:     # (the thread reads only the frames' fixes and lamps, which no later update changes)
+            self._refresh = self._refresher.submit(self._smooth, window, self.focal.estimate, SMOOTHING_PASSES)
+
+    def _adopt(self, refreshed: list[TrackedFrame]) -> None:
+        """Take a refresh's focal length if it is good enough (MAX_ADOPTED_SIGMA_REL)."""
+        est = refreshed[-1].focal
         if est is not None and est.source == "stream" and est.prior_sigma_px <= MAX_ADOPTED_SIGMA_REL * est.focal_px:
             self.focal.adopt(est)
 
