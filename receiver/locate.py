@@ -68,6 +68,7 @@ from .signal.shading import MIN_SHADING_RATIO, flatten_shading, well_measured_li
 from .signal.tone import MIN_TONE_CORR, ToneEstimate, still_share, stripe_contrast, tone_period
 from .pose import (STATUS_LAMP_DISTANCE_MISMATCH, STATUS_NO_SOLUTION, CameraModel, LampObservation, PoseResult,
                    solve_pose)
+from .pose.projection import sample_conic_points
 
 # What a lamp blob's light does (LampReport.signal).
 SIGNAL_OOK = "ook"                 # stripes: a blinking lamp (decoded or not)
@@ -118,8 +119,9 @@ _LOAD_STATUS = ((EmptyImageError, STATUS_EMPTY), (TruncatedImageError, STATUS_TR
 PAPER_DISTANCE_TOL_REL = 0.10
 
 # A lamp cut by the frame border stands in for a missing whole one when at least this share of
-# its outline is in the frame: its arc's fit then agrees with the whole outline to ~1 px in the
-# near-level walk (receiver.eval.track) and the solver's covariance grows with the missing arc.
+# its outline is in the frame: with half to two thirds of it in view the paper pair's fix is
+# within 1.5 mm (tests/test_locate.py; at a third the arc is refused), and the solver's
+# covariance grows with the missing arc.
 MIN_PARTIAL_ARC = 0.5
 
 STAGES = ("decode_jpeg", "detect", "ellipse", "decode_id", "lookup", "solve", "total")
@@ -411,11 +413,7 @@ def _no_pose_status(all_reports: list[LampReport]) -> tuple[str, str]:
 def visible_arc(conic_image: np.ndarray, width: int, height: int, samples: int = 360) -> float:
     """The share of the outline ``conic_image`` (raw image pixels) that lies inside a
     ``width`` x ``height`` frame, by equal steps of the ellipse's parameter."""
-    (cu, cv), (a, b), angle = conic_to_ellipse(conic_image)
-    s = np.linspace(0.0, 2 * math.pi, samples, endpoint=False)
-    ca, sa = math.cos(angle), math.sin(angle)
-    u = cu + a * np.cos(s) * ca - b * np.sin(s) * sa
-    v = cv + a * np.cos(s) * sa + b * np.sin(s) * ca
+    u, v = sample_conic_points(conic_image, samples).T
     return float(np.mean((u >= 0) & (u <= width - 1) & (v >= 0) & (v <= height - 1)))
 
 

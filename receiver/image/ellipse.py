@@ -164,6 +164,12 @@ def sampson_distance(q: np.ndarray, points: np.ndarray) -> np.ndarray:
     return np.einsum("ij,ij->i", qp, p) / (2 * np.hypot(qp[:, 0], qp[:, 1]))
 
 
+def _upper_quartile(x: np.ndarray) -> float:
+    """The 75th percentile of a non-empty 1-D array, rounded down to one of its values."""
+    k = int(0.75 * (len(x) - 1))
+    return float(np.partition(x, k)[k])
+
+
 def _median(x: np.ndarray):
     """``np.median`` of a non-empty 1-D float array: the same value (NaN if it holds one) in
     the same dtype, for a fifth of the time (on a few hundred values np.median's generic
@@ -564,8 +570,7 @@ def _edge_pass(reg: _Region, q_local: np.ndarray | None, centre_local, blob_line
     # A line whose chord ended at a saturated core rather than at the rim has the core's level:
     # capped at LIT_CAP times the upper quartile, one such line does not make the lamp's rim
     # lines look dark beside it (a small bulb's glass then gave no edge points at all).
-    k = int(0.75 * (len(interior) - 1))
-    cap = LIT_CAP * float(np.partition(interior, k)[k])
+    cap = LIT_CAP * _upper_quartile(interior)
     env = maximum_filter1d(np.minimum(interior, cap), size=61, mode="nearest")
     lit = interior >= lit_fraction * env
     rows, guess_l, guess_r = rows[lit], guess_l[lit], guess_r[lit]
@@ -728,8 +733,7 @@ def _check_lit_extent(q_local: np.ndarray, lit_extent) -> None:
     inset = inset[np.isfinite(inset)]
     if not len(inset):
         return
-    k = int(0.75 * (len(inset) - 1))
-    q75 = float(np.partition(inset, k)[k])
+    q75 = _upper_quartile(inset)
     minor = float(min(conic_to_ellipse(q_local)[1]))
     if q75 > max(MAX_INSET_PX + guess_offset, MAX_INSET_SHARE * minor):
         raise FitError(f"the outline ends {q75:.1f} px inside where the lamp's light does (upper quartile): "

@@ -59,7 +59,7 @@ MIN_RUN = 4                     # tracked frames in a row for a spline through t
 REDETECT_EVERY = 15             # a full frame at least this often: lamps come into view
 MIN_POSITION_SIGMA_M = 0.002    # a fix is never trusted below this (survey, lamp tilt)
 MIN_ANGLE_SIGMA_RAD = math.radians(0.05)
-ROW_TIME_FRAMES = 5             # frames with a decoded lamp before their row time replaces the profile's
+ROW_TIME_FRAMES = 5             # frames with a decoded lamp whose median row time replaces the profile's
 ROW_TIME_CHANGE_REL = 1e-3      # --write-profile stores the row time if it moved by more (decoder: ~1e-5)
 
 # How a frame was used (TrackedFrame.use).
@@ -326,7 +326,7 @@ class Tracker:
         self._expected: dict = {}         # lamp ID -> windows.Expected for the next frame
         self._windowed = 0                # frames measured in windows since the last full frame
         self._refreshed_at = 0            # len(self.frames) at the last fixed-lag focal refresh
-        self._row_times: list[float] = []  # each frame's row time measured by its decoded lamps (s)
+        self._row_times: list[float] = []  # the first frames' row times measured by their lamps (s)
         self.profile_row_time_s = camera.row_time_s
         self.windows = windows
         self._refresher = ThreadPoolExecutor(1, thread_name_prefix="vlp-refresh") if background_refresh else None
@@ -436,12 +436,13 @@ class Tracker:
             self.focal.adopt(est)
 
     def _learn_row_time(self, fix: Fix) -> None:
-        """The row time is the phone's, the same in every frame: after ROW_TIME_FRAMES frames
-        whose lamps decoded, the median of their measurements (each ~1e-5 relative) replaces
-        the profile's in the line times of the motion model and in the decoder's prior."""
-        if math.isfinite(fix.row_time_s):
-            self._row_times.append(fix.row_time_s)
-        if len(self._row_times) >= ROW_TIME_FRAMES:
+        """The row time is the phone's, the same in every frame: the median of the first
+        ROW_TIME_FRAMES frames' measurements (each ~1e-5 relative) replaces the profile's in the
+        line times of the motion model and in the decoder's prior, once."""
+        if len(self._row_times) >= ROW_TIME_FRAMES or not math.isfinite(fix.row_time_s):
+            return
+        self._row_times.append(fix.row_time_s)
+        if len(self._row_times) == ROW_TIME_FRAMES:
             self.camera = replace(self.camera, row_time_s=float(np.median(self._row_times)))
 
     def _fast_path_open(self, t: float) -> bool:
