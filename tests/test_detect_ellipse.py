@@ -20,6 +20,7 @@ from receiver.image.ellipse import (FitError, fit_ellipse_direct, fit_lamp, norm
 from receiver.signal.protocol import waveform_edges
 from receiver.signal.rolling_shutter import row_on_fraction
 from receiver.simulate import RenderOptions, render, write_frame
+from receiver.track.windows import MAX_LINES
 
 LAMPS = [(17, (0.0, 0.0, 2.5)), (200, (0.6, 0.0, 2.5))]     # the paper's pair, 2 m above the camera
 DIST = (0.06, -0.1, 0.0004, -0.0002, 0.02)
@@ -215,6 +216,27 @@ def test_outline_from_a_prediction_is_the_outline_from_scratch(frames, name):
         except FitError:
             continue
         assert not np.allclose(ghost.semi_axes_px, fit.semi_axes_px, rtol=0.2)
+
+
+@pytest.mark.parametrize("name", FRAMES)
+def test_a_tracked_fit_on_fewer_lines_keeps_the_outline(frames, name):
+    """``max_lines`` (the tracked frame's speed, track.windows.MAX_LINES): the edge points come
+    from at most that many lines, spread over the lit ones, and the outline stays within
+    0.02 px of the fit from every line (measured <= 0.012 px at 64 lines, 0.017 at 32)."""
+    fr = frames[name]
+    opts = dict(readout_axis=fr["profile"].readout_axis, K=fr["profile"].K(), dist=fr["profile"].dist_coeffs(),
+                gamma=fr["gamma"])
+    for max_lines in (MAX_LINES, 32):
+        for blob, fit in zip(fr["lamps"], fr["fits"]):
+            guess = _moved_and_resized(fit.conic_image, (3.0, -2.0), 0.5)
+            every = fit_lamp(fr["gray"], blob, predicted=guess, **opts)
+            few = fit_lamp(fr["gray"], blob, predicted=guess, max_lines=max_lines, **opts)
+            if every.lines_lit <= max_lines:
+                assert np.array_equal(few.conic, every.conic)
+                continue
+            assert len(few.edge_points_px) <= 2 * max_lines < len(every.edge_points_px)      # two ends per line
+            assert np.max(np.abs(few.centre_px - every.centre_px)) < 0.02
+            assert np.max(np.abs(few.semi_axes_px - every.semi_axes_px)) < 0.02
 
 
 @pytest.mark.parametrize("name", [n for n in FRAMES if FRAMES[n][5] == 1.0])

@@ -33,7 +33,7 @@ def _tilts(frames_per_tilt, gap_s=0.5):
 def test_the_streams_calibration_sigma_counts_its_tilts(monkeypatch):
     seen = []
 
-    def calibrate(frames, camera, installation=None):
+    def calibrate(frames, camera, installation=None, lamp_priors=None):
         seen.append(len(frames))
         return FocalCalibration(1500.0, 2.0, len(frames), 1.0, [])
 
@@ -46,6 +46,7 @@ def test_the_streams_calibration_sigma_counts_its_tilts(monkeypatch):
     assert sf.calibrate() and seen[-1] == 14
     assert sf.estimate.sigma_px == pytest.approx(2.0 * np.sqrt(14 / 3)) and sf.estimate.events == 3
     assert sf.estimate.prior_sigma_px == 2.0                  # the track's prior: the fit's own
+    assert sf.estimate.misfit == 1.0                          # how well the joint fit explains the ellipses
 
 
 def test_a_refresh_is_adopted_by_its_fit_and_reported_by_its_tilts(monkeypatch):
@@ -90,3 +91,86 @@ def test_a_background_refresh_leaves_update_free_and_is_taken_after_it_is_done(m
     tr._refresh.result(timeout=30)
     assert tr.focal.estimate is causal           # done, but taken only by the next frame ...
     assert tr.update(image2, t2).focal is good and tr._refresh is None   # ... which uses it
+
+
+# ---------------------------------------------------------------- the lamps the stream learns
+
+def _tilted_installation():
+    """Four lamps in a 0.6 m square, each off its database centre by a few mm and tilted by up
+    to 1 deg (lamp ID -> (database centre, true offsets (5,): dc m, t rad))."""
+    rng = np.random.default_rng(4)
+    out = {}
+    for k, (x, y) in enumerate(((0.0, 0.0), (0.6, 0.0), (0.0, 0.6), (0.6, 0.6))):
+        out[k + 1] = (np.array([x, y, 2.5]), np.r_[rng.normal(0, 0.003, 3), rng.uniform(-1, 1, 2) * np.radians(1.0)])
+    return out
+
+
+def _view(lamps, R, position, focal_px):
+    """Exact LampObservations (database centres) of the tilted lamps seen by one camera."""
+    from receiver.geometry.conic import circle_conic, intrinsic_matrix
+    from receiver.pose import LampObservation
+    from receiver.pose.synthetic import CX, CY, LAMP_RADIUS_M
+    out = []
+    for lamp_id, (centre, offsets) in lamps.items():
+        normal = np.r_[offsets[3:], -1.0]
+        normal /= np.linalg.norm(normal)
+        q = circle_conic(R.T @ (centre + offsets[:3] - position), R.T @ normal, LAMP_RADIUS_M,
+                         intrinsic_matrix(focal_px, CX, CY, 1.0))
+        out.append(LampObservation(lamp_id, q, centre, LAMP_RADIUS_M))
+    return out
+
+
+def test_per_lamp_prior_means_move_the_solve_and_the_true_ones_recover_the_pose():
+    from receiver.geometry.attitude import rotation_from_euler
+    from receiver.pose import CameraModel, InstallationPrior, solve_pose
+    from receiver.pose.synthetic import CX, CY
+    lamps = _tilted_installation()
+    R, position = rotation_from_euler(np.radians(2.0), np.radians(-1.0), 0.3), np.array([0.3, 0.3, 0.5])
+    obs = _view(lamps, R, position, 3000.0)
+    camera = CameraModel(CX, CY, focal_px=3000.0)
+    plain = solve_pose(obs, camera)
+    inst = InstallationPrior()
+    sigma = np.r_[[inst.position_sigma_m] * 3, [inst.tilt_sigma_rad] * 2]
+    same = solve_pose(obs, camera, lamp_priors={i: (np.zeros(5), sigma) for i in lamps})
+    true = solve_pose(obs, camera, lamp_priors={i: (off, np.full(5, 1e-6)) for i, (_, off) in lamps.items()})
+    # The installation's own prior given per lamp changes nothing; the true offsets as the
+    # lamps' prior mean remove the lamps' error from the pose (it was ~0.1 deg, ~1 mm).
+    assert np.array_equal(same.position_m, plain.position_m)
+    assert np.array_equal(same.R_world_from_camera, plain.R_world_from_camera)
+    err = lambda r: np.arccos(np.clip((np.trace(r.R_world_from_camera @ R.T) - 1) / 2, -1, 1))
+    assert err(plain) > np.radians(0.02)
+    assert true.status == "ok" and err(true) < 1e-6 and np.abs(true.position_m - position).max() < 1e-6
+
+
+def test_the_stream_learns_its_lamps_tilts_and_keeps_the_prior_for_implausible_ones(monkeypatch):
+    from receiver.geometry.attitude import rotation_from_euler
+    from receiver.pose import CameraModel
+    from receiver.pose.synthetic import CX, CY
+    lamps = _tilted_installation()
+    rng = np.random.default_rng(8)
+    frames = []
+    for _ in range(12):                   # tilted views from around the square, f unknown
+        R = rotation_from_euler(*rng.uniform(-1, 1, 2) * np.radians(15.0), rng.uniform(-np.pi, np.pi))
+        frames.append(_view(lamps, R, np.r_[rng.uniform(-0.2, 0.8, 2), rng.uniform(0.3, 0.7)], 3000.0))
+    camera = CameraModel(CX, CY)
+    learned = FOC.learn_lamps(frames, camera, FocalEstimate(2950.0, 30.0, 12, 6, "stream"))
+    assert set(learned) == set(lamps)
+    error = np.array([learned[i][0][3:] - offsets[3:] for i, (_, offsets) in lamps.items()])
+    truth = np.array([offsets[3:] for _, offsets in lamps.values()])
+    # Each lamp's tilt against the others to ~0.01 deg (exact data); what is left is common
+    # to all lamps: the installation's rotation with every camera, which only the prior holds.
+    assert np.abs(error - error.mean(axis=0)).max() < np.radians(0.03)
+    assert np.sqrt(np.mean(error ** 2)) < 0.35 * np.sqrt(np.mean(truth ** 2))
+    for mean, sigma in learned.values():
+        assert np.all(sigma > 0) and np.all(sigma <= np.r_[[0.003] * 3, [np.radians(0.5)] * 2] + 1e-12)
+    # Offsets the prior finds implausible (a 6 deg tilt: motion taken for the lamp) are not learned.
+    real = FOC.calibrate_focal
+
+    def wild(*args, **kwargs):
+        cal = real(*args, **kwargs)
+        cal.lamp_tilt_rad[1] = np.radians([6.0, 0.0])
+        return cal
+
+    monkeypatch.setattr(FOC, "calibrate_focal", wild)
+    learned = FOC.learn_lamps(frames, camera, FocalEstimate(2950.0, 30.0, 12, 6, "stream"))
+    assert 1 not in learned and set(learned) == {2, 3, 4}

@@ -479,6 +479,10 @@ def report_text(s: dict, seed: int, quick: bool, elapsed: float) -> str:
              _pose_cell(pose, " exact"), "-", ""]]), "",
         f"Tone lamps spanning fewer than {TONE_PERIODS} periods (not counted above): "
         + (", ".join(f"{k} {n}" for k, n in sorted(s["tone_short"].items())) or "none") + ".", "",
+        "The semi-axis errors above 0.2 % scatter with the noise: rendered again with 16 noise draws, each of three "
+        "such 100-130 px discs (eval jobs 21, 103, 221: hotspots 8x, 4x, none; 5-9 DN rims over a 1 DN background, "
+        "about 50 of their 100-118 lines lit) comes out 0.14-0.22 % off on median and 0.24-0.42 % at most, of either "
+        "sign on either axis: one frame's edge noise more than a bias of the outline.", "",
         "![outline errors](outline.png)", "",
         "## Per case", "",
         C.md_table(["case", "frames", "axis right (frames; lamps by their own stripes)", "whole lamps (outlined)",

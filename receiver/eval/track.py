@@ -67,7 +67,8 @@ def _summary(times, own, errors, focal, settle_s: float) -> dict:
             "median_3d_m": med(0), "p95_3d_m": float(np.percentile(e[:, 0], 95)) if len(e) else math.nan,
             "median_attitude_deg": med(1), "median_tilt_deg": med(2), "median_azimuth_deg": med(3),
             "focal_error_rel": (focal.focal_px / FOCAL_PX - 1) if focal is not None else math.nan,
-            "focal_sigma_rel": (focal.sigma_px / FOCAL_PX) if focal is not None else math.nan}
+            "focal_sigma_rel": (focal.sigma_px / FOCAL_PX) if focal is not None else math.nan,
+            "focal_misfit": focal.misfit if focal is not None and focal.misfit is not None else math.nan}
 
 
 def _run_walk(name: str, scene: C.Scene, known_f: bool, seed: int, n_frames: int | None, progress):
@@ -161,7 +162,8 @@ def run(out: Path, *, quick: bool = False, workers: int = 1, seed: int = 0) -> d
             rows.append([name, key, C.fmt(100 * s["own_fix_share"], 1), C.fmt(s["median_3d_m"], 2, 100),
                          C.fmt(s["p95_3d_m"], 2, 100), C.fmt(s["median_attitude_deg"], 3),
                          f'{C.fmt(s["median_tilt_deg"], 3)} / {C.fmt(s["median_azimuth_deg"], 3)}',
-                         C.fmt(100 * s["focal_error_rel"], 2), C.fmt(100 * s["focal_sigma_rel"], 2)])
+                         C.fmt(100 * s["focal_error_rel"], 2), C.fmt(100 * s["focal_sigma_rel"], 2),
+                         C.fmt(s["focal_misfit"], 0)])
     text = "\n".join([
         "# Tracking over a walk: `vlp track` against per-frame `vlp locate`", "",
         f"Reproduce: `vlp eval {NAME} --out reports/{NAME}/ --seed {seed}" + (" --quick" if quick else "")
@@ -171,7 +173,8 @@ def run(out: Path, *, quick: bool = False, workers: int = 1, seed: int = 0) -> d
         "## Realism (docs/simulation.md)", "", C.realism_table(scene.realism, scene.installation), "",
         "## Results", "",
         C.md_table(["walk", "receiver", "own fix (%)", "median 3-D (cm)", "p95 3-D (cm)",
-                    "median attitude (°)", "its tilt / azimuth (°)", "f error (%)", "f sigma (%)"], rows), "",
+                    "median attitude (°)", "its tilt / azimuth (°)", "f error (%)", "f sigma (%)",
+                    "f misfit (χ²/dof)"], rows), "",
         f"The database's layout is turned by {abs(math.degrees(C.survey_rotation_rad(scene.installation))):.3f}° "
         "against the true one (common.survey_rotation_rad): an azimuth error every fix inherits.", "",
         "![tracks](track.png)", "", "![f against time](focal.png)" if "near-level" in series else "", ""])

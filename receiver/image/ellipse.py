@@ -537,7 +537,7 @@ LIT_CAP = 2.0
 def _edge_pass(reg: _Region, q_local: np.ndarray | None, centre_local, blob_lines, *,
                lit_fraction: float, min_contrast_dn: float, cap_fraction: float,
                half_window: int, stats: EdgeStats, resample: bool = False,
-               blob_q: np.ndarray | None = None) -> np.ndarray:
+               blob_q: np.ndarray | None = None, max_lines: int | None = None) -> np.ndarray:
     """Edge points (N, 2) as (across, line) array indices, from one pass over the region.
 
     Without ``q_local`` (first pass) every row is searched outward from ``centre_local``;
@@ -546,7 +546,8 @@ def _edge_pass(reg: _Region, q_local: np.ndarray | None, centre_local, blob_line
     are handled as one batch: the left ends (rising, inward +1), then the right ends.
     ``resample``: the levels are taken again beside the crossings found (not the guesses)
     and the crossings searched again within 3 px: what a second pass would give, when the
-    guesses were a few px off, without predicting the chords again.
+    guesses were a few px off, without predicting the chords again.  ``max_lines``: at most
+    this many of the lit lines, spread evenly over them, are searched.
     """
     a = reg.a
     nc = a.shape[1]
@@ -575,6 +576,10 @@ def _edge_pass(reg: _Region, q_local: np.ndarray | None, centre_local, blob_line
     lit = interior >= lit_fraction * env
     rows, guess_l, guess_r = rows[lit], guess_l[lit], guess_r[lit]
     stats.lines_lit = len(rows)
+    if max_lines is not None and len(rows) > max_lines:
+        # spread over the lit lines, not every k-th line: a stride can alias with the stripes
+        pick = np.linspace(0, len(rows) - 1, max_lines).round().astype(int)
+        rows, guess_l, guess_r = rows[pick], guess_l[pick], guess_r[pick]
     rows2 = np.concatenate([rows, rows])
     guess = np.concatenate([guess_l, guess_r])
     inward = np.repeat([1.0, -1.0], len(rows))
@@ -743,7 +748,8 @@ def _check_lit_extent(q_local: np.ndarray, lit_extent) -> None:
 def fit_lamp(gray: np.ndarray, blob, *, readout_axis: str = "rows", K: np.ndarray | None = None,
              dist=None, gamma: float = 1.0, lit_fraction: float = 0.5,
              min_contrast_dn: float = 3.0, cap_fraction: float = 0.93,
-             outlier_px: float = 1.0, predicted: np.ndarray | None = None) -> EllipseFit:
+             outlier_px: float = 1.0, predicted: np.ndarray | None = None,
+             max_lines: int | None = None) -> EllipseFit:
     """Sub-pixel outline of the lamp in ``blob`` on a uint8 grayscale frame.
 
     ``blob``: a ``detect.Blob``, or anything with ``bbox`` (u0, v0, u1, v1; half-open, must
@@ -762,7 +768,8 @@ def fit_lamp(gray: np.ndarray, blob, *, readout_axis: str = "rows", K: np.ndarra
     outline moved on by its image velocity): moved to where every RECENTRE_STEP-th line puts
     the lamp's centre, it replaces the first pass over every line; passes (up to three) stop
     once a fit lands within PREDICTION_TOLERANCE_PX of its guide (the side samples are placed
-    from the guess, and a guess that close moves the points by ~0.001 px).
+    from the guess, and a guess that close moves the points by ~0.001 px).  ``max_lines``: the
+    edge points come from at most this many lit lines per pass (None: all of them).
     Raises FitError if too few points remain, or (without ``predicted``) if the outline ends
     well inside where its lines' light does: a hotspot's, an LED ring's or a core's outline
     (_check_lit_extent), which is worse than none.
@@ -782,7 +789,7 @@ def fit_lamp(gray: np.ndarray, blob, *, readout_axis: str = "rows", K: np.ndarra
     # 250 DN in the JPEG, in the linearised units the region is in
     saturation = 255.0 * (250.0 / 255.0) ** gamma
     opts = dict(lit_fraction=lit_fraction, min_contrast_dn=min_contrast_dn,
-                cap_fraction=cap_fraction, stats=stats)
+                cap_fraction=cap_fraction, stats=stats, max_lines=max_lines)
     if predicted is None:
         blob_q = None
         if hasattr(blob, "semi_axes_px") and np.all(np.isfinite(blob.semi_axes_px)):

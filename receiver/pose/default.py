@@ -56,7 +56,7 @@ from receiver.pose.types import (FOCAL_ESTIMATED, FOCAL_KNOWN, FOCAL_PRIOR, FOCA
                                  STATUS_OK, STATUS_RESIDUAL_TOO_HIGH, STATUS_TOO_FEW_LAMPS, CameraModel,
                                  InstallationPrior, LampObservation, LampResidual, PoseResult, failed_result, usable_lamps)
 from receiver.pose.candidates import circle_candidates, normal_angle
-from receiver.pose.marginal import LampAlignment, weighted_alignment
+from receiver.pose.marginal import LampAlignment, _State, weighted_alignment
 from receiver.pose.refine import (N_LAMP, PoseModel, conics_from_coordinates, covariance, last_sigma,
                                   rotvec_from_matrix, summarise_edge_points)
 from receiver.pose.projection import ellipse_perimeter_px, sample_conic_points, sampson_distance_px
@@ -309,7 +309,7 @@ def solve_pose_default(lamps: list[LampObservation], camera: CameraModel, refine
                        installation: InstallationPrior | None = None, false_alarm: float = 1e-4,
                        distance_sigma_rel: float = 0.005, focal_unobservable_rel: float = 0.1,
                        ambiguity_angle_rad: float = 1e-3, grid_points: int = 32,
-                       secondary_max_rad: float = 0.2) -> PoseResult:
+                       secondary_max_rad: float = 0.2, lamp_priors: dict | None = None) -> PoseResult:
     """Pose from two or more identified lamps (see the module docstring).
 
     ``assumed_edge_sigma_px``: edge noise assumed for the covariance when only conics are given.
@@ -327,6 +327,11 @@ def solve_pose_default(lamps: list[LampObservation], camera: CameraModel, refine
     plus this, with lamp distances that also match the database, makes the result "ambiguous".
     ``grid_points``, ``secondary_max_rad``: focal grid size; grid minima with a larger angle than
     this are not refined unless they are the best.
+    ``lamp_priors``: lamp ID -> (mean (5,), sigma (5,)) of that lamp's installation offsets
+    (dc (3, m, world), t (2, rad), as in receiver.pose.refine), e.g. what a stream has learned of
+    each lamp; it replaces the installation prior's zero mean and sigmas in the joint fit (step 4)
+    and in the lamp's innovation (step 5). Lamps not in it, and the database check (step 3),
+    keep ``installation``'s.
     """
     t0 = time.perf_counter()
     timing = {}
@@ -416,7 +421,7 @@ def solve_pose_default(lamps: list[LampObservation], camera: CameraModel, refine
     if refine:
         _refine(result, closed, pairing, max_points_per_lamp, n_conic_points,
                 assumed_edge_sigma_px, focal_unobservable_rel, installation, pinned,
-                None if camera.focal_px is not None else (log_lo, log_hi))
+                None if camera.focal_px is not None else (log_lo, log_hi), lamp_priors)
     else:
         result.lamp_residuals = _lamp_residuals(lamps, camera, result, max_points_per_lamp, n_conic_points)
     timing["refine"] = time.perf_counter() - t1
@@ -543,10 +548,11 @@ def _lamp_residuals(lamps, camera, result, max_points, n_conic_points) -> list[L
 
 def _refine(result: PoseResult, closed: ClosedForm, pairing: int, max_points, n_conic_points,
             assumed_sigma, unobservable_rel, installation: InstallationPrior, pinned: bool = False,
-            logf_bounds: tuple[float, float] | None = None) -> None:
+            logf_bounds: tuple[float, float] | None = None, lamp_priors: dict | None = None) -> None:
     """Joint MAP fit (installation marginalised: receiver.pose.marginal), covariance, focal-source
     policy and per-lamp innovations; updates ``result`` in place. ``pairing``: the focal
-    search's pairing at result.focal_px; ``logf_bounds``: its range (log f)."""
+    search's pairing at result.focal_px; ``logf_bounds``: its range (log f); ``lamp_priors``:
+    as in solve_pose_default."""
     lamps, camera = closed.lamps, closed.cam
     data = [lamp_data_points(l, max_points, n_conic_points) for l in lamps]
     points = [p for p, _ in data]
@@ -559,8 +565,11 @@ def _refine(result: PoseResult, closed: ClosedForm, pairing: int, max_points, n_
     r_inv = np.linalg.inv(np.array([r for _, r, _ in summaries]))
     ellipse_covs = s2 * weight * (r_inv @ r_inv.swapaxes(1, 2))
     lamp_sigmas = np.array([installation.for_lamp(l) for l in lamps])          # (m, 2)
-    fit = LampAlignment([g for g, _, _ in summaries], ellipse_covs, closed.radii, closed.centres_w, lamp_sigmas,
-                        camera.cx, camera.cy, camera.fy_over_fx)
+    if lamp_priors and any(l.lamp_id in lamp_priors for l in lamps):
+        fit = _lamp_prior_alignment([g for g, _, _ in summaries], ellipse_covs, closed, lamp_sigmas, lamp_priors)
+    else:
+        fit = LampAlignment([g for g, _, _ in summaries], ellipse_covs, closed.radii, closed.centres_w, lamp_sigmas,
+                            camera.cx, camera.cy, camera.fy_over_fx)
     known = camera.focal_px is not None
     bounds = (-np.inf, np.inf) if logf_bounds is None else logf_bounds
 
@@ -636,6 +645,55 @@ def _refine(result: PoseResult, closed: ClosedForm, pairing: int, max_points, n_
         d = sampson_distance_px(conics[k], p)
         result.lamp_residuals.append(LampResidual(l.lamp_id, float(np.sqrt(d @ d / len(d))), float(np.abs(d).max()),
                                                   len(d), s, nis=float(tested.nis[k])))
+
+
+class _MeanShiftedAlignment(LampAlignment):
+    """A LampAlignment whose lamps' tilts have a prior mean (``tilt_mean`` (m, 2) rad) and whose
+    installation covariance is ``prior_cov`` (m, 5, 5): each lamp's innovation is its tilt minus
+    the mean (the centre offsets' mean is in ``centres_w``). The residuals' Jacobian does not
+    change (the mean is a constant)."""
+
+    def __init__(self, *args, tilt_mean: np.ndarray, prior_cov: np.ndarray):
+        super().__init__(*args)
+        self.tilt_mean = np.asarray(tilt_mean, float)
+        self.prior_cov = np.asarray(prior_cov, float)       # (before any state: S is built from it)
+
+    def state(self, R, t, logf):
+        st = super().state(R, t, logf)
+        m = self.m
+        raw = st.raw.copy()
+        raw[:, 3:, 0] -= self.tilt_mean
+        whiten = st.noise[1]
+        we = whiten @ raw[..., :1]
+        r = st.r.copy()
+        r[:5 * m] = we[..., 0].reshape(-1)
+        s_inv_e = (whiten.swapaxes(1, 2) @ we)[..., 0]
+        cost = float(r @ r)
+        return _State(R, t, logf, cost if np.isfinite(cost) else np.inf, r, st.jac, s_inv_e, raw=raw, noise=st.noise)
+
+
+def _lamp_prior_alignment(ellipses, ellipse_covs, closed: ClosedForm, lamp_sigmas: np.ndarray,
+                          lamp_priors: dict) -> LampAlignment:
+    """The marginalised fit with the lamps of ``lamp_priors`` (lamp ID -> (mean (5,), sigma (5,)))
+    at their prior mean and sigma: the centre offset's mean moves the lamp's database centre,
+    the tilt's mean is subtracted from its innovation (_MeanShiftedAlignment)."""
+    m = len(closed.lamps)
+    centres = closed.centres_w.copy()
+    tilt_mean = np.zeros((m, 2))
+    sigma = lamp_sigmas[:, [0, 0, 0, 1, 1]].astype(float)
+    for k, lamp in enumerate(closed.lamps):
+        if lamp.lamp_id in lamp_priors:
+            mean, sig = (np.asarray(v, float) for v in lamp_priors[lamp.lamp_id])
+            centres[k] += mean[:3]
+            tilt_mean[k] = mean[3:]
+            sigma[k] = sig
+    # The start's alignment weights: a scalar per lamp (the centres' and the tilts' mean sigma).
+    start_sigmas = np.column_stack([np.sqrt(np.mean(sigma[:, :3] ** 2, axis=1)),
+                                    np.sqrt(np.mean(sigma[:, 3:] ** 2, axis=1))])
+    cam = closed.cam
+    return _MeanShiftedAlignment(ellipses, ellipse_covs, closed.radii, centres, start_sigmas,
+                                 cam.cx, cam.cy, cam.fy_over_fx, tilt_mean=tilt_mean,
+                                 prior_cov=sigma[:, :, None] ** 2 * np.eye(5))
 
 
 def closed_form_start(closed: ClosedForm, R0: np.ndarray, logf: float, base=None) -> np.ndarray:

@@ -41,6 +41,10 @@ class FocalCalibration:
     single_frame_focal_px: list           # each photo's own estimate (nan where it had none)
     lamp_tilt_rad: dict = field(default_factory=dict)      # lamp ID -> (t_x, t_y), see pose.refine
     lamp_offset_m: dict = field(default_factory=dict)      # lamp ID -> (3,) world frame
+    # lamp ID -> (5,) 1-sigma of (offset (3, m), tilt (2, rad)), marginalised over f and the poses:
+    # the fit's own (every photo's edge noise as modelled; ``misfit`` says how far from that), at
+    # most the prior's. (Frames of one place share their errors: the caller may widen it.)
+    lamp_sigma: dict = field(default_factory=dict)
 
 
 class MultiFrameModel:
@@ -111,7 +115,8 @@ class _Start:
 
 def calibrate_focal(frames: list[list[LampObservation]], camera: CameraModel,
                     installation: InstallationPrior | None = None, max_points_per_lamp: int = 200,
-                    n_conic_points: int = 48, assumed_edge_sigma_px: float = 0.3) -> FocalCalibration:
+                    n_conic_points: int = 48, assumed_edge_sigma_px: float = 0.3,
+                    lamp_priors: dict | None = None) -> FocalCalibration:
     """One focal length (px) from several photos of the same lamps (see the module docstring).
 
     ``frames``: per photo its identified lamps (two or more, as for solve_pose; lamps are matched
@@ -125,7 +130,8 @@ def calibrate_focal(frames: list[list[LampObservation]], camera: CameraModel,
     singles, kept = [], []
     for lamps in frames:
         lamps = usable_lamps(lamps)
-        res = solve_pose(lamps, search_camera, installation=installation) if len(lamps) >= 2 else None
+        res = (solve_pose(lamps, search_camera, installation=installation, lamp_priors=lamp_priors)
+               if len(lamps) >= 2 else None)
         ok = res is not None and np.all(np.isfinite(res.position_m))
         singles.append(res.focal_px if ok and res.focal_source == FOCAL_ESTIMATED else float("nan"))
         if ok:
@@ -161,6 +167,9 @@ def calibrate_focal(frames: list[list[LampObservation]], camera: CameraModel,
     for j, lamp_id in enumerate(ids):
         survey, tilt = installation.for_lamp(by_id[lamp_id])
         lamp_sigma = np.r_[[survey] * 3, [tilt] * 2]
+        if lamp_priors and lamp_id in lamp_priors:
+            mean, lamp_sigma = (np.asarray(v, float) for v in lamp_priors[lamp_id])
+            prior_mean[model.lamp_block(j)] = mean
         prior_sigma[model.lamp_block(j)] = lamp_sigma
         free[model.lamp_block(j)] = lamp_sigma > 0
     profile = FocalProfile(model, _Start(model, closed), free, 1.0, prior_mean, prior_sigma, i_f=0,
@@ -177,8 +186,14 @@ def calibrate_focal(frames: list[list[LampObservation]], camera: CameraModel,
     f = float(np.exp(sol.x[0]))
     out = FocalCalibration(focal_px=f, focal_sigma_px=f * float(np.sqrt(cov[0, 0] * max(misfit, 1.0))),
                            frames_used=len(kept), misfit=float(misfit), single_frame_focal_px=singles)
+    free_idx = np.flatnonzero(free)
     for j, i in enumerate(ids):
         offsets = sol.x[model.lamp_block(j)]
         out.lamp_offset_m[i] = offsets[:3].copy()
         out.lamp_tilt_rad[i] = offsets[3:].copy()
+        block = np.arange(model.lamp_block(j).start, model.lamp_block(j).stop)
+        sigma = prior_sigma[block].copy()           # (0 for an exact lamp: not free)
+        col = np.searchsorted(free_idx, block[free[block]])
+        sigma[free[block]] = np.sqrt(np.diag(cov)[col])
+        out.lamp_sigma[i] = sigma
     return out

@@ -17,13 +17,22 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
+from scipy.special import chdtri
 
 from ..pose import CameraModel, InstallationPrior, LampObservation
 from ..pose.focal_calibration import CalibrationError, calibrate_focal
+from ..pose.refine import N_LAMP
 
 MIN_TILT_RAD = math.radians(5.0)    # frames less tilted than this hardly inform f
 EVENT_GAP_S = 0.2                   # tilted frames further apart in time are separate tilts
 MIN_EVENTS = 2
+# The lamps' installation errors learned from the whole stream (learn_lamps): from at most this
+# many frames, spread evenly over it (the joint fit is dense in every frame's pose).
+MAX_LAMP_FRAMES = 100
+# A lamp's learned offsets beyond this chi-square (5 dof) quantile of its prior say the frames
+# were wrong, not the lamp (without the motion model, the turning walk's readout motion went
+# into the lamps' tilts: 6-9 deg, chi-square 200-530; the true installations' are below 12).
+LAMP_FALSE_ALARM = 1e-3
 # Eight frames left the smoothed f 1-5 % off on the near-level walks (seeds 0-2, six smoothing
 # passes), 24 frames 1.0-1.7 %: the edge noise of one tilt's few frames is part of the error.
 MAX_FRAMES = 24
@@ -58,6 +67,9 @@ class FocalEstimate:
     events: int
     source: str          # "stream" (joint calibration), "frames" (single-frame mean), "profile"
     fit_sigma_px: float | None = None
+    # A joint calibration's chi-square per degree of freedom: ~20-80 once the readout motion is
+    # undone along the track (near-level walks), thousands when it is not, and its f then a guess.
+    misfit: float | None = None
 
     @property
     def prior_sigma_px(self) -> float:
@@ -71,8 +83,9 @@ class StreamFocal:
     """Collects tilted frames (:meth:`add`) and keeps :attr:`estimate` up to date."""
 
     def __init__(self, camera: CameraModel, installation: InstallationPrior | None = None,
-                 start: FocalEstimate | None = None):
+                 start: FocalEstimate | None = None, lamps: dict | None = None):
         self.camera, self.installation = camera, installation
+        self.lamps = lamps              # the lamps' learned installation errors (learn_lamps), if any
         self.estimate: FocalEstimate | None = start
         self._frames: list[_Frame] = []
         self._events = 0
@@ -121,7 +134,8 @@ class StreamFocal:
             return False
         chosen = self._chosen()
         try:
-            cal = calibrate_focal([fr.observations for fr in chosen], self.camera, installation=self.installation)
+            cal = calibrate_focal([fr.observations for fr in chosen], self.camera, installation=self.installation,
+                                  lamp_priors=self.lamps)
         except (CalibrationError, ValueError, np.linalg.LinAlgError):
             return False
         if not (np.isfinite(cal.focal_px) and cal.focal_sigma_px > 0):
@@ -129,7 +143,7 @@ class StreamFocal:
         self._calibrated_with = len(self._frames)
         sigma = tilt_sigma(cal.focal_sigma_px, cal.frames_used, len({fr.event for fr in chosen}))
         self.estimate = FocalEstimate(cal.focal_px, sigma, cal.frames_used, self._events, "stream",
-                                      cal.focal_sigma_px)
+                                      cal.focal_sigma_px, cal.misfit)
         return True
 
     def _chosen(self) -> list:
@@ -156,3 +170,45 @@ class StreamFocal:
         sigma = max(float(np.sqrt(1.0 / np.sum(w))), float(np.std(f[ok])), 0.02 * mean)
         self.estimate = FocalEstimate(mean, sigma, int(ok.sum()), self._events, "frames")
         return True
+
+
+def learn_lamps(frames: list[list[LampObservation]], camera: CameraModel, focal: FocalEstimate,
+                installation: InstallationPrior | None = None) -> dict | None:
+    """What a stream teaches of its lamps: lamp ID -> (mean (5,), sigma (5,)) of each lamp's
+    installation offsets (centre 3 m world, tilt 2 rad: receiver.pose.refine's dc, t), from one
+    joint MAP over ``frames`` (each frame's identified lamps; at most MAX_LAMP_FRAMES, evenly
+    spread) with f free about ``focal`` (receiver.pose.focal_calibration: one f, every frame's
+    pose, every lamp's offsets under the installation prior); None if it fails.
+
+    Why: with two lamps in view, the camera's rotation about their baseline comes from the two
+    lamps' normals, i.e. from their tilts (0.5 deg sd) which a single frame cannot tell from the
+    camera's; the whole stream sees each lamp from many places and together with other lamps.
+    The common rotation of all the lamps stays held by the database prior (the joint MAP's zero
+    mean): it is the one thing the stream cannot learn.  The sigmas are the fit's own widened by
+    the root of its misfit (the frames' errors beyond the edge noise: motion left in them, one
+    place's frames sharing their view) and at most the prior's; a lamp whose learned offsets
+    the prior finds implausible (LAMP_FALSE_ALARM) keeps the prior."""
+    if len(frames) > MAX_LAMP_FRAMES:
+        frames = [frames[int(k)] for k in np.linspace(0, len(frames) - 1, MAX_LAMP_FRAMES)]
+    search = CameraModel(camera.cx, camera.cy, camera.fy_over_fx, focal_px_prior=focal.focal_px,
+                         focal_prior_sigma_rel=max(focal.prior_sigma_px / focal.focal_px, 1e-3))
+    try:
+        cal = calibrate_focal(frames, search, installation=installation)
+    except (CalibrationError, ValueError, np.linalg.LinAlgError):
+        return None
+    if not np.isfinite(cal.focal_px):
+        return None
+    inst = InstallationPrior() if installation is None else installation
+    by_id = {o.lamp_id: o for lamps in frames for o in lamps}
+    out = {}
+    for lamp_id, offset in cal.lamp_offset_m.items():
+        survey, tilt = inst.for_lamp(by_id[lamp_id])
+        prior = np.r_[[survey] * 3, [tilt] * 2]
+        mean = np.r_[offset, cal.lamp_tilt_rad[lamp_id]]
+        # (The fit's own sigmas, 0.06 deg and 1 mm on the near-level walk, worked as well; with
+        # the misfit at ~70 the widened ones are the prior's: only the mean moves.)
+        sigma = np.minimum(np.asarray(cal.lamp_sigma[lamp_id], float) * math.sqrt(max(cal.misfit, 1.0)), prior)
+        d2 = np.sum(np.divide(mean, prior, out=np.zeros(N_LAMP), where=prior > 0) ** 2)
+        if np.all(np.isfinite(mean)) and np.all(np.isfinite(sigma)) and d2 <= chdtri(N_LAMP, LAMP_FALSE_ALARM):
+            out[lamp_id] = (mean, sigma)
+    return out or None

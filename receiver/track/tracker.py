@@ -21,7 +21,9 @@ REFRESH_WINDOW_S are smoothed as below for a better focal length (a fixed-lag sm
 ``smoothed``: every frame solved again from its lamps, in passes: each lamp's image path
 interpolated between the frames around it, then the camera's path (splines through the fixes
 of the pass before), f recalibrated on the tilted frames each pass; filtered forwards and
-smoothed backwards (Rauch-Tung-Striebel) within each piece of track between restarts.
+smoothed backwards (Rauch-Tung-Striebel) within each piece of track between restarts.  Then
+each lamp's installation errors (centre offset, tilt) learned from all the frames jointly are
+the lamps' prior in LAMP_PASSES passes more (receiver.track.focal.learn_lamps).
 
 Frames: world and camera as in docs/conventions.md; t in seconds (the frame time: the middle
 readout line's exposure start); positions m, angles rad, f px.
@@ -40,7 +42,7 @@ from ..geometry.attitude import rotation_from_euler, tilt_from_rotation, wrap_an
 from ..locate import STATUS_UNREADABLE, Fix, _r, _to_gray, locate, solve_fix
 from ..pose import FOCAL_ESTIMATED, CameraModel, InstallationPrior
 from .filter import ConstantVelocity, smooth
-from .focal import MIN_EVENTS, FocalEstimate, StreamFocal
+from .focal import MIN_EVENTS, FocalEstimate, StreamFocal, learn_lamps
 from .motion import PosePath, correct_observation, image_path_through, line_times
 from .windows import CONFIRM_EVERY, Expected, measure_windows
 
@@ -51,6 +53,7 @@ POSITION_ACCEL_PSD = 4.0        # (m/s^2)^2/Hz: a hand-held phone's sway and ste
 ANGLE_ACCEL_PSD = 400.0         # (rad/s^2)^2/Hz: wrist tilts of ~10 deg within 0.3 s
 MAX_GAP_FOR_IMAGE_VELOCITY_S = 0.1   # a lamp's image path only from frames this close
 SMOOTHING_PASSES = 10
+LAMP_PASSES = 3                 # smoothing passes more with each lamp's learned installation errors
 REFRESH_FRAMES = 30             # the causal track re-smooths its recent past this often ...
 REFRESH_WINDOW_S = 3.0          # ... over this much of it, for f ...
 MAX_ADOPTED_SIGMA_REL = 0.02    # ... taken if at least this good (its prior_sigma_px; and from more
@@ -119,7 +122,8 @@ class TrackedFrame:
             "sigma": {"position_m": _r(self.sigma_position_m, 5) if has else None,
                       "angles_deg": _r(np.degrees(self.sigma_euler_rad), 4) if has else None,
                       "focal_px": None if f is None else _r(f.sigma_px, 2)},
-            "focal_from": None if f is None else {"source": f.source, "frames": f.frames, "tilts": f.events},
+            "focal_from": None if f is None else {"source": f.source, "frames": f.frames, "tilts": f.events,
+                                                  "misfit": None if f.misfit is None else _r(f.misfit, 1)},
             "innovation_d2": {"position": _r(self.innovation_d2[0], 2), "attitude": _r(self.innovation_d2[1], 2)},
             "motion_corrected": self.motion_corrected, "measured": self.measured}})
         return d
@@ -494,10 +498,15 @@ class Tracker:
         focal length as the prior; each further pass undoes the camera's motion along cubic
         splines through the previous pass's fixes, with f calibrated on the previous pass's
         tilted frames and pooled over the later half of the passes (one pass's calibration
-        scatters by a few %; the first ones are biased by the motion they could not undo)."""
-        return self._smooth(self.frames, self.focal.estimate, passes)
+        scatters by a few %; the first ones are biased by the motion they could not undo).
+        Then each lamp's installation errors (centre offset, tilt) are learned from all the
+        frames of the last pass jointly (focal.learn_lamps) and LAMP_PASSES passes more solve
+        every frame with them as its lamps' prior (the lamps' tilts otherwise set the camera's
+        rotation about the baseline of two lamps in view), f recalibrated from the second on."""
+        return self._smooth(self.frames, self.focal.estimate, passes, learn=True)
 
-    def _smooth(self, previous: list[TrackedFrame], est: FocalEstimate | None, passes: int) -> list[TrackedFrame]:
+    def _smooth(self, previous: list[TrackedFrame], est: FocalEstimate | None, passes: int,
+                learn: bool = False) -> list[TrackedFrame]:
         known = self.camera.focal_px is not None
         image_motion = _image_paths(previous, self.camera) if self.motion_model else None
         best = self._smoothing_pass(previous, est, image_motion)
@@ -517,11 +526,27 @@ class Tracker:
             best = self._smoothing_pass(best, est, image_motion, poses)
             if known and not self.motion_model:
                 break                 # nothing changes from pass to pass
+        if learn and LAMP_PASSES and est is not None:
+            lamps = learn_lamps([fr.fix.observations for fr in best if _calibrates(fr.fix)],
+                                self.focal.camera, est, self.installation)
+            calibrations = []
+            for k in range(LAMP_PASSES if lamps else 0):
+                if k and not known:
+                    # The poses of a pass with the lamps known undo the readout motion better:
+                    # f from their tilted frames (near-level walk, seed 2: -0.88 % -> -0.37 %).
+                    new = self._calibrated(best, None, lamps)
+                    if new is not None:
+                        calibrations.append(new)
+                        est = _pooled(calibrations)
+                poses = _pose_paths(best) if self.motion_model else None
+                best = self._smoothing_pass(best, est, image_motion, poses, lamps)
         return best
 
-    def _calibrated(self, frames: list[TrackedFrame], est: FocalEstimate | None) -> FocalEstimate | None:
-        """f calibrated on the tilted frames of a pass (``est`` if they do not fix it)."""
-        focal = StreamFocal(self.focal.camera, self.installation)
+    def _calibrated(self, frames: list[TrackedFrame], est: FocalEstimate | None,
+                    lamps: dict | None = None) -> FocalEstimate | None:
+        """f calibrated on the tilted frames of a pass (``est`` if they do not fix it), with
+        ``lamps``' learned installation errors as the lamps' priors if given."""
+        focal = StreamFocal(self.focal.camera, self.installation, lamps=lamps)
         for fr in frames:
             if _calibrates(fr.fix):
                 focal.add(fr.t_s, fr.fix.observations, tilt_from_rotation(fr.fix.R_world_from_camera),
@@ -530,11 +555,13 @@ class Tracker:
         return focal.estimate if focal.calibrate() else est
 
     def _smoothing_pass(self, previous: list[TrackedFrame], est: FocalEstimate | None,
-                        image_motion: list[dict] | None, poses: list | None = None) -> list[TrackedFrame]:
+                        image_motion: list[dict] | None, poses: list | None = None,
+                        lamps: dict | None = None) -> list[TrackedFrame]:
         """Each frame solved again from its raw lamps, with ``est`` as the focal prior (the
         profile's f if it knows one) and the motion during its readout undone: by the camera's
         path (``poses``: per frame a motion.PosePath or None) where there is one, else by each
-        lamp's image path (``image_motion``: per frame, lamp ID -> path; None: as seen)."""
+        lamp's image path (``image_motion``: per frame, lamp ID -> path; None: as seen).
+        ``lamps``: the lamps' learned installation errors (focal.learn_lamps) as their priors."""
         if self.camera.focal_px is not None or est is None:
             model = CameraModel.from_profile(self.camera)
         else:
@@ -553,7 +580,7 @@ class Tracker:
                     obs = [correct_observation(o, None, None, self.camera, speeds[o.lamp_id])
                            if o.lamp_id in speeds else o for o in obs]
                     corrected = "image"
-                fix = self._resolve(fix, obs, model)
+                fix = self._resolve(fix, obs, model, lamps)
             new = TrackedFrame(fr.index, fr.t_s, fix, USE_BAD_TIME if fr.use == USE_BAD_TIME else USE_LOST,
                                focal=est, motion_corrected=corrected, raw_observations=fr.raw_observations,
                                measured=fr.measured)
@@ -563,14 +590,16 @@ class Tracker:
         track.smooth_into(out)
         return out
 
-    def _resolve(self, fix: Fix, observations, model: CameraModel) -> Fix:
-        """A copy of ``fix`` solved again from ``observations`` with ``model``'s focal length."""
+    def _resolve(self, fix: Fix, observations, model: CameraModel, lamps: dict | None = None) -> Fix:
+        """A copy of ``fix`` solved again from ``observations`` with ``model``'s focal length
+        (and ``lamps``' learned installation errors as the lamps' priors, if given)."""
         new = replace(fix, lamps=[replace(r) for r in fix.lamps], position_m=np.full(3, np.nan), R_world_from_camera=np.full((3, 3), np.nan),
                       euler_rad=np.full(3, np.nan), focal_px=math.nan, sigma_position_m=np.full(3, np.nan),
                       sigma_euler_rad=np.full(3, np.nan), sigma_focal_px=math.nan, pose=None,
                       focal_input=({"kind": "known", "from": "profile"} if model.focal_px is not None
                                    else {"kind": "prior", "from": "track"}))
-        new.status, new.message = solve_fix(new, observations, model, solver_options=self._solver_options())
+        options = self._solver_options() if lamps is None else dict(self._solver_options(), lamp_priors=lamps)
+        new.status, new.message = solve_fix(new, observations, model, solver_options=options)
         return new
 
     def learned_profile(self) -> CameraProfile | None:

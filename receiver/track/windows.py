@@ -29,6 +29,11 @@ WINDOW_MARGIN = 0.25
 MIN_MARGIN_PX = 12
 CONFIRM_EVERY = 10
 MAX_SIZE_CHANGE = 1.2           # a lamp's outline between two frames (1/30 s) changes less
+# A tracked lamp's outline from this many of its lit lines: 128 edge points fix it to ~0.01 px
+# (tests/test_detect_ellipse.py), far below what its tilt and survey error do to the pose, and
+# the near-level walk's track is unchanged (median 0.45 against 0.52 cm, attitude 0.272 against 0.270
+# deg) at ~10 % less time per frame.
+MAX_LINES = 64
 
 
 @dataclass(frozen=True)
@@ -81,7 +86,7 @@ def _fit_in(gray, win: Window, last: LampReport, predicted: np.ndarray, options:
     conic); None if the fit fails or is not this lamp: its size more than MAX_SIZE_CHANGE off
     the last frame's, or its outline reaching the window's edge (a window that cut the lamp)."""
     try:
-        fit = fit_lamp(gray, win, predicted=predicted, **options)
+        fit = fit_lamp(gray, win, predicted=predicted, max_lines=MAX_LINES, **options)
     except (FitError, ValueError, np.linalg.LinAlgError):
         return None
     ratio = np.asarray(fit.semi_axes_px) / np.asarray(last.fit.semi_axes_px)
