@@ -67,7 +67,7 @@ class FocalEstimate:
     events: int
     source: str          # "stream" (joint calibration), "frames" (single-frame mean), "profile"
     fit_sigma_px: float | None = None
-    # A joint calibration's chi-square per degree of freedom: ~20-80 once the readout motion is
+    # A joint calibration's chi-square per degree of freedom: 3-80 once the readout motion is
     # undone along the track (near-level walks), thousands when it is not, and its f then a guess.
     misfit: float | None = None
 

@@ -30,9 +30,9 @@ MIN_MARGIN_PX = 12
 CONFIRM_EVERY = 10
 MAX_SIZE_CHANGE = 1.2           # a lamp's outline between two frames (1/30 s) changes less
 # A tracked lamp's outline from this many of its lit lines: 128 edge points fix it to ~0.01 px
-# (tests/test_detect_ellipse.py), far below what its tilt and survey error do to the pose, and
-# the near-level walk's track is unchanged (median 0.45 against 0.52 cm, attitude 0.272 against 0.270
-# deg) at ~10 % less time per frame.
+# (tests/test_detect_ellipse.py), far below what its tilt and survey error do to the pose: the
+# near-level walks' smoothed tracks (seeds 0-2) moved by <= 0.07 cm and 0.03 deg, for ~10 % less
+# time per tracked frame.
 MAX_LINES = 64
 
 
