@@ -44,6 +44,7 @@ Steps (frames: docs/conventions.md):
 """
 from __future__ import annotations
 
+import dataclasses
 import functools
 import time
 
@@ -56,7 +57,7 @@ from receiver.pose.types import (FOCAL_ESTIMATED, FOCAL_KNOWN, FOCAL_PRIOR, FOCA
                                  STATUS_OK, STATUS_RESIDUAL_TOO_HIGH, STATUS_TOO_FEW_LAMPS, CameraModel,
                                  InstallationPrior, LampObservation, LampResidual, PoseResult, failed_result, usable_lamps)
 from receiver.pose.candidates import circle_candidates, normal_angle
-from receiver.pose.marginal import LampAlignment, _State, weighted_alignment
+from receiver.pose.marginal import LampAlignment, weighted_alignment
 from receiver.pose.refine import (N_LAMP, PoseModel, conics_from_coordinates, covariance, last_sigma,
                                   rotvec_from_matrix, summarise_edge_points)
 from receiver.pose.projection import ellipse_perimeter_px, sample_conic_points, sampson_distance_px
@@ -669,7 +670,9 @@ class _MeanShiftedAlignment(LampAlignment):
         r[:5 * m] = we[..., 0].reshape(-1)
         s_inv_e = (whiten.swapaxes(1, 2) @ we)[..., 0]
         cost = float(r @ r)
-        return _State(R, t, logf, cost if np.isfinite(cost) else np.inf, r, st.jac, s_inv_e, raw=raw, noise=st.noise)
+        # (normal: None, for _normal() to build again from these residuals)
+        return dataclasses.replace(st, cost=cost if np.isfinite(cost) else np.inf, r=r, s_inv_e=s_inv_e, raw=raw,
+                                   normal=None)
 
 
 def _lamp_prior_alignment(ellipses, ellipse_covs, closed: ClosedForm, lamp_sigmas: np.ndarray,
