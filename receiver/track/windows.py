@@ -31,8 +31,8 @@ CONFIRM_EVERY = 10
 MAX_SIZE_CHANGE = 1.2           # a lamp's outline between two frames (1/30 s) changes less
 # A tracked lamp's outline from this many of its lit lines: 128 edge points fix it to ~0.01 px
 # (tests/test_detect_ellipse.py), far below what its tilt and survey error do to the pose: the
-# near-level walks' smoothed tracks (seeds 0-2) moved by <= 0.07 cm and 0.03 deg, for ~10 % less
-# time per tracked frame.
+# near-level walks' smoothed tracks (seeds 0-2) moved by <= 0.07 cm and 0.03 deg, for 4 % less
+# time per tracked frame (make bench, median of 3 runs each: 10.2 -> 9.8 ms).
 MAX_LINES = 64
 
 
