@@ -42,3 +42,21 @@ def test_realistic_installation_gives_fixes_with_honest_sigmas():
     # scripts/realism_check.py's frames).
     assert 0.5 < rms_all < 2.5, rms_z
     assert np.all(rms_z < 2.5), rms_z
+
+
+def test_a_fit_that_slides_f_to_where_nothing_fixes_it_is_not_a_fix():
+    """third_lamp eval, installation 4, point 31, orientation 1 (three lamps, camera 4.8 deg from
+    level, f unknown): the focal search's f passed the unobservable test, then the fit slid f
+    to 1247 px (truth 3068) where it has a 86 % sigma, and the frame came out "ok" 1.19 m off.
+    The test is now taken at the fitted f too: focal_unobservable."""
+    from receiver.eval import calibrated, installations, third_lamp
+    s = installations.installation_seeds(0, 10)[4]
+    scene = C.paper_scene(s, (C.OURS,), nominal=third_lamp.LAMPS)
+    phone = installations.phone_focal_px(scene.realism, s)
+    jobs = calibrated.one_frame_per_point(third_lamp.make_jobs(scene, phone, s, False, n_images=1),
+                                          third_lamp.N_ORIENTATIONS)
+    job = next(j for j in jobs if j.tags["point"] == 31 and j.tags["orientation"] == 1)
+    rec = C.run_frame((scene, job))
+    ours = rec["variants"][C.OURS]
+    assert len(rec["truth"]["in_frame"]) == 3 and not ours["ok"], ours
+    assert ours["status"] == "focal_unobservable"

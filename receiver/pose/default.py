@@ -611,9 +611,13 @@ def _refine(result: PoseResult, closed: ClosedForm, pairing: int, max_points, n_
             # then do not find f, whatever the first covariance said.
             at_bound = ((fitted.logf - bounds[0] < 1e-9 and fitted.slope_logf > 0)
                         or (bounds[1] - fitted.logf < 1e-9 and fitted.slope_logf < 0))
-            if at_bound and prior:
+            # The fit can also slide f far from the search's along the degenerate direction, to
+            # where it is not an estimate at all: the marginal test again at the f found (dynamic
+            # walk: 46 "ok" fixes had sigma_f / f of 0.7-5 and were 0.1-0.9 m off).
+            lost = last_sigma(fitted.jac) > _UNOBSERVABLE_MARGINAL
+            if (at_bound or lost) and prior:
                 sol, focal_source = with_prior(), FOCAL_PRIOR
-            elif at_bound:
+            elif at_bound or lost:
                 # The pose is reported at the search's f; the lamps are judged at the best f
                 # found (holding a wrong f must not look like a moved lamp).
                 focal_source, tested = FOCAL_UNOBSERVABLE, fitted
