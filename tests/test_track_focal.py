@@ -49,10 +49,34 @@ def test_the_streams_calibration_sigma_counts_its_tilts(monkeypatch):
     assert sf.estimate.misfit == 1.0                          # how well the joint fit explains the ellipses
 
 
+def test_a_calibration_that_misfits_its_frames_only_starts_the_next_smoothing(monkeypatch):
+    # Image-path motion left in the tilted frames: the near-level walks' first joint
+    # calibrations misfit by thousands and were 8-26 % off, and the causal track followed them.
+    results = iter([(1800.0, 2000.0), (1505.0, 20.0)])          # (f, misfit)
+
+    def calibrate(frames, camera, installation=None, lamp_priors=None):
+        f, misfit = next(results)
+        return FocalCalibration(f, 2.0, len(frames), misfit, [])
+
+    monkeypatch.setattr(FOC, "calibrate_focal", calibrate)
+    sf = StreamFocal(None)
+    changed = [sf.add(t, obs, np.radians(10.0), 1600.0, 200.0) for t, obs in _tilts([6, 6, 2])]
+    assert changed.count(True) == 1 and changed[12]             # calibrated when the third tilt began
+    assert sf.latest.focal_px == 1800.0 and sf.latest.misfit == 2000.0
+    assert sf.estimate.source == "frames" and sf.estimate.focal_px == pytest.approx(1600.0)   # not followed
+    tr = Tracker(DB, UNKNOWN)
+    tr.focal = sf
+    starts = []
+    monkeypatch.setattr(tr, "_smooth", lambda frames, est, passes: starts.append(est) or [SimpleNamespace(focal=None)])
+    tr._refresh_focal(1.0)
+    assert starts == [sf.latest]                                # the smoothing starts from it
+    assert sf.calibrate() and sf.estimate is sf.latest and sf.estimate.focal_px == 1505.0      # one that fits
+
+
 def test_a_refresh_is_adopted_by_its_fit_and_reported_by_its_tilts(monkeypatch):
     tr = Tracker(DB, UNKNOWN)
     causal = FocalEstimate(1800.0, 90.0, 8, 2, "stream")
-    tr.focal.estimate = causal
+    tr.focal.estimate = tr.focal.latest = causal
     # 24 frames of 5 tilts: a fit of 1.4 % is 3 % counted by tilts.
     wide = FocalEstimate(1560.0, tilt_sigma(0.03 * 1560, 24, 5), 24, 5, "stream", 0.03 * 1560)
     fit = 0.014 * 1505.0
@@ -71,7 +95,7 @@ def test_a_background_refresh_leaves_update_free_and_is_taken_after_it_is_done(m
     import threading
     tr = Tracker(DB, UNKNOWN, background_refresh=True)
     causal = FocalEstimate(1800.0, 90.0, 8, 2, "stream")
-    tr.focal.estimate = causal
+    tr.focal.estimate = tr.focal.latest = causal
     fit = 0.01 * 1505.0
     good = FocalEstimate(1505.0, tilt_sigma(fit, 24, 5), 24, 5, "stream", fit)
     release, calls = threading.Event(), []

@@ -8,7 +8,9 @@ Frames of one tilt (a wrist flick lasts a few frames) see the same lamps from ne
 place and so share their error: the calibration waits for MIN_EVENTS separate tilts and
 takes at most MAX_FRAMES frames, spread over the tilts and their lamps.  Its reported sigma
 counts the tilts, not the frames (:func:`tilt_sigma`); the track's solves keep the
-calibration's own sigma as their prior (FocalEstimate.prior_sigma_px).
+calibration's own sigma as their prior (FocalEstimate.prior_sigma_px).  A calibration whose
+model does not fit its frames (misfit over MAX_MISFIT: the motion during their readout not yet
+undone) is only the start of the next smoothing (StreamFocal.latest), never the track's f.
 """
 from __future__ import annotations
 
@@ -36,6 +38,10 @@ LAMP_FALSE_ALARM = 1e-3
 # Eight frames left the smoothed f 1-5 % off on the near-level walks (seeds 0-2, six smoothing
 # passes), 24 frames 1.0-1.7 %: the edge noise of one tilt's few frames is part of the error.
 MAX_FRAMES = 24
+# A joint calibration over frames whose readout motion was undone only by each lamp's image path
+# misfits by 800-40000 and its f is 2-26 % off (near-level walks, seeds 0-2); once the camera's
+# path is undone (the tracker's smoothing) it is 3-250 and within 1 %.
+MAX_MISFIT = 500.0
 
 
 class _Frame(NamedTuple):
@@ -86,7 +92,8 @@ class StreamFocal:
                  start: FocalEstimate | None = None, lamps: dict | None = None):
         self.camera, self.installation = camera, installation
         self.lamps = lamps              # the lamps' learned installation errors (learn_lamps), if any
-        self.estimate: FocalEstimate | None = start
+        self.estimate: FocalEstimate | None = start     # the track's f: the latest that fits its frames
+        self.latest: FocalEstimate | None = start       # the latest calibration, whatever its misfit
         self._frames: list[_Frame] = []
         self._events = 0
         self._last_t = -math.inf
@@ -96,8 +103,8 @@ class StreamFocal:
     def add(self, t: float, observations: list[LampObservation], tilt_rad: float,
             single_focal_px: float, single_sigma_px: float) -> bool:
         """Offer a frame (its lamps, camera tilt, and its own f estimate or NaN); returns True
-        when the estimate changed.  The joint calibration reruns when a new tilt begins (the
-        ones before it are complete)."""
+        when it was calibrated again (:attr:`latest` changed).  The joint calibration reruns
+        when a new tilt begins (the ones before it are complete)."""
         if tilt_rad < MIN_TILT_RAD or len(observations) < 2:
             return False
         new_event = t - self._last_t > EVENT_GAP_S
@@ -115,7 +122,7 @@ class StreamFocal:
         # One tilt's frames share their errors (and a fast one can be far off): no estimate
         # before MIN_EVENTS of them.
         if self._events >= MIN_EVENTS and (self.estimate is None or self.estimate.source == "frames"):
-            return self._frame_mean()
+            self._frame_mean()
         return False
 
     @property
@@ -126,7 +133,8 @@ class StreamFocal:
     def adopt(self, estimate: FocalEstimate) -> None:
         """Take a better estimate from outside (the tracker's fixed-lag smoothing): the frames'
         own calibration stops, it would only be worse."""
-        self.estimate, self._adopted = estimate, True
+        self.estimate = self.latest = estimate
+        self._adopted = True
 
     def calibrate(self) -> bool:
         """Calibrate jointly on the frames so far (MIN_EVENTS tilts at least); True if it did."""
@@ -142,8 +150,10 @@ class StreamFocal:
             return False
         self._calibrated_with = len(self._frames)
         sigma = tilt_sigma(cal.focal_sigma_px, cal.frames_used, len({fr.event for fr in chosen}))
-        self.estimate = FocalEstimate(cal.focal_px, sigma, cal.frames_used, self._events, "stream",
-                                      cal.focal_sigma_px, cal.misfit)
+        self.latest = FocalEstimate(cal.focal_px, sigma, cal.frames_used, self._events, "stream",
+                                    cal.focal_sigma_px, cal.misfit)
+        if cal.misfit <= MAX_MISFIT:
+            self.estimate = self.latest
         return True
 
     def _chosen(self) -> list:
@@ -169,6 +179,8 @@ class StreamFocal:
         mean = float(np.sum(w * f[ok]) / np.sum(w))
         sigma = max(float(np.sqrt(1.0 / np.sum(w))), float(np.std(f[ok])), 0.02 * mean)
         self.estimate = FocalEstimate(mean, sigma, int(ok.sum()), self._events, "frames")
+        if self.latest is None or self.latest.source == "frames":
+            self.latest = self.estimate
         return True
 
 

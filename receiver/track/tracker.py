@@ -15,8 +15,11 @@ The fix is checked against the track's prediction (squared Mahalanobis distance 
 of attitude, each against GATE_D2): a fix that disagrees is an outlier, reported and not fused;
 OUTLIERS_TO_RESTART in a row mean the camera really is elsewhere (a jump) and the track
 restarts there.  A frame without a fix coasts on the prediction with a growing sigma; after
-MAX_COAST_S without a fused fix the track is lost.  Every REFRESH_FRAMES frames the last
-REFRESH_WINDOW_S are smoothed as below for a better focal length (a fixed-lag smoother).
+MAX_COAST_S without a fused fix the track is lost.  Every REFRESH_FRAMES frames, and whenever
+the stream calibrates f again, the last REFRESH_WINDOW_S are smoothed as below for a better
+focal length (a fixed-lag smoother): the calibration from the frames as measured has each
+lamp's image motion undone but not the camera's turn during the readout, and its f is only a
+start (receiver.track.focal.MAX_MISFIT).
 
 ``smoothed``: every frame solved again from its lamps, in passes: each lamp's image path
 interpolated between the frames around it, then the camera's path (splines through the fixes
@@ -408,16 +411,18 @@ class Tracker:
         out = TrackedFrame(index, t, fix, USE_LOST, motion_corrected=how[0] if how else None,
                            raw_observations=raw, measured=measured)
         self._track.use(out, fix)
+        calibrated = False
         if _calibrates(fix) and self.camera.focal_px is None:
-            self.focal.add(t, fix.observations, tilt_from_rotation(fix.R_world_from_camera),
-                           fix.focal_px if fix.focal_source == FOCAL_ESTIMATED else math.nan,
-                           fix.sigma_focal_px)
+            calibrated = self.focal.add(t, fix.observations, tilt_from_rotation(fix.R_world_from_camera),
+                                        fix.focal_px if fix.focal_source == FOCAL_ESTIMATED else math.nan,
+                                        fix.sigma_focal_px)
         self.frames.append(out)
         if self._refresh is not None and self._refresh.done():
             refresh, self._refresh = self._refresh, None
             self._adopt(refresh.result())
         if (self._refresh is None and self.camera.focal_px is None
-                and len(self.frames) - self._refreshed_at >= REFRESH_FRAMES and self.focal.events > MIN_EVENTS):
+                and (calibrated or len(self.frames) - self._refreshed_at >= REFRESH_FRAMES)
+                and self.focal.events > MIN_EVENTS):
             self._refresh_focal(t)
         out.focal = self.focal.estimate
         return out
@@ -429,9 +434,9 @@ class Tracker:
         self._refreshed_at = len(self.frames)
         window = [fr for fr in self.frames if fr.t_s > t - REFRESH_WINDOW_S]
         if self._refresher is None:
-            self._adopt(self._smooth(window, self.focal.estimate, SMOOTHING_PASSES))
+            self._adopt(self._smooth(window, self.focal.latest, SMOOTHING_PASSES))
         else:     # (the thread reads only the frames' fixes and lamps, which no later update changes)
-            self._refresh = self._refresher.submit(self._smooth, window, self.focal.estimate, SMOOTHING_PASSES)
+            self._refresh = self._refresher.submit(self._smooth, window, self.focal.latest, SMOOTHING_PASSES)
 
     def _adopt(self, refreshed: list[TrackedFrame]) -> None:
         """Take a refresh's focal length if it is good enough (MAX_ADOPTED_SIGMA_REL)."""
@@ -503,7 +508,7 @@ class Tracker:
         frames of the last pass jointly (focal.learn_lamps) and LAMP_PASSES passes more solve
         every frame with them as its lamps' prior (the lamps' tilts otherwise set the camera's
         rotation about the baseline of two lamps in view), f recalibrated from the second on."""
-        return self._smooth(self.frames, self.focal.estimate, passes, learn=True)
+        return self._smooth(self.frames, self.focal.latest, passes, learn=True)
 
     def _smooth(self, previous: list[TrackedFrame], est: FocalEstimate | None, passes: int,
                 learn: bool = False) -> list[TrackedFrame]:
@@ -552,7 +557,7 @@ class Tracker:
                 focal.add(fr.t_s, fr.fix.observations, tilt_from_rotation(fr.fix.R_world_from_camera),
                           fr.fix.focal_px if fr.fix.focal_source == FOCAL_ESTIMATED else math.nan,
                           fr.fix.sigma_focal_px)
-        return focal.estimate if focal.calibrate() else est
+        return focal.latest if focal.calibrate() else est
 
     def _smoothing_pass(self, previous: list[TrackedFrame], est: FocalEstimate | None,
                         image_motion: list[dict] | None, poses: list | None = None,
