@@ -67,13 +67,13 @@ def test_a_calibration_that_misfits_its_frames_only_starts_the_next_smoothing(mo
     tr = Tracker(DB, UNKNOWN)
     tr.focal = sf
     starts = []
-    monkeypatch.setattr(tr, "_smooth", lambda frames, est, passes: starts.append(est) or [SimpleNamespace(focal=None)])
+    monkeypatch.setattr(tr, "_smooth", lambda frames, est, *_, **__: starts.append(est) or ([SimpleNamespace(focal=None)], None))
     tr._refresh_focal(1.0)
     assert starts == [sf.latest]                                # the smoothing starts from it
     assert sf.calibrate() and sf.estimate is sf.latest and sf.estimate.focal_px == 1505.0      # one that fits
 
 
-def test_a_refresh_is_adopted_by_its_fit_and_reported_by_its_tilts(monkeypatch):
+def test_a_refresh_is_adopted_by_its_fit_and_reported_by_its_tilts_with_the_lamps_it_learned(monkeypatch):
     tr = Tracker(DB, UNKNOWN)
     causal = FocalEstimate(1800.0, 90.0, 8, 2, "stream")
     tr.focal.estimate = tr.focal.latest = causal
@@ -81,12 +81,16 @@ def test_a_refresh_is_adopted_by_its_fit_and_reported_by_its_tilts(monkeypatch):
     wide = FocalEstimate(1560.0, tilt_sigma(0.03 * 1560, 24, 5), 24, 5, "stream", 0.03 * 1560)
     fit = 0.014 * 1505.0
     good = FocalEstimate(1505.0, tilt_sigma(fit, 24, 5), 24, 5, "stream", fit)
-    results = iter([wide, good])
-    monkeypatch.setattr(tr, "_smooth", lambda frames, est, passes: [SimpleNamespace(focal=next(results))])
+    lamps = [{1: (np.full(5, 1e-3), np.full(5, 1e-3))}, {1: (np.full(5, 2e-3), np.full(5, 1e-3))}]
+    results = iter(zip([wide, good], lamps))
+    monkeypatch.setattr(tr, "_smooth", lambda frames, est, passes, learn, lamp_passes:
+                        (lambda f, lp: ([SimpleNamespace(focal=f)], lp))(*next(results)))
     tr._refresh_focal(1.0)
     assert tr.focal.estimate is causal                              # a 3 % fit: not adopted
+    assert "lamp_priors" not in tr._causal_options()                # nor its lamps
     tr._refresh_focal(2.0)
     assert tr.focal.estimate is good and good.sigma_px == pytest.approx(0.03 * 1505.0, rel=0.03)
+    assert tr._causal_options()["lamp_priors"] is lamps[1]          # the next frames' lamp priors
     assert tr._camera_now().focal_px_prior == (1505.0, fit)         # the next frames' prior
     assert tr.learned_profile().focal_px_prior == (1505.0, round(good.sigma_px, 2))   # what is reported
 
@@ -100,10 +104,10 @@ def test_a_background_refresh_leaves_update_free_and_is_taken_after_it_is_done(m
     good = FocalEstimate(1505.0, tilt_sigma(fit, 24, 5), 24, 5, "stream", fit)
     release, calls = threading.Event(), []
 
-    def slow_smooth(frames, est, passes):        # a refresh that takes until it is released
+    def slow_smooth(frames, est, passes, learn, lamp_passes):      # a refresh that takes until released
         calls.append(est)
         release.wait(30)
-        return [SimpleNamespace(focal=good)]
+        return [SimpleNamespace(focal=good)], None
 
     monkeypatch.setattr(tr, "_smooth", slow_smooth)
     tr._refresh_focal(1.0)                       # returns at once: the refresh runs in its thread

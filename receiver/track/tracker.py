@@ -19,7 +19,9 @@ MAX_COAST_S without a fused fix the track is lost.  Every REFRESH_FRAMES frames,
 the stream calibrates f again, the last REFRESH_WINDOW_S are smoothed as below for a better
 focal length (a fixed-lag smoother): the calibration from the frames as measured has each
 lamp's image motion undone but not the camera's turn during the readout, and its f is only a
-start (receiver.track.focal.MAX_MISFIT).
+start (receiver.track.focal.MAX_MISFIT).  A refresh good enough to adopt also brings the lamps'
+installation errors learned over its window, the next frames' lamp priors (the causal
+attitude after it: 0.36 / 0.60 / 0.49 -> 0.38 / 0.19 / 0.24 deg median, near-level walks, seeds 0-2).
 
 ``smoothed``: every frame solved again from its lamps, in passes: each lamp's image path
 interpolated between the frames around it, then the camera's path (splines through the fixes
@@ -338,6 +340,7 @@ class Tracker:
         self.windows = windows
         self._refresher = ThreadPoolExecutor(1, thread_name_prefix="vlp-refresh") if background_refresh else None
         self._refresh: Future | None = None     # a refresh running in the background
+        self._lamps: dict | None = None         # lamp ID -> installation errors (focal.learn_lamps)
 
     # ------------------------------------------------------------ one frame
 
@@ -349,6 +352,11 @@ class Tracker:
 
     def _solver_options(self) -> dict:
         return {} if self.installation is None else {"installation": self.installation}
+
+    def _causal_options(self) -> dict:
+        """The solver's options for a new frame: with the lamps' installation errors that the
+        last adopted refresh learned as their priors."""
+        return self._solver_options() if self._lamps is None else dict(self._solver_options(), lamp_priors=self._lamps)
 
     def update(self, frame, t: float, *, source: str | None = None) -> TrackedFrame:
         """Process one frame (a uint8 array, grayscale or BGR, or an image path) taken at t (s).
@@ -390,14 +398,14 @@ class Tracker:
             self._windowed += 1
             fix = measure_windows(_to_gray(frame), self._expected, t, camera,
                                   confirm=self._windowed % CONFIRM_EVERY == 0,
-                                  solver_options=self._solver_options(), adjust_observations=adjust)
+                                  solver_options=self._causal_options(), adjust_observations=adjust)
             if fix is not None and fix.ok:
                 measured = "windows"
             else:
                 fix, how[:], raw[:] = None, [], []
         if fix is None:
             self._windowed = 0
-            fix = locate(frame, self.db, camera, solver_options=self._solver_options(), adjust_observations=adjust)
+            fix = locate(frame, self.db, camera, solver_options=self._causal_options(), adjust_observations=adjust)
             if self.camera.readout_axis == READOUT_AUTO and fix.readout_axis_detected in READOUT_AXES:
                 # One phone reads out along one axis for a whole video: the first frame whose
                 # stripes tell it sets it for the rest.
@@ -434,15 +442,18 @@ class Tracker:
         self._refreshed_at = len(self.frames)
         window = [fr for fr in self.frames if fr.t_s > t - REFRESH_WINDOW_S]
         if self._refresher is None:
-            self._adopt(self._smooth(window, self.focal.latest, SMOOTHING_PASSES))
+            self._adopt(self._smooth(window, self.focal.latest, SMOOTHING_PASSES, learn=True, lamp_passes=0))
         else:     # (the thread reads only the frames' fixes and lamps, which no later update changes)
-            self._refresh = self._refresher.submit(self._smooth, window, self.focal.latest, SMOOTHING_PASSES)
+            self._refresh = self._refresher.submit(self._smooth, window, self.focal.latest, SMOOTHING_PASSES, True, 0)
 
-    def _adopt(self, refreshed: list[TrackedFrame]) -> None:
-        """Take a refresh's focal length if it is good enough (MAX_ADOPTED_SIGMA_REL)."""
-        est = refreshed[-1].focal
+    def _adopt(self, refreshed: tuple[list[TrackedFrame], dict | None]) -> None:
+        """Take a refresh's focal length if it is good enough (MAX_ADOPTED_SIGMA_REL), and with
+        it the lamps' installation errors it learned (the next frames' lamp priors)."""
+        frames, lamps = refreshed
+        est = frames[-1].focal
         if est is not None and est.source == "stream" and est.prior_sigma_px <= MAX_ADOPTED_SIGMA_REL * est.focal_px:
             self.focal.adopt(est)
+            self._lamps = lamps or self._lamps
 
     def _learn_row_time(self, fix: Fix) -> None:
         """The row time is the phone's, the same in every frame: the median of the first
@@ -508,10 +519,12 @@ class Tracker:
         frames of the last pass jointly (focal.learn_lamps) and LAMP_PASSES passes more solve
         every frame with them as its lamps' prior (the lamps' tilts otherwise set the camera's
         rotation about the baseline of two lamps in view), f recalibrated from the second on."""
-        return self._smooth(self.frames, self.focal.latest, passes, learn=True)
+        return self._smooth(self.frames, self.focal.latest, passes, learn=True)[0]
 
     def _smooth(self, previous: list[TrackedFrame], est: FocalEstimate | None, passes: int,
-                learn: bool = False) -> list[TrackedFrame]:
+                learn: bool = False, lamp_passes: int = LAMP_PASSES) -> tuple[list[TrackedFrame], dict | None]:
+        """(the frames smoothed, the lamps' installation errors learned (``learn``) or None): see
+        smoothed; ``lamp_passes`` after learning them."""
         known = self.camera.focal_px is not None
         image_motion = _image_paths(previous, self.camera) if self.motion_model else None
         best = self._smoothing_pass(previous, est, image_motion)
@@ -531,11 +544,12 @@ class Tracker:
             best = self._smoothing_pass(best, est, image_motion, poses)
             if known and not self.motion_model:
                 break                 # nothing changes from pass to pass
-        if learn and LAMP_PASSES and est is not None:
+        lamps = None
+        if learn and est is not None:
             lamps = learn_lamps([fr.fix.observations for fr in best if _calibrates(fr.fix)],
                                 self.focal.camera, est, self.installation)
             calibrations = []
-            for k in range(LAMP_PASSES if lamps else 0):
+            for k in range(lamp_passes if lamps else 0):
                 if k and not known:
                     # The poses of a pass with the lamps known undo the readout motion better:
                     # f from their tilted frames (near-level walk, seed 2: -0.88 % -> -0.37 %).
@@ -545,7 +559,7 @@ class Tracker:
                         est = _pooled(calibrations)
                 poses = _pose_paths(best) if self.motion_model else None
                 best = self._smoothing_pass(best, est, image_motion, poses, lamps)
-        return best
+        return best, lamps
 
     def _calibrated(self, frames: list[TrackedFrame], est: FocalEstimate | None,
                     lamps: dict | None = None) -> FocalEstimate | None:
