@@ -13,8 +13,9 @@ falloff toward its rim; outside: the veiling glare).  Otherwise the points near 
 (where the outline runs obliquely to the lines) come out too far out and all points too far
 in, a shape and size bias of 0.02-0.04 px that dominated the pose error
 (scripts/calibrate_sigma.py).  Of the positions that pass half of their own level, the
-outermost is the edge: the outline does not depend on what lies further in (a hotspot 8x
-the rim, an LED ring at 0.6-0.85 radii, a bulb's saturated core).  An outline that still ends
+outermost is the edge (receiver.image.crossings, in C): the outline does not depend on what
+lies further in (a hotspot 8x the rim, an LED ring at 0.6-0.85 radii, a bulb's saturated
+core).  An outline that still ends
 well inside where its lines' light does is refused (FitError): no outline is better than one
 on the hotspot.  Dark and half-lit lines are skipped.  The points are then fitted with a
 Hartley-normalised Halir–Flusser direct ellipse fit.
@@ -39,6 +40,7 @@ import numpy as np
 from scipy.ndimage import maximum_filter1d
 
 from ..geometry.conic import conic_centre_value, conic_to_ellipse, ellipse_to_conic
+from .crossings import edge_crossings
 
 _SWAP = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
 
@@ -297,18 +299,7 @@ class EdgeStats:
     lit_extent: tuple | None = None
 
 
-# Normal distances (px) of the samples beside an edge: the plateau and the inner slope 3..15
-# inside, the background and its slope 4..16 outside (negative: away from the lamp).
-_INNER = np.arange(3, 16)
-_OUTER = np.arange(4, 17)
-_SIDE_OFFSETS = np.concatenate([_INNER, -_OUTER])
-# Normal distances (px) inside a candidate edge position where the level it must reach half
-# of is sampled: past the blur (a PSF of ~1 px has risen to 99.9 % at 3 px), and no deeper, so
-# that a hotspot or an LED ring a few px further in does not lift it (see _outermost_crossings).
-_EDGE_LEVEL = np.array([3, 4, 5])
 _MEAN7 = np.full(7, 1.0 / 7.0, dtype=np.float32)
-# least-squares slope over 13 samples 1 px apart: t / (t . t), t centred (so no mean to take off)
-_SLOPE13 = (np.arange(13) - 6.0) / float(np.sum((np.arange(13) - 6.0) ** 2))
 
 
 # First-pass edge guess: where a row falls within this share of its centre level of the
@@ -422,113 +413,6 @@ def _predicted_chords(reg: _Region, q_local: np.ndarray, cap_fraction: float):
     return rows, guess_l, guess_r, 0.5 * (rim[:n] + rim[n:]) - 0.5 * (bg[:n] + bg[n:])
 
 
-# The plateau beside an edge is sampled no deeper than this share of the half chord.
-SMALL_PLATEAU_SHARE = 0.3
-
-
-def _edge_crossings(a, r, g, inw, st, gr, room, min_contrast_dn: float, half_window: int):
-    """(x, plateau, background, contrast) of edge candidates on rows ``r`` near across-positions
-    ``g`` (inward ``inw``, normal stretch ``st``, |grad rho^2| ``gr``, half chord ``room``): the
-    levels beside each guess and the crossing of the half-level nearest it (NaN if none)."""
-    nc = a.shape[1]
-    samples = _side_samples(a, r, g, inw, _SIDE_OFFSETS, st)
-    inner = samples[:, :len(_INNER)]                  # normal distance 3..15 px inside
-    outer = samples[:, len(_INNER):]                  # normal distance 4..16 px outside
-    plateau = inner[:, :7] @ _MEAN7                  # BLAS products: a strided mean costs 3x
-    # A small lamp's plateau is sampled nearer its edge: 3..9 px inside a 10-30 px disc is its
-    # centre, and a hotspot there put the half-level high and the outline 10-30 % small.
-    near = _INNER[None, :7] <= np.maximum(SMALL_PLATEAU_SHARE * room, 3.0)[:, None]
-    small = (room > 0) & ~near[:, -1]
-    if np.any(small):
-        plateau[small] = (inner[small, :7] * near[small]).sum(axis=1) / near[small].sum(axis=1)
-    bgl = outer[:, :7] @ _MEAN7
-    contrast = plateau - bgl
-    # The level 3..5 px inside (4 px on average, _EDGE_LEVEL) is not the level at the rim: a
-    # diffuser is dimmer toward its rim, which put the half-level too high and every point
-    # ~0.02 px inside the outline (simulation: 12 % centre-to-rim falloff).  Model: plateau - background
-    # = rim level x (1 + k (rho^2 at the rim - rho^2)), i.e. a relative slope k |grad rho^2| per px
-    # of normal distance, with one k per lamp (the stripes scale a line, not the shape of its
-    # profile; |grad rho^2| carries the ellipse's changing scale around the outline).  k is the
-    # median over lines of each line's least-squares slope over 3..15 px: the long lever keeps
-    # its noise, which moves all of a lamp's points together, well below the edge noise
-    # (~0.001 px against ~0.003 px for the mean of 200 points).  The background 4..10 px
-    # outside is likewise extrapolated to the edge with one slope per lamp relative to the
-    # contrast (veiling glare is part of the lamp's light, so the stripes scale it too); at
-    # 5 % glare it otherwise moves the points ~0.01 px outward.
-    # Lines whose long windows (for the slopes) stay inside the chord and the region:
-    far_out = g - 16 * inw * st
-    long_ok = (15 * st < room) & (far_out >= 0) & (far_out <= nc - 1)
-    use = long_ok & (contrast > min_contrast_dn) & (gr > 0)
-    k = kb = 0.0
-    if np.count_nonzero(use) >= 10:        # (the first pass has no outline, hence no gr: none)
-        inner_u, outer_u, contrast_u = inner[use], outer[use], contrast[use]
-        ks = inner_u @ _SLOPE13 / (contrast_u * gr[use])      # slope (DN per px inward) / contrast
-        kbs = outer_u @ _SLOPE13 / contrast_u                 # DN per px outward
-        # min/max as np.clip, without its overhead on a scalar
-        k = float(min(max(_median(ks), -1.0), 1.0))
-        kb = float(min(max(_median(kbs), -0.05), 0.05))
-    # a small lamp's edge level, too, is sampled no deeper than SMALL_PLATEAU_SHARE of its half
-    # chord (a side without the other, NaN room, keeps all of _EDGE_LEVEL)
-    near_edge, lever = None, float(_EDGE_LEVEL.mean())
-    if np.any(SMALL_PLATEAU_SHARE * room < _EDGE_LEVEL[-1]):
-        near_edge = ~(_EDGE_LEVEL[None, :] > np.maximum(SMALL_PLATEAU_SHARE * room, _EDGE_LEVEL[0])[:, None])
-        lever = (_EDGE_LEVEL[None, :] * near_edge).sum(axis=1) / near_edge.sum(axis=1)
-    bg0 = bgl - 7.0 * kb * contrast
-    x = _outermost_crossings(a, r, g, inw, st, near_edge, lever * k * gr * contrast, bg0,
-                             min_contrast_dn, half_window)
-    return x, plateau, bgl, contrast
-
-
-def _outermost_crossings(a, r, g, inw, st, near, slope_dn, bg0, min_contrast_dn: float,
-                         half_window: int) -> np.ndarray:
-    """Sub-pixel across-position (array index units) of each row's outermost edge within
-    ``half_window`` px of ``g``: coming in from the background (against ``inw``), the first
-    place where the row reaches half-way from ``bg0`` to its own level _EDGE_LEVEL px further in
-    along the normal (stretch ``st``; only the offsets ``near`` (N, len(_EDGE_LEVEL)) count, all
-    if None), that level less ``slope_dn`` (the falloff from the edge to where it is sampled),
-    linearly interpolated between the two pixel centres that bracket it.  NaN if none.
-
-    The level is taken beside each candidate position rather than beside the guess, and the
-    outermost solution is kept: a half-level from a fixed plateau, or the crossing nearest a
-    guess that lies inside the rim, follows any brighter structure inward - a hotspot, an LED
-    ring 0.6-0.85 radii in, a bulb's core - and each pass, sampling its plateau beside the last
-    outline, moved the outline farther onto it.  Positions whose own level is within
-    ``min_contrast_dn`` of the background (the background itself) are not candidates."""
-    nc = a.shape[1]
-    inw_i = inw.astype(int)
-    # columns (N, positions, 1 + len(_EDGE_LEVEL)): each candidate position, outside -> inside,
-    # then where its level is sampled; one flat take for all of them
-    pos = np.rint(g).astype(int)[:, None] + inw_i[:, None] * np.arange(-(half_window + 1), half_window + 2)
-    depth = np.zeros((len(r), 1 + len(_EDGE_LEVEL)), int)
-    np.rint((inw * st)[:, None] * _EDGE_LEVEL, out=depth[:, 1:], casting="unsafe")
-    cols = pos[:, :, None] + depth[:, None, :]
-    np.maximum(cols, 0, out=cols)
-    np.minimum(cols, nc - 1, out=cols)
-    cols += (r * nc)[:, None, None]
-    v = a.ravel().take(cols)
-    # the mean level over the offsets that count (a sum over a short last axis is slow in numpy)
-    if near is None:
-        lev = v[:, :, 1].copy()
-        for j in range(2, 1 + len(_EDGE_LEVEL)):
-            lev += v[:, :, j]
-        lev *= 1.0 / len(_EDGE_LEVEL)
-    else:
-        weights = near / near.sum(axis=1, keepdims=True)
-        lev = v[:, :, 1] * weights[:, None, 0]
-        for j in range(1, len(_EDGE_LEVEL)):
-            lev += v[:, :, 1 + j] * weights[:, None, j]
-    lev -= (slope_dn + bg0)[:, None]                  # the level over the background at the edge
-    h = v[:, :, 0] - bg0[:, None] - 0.5 * lev
-    ok = (lev > min_contrast_dn) & (pos >= 0) & (pos <= nc - 1)
-    hit = (h[:, :-1] < 0) & (h[:, 1:] >= 0) & ok[:, :-1] & ok[:, 1:]
-    k = _first_true(hit)
-    n = np.arange(len(r))
-    kk = np.maximum(k, 0)
-    h0, h1 = h[n, kk], h[n, kk + 1]
-    x = pos[n, kk] + inw * h0 / np.where(k >= 0, h0 - h1, -1.0)      # h0 < 0 <= h1 at a hit
-    return np.where(k >= 0, x, np.nan)
-
-
 # See _edge_pass: the brightest lines that set the lit level are at most this many times the
 # upper quartile of the lines' levels.
 LIT_CAP = 2.0
@@ -595,10 +479,10 @@ def _edge_pass(reg: _Region, q_local: np.ndarray | None, centre_local, blob_line
     far_bg = guess - 10 * inward * stretch
     have = np.isfinite(guess) & (far_bg >= 0) & (far_bg <= nc - 1)
     r, g, st, inw, gr = rows2[have], guess[have], stretch[have], inward[have], grad[have]
-    x, plateau, bgl, contrast = _edge_crossings(a, r, g, inw, st, gr, room[have], min_contrast_dn, half_window)
+    x, plateau, bgl, contrast = edge_crossings(a, r, g, inw, st, gr, room[have], min_contrast_dn, half_window)
     if resample:
-        x, plateau, bgl, contrast = _edge_crossings(a, r, np.where(np.isfinite(x), x, g), inw, st, gr, room[have],
-                                                    min_contrast_dn, 3)
+        x, plateau, bgl, contrast = edge_crossings(a, r, np.where(np.isfinite(x), x, g), inw, st, gr, room[have],
+                                                   min_contrast_dn, 3)
     good = (contrast > min_contrast_dn) & np.isfinite(x)
     if np.any(good):
         stats.edge_levels = (plateau[good], bgl[good])

@@ -1,0 +1,48 @@
+"""The receiver's C kernels: each ``receiver/image/NAME.c`` compiled once into a shared library
+and loaded with ctypes.
+
+The library is cached per source (its SHA-256) in $VLP_CACHE_DIR, else $XDG_CACHE_HOME/vlp or
+~/.cache/vlp, so an edited source is rebuilt and concurrent processes (eval workers) share one
+build: each writes its own temporary file and renames it into place.  Compiler: $CC, else
+``cc`` (`make setup` installs gcc).
+"""
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import subprocess
+from pathlib import Path
+
+
+class NativeBuildError(RuntimeError):
+    """A C kernel could not be compiled (no compiler, or it failed)."""
+
+
+def cache_dir() -> Path:
+    if os.environ.get("VLP_CACHE_DIR"):
+        return Path(os.environ["VLP_CACHE_DIR"])
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "vlp"
+
+
+def load(name: str) -> ctypes.CDLL:
+    """The shared library built from ``NAME.c`` beside this module (built now if it is not
+    in the cache).  NativeBuildError if it cannot be built."""
+    source = Path(__file__).with_name(f"{name}.c")
+    digest = hashlib.sha256(source.read_bytes()).hexdigest()[:16]
+    library = cache_dir() / f"{name}-{digest}.so"
+    if not library.exists():
+        library.parent.mkdir(parents=True, exist_ok=True)
+        compiler = os.environ.get("CC", "cc")
+        partial = library.with_name(f"{library.name}.{os.getpid()}.tmp")
+        command = [compiler, "-O2", "-fno-math-errno", "-shared", "-fPIC", "-o", str(partial), str(source), "-lm"]
+        try:
+            subprocess.run(command, check=True, capture_output=True, text=True)
+        except FileNotFoundError:
+            raise NativeBuildError(f"building {source.name} needs a C compiler: {compiler!r} not found "
+                                   "(`make setup` installs gcc; or set CC)") from None
+        except subprocess.CalledProcessError as e:
+            partial.unlink(missing_ok=True)
+            raise NativeBuildError(f"{compiler} could not build {source}: {e.stderr.strip()}") from None
+        os.replace(partial, library)
+    return ctypes.CDLL(str(library))
