@@ -202,3 +202,28 @@ def test_the_stream_learns_its_lamps_tilts_and_keeps_the_prior_for_implausible_o
     monkeypatch.setattr(FOC, "calibrate_focal", wild)
     learned = FOC.learn_lamps(frames, camera, FocalEstimate(2950.0, 30.0, 12, 6, "stream"))
     assert 1 not in learned and set(learned) == {2, 3, 4}
+
+
+def test_a_long_stream_teaches_its_lamps_from_frames_spread_over_all_of_it(monkeypatch):
+    from receiver.geometry.attitude import rotation_from_euler
+    from receiver.pose import CameraModel
+    from receiver.pose.synthetic import CX, CY
+    lamps = _tilted_installation()
+    rng = np.random.default_rng(9)
+    frames = []
+    for k in range(130):                  # a walk: lamps 1 and 2 for 110 frames, then 3 and 4
+        seen = (1, 2) if k < 110 else (3, 4)
+        centre = np.mean([lamps[i][0][:2] for i in seen], axis=0)
+        R = rotation_from_euler(*rng.uniform(-1, 1, 2) * np.radians(15.0), rng.uniform(-np.pi, np.pi))
+        frames.append(_view({i: lamps[i] for i in seen}, R, np.r_[centre + rng.uniform(-0.2, 0.2, 2), 0.5], 3000.0))
+    used, real = [], FOC.calibrate_focal
+
+    def spy(frames, *args, **kwargs):
+        used.append(frames)
+        return real(frames, *args, **kwargs)
+
+    monkeypatch.setattr(FOC, "calibrate_focal", spy)
+    learned = FOC.learn_lamps(frames, CameraModel(CX, CY), FocalEstimate(2950.0, 30.0, 130, 20, "stream"))
+    assert len(used) == 1 and len(used[0]) == FOC.MAX_LAMP_FRAMES
+    assert used[0][0] is frames[0] and used[0][-1] is frames[-1]        # the whole stream, evenly
+    assert set(learned) == set(lamps)                                   # the last lamps too
