@@ -60,3 +60,20 @@ def test_a_fit_that_slides_f_to_where_nothing_fixes_it_is_not_a_fix():
     ours = rec["variants"][C.OURS]
     assert len(rec["truth"]["in_frame"]) == 3 and not ours["ok"], ours
     assert ours["status"] == "focal_unobservable"
+
+
+def test_a_fitted_f_that_the_prior_knows_better_is_the_priors():
+    """focal eval, installation 4, frame 16 (camera tilted 40 deg, a 5 % focal prior): at the
+    focal search's f the images fixed f better than the prior, but the fit moved f to 2815 px
+    (truth 3068) where they fix it to 5.01 %, and the frame came out "estimated", 20 cm off.
+    The prior's rule is now taken at the fitted f too: the MAP with the prior."""
+    from receiver.eval import installations
+    s = installations.installation_seeds(0, 10)[4]
+    scene = C.paper_scene(s, (C.OURS_PRIOR,))
+    jobs = focal.make_jobs(scene.realism, scene.installation.true_lamps, s, False, 10,
+                           installations.phone_focal_px(scene.realism, s))
+    rec = C.run_frame((scene, jobs[16]))
+    ours = rec["variants"][C.OURS_PRIOR]
+    assert ours["ok"] and ours["focal_source"] == "prior", ours
+    assert abs(ours["focal_px"] / rec["truth"]["focal_px"] - 1) < 0.04
+    assert np.linalg.norm(np.subtract(ours["position_m"], rec["truth"]["position_m"])) < 0.10

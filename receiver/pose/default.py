@@ -614,8 +614,13 @@ def _refine(result: PoseResult, closed: ClosedForm, pairing: int, max_points, n_
             # The fit can also slide f far from the search's along the degenerate direction, to
             # where it is not an estimate at all: the marginal test again at the f found (dynamic
             # walk: 46 "ok" fixes had sigma_f / f of 0.7-5 and were 0.1-0.9 m off).
-            lost = last_sigma(fitted.jac) > _UNOBSERVABLE_MARGINAL
-            if (at_bound or lost) and prior:
+            sigma_fitted = last_sigma(fitted.jac)
+            lost = sigma_fitted > _UNOBSERVABLE_MARGINAL
+            # And where the images fix f worse than the prior does at the f found, the prior
+            # decides, as at the search's f (focal eval: 2815 px "estimated" at 5.01 % against a
+            # 5 % prior, 20 cm off; with the prior 2967 px, 8 cm; truth 3068).
+            wider = bool(prior) and sigma_fitted > camera.focal_prior_sigma_rel
+            if (at_bound or lost or wider) and prior:
                 sol, focal_source = with_prior(), FOCAL_PRIOR
             elif at_bound or lost:
                 # The pose is reported at the search's f; the lamps are judged at the best f
