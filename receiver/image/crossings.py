@@ -19,7 +19,6 @@ from __future__ import annotations
 import ctypes
 
 import numpy as np
-from numpy.ctypeslib import ndpointer
 
 from .native import load
 
