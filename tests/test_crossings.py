@@ -57,3 +57,8 @@ def test_the_kernel_is_built_once_per_source_and_a_missing_compiler_says_so(tmp_
     with pytest.raises(native.NativeBuildError, match="needs a C compiler"):
         native.load("crossings")
     assert not any((tmp_path / "empty").iterdir())   # nothing half-built left behind
+    monkeypatch.delenv("CC")
+    (tmp_path / "a-file").write_text("")
+    monkeypatch.setenv("VLP_CACHE_DIR", str(tmp_path / "a-file" / "vlp"))      # not a directory
+    with pytest.raises(native.NativeBuildError, match="set VLP_CACHE_DIR to a writable directory"):
+        native.load("crossings")

@@ -32,17 +32,23 @@ def load(name: str) -> ctypes.CDLL:
     digest = hashlib.sha256(source.read_bytes()).hexdigest()[:16]
     library = cache_dir() / f"{name}-{digest}.so"
     if not library.exists():
-        library.parent.mkdir(parents=True, exist_ok=True)
         compiler = os.environ.get("CC", "cc")
         partial = library.with_name(f"{library.name}.{os.getpid()}.tmp")
         command = [compiler, "-O2", "-fno-math-errno", "-shared", "-fPIC", "-o", str(partial), str(source), "-lm"]
         try:
+            library.parent.mkdir(parents=True, exist_ok=True)
             subprocess.run(command, check=True, capture_output=True, text=True)
-        except FileNotFoundError:
-            raise NativeBuildError(f"building {source.name} needs a C compiler: {compiler!r} not found "
-                                   "(`make setup` installs gcc; or set CC)") from None
+            os.replace(partial, library)
         except subprocess.CalledProcessError as e:
             partial.unlink(missing_ok=True)
             raise NativeBuildError(f"{compiler} could not build {source}: {e.stderr.strip()}") from None
-        os.replace(partial, library)
+        except FileNotFoundError as e:
+            if e.filename == compiler:
+                raise NativeBuildError(f"building {source.name} needs a C compiler: {compiler!r} not found "
+                                       "(`make setup` installs gcc; or set CC)") from None
+            raise NativeBuildError(f"cannot build {source.name} into {library.parent}: {e} "
+                                   "(set VLP_CACHE_DIR to a writable directory)") from None
+        except OSError as e:
+            raise NativeBuildError(f"cannot build {source.name} into {library.parent}: {e} "
+                                   "(set VLP_CACHE_DIR to a writable directory)") from None
     return ctypes.CDLL(str(library))
