@@ -704,3 +704,18 @@ def test_prior_numbers(reports):
         f = [(r["variants"][variants[0]]["focal_px"], r["variants"][variants[1]]["focal_px"]) for r in recs
              if r["variants"][variants[0]]["ok"] and r["variants"][variants[1]]["ok"]]
         assert f and any(abs(x - y) > 1.0 for x, y in f)
+
+
+def test_the_causal_track_row_gives_its_figures_once_calibrated_and_since_when():
+    from receiver.eval import summary
+    walk = {"own_fix_share": 0.9, "median_3d_m": 0.0163, "p95_3d_m": 0.31, "median_attitude_deg": 0.5,
+            "focal_error_rel": -0.0007}
+    near = {"track, smoothed": walk, "per-frame locate": walk, "track, causal": walk,
+            "track, causal, once calibrated": dict(walk, median_3d_m=0.0108, calibrated_at_s=1.71)}
+    rows = summary._track_rows({"seed": 0, "walks": {"near-level": near}})
+    causal = [r for r in rows if "causal" in r[0]]
+    assert len(causal) == 1 and "1.63 / 31.00" in causal[0][2]
+    assert "once calibrated, from 1.71 s: 90.0 %; 1.08 / 31.00; 0.500)" in causal[0][2]
+    del near["track, causal, once calibrated"]           # a stream that never calibrated
+    assert "once calibrated" not in [r for r in summary._track_rows({"walks": {"near-level": near}})
+                                     if "causal" in r[0]][0][2]

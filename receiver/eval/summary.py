@@ -293,6 +293,13 @@ def _track_rows(s: dict) -> list[list[str]]:
                      f"error (cm); median attitude error (°); f error (%), after the first second{q}", setting,
                      cells(near["track, smoothed"]) + f" (per-frame locate: {cells(near['per-frame locate'], False)})",
                      "-", no_bound, "-", "≥ 98 %; ≤ 1 / ≤ 3; ≤ 0.2; ≤ 0.5"])
+    if "track, causal" in near:
+        calibrated = near.get("track, causal, once calibrated")
+        once = ("" if calibrated is None else f" (once calibrated, from {calibrated['calibrated_at_s']:.2f} s: "
+                f"{cells(calibrated, False)})")
+        rows.append([f"track, near-level walk, f unknown, causal (real time): own fixes; median / p95 3-D error (cm); "
+                     f"median attitude error (°); f error at the end (%), after the first second{q}", setting,
+                     cells(near["track, causal"]) + once, "-", no_bound, "-", "-"])
     if turning:
         rows.append([f"track, turning walk, f known: own fixes; median / p95 3-D error (cm); median attitude error "
                      f"(°), with the motion model (without it){q}", setting,

@@ -9,8 +9,9 @@ with 11 us rows (a 16.6 ms readout) while the camera moves during each readout; 
 - turning walk, f known: the smoothed track with and without the motion model, and per-frame
   locate, to separate the readout motion from the calibration.
 
-Metrics (for the walk without f, over the frames after its first second): the share with a fix
-of their own (not coasting),
+Metrics (for the walk without f, over the frames after its first second; "causal, once
+calibrated": over the frames from the first whose f is a joint calibration of the stream that
+fits its frames, the time given): the share with a fix of their own (not coasting),
 median and 95th percentile 3-D error of those, median attitude error (the angle of R_est^T R_true),
 and the final f error.
 """
@@ -33,6 +34,7 @@ NAME = "track"
 WIDTH, HEIGHT, FOCAL_PX, FPS = 2016, 1512, 1500.0, 30.0
 SETTLE_S = 1.0                      # without f the metrics leave out the first second (f is being learned)
 OWN_FIX = ("started", "fused", "restarted")
+CALIBRATED = "track, causal, once calibrated"
 
 
 def _angle_deg(Ra, Rb) -> float:
@@ -104,6 +106,14 @@ def _run_walk(name: str, scene: C.Scene, known_f: bool, seed: int, n_frames: int
             out[key] = _summary(times, [fr.use in OWN_FIX for fr in tracked], errs, None if known_f else f, settle)
             series[key] = [fr.position_m.tolist() for fr in tracked]
             series[key + " f"] = [math.nan if fr.focal is None else fr.focal.focal_px for fr in tracked]
+            if key == "track, causal":
+                # What a live app gets once the stream's f is a joint calibration that fits its
+                # frames (before it, the tilted frames' own mean: 10-20 % wide).
+                calibrated = [fr.t_s for fr in tracked if fr.focal is not None and fr.focal.source == "stream"]
+                if calibrated:
+                    since = calibrated[0] - times[0] - 1e-9
+                    out[CALIBRATED] = _summary(times, [fr.use in OWN_FIX for fr in tracked], errs, f, since)
+                    out[CALIBRATED]["calibrated_at_s"] = calibrated[0] - times[0]
     return out, series
 
 
@@ -159,7 +169,8 @@ def run(out: Path, *, quick: bool = False, workers: int = 1, seed: int = 0) -> d
     rows = []
     for name, variants in walks.items():
         for key, s in variants.items():
-            rows.append([name, key, C.fmt(100 * s["own_fix_share"], 1), C.fmt(s["median_3d_m"], 2, 100),
+            label = key if "calibrated_at_s" not in s else f"{key} (from {s['calibrated_at_s']:.2f} s)"
+            rows.append([name, label, C.fmt(100 * s["own_fix_share"], 1), C.fmt(s["median_3d_m"], 2, 100),
                          C.fmt(s["p95_3d_m"], 2, 100), C.fmt(s["median_attitude_deg"], 3),
                          f'{C.fmt(s["median_tilt_deg"], 3)} / {C.fmt(s["median_azimuth_deg"], 3)}',
                          C.fmt(100 * s["focal_error_rel"], 2), C.fmt(100 * s["focal_sigma_rel"], 2),
