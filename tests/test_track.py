@@ -345,7 +345,9 @@ def test_vlp_eval_track_quick(tmp_path):
     # reports/README.md's headline rows come from the same summary
     from receiver.eval.summary import headline_rows
     rows = {r[0]: r for r in headline_rows(tmp_path) if r[0].startswith("track")}
-    assert len(rows) == 2 and all(len(r) == 7 for r in rows.values())
+    assert len(rows) == 3 and all(len(r) == 7 for r in rows.values())     # smoothed, causal, turning
+    causal = next(r for m, r in rows.items() if "causal" in m)
+    assert causal[2].startswith(f"{100 * walks['near-level']['track, causal']['own_fix_share']:.1f} %; ")
     turning = next(r for m, r in rows.items() if "turning" in m)
     smoothed, bare = walks["turning"]["track, smoothed"], walks["turning"]["track, smoothed, no motion model"]
     assert turning[2].startswith(f"{100 * smoothed['own_fix_share']:.1f} %; {100 * smoothed['median_3d_m']:.2f} / ")

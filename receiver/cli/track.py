@@ -17,9 +17,9 @@ growing sigma but no fix of its own; a lost frame has no position at all.
 How good it is (reports/track, simulated 2016x1512 walks, seeds 0-2): without any focal
 length the smoothed track of a near-level walk with a wrist tilt every half second has a fix
 of its own on every frame after the first second, 0.3-0.6 cm median error, 0.07-0.14 deg
-median attitude error and f within 0.4 %; the causal one has 1.6-15 cm median error: it
+median attitude error and f within 0.4 %; the causal one has 1.4-15 cm median error: it
 follows the tilted frames' own f (10-20 % wide) until its first fixed-lag refresh that fits
-(3-5 tilts in, 1.7-2.2 s), and 0.6-1.3 cm after it.  The camera's motion during each readout
+(3-5 tilts in, 1.2-2.2 s), and 0.7-1.3 cm after it.  The camera's motion during each readout
 is undone (--no-motion-model to compare): on a turning walk it cuts the smoothed median error
 from 1.5-2.2 cm to 0.2-0.6 cm and turns ~15 % of frames with a fix into 100 %.
 
