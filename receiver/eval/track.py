@@ -103,7 +103,8 @@ def _run_walk(name: str, scene: C.Scene, known_f: bool, seed: int, n_frames: int
         for key, tracked in variants.items():
             errs = [_frame_errors(fr.position_m, fr.R_world_from_camera, tr) for fr, tr in zip(tracked, truths)]
             f = tracked[-1].focal
-            out[key] = _summary(times, [fr.use in OWN_FIX for fr in tracked], errs, None if known_f else f, settle)
+            own = [fr.use in OWN_FIX for fr in tracked]
+            out[key] = _summary(times, own, errs, None if known_f else f, settle)
             series[key] = [fr.position_m.tolist() for fr in tracked]
             series[key + " f"] = [math.nan if fr.focal is None else fr.focal.focal_px for fr in tracked]
             if key == "track, causal":
@@ -112,7 +113,7 @@ def _run_walk(name: str, scene: C.Scene, known_f: bool, seed: int, n_frames: int
                 calibrated = [fr.t_s for fr in tracked if fr.focal is not None and fr.focal.source == "stream"]
                 if calibrated:
                     since = calibrated[0] - times[0] - 1e-9
-                    out[CALIBRATED] = _summary(times, [fr.use in OWN_FIX for fr in tracked], errs, f, since)
+                    out[CALIBRATED] = _summary(times, own, errs, f, since)
                     out[CALIBRATED]["calibrated_at_s"] = calibrated[0] - times[0]
     return out, series
 

@@ -165,8 +165,7 @@ def calibrate_focal(frames: list[list[LampObservation]], camera: CameraModel,
     prior_mean = np.zeros(model.n_params)
     prior_sigma = np.full(model.n_params, np.inf)
     for j, lamp_id in enumerate(ids):
-        survey, tilt = installation.for_lamp(by_id[lamp_id])
-        lamp_sigma = np.r_[[survey] * 3, [tilt] * 2]
+        lamp_sigma = installation.offset_sigmas(by_id[lamp_id])
         if lamp_priors and lamp_id in lamp_priors:
             mean, lamp_sigma = (np.asarray(v, float) for v in lamp_priors[lamp_id])
             prior_mean[model.lamp_block(j)] = mean

@@ -61,6 +61,12 @@ class InstallationPrior:
         return (self.position_sigma_m if lamp.survey_sigma_m is None else float(lamp.survey_sigma_m),
                 self.tilt_sigma_rad if lamp.tilt_sigma_rad is None else float(lamp.tilt_sigma_rad))
 
+    def offset_sigmas(self, lamp: "LampObservation") -> np.ndarray:
+        """(5,) 1-sigma of one lamp's installation offsets as receiver.pose.refine orders them:
+        centre offset (3, m, world), tilt (2, rad)."""
+        survey, tilt = self.for_lamp(lamp)
+        return np.array([survey, survey, survey, tilt, tilt])
+
 
 @dataclass(frozen=True)
 class CameraModel:

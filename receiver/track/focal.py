@@ -214,8 +214,7 @@ def learn_lamps(frames: list[list[LampObservation]], camera: CameraModel, focal:
     by_id = {o.lamp_id: o for lamps in frames for o in lamps}
     out = {}
     for lamp_id, offset in cal.lamp_offset_m.items():
-        survey, tilt = inst.for_lamp(by_id[lamp_id])
-        prior = np.r_[[survey] * 3, [tilt] * 2]
+        prior = inst.offset_sigmas(by_id[lamp_id])
         mean = np.r_[offset, cal.lamp_tilt_rad[lamp_id]]
         # (The fit's own sigmas, 0.06 deg and 1 mm on the near-level walk, worked as well; with
         # the misfit at ~70 the widened ones are the prior's: only the mean moves.)

@@ -20,8 +20,8 @@ the stream calibrates f again, the last REFRESH_WINDOW_S are smoothed as below f
 focal length (a fixed-lag smoother): the calibration from the frames as measured has each
 lamp's image motion undone but not the camera's turn during the readout, and its f is only a
 start (receiver.track.focal.MAX_MISFIT).  A refresh good enough to adopt also brings the lamps'
-installation errors learned over its window, the next frames' lamp priors (the causal
-attitude after it: 0.36 / 0.60 / 0.49 -> 0.38 / 0.19 / 0.24 deg median, near-level walks, seeds 0-2).
+installation errors learned over its window, the next frames' lamp priors (reports/track: the
+causal track once calibrated).
 
 ``smoothed``: every frame solved again from its lamps, in passes: each lamp's image path
 interpolated between the frames around it, then the camera's path (splines through the fixes
@@ -525,41 +525,45 @@ class Tracker:
                 learn: bool = False, lamp_passes: int = LAMP_PASSES) -> tuple[list[TrackedFrame], dict | None]:
         """(the frames smoothed, the lamps' installation errors learned (``learn``) or None): see
         smoothed; ``lamp_passes`` after learning them."""
-        known = self.camera.focal_px is not None
         image_motion = _image_paths(previous, self.camera) if self.motion_model else None
         best = self._smoothing_pass(previous, est, image_motion)
-        calibrations = []
-        for _ in range(passes - 1):
-            if not known:
-                new = self._calibrated(best, None)
-                if new is not None:
-                    calibrations.append(new)
-                    # The later half only: the first passes' motion was undone less well (each
-                    # lamp's image path, then splines through poses of a wrong f), and their
-                    # calibrations are off by percents where the later ones agree within 0.3 %.
-                    est = _pooled(calibrations[len(calibrations) // 2:])
-            if est is None:
-                break
-            poses = _pose_paths(best) if self.motion_model else None
-            best = self._smoothing_pass(best, est, image_motion, poses)
-            if known and not self.motion_model:
-                break                 # nothing changes from pass to pass
+        # The later half of the passes' calibrations only: the first passes' motion was undone
+        # less well (each lamp's image path, then splines through poses of a wrong f), and their
+        # calibrations are off by percents where the later ones agree within 0.3 %.
+        best, est = self._passes(best, est, image_motion, passes - 1, pool_from_half=True)
         lamps = None
         if learn and est is not None:
             lamps = learn_lamps([fr.fix.observations for fr in best if _calibrates(fr.fix)],
                                 self.focal.camera, est, self.installation)
-            calibrations = []
-            for k in range(lamp_passes if lamps else 0):
-                if k and not known:
-                    # The poses of a pass with the lamps known undo the readout motion better:
-                    # f from their tilted frames (near-level walk, seed 2: -0.88 % -> -0.37 %).
-                    new = self._calibrated(best, None, lamps)
-                    if new is not None:
-                        calibrations.append(new)
-                        est = _pooled(calibrations)
-                poses = _pose_paths(best) if self.motion_model else None
-                best = self._smoothing_pass(best, est, image_motion, poses, lamps)
+            if lamps:
+                # The poses of a pass with the lamps known undo the readout motion better: f
+                # from their tilted frames from the second such pass on (near-level walk, seed 2:
+                # -0.88 % -> -0.37 %).
+                best, est = self._passes(best, est, image_motion, lamp_passes, lamps=lamps, first_calibrates=False)
         return best, lamps
+
+    def _passes(self, best: list[TrackedFrame], est: FocalEstimate | None, image_motion, n: int,
+                lamps: dict | None = None, pool_from_half: bool = False,
+                first_calibrates: bool = True) -> tuple[list[TrackedFrame], FocalEstimate | None]:
+        """``n`` smoothing passes after ``best``, each undoing the camera's motion along the pass
+        before's poses, with f (unless known) recalibrated on the pass before's tilted frames and
+        pooled over these passes' calibrations (the later half only: ``pool_from_half``; none
+        before the first pass unless ``first_calibrates``); (the last pass, its f)."""
+        known = self.camera.focal_px is not None
+        calibrations = []
+        for k in range(n):
+            if not known and (k or first_calibrates):
+                new = self._calibrated(best, None, lamps)
+                if new is not None:
+                    calibrations.append(new)
+                    est = _pooled(calibrations[len(calibrations) // 2:] if pool_from_half else calibrations)
+            if est is None:
+                break
+            poses = _pose_paths(best) if self.motion_model else None
+            best = self._smoothing_pass(best, est, image_motion, poses, lamps)
+            if known and not self.motion_model:
+                break                 # nothing changes from pass to pass
+        return best, est
 
     def _calibrated(self, frames: list[TrackedFrame], est: FocalEstimate | None,
                     lamps: dict | None = None) -> FocalEstimate | None:
