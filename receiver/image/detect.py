@@ -310,7 +310,7 @@ def _components(mask: np.ndarray, min_area: float):
 
 
 # The least margin (px) of a blob's search box around its region: the outline fit samples the
-# background 4..16 px outside the edge (receiver/image/crossings.c), and a box that leaves
+# background 4..16 px outside the edge (receiver/image/edges.c), and a box that leaves
 # no room for them gives a small lamp no edge points at all.
 BOX_MARGIN_PX = 20.0
 

@@ -13,7 +13,7 @@ falloff toward its rim; outside: the veiling glare).  Otherwise the points near 
 (where the outline runs obliquely to the lines) come out too far out and all points too far
 in, a shape and size bias of 0.02-0.04 px that dominated the pose error
 (scripts/calibrate_sigma.py).  Of the positions that pass half of their own level, the
-outermost is the edge (receiver.image.crossings, in C): the outline does not depend on what
+outermost is the edge (receiver.image.edges, in C): the outline does not depend on what
 lies further in (a hotspot 8x the rim, an LED ring at 0.6-0.85 radii, a bulb's saturated
 core).  An outline that still ends
 well inside where its lines' light does is refused (FitError): no outline is better than one
@@ -31,16 +31,17 @@ Intensities are DN (0..255), linearised first if the JPEG carries a display gamm
 """
 from __future__ import annotations
 
+import ctypes
 import math
 from dataclasses import dataclass, field
 from statistics import NormalDist
 
 import cv2
 import numpy as np
-from scipy.ndimage import maximum_filter1d
 
 from ..geometry.conic import conic_centre_value, conic_to_ellipse, ellipse_to_conic
-from .crossings import edge_crossings
+from .edges import edge_lines, first_pass_chords, predicted_chords
+from .native import load
 
 _SWAP = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
 
@@ -57,98 +58,42 @@ def fit_ellipse_direct(points: np.ndarray) -> np.ndarray:
     Points are centred and scaled to RMS distance sqrt(2) first (Hartley), which keeps the
     scatter matrices well conditioned for 100+ px ellipses.  Returns the conic (3x3) in the
     points' coordinates, negative inside, unit Frobenius norm.  FitError if N < 6 or degenerate.
+
+    In C (conic_fit.c: a dozen fits per frame, each tens of numpy calls in Python): the reduced
+    3x3 problem's eigenvalues are the roots of its characteristic cubic (trigonometric form)
+    and each eigenvector the largest cross product of two rows of m - lambda I; numpy's general
+    eigensolver is kept for the rare problem without three distinct real roots.
     """
-    pts = np.asarray(points, dtype=float).reshape(-1, 2)
+    pts = np.ascontiguousarray(points, dtype=float).reshape(-1, 2)
     if len(pts) < 6:
         raise FitError(f"need at least 6 edge points, got {len(pts)}")
-    n = len(pts)
-    # sums over n rather than .mean() and the columns written in place rather than stacked:
-    # the same arithmetic, without numpy's per-call overhead (a dozen fits per frame)
-    mean = np.ones(n) @ pts / n                        # a BLAS product: a strided sum costs 5x
-    d = pts - mean
-    scale = math.sqrt(2.0 * n / float(np.einsum("ij,ij->", d, d)))
-    design = np.empty((n, 6))
-    x, y = np.multiply(d[:, 0], scale, out=design[:, 3]), np.multiply(d[:, 1], scale, out=design[:, 4])
-    np.multiply(x, x, out=design[:, 0])
-    np.multiply(x, y, out=design[:, 1])
-    np.multiply(y, y, out=design[:, 2])
-    design[:, 5] = 1.0
-    scatter = design.T @ design                        # the quadratic and linear blocks at once
-    s1, s2 = scatter[:3, :3], scatter[:3, 3:]
-    s3inv = _inverse3(scatter[3:, 3:].tolist())
-    if s3inv is None:
-        raise FitError("degenerate edge points")
-    t = -np.array(s3inv) @ s2.T
-    m = (s1 + s2 @ t).tolist()
-    m = [[v / 2 for v in m[2]], [-v for v in m[1]], [v / 2 for v in m[0]]]    # C1^-1 M for 4ac - b^2 = 1
-    a1 = _ellipse_eigenvector(m)
-    if a1 is None:
-        raise FitError("no ellipse fits the edge points")
-    a = a1 + (t @ np.array(a1)).tolist()
-    # the conic of the normalised points, taken back through p_norm = scale (p - mean)
-    A, B, C, D, E, F = a[0], a[1] / 2, a[2], a[3] / 2, a[4] / 2, a[5]
-    mu, mv = float(mean[0]), float(mean[1])
-    s2_ = scale * scale
-    qa, qb, qc = A * s2_, B * s2_, C * s2_
-    qd = scale * D - (qa * mu + qb * mv)
-    qe = scale * E - (qb * mu + qc * mv)
-    qf = (A * mu * mu + 2 * B * mu * mv + C * mv * mv) * s2_ - 2 * scale * (D * mu + E * mv) + F
-    return normalise_conic(np.array([[qa, qb, qd], [qb, qc, qe], [qd, qe, qf]]))
-
-
-def _inverse3(m):
-    """Inverse of a 3x3 (nested lists), None if singular."""
-    (a, b, c), (d, e, f), (g, h, i) = m
-    co = [e * i - f * h, f * g - d * i, d * h - e * g]
-    det = a * co[0] + b * co[1] + c * co[2]
-    if det == 0 or not math.isfinite(det):
-        return None
-    return [[co[0] / det, (c * h - b * i) / det, (b * f - c * e) / det],
-            [co[1] / det, (a * i - c * g) / det, (c * d - a * f) / det],
-            [co[2] / det, (b * g - a * h) / det, (a * e - b * d) / det]]
-
-
-def _ellipse_eigenvector(m):
-    """Halir-Flusser's eigenvector of the reduced 3x3 ``m`` (nested lists) with 4ac - b^2 > 0,
-    the smallest |eigenvalue| among such; None if there is none.
-
-    The eigenvalues are the roots of the characteristic cubic (trigonometric form, three real
-    roots) and each eigenvector the largest cross product of two rows of m - lambda I: on
-    Python floats, less than half of numpy.linalg.eig's time, which is kept for complex or repeated
-    roots."""
-    (a, b, c), (d, e, f), (g, h, i) = m
-    tr = a + e + i
-    minors = a * e - b * d + a * i - c * g + e * i - f * h
-    det = a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
-    p = minors - tr * tr / 3.0
-    q = -2.0 * tr ** 3 / 27.0 + tr * minors / 3.0 - det
-    candidates = []
-    if p < 0:
-        r = 2.0 * math.sqrt(-p / 3.0)
-        arg = 3.0 * q / (p * r)
-        if -1.0 <= arg <= 1.0:
-            phi = math.acos(arg) / 3.0
-            for k in range(3):
-                lam = r * math.cos(phi - 2.0 * math.pi * k / 3.0) + tr / 3.0
-                rows = ((a - lam, b, c), (d, e - lam, f), (g, h, i - lam))
-                best, norm2 = None, 0.0
-                for u, w in ((0, 1), (0, 2), (1, 2)):
-                    (u0, u1, u2), (w0, w1, w2) = rows[u], rows[w]
-                    v = (u1 * w2 - u2 * w1, u2 * w0 - u0 * w2, u0 * w1 - u1 * w0)
-                    nv = v[0] * v[0] + v[1] * v[1] + v[2] * v[2]
-                    if nv > norm2:
-                        best, norm2 = v, nv
-                scale2 = sum(x * x for row in rows for x in row)
-                if best is None or norm2 <= 1e-20 * scale2 * scale2:
-                    candidates = None           # a repeated root: no unique eigenvector
-                    break
-                candidates.append((abs(lam), best))
-    if not candidates:
-        evals, evecs = np.linalg.eig(np.array(m))
+    q, aux = np.empty(9), np.empty(21)
+    status = _FIT(pts.ctypes.data, len(pts), q.ctypes.data, aux.ctypes.data)
+    if status == 1:
+        evals, evecs = np.linalg.eig(aux[:9].reshape(3, 3))
         evecs = np.real(evecs)
-        candidates = [(abs(evals[j].real), tuple(evecs[:, j].tolist())) for j in range(3)]
-    ok = [(lam, v) for lam, v in candidates if 4 * v[0] * v[2] - v[1] * v[1] > 0]
-    return list(min(ok)[1]) if ok else None
+        ok = [(abs(evals[j].real), j) for j in range(3)
+              if 4 * evecs[0, j] * evecs[2, j] - evecs[1, j] ** 2 > 0]
+        if ok:
+            a1 = np.ascontiguousarray(evecs[:, min(ok)[1]])
+            _FROM_REDUCED(a1.ctypes.data, aux.ctypes.data, q.ctypes.data)
+            status = 0
+        else:
+            status = -2
+    if status == -1:
+        raise FitError("degenerate edge points")
+    if status != 0:
+        raise FitError("no ellipse fits the edge points")
+    return q.reshape(3, 3)
+
+
+_CONIC_FIT = load("conic_fit")
+_FIT = _CONIC_FIT.fit_conic
+_FIT.restype = ctypes.c_int
+_FIT.argtypes = [ctypes.c_void_p, ctypes.c_long, ctypes.c_void_p, ctypes.c_void_p]
+_FROM_REDUCED = _CONIC_FIT.conic_from_reduced
+_FROM_REDUCED.restype = None
+_FROM_REDUCED.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p]
 
 
 def normalise_conic(q: np.ndarray) -> np.ndarray:
@@ -232,57 +177,6 @@ def _chord_sums(integral: np.ndarray, rows: np.ndarray, lo: np.ndarray, hi: np.n
     return integral[rows + 1, hi] - integral[rows, hi] - integral[rows + 1, lo] + integral[rows, lo]
 
 
-def _gather(a: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
-    """a[rows[:, None], cols] with columns clipped to the array (cols: (N, k)); ``a`` C-contiguous.
-
-    One flat take: half the time of the 2-D fancy index."""
-    nc = a.shape[1]
-    # the ufuncs rather than np.clip, whose wrapper costs more than the clipping on ~1000 values
-    return np.take(a.ravel(), rows[:, None] * nc + np.minimum(np.maximum(cols, 0), nc - 1))
-
-
-def _side_samples(a, rows, x_edge, inward, offsets, stretch=None):
-    """Each row's pixels (N, len(offsets)) at ``offsets`` px *normal* distance from the outline
-    at ``x_edge``, counted toward ``inward`` (scalar or (N,), +1: toward larger index; negative
-    offsets lie on the other side).
-
-    ``stretch`` (N,): row distance per unit of normal distance, 1 / |n_across| of the outline's
-    unit normal.  Where the outline runs obliquely to the row (toward the caps), a sample 3 px
-    along the row is much less than 3 px from the edge and still inside the blur; counting the
-    offsets along the normal keeps every row's levels at the same distance from the edge.
-    """
-    s = np.ones(len(rows)) if stretch is None else stretch
-    step = (inward * s)[:, None]
-    cols = np.round(x_edge[:, None] + step * np.asarray(offsets, dtype=float)[None, :]).astype(int)
-    return _gather(a, rows, cols)
-
-
-def _first_true(mask: np.ndarray) -> np.ndarray:
-    """Index of the first True in each row of a 2-D bool array, -1 where there is none."""
-    if mask.shape[1] == 0:
-        return np.full(mask.shape[0], -1)
-    k = mask.argmax(axis=1)
-    return np.where(mask[np.arange(len(k)), k], k, -1)
-
-
-def _outline_normal(q_local: np.ndarray, x: np.ndarray, rows: np.ndarray, max_stretch: float = 3.0):
-    """(stretch, rho2_gradient) of the ellipse q_local at points (x, rows) near its outline.
-
-    ``stretch``: 1 / |n_across| of the unit normal, clipped to ``max_stretch`` (the lines the fit
-    keeps, within cap_fraction 0.93 of the half-height, need <= ~2.7).  ``rho2_gradient`` (1/px):
-    |grad rho^2| with rho^2 = 0 at the centre and 1 on the outline (the conic scaled to -1 at its
-    centre, + 1): how fast the disc's normalised radius changes per px of normal distance there.
-    """
-    centre = np.linalg.solve(q_local[:2, :2], -q_local[:2, 2])
-    c = np.array([centre[0], centre[1], 1.0])
-    qs = q_local / -(c @ q_local @ c)
-    p = np.column_stack([x, rows, np.ones(len(x))])
-    g = 2.0 * (p @ qs)[:, :2]
-    norm = np.maximum(np.hypot(g[:, 0], g[:, 1]), 1e-300)
-    stretch = np.minimum(norm / np.maximum(np.abs(g[:, 0]), 1e-300), max_stretch)
-    return stretch, norm
-
-
 @dataclass
 class EdgeStats:
     lines_lit: int = 0
@@ -299,36 +193,15 @@ class EdgeStats:
     lit_extent: tuple | None = None
 
 
-_MEAN7 = np.full(7, 1.0 / 7.0, dtype=np.float32)
-
-
-# First-pass edge guess: where a row falls within this share of its centre level of the
-# background.  A centre 8x the rim (luminaire hotspot) and a 30 % diffuser falloff leave the
-# rim at ~9 % of the centre; 5 % stays below it.
-FIRST_PASS_FRACTION = 0.05
-# ... or within this share of its rim level, if that is lower: a saturated LED core (a bulb, a
-# luminaire's LED board) is 10-20x the rim, and 5 % of it is the rim's own level.
-RIM_FRACTION = 0.3
-# Normal distances (px) inside an edge where a line's rim level is sampled (as the plateau).
-_RIM = np.arange(3, 10)
-
-
-def _rim_level(a: np.ndarray, rows: np.ndarray, left: np.ndarray, right: np.ndarray, c: int) -> np.ndarray:
-    """Each row's level (DN) 3..9 px inside its chord ends ``left`` / ``right`` (the last dark
-    pixel on either side; -1 / ``a.shape[1]`` where the row runs off the region), never past
-    the centre column ``c``: the mean of both sides, or the side that is inside the region.
-    Not the centre's level: that is a hotspot's or a saturated core's, which do not stripe
-    with the rim."""
-    nc = a.shape[1]
-    lv = _gather(a, rows, np.minimum(left[:, None] + _RIM, c)) @ _MEAN7      # the means of 7 samples
-    rv = _gather(a, rows, np.maximum(right[:, None] - _RIM, c)) @ _MEAN7
-    return np.where(left < 0, rv, np.where(right >= nc, lv, 0.5 * (lv + rv)))
-
-
-# A line's lit chord shorter than this share of the blob's chord there ends at a saturated
-# core that stays lit while the rim is OFF (a core is at most ~0.35 of the lamp's radius; its
-# blooming edge makes it ~0.5 of a 20-50 px bulb's, whose lines then looked lit at the core's level).
-MIN_CHORD_SHARE = 0.7
+# The first pass's rule (its constants are in edges.c): a row's edge guess is where it falls
+# within FIRST_PASS_FRACTION (5 %) of its centre level of the background: a centre 8x the rim
+# (luminaire hotspot) and a 30 % diffuser falloff leave the rim at ~9 % of the centre, and 5 %
+# stays below it; or within RIM_FRACTION (30 %) of its rim level (3..9 px inside the chord ends)
+# if that is lower: a saturated LED core (a bulb, a luminaire's LED board) is 10-20x the rim,
+# and 5 % of it is the rim's own level.  A line's lit chord shorter than MIN_CHORD_SHARE (0.7)
+# of the blob's chord there ends at a saturated core that stays lit while the rim is OFF (a core
+# is at most ~0.35 of the lamp's radius; its blooming edge makes it ~0.5 of a 20-50 px bulb's,
+# whose lines then looked lit at the core's level).
 
 
 def _first_pass_chords(reg: _Region, centre_local, blob_lines, min_contrast_dn: float, step: int = 1,
@@ -343,54 +216,7 @@ def _first_pass_chords(reg: _Region, centre_local, blob_lines, min_contrast_dn: 
     ``step``: search every step-th row only.  ``blob_q``: the detected blob's ellipse (local
     conic); rows whose lit chord is under MIN_CHORD_SHARE of its chord are not lit.
     ``threshold``: each row's "near the background" level over the background (DN)."""
-    a = reg.a
-    nl, nc = a.shape
-    lmin, lmax = blob_lines
-    rows = np.arange(max(int(np.ceil(lmin)), 0), min(int(np.floor(lmax)) + 1, nl), step)
-    c = min(max(int(round(centre_local[0])), 0), nc - 1)
-    bg = float(_median(np.concatenate([a[:, :3].ravel(), a[:, -3:].ravel()])))
-    if step > 1:
-        block = a[rows]
-    else:
-        block = a[rows[0]:rows[-1] + 1] if len(rows) else a[:0]     # the rows, without a copy
-    level_row = block[:, max(c - 3, 0):c + 4].mean(axis=1)
-
-    def ends(sub, near_bg):
-        """(last dark px left of c, first dark px right of c) of the rows ``sub`` of the
-        block below ``near_bg`` (per row)."""
-        below = sub < near_bg[:, None]
-        k_left = _first_true(below[:, :c][:, ::-1])
-        k_right = _first_true(below[:, c + 1:])
-        return np.where(k_left >= 0, c - 1 - k_left, -1), np.where(k_right >= 0, c + 1 + k_right, nc)
-
-    def rim_of(sub, idx, left, right):
-        """The rows' rim level over the background, 0 where the lit chord is short (a core)."""
-        rim = _rim_level(sub, np.arange(len(sub)), left, right, c) - bg
-        if blob_q is None:
-            return rim
-        lo, hi = _chord(blob_q, rows[idx].astype(float))
-        short = (np.minimum(right, nc) - np.maximum(left, -1) - 1) < MIN_CHORD_SHARE * (hi - lo)
-        return np.where(short, 0.0, rim)          # a NaN chord (outside the blob) compares False
-
-    centre_level = FIRST_PASS_FRACTION * (level_row - bg)
-    threshold = np.maximum(centre_level, min_contrast_dn)
-    left, right = ends(block, bg + threshold)
-    rim = rim_of(block, np.arange(len(block)), left, right)
-    # Lines whose rim is far below the centre (a saturated core, which also stops the search at
-    # the core's edge on lines whose rim is OFF) are searched again at their rim level, taken
-    # where they first come back to within min_contrast_dn of the background.
-    redo = np.flatnonzero((RIM_FRACTION * rim < centre_level) & (level_row - bg > min_contrast_dn))
-    if redo.size:
-        sub = block[redo]
-        rim_redo = rim_of(sub, redo, *ends(sub, np.full(len(redo), bg + min_contrast_dn)))
-        threshold[redo] = np.maximum(np.minimum(centre_level[redo], RIM_FRACTION * rim_redo), min_contrast_dn)
-        left[redo], right[redo] = ends(sub, bg + threshold[redo])
-        rim[redo] = rim_redo
-    # a line is as lit as its rim: a saturated core stays bright on lines whose rim is OFF
-    ok = ((left >= 0) | (right < nc)) & (level_row - bg > min_contrast_dn) & (rim > min_contrast_dn)
-    guess_l = np.where(left >= 0, left + 0.5, np.nan)
-    guess_r = np.where(right < nc, right - 0.5, np.nan)
-    return rows[ok], guess_l[ok], guess_r[ok], rim[ok], threshold[ok]
+    return first_pass_chords(reg.a, blob_lines, centre_local[0], min_contrast_dn, step, blob_q)
 
 
 def _predicted_chords(reg: _Region, q_local: np.ndarray, cap_fraction: float):
@@ -398,24 +224,7 @@ def _predicted_chords(reg: _Region, q_local: np.ndarray, cap_fraction: float):
     row's chord ends; ``interior``: the chord's rim level (3..9 px in from its ends) minus the
     background 4..10 px outside.  Not the chord's mean: a saturated core keeps that high on
     lines whose rim is OFF, and the lit lines next to it would look dim beside them."""
-    a = reg.a
-    nl, nc = a.shape
-    lmin, lmax = _line_extent(q_local)
-    mid, half = 0.5 * (lmin + lmax), 0.5 * (lmax - lmin) * cap_fraction
-    rows = np.arange(max(int(np.ceil(mid - half)), 0), min(int(np.floor(mid + half)) + 1, nl))
-    guess_l, guess_r = _chord(q_local, rows.astype(float))
-    ok = np.isfinite(guess_l) & (guess_r - guess_l > 8)
-    rows, guess_l, guess_r = rows[ok], guess_l[ok], guess_r[ok]
-    n = len(rows)
-    side = _side_samples(a, np.concatenate([rows, rows]), np.concatenate([guess_l, guess_r]),
-                         np.repeat([1.0, -1.0], n), np.concatenate([_RIM, -np.arange(4, 11)]))
-    rim, bg = side[:, :len(_RIM)] @ _MEAN7, side[:, len(_RIM):] @ _MEAN7      # 7 samples each
-    return rows, guess_l, guess_r, 0.5 * (rim[:n] + rim[n:]) - 0.5 * (bg[:n] + bg[n:])
-
-
-# See _edge_pass: the brightest lines that set the lit level are at most this many times the
-# upper quartile of the lines' levels.
-LIT_CAP = 2.0
+    return predicted_chords(reg.a, q_local, cap_fraction)
 
 
 def _edge_pass(reg: _Region, q_local: np.ndarray | None, centre_local, blob_lines, *,
@@ -433,12 +242,9 @@ def _edge_pass(reg: _Region, q_local: np.ndarray | None, centre_local, blob_line
     guesses were a few px off, without predicting the chords again.  ``max_lines``: at most
     this many of the lit lines, spread evenly over them, are searched.
     """
-    a = reg.a
-    nc = a.shape[1]
     if q_local is None:
         rows, guess_l, guess_r, interior, threshold = _first_pass_chords(reg, centre_local, blob_lines,
-                                                                         min_contrast_dn,
-                                                              blob_q=blob_q)
+                                                                         min_contrast_dn, blob_q=blob_q)
     else:
         rows, guess_l, guess_r, interior = _predicted_chords(reg, q_local, cap_fraction)
     stats.lines_total = len(rows)
@@ -448,45 +254,16 @@ def _edge_pass(reg: _Region, q_local: np.ndarray | None, centre_local, blob_line
         # at a dim rim's 30 %), to the nearest pixel boundary
         share = min(max(float(_median(threshold / interior)), 0.02), 0.5)
         stats.lit_extent = (rows, guess_l, guess_r, NormalDist().inv_cdf(1.0 - share))
-    if len(rows) == 0:
-        return np.empty((0, 2))
     # Lit rows: within lit_fraction of the brightest rows nearby (the envelope follows the
-    # diffuser falloff and the short chords near the caps).
-    # A line whose chord ended at a saturated core rather than at the rim has the core's level:
-    # capped at LIT_CAP times the upper quartile, one such line does not make the lamp's rim
-    # lines look dark beside it (a small bulb's glass then gave no edge points at all).
-    cap = LIT_CAP * _upper_quartile(interior)
-    env = maximum_filter1d(np.minimum(interior, cap), size=61, mode="nearest")
-    lit = interior >= lit_fraction * env
-    rows, guess_l, guess_r = rows[lit], guess_l[lit], guess_r[lit]
-    stats.lines_lit = len(rows)
-    if max_lines is not None and len(rows) > max_lines:
-        # spread over the lit lines, not every k-th line: a stride can alias with the stripes
-        pick = np.linspace(0, len(rows) - 1, max_lines).round().astype(int)
-        rows, guess_l, guess_r = rows[pick], guess_l[pick], guess_r[pick]
-    rows2 = np.concatenate([rows, rows])
-    guess = np.concatenate([guess_l, guess_r])
-    inward = np.repeat([1.0, -1.0], len(rows))
-    # half the chord (px along the line; NaN where a side is missing), in the first pass too: a
-    # small lamp's plateau is sampled near its edge from the start, else a hotspot 3..9 px in
-    # puts the half-level on it and the next passes stay there
-    room = np.tile(0.5 * (guess_r - guess_l), 2)
-    if q_local is None:
-        stretch, grad = np.ones(len(guess)), np.zeros(len(guess))
-    else:
-        stretch, grad = _outline_normal(q_local, np.nan_to_num(guess), rows2.astype(float))
-    # the background samples (4..10 px outside along the normal) must lie inside the region too
-    far_bg = guess - 10 * inward * stretch
-    have = np.isfinite(guess) & (far_bg >= 0) & (far_bg <= nc - 1)
-    r, g, st, inw, gr = rows2[have], guess[have], stretch[have], inward[have], grad[have]
-    x, plateau, bgl, contrast = edge_crossings(a, r, g, inw, st, gr, room[have], min_contrast_dn, half_window)
-    if resample:
-        x, plateau, bgl, contrast = edge_crossings(a, r, np.where(np.isfinite(x), x, g), inw, st, gr, room[have],
-                                                   min_contrast_dn, 3)
-    good = (contrast > min_contrast_dn) & np.isfinite(x)
-    if np.any(good):
-        stats.edge_levels = (plateau[good], bgl[good])
-    return np.column_stack([x[good], r[good].astype(float)])
+    # diffuser falloff and the short chords near the caps).  Half the chord bounds how deep a
+    # small lamp's plateau is sampled, in the first pass too: else a hotspot 3..9 px in puts the
+    # half-level on it and the next passes stay there.
+    pts, plateau, background, stats.lines_lit = edge_lines(
+        reg.a, rows, guess_l, guess_r, interior, q_local, lit_fraction=lit_fraction,
+        min_contrast_dn=min_contrast_dn, max_lines=max_lines, half_window=half_window, resample=resample)
+    if len(pts):
+        stats.edge_levels = (plateau, background)
+    return pts
 
 
 # ---------------------------------------------------------------- public API

@@ -30,10 +30,13 @@ the JPEG's display gamma as the outline fit does.
 """
 from __future__ import annotations
 
+import ctypes
 import math
 from dataclasses import dataclass
 
 import numpy as np
+
+from .native import load
 
 RING_GAP_PX = 3.0            # the blur and the sub-pixel edge stay inside this gap
 RING_WIDTH_FRACTION = 0.15   # of the semi-axes: the outer ring's far edge
@@ -77,7 +80,15 @@ class OutlineCheck:
 def frame_background(gray: np.ndarray, step: int = FRAME_STEP) -> float:
     """The frame's background level (DN, stored values): the median of a sparse grid of
     pixels.  Once per frame; lamps cover far less than half of a ceiling photo."""
-    return float(np.median(np.asarray(gray)[step // 2::step, step // 2::step]))
+    sample = np.asarray(gray)[step // 2::step, step // 2::step].ravel()
+    if sample.dtype != np.uint8 or not len(sample):
+        return float(np.median(sample))
+    # the same median from the histogram: a tenth of np.median's time on 12 MP frames
+    below = np.cumsum(np.bincount(sample, minlength=256))
+    n = len(sample)
+    upper = int(np.searchsorted(below, n // 2, side="right"))
+    lower = upper if n % 2 else int(np.searchsorted(below, n // 2 - 1, side="right"))
+    return 0.5 * (lower + upper)
 
 
 def ring_scales(minor_px: float) -> tuple[float, float]:
@@ -104,39 +115,32 @@ def _centred_form(q: np.ndarray):
     return np.array([cu, cv]), np.array([[a, b], [b, c]]) / k
 
 
-_T = (np.arange(SAMPLES_PER_SIDE) + 0.5) / SAMPLES_PER_SIDE
-_SIDE_T = np.concatenate([_T, _T])                       # where between a ring's bounds
-_SIDE_SIGN = np.repeat([-1.0, 1.0], SAMPLES_PER_SIDE)    # which side of the centre
+_RINGS = load("rings").ring_levels           # (rings.c; its SAMPLES is SAMPLES_PER_SIDE)
+_RINGS.restype = None
+_RINGS.argtypes = [ctypes.c_void_p, ctypes.c_long, ctypes.c_long, ctypes.c_void_p, ctypes.c_long, ctypes.c_void_p,
+                   ctypes.c_void_p, ctypes.c_double, ctypes.c_void_p, ctypes.c_long, ctypes.c_void_p, ctypes.c_int,
+                   ctypes.c_void_p]
 
 
 def _ring_levels(gray, lut, lines, d_line, centre_across, m, scales, axis) -> np.ndarray:
     """(lines, rings) mean linearised level of each ring on each line, both sides, from
-    SAMPLES_PER_SIDE pixels per side; ``scales``: (rings, 2) scale factors of the outline
-    that bound each ring.  ``lines`` must lie within the line extent of every scale.
-    Samples beyond the frame are left out (a lamp cut by the border: its outline runs on
-    outside the frame); a ring with no sample in the frame on a line is NaN there."""
-    maa, mal, mll = m[axis, axis], m[0, 1], m[1 - axis, 1 - axis]
-    d = d_line[:, None, None]
-    half = np.sqrt(np.maximum((mal * mal - maa * mll) * d * d + maa * np.square(scales), 0.0)) / maa
-    h0 = half[..., :1]                                    # (lines, rings, 1): each ring's near bound
-    across = (centre_across - (mal / maa) * d) + _SIDE_SIGN * (h0 + _SIDE_T * (half[..., 1:] - h0))
-    height, width = gray.shape
-    size = width if axis == 0 else height
-    rounded = np.rint(across)
-    inside = (rounded >= 0) & (rounded <= size - 1)
-    idx = np.clip(rounded, 0, size - 1).astype(np.intp)
-    if gray.flags.c_contiguous:              # one flat gather: a fifth of the time of 2-D indexing
-        flat = idx + (lines * width)[:, None, None] if axis == 0 else idx * width + lines[:, None, None]
-        values = gray.ravel().take(flat)
-    else:
-        values = gray[lines[:, None, None], idx] if axis == 0 else gray[idx, lines[:, None, None]]
-    if inside.all():
-        if lut is None:
-            return values.sum(axis=2, dtype=np.int64) / values.shape[2]
-        return lut[values].mean(axis=2)
-    levels = (values.astype(float) if lut is None else lut[values]) * inside
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return levels.sum(axis=2) / inside.sum(axis=2)
+    SAMPLES_PER_SIDE pixels per side (evenly between the ring's bounds, to the nearest pixel);
+    ``scales``: (rings, 2) scale factors of the outline that bound each ring.  ``lines`` must
+    lie within the line extent of every scale.  Samples beyond the frame are left out (a lamp
+    cut by the border: its outline runs on outside the frame); a ring with no sample in the
+    frame on a line is NaN there.  In C (rings.c): a few thousand pixels per lamp, each an
+    index computed from the line's chord."""
+    gray = np.ascontiguousarray(gray, dtype=np.uint8)
+    lines = np.ascontiguousarray(lines, dtype=np.int64)
+    d_line = np.ascontiguousarray(d_line, dtype=float)
+    m = np.ascontiguousarray(m, dtype=float)
+    scales = np.ascontiguousarray(scales, dtype=float)
+    table = None if lut is None else np.ascontiguousarray(lut, dtype=float)
+    out = np.empty((len(lines), len(scales)))
+    _RINGS(gray.ctypes.data, gray.shape[0], gray.shape[1], None if table is None else table.ctypes.data,
+           len(lines), lines.ctypes.data, d_line.ctypes.data, float(centre_across), m.ctypes.data, len(scales),
+           scales.ctypes.data, int(axis), out.ctypes.data)
+    return out
 
 
 def _median(x: np.ndarray) -> float:

@@ -25,12 +25,17 @@ class Step:
     measured: bool
 
 
+_EYE3 = np.eye(3)
+
+
 def transition(dt: float, accel_psd: float) -> tuple[np.ndarray, np.ndarray]:
     """(F, Q) over dt seconds for the (value, rate) state of three axes."""
     F = np.eye(6)
-    F[:3, 3:] = dt * np.eye(3)
-    q = accel_psd * np.array([[dt ** 3 / 3, dt ** 2 / 2], [dt ** 2 / 2, dt]])
-    return F, np.kron(q, np.eye(3))
+    F[:3, 3:] = dt * _EYE3
+    Q = np.empty((6, 6))
+    for i, j, v in ((0, 0, dt ** 3 / 3), (0, 1, dt ** 2 / 2), (1, 0, dt ** 2 / 2), (1, 1, dt)):
+        Q[3 * i:3 * i + 3, 3 * j:3 * j + 3] = (accel_psd * v) * _EYE3
+    return F, Q
 
 
 class ConstantVelocity:
@@ -42,6 +47,7 @@ class ConstantVelocity:
         self.P: np.ndarray | None = None
         self.t: float | None = None
         self.steps: list[Step] = []
+        self._predicted: tuple | None = None    # (t, predict(t)): a frame is gated, then fused
 
     @property
     def started(self) -> bool:
@@ -53,12 +59,17 @@ class ConstantVelocity:
         self.P[:3, :3] = Rz
         self.P[3:, 3:] = self.rate_sigma ** 2 * np.eye(3)
         self.t = float(t)
+        self._predicted = None
         self.steps.append(Step(self.t, self.x.copy(), self.P.copy(), self.x.copy(), self.P.copy(), np.eye(6), True))
 
     def predict(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(x, P, F) predicted at t (s) without changing the filter."""
+        """(x, P, F) predicted at t (s) without changing the filter (arrays not to be written to)."""
+        if self._predicted is not None and self._predicted[0] == t:
+            return self._predicted[1]
         F, Q = transition(t - self.t, self.accel_psd)
-        return F @ self.x, F @ self.P @ F.T + Q, F
+        predicted = F @ self.x, F @ self.P @ F.T + Q, F
+        self._predicted = (t, predicted)
+        return predicted
 
     def innovation(self, t: float, z: np.ndarray, Rz: np.ndarray) -> tuple[np.ndarray, float]:
         """(z - predicted value, squared Mahalanobis distance) of a measurement at t."""
@@ -78,6 +89,7 @@ class ConstantVelocity:
             P = P_pred - gain @ P_pred[:3, :]
             P = 0.5 * (P + P.T)
         self.x, self.P, self.t = x, P, float(t)
+        self._predicted = None
         self.steps.append(Step(self.t, x_pred, P_pred, x.copy(), P.copy(), F, z is not None))
 
 

@@ -1,0 +1,466 @@
+/* A lamp's edge points, line by line: see edges.py, which builds this file
+ * (receiver/image/native.py) and documents the arguments, the chords and the edge model.
+ * a: the lamp's region, nl lines x nc across, row-major float, in every function.
+ *
+ * edge_crossings: per edge i < n: line r[i],
+ * and in edges (5 x n): guess g, direction inw (+1 / -1) toward the lamp, stretch st,
+ * |grad rho^2| gr, half chord room (NaN: one side cut off).  Out (4 x n): x (NaN where there is
+ * no edge), plateau, background, contrast.  Returns 0; -1 if out of memory, -2 if a line is
+ * outside the region.
+ */
+#include <math.h>
+#include <stdlib.h>
+#include <string.h>
+
+/* Samples beside an edge at normal distances 3..15 px inside and 4..16 px outside: the plateau
+ * and the background are the means of the first 7, their slopes from all 13. */
+#define N_SIDE 13
+#define N_MEAN 7
+/* The level a candidate edge position must reach half of: 3, 4, 5 px further inside. */
+#define N_EDGE 3
+
+/* A small lamp's plateau and edge level are sampled no deeper than this share of its half
+ * chord: 3..9 px inside a 10-30 px disc is its centre, and a hotspot there put the half-level
+ * high and the outline 10-30 % small. */
+static const double SMALL_PLATEAU_SHARE = 0.3;
+/* A lamp's rim slope k (per unit rho^2, relative to the contrast) and its glare slope kb (per
+ * px, relative to the contrast) are clipped to these, and measured from this many lines at least. */
+static const double MAX_RIM_SLOPE = 1.0;
+static const double MAX_GLARE_SLOPE = 0.05;
+static const long MIN_SLOPE_LINES = 10;
+
+static float sample(const float *row, long nc, double x)
+{
+    long c = lrint(x);                      /* half to even (the default rounding), as numpy rint */
+    return row[c < 0 ? 0 : (c > nc - 1 ? nc - 1 : c)];
+}
+
+/* The k-th smallest of v[0..m) (Hoare's selection: v is reordered so that v[k] is it, with
+ * nothing larger before it and nothing smaller after).  No NaN in v. */
+static double select_kth(double *v, long m, long k)
+{
+    long lo = 0, hi = m - 1;
+    while (lo < hi) {
+        double pivot = v[lo + (hi - lo) / 2];
+        long i = lo, j = hi;
+        while (i <= j) {
+            while (v[i] < pivot)
+                i++;
+            while (v[j] > pivot)
+                j--;
+            if (i <= j) {
+                double t = v[i];
+                v[i++] = v[j];
+                v[j--] = t;
+            }
+        }
+        if (k <= j)
+            hi = j;
+        else if (k >= i)
+            lo = i;
+        else
+            break;
+    }
+    return v[k];
+}
+
+static double median(double *v, long m)    /* reorders v */
+{
+    double upper = select_kth(v, m, m / 2);
+    if (m % 2)
+        return upper;
+    double lower = v[0];                    /* the largest of the lower half */
+    for (long i = 1; i < m / 2; i++)
+        lower = v[i] > lower ? v[i] : lower;
+    return 0.5 * (lower + upper);
+}
+
+static double clip(double v, double lo, double hi)
+{
+    return v < lo ? lo : (v > hi ? hi : v);
+}
+
+int edge_crossings(const float *a, long nl, long nc, long n, const long *r, const double *edges,
+                   double min_contrast, long half_window, double *out)
+{
+    const double *g = edges, *inw = edges + n, *st = edges + 2 * n, *gr = edges + 3 * n, *room = edges + 4 * n;
+    double *x = out, *plateau = out + n, *background = out + 2 * n, *contrast = out + 3 * n;
+    for (long i = 0; i < n; i++)
+        if (r[i] < 0 || r[i] >= nl)
+            return -2;
+    double *inner = malloc(sizeof(double) * (size_t)(n * N_SIDE + 1));
+    double *outer = malloc(sizeof(double) * (size_t)(n * N_SIDE + 1));
+    double *ks = malloc(sizeof(double) * (size_t)(n + 1));
+    double *kbs = malloc(sizeof(double) * (size_t)(n + 1));
+    char *slope_line = malloc((size_t)n + 1);
+    if (!inner || !outer || !ks || !kbs || !slope_line) {
+        free(inner); free(outer); free(ks); free(kbs); free(slope_line);
+        return -1;
+    }
+    long m = 0;
+    for (long i = 0; i < n; i++) {
+        const float *row = a + r[i] * nc;
+        double step = inw[i] * st[i], p = 0.0, b = 0.0;
+        for (int j = 0; j < N_SIDE; j++) {
+            inner[i * N_SIDE + j] = sample(row, nc, g[i] + step * (3 + j));
+            outer[i * N_SIDE + j] = sample(row, nc, g[i] - step * (4 + j));
+        }
+        for (int j = 0; j < N_MEAN; j++) {
+            p += inner[i * N_SIDE + j];
+            b += outer[i * N_SIDE + j];
+        }
+        p /= N_MEAN;
+        b /= N_MEAN;
+        if (room[i] > 0) {                  /* a small lamp: its plateau near the edge */
+            double deepest = fmax(SMALL_PLATEAU_SHARE * room[i], 3.0), s = 0.0;
+            int k = 0;
+            if (3 + N_MEAN - 1 > deepest) {
+                for (int j = 0; j < N_MEAN; j++)
+                    if (3 + j <= deepest) {
+                        s += inner[i * N_SIDE + j];
+                        k++;
+                    }
+                p = s / k;
+            }
+        }
+        plateau[i] = p;
+        background[i] = b;
+        contrast[i] = p - b;
+        double far_out = g[i] - 16.0 * step;
+        slope_line[i] = 15.0 * st[i] < room[i] && far_out >= 0 && far_out <= nc - 1
+                        && contrast[i] > min_contrast && gr[i] > 0;
+        m += slope_line[i];
+    }
+    double k = 0.0, kb = 0.0;
+    if (m >= MIN_SLOPE_LINES) {
+        long q = 0;
+        for (long i = 0; i < n; i++) {
+            if (!slope_line[i])
+                continue;
+            double si = 0.0, so = 0.0;
+            for (int j = 0; j < N_SIDE; j++) {
+                double t = (j - 6.0) / 182.0;          /* least-squares slope weights */
+                si += inner[i * N_SIDE + j] * t;
+                so += outer[i * N_SIDE + j] * t;
+            }
+            ks[q] = si / (contrast[i] * gr[i]);
+            kbs[q] = so / contrast[i];
+            q++;
+        }
+        k = clip(median(ks, m), -MAX_RIM_SLOPE, MAX_RIM_SLOPE);
+        kb = clip(median(kbs, m), -MAX_GLARE_SLOPE, MAX_GLARE_SLOPE);
+    }
+    for (long i = 0; i < n; i++) {
+        const float *row = a + r[i] * nc;
+        double deepest = isnan(room[i]) ? INFINITY : fmax(SMALL_PLATEAU_SHARE * room[i], 3.0);
+        double weight[N_EDGE], count = 0.0, lever = 0.0;
+        long depth[N_EDGE];
+        for (int j = 0; j < N_EDGE; j++) {
+            weight[j] = 3 + j <= deepest ? 1.0 : 0.0;
+            count += weight[j];
+            lever += (3 + j) * weight[j];
+            depth[j] = lrint(inw[i] * st[i] * (3 + j));
+        }
+        lever /= count;
+        double bg0 = background[i] - 7.0 * kb * contrast[i];
+        double below = lever * k * gr[i] * contrast[i] + bg0;
+        long toward = (long)inw[i];
+        long first = lrint(g[i]) - toward * (half_window + 1);
+        double h_out = 0.0;
+        int ok_out = 0;
+        x[i] = NAN;
+        for (long s = 0; s < 2 * half_window + 3; s++) {      /* outside -> inside */
+            long pos = first + toward * s;
+            double level = 0.0;
+            for (int j = 0; j < N_EDGE; j++) {
+                long c = pos + depth[j];
+                level += row[c < 0 ? 0 : (c > nc - 1 ? nc - 1 : c)] * (weight[j] / count);
+            }
+            level -= below;
+            double h = row[pos < 0 ? 0 : (pos > nc - 1 ? nc - 1 : pos)] - bg0 - 0.5 * level;
+            int ok = level > min_contrast && pos >= 0 && pos <= nc - 1;
+            if (s > 0 && h_out < 0 && h >= 0 && ok_out && ok) {
+                x[i] = (double)(pos - toward) + inw[i] * h_out / (h_out - h);
+                break;
+            }
+            h_out = h;
+            ok_out = ok;
+        }
+    }
+    free(inner); free(outer); free(ks); free(kbs); free(slope_line);
+    return 0;
+}
+
+/* ------------------------------------------------------------------ chords */
+
+static double mean_of(const float *row, long nc, long lo, long hi)   /* row[lo..hi], clipped */
+{
+    double s = 0.0;
+    for (long j = lo; j <= hi; j++)
+        s += row[j < 0 ? 0 : (j > nc - 1 ? nc - 1 : j)];
+    return s / (double)(hi - lo + 1);
+}
+
+/* Where line y meets the conic q (across, line coordinates): lo <= hi, NaN where it misses. */
+static void chord(const double *q, double y, double *lo, double *hi)
+{
+    double a = q[0], b = 2.0 * (q[1] * y + q[2]), c = q[4] * y * y + 2.0 * q[5] * y + q[8];
+    double disc = b * b - 4.0 * a * c;
+    double root = disc > 0 ? sqrt(disc) : NAN;
+    double u = (-b - root) / (2.0 * a), v = (-b + root) / (2.0 * a);
+    *lo = fmin(u, v);
+    *hi = fmax(u, v);
+    if (isnan(root))
+        *lo = *hi = NAN;
+}
+
+/* The first dark pixel (< near) on either side of column c: left = -1, right = nc if none. */
+static void ends(const float *row, long nc, long c, double near, long *left, long *right)
+{
+    long j;
+    for (j = c - 1; j >= 0 && !(row[j] < near); j--)
+        ;
+    *left = j;
+    for (j = c + 1; j < nc && !(row[j] < near); j++)
+        ;
+    *right = j;
+}
+
+/* A line's rim level over the background: 3..9 px inside its chord ends, never past c; 0
+ * where its lit chord is under MIN_CHORD_SHARE of the blob's (a core's chord). */
+static const double MIN_CHORD_SHARE = 0.7;
+
+static double rim_of(const float *row, long nc, long c, long left, long right, double bg,
+                     const double *blob_q, double y)
+{
+    double lv = 0.0, rv = 0.0;
+    for (long j = 3; j <= 9; j++) {
+        long cl = left + j < c ? left + j : c, cr = right - j > c ? right - j : c;
+        lv += row[cl < 0 ? 0 : (cl > nc - 1 ? nc - 1 : cl)];
+        rv += row[cr < 0 ? 0 : (cr > nc - 1 ? nc - 1 : cr)];
+    }
+    lv /= 7.0;
+    rv /= 7.0;
+    double rim = (left < 0 ? rv : (right >= nc ? lv : 0.5 * (lv + rv))) - bg;
+    if (blob_q) {
+        double lo, hi;
+        chord(blob_q, y, &lo, &hi);
+        long l = left > -1 ? left : -1, r = right < nc ? right : nc;
+        if ((double)(r - l - 1) < MIN_CHORD_SHARE * (hi - lo))
+            rim = 0.0;
+    }
+    return rim;
+}
+
+static const double FIRST_PASS_FRACTION = 0.05;
+static const double RIM_FRACTION = 0.3;
+
+/* The first pass's chords: lines ceil(lmin)..floor(lmax) (within the region) every step-th,
+ * searched outward from column round(centre_x).  Out: rows_out and out (4 x nl: guess left,
+ * guess right, rim, threshold) of the lines kept; returns how many, or -1 if out of memory. */
+long first_pass_chords(const float *a, long nl, long nc, double lmin, double lmax, long step,
+                       double centre_x, double min_contrast, const double *blob_q, long *rows_out, double *out)
+{
+    double *gl = out, *gr = out + nl, *rim_out = out + 2 * nl, *threshold_out = out + 3 * nl;
+    long c = lrint(centre_x);
+    c = c < 0 ? 0 : (c > nc - 1 ? nc - 1 : c);
+    long k = nc < 3 ? nc : 3, m = 0;
+    double *border = malloc(sizeof(double) * (size_t)(2 * k * nl + 1));
+    if (!border)
+        return -1;
+    for (long i = 0; i < nl; i++)
+        for (long j = 0; j < k; j++) {
+            border[m++] = a[i * nc + j];
+            border[m++] = a[i * nc + nc - k + j];
+        }
+    double bg = m ? median(border, m) : NAN;
+    free(border);
+    long first = (long)ceil(lmin), last = (long)floor(lmax), n = 0;
+    first = first < 0 ? 0 : first;
+    last = last > nl - 1 ? nl - 1 : last;
+    for (long y = first; y <= last; y += step) {
+        const float *row = a + y * nc;
+        double level = mean_of(row, nc, c - 3 < 0 ? 0 : c - 3, c + 3 < nc - 1 ? c + 3 : nc - 1) - bg;
+        double centre_level = FIRST_PASS_FRACTION * level;
+        double threshold = fmax(centre_level, min_contrast);
+        long left, right;
+        ends(row, nc, c, bg + threshold, &left, &right);
+        double rim = rim_of(row, nc, c, left, right, bg, blob_q, (double)y);
+        /* A rim far below the centre (a saturated core, which also stops the search at the
+         * core's edge where the rim is OFF): searched again at the rim's own level. */
+        if (RIM_FRACTION * rim < centre_level && level > min_contrast) {
+            long l2, r2;
+            ends(row, nc, c, bg + min_contrast, &l2, &r2);
+            rim = rim_of(row, nc, c, l2, r2, bg, blob_q, (double)y);
+            threshold = fmax(fmin(centre_level, RIM_FRACTION * rim), min_contrast);
+            ends(row, nc, c, bg + threshold, &left, &right);
+        }
+        if ((left >= 0 || right < nc) && level > min_contrast && rim > min_contrast) {
+            rows_out[n] = y;
+            gl[n] = left >= 0 ? left + 0.5 : NAN;
+            gr[n] = right < nc ? right - 0.5 : NAN;
+            rim_out[n] = rim;
+            threshold_out[n] = threshold;
+            n++;
+        }
+    }
+    return n;
+}
+
+/* The chords the outline q (9, across-line coordinates) predicts: its lines within
+ * cap_fraction of its half-height, where it is more than 8 px wide.  Out: rows_out and out
+ * (3 x nl: guess left, guess right, rim level 3..9 px in minus the background 4..10 px out);
+ * returns how many lines, or -1 if q is not an ellipse. */
+long predicted_chords(const float *a, long nl, long nc, const double *q, double cap_fraction,
+                      long *rows_out, double *out)
+{
+    double *gl = out, *gr = out + nl, *interior = out + 2 * nl;
+    double qa = q[0], qb = 0.5 * (q[1] + q[3]), qc = q[4], qd = 0.5 * (q[2] + q[6]), qe = 0.5 * (q[5] + q[7]);
+    double det2 = qa * qc - qb * qb;
+    if (!(det2 > 0))
+        return -1;
+    double u = (qb * qe - qc * qd) / det2, v = (qb * qd - qa * qe) / det2;
+    double value = qa * u * u + 2.0 * qb * u * v + qc * v * v + 2.0 * (qd * u + qe * v) + q[8];
+    double half_height = sqrt(-value * qa / det2);
+    if (!(half_height > 0))
+        return -1;
+    double half = half_height * cap_fraction;
+    long first = (long)ceil(v - half), last = (long)floor(v + half), n = 0;
+    first = first < 0 ? 0 : first;
+    last = last > nl - 1 ? nl - 1 : last;
+    for (long y = first; y <= last; y++) {
+        double lo, hi;
+        chord(q, (double)y, &lo, &hi);
+        if (!(isfinite(lo) && hi - lo > 8))
+            continue;
+        const float *row = a + y * nc;
+        double rim_l = 0.0, rim_r = 0.0, bg_l = 0.0, bg_r = 0.0;
+        for (int j = 0; j < 7; j++) {
+            rim_l += sample(row, nc, lo + (3 + j));
+            rim_r += sample(row, nc, hi - (3 + j));
+            bg_l += sample(row, nc, lo - (4 + j));
+            bg_r += sample(row, nc, hi + (4 + j));
+        }
+        rows_out[n] = y;
+        gl[n] = lo;
+        gr[n] = hi;
+        interior[n] = (0.5 * (rim_l + rim_r) - 0.5 * (bg_l + bg_r)) / 7.0;
+        n++;
+    }
+    return n;
+}
+
+/* ------------------------------------------------------------------ one pass */
+
+static const double LIT_CAP = 2.0;
+static const long LIT_WINDOW = 61;         /* lines over which the brightest set the lit level */
+static const double MAX_STRETCH = 3.0;
+
+/* One edge pass over n chords (rows, chords: 3 x n guess left, guess right, interior level):
+ * the lit lines (interior >= lit_fraction of the brightest within LIT_WINDOW lines, those
+ * capped at LIT_CAP x the upper quartile; in double, so that an exact tie, common with
+ * integer DN, is lit whatever the rounding), at most max_lines of them (> 0) spread evenly,
+ * both ends of each; with the outline q (9, or NULL in a first pass) the samples are placed
+ * along its normal.  Out (4 x 2n): x, line, plateau, background of the edge points found;
+ * counts[0]: lit lines.  Returns the number of points; -1 if out of memory, -2 if a line is
+ * outside the region. */
+long edge_lines(const float *a, long nl, long nc, long n, const long *rows, const double *chords,
+                const double *q, double lit_fraction, double min_contrast, long max_lines, long half_window,
+                int resample, double *out, long *counts)
+{
+    const double *gl = chords, *gr = chords + n, *interior = chords + 2 * n;
+    counts[0] = 0;
+    if (n == 0)
+        return 0;
+    double *capped = malloc(sizeof(double) * (size_t)n);
+    long *lit = malloc(sizeof(long) * (size_t)n);
+    long *r = malloc(sizeof(long) * (size_t)(2 * n));
+    /* the edges, as edge_crossings takes them: rows of one (5 x e) buffer, e <= 2 n */
+    double *edges = malloc(sizeof(double) * (size_t)(10 * n));
+    double *res = malloc(sizeof(double) * (size_t)(8 * n));
+    if (!capped || !lit || !r || !edges || !res) {
+        free(capped); free(lit); free(r); free(edges); free(res);
+        return -1;
+    }
+    for (long i = 0; i < n; i++)
+        capped[i] = interior[i];
+    double cap = LIT_CAP * select_kth(capped, n, (long)(0.75 * (double)(n - 1)));   /* the upper quartile */
+    for (long i = 0; i < n; i++)
+        capped[i] = fmin(interior[i], cap);
+    long m = 0;
+    for (long i = 0; i < n; i++) {
+        double env = -INFINITY;
+        for (long j = i - LIT_WINDOW / 2; j <= i + LIT_WINDOW / 2; j++)
+            env = fmax(env, capped[j < 0 ? 0 : (j > n - 1 ? n - 1 : j)]);
+        if (interior[i] >= lit_fraction * env)
+            lit[m++] = i;
+    }
+    counts[0] = m;
+    if (max_lines > 0 && m > max_lines) {
+        /* spread over the lit lines (numpy's linspace, rounded): a stride can alias with the stripes */
+        double step = (double)(m - 1) / (double)(max_lines - 1);
+        for (long k = 0; k < max_lines; k++)
+            lit[k] = lit[k == max_lines - 1 ? m - 1 : lrint((double)k * step)];
+        m = max_lines;
+    }
+    double qs[9], centre_u = 0.0, centre_v = 0.0;
+    if (q) {
+        double qa = q[0], qb = q[1], qc = q[4], det2 = qa * qc - qb * qb;
+        centre_u = (qb * q[5] - qc * q[2]) / det2;
+        centre_v = (qb * q[2] - qa * q[5]) / det2;
+        double cv[3] = {centre_u, centre_v, 1.0}, value = 0.0;
+        for (int i = 0; i < 3; i++)
+            for (int j = 0; j < 3; j++)
+                value += cv[i] * q[3 * i + j] * cv[j];
+        for (int i = 0; i < 9; i++)
+            qs[i] = q[i] / -value;
+    }
+    long e = 0;
+    for (int side = 0; side < 2; side++)
+        for (long k = 0; k < m; k++) {
+            long i = lit[k];
+            double guess = side == 0 ? gl[i] : gr[i], toward = side == 0 ? 1.0 : -1.0;
+            double stretch = 1.0, norm = 0.0;
+            if (q) {
+                double x = isnan(guess) ? 0.0 : guess, y = (double)rows[i];
+                double g0 = 2.0 * (x * qs[0] + y * qs[3] + qs[6]), g1 = 2.0 * (x * qs[1] + y * qs[4] + qs[7]);
+                norm = fmax(hypot(g0, g1), 1e-300);
+                stretch = fmin(norm / fmax(fabs(g0), 1e-300), MAX_STRETCH);
+            }
+            /* the background samples (4..10 px outside along the normal) must lie inside the region */
+            double far_bg = guess - 10.0 * toward * stretch;
+            if (!(isfinite(guess) && far_bg >= 0 && far_bg <= nc - 1))
+                continue;
+            r[e] = rows[i];
+            edges[e] = guess;
+            edges[2 * n + e] = toward;
+            edges[4 * n + e] = stretch;
+            edges[6 * n + e] = norm;
+            edges[8 * n + e] = 0.5 * (gr[i] - gl[i]);
+            e++;
+        }
+    for (int k = 1; k < 5; k++)          /* close up the rows to e each */
+        memmove(edges + k * e, edges + 2 * k * n, sizeof(double) * (size_t)e);
+    long status = 0, npts = 0;
+    if ((status = edge_crossings(a, nl, nc, e, r, edges, min_contrast, half_window, res)) != 0)
+        goto done;
+    if (resample) {        /* the levels again beside the crossings found, searched within 3 px */
+        for (long i = 0; i < e; i++)
+            if (isfinite(res[i]))
+                edges[i] = res[i];
+        if ((status = edge_crossings(a, nl, nc, e, r, edges, min_contrast, 3, res)) != 0)
+            goto done;
+    }
+    for (long i = 0; i < e; i++) {
+        if (!(res[3 * e + i] > min_contrast && isfinite(res[i])))
+            continue;
+        out[npts] = res[i];
+        out[2 * n + npts] = (double)r[i];
+        out[4 * n + npts] = res[e + i];
+        out[6 * n + npts] = res[2 * e + i];
+        npts++;
+    }
+done:
+    free(capped); free(lit); free(r); free(edges); free(res);
+    return status < 0 ? status : npts;
+}

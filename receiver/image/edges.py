@@ -1,0 +1,154 @@
+"""A lamp's edge points line by line: the loops of ``receiver.image.ellipse``'s edge passes, in C
+(edges.c, built and loaded by receiver.image.native).
+
+A pass finds each line's chord (searched outward from the centre, or where the last outline
+predicts it), keeps the lit lines and measures both ends of each: a few hundred line ends, each
+from ~30 pixels beside it.  In numpy that was a hundred array calls per pass whose overhead, not
+their arithmetic, took most of a tracked frame; the C loops give the same points in a tenth.
+
+Arrays are a lamp's region in readout coordinates, ``a[line, across]`` (ellipse._Region); an
+edge is a line ``r`` (row index of ``a``), a guess ``g`` of its across-position (array index
+units), the direction ``inw`` (+1 / -1) toward the lamp along the line, ``st`` the distance along
+the line per px of distance along the outline's normal (1 / |n_across|: samples are placed by
+their normal distance, so a line meeting the outline obliquely near its caps is sampled at the
+same distances from the edge as the others), ``gr`` |grad rho^2| of the outline there (1/px; rho^2
+is 0 at the lamp's centre and 1 on its outline; 0 in a first pass, which has no outline) and
+``room`` half the line's chord (px; NaN where one side is cut off).
+"""
+from __future__ import annotations
+
+import ctypes
+
+import numpy as np
+
+from .native import load
+
+_LIB = load("edges")
+# raw pointers: ndpointer's checks cost more than the kernels (the shapes are set here)
+_P, _L, _D = ctypes.c_void_p, ctypes.c_long, ctypes.c_double
+_C = _LIB.edge_crossings
+_C.restype = ctypes.c_int
+_C.argtypes = [_P, _L, _L, _L, _P, _P, _D, _L, _P]
+_FIRST = _LIB.first_pass_chords
+_FIRST.restype = _L
+_FIRST.argtypes = [_P, _L, _L, _D, _D, _L, _D, _D, _P, _P, _P]
+_PREDICTED = _LIB.predicted_chords
+_PREDICTED.restype = _L
+_PREDICTED.argtypes = [_P, _L, _L, _P, _D, _P, _P]
+_LINES = _LIB.edge_lines
+_LINES.restype = _L
+_LINES.argtypes = [_P, _L, _L, _L, _P, _P, _P, _D, _D, _L, _L, ctypes.c_int, _P, _P]
+
+
+def edge_crossings(a, r, g, inw, st, gr, room, min_contrast_dn: float, half_window: int):
+    """(x, plateau, background, contrast), each (N,) float, of the N edges (see the module
+    docstring; ``a`` is taken as float32): the levels beside each guess (DN: the plateau 3..9
+    px inside, the background 4..10 px outside) and the sub-pixel across-position x (array
+    index units; NaN if none) of the edge within ``half_window`` px of the guess.
+
+    The edge is the outermost place, coming in from the background, where the line reaches
+    half-way from the background to its own level 3..5 px further in along the normal (past
+    the blur of ~1 px, and no deeper, so that a hotspot or an LED ring a few px further in does
+    not lift it; on a small lamp, no deeper than 0.3 of its half chord), linearly
+    interpolated between the two pixel centres that bracket it.  The level is taken beside each
+    candidate position rather than beside the guess, and the outermost solution is kept: a
+    half-level from a fixed plateau, or the crossing nearest a guess that lies inside the rim,
+    follows any brighter structure inward - a hotspot, an LED ring 0.6-0.85 radii in, a bulb's
+    core - and each pass, sampling its plateau beside the last outline, moved the outline
+    farther onto it.  Positions whose own level is within ``min_contrast_dn`` of the background
+    (the background itself) are not candidates.
+
+    The level 3..5 px inside is not the level at the rim: a diffuser is dimmer toward its rim,
+    which put the half-level too high and every point ~0.02 px inside the outline (simulation:
+    12 % centre-to-rim falloff).  Model: plateau - background = rim level x (1 + k (rho^2 at the
+    rim - rho^2)), i.e. a relative slope k |grad rho^2| per px of normal distance, with one k
+    per lamp (the stripes scale a line, not the shape of its profile; |grad rho^2| carries the
+    ellipse's changing scale around the outline).  k is the median over lines of each line's
+    least-squares slope over 3..15 px: the long lever keeps its noise, which moves all of a
+    lamp's points together, well below the edge noise (~0.001 px against ~0.003 px for the
+    mean of 200 points).  The background 4..10 px outside is likewise extrapolated to the edge
+    with one slope per lamp relative to the contrast (veiling glare is part of the lamp's
+    light, so the stripes scale it too); at 5 % glare it otherwise moves the points ~0.01 px
+    outward.  Only lines whose long windows stay inside the chord and the region measure them.
+    """
+    a = np.ascontiguousarray(a, dtype=np.float32)
+    r = np.ascontiguousarray(r, dtype=np.int64)
+    n = len(r)
+    edges = np.empty((5, n))        # one buffer: each pointer handed to C costs more than a copy
+    for k, v in enumerate((g, inw, st, gr, room)):
+        edges[k] = v
+    out = np.empty((4, n))          # x, plateau, background, contrast
+    status = _C(a.ctypes.data, a.shape[0], a.shape[1], n, r.ctypes.data, edges.ctypes.data,
+                float(min_contrast_dn), int(half_window), out.ctypes.data)
+    if status == -2:
+        raise IndexError(f"edge lines {r.min()}..{r.max()} outside the region's {a.shape[0]} lines")
+    if status != 0:
+        raise MemoryError("edge_crossings: out of memory")
+    return out[0], out[1], out[2], out[3]
+
+
+def _region(a: np.ndarray) -> np.ndarray:
+    if a.dtype != np.float32 or not a.flags.c_contiguous:
+        raise TypeError("a lamp's region is a C-contiguous float32 array (ellipse._Region)")
+    return a
+
+
+def first_pass_chords(a, line_range: tuple[float, float], centre_across: float, min_contrast_dn: float,
+                      step: int = 1, blob_q: np.ndarray | None = None):
+    """(rows, guess_l, guess_r, rim, threshold) of the lines ceil(lo)..floor(hi) of
+    ``line_range`` (every ``step``-th, within the region) searched outward from column
+    round(``centre_across``) without an outline.  See ellipse._first_pass_chords for the rule;
+    ``blob_q``: the detected blob's conic in region (across, line) coordinates, or None."""
+    a = _region(a)
+    nl, nc = a.shape
+    rows = np.empty(nl, dtype=np.int64)
+    out = np.empty((4, nl))
+    q = None if blob_q is None else np.ascontiguousarray(blob_q, dtype=float)
+    n = _FIRST(a.ctypes.data, nl, nc, float(line_range[0]), float(line_range[1]), int(step), float(centre_across),
+               float(min_contrast_dn), None if q is None else q.ctypes.data, rows.ctypes.data, out.ctypes.data)
+    if n < 0:
+        raise MemoryError("first_pass_chords: out of memory")
+    return rows[:n], out[0, :n], out[1, :n], out[2, :n], out[3, :n]
+
+
+def predicted_chords(a, q_local: np.ndarray, cap_fraction: float):
+    """(rows, guess_l, guess_r, interior) where the outline ``q_local`` (region (across, line)
+    coordinates) predicts each line's chord ends, on its lines within ``cap_fraction`` of its
+    half-height that are over 8 px long; ``interior``: the line's level 3..9 px in from both ends
+    minus the background 4..10 px outside (DN).  ValueError if q_local is not an ellipse."""
+    a = _region(a)
+    nl, nc = a.shape
+    q = np.ascontiguousarray(q_local, dtype=float)
+    rows = np.empty(nl, dtype=np.int64)
+    out = np.empty((3, nl))
+    n = _PREDICTED(a.ctypes.data, nl, nc, q.ctypes.data, float(cap_fraction), rows.ctypes.data, out.ctypes.data)
+    if n < 0:
+        raise ValueError("the predicted outline is not an ellipse")
+    return rows[:n], out[0, :n], out[1, :n], out[2, :n]
+
+
+def edge_lines(a, rows, guess_l, guess_r, interior, q_local: np.ndarray | None, *, lit_fraction: float,
+               min_contrast_dn: float, max_lines: int | None, half_window: int, resample: bool = False):
+    """(points (N, 2) as (across, line), plateau (N,), background (N,), lines_lit) of one pass
+    over the chords (rows, guess_l, guess_r, interior): the lit lines (``interior`` at least
+    ``lit_fraction`` of the brightest within 61 lines, those capped at twice the upper
+    quartile, so that a line ending at a saturated core does not darken the rim's lines beside
+    it), at most ``max_lines`` of them spread evenly, both ends of each through
+    ``edge_crossings`` within ``half_window`` px of the guess.  ``q_local``: the outline that
+    predicted the chords (samples along its normal) or None (a first pass: along the lines).
+    ``resample``: the levels taken again beside the crossings found and searched within 3 px."""
+    a = _region(a)
+    nl, nc = a.shape
+    n = len(rows)
+    rows = np.ascontiguousarray(rows, dtype=np.int64)
+    chords = np.empty((3, n))
+    chords[0], chords[1], chords[2] = guess_l, guess_r, interior
+    q = None if q_local is None else np.ascontiguousarray(q_local, dtype=float)
+    out = np.empty((4, 2 * n))
+    counts = np.zeros(1, dtype=np.int64)
+    m = _LINES(a.ctypes.data, nl, nc, n, rows.ctypes.data, chords.ctypes.data, None if q is None else q.ctypes.data,
+               float(lit_fraction), float(min_contrast_dn), int(max_lines or 0), int(half_window), int(resample),
+               out.ctypes.data, counts.ctypes.data)
+    if m < 0:
+        raise MemoryError("edge_lines: out of memory")
+    return out[:2, :m].T.copy(), out[2, :m], out[3, :m], int(counts[0])

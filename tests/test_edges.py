@@ -1,0 +1,145 @@
+"""The compiled edge passes (receiver/image/edges.c: chords, lit lines, crossings), the conic fit
+(conic_fit.c), the outline check's rings (rings.c) and how they are built (receiver.image.native)."""
+import math
+
+import numpy as np
+import pytest
+
+from receiver.image import native
+from receiver.geometry.conic import conic_to_ellipse, ellipse_to_conic
+from receiver.image.edges import edge_crossings, edge_lines, first_pass_chords, predicted_chords
+from receiver.image.ellipse import fit_ellipse_direct
+from receiver.image.outline_check import _ring_levels
+
+
+def _disc_lines(edge_px: float, n_lines: int = 40, width: int = 80, level: float = 120.0, bg: float = 10.0):
+    """Lines whose light starts at across-position ``edge_px`` (a left edge: lamp to the right),
+    blurred like a lens (erf, sigma 0.9 px)."""
+    x = np.arange(width, dtype=float)
+    step = 0.5 * (1 + np.vectorize(math.erf)((x - edge_px) / (0.9 * math.sqrt(2))))
+    return np.tile(bg + (level - bg) * step, (n_lines, 1)).astype(np.float32)
+
+
+def _disc(radius: float = 20.3, centre=(40.2, 35.6), shape=(72, 84), level: float = 100.0, bg: float = 2.0):
+    """A flat disc (area-sampled edge) in readout coordinates a[line, across]."""
+    yy, xx = np.mgrid[:shape[0], :shape[1]]
+    sub = np.zeros(shape)
+    for dy in np.linspace(-0.4, 0.4, 5):                 # 5 x 5 samples per pixel
+        for dx in np.linspace(-0.4, 0.4, 5):
+            sub += np.hypot(xx + dx - centre[0], yy + dy - centre[1]) <= radius
+    return (bg + (level - bg) * sub / 25).astype(np.float32)
+
+
+def test_the_first_pass_chords_end_just_outside_the_disc_on_every_step_th_line():
+    a, (cx, cy), r = _disc(), (40.2, 35.6), 20.3
+    rows, left, right, rim, threshold = first_pass_chords(a, (cy - 21, cy + 21), cx, 3.0, step=4)
+    assert np.all(np.diff(rows) == 4) and rows[0] >= cy - 21
+    half = np.sqrt(np.maximum(r * r - (rows - cy) ** 2, 0))
+    inner = half > 8                                    # off the caps, where the chord is well defined
+    # each guess is the first dark pixel's boundary: a pixel or two outside the edge
+    assert np.all((cx - half - left)[inner] > -0.6) and np.all((cx - half - left)[inner] < 2.0)
+    assert np.all((right - cx - half)[inner] > -0.6) and np.all((right - cx - half)[inner] < 2.0)
+    assert np.allclose(rim[inner], 98.0, atol=1.0)       # the rim level over the background
+    assert np.all(threshold >= 3.0)
+
+
+def test_predicted_chords_are_the_outline_s_chords_with_their_levels():
+    a = _disc()
+    q = ellipse_to_conic(np.array([40.2, 35.6]), np.array([20.3, 20.3]), 0.0)
+    rows, left, right, interior = predicted_chords(a, q, 0.93)
+    assert rows[0] >= 35.6 - 0.93 * 20.3 and rows[-1] <= 35.6 + 0.93 * 20.3
+    half = np.sqrt(20.3 ** 2 - (rows - 35.6) ** 2)
+    assert np.allclose(left, 40.2 - half) and np.allclose(right, 40.2 + half)
+    long = right - left > 20
+    assert np.allclose(interior[long], 98.0, atol=1.0)
+    with pytest.raises(ValueError, match="not an ellipse"):
+        predicted_chords(a, np.diag([1.0, -1.0, -1.0]), 0.93)
+
+
+def test_a_pass_keeps_at_most_max_lines_spread_over_the_lit_lines_and_ties_count_as_lit():
+    a = _disc()
+    q = ellipse_to_conic(np.array([40.2, 35.6]), np.array([20.3, 20.3]), 0.0)
+    rows, left, right, interior = predicted_chords(a, q, 0.93)
+    n = len(rows)
+    interior = np.full(n, 98.0)
+    interior[::3] = 49.0                                # exactly half of the brightest: still lit
+    interior[1] = 48.9                                  # below half: dark
+    pts, plateau, background, lit = edge_lines(a, rows, left, right, interior, q, lit_fraction=0.5,
+                                               min_contrast_dn=3.0, max_lines=None, half_window=3)
+    assert lit == n - 1 and rows[1] not in pts[:, 1]
+    pts, *_, lit = edge_lines(a, rows, left, right, interior, q, lit_fraction=0.5, min_contrast_dn=3.0,
+                              max_lines=10, half_window=3)
+    lines = np.unique(pts[:, 1])
+    assert lit == n - 1 and len(lines) == 10 and lines[0] == rows[0] and lines[-1] == rows[-1]
+    # both ends of each line, on the disc's edge
+    assert np.all(np.abs(np.hypot(pts[:, 0] - 40.2, pts[:, 1] - 35.6) - 20.3) < 0.15)
+
+
+def test_the_conic_fit_takes_a_noise_free_circle_through_the_general_eigensolver():
+    # (exact points: the reduced problem's roots repeat and the cubic's eigenvectors are not unique)
+    t = np.linspace(0, 2 * np.pi, 20, endpoint=False)
+    for (a, b), angle in (((100.0, 100.0), 0.0), ((50.0, 20.0), 0.3)):
+        pts = np.column_stack([a * np.cos(t), b * np.sin(t)])
+        pts = pts @ np.array([[np.cos(angle), np.sin(angle)], [-np.sin(angle), np.cos(angle)]]) + [500.0, 300.0]
+        centre, axes, _ = conic_to_ellipse(fit_ellipse_direct(pts))
+        assert np.allclose(centre, [500.0, 300.0], atol=1e-9) and np.allclose(axes, [a, b], atol=1e-9)
+
+
+def test_ring_levels_leave_out_the_samples_beyond_the_frame():
+    gray = np.full((60, 80), 10, dtype=np.uint8)
+    gray[:, 40:] = 30
+    m = np.eye(2) / 20.0 ** 2                            # a circle of radius 20 px
+    lines = np.array([30, 31])
+    inside = _ring_levels(gray, None, lines, lines - 30.0, 40.0, m, np.array([[0.5, 0.9]]), 0)
+    assert np.allclose(inside, 20.0)                     # 4 samples at 10 DN (left), 4 at 30 (right)
+    cut = _ring_levels(gray, None, lines, lines - 30.0, 75.0, m, np.array([[0.5, 0.9]]), 0)
+    assert np.allclose(cut, 30.0)                        # only the left samples lie in the frame
+    gone = _ring_levels(gray, None, lines, lines - 30.0, 150.0, m, np.array([[0.5, 0.9]]), 0)
+    assert np.all(np.isnan(gone))
+
+
+def test_a_blurred_edge_is_found_where_it_is_half_way_up():
+    a = _disc_lines(30.37)
+    n = len(a)
+    r = np.arange(n)
+    x, plateau, background, contrast = edge_crossings(a, r, np.full(n, 29.0), np.ones(n), np.ones(n),
+                                                      np.zeros(n), np.full(n, np.nan), 3.0, 3)
+    # the levels beside the guess: 3..9 px inside, 4..10 px outside
+    assert np.allclose(plateau, a[0, 32:39].mean()) and np.allclose(background, a[0, 19:26].mean())
+    assert np.allclose(contrast, plateau - background)
+    # linear interpolation between the two pixel centres that bracket the half-level
+    assert np.all(np.abs(x - 30.37) < 0.05)
+    # from the other side (the lamp to the left: inward -1) the same edge of the mirrored lines
+    xm, *_ = edge_crossings(np.ascontiguousarray(a[:, ::-1]), r, np.full(n, 79 - 29.0), -np.ones(n), np.ones(n),
+                            np.zeros(n), np.full(n, np.nan), 3.0, 3)
+    assert np.allclose(79 - xm, x, atol=1e-9)
+
+
+def test_no_edge_near_the_guess_is_nan_and_a_line_outside_the_region_is_refused():
+    a = _disc_lines(30.37)
+    r = np.arange(4)
+    far = edge_crossings(a, r, np.full(4, 60.0), np.ones(4), np.ones(4), np.zeros(4), np.full(4, np.nan), 3.0, 3)[0]
+    assert np.all(np.isnan(far))                   # all lit around x = 60: no crossing within 3 px
+    with pytest.raises(IndexError, match="outside the region"):
+        edge_crossings(a, np.array([0, 40]), np.full(2, 29.0), np.ones(2), np.ones(2), np.zeros(2),
+                       np.full(2, np.nan), 3.0, 3)
+
+
+def test_the_kernel_is_built_once_per_source_and_a_missing_compiler_says_so(tmp_path, monkeypatch):
+    monkeypatch.setenv("VLP_CACHE_DIR", str(tmp_path / "cache"))
+    native.load("edges")
+    built = list((tmp_path / "cache").iterdir())
+    assert len(built) == 1 and built[0].name.startswith("edges-") and built[0].suffix == ".so"
+    stamp = built[0].stat().st_mtime_ns
+    native.load("edges")                       # cached: not built again
+    assert built[0].stat().st_mtime_ns == stamp and len(list((tmp_path / "cache").iterdir())) == 1
+    monkeypatch.setenv("VLP_CACHE_DIR", str(tmp_path / "empty"))
+    monkeypatch.setenv("CC", str(tmp_path / "no-such-cc"))
+    with pytest.raises(native.NativeBuildError, match="needs a C compiler"):
+        native.load("edges")
+    assert not any((tmp_path / "empty").iterdir())   # nothing half-built left behind
+    monkeypatch.delenv("CC")
+    (tmp_path / "a-file").write_text("")
+    monkeypatch.setenv("VLP_CACHE_DIR", str(tmp_path / "a-file" / "vlp"))      # not a directory
+    with pytest.raises(native.NativeBuildError, match="set VLP_CACHE_DIR to a writable directory"):
+        native.load("edges")
