@@ -7,32 +7,37 @@ import pytest
 
 from receiver.image import native
 from receiver.geometry.conic import conic_to_ellipse, ellipse_to_conic
-from receiver.image.edges import edge_crossings, edge_lines, first_pass_chords, predicted_chords
+from receiver.image.edges import Region, edge_crossings, edge_lines, first_pass_chords, linear_levels, predicted_chords
 from receiver.image.ellipse import fit_ellipse_direct
 from receiver.image.outline_check import _ring_levels
 
 
+def _region(a: np.ndarray, readout_axis: str = "rows") -> Region:
+    """The whole of a uint8 array (lines x across) as a region."""
+    return Region(a if readout_axis == "rows" else np.ascontiguousarray(a.T), (0, 0, 10 ** 6, 10 ** 6), readout_axis)
+
+
 def _disc_lines(edge_px: float, n_lines: int = 40, width: int = 80, level: float = 120.0, bg: float = 10.0):
     """Lines whose light starts at across-position ``edge_px`` (a left edge: lamp to the right),
-    blurred like a lens (erf, sigma 0.9 px)."""
+    blurred like a lens (erf, sigma 0.9 px), in uint8."""
     x = np.arange(width, dtype=float)
     step = 0.5 * (1 + np.vectorize(math.erf)((x - edge_px) / (0.9 * math.sqrt(2))))
-    return np.tile(bg + (level - bg) * step, (n_lines, 1)).astype(np.float32)
+    return np.tile(np.round(bg + (level - bg) * step), (n_lines, 1)).astype(np.uint8)
 
 
 def _disc(radius: float = 20.3, centre=(40.2, 35.6), shape=(72, 84), level: float = 100.0, bg: float = 2.0):
-    """A flat disc (area-sampled edge) in readout coordinates a[line, across]."""
+    """A flat disc (area-sampled edge) in readout coordinates a[line, across], uint8."""
     yy, xx = np.mgrid[:shape[0], :shape[1]]
     sub = np.zeros(shape)
     for dy in np.linspace(-0.4, 0.4, 5):                 # 5 x 5 samples per pixel
         for dx in np.linspace(-0.4, 0.4, 5):
             sub += np.hypot(xx + dx - centre[0], yy + dy - centre[1]) <= radius
-    return (bg + (level - bg) * sub / 25).astype(np.float32)
+    return np.round(bg + (level - bg) * sub / 25).astype(np.uint8)
 
 
 def test_the_first_pass_chords_end_just_outside_the_disc_on_every_step_th_line():
     a, (cx, cy), r = _disc(), (40.2, 35.6), 20.3
-    rows, left, right, rim, threshold = first_pass_chords(a, (cy - 21, cy + 21), cx, 3.0, step=4)
+    rows, left, right, rim, threshold = first_pass_chords(_region(a), (cy - 21, cy + 21), cx, 3.0, step=4)
     assert np.all(np.diff(rows) == 4) and rows[0] >= cy - 21
     half = np.sqrt(np.maximum(r * r - (rows - cy) ** 2, 0))
     inner = half > 8                                    # off the caps, where the chord is well defined
@@ -46,28 +51,28 @@ def test_the_first_pass_chords_end_just_outside_the_disc_on_every_step_th_line()
 def test_predicted_chords_are_the_outline_s_chords_with_their_levels():
     a = _disc()
     q = ellipse_to_conic(np.array([40.2, 35.6]), np.array([20.3, 20.3]), 0.0)
-    rows, left, right, interior = predicted_chords(a, q, 0.93)
+    rows, left, right, interior = predicted_chords(_region(a), q, 0.93)
     assert rows[0] >= 35.6 - 0.93 * 20.3 and rows[-1] <= 35.6 + 0.93 * 20.3
     half = np.sqrt(20.3 ** 2 - (rows - 35.6) ** 2)
     assert np.allclose(left, 40.2 - half) and np.allclose(right, 40.2 + half)
     long = right - left > 20
     assert np.allclose(interior[long], 98.0, atol=1.0)
     with pytest.raises(ValueError, match="not an ellipse"):
-        predicted_chords(a, np.diag([1.0, -1.0, -1.0]), 0.93)
+        predicted_chords(_region(a), np.diag([1.0, -1.0, -1.0]), 0.93)
 
 
 def test_a_pass_keeps_at_most_max_lines_spread_over_the_lit_lines_and_ties_count_as_lit():
     a = _disc()
     q = ellipse_to_conic(np.array([40.2, 35.6]), np.array([20.3, 20.3]), 0.0)
-    rows, left, right, interior = predicted_chords(a, q, 0.93)
+    rows, left, right, interior = predicted_chords(_region(a), q, 0.93)
     n = len(rows)
     interior = np.full(n, 98.0)
     interior[::3] = 49.0                                # exactly half of the brightest: still lit
     interior[1] = 48.9                                  # below half: dark
-    pts, plateau, background, lit = edge_lines(a, rows, left, right, interior, q, lit_fraction=0.5,
+    pts, plateau, background, lit = edge_lines(_region(a), rows, left, right, interior, q, lit_fraction=0.5,
                                                min_contrast_dn=3.0, max_lines=None, half_window=3)
     assert lit == n - 1 and rows[1] not in pts[:, 1]
-    pts, *_, lit = edge_lines(a, rows, left, right, interior, q, lit_fraction=0.5, min_contrast_dn=3.0,
+    pts, *_, lit = edge_lines(_region(a), rows, left, right, interior, q, lit_fraction=0.5, min_contrast_dn=3.0,
                               max_lines=10, half_window=3)
     lines = np.unique(pts[:, 1])
     assert lit == n - 1 and len(lines) == 10 and lines[0] == rows[0] and lines[-1] == rows[-1]
@@ -102,7 +107,7 @@ def test_a_blurred_edge_is_found_where_it_is_half_way_up():
     a = _disc_lines(30.37)
     n = len(a)
     r = np.arange(n)
-    x, plateau, background, contrast = edge_crossings(a, r, np.full(n, 29.0), np.ones(n), np.ones(n),
+    x, plateau, background, contrast = edge_crossings(_region(a), r, np.full(n, 29.0), np.ones(n), np.ones(n),
                                                       np.zeros(n), np.full(n, np.nan), 3.0, 3)
     # the levels beside the guess: 3..9 px inside, 4..10 px outside
     assert np.allclose(plateau, a[0, 32:39].mean()) and np.allclose(background, a[0, 19:26].mean())
@@ -110,7 +115,7 @@ def test_a_blurred_edge_is_found_where_it_is_half_way_up():
     # linear interpolation between the two pixel centres that bracket the half-level
     assert np.all(np.abs(x - 30.37) < 0.05)
     # from the other side (the lamp to the left: inward -1) the same edge of the mirrored lines
-    xm, *_ = edge_crossings(np.ascontiguousarray(a[:, ::-1]), r, np.full(n, 79 - 29.0), -np.ones(n), np.ones(n),
+    xm, *_ = edge_crossings(_region(np.ascontiguousarray(a[:, ::-1])), r, np.full(n, 79 - 29.0), -np.ones(n), np.ones(n),
                             np.zeros(n), np.full(n, np.nan), 3.0, 3)
     assert np.allclose(79 - xm, x, atol=1e-9)
 
@@ -118,10 +123,10 @@ def test_a_blurred_edge_is_found_where_it_is_half_way_up():
 def test_no_edge_near_the_guess_is_nan_and_a_line_outside_the_region_is_refused():
     a = _disc_lines(30.37)
     r = np.arange(4)
-    far = edge_crossings(a, r, np.full(4, 60.0), np.ones(4), np.ones(4), np.zeros(4), np.full(4, np.nan), 3.0, 3)[0]
+    far = edge_crossings(_region(a), r, np.full(4, 60.0), np.ones(4), np.ones(4), np.zeros(4), np.full(4, np.nan), 3.0, 3)[0]
     assert np.all(np.isnan(far))                   # all lit around x = 60: no crossing within 3 px
     with pytest.raises(IndexError, match="outside the region"):
-        edge_crossings(a, np.array([0, 40]), np.full(2, 29.0), np.ones(2), np.ones(2), np.zeros(2),
+        edge_crossings(_region(a), np.array([0, 40]), np.full(2, 29.0), np.ones(2), np.ones(2), np.zeros(2),
                        np.full(2, np.nan), 3.0, 3)
 
 
@@ -143,3 +148,21 @@ def test_the_kernel_is_built_once_per_source_and_a_missing_compiler_says_so(tmp_
     monkeypatch.setenv("VLP_CACHE_DIR", str(tmp_path / "a-file" / "vlp"))      # not a directory
     with pytest.raises(native.NativeBuildError, match="set VLP_CACHE_DIR to a writable directory"):
         native.load("edges")
+
+
+def test_a_region_reads_the_frame_in_place_along_either_axis_through_its_levels():
+    gray = np.random.default_rng(3).integers(0, 256, size=(50, 70)).astype(np.uint8)
+    levels = linear_levels(2.2)
+    box = (10, 5, 60, 45)                                 # u0, v0, u1, v1
+    rows, columns = Region(gray, box, "rows", levels), Region(gray, box, "columns", levels)
+    assert np.array_equal(rows.array(), levels[gray[5:45, 10:60]]) and (rows.l0, rows.c0) == (5, 10)
+    assert np.array_equal(columns.array(), levels[gray[5:45, 10:60].T]) and (columns.l0, columns.c0) == (10, 5)
+    # a disc stored transposed and read along columns gives the chords read along rows
+    a = _disc()
+    stored = np.ascontiguousarray(a.T)                   # readout lines are now the columns
+    by_rows = first_pass_chords(_region(a), (15.0, 56.0), 40.2, 3.0)
+    by_columns = first_pass_chords(Region(stored, (0, 0, 10 ** 6, 10 ** 6), "columns"), (15.0, 56.0), 40.2, 3.0)
+    for x, y in zip(by_rows, by_columns):
+        assert np.array_equal(x, y, equal_nan=True)
+    with pytest.raises(TypeError, match="uint8"):
+        Region(gray.astype(float), box, "rows")

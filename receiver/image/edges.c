@@ -1,6 +1,8 @@
 /* A lamp's edge points, line by line: see edges.py, which builds this file
  * (receiver/image/native.py) and documents the arguments, the chords and the edge model.
- * a: the lamp's region, nl lines x nc across, row-major float, in every function.
+ * g: the lamp's region in every function, nl lines x nc across of a uint8 frame read in place
+ * (byte strides for a line and an across step: either readout axis without a copy), each
+ * value taken through a 256-level table (the JPEG's gamma undone, or the identity).
  *
  * edge_crossings: per edge i < n: line r[i],
  * and in edges (5 x n): guess g, direction inw (+1 / -1) toward the lamp, stretch st,
@@ -11,6 +13,29 @@
 #include <math.h>
 #include <stdlib.h>
 #include <string.h>
+
+typedef struct {
+    const unsigned char *p;     /* the region's (line 0, across 0) */
+    long line_stride, across_stride, nl, nc;
+    const float *lut;
+} Region;
+
+typedef struct {                /* one line of a region */
+    const unsigned char *p;
+    long step;
+    const float *lut;
+} Line;
+
+static Line line_of(const Region *g, long y)
+{
+    Line l = {g->p + y * g->line_stride, g->across_stride, g->lut};
+    return l;
+}
+
+static float at(Line l, long c)
+{
+    return l.lut[l.p[c * l.step]];
+}
 
 /* Samples beside an edge at normal distances 3..15 px inside and 4..16 px outside: the plateau
  * and the background are the means of the first 7, their slopes from all 13. */
@@ -29,10 +54,10 @@ static const double MAX_RIM_SLOPE = 1.0;
 static const double MAX_GLARE_SLOPE = 0.05;
 static const long MIN_SLOPE_LINES = 10;
 
-static float sample(const float *row, long nc, double x)
+static float sample(Line row, long nc, double x)
 {
     long c = lrint(x);                      /* half to even (the default rounding), as numpy rint */
-    return row[c < 0 ? 0 : (c > nc - 1 ? nc - 1 : c)];
+    return at(row, c < 0 ? 0 : (c > nc - 1 ? nc - 1 : c));
 }
 
 /* The k-th smallest of v[0..m) (Hoare's selection: v is reordered so that v[k] is it, with
@@ -80,10 +105,11 @@ static double clip(double v, double lo, double hi)
     return v < lo ? lo : (v > hi ? hi : v);
 }
 
-int edge_crossings(const float *a, long nl, long nc, long n, const long *r, const double *edges,
+int edge_crossings(const Region *g, long n, const long *r, const double *edges,
                    double min_contrast, long half_window, double *out)
 {
-    const double *g = edges, *inw = edges + n, *st = edges + 2 * n, *gr = edges + 3 * n, *room = edges + 4 * n;
+    long nl = g->nl, nc = g->nc;
+    const double *guess = edges, *inw = edges + n, *st = edges + 2 * n, *gr = edges + 3 * n, *room = edges + 4 * n;
     double *x = out, *plateau = out + n, *background = out + 2 * n, *contrast = out + 3 * n;
     for (long i = 0; i < n; i++)
         if (r[i] < 0 || r[i] >= nl)
@@ -99,11 +125,11 @@ int edge_crossings(const float *a, long nl, long nc, long n, const long *r, cons
     }
     long m = 0;
     for (long i = 0; i < n; i++) {
-        const float *row = a + r[i] * nc;
+        Line row = line_of(g, r[i]);
         double step = inw[i] * st[i], p = 0.0, b = 0.0;
         for (int j = 0; j < N_SIDE; j++) {
-            inner[i * N_SIDE + j] = sample(row, nc, g[i] + step * (3 + j));
-            outer[i * N_SIDE + j] = sample(row, nc, g[i] - step * (4 + j));
+            inner[i * N_SIDE + j] = sample(row, nc, guess[i] + step * (3 + j));
+            outer[i * N_SIDE + j] = sample(row, nc, guess[i] - step * (4 + j));
         }
         for (int j = 0; j < N_MEAN; j++) {
             p += inner[i * N_SIDE + j];
@@ -126,7 +152,7 @@ int edge_crossings(const float *a, long nl, long nc, long n, const long *r, cons
         plateau[i] = p;
         background[i] = b;
         contrast[i] = p - b;
-        double far_out = g[i] - 16.0 * step;
+        double far_out = guess[i] - 16.0 * step;
         slope_line[i] = 15.0 * st[i] < room[i] && far_out >= 0 && far_out <= nc - 1
                         && contrast[i] > min_contrast && gr[i] > 0;
         m += slope_line[i];
@@ -151,7 +177,7 @@ int edge_crossings(const float *a, long nl, long nc, long n, const long *r, cons
         kb = clip(median(kbs, m), -MAX_GLARE_SLOPE, MAX_GLARE_SLOPE);
     }
     for (long i = 0; i < n; i++) {
-        const float *row = a + r[i] * nc;
+        Line row = line_of(g, r[i]);
         double deepest = isnan(room[i]) ? INFINITY : fmax(SMALL_PLATEAU_SHARE * room[i], 3.0);
         double weight[N_EDGE], count = 0.0, lever = 0.0;
         long depth[N_EDGE];
@@ -165,7 +191,7 @@ int edge_crossings(const float *a, long nl, long nc, long n, const long *r, cons
         double bg0 = background[i] - 7.0 * kb * contrast[i];
         double below = lever * k * gr[i] * contrast[i] + bg0;
         long toward = (long)inw[i];
-        long first = lrint(g[i]) - toward * (half_window + 1);
+        long first = lrint(guess[i]) - toward * (half_window + 1);
         double h_out = 0.0;
         int ok_out = 0;
         x[i] = NAN;
@@ -174,10 +200,10 @@ int edge_crossings(const float *a, long nl, long nc, long n, const long *r, cons
             double level = 0.0;
             for (int j = 0; j < N_EDGE; j++) {
                 long c = pos + depth[j];
-                level += row[c < 0 ? 0 : (c > nc - 1 ? nc - 1 : c)] * (weight[j] / count);
+                level += at(row, c < 0 ? 0 : (c > nc - 1 ? nc - 1 : c)) * (weight[j] / count);
             }
             level -= below;
-            double h = row[pos < 0 ? 0 : (pos > nc - 1 ? nc - 1 : pos)] - bg0 - 0.5 * level;
+            double h = at(row, pos < 0 ? 0 : (pos > nc - 1 ? nc - 1 : pos)) - bg0 - 0.5 * level;
             int ok = level > min_contrast && pos >= 0 && pos <= nc - 1;
             if (s > 0 && h_out < 0 && h >= 0 && ok_out && ok) {
                 x[i] = (double)(pos - toward) + inw[i] * h_out / (h_out - h);
@@ -193,11 +219,11 @@ int edge_crossings(const float *a, long nl, long nc, long n, const long *r, cons
 
 /* ------------------------------------------------------------------ chords */
 
-static double mean_of(const float *row, long nc, long lo, long hi)   /* row[lo..hi], clipped */
+static double mean_of(Line row, long nc, long lo, long hi)   /* row[lo..hi], clipped */
 {
     double s = 0.0;
     for (long j = lo; j <= hi; j++)
-        s += row[j < 0 ? 0 : (j > nc - 1 ? nc - 1 : j)];
+        s += at(row, j < 0 ? 0 : (j > nc - 1 ? nc - 1 : j));
     return s / (double)(hi - lo + 1);
 }
 
@@ -215,13 +241,13 @@ static void chord(const double *q, double y, double *lo, double *hi)
 }
 
 /* The first dark pixel (< near) on either side of column c: left = -1, right = nc if none. */
-static void ends(const float *row, long nc, long c, double near, long *left, long *right)
+static void ends(Line row, long nc, long c, double near, long *left, long *right)
 {
     long j;
-    for (j = c - 1; j >= 0 && !(row[j] < near); j--)
+    for (j = c - 1; j >= 0 && !(at(row, j) < near); j--)
         ;
     *left = j;
-    for (j = c + 1; j < nc && !(row[j] < near); j++)
+    for (j = c + 1; j < nc && !(at(row, j) < near); j++)
         ;
     *right = j;
 }
@@ -230,14 +256,14 @@ static void ends(const float *row, long nc, long c, double near, long *left, lon
  * where its lit chord is under MIN_CHORD_SHARE of the blob's (a core's chord). */
 static const double MIN_CHORD_SHARE = 0.7;
 
-static double rim_of(const float *row, long nc, long c, long left, long right, double bg,
+static double rim_of(Line row, long nc, long c, long left, long right, double bg,
                      const double *blob_q, double y)
 {
     double lv = 0.0, rv = 0.0;
     for (long j = 3; j <= 9; j++) {
         long cl = left + j < c ? left + j : c, cr = right - j > c ? right - j : c;
-        lv += row[cl < 0 ? 0 : (cl > nc - 1 ? nc - 1 : cl)];
-        rv += row[cr < 0 ? 0 : (cr > nc - 1 ? nc - 1 : cr)];
+        lv += at(row, cl < 0 ? 0 : (cl > nc - 1 ? nc - 1 : cl));
+        rv += at(row, cr < 0 ? 0 : (cr > nc - 1 ? nc - 1 : cr));
     }
     lv /= 7.0;
     rv /= 7.0;
@@ -258,9 +284,10 @@ static const double RIM_FRACTION = 0.3;
 /* The first pass's chords: lines ceil(lmin)..floor(lmax) (within the region) every step-th,
  * searched outward from column round(centre_x).  Out: rows_out and out (4 x nl: guess left,
  * guess right, rim, threshold) of the lines kept; returns how many, or -1 if out of memory. */
-long first_pass_chords(const float *a, long nl, long nc, double lmin, double lmax, long step,
+long first_pass_chords(const Region *g, double lmin, double lmax, long step,
                        double centre_x, double min_contrast, const double *blob_q, long *rows_out, double *out)
 {
+    long nl = g->nl, nc = g->nc;
     double *gl = out, *gr = out + nl, *rim_out = out + 2 * nl, *threshold_out = out + 3 * nl;
     long c = lrint(centre_x);
     c = c < 0 ? 0 : (c > nc - 1 ? nc - 1 : c);
@@ -268,18 +295,20 @@ long first_pass_chords(const float *a, long nl, long nc, double lmin, double lma
     double *border = malloc(sizeof(double) * (size_t)(2 * k * nl + 1));
     if (!border)
         return -1;
-    for (long i = 0; i < nl; i++)
+    for (long i = 0; i < nl; i++) {
+        Line row = line_of(g, i);
         for (long j = 0; j < k; j++) {
-            border[m++] = a[i * nc + j];
-            border[m++] = a[i * nc + nc - k + j];
+            border[m++] = at(row, j);
+            border[m++] = at(row, nc - k + j);
         }
+    }
     double bg = m ? median(border, m) : NAN;
     free(border);
     long first = (long)ceil(lmin), last = (long)floor(lmax), n = 0;
     first = first < 0 ? 0 : first;
     last = last > nl - 1 ? nl - 1 : last;
     for (long y = first; y <= last; y += step) {
-        const float *row = a + y * nc;
+        Line row = line_of(g, y);
         double level = mean_of(row, nc, c - 3 < 0 ? 0 : c - 3, c + 3 < nc - 1 ? c + 3 : nc - 1) - bg;
         double centre_level = FIRST_PASS_FRACTION * level;
         double threshold = fmax(centre_level, min_contrast);
@@ -311,9 +340,10 @@ long first_pass_chords(const float *a, long nl, long nc, double lmin, double lma
  * cap_fraction of its half-height, where it is more than 8 px wide.  Out: rows_out and out
  * (3 x nl: guess left, guess right, rim level 3..9 px in minus the background 4..10 px out);
  * returns how many lines, or -1 if q is not an ellipse. */
-long predicted_chords(const float *a, long nl, long nc, const double *q, double cap_fraction,
+long predicted_chords(const Region *g, const double *q, double cap_fraction,
                       long *rows_out, double *out)
 {
+    long nl = g->nl, nc = g->nc;
     double *gl = out, *gr = out + nl, *interior = out + 2 * nl;
     double qa = q[0], qb = 0.5 * (q[1] + q[3]), qc = q[4], qd = 0.5 * (q[2] + q[6]), qe = 0.5 * (q[5] + q[7]);
     double det2 = qa * qc - qb * qb;
@@ -333,7 +363,7 @@ long predicted_chords(const float *a, long nl, long nc, const double *q, double 
         chord(q, (double)y, &lo, &hi);
         if (!(isfinite(lo) && hi - lo > 8))
             continue;
-        const float *row = a + y * nc;
+        Line row = line_of(g, y);
         double rim_l = 0.0, rim_r = 0.0, bg_l = 0.0, bg_r = 0.0;
         for (int j = 0; j < 7; j++) {
             rim_l += sample(row, nc, lo + (3 + j));
@@ -364,11 +394,12 @@ static const double MAX_STRETCH = 3.0;
  * along its normal.  Out (4 x 2n): x, line, plateau, background of the edge points found;
  * counts[0]: lit lines.  Returns the number of points; -1 if out of memory, -2 if a line is
  * outside the region. */
-long edge_lines(const float *a, long nl, long nc, long n, const long *rows, const double *chords,
+long edge_lines(const Region *g, long n, const long *rows, const double *chords,
                 const double *q, double lit_fraction, double min_contrast, long max_lines, long half_window,
                 int resample, double *out, long *counts)
 {
     const double *gl = chords, *gr = chords + n, *interior = chords + 2 * n;
+    long nc = g->nc;
     counts[0] = 0;
     if (n == 0)
         return 0;
@@ -442,13 +473,13 @@ long edge_lines(const float *a, long nl, long nc, long n, const long *rows, cons
     for (int k = 1; k < 5; k++)          /* close up the rows to e each */
         memmove(edges + k * e, edges + 2 * k * n, sizeof(double) * (size_t)e);
     long status = 0, npts = 0;
-    if ((status = edge_crossings(a, nl, nc, e, r, edges, min_contrast, half_window, res)) != 0)
+    if ((status = edge_crossings(g, e, r, edges, min_contrast, half_window, res)) != 0)
         goto done;
     if (resample) {        /* the levels again beside the crossings found, searched within 3 px */
         for (long i = 0; i < e; i++)
             if (isfinite(res[i]))
                 edges[i] = res[i];
-        if ((status = edge_crossings(a, nl, nc, e, r, edges, min_contrast, 3, res)) != 0)
+        if ((status = edge_crossings(g, e, r, edges, min_contrast, 3, res)) != 0)
             goto done;
     }
     for (long i = 0; i < e; i++) {

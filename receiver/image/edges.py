@@ -6,8 +6,8 @@ predicts it), keeps the lit lines and measures both ends of each: a few hundred 
 from ~30 pixels beside it.  In numpy that was a hundred array calls per pass whose overhead, not
 their arithmetic, took most of a tracked frame; the C loops give the same points in a tenth.
 
-Arrays are a lamp's region in readout coordinates, ``a[line, across]`` (ellipse._Region); an
-edge is a line ``r`` (row index of ``a``), a guess ``g`` of its across-position (array index
+Every kernel reads a lamp's region (:class:`Region`) in readout coordinates (line, across)
+in place in the uint8 frame, through a table of linearised levels; an edge is a line ``r``, a guess ``g`` of its across-position (array index
 units), the direction ``inw`` (+1 / -1) toward the lamp along the line, ``st`` the distance along
 the line per px of distance along the outline's normal (1 / |n_across|: samples are placed by
 their normal distance, so a line meeting the outline obliquely near its caps is sampled at the
@@ -28,21 +28,71 @@ _LIB = load("edges")
 _P, _L, _D = ctypes.c_void_p, ctypes.c_long, ctypes.c_double
 _C = _LIB.edge_crossings
 _C.restype = ctypes.c_int
-_C.argtypes = [_P, _L, _L, _L, _P, _P, _D, _L, _P]
+_C.argtypes = [_P, _L, _P, _P, _D, _L, _P]
 _FIRST = _LIB.first_pass_chords
 _FIRST.restype = _L
-_FIRST.argtypes = [_P, _L, _L, _D, _D, _L, _D, _D, _P, _P, _P]
+_FIRST.argtypes = [_P, _D, _D, _L, _D, _D, _P, _P, _P]
 _PREDICTED = _LIB.predicted_chords
 _PREDICTED.restype = _L
-_PREDICTED.argtypes = [_P, _L, _L, _P, _D, _P, _P]
+_PREDICTED.argtypes = [_P, _P, _D, _P, _P]
 _LINES = _LIB.edge_lines
 _LINES.restype = _L
-_LINES.argtypes = [_P, _L, _L, _L, _P, _P, _P, _D, _D, _L, _L, ctypes.c_int, _P, _P]
+_LINES.argtypes = [_P, _L, _P, _P, _P, _D, _D, _L, _L, ctypes.c_int, _P, _P]
 
 
-def edge_crossings(a, r, g, inw, st, gr, room, min_contrast_dn: float, half_window: int):
-    """(x, plateau, background, contrast), each (N,) float, of the N edges (see the module
-    docstring; ``a`` is taken as float32): the levels beside each guess (DN: the plateau 3..9
+class _CRegion(ctypes.Structure):
+    _fields_ = [("p", _P), ("line_stride", _L), ("across_stride", _L), ("nl", _L), ("nc", _L), ("lut", _P)]
+
+
+def linear_levels(gamma: float) -> np.ndarray:
+    """The 256 linearised levels (float32) of a JPEG with display gamma ``gamma``
+    (DN = 255 x^(1/gamma)); the identity for gamma 1."""
+    if gamma == 1.0:
+        return _IDENTITY
+    return (255.0 * (np.arange(256) / 255.0) ** gamma).astype(np.float32)
+
+
+_IDENTITY = np.arange(256, dtype=np.float32)
+
+
+class Region:
+    """A lamp's search box in readout coordinates: line l0 + i, across c0 + j of a uint8
+    frame, read in place (a view: no copy, no transpose for readout along columns), each value
+    through ``levels`` (256 float32, e.g. :func:`linear_levels`).  ``bbox``: (u0, v0, u1, v1),
+    half-open, clipped to the frame; ``readout_axis``: "rows" (line = v) or "columns" (line = u)."""
+
+    def __init__(self, gray: np.ndarray, bbox, readout_axis: str, levels: np.ndarray = _IDENTITY):
+        gray = np.asarray(gray)
+        if gray.dtype != np.uint8 or gray.ndim != 2:
+            raise TypeError(f"a lamp's region is read from a 2-D uint8 frame, got {gray.dtype} {gray.shape}")
+        u0, v0, u1, v1 = (int(x) for x in bbox)
+        u0, v0 = max(u0, 0), max(v0, 0)
+        roi = gray[v0:v1, u0:u1]
+        (sv, su), (nv, nu) = roi.strides, roi.shape
+        self.levels = np.ascontiguousarray(levels, dtype=np.float32)
+        self._roi = roi                             # (the C struct points into it)
+        self._transposed = readout_axis != "rows"
+        if readout_axis == "rows":
+            self.l0, self.c0, self.nl, self.nc = v0, u0, nv, nu
+            strides = (sv, su)
+        else:
+            self.l0, self.c0, self.nl, self.nc = u0, v0, nu, nv
+            strides = (su, sv)
+        self._c = _CRegion(roi.ctypes.data, strides[0], strides[1], self.nl, self.nc, self.levels.ctypes.data)
+        self.ref = ctypes.byref(self._c)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.nl, self.nc
+
+    def array(self) -> np.ndarray:
+        """The region's levels as a float32 array [line, across] (a copy)."""
+        return self.levels[self._roi.T if self._transposed else self._roi]
+
+
+def edge_crossings(region: Region, r, g, inw, st, gr, room, min_contrast_dn: float, half_window: int):
+    """(x, plateau, background, contrast), each (N,) float, of the N edges of ``region`` (see the
+    module docstring): the levels beside each guess (DN: the plateau 3..9
     px inside, the background 4..10 px outside) and the sub-pixel across-position x (array
     index units; NaN if none) of the edge within ``half_window`` px of the guess.
 
@@ -71,63 +121,54 @@ def edge_crossings(a, r, g, inw, st, gr, room, min_contrast_dn: float, half_wind
     light, so the stripes scale it too); at 5 % glare it otherwise moves the points ~0.01 px
     outward.  Only lines whose long windows stay inside the chord and the region measure them.
     """
-    a = np.ascontiguousarray(a, dtype=np.float32)
     r = np.ascontiguousarray(r, dtype=np.int64)
     n = len(r)
     edges = np.empty((5, n))        # one buffer: each pointer handed to C costs more than a copy
     for k, v in enumerate((g, inw, st, gr, room)):
         edges[k] = v
     out = np.empty((4, n))          # x, plateau, background, contrast
-    status = _C(a.ctypes.data, a.shape[0], a.shape[1], n, r.ctypes.data, edges.ctypes.data,
-                float(min_contrast_dn), int(half_window), out.ctypes.data)
+    status = _C(region.ref, n, r.ctypes.data, edges.ctypes.data, float(min_contrast_dn), int(half_window),
+                out.ctypes.data)
     if status == -2:
-        raise IndexError(f"edge lines {r.min()}..{r.max()} outside the region's {a.shape[0]} lines")
+        raise IndexError(f"edge lines {r.min()}..{r.max()} outside the region's {region.nl} lines")
     if status != 0:
         raise MemoryError("edge_crossings: out of memory")
     return out[0], out[1], out[2], out[3]
 
 
-def _region(a: np.ndarray) -> np.ndarray:
-    if a.dtype != np.float32 or not a.flags.c_contiguous:
-        raise TypeError("a lamp's region is a C-contiguous float32 array (ellipse._Region)")
-    return a
-
-
-def first_pass_chords(a, line_range: tuple[float, float], centre_across: float, min_contrast_dn: float,
+def first_pass_chords(region: Region, line_range: tuple[float, float], centre_across: float, min_contrast_dn: float,
                       step: int = 1, blob_q: np.ndarray | None = None):
     """(rows, guess_l, guess_r, rim, threshold) of the lines ceil(lo)..floor(hi) of
     ``line_range`` (every ``step``-th, within the region) searched outward from column
     round(``centre_across``) without an outline.  See ellipse._first_pass_chords for the rule;
     ``blob_q``: the detected blob's conic in region (across, line) coordinates, or None."""
-    a = _region(a)
-    nl, nc = a.shape
+    nl = region.nl
     rows = np.empty(nl, dtype=np.int64)
     out = np.empty((4, nl))
     q = None if blob_q is None else np.ascontiguousarray(blob_q, dtype=float)
-    n = _FIRST(a.ctypes.data, nl, nc, float(line_range[0]), float(line_range[1]), int(step), float(centre_across),
+    n = _FIRST(region.ref, float(line_range[0]), float(line_range[1]), int(step), float(centre_across),
                float(min_contrast_dn), None if q is None else q.ctypes.data, rows.ctypes.data, out.ctypes.data)
     if n < 0:
         raise MemoryError("first_pass_chords: out of memory")
     return rows[:n], out[0, :n], out[1, :n], out[2, :n], out[3, :n]
 
 
-def predicted_chords(a, q_local: np.ndarray, cap_fraction: float):
+def predicted_chords(region: Region, q_local: np.ndarray, cap_fraction: float):
     """(rows, guess_l, guess_r, interior) where the outline ``q_local`` (region (across, line)
     coordinates) predicts each line's chord ends, on its lines within ``cap_fraction`` of its
     half-height that are over 8 px long; ``interior``: the line's level 3..9 px in from both ends
     minus the background 4..10 px outside (DN).  ValueError if q_local is not an ellipse."""
-    a = _region(a)
-    nl, nc = a.shape
+    nl = region.nl
     q = np.ascontiguousarray(q_local, dtype=float)
     rows = np.empty(nl, dtype=np.int64)
     out = np.empty((3, nl))
-    n = _PREDICTED(a.ctypes.data, nl, nc, q.ctypes.data, float(cap_fraction), rows.ctypes.data, out.ctypes.data)
+    n = _PREDICTED(region.ref, q.ctypes.data, float(cap_fraction), rows.ctypes.data, out.ctypes.data)
     if n < 0:
         raise ValueError("the predicted outline is not an ellipse")
     return rows[:n], out[0, :n], out[1, :n], out[2, :n]
 
 
-def edge_lines(a, rows, guess_l, guess_r, interior, q_local: np.ndarray | None, *, lit_fraction: float,
+def edge_lines(region: Region, rows, guess_l, guess_r, interior, q_local: np.ndarray | None, *, lit_fraction: float,
                min_contrast_dn: float, max_lines: int | None, half_window: int, resample: bool = False):
     """(points (N, 2) as (across, line), plateau (N,), background (N,), lines_lit) of one pass
     over the chords (rows, guess_l, guess_r, interior): the lit lines (``interior`` at least
@@ -137,8 +178,6 @@ def edge_lines(a, rows, guess_l, guess_r, interior, q_local: np.ndarray | None, 
     ``edge_crossings`` within ``half_window`` px of the guess.  ``q_local``: the outline that
     predicted the chords (samples along its normal) or None (a first pass: along the lines).
     ``resample``: the levels taken again beside the crossings found and searched within 3 px."""
-    a = _region(a)
-    nl, nc = a.shape
     n = len(rows)
     rows = np.ascontiguousarray(rows, dtype=np.int64)
     chords = np.empty((3, n))
@@ -146,7 +185,7 @@ def edge_lines(a, rows, guess_l, guess_r, interior, q_local: np.ndarray | None, 
     q = None if q_local is None else np.ascontiguousarray(q_local, dtype=float)
     out = np.empty((4, 2 * n))
     counts = np.zeros(1, dtype=np.int64)
-    m = _LINES(a.ctypes.data, nl, nc, n, rows.ctypes.data, chords.ctypes.data, None if q is None else q.ctypes.data,
+    m = _LINES(region.ref, n, rows.ctypes.data, chords.ctypes.data, None if q is None else q.ctypes.data,
                float(lit_fraction), float(min_contrast_dn), int(max_lines or 0), int(half_window), int(resample),
                out.ctypes.data, counts.ctypes.data)
     if m < 0:

@@ -40,7 +40,7 @@ import cv2
 import numpy as np
 
 from ..geometry.conic import conic_centre_value, conic_to_ellipse, ellipse_to_conic
-from .edges import edge_lines, first_pass_chords, predicted_chords
+from .edges import Region, edge_lines, first_pass_chords, linear_levels, predicted_chords
 from .native import load
 
 _SWAP = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
@@ -150,28 +150,6 @@ def _line_extent(q: np.ndarray) -> tuple[float, float]:
 
 # ---------------------------------------------------------------- edge points
 
-@dataclass
-class _Region:
-    """A lamp's search box in readout coordinates: a[line - l0, across - c0]."""
-
-    a: np.ndarray          # float32, lines x across
-    l0: int
-    c0: int
-
-
-def _region(gray: np.ndarray, bbox, readout_axis: str, gamma: float) -> _Region:
-    u0, v0, u1, v1 = bbox
-    roi = gray[v0:v1, u0:u1]
-    if readout_axis == "rows":
-        l0, c0 = v0, u0
-    else:
-        roi, l0, c0 = np.ascontiguousarray(roi.T), u0, v0
-    if gamma != 1.0:
-        lut = (255.0 * (np.arange(256) / 255.0) ** gamma).astype(np.float32)
-        return _Region(lut[roi], l0, c0)
-    return _Region(roi.astype(np.float32), l0, c0)
-
-
 def _chord_sums(integral: np.ndarray, rows: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     """Sum of each row's values over across-indices lo..hi-1, from the region's integral."""
     return integral[rows + 1, hi] - integral[rows, hi] - integral[rows + 1, lo] + integral[rows, lo]
@@ -204,7 +182,7 @@ class EdgeStats:
 # whose lines then looked lit at the core's level).
 
 
-def _first_pass_chords(reg: _Region, centre_local, blob_lines, min_contrast_dn: float, step: int = 1,
+def _first_pass_chords(reg: Region, centre_local, blob_lines, min_contrast_dn: float, step: int = 1,
                        blob_q: np.ndarray | None = None):
     """(rows, guess_l, guess_r, interior, threshold) without an outline: each row searched outward from
     ``centre_local`` for the first pixel that is back near the background (the region's
@@ -216,18 +194,18 @@ def _first_pass_chords(reg: _Region, centre_local, blob_lines, min_contrast_dn: 
     ``step``: search every step-th row only.  ``blob_q``: the detected blob's ellipse (local
     conic); rows whose lit chord is under MIN_CHORD_SHARE of its chord are not lit.
     ``threshold``: each row's "near the background" level over the background (DN)."""
-    return first_pass_chords(reg.a, blob_lines, centre_local[0], min_contrast_dn, step, blob_q)
+    return first_pass_chords(reg, blob_lines, centre_local[0], min_contrast_dn, step, blob_q)
 
 
-def _predicted_chords(reg: _Region, q_local: np.ndarray, cap_fraction: float):
+def _predicted_chords(reg: Region, q_local: np.ndarray, cap_fraction: float):
     """(rows, guess_l, guess_r, interior) where the previous fit ``q_local`` predicts each
     row's chord ends; ``interior``: the chord's rim level (3..9 px in from its ends) minus the
     background 4..10 px outside.  Not the chord's mean: a saturated core keeps that high on
     lines whose rim is OFF, and the lit lines next to it would look dim beside them."""
-    return predicted_chords(reg.a, q_local, cap_fraction)
+    return predicted_chords(reg, q_local, cap_fraction)
 
 
-def _edge_pass(reg: _Region, q_local: np.ndarray | None, centre_local, blob_lines, *,
+def _edge_pass(reg: Region, q_local: np.ndarray | None, centre_local, blob_lines, *,
                lit_fraction: float, min_contrast_dn: float, cap_fraction: float,
                half_window: int, stats: EdgeStats, resample: bool = False,
                blob_q: np.ndarray | None = None, max_lines: int | None = None) -> np.ndarray:
@@ -259,7 +237,7 @@ def _edge_pass(reg: _Region, q_local: np.ndarray | None, centre_local, blob_line
     # small lamp's plateau is sampled, in the first pass too: else a hotspot 3..9 px in puts the
     # half-level on it and the next passes stay there.
     pts, plateau, background, stats.lines_lit = edge_lines(
-        reg.a, rows, guess_l, guess_r, interior, q_local, lit_fraction=lit_fraction,
+        reg, rows, guess_l, guess_r, interior, q_local, lit_fraction=lit_fraction,
         min_contrast_dn=min_contrast_dn, max_lines=max_lines, half_window=half_window, resample=resample)
     if len(pts):
         stats.edge_levels = (plateau, background)
@@ -312,14 +290,14 @@ class RowProfile:
     background_dn: float
 
 
-def _to_image(points_rc: np.ndarray, reg: _Region, readout_axis: str) -> np.ndarray:
+def _to_image(points_rc: np.ndarray, reg: Region, readout_axis: str) -> np.ndarray:
     """(across, line) region indices -> image (u, v)."""
     across = points_rc[:, 0] + reg.c0
     line = points_rc[:, 1] + reg.l0
     return np.column_stack([across, line]) if readout_axis == "rows" else np.column_stack([line, across])
 
 
-def _conic_from_local(q_local: np.ndarray, reg: _Region, readout_axis: str) -> np.ndarray:
+def _conic_from_local(q_local: np.ndarray, reg: Region, readout_axis: str) -> np.ndarray:
     """Conic in region (across, line) index coordinates -> conic in image (u, v)."""
     t_inv = np.array([[1.0, 0, -reg.c0], [0, 1.0, -reg.l0], [0, 0, 1.0]])
     q = t_inv.T @ q_local @ t_inv
@@ -327,7 +305,7 @@ def _conic_from_local(q_local: np.ndarray, reg: _Region, readout_axis: str) -> n
     return normalise_conic(q)
 
 
-def _conic_to_local(q_image: np.ndarray, reg: _Region, readout_axis: str) -> np.ndarray:
+def _conic_to_local(q_image: np.ndarray, reg: Region, readout_axis: str) -> np.ndarray:
     """Conic in image (u, v) -> conic in region (across, line) index coordinates."""
     q = q_image if readout_axis == "rows" else _SWAP @ q_image @ _SWAP
     t = np.array([[1.0, 0, reg.c0], [0, 1.0, reg.l0], [0, 0, 1.0]])
@@ -344,7 +322,7 @@ RECENTRE_STEP = 8
 PREDICTED_HALF_WINDOW = 8
 
 
-def _recentred(reg: _Region, q_local: np.ndarray, min_contrast_dn: float) -> np.ndarray:
+def _recentred(reg: Region, q_local: np.ndarray, min_contrast_dn: float) -> np.ndarray:
     """The predicted outline ``q_local`` moved to the lamp's centre in this frame.
 
     A lamp's image moves tens of px from frame to frame in a swaying hand, but its size and
@@ -439,7 +417,7 @@ def fit_lamp(gray: np.ndarray, blob, *, readout_axis: str = "rows", K: np.ndarra
         raise ValueError(f"readout_axis must be 'rows' or 'columns', got {readout_axis!r}")
     if dist is not None and K is None:
         raise ValueError("undistorting edge points needs K (a focal length)")
-    reg = _region(gray, blob.bbox, readout_axis, gamma)
+    reg = Region(gray, blob.bbox, readout_axis, linear_levels(gamma))
     cu, cv = blob.centre_px
     if readout_axis == "rows":
         centre_local = (cu - reg.c0, cv - reg.l0)
@@ -607,7 +585,7 @@ def row_profile(gray: np.ndarray, fit: EllipseFit, *, readout_axis: str = "rows"
     bg = fit.background_dn if background_dn is None else background_dn
     share = _core_share(block, q_full, lines, a0)      # clipping: in JPEG DN
     if gamma != 1.0:
-        block = (255.0 * (np.arange(256) / 255.0) ** gamma)[block]      # linear light, as in _region
+        block = (255.0 * (np.arange(256) / 255.0) ** gamma)[block]      # linear light, as fit_lamp reads its region
     if share is None and np.isfinite(bg):
         share = _hotspot_share(block, fit, bg)           # levels: in the fit's (linear) units
     n = np.maximum(c_hi - c_lo, 0)
