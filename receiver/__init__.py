@@ -2,12 +2,13 @@
 
 Subpackages by stage, lowest first; a module imports only from its own stage or lower ones:
 
+    native      builds and loads the C kernels beside the modules that use them (no other receiver module)
     geometry/   conics, rotations and Euler angles (no other receiver module)
     camera/     the camera profile and EXIF                     (geometry)
     signal/     OOK protocol, rolling-shutter model, ID decoder, VCD  (nothing above)
     lampdb      the ID-location database (SQLite)               (nothing above)
-    image/      loading, blob detection, sub-pixel ellipse, row profiles, annotation  (camera, geometry)
-    pose/       pose and focal length from identified lamps: closed form, solvers, calibration  (geometry)
+    image/      loading, blob detection, sub-pixel ellipse, row profiles, annotation  (camera, geometry, native)
+    pose/       pose and focal length from identified lamps: closed form, solvers, calibration  (geometry, native)
     readout     a frame's stripe direction and tone (readout axis, row time from a known tone)  (image, signal)
     locate      one photo -> one fix: the stages above in order (all of the above)
     track/      a stream of frames -> a track: filter, smoother, f from the stream, readout motion  (locate and below)

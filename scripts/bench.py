@@ -2,7 +2,7 @@
 """`make bench`: time the receiver's stages and the two pose solvers on fixed inputs.
 
     .venv/bin/python scripts/bench.py                 # ~2 min: 3 frames x 30 runs, 200 solver calls,
-                                                      # a 16-frame tracked walk
+                                                      # a 16-frame tracked walk 3 times
     .venv/bin/python scripts/bench.py --quick         # seconds (used by the tests)
 
 Inputs are fixed (seed 0 by default): 12 MP frames rendered with the realism of
@@ -54,7 +54,7 @@ def main(argv=None) -> int:
     scene, frames = latency.make_frames(args.seed, n_frames)
     timing = latency.time_pipeline(scene, frames, runs, progress=False)
     solver_only = latency.time_solvers(scene, frames, calls)
-    tracking = time_tracking(4 if args.quick else 16, args.seed)
+    tracking = time_tracking(4 if args.quick else 16, args.seed, 1 if args.quick else 3)
     elapsed = time.monotonic() - t0
 
     rows = []
@@ -85,8 +85,8 @@ def main(argv=None) -> int:
     print("ours, solver phases (median ms): " + ", ".join(f"{p} {t:.3f}" for p, t in result["solver_phases_ms"].items()))
     print("status: " + "; ".join(f"{n}: {d}" for n, d in result["status"].items()))
     print(f"tracking (a walk's 12 MP frames, same run): full frame {tracking['full_frame']['median_ms']:.2f} ms "
-          f"({tracking['full_frame']['frames']} frames), tracked in windows {tracking['tracked']['median_ms']:.2f} ms "
-          f"({tracking['tracked']['frames']} frames), ratio {tracking['tracked_over_full_frame']:.3f} (target <= 0.25, "
+          f"({tracking['full_frame']['frames']} frame runs), tracked in windows {tracking['tracked']['median_ms']:.2f} ms "
+          f"({tracking['tracked']['frames']} frame runs), ratio {tracking['tracked_over_full_frame']:.3f} (target <= 0.25, "
           f"<= 3 ms)")
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -95,11 +95,13 @@ def main(argv=None) -> int:
     return 0
 
 
-def time_tracking(n_frames: int, seed: int) -> dict:
+def time_tracking(n_frames: int, seed: int, repeats: int = 3) -> dict:
     """Per-frame time (ms) of a tracked 12 MP frame in memory (receiver.track: windows around
     the lamps the track expects) against the full-frame pipeline on the same frames, one run
-    each, medians; frames of the paper's walk with the camera moving during the readout and
-    the focal length known (the speed, not the calibration, under test)."""
+    each, ``repeats`` times over the same frames (fresh trackers each time: one walk's dozen
+    frames are too few for a steady median on a shared host), medians over all; frames of the
+    paper's walk with the camera moving during the readout and the focal length known (the
+    speed, not the calibration, under test)."""
     from receiver import walk
     from receiver.camera.profile import default_profile
     from receiver.lampdb import Lamp
@@ -109,15 +111,17 @@ def time_tracking(n_frames: int, seed: int) -> dict:
     db = C.MemoryDB([Lamp(i, np.array(c), LAMP_RADIUS_M) for i, c in walk.TEN_LAMPS])
     frames = list(walk.render_walk(walk.walk_by_name("paper", seed), walk.TEN_LAMPS, profile, 3000.0, 30,
                                    seed=seed, n_frames=n_frames))
-    trackers = {"full_frame": Tracker(db, profile, windows=False), "tracked": Tracker(db, profile, windows=True)}
-    ms = {name: [] for name in trackers}
-    for t, image, _ in frames:          # both on each frame in turn: a load that changes hits both
-        for name, tracker in trackers.items():
-            t0 = time.perf_counter()
-            tracked = tracker.update(image, t)
-            if tracked.measured == ("windows" if tracker.windows else "frame"):
-                ms[name].append(1e3 * (time.perf_counter() - t0))
-    out = {name: {"median_ms": float(np.median(v)) if v else float("nan"), "frames": len(v)} for name, v in ms.items()}
+    ms = {"full_frame": [], "tracked": []}
+    for _ in range(repeats):
+        trackers = {"full_frame": Tracker(db, profile, windows=False), "tracked": Tracker(db, profile, windows=True)}
+        for t, image, _ in frames:          # both on each frame in turn: a load that changes hits both
+            for name, tracker in trackers.items():
+                t0 = time.perf_counter()
+                tracked = tracker.update(image, t)
+                if tracked.measured == ("windows" if tracker.windows else "frame"):
+                    ms[name].append(1e3 * (time.perf_counter() - t0))
+    out = {name: {"median_ms": float(np.median(v)) if v else float("nan"), "frames": len(v), "runs": repeats}
+           for name, v in ms.items()}
     out["tracked_over_full_frame"] = out["tracked"]["median_ms"] / out["full_frame"]["median_ms"]
     return out
 

@@ -1,11 +1,12 @@
 """The compiled edge passes (receiver/image/edges.c: chords, lit lines, crossings), the conic fit
-(conic_fit.c), the outline check's rings (rings.c) and how they are built (receiver.image.native)."""
+(conic_fit.c), the outline check's rings (rings.c) and how they are built (receiver.native)."""
 import math
 
 import numpy as np
 import pytest
 
-from receiver.image import native
+from receiver import native
+from receiver.image import edges as edges_module
 from receiver.geometry.conic import conic_to_ellipse, ellipse_to_conic
 from receiver.image.edges import Region, edge_crossings, edge_lines, first_pass_chords, linear_levels, predicted_chords
 from receiver.image.ellipse import fit_ellipse_direct
@@ -132,22 +133,22 @@ def test_no_edge_near_the_guess_is_nan_and_a_line_outside_the_region_is_refused(
 
 def test_the_kernel_is_built_once_per_source_and_a_missing_compiler_says_so(tmp_path, monkeypatch):
     monkeypatch.setenv("VLP_CACHE_DIR", str(tmp_path / "cache"))
-    native.load("edges")
+    native.load("edges", edges_module.__file__)
     built = list((tmp_path / "cache").iterdir())
     assert len(built) == 1 and built[0].name.startswith("edges-") and built[0].suffix == ".so"
     stamp = built[0].stat().st_mtime_ns
-    native.load("edges")                       # cached: not built again
+    native.load("edges", edges_module.__file__)            # cached: not built again
     assert built[0].stat().st_mtime_ns == stamp and len(list((tmp_path / "cache").iterdir())) == 1
     monkeypatch.setenv("VLP_CACHE_DIR", str(tmp_path / "empty"))
     monkeypatch.setenv("CC", str(tmp_path / "no-such-cc"))
     with pytest.raises(native.NativeBuildError, match="needs a C compiler"):
-        native.load("edges")
+        native.load("edges", edges_module.__file__)
     assert not any((tmp_path / "empty").iterdir())   # nothing half-built left behind
     monkeypatch.delenv("CC")
     (tmp_path / "a-file").write_text("")
     monkeypatch.setenv("VLP_CACHE_DIR", str(tmp_path / "a-file" / "vlp"))      # not a directory
     with pytest.raises(native.NativeBuildError, match="set VLP_CACHE_DIR to a writable directory"):
-        native.load("edges")
+        native.load("edges", edges_module.__file__)
 
 
 def test_a_region_reads_the_frame_in_place_along_either_axis_through_its_levels():

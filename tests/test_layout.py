@@ -5,12 +5,13 @@ from pathlib import Path
 RECEIVER = Path(__file__).resolve().parents[1] / "receiver"
 
 BELOW = {
+    "native": set(),
     "geometry": set(),
     "camera": {"geometry"},
     "signal": set(),
     "lampdb": set(),
-    "image": {"camera", "geometry"},
-    "pose": {"geometry"},
+    "image": {"camera", "geometry", "native"},
+    "pose": {"geometry", "native"},
     "readout": {"image", "signal"},
     "locate": {"geometry", "camera", "signal", "lampdb", "image", "pose", "readout"},
     "track": {"geometry", "camera", "signal", "lampdb", "image", "pose", "readout", "locate"},

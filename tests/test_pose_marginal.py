@@ -95,3 +95,27 @@ def test_a_fixed_focal_fit_starts_at_its_minimum(monkeypatch):
         r = solve_pose(lamps, camera_for(scene, focal_px=scene.focal_px))
         assert r.status == "ok"
         assert len(steps) == 1                          # the start itself; the fit is converged there
+
+
+def test_the_edge_summary_is_the_points_sampson_cost_to_second_order():
+    """summarise_edge_points (C): near its ellipse g the points' sum of squared Sampson distances
+    to any ellipse g' is |own|^2 + |R (g' - g)|^2, and g is that sum's minimum."""
+    from receiver.image.ellipse import fit_ellipse_direct, sampson_distance
+    from receiver.pose.refine import conics_from_coordinates, summarise_edge_points
+    rng = np.random.default_rng(5)
+    t = rng.uniform(0, 2 * np.pi, 300)
+    pts = np.column_stack([2100 + 80 * np.cos(t), 1500 + 50 * np.sin(t)])
+    pts = pts @ np.array([[np.cos(0.4), np.sin(0.4)], [-np.sin(0.4), np.cos(0.4)]]) + rng.normal(0, 0.2, pts.shape)
+    g, R, own = summarise_edge_points(pts, fit_ellipse_direct(pts))
+    assert np.allclose(R, np.triu(R)) and np.all(np.diag(R) > 0)
+
+    def cost(g2):
+        return float(np.sum(sampson_distance(conics_from_coordinates(g2), pts) ** 2))
+
+    assert cost(g) == pytest.approx(own @ own, rel=1e-4)
+    for _ in range(5):
+        d = rng.normal(0, 1, 5) * np.array([0.05, 0.05, 5.0, 5.0, 5.0])     # px, px^2
+        model = float(np.sum((R @ d) ** 2))
+        # the rise both ways is the model's (no linear term: g is the minimum)
+        assert cost(g + d) - cost(g) == pytest.approx(model, rel=0.05)
+        assert cost(g - d) - cost(g) == pytest.approx(model, rel=0.05)

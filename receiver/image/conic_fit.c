@@ -164,3 +164,14 @@ int fit_conic(const double *pts, long n, double *q, double *aux)
     conic_from_reduced(a1, aux, q);
     return 0;
 }
+
+/* Signed Sampson distances (px, negative inside) of n points (n x 2) to the conic q (9):
+ * p^T q p / (2 |(p^T q)_{0,1}|), p = (x, y, 1). */
+void sampson(const double *q, const double *pts, long n, double *out)
+{
+    for (long i = 0; i < n; i++) {
+        double x = pts[2 * i], y = pts[2 * i + 1];
+        double q0 = x * q[0] + y * q[3] + q[6], q1 = x * q[1] + y * q[4] + q[7], q2 = x * q[2] + y * q[5] + q[8];
+        out[i] = (q0 * x + q1 * y + q2) / (2.0 * hypot(q0, q1));
+    }
+}

@@ -420,9 +420,13 @@ long edge_lines(const Region *g, long n, const long *rows, const double *chords,
         capped[i] = fmin(interior[i], cap);
     long m = 0;
     for (long i = 0; i < n; i++) {
-        double env = -INFINITY;
-        for (long j = i - LIT_WINDOW / 2; j <= i + LIT_WINDOW / 2; j++)
-            env = fmax(env, capped[j < 0 ? 0 : (j > n - 1 ? n - 1 : j)]);
+        /* the window's maximum (the ends repeated: the window clipped), compared inline: a
+         * libm fmax per sample was most of the pass */
+        long lo = i - LIT_WINDOW / 2 < 0 ? 0 : i - LIT_WINDOW / 2;
+        long hi = i + LIT_WINDOW / 2 > n - 1 ? n - 1 : i + LIT_WINDOW / 2;
+        double env = capped[lo];
+        for (long j = lo + 1; j <= hi; j++)
+            env = capped[j] > env ? capped[j] : env;
         if (interior[i] >= lit_fraction * env)
             lit[m++] = i;
     }

@@ -1,5 +1,5 @@
 """A lamp's edge points line by line: the loops of ``receiver.image.ellipse``'s edge passes, in C
-(edges.c, built and loaded by receiver.image.native).
+(edges.c, built and loaded by receiver.native).
 
 A pass finds each line's chord (searched outward from the centre, or where the last outline
 predicts it), keeps the lit lines and measures both ends of each: a few hundred line ends, each
@@ -21,9 +21,9 @@ import ctypes
 
 import numpy as np
 
-from .native import load
+from ..native import load
 
-_LIB = load("edges")
+_LIB = load("edges", __file__)
 # raw pointers: ndpointer's checks cost more than the kernels (the shapes are set here)
 _P, _L, _D = ctypes.c_void_p, ctypes.c_long, ctypes.c_double
 _C = _LIB.edge_crossings

@@ -41,7 +41,7 @@ import numpy as np
 
 from ..geometry.conic import conic_centre_value, conic_to_ellipse, ellipse_to_conic
 from .edges import Region, edge_lines, first_pass_chords, linear_levels, predicted_chords
-from .native import load
+from ..native import load
 
 _SWAP = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
 
@@ -87,13 +87,16 @@ def fit_ellipse_direct(points: np.ndarray) -> np.ndarray:
     return q.reshape(3, 3)
 
 
-_CONIC_FIT = load("conic_fit")
+_CONIC_FIT = load("conic_fit", __file__)
 _FIT = _CONIC_FIT.fit_conic
 _FIT.restype = ctypes.c_int
 _FIT.argtypes = [ctypes.c_void_p, ctypes.c_long, ctypes.c_void_p, ctypes.c_void_p]
 _FROM_REDUCED = _CONIC_FIT.conic_from_reduced
 _FROM_REDUCED.restype = None
 _FROM_REDUCED.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p]
+_SAMPSON = _CONIC_FIT.sampson
+_SAMPSON.restype = None
+_SAMPSON.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_long, ctypes.c_void_p]
 
 
 def normalise_conic(q: np.ndarray) -> np.ndarray:
@@ -105,10 +108,13 @@ def normalise_conic(q: np.ndarray) -> np.ndarray:
 
 
 def sampson_distance(q: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """First-order geometric distance (pixels, signed: negative inside) of (N, 2) points to conic q."""
-    p = np.column_stack([np.asarray(points, float).reshape(-1, 2), np.ones(len(points))])
-    qp = p @ q
-    return np.einsum("ij,ij->i", qp, p) / (2 * np.hypot(qp[:, 0], qp[:, 1]))
+    """First-order geometric distance (pixels, signed: negative inside) of (N, 2) points to conic q
+    (in C, conic_fit.c: every pass of every outline)."""
+    pts = np.ascontiguousarray(points, dtype=float).reshape(-1, 2)
+    q = np.ascontiguousarray(q, dtype=float)
+    out = np.empty(len(pts))
+    _SAMPSON(q.ctypes.data, pts.ctypes.data, len(pts), out.ctypes.data)
+    return out
 
 
 def _upper_quartile(x: np.ndarray) -> float:

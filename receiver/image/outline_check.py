@@ -36,7 +36,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .native import load
+from ..native import load
 
 RING_GAP_PX = 3.0            # the blur and the sub-pixel edge stay inside this gap
 RING_WIDTH_FRACTION = 0.15   # of the semi-axes: the outer ring's far edge
@@ -115,7 +115,7 @@ def _centred_form(q: np.ndarray):
     return np.array([cu, cv]), np.array([[a, b], [b, c]]) / k
 
 
-_RINGS = load("rings").ring_levels           # (rings.c; its SAMPLES is SAMPLES_PER_SIDE)
+_RINGS = load("rings", __file__).ring_levels           # (rings.c; its SAMPLES is SAMPLES_PER_SIDE)
 _RINGS.restype = None
 _RINGS.argtypes = [ctypes.c_void_p, ctypes.c_long, ctypes.c_long, ctypes.c_void_p, ctypes.c_long, ctypes.c_void_p,
                    ctypes.c_void_p, ctypes.c_double, ctypes.c_void_p, ctypes.c_long, ctypes.c_void_p, ctypes.c_int,

@@ -16,9 +16,12 @@ at fixed f, for the curved valley that f, height and the lamps' tilts form.
 """
 from __future__ import annotations
 
+import ctypes
 from dataclasses import dataclass
 
 import numpy as np
+
+from receiver.native import load
 
 # Difference steps: position (m), rotation vector (rad), log f; per lamp dc (m), t (rad).
 _STEPS_POSE = np.array([1e-6, 1e-6, 1e-6, 1e-7, 1e-7, 1e-7, 1e-7])
@@ -222,46 +225,25 @@ def summarise_edge_points(points_px: np.ndarray, conic_px: np.ndarray):
     distances at g). Near g the points' sum of squared distances to any ellipse g' is
     |own|^2 + |R (g' - g)|^2 to second order. One Gauss-Newton step from ``conic_px`` (a direct
     ellipse fit) is the minimum of that quadratic model, and its residuals are the model's.
+
+    The distance's gradient in g is that of the algebraic distance p^T C p over |grad| (the
+    change of |grad| itself multiplies the algebraic distance, ~0 on the edge); with A = M^-1
+    the conic is [[A, -A c], [-(A c)^T, c^T A c - 1]] (c the centre), so d A = -A dM A and the
+    centre enters only the last row and column.  In C (summary.c): per lamp and frame, a few
+    hundred points through a 5 x 5 normal matrix, which in numpy was a dozen calls' overhead.
     """
-    u, v = points_px[:, 0], points_px[:, 1]
-    # Algebraic distance p^T C p = design @ (C00, C01, C11, C02, C12, C22).
-    design = np.empty((len(u), 6))
-    design[:, 0], design[:, 1], design[:, 2] = u * u, 2.0 * u * v, v * v
-    design[:, 3], design[:, 4], design[:, 5] = 2.0 * u, 2.0 * v, 1.0
-    g = ellipse_coordinates(np.asarray(conic_px, float))
-    c6, dc6 = _conic_entries_and_derivatives(g)
-    grad = 2.0 * np.hypot(c6[0] * u + c6[1] * v + c6[3], c6[1] * u + c6[2] * v + c6[4])
-    own = design @ c6 / grad
-    # The distance's gradient in g: that of the algebraic distance over |grad| (the change of
-    # |grad| itself multiplies the algebraic distance, ~0 on the edge).
-    jac = (design / grad[:, None]) @ dc6.T
-    # R from the normal equations (5 x 5; J is well conditioned in these coordinates).
-    normal = jac.T @ jac
-    step = -np.linalg.solve(normal, jac.T @ own)
-    return g + step, np.linalg.cholesky(normal).T, own + jac @ step
+    pts = np.ascontiguousarray(points_px, dtype=float).reshape(-1, 2)
+    q = np.ascontiguousarray(conic_px, dtype=float)
+    g, R, own, jac = np.empty(5), np.empty((5, 5)), np.empty(len(pts)), np.empty((len(pts), 5))
+    if _SUMMARISE(pts.ctypes.data, len(pts), q.ctypes.data, g.ctypes.data, R.ctypes.data, own.ctypes.data,
+                  jac.ctypes.data) != 0:
+        raise np.linalg.LinAlgError("the edge points' normal matrix is not positive definite")
+    return g, R, own
 
 
-def _conic_entries_and_derivatives(g: np.ndarray):
-    """Entries c (6,) = (C00, C01, C11, C02, C12, C22) of the conic of ellipse coordinates g (5,)
-    (:func:`conics_from_coordinates`) and their derivatives (5, 6), row i = dc / dg_i.
-
-    With A = M^-1, the conic is [[A, -A c], [-(A c)^T, c^T A c - 1]] (c the centre): d A =
-    -A dM A, and the centre enters only the last row and column. (Scalar arithmetic: for one
-    ellipse it costs less than numpy's calls.)"""
-    cu, cv, m11, m12, m22 = (float(x) for x in g)
-    det = m11 * m22 - m12 * m12
-    a00, a01, a11 = m22 / det, -m12 / det, m11 / det
-    ac0, ac1 = a00 * cu + a01 * cv, a01 * cu + a11 * cv
-    rows = [[0.0, 0.0, 0.0, -a00, -a01, 2.0 * ac0],          # d / d cu
-            [0.0, 0.0, 0.0, -a01, -a11, 2.0 * ac1]]          # d / d cv
-    # dA = -A E A for E = dM / dm11, dm12, dm22, written out entry by entry (A symmetric).
-    for d00, d01, d11 in ((-a00 * a00, -a00 * a01, -a01 * a01),
-                          (-2.0 * a00 * a01, -(a00 * a11 + a01 * a01), -2.0 * a01 * a11),
-                          (-a01 * a01, -a01 * a11, -a11 * a11)):
-        dac0, dac1 = d00 * cu + d01 * cv, d01 * cu + d11 * cv
-        rows.append([d00, d01, d11, -dac0, -dac1, cu * dac0 + cv * dac1])
-    entries = np.array([a00, a01, a11, -ac0, -ac1, cu * ac0 + cv * ac1 - 1.0])
-    return entries, np.array(rows)
+_SUMMARISE = load("summary", __file__).summarise
+_SUMMARISE.restype = ctypes.c_int
+_SUMMARISE.argtypes = [ctypes.c_void_p, ctypes.c_long] + [ctypes.c_void_p] * 5
 
 
 class EllipseSummaryModel(PoseModel):

@@ -1,5 +1,5 @@
-"""The receiver's C kernels: each ``receiver/image/NAME.c`` compiled once into a shared library
-and loaded with ctypes.
+"""The receiver's C kernels: each ``NAME.c``, beside the module that uses it, compiled once into a
+shared library and loaded with ctypes (the lowest layer: it imports no other receiver module).
 
 The library is cached per source (its SHA-256) in $VLP_CACHE_DIR, else $XDG_CACHE_HOME/vlp or
 ~/.cache/vlp, so an edited source is rebuilt and concurrent processes (eval workers) share one
@@ -25,10 +25,10 @@ def cache_dir() -> Path:
     return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "vlp"
 
 
-def load(name: str) -> ctypes.CDLL:
-    """The shared library built from ``NAME.c`` beside this module (built now if it is not
-    in the cache).  NativeBuildError if it cannot be built."""
-    source = Path(__file__).with_name(f"{name}.c")
+def load(name: str, beside: str) -> ctypes.CDLL:
+    """The shared library built from ``NAME.c`` beside the module file ``beside`` (its
+    ``__file__``; built now if it is not in the cache).  NativeBuildError if it cannot be built."""
+    source = Path(beside).with_name(f"{name}.c")
     digest = hashlib.sha256(source.read_bytes()).hexdigest()[:16]
     library = cache_dir() / f"{name}-{digest}.so"
     if not library.exists():
