@@ -125,8 +125,12 @@ def undo_image_motion(points_px: np.ndarray, image_path, camera: CameraProfile) 
 def image_path_through(times_s, centres_px) -> np.ndarray:
     """(3, 2) coefficients of the quadratic through three (time s, centre px) samples of one
     lamp's image (times relative to the frame time), for :func:`undo_image_motion`."""
-    t = np.asarray(times_s, float)
-    return np.linalg.solve(np.vander(t, 3, increasing=True), np.asarray(centres_px, float))
+    (t0, t1, t2), (p0, p1, p2) = (float(t) for t in times_s), np.asarray(centres_px, float)
+    # Newton's divided differences, on floats: a 3 x 3 solve's call costs more than this
+    d01, d12 = (p1 - p0) / (t1 - t0), (p2 - p1) / (t2 - t1)
+    c2 = (d12 - d01) / (t2 - t0)
+    c1 = d01 - c2 * (t0 + t1)
+    return np.array([p0 - c1 * t0 - c2 * t0 * t0, c1, c2])
 
 
 def correct_observation(obs: LampObservation, motion: Motion | None, K: np.ndarray | None,

@@ -44,6 +44,7 @@ from scipy.interpolate import CubicSpline
 
 from ..camera.profile import READOUT_AUTO, READOUT_AXES, CameraProfile
 from ..geometry.attitude import rotation_from_euler, tilt_from_rotation, wrap_angle
+from ..geometry.conic import conic_centre_value
 from ..locate import STATUS_UNREADABLE, Fix, _r, _to_gray, locate, solve_fix
 from ..pose import FOCAL_ESTIMATED, CameraModel, InstallationPrior
 from .filter import ConstantVelocity, smooth
@@ -135,7 +136,8 @@ class TrackedFrame:
 
 
 def _conic_centre(q: np.ndarray) -> np.ndarray:
-    return np.linalg.solve(q[:2, :2], -q[:2, 2])
+    u, v, _ = conic_centre_value(q)
+    return np.array([u, v])
 
 
 def _pooled(calibrations: list[FocalEstimate]) -> FocalEstimate:
@@ -207,8 +209,9 @@ def _calibrates(fix: Fix) -> bool:
 
 def _measurement(fix: Fix) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """(position, its covariance, Euler angles, their covariance) of an ok fix, sigmas floored."""
-    sp = np.maximum(np.nan_to_num(fix.sigma_position_m, nan=1.0), MIN_POSITION_SIGMA_M)
-    sa = np.maximum(np.nan_to_num(fix.sigma_euler_rad, nan=1.0), MIN_ANGLE_SIGMA_RAD)
+    sp, sa = np.asarray(fix.sigma_position_m, float), np.asarray(fix.sigma_euler_rad, float)
+    sp = np.maximum(np.where(np.isnan(sp), 1.0, sp), MIN_POSITION_SIGMA_M)
+    sa = np.maximum(np.where(np.isnan(sa), 1.0, sa), MIN_ANGLE_SIGMA_RAD)
     return fix.position_m, np.diag(sp ** 2), fix.euler_rad, np.diag(sa ** 2)
 
 
