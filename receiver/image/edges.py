@@ -6,14 +6,15 @@ predicts it), keeps the lit lines and measures both ends of each: a few hundred 
 from ~30 pixels beside it.  In numpy that was a hundred array calls per pass whose overhead, not
 their arithmetic, took most of a tracked frame; the C loops give the same points in a tenth.
 
-Every kernel reads a lamp's region (:class:`Region`) in readout coordinates (line, across)
-in place in the uint8 frame, through a table of linearised levels; an edge is a line ``r``, a guess ``g`` of its across-position (array index
-units), the direction ``inw`` (+1 / -1) toward the lamp along the line, ``st`` the distance along
-the line per px of distance along the outline's normal (1 / |n_across|: samples are placed by
-their normal distance, so a line meeting the outline obliquely near its caps is sampled at the
-same distances from the edge as the others), ``gr`` |grad rho^2| of the outline there (1/px; rho^2
-is 0 at the lamp's centre and 1 on its outline; 0 in a first pass, which has no outline) and
-``room`` half the line's chord (px; NaN where one side is cut off).
+Every kernel reads a lamp's region (:class:`Region`) in readout coordinates (line, across) in
+place in the uint8 frame, through a table of linearised levels; an edge is a line ``r``, a guess
+``g`` of its across-position (array index units), the direction ``inw`` (+1 / -1) toward the
+lamp along the line, ``st`` the distance along the line per px of distance along the outline's
+normal (1 / |n_across|: samples are placed by their normal distance, so a line meeting the
+outline obliquely near its caps is sampled at the same distances from the edge as the others),
+``gr`` |grad rho^2| of the outline there (1/px; rho^2 is 0 at the lamp's centre and 1 on its
+outline; 0 in a first pass, which has no outline) and ``room`` half the line's chord (px; NaN
+where one side is cut off).
 """
 from __future__ import annotations
 
@@ -80,10 +81,6 @@ class Region:
             strides = (su, sv)
         self._c = _CRegion(roi.ctypes.data, strides[0], strides[1], self.nl, self.nc, self.levels.ctypes.data)
         self.ref = ctypes.byref(self._c)
-
-    @property
-    def shape(self) -> tuple[int, int]:
-        return self.nl, self.nc
 
     def array(self) -> np.ndarray:
         """The region's levels as a float32 array [line, across] (a copy)."""

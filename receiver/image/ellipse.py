@@ -40,8 +40,8 @@ import cv2
 import numpy as np
 
 from ..geometry.conic import conic_centre_value, conic_to_ellipse, ellipse_to_conic
-from .edges import Region, edge_lines, first_pass_chords, linear_levels, predicted_chords
 from ..native import load
+from .edges import Region, edge_lines, first_pass_chords, linear_levels, predicted_chords
 
 _SWAP = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
 
