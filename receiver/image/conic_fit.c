@@ -1,5 +1,5 @@
 /* The direct least-squares ellipse through edge points: see ellipse.fit_ellipse_direct, which
- * builds this file (receiver/image/native.py) and documents the method.
+ * builds this file (receiver/native.py) and documents the method.
  *
  * fit_conic(pts (n x 2), n, q (9), aux (21)): 0 and the conic in q; -1 if the points are
  * degenerate; -2 if no ellipse fits them; 1 if the reduced 3x3 problem (aux[0..9), row-major)

@@ -1,14 +1,13 @@
-/* A lamp's edge points, line by line: see edges.py, which builds this file
- * (receiver/image/native.py) and documents the arguments, the chords and the edge model.
+/* A lamp's edge points, line by line: see edges.py, which builds this file (receiver/native.py)
+ * and documents the arguments, the chords and the edge model.
  * g: the lamp's region in every function, nl lines x nc across of a uint8 frame read in place
  * (byte strides for a line and an across step: either readout axis without a copy), each
  * value taken through a 256-level table (the JPEG's gamma undone, or the identity).
  *
- * edge_crossings: per edge i < n: line r[i],
- * and in edges (5 x n): guess g, direction inw (+1 / -1) toward the lamp, stretch st,
- * |grad rho^2| gr, half chord room (NaN: one side cut off).  Out (4 x n): x (NaN where there is
- * no edge), plateau, background, contrast.  Returns 0; -1 if out of memory, -2 if a line is
- * outside the region.
+ * edge_crossings: per edge i < n: line r[i], and in edges (5 x n): guess g, direction inw
+ * (+1 / -1) toward the lamp, stretch st, |grad rho^2| gr, half chord room (NaN: one side cut
+ * off).  Out (4 x n): x (NaN where there is no edge), plateau, background, contrast.  Returns
+ * 0; -1 if out of memory, -2 if a line is outside the region.
  */
 #include <math.h>
 #include <stdlib.h>
@@ -278,6 +277,9 @@ static double rim_of(Line row, long nc, long c, long left, long right, double bg
     return rim;
 }
 
+/* A row's guess is where it falls within FIRST_PASS_FRACTION of its centre level of the
+ * background, or within RIM_FRACTION of its rim level if that is lower (why: ellipse.py, above
+ * _first_pass_chords). */
 static const double FIRST_PASS_FRACTION = 0.05;
 static const double RIM_FRACTION = 0.3;
 

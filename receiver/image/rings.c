@@ -1,5 +1,5 @@
 /* The outline self-check's ring levels: see outline_check._ring_levels, which builds this file
- * (receiver/image/native.py) and documents the rings.
+ * (receiver/native.py) and documents the rings.
  *
  * gray: the frame, height x width uint8, row-major; lut: 256 linearised levels or NULL (the
  * stored values).  Per line k < n (readout line lines[k], d_line[k] from the outline's centre

@@ -1,5 +1,5 @@
 /* A lamp's edge points summarised by their Sampson least-squares ellipse: see
- * refine.summarise_edge_points, which builds this file (receiver/image/native.py) and
+ * refine.summarise_edge_points, which builds this file (receiver/native.py) and
  * documents the model.
  *
  * summarise(pts (n x 2), n, conic (9), g (5), R (25, row-major upper triangular), own (n),
