@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from receiver.pose.candidates import circle_candidates, normal_angle
+from receiver.pose.candidates import circle_candidates, cone_stack, normal_angle
 from receiver.pose.paper import _S, paper_candidates
 from receiver.pose.projection import sample_conic_points, sampson_distance_px
 from receiver.pose.synthetic import camera_for, random_scene
@@ -39,6 +39,24 @@ def test_normals_agree_only_at_the_true_focal_length():
     normals, _ = circle_candidates(conics, f, cam.cx, cam.cy, [l.radius_m for l in scene.lamps])
     best = normal_angle(normals[0][:, :, None], normals[1][:, None, :]).reshape(3, 4).min(axis=1)
     assert best[1] < 1e-9 and best[0] > 1e-3 and best[2] > 1e-3
+
+
+def test_the_cones_are_k_transpose_c_k_signed_plus_plus_minus():
+    """cone_stack (C): K^T C K / f^2 of the conic scaled to unit norm, whatever the conic's scale
+    and sign, for every focal length; its eigenvalues are lambda3 < 0 < lambda2 <= lambda1."""
+    scene = random_scene(np.random.default_rng(7))
+    cam = camera_for(scene)
+    conics = np.array([-2.5 * scene.lamps[0].conic_px, 0.1 * scene.lamps[1].conic_px])
+    f = np.array([0.5, 1.0, 2.0]) * scene.focal_px
+    cones = cone_stack(conics, f, cam.cx, cam.cy, 1.02)
+    assert cones.shape == (2, 3, 3, 3)
+    for i, q in enumerate(conics):
+        q = q / np.linalg.norm(q) * np.sign(q[0, 0] + q[1, 1])
+        for j, fj in enumerate(f):
+            k = np.array([[fj, 0, cam.cx], [0, 1.02 * fj, cam.cy], [0, 0, 1.0]]) / fj
+            assert np.allclose(cones[i, j], k.T @ q @ k, rtol=1e-12, atol=1e-18 * np.abs(cones[i, j]).max())
+    w = np.linalg.eigvalsh(cones)
+    assert np.all(w[..., 0] < 0) and np.all(w[..., 1] > 0)
 
 
 def test_normal_angle_is_accurate_from_zero_to_pi():

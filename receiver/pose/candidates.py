@@ -10,7 +10,11 @@ emitting normal, world -z.
 """
 from __future__ import annotations
 
+import ctypes
+
 import numpy as np
+
+from receiver.native import load
 
 
 def normal_angle(n1: np.ndarray, n2: np.ndarray) -> np.ndarray:
@@ -24,19 +28,15 @@ def cone_stack(conics_px: np.ndarray, focal_px, cx: float, cy: float, fy_over_fx
     """Cones K^T C K / f^2 (camera frame), shape (m, n, 3, 3), of m conics (m, 3, 3) for n focal
     lengths, scaled to unit norm and signed so that their signature is (+, +, -): that of a real
     ellipse whose 2x2 block is positive definite (K^T C K keeps it for every f). The 1/f^2 keeps
-    entries O(1) (eigh conditioning)."""
-    f = np.atleast_1d(np.asarray(focal_px, dtype=float))
-    c = np.asarray(conics_px, dtype=float).reshape(-1, 3, 3)
-    c = 0.5 * (c + c.transpose(0, 2, 1))
-    sign = np.copysign(1.0, c[:, 0, 0] + c[:, 1, 1])
-    c = c * (sign / np.sqrt(np.sum(c * c, axis=(1, 2))))[:, None, None]
-    # K / f = diag(1, a, 0) + (1 / f) [[0, 0, cx], [0, 0, cy], [0, 0, 1]].
-    k = (np.array([[1.0, 0.0, 0.0], [0.0, fy_over_fx, 0.0], [0.0, 0.0, 0.0]])
-         + (1.0 / f)[:, None, None] * np.array([[0.0, 0.0, cx], [0.0, 0.0, cy], [0.0, 0.0, 1.0]]))
-    return k.transpose(0, 2, 1)[None] @ c[:, None] @ k[None]
-
-
-_S2 = np.array([1.0, -1.0])[:, None]      # the two sign choices that are distinct circles
+    entries O(1) (eigh conditioning).  In C (cones.c), as the candidates' formulas below: a
+    focal search asks for hundreds of small stacks, where numpy's per-call cost was most of the
+    time (eigh itself stays LAPACK's)."""
+    f = np.ascontiguousarray(np.atleast_1d(np.asarray(focal_px, dtype=float)))
+    c = np.ascontiguousarray(np.asarray(conics_px, dtype=float).reshape(-1, 3, 3))
+    out = np.empty((len(c), len(f), 3, 3))
+    _CONES.cone_stack(c.ctypes.data, len(c), f.ctypes.data, len(f), float(cx), float(cy), float(fy_over_fx),
+                      out.ctypes.data)
+    return out
 
 
 def circle_candidates(conics_px: np.ndarray, focal_px, cx: float, cy: float, radii_m,
@@ -50,21 +50,26 @@ def circle_candidates(conics_px: np.ndarray, focal_px, cx: float, cy: float, rad
     which is what makes the formulas valid for any conic scale or sign.
     """
     w, v = np.linalg.eigh(cone_stack(conics_px, focal_px, cx, cy, fy_over_fx))
-    l3, l2, l1 = w[..., 0], w[..., 1], w[..., 2]
-    den = l1 - l3
-    # lambda1 - lambda2 goes slightly negative from rounding for a circle seen head-on.
-    a = (np.sqrt(np.maximum((l1 - l2) / den, 0.0))[..., None] * v[..., :, 2])[..., None, :] * _S2
-    b = (np.sqrt(np.maximum((l2 - l3) / den, 0.0))[..., None] * v[..., :, 0])[..., None, :]
-    # Normal a - b and the centre's direction (unscaled); with a . b = 0 their dot product is
-    # positive (lambda2 (lambda1 - lambda3) / (lambda2 den) = 1 times the scale). The other two
-    # sign choices are the same circle mirrored through the optical centre: keep the one in
-    # front of the camera, and so the normal toward the camera (N . C < 0).
-    p, q = (l3 / l2)[..., None, None], (l1 / l2)[..., None, None]
-    side = np.copysign(1.0, p * a[..., 2:] - q * b[..., 2:])
-    nrm = side * (b - a)
-    if normals_only:
-        return nrm, None
-    ctr = p * a - q * b
-    radii = np.asarray(radii_m, dtype=float).reshape(-1, 1)
-    z0 = radii * l2 / np.sqrt(np.maximum(-l1 * l3, 1e-300))
-    return nrm, (side * ctr) * z0[..., None, None]
+    m, n = w.shape[:2]
+    w, v = np.ascontiguousarray(w), np.ascontiguousarray(v)
+    radii = np.ascontiguousarray(np.broadcast_to(np.asarray(radii_m, dtype=float).reshape(-1), (m,)))
+    nrm = np.empty((m, n, 2, 3))
+    ctr = None if normals_only else np.empty((m, n, 2, 3))
+    # The cone's eigenvectors of its largest and smallest eigenvalue, scaled: a and b.  Normal
+    # a - b and the centre's direction (unscaled) p a - q b (p, q = lambda3 / lambda2, lambda1 /
+    # lambda2); with a . b = 0 their dot product is positive (lambda2 (lambda1 - lambda3) /
+    # (lambda2 den) = 1 times the scale).  Both signs of a are distinct circles; the other two
+    # sign choices are the same circle mirrored through the optical centre: the one in front of
+    # the camera is kept, and so the normal toward the camera (N . C < 0).  The centre lies at
+    # r lambda2 / sqrt(-lambda1 lambda3) along its direction.
+    _CONES.candidates(w.ctypes.data, v.ctypes.data, radii.ctypes.data, m, n, nrm.ctypes.data,
+                      None if ctr is None else ctr.ctypes.data)
+    return nrm, ctr
+
+
+_CONES = load("cones", __file__)
+_CONES.cone_stack.restype = None
+_CONES.cone_stack.argtypes = [ctypes.c_void_p, ctypes.c_long, ctypes.c_void_p, ctypes.c_long, ctypes.c_double,
+                              ctypes.c_double, ctypes.c_double, ctypes.c_void_p]
+_CONES.candidates.restype = None
+_CONES.candidates.argtypes = [ctypes.c_void_p] * 3 + [ctypes.c_long] * 2 + [ctypes.c_void_p] * 2
