@@ -7,6 +7,7 @@ import pytest
 
 from receiver import native
 from receiver.image import edges as edges_module
+from receiver.image import ellipse
 from receiver.geometry.conic import conic_to_ellipse, ellipse_to_conic
 from receiver.image.edges import Region, edge_crossings, edge_lines, first_pass_chords, linear_levels, predicted_chords
 from receiver.image.ellipse import fit_ellipse_direct
@@ -89,6 +90,10 @@ def test_the_conic_fit_takes_a_noise_free_circle_through_the_general_eigensolver
         pts = pts @ np.array([[np.cos(angle), np.sin(angle)], [-np.sin(angle), np.cos(angle)]]) + [500.0, 300.0]
         centre, axes, _ = conic_to_ellipse(fit_ellipse_direct(pts))
         assert np.allclose(centre, [500.0, 300.0], atol=1e-9) and np.allclose(axes, [a, b], atol=1e-9)
+    # (the circle is the case the cubic cannot take: the kernel hands it over, status 1)
+    circle = np.ascontiguousarray(np.column_stack([100 * np.cos(t) + 500, 100 * np.sin(t) + 300]))
+    q, aux = np.empty(9), np.empty(21)
+    assert ellipse._FIT(circle.ctypes.data, len(circle), q.ctypes.data, aux.ctypes.data) == 1
 
 
 def test_ring_levels_leave_out_the_samples_beyond_the_frame():
@@ -102,6 +107,10 @@ def test_ring_levels_leave_out_the_samples_beyond_the_frame():
     assert np.allclose(cut, 30.0)                        # only the left samples lie in the frame
     gone = _ring_levels(gray, None, lines, lines - 30.0, 150.0, m, np.array([[0.5, 0.9]]), 0)
     assert np.all(np.isnan(gone))
+    # a view (here the frame stored transposed, read along columns) is read in place, alike
+    stored = np.ascontiguousarray(gray.T).T
+    assert not stored.flags.c_contiguous
+    assert np.array_equal(_ring_levels(stored, None, lines, lines - 30.0, 75.0, m, np.array([[0.5, 0.9]]), 0), cut)
 
 
 def test_a_blurred_edge_is_found_where_it_is_half_way_up():

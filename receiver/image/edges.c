@@ -278,8 +278,8 @@ static double rim_of(Line row, long nc, long c, long left, long right, double bg
 }
 
 /* A row's guess is where it falls within FIRST_PASS_FRACTION of its centre level of the
- * background, or within RIM_FRACTION of its rim level if that is lower (why: ellipse.py, above
- * _first_pass_chords). */
+ * background, or within RIM_FRACTION of its rim level if that is lower (why: ellipse.py, "The
+ * first pass's rule"). */
 static const double FIRST_PASS_FRACTION = 0.05;
 static const double RIM_FRACTION = 0.3;
 

@@ -135,10 +135,18 @@ def edge_crossings(region: Region, r, g, inw, st, gr, room, min_contrast_dn: flo
 
 def first_pass_chords(region: Region, line_range: tuple[float, float], centre_across: float, min_contrast_dn: float,
                       step: int = 1, blob_q: np.ndarray | None = None):
-    """(rows, guess_l, guess_r, rim, threshold) of the lines ceil(lo)..floor(hi) of
-    ``line_range`` (every ``step``-th, within the region) searched outward from column
-    round(``centre_across``) without an outline.  See ellipse._first_pass_chords for the rule;
-    ``blob_q``: the detected blob's conic in region (across, line) coordinates, or None."""
+    """(rows, guess_l, guess_r, rim, threshold) without an outline: the lines ceil(lo)..floor(hi)
+    of ``line_range`` (every ``step``-th, within the region), each searched outward from column
+    round(``centre_across``) for the first pixel that is back near the background (the region's
+    border columns): within FIRST_PASS_FRACTION of the line's level at the centre, or
+    ``min_contrast_dn`` (ellipse.py, "The first pass's rule", says why).  Not half-way: a luminaire's
+    centre can be several times brighter than its rim, and half its level then lies on the
+    hotspot's edge, not the lamp's.  The guess lands a pixel or two outside the half-level
+    edge, which the next passes refine.  A lamp cut by the frame border has only one side on
+    some lines: a missing side is NaN.  ``blob_q``: the detected blob's conic in region
+    (across, line) coordinates, or None; lines whose lit chord is under MIN_CHORD_SHARE of its
+    chord are not lit.  ``rim``: each line's rim level over the background (0 for such a
+    line); ``threshold``: its "near the background" level over the background (DN)."""
     nl = region.nl
     rows = np.empty(nl, dtype=np.int64)
     out = np.empty((4, nl))
@@ -154,7 +162,9 @@ def predicted_chords(region: Region, q_local: np.ndarray, cap_fraction: float):
     """(rows, guess_l, guess_r, interior) where the outline ``q_local`` (region (across, line)
     coordinates) predicts each line's chord ends, on its lines within ``cap_fraction`` of its
     half-height that are over 8 px long; ``interior``: the line's level 3..9 px in from both ends
-    minus the background 4..10 px outside (DN).  ValueError if q_local is not an ellipse."""
+    minus the background 4..10 px outside (DN).  Not the chord's mean: a saturated core keeps
+    that high on lines whose rim is OFF, and the lit lines next to it would look dim beside
+    them.  ValueError if q_local is not an ellipse."""
     nl = region.nl
     q = np.ascontiguousarray(q_local, dtype=float)
     rows = np.empty(nl, dtype=np.int64)

@@ -188,29 +188,6 @@ class EdgeStats:
 # whose lines then looked lit at the core's level).
 
 
-def _first_pass_chords(reg: Region, centre_local, blob_lines, min_contrast_dn: float, step: int = 1,
-                       blob_q: np.ndarray | None = None):
-    """(rows, guess_l, guess_r, interior, threshold) without an outline: each row searched outward from
-    ``centre_local`` for the first pixel that is back near the background (the region's
-    border columns): within FIRST_PASS_FRACTION of the row's level at the centre, or
-    ``min_contrast_dn``.  Not half-way: a luminaire's centre can be several times brighter
-    than its rim, and half its level then lies on the hotspot's edge, not the lamp's.  The
-    guess lands a pixel or two outside the half-level edge, which the next passes refine.
-    A lamp cut by the frame border has only one side on some rows: a missing side is NaN.
-    ``step``: search every step-th row only.  ``blob_q``: the detected blob's ellipse (local
-    conic); rows whose lit chord is under MIN_CHORD_SHARE of its chord are not lit.
-    ``threshold``: each row's "near the background" level over the background (DN)."""
-    return first_pass_chords(reg, blob_lines, centre_local[0], min_contrast_dn, step, blob_q)
-
-
-def _predicted_chords(reg: Region, q_local: np.ndarray, cap_fraction: float):
-    """(rows, guess_l, guess_r, interior) where the previous fit ``q_local`` predicts each
-    row's chord ends; ``interior``: the chord's rim level (3..9 px in from its ends) minus the
-    background 4..10 px outside.  Not the chord's mean: a saturated core keeps that high on
-    lines whose rim is OFF, and the lit lines next to it would look dim beside them."""
-    return predicted_chords(reg, q_local, cap_fraction)
-
-
 def _edge_pass(reg: Region, q_local: np.ndarray | None, centre_local, blob_lines, *,
                lit_fraction: float, min_contrast_dn: float, cap_fraction: float,
                half_window: int, stats: EdgeStats, resample: bool = False,
@@ -219,7 +196,7 @@ def _edge_pass(reg: Region, q_local: np.ndarray | None, centre_local, blob_lines
 
     Without ``q_local`` (first pass) every row is searched outward from ``centre_local``;
     with it, the previous fit predicts where each row's chord ends (``blob_q``: the detected
-    blob's ellipse, for the first pass: see _first_pass_chords).  Both ends of all rows
+    blob's ellipse, for the first pass: see edges.first_pass_chords).  Both ends of all rows
     are handled as one batch: the left ends (rising, inward +1), then the right ends.
     ``resample``: the levels are taken again beside the crossings found (not the guesses)
     and the crossings searched again within 3 px: what a second pass would give, when the
@@ -227,10 +204,10 @@ def _edge_pass(reg: Region, q_local: np.ndarray | None, centre_local, blob_lines
     this many of the lit lines, spread evenly over them, are searched.
     """
     if q_local is None:
-        rows, guess_l, guess_r, interior, threshold = _first_pass_chords(reg, centre_local, blob_lines,
-                                                                         min_contrast_dn, blob_q=blob_q)
+        rows, guess_l, guess_r, interior, threshold = first_pass_chords(reg, blob_lines, centre_local[0],
+                                                                        min_contrast_dn, blob_q=blob_q)
     else:
-        rows, guess_l, guess_r, interior = _predicted_chords(reg, q_local, cap_fraction)
+        rows, guess_l, guess_r, interior = predicted_chords(reg, q_local, cap_fraction)
     stats.lines_total = len(rows)
     if q_local is None and len(rows):
         # how far outside the rim the guesses land: where a blurred edge (PSF ~1 px) has fallen
@@ -337,8 +314,8 @@ def _recentred(reg: Region, q_local: np.ndarray, min_contrast_dn: float) -> np.n
     unbiased), and the predicted shape is kept."""
     centre, axes, angle = conic_to_ellipse(q_local)
     lmin, lmax = _line_extent(q_local)
-    rows, guess_l, guess_r, _, _ = _first_pass_chords(reg, centre, (lmin, lmax), min_contrast_dn, RECENTRE_STEP,
-                                                   blob_q=q_local)
+    rows, guess_l, guess_r, _, _ = first_pass_chords(reg, (lmin, lmax), centre[0], min_contrast_dn, RECENTRE_STEP,
+                                                     blob_q=q_local)
     both = np.isfinite(guess_l) & np.isfinite(guess_r)
     pts = np.concatenate([np.column_stack([guess_l[both], rows[both]]),
                           np.column_stack([guess_r[both], rows[both]])])

@@ -117,7 +117,7 @@ def _centred_form(q: np.ndarray):
 
 _RINGS = load("rings", __file__).ring_levels           # (rings.c; its SAMPLES is SAMPLES_PER_SIDE)
 _RINGS.restype = None
-_RINGS.argtypes = [ctypes.c_void_p, ctypes.c_long, ctypes.c_long, ctypes.c_void_p, ctypes.c_long, ctypes.c_void_p,
+_RINGS.argtypes = [ctypes.c_void_p] + [ctypes.c_long] * 4 + [ctypes.c_void_p, ctypes.c_long, ctypes.c_void_p,
                    ctypes.c_void_p, ctypes.c_double, ctypes.c_void_p, ctypes.c_long, ctypes.c_void_p, ctypes.c_int,
                    ctypes.c_void_p]
 
@@ -130,14 +130,15 @@ def _ring_levels(gray, lut, lines, d_line, centre_across, m, scales, axis) -> np
     cut by the border: its outline runs on outside the frame); a ring with no sample in the
     frame on a line is NaN there.  In C (rings.c): a few thousand pixels per lamp, each an
     index computed from the line's chord."""
-    gray = np.ascontiguousarray(gray, dtype=np.uint8)
+    gray = np.asarray(gray, dtype=np.uint8)        # read in place through its strides: a view costs no copy
     lines = np.ascontiguousarray(lines, dtype=np.int64)
     d_line = np.ascontiguousarray(d_line, dtype=float)
     m = np.ascontiguousarray(m, dtype=float)
     scales = np.ascontiguousarray(scales, dtype=float)
     table = None if lut is None else np.ascontiguousarray(lut, dtype=float)
     out = np.empty((len(lines), len(scales)))
-    _RINGS(gray.ctypes.data, gray.shape[0], gray.shape[1], None if table is None else table.ctypes.data,
+    _RINGS(gray.ctypes.data, gray.shape[0], gray.shape[1], gray.strides[0], gray.strides[1],
+           None if table is None else table.ctypes.data,
            len(lines), lines.ctypes.data, d_line.ctypes.data, float(centre_across), m.ctypes.data, len(scales),
            scales.ctypes.data, int(axis), out.ctypes.data)
     return out

@@ -1,7 +1,7 @@
 /* The outline self-check's ring levels: see outline_check._ring_levels, which builds this file
  * (receiver/native.py) and documents the rings.
  *
- * gray: the frame, height x width uint8, row-major; lut: 256 linearised levels or NULL (the
+ * gray: the frame, height x width uint8 (byte strides of a row and a column: any view); lut: 256 linearised levels or NULL (the
  * stored values).  Per line k < n (readout line lines[k], d_line[k] from the outline's centre
  * line) and ring j < n_rings (scales[2j], scales[2j+1]: the outline scaled to its near and far
  * bound): the mean level of SAMPLES pixels on each side of the centre, evenly between the
@@ -13,9 +13,9 @@
 
 #define SAMPLES 4
 
-void ring_levels(const unsigned char *gray, long height, long width, const double *lut, long n,
-                 const long *lines, const double *d_line, double centre_across, const double *m,
-                 long n_rings, const double *scales, int axis, double *out)
+void ring_levels(const unsigned char *gray, long height, long width, long row_stride, long col_stride,
+                 const double *lut, long n, const long *lines, const double *d_line, double centre_across,
+                 const double *m, long n_rings, const double *scales, int axis, double *out)
 {
     double maa = m[3 * axis], mal = m[1], mll = m[3 * (1 - axis)];
     long size = axis == 0 ? width : height;
@@ -34,7 +34,8 @@ void ring_levels(const unsigned char *gray, long height, long width, const doubl
                     if (!(across >= 0 && across <= size - 1))
                         continue;
                     long c = (long)across;
-                    unsigned char v = axis == 0 ? gray[lines[k] * width + c] : gray[c * width + lines[k]];
+                    long row = axis == 0 ? lines[k] : c, col = axis == 0 ? c : lines[k];
+                    unsigned char v = gray[row * row_stride + col * col_stride];
                     sum += lut ? lut[v] : (double)v;
                     count++;
                 }
