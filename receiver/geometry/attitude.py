@@ -5,6 +5,8 @@ rad, zero = camera looking straight up with image +u along world +x.
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 
@@ -44,10 +46,10 @@ def rotations_from_euler(angles: np.ndarray) -> np.ndarray:
 
 def euler_from_rotation(R_world_from_camera: np.ndarray) -> np.ndarray:
     """(pitch, roll, azimuth) in rad from R_world_from_camera (inverse of rotation_from_euler)."""
-    r = np.asarray(R_world_from_camera, dtype=float).T      # R_camera_from_world = Rz Ry Rx
-    roll = -np.arcsin(np.clip(r[2, 0], -1.0, 1.0))
-    pitch = np.arctan2(r[2, 1], r[2, 2])
-    azimuth = np.arctan2(r[1, 0], r[0, 0])
+    r = np.asarray(R_world_from_camera, dtype=float).T.tolist()     # R_camera_from_world = Rz Ry Rx
+    roll = -math.asin(min(max(r[2][0], -1.0), 1.0)) if math.isfinite(r[2][0]) else math.nan
+    pitch = math.atan2(r[2][1], r[2][2])
+    azimuth = math.atan2(r[1][0], r[0][0])
     return np.array([pitch, roll, azimuth])
 
 

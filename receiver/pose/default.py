@@ -93,7 +93,7 @@ class ClosedForm:
         self.conics = np.array([l.conic_px for l in lamps], dtype=float)
         self.radii = np.array([l.radius_m for l in lamps], dtype=float)
         self.centres_w = np.array([l.center_world_m for l in lamps], dtype=float)
-        self._candidates, self._poses = {}, {}
+        self._candidates, self._poses, self._lamps = {}, {}, {}
 
     def pair_normals(self, f) -> np.ndarray:
         """Both candidate normals (2 lamps, n, 2, 3) of the pair at focal lengths f (n,)
@@ -134,12 +134,16 @@ class ClosedForm:
     def lamps_at(self, f, pairing: int):
         """Camera-frame normals (m, 3) and centres (m, 3) of all lamps at focal length f: the
         pair uses ``pairing``; every other lamp the candidate whose normal is closest to the
-        pair's. ``f`` a sequence: (len(f), m, 3) each, in one pass."""
+        pair's. ``f`` a sequence: (len(f), m, 3) each, in one pass.  One f's are cached (the
+        checks and the fit ask for them again): not to be modified."""
         if np.ndim(f):
             cands = [self.candidates(x) for x in f]
             normals_all, centres_all = np.array([c[0] for c in cands]), np.array([c[1] for c in cands])
         else:
-            normals_all, centres_all = (x[None] for x in self.candidates(f))         # (F, m, 2, 3)
+            key = (self._key(f), pairing)
+            if key not in self._lamps:
+                self._lamps[key] = tuple(x[0] for x in self.lamps_at([f], pairing))
+            return self._lamps[key]
         ia, ib = self.pair
         i, j = _PAIRINGS[pairing]
         n_pair = normals_all[:, ia, i] + normals_all[:, ib, j]                        # (F, 3)
@@ -148,7 +152,7 @@ class ClosedForm:
         pick = second[..., None]
         normals = np.where(pick, normals_all[:, :, 1], normals_all[:, :, 0])
         centres = np.where(pick, centres_all[:, :, 1], centres_all[:, :, 0])
-        return (normals, centres) if np.ndim(f) else (normals[0], centres[0])
+        return normals, centres
 
     def pose(self, f: float, pairing: int | None = None):
         """(R_world_from_camera, position_m (world), lamp centres (m, 3, camera frame)) at focal

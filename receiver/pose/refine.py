@@ -204,16 +204,11 @@ def ellipse_coordinates(conics: np.ndarray) -> np.ndarray:
 
 
 def conics_from_coordinates(g: np.ndarray) -> np.ndarray:
-    """Inverse of :func:`ellipse_coordinates`: conics (..., 3, 3) for coordinates (..., 5)."""
-    cu, cv, m11, m12, m22 = np.moveaxis(g, -1, 0)
-    det = m11 * m22 - m12 * m12
-    a11, a12, a22 = m22 / det, -m12 / det, m11 / det
-    b1, b2 = -(a11 * cu + a12 * cv), -(a12 * cu + a22 * cv)
+    """Inverse of :func:`ellipse_coordinates`: conics (..., 3, 3) for coordinates (..., 5) (in C,
+    summary.c: a dozen per solve, each twenty numpy calls)."""
+    g = np.ascontiguousarray(g, dtype=float)
     out = np.empty(g.shape[:-1] + (3, 3))
-    out[..., 0, 0], out[..., 1, 1], out[..., 2, 2] = a11, a22, -(b1 * cu + b2 * cv) - 1.0
-    out[..., 0, 1] = out[..., 1, 0] = a12
-    out[..., 0, 2] = out[..., 2, 0] = b1
-    out[..., 1, 2] = out[..., 2, 1] = b2
+    _NATIVE.conics_from_coordinates(g.ctypes.data, g.size // 5, out.ctypes.data)
     return out
 
 
@@ -241,7 +236,10 @@ def summarise_edge_points(points_px: np.ndarray, conic_px: np.ndarray):
     return g, R, own
 
 
-_SUMMARISE = load("summary", __file__).summarise
+_NATIVE = load("summary", __file__)
+_NATIVE.conics_from_coordinates.restype = None
+_NATIVE.conics_from_coordinates.argtypes = [ctypes.c_void_p, ctypes.c_long, ctypes.c_void_p]
+_SUMMARISE = _NATIVE.summarise
 _SUMMARISE.restype = ctypes.c_int
 _SUMMARISE.argtypes = [ctypes.c_void_p, ctypes.c_long] + [ctypes.c_void_p] * 5
 
@@ -433,9 +431,10 @@ def covariance(jac: np.ndarray, s2: float) -> np.ndarray:
     if len(jac) < n:                       # fewer residuals than parameters: the rest are free
         jac = np.vstack([jac, np.zeros((n - len(jac), n))])
     r = np.linalg.qr(jac, mode="r")
-    d = np.diag(r)
-    floor = 1e-13 * max(np.abs(d).max(), 1e-300)
-    r[np.diag_indices_from(r)] = np.where(np.abs(d) < floor, floor, d)
+    d = np.abs(np.diagonal(r))
+    floor = 1e-13 * max(d.max(), 1e-300)
+    small = np.flatnonzero(d < floor)
+    r[small, small] = floor
     r_inv = np.linalg.inv(r)
     return s2 * (r_inv @ r_inv.T)
 

@@ -4,6 +4,7 @@
  *
  * summarise(pts (n x 2), n, conic (9), g (5), R (25, row-major upper triangular), own (n),
  * jac (5 n scratch)): 0, or -1 if the points' normal matrix is not positive definite.
+ * conics_from_coordinates(g (n x 5), n, out (n x 9)): refine.conics_from_coordinates.
  */
 #include <math.h>
 
@@ -33,6 +34,16 @@ static void entries_and_derivatives(const double g[5], double c[6], double dc[5]
     double e[6] = {a00, a01, a11, -ac0, -ac1, cu * ac0 + cv * ac1 - 1.0};
     for (int j = 0; j < 6; j++)
         c[j] = e[j];
+}
+
+void conics_from_coordinates(const double *g, long n, double *out)
+{
+    for (long i = 0; i < n; i++) {
+        double c[6], dc[5][6], *o = out + 9 * i;
+        entries_and_derivatives(g + 5 * i, c, dc);
+        o[0] = c[0], o[1] = o[3] = c[1], o[4] = c[2];
+        o[2] = o[6] = c[3], o[5] = o[7] = c[4], o[8] = c[5];
+    }
 }
 
 int summarise(const double *pts, long n, const double *q, double *g_out, double *R, double *own, double *jac)
