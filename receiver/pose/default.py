@@ -670,7 +670,7 @@ class _MeanShiftedAlignment(LampAlignment):
     def __init__(self, *args, tilt_mean: np.ndarray, prior_cov: np.ndarray):
         super().__init__(*args)
         self.tilt_mean = np.asarray(tilt_mean, float)
-        self.prior_cov = np.asarray(prior_cov, float)       # (before any state: S is built from it)
+        self.prior_cov = np.ascontiguousarray(prior_cov, float)     # (before any state: S is built from it)
 
     def state(self, R, t, logf):
         st = super().state(R, t, logf)

@@ -27,10 +27,12 @@ lengths, their geometry cannot).
 """
 from __future__ import annotations
 
+import ctypes
 from dataclasses import dataclass
 
 import numpy as np
 
+from receiver.native import load
 from receiver.pose.candidates import circle_candidates
 from receiver.pose.refine import CONVERGED_CHI2, conics_from_coordinates, converged_chi2, rotvec_matrices
 
@@ -41,10 +43,6 @@ _LOGF_SHIFTS = np.array([-_LOGF_STEP, 0.0, _LOGF_STEP])
 # The ellipses' noise propagated through the closed form (E Sigma E^T) is re-linearised when
 # log f moved farther than this (it is a few % of the installation's and scales with depth).
 _NOISE_LOGF_TOL = 0.1
-# -[e_i]x for the unit vectors: v @ _MINUS_CROSS = -[v]x, flattened (3, 9).
-_MINUS_CROSS = -np.array([[[0, 0, 0], [0, 0, -1], [0, 1, 0]],
-                          [[0, 0, 1], [0, 0, 0], [-1, 0, 0]],
-                          [[0, -1, 0], [1, 0, 0], [0, 0, 0]]], dtype=float).reshape(3, 9)
 
 
 @dataclass
@@ -87,8 +85,8 @@ class LampAlignment:
     def __init__(self, ellipses, ellipse_covs, radii, centres_w, lamp_sigmas, cx, cy, fy_over_fx):
         g = np.asarray(ellipses, float)
         self.m = m = len(g)
-        self.ellipses, self.ellipse_covs = g, np.asarray(ellipse_covs, float)
-        self.radii, self.centres_w = np.asarray(radii, float), np.asarray(centres_w, float)
+        self.ellipses, self.ellipse_covs = g, np.ascontiguousarray(ellipse_covs, float)
+        self.radii, self.centres_w = np.asarray(radii, float), np.ascontiguousarray(centres_w, float)
         self.cam = (cx, cy, fy_over_fx)
         self.focal_prior: tuple[float, float] | None = None
         sig = np.asarray(lamp_sigmas, float)
@@ -97,16 +95,14 @@ class LampAlignment:
         self._w_centre = 1.0 / np.maximum(sig[:, 0], 1e-9) ** 2
         self._w_normal = 1.0 / np.maximum(sig[:, 1], 1e-9) ** 2
         variances = sig[:, [0, 0, 0, 1, 1]] ** 2
-        self.prior_cov = variances[:, :, None] * np.eye(5)
+        self.prior_cov = np.ascontiguousarray(variances[:, :, None] * np.eye(5))     # (C reads these)
         # Each ellipse, then +h along each coordinate: (m, 6, 5).
         size = np.sqrt(g[:, 2] + g[:, 4])[:, None]
-        self.h = _G_STEP * size ** np.array([1.0, 1.0, 2.0, 2.0, 2.0])
+        self.h = np.ascontiguousarray(_G_STEP * size ** np.array([1.0, 1.0, 2.0, 2.0, 2.0]))
         steps = np.concatenate([np.zeros((m, 1, 5)), self.h[:, :, None] * np.eye(5)], axis=1)
         self._conics = conics_from_coordinates(g[:, None] + steps)            # (m, 6, 3, 3)
         self._noise = None            # (log f, whitening of S, of E Sigma E^T, E (m, 5, 5))
         self._last = None
-        self._jacobian_template = np.zeros((m, 5, 7))
-        self._jacobian_template[:, :3, :3] = np.eye(3)                   # d (R c + t) / d t
 
     def _candidates(self, conics, logfs, radii):
         """Both candidates of each conic at each log f, centre and normal side by side (camera
@@ -144,48 +140,34 @@ class LampAlignment:
 
     def _linearise_noise(self, R, logf):
         """E = d e / d g at (R, log f) (forward differences of the closed form) and the whitening
-        matrices (inverse Cholesky factors) of S with and without the installation."""
+        matrices (inverse Cholesky factors) of S with and without the installation (in C,
+        alignment.c, as state())."""
         self._lamp_candidates(logf)
         cn = self._last[2]
         if cn is None:                # (the base ellipses' candidates came without the others)
             cn = self._candidates(self._conics.reshape(-1, 3, 3), np.array([logf]), np.repeat(self.radii, 6))
-            cn = cn.reshape(self.m, 6, 2, 6)
-        n0 = self._chosen(cn[:, 0], R)[:, 3:]
-        cn = self._chosen(cn, reference=n0[:, None])
-        c, n = cn[..., :3], cn[..., 3:]
-        h = self.h[..., None]
-        dc = (c[:, 1:] - c[:, :1]) @ R.T / h                             # (m, 5 coordinates, 3) world
-        dn = (n[:, 1:] - n[:, :1]) @ R.T / h
-        E = np.concatenate([dc.swapaxes(1, 2), _tilt_derivative(n0 @ R.T) @ dn.swapaxes(1, 2)], axis=1)
-        s_data = E @ self.ellipse_covs @ E.swapaxes(1, 2)
-        whiten = np.linalg.inv(np.linalg.cholesky(np.stack([s_data + self.prior_cov, s_data])))
+        cn = np.ascontiguousarray(cn)
+        R = np.ascontiguousarray(R, dtype=float)
+        E, whiten = np.empty((self.m, 5, 5)), np.empty((2, self.m, 5, 5))
+        if _NATIVE.noise(self.m, cn.ctypes.data, R.ctypes.data, self.h.ctypes.data, self.ellipse_covs.ctypes.data,
+                         self.prior_cov.ctypes.data, E.ctypes.data, whiten.ctypes.data) != 0:
+            raise np.linalg.LinAlgError("a lamp's innovation covariance is not positive definite")
         self._noise = (logf, whiten[0], whiten[1], E)
 
     def state(self, R, t, logf) -> _State:
         """Cost, whitened residuals and Jacobian in (t, w, log f) (w: rotation vector on the
-        world side of R) at a pose and focal length."""
+        world side of R) at a pose and focal length.  In C (alignment.c): each lamp's candidate
+        facing down at f (and at f -+ h the one that continues it), e and its Jacobian, whitened;
+        in numpy it was forty calls per state."""
         if self._needs_noise(logf):
             self._linearise_noise(R, logf)
-        with np.errstate(over="ignore", divide="ignore", invalid="ignore"):
-            cn = self._lamp_candidates(logf)
-            # The candidate facing down at f, and at f -+ h the one that continues it.
-            cn = self._chosen(cn, reference=self._chosen(cn[:, 1], R)[:, None, 3:])
-            rc, mw = cn[..., :3] @ R.T, cn[..., 3:] @ R.T                # (m, 3 f, 3) world frame
-            tilt = mw[..., :2] / -mw[..., 2:]                            # (m, 3 f, 2)
-            e = np.concatenate([rc[:, 1] + t - self.centres_w, tilt[:, 1]], axis=1)
-            J = self._jacobian_template.copy()
-            J[:, :3, 3:6] = (rc[:, 1] @ _MINUS_CROSS).reshape(-1, 3, 3)
-            # d tilt / d w for a turn w on the world side (d m = w x m), with (u, v) = -tilt.
-            u, v = -tilt[:, 1, 0], -tilt[:, 1, 1]
-            J[:, 3, 3], J[:, 3, 4], J[:, 3, 5] = u * v, -1.0 - u * u, v
-            J[:, 4, 3], J[:, 4, 4], J[:, 4, 5] = 1.0 + v * v, -u * v, -u
-            J[:, :3, 6] = (rc[:, 2] - rc[:, 0]) / (2.0 * _LOGF_STEP)
-            J[:, 3:, 6] = (tilt[:, 2] - tilt[:, 0]) / (2.0 * _LOGF_STEP)
-            whiten = self._noise[1]
-            raw = np.concatenate([e[..., None], J], axis=2)
-            we = whiten @ raw
+        cn = np.ascontiguousarray(self._lamp_candidates(logf))
+        R, t = np.ascontiguousarray(R, dtype=float), np.ascontiguousarray(t, dtype=float)
+        whiten = self._noise[1]
+        raw, we, s_inv_e = np.empty((self.m, 5, 8)), np.empty((self.m, 5, 8)), np.empty((self.m, 5))
+        _NATIVE.state(self.m, cn.ctypes.data, R.ctypes.data, t.ctypes.data, self.centres_w.ctypes.data,
+                      whiten.ctypes.data, raw.ctypes.data, we.ctypes.data, s_inv_e.ctypes.data)
         r, jac = we[..., 0].reshape(-1), we[..., 1:].reshape(-1, 7)
-        s_inv_e = (whiten.swapaxes(1, 2) @ we[..., :1])[..., 0]
         if self.focal_prior is not None:
             mean, sigma = self.focal_prior
             prior_row = np.zeros((1, 7))
@@ -289,14 +271,6 @@ class LampAlignment:
         return st
 
 
-def _tilt_derivative(m: np.ndarray) -> np.ndarray:
-    """d tilt / d m (..., 2, 3) of tilt(m) = (m_x, m_y) / -m_z, for vectors m (..., 3)."""
-    out = np.zeros(m.shape[:-1] + (2, 3))
-    out[..., 0, 0] = out[..., 1, 1] = -1.0 / m[..., 2]
-    out[..., :, 2] = m[..., :2] / (m[..., 2] ** 2)[..., None]
-    return out
-
-
 def weighted_alignment(centres_c, normals_c, centres_w, w_centre, w_normal):
     """(R_world_from_camera, position_m (world)) minimising
     sum_k w_centre_k |R c_k + position - C_k|^2 + w_normal_k |R n_k - (0, 0, -1)|^2 for lamp
@@ -312,3 +286,10 @@ def weighted_alignment(centres_c, normals_c, centres_w, w_centre, w_normal):
         # A reflection: turn the weakest axis back.
         R = (u[:, :2] @ vt[:2] - np.outer(u[:, 2], vt[2])).T
     return R, w_bar - R @ c_bar
+
+
+_NATIVE = load("alignment", __file__)
+_NATIVE.state.restype = None
+_NATIVE.state.argtypes = [ctypes.c_long] + [ctypes.c_void_p] * 8
+_NATIVE.noise.restype = ctypes.c_int
+_NATIVE.noise.argtypes = [ctypes.c_long] + [ctypes.c_void_p] * 7
