@@ -297,7 +297,9 @@ long first_pass_chords(const Region *g, double lmin, double lmax, long step,
     double *border = malloc(sizeof(double) * (size_t)(2 * k * nl + 1));
     if (!border)
         return -1;
-    for (long i = 0; i < nl; i++) {
+    /* the border of the lines searched: every step-th (each border pixel is a cache miss on a
+     * frame fresh from the camera, and a sparse search needs no denser background) */
+    for (long i = 0; i < nl; i += step) {
         Line row = line_of(g, i);
         for (long j = 0; j < k; j++) {
             border[m++] = at(row, j);

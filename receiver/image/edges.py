@@ -137,8 +137,8 @@ def first_pass_chords(region: Region, line_range: tuple[float, float], centre_ac
                       step: int = 1, blob_q: np.ndarray | None = None):
     """(rows, guess_l, guess_r, rim, threshold) without an outline: the lines ceil(lo)..floor(hi)
     of ``line_range`` (every ``step``-th, within the region), each searched outward from column
-    round(``centre_across``) for the first pixel that is back near the background (the region's
-    border columns): within FIRST_PASS_FRACTION of the line's level at the centre, or
+    round(``centre_across``) for the first pixel that is back near the background (the median of
+    the region's border columns, on every ``step``-th line): within FIRST_PASS_FRACTION of the line's level at the centre, or
     ``min_contrast_dn`` (ellipse.py, "The first pass's rule", says why).  Not half-way: a luminaire's
     centre can be several times brighter than its rim, and half its level then lies on the
     hotspot's edge, not the lamp's.  The guess lands a pixel or two outside the half-level

@@ -149,7 +149,11 @@ def _chord(q: np.ndarray, line: np.ndarray):
 
 def _line_extent(q: np.ndarray) -> tuple[float, float]:
     """(min, max) line coordinate of the ellipse q (in (across, line) coordinates)."""
-    centre, axes, angle = conic_to_ellipse(q)
+    return _ellipse_line_extent(*conic_to_ellipse(q))
+
+
+def _ellipse_line_extent(centre, axes, angle: float) -> tuple[float, float]:
+    """_line_extent of an ellipse given as conic_to_ellipse gives it."""
     half = np.hypot(axes[0] * np.sin(angle), axes[1] * np.cos(angle))
     return centre[1] - half, centre[1] + half
 
@@ -313,12 +317,10 @@ def _recentred(reg: Region, q_local: np.ndarray, min_contrast_dn: float) -> np.n
     the centre (its guesses lie 1-2 px outside the edge on both sides, so the centre is
     unbiased), and the predicted shape is kept."""
     centre, axes, angle = conic_to_ellipse(q_local)
-    lmin, lmax = _line_extent(q_local)
-    rows, guess_l, guess_r, _, _ = first_pass_chords(reg, (lmin, lmax), centre[0], min_contrast_dn, RECENTRE_STEP,
-                                                     blob_q=q_local)
+    rows, guess_l, guess_r, _, _ = first_pass_chords(reg, _ellipse_line_extent(centre, axes, angle), centre[0],
+                                                     min_contrast_dn, RECENTRE_STEP, blob_q=q_local)
     both = np.isfinite(guess_l) & np.isfinite(guess_r)
-    pts = np.concatenate([np.column_stack([guess_l[both], rows[both]]),
-                          np.column_stack([guess_r[both], rows[both]])])
+    pts = np.column_stack([np.concatenate([guess_l[both], guess_r[both]]), np.tile(rows[both], 2)])
     found, _, _ = conic_to_ellipse(fit_ellipse_direct(pts))
     t_inv = np.array([[1.0, 0.0, centre[0] - found[0]], [0.0, 1.0, centre[1] - found[1]], [0.0, 0.0, 1.0]])
     return normalise_conic(t_inv.T @ q_local @ t_inv)
@@ -443,7 +445,7 @@ def fit_lamp(gray: np.ndarray, blob, *, readout_axis: str = "rows", K: np.ndarra
     if stats.edge_levels is not None:
         plateau, background = stats.edge_levels
         stats.plateau_dn = float(_median(plateau))
-        stats.saturated_fraction = float(np.mean(plateau >= saturation))
+        stats.saturated_fraction = int(np.count_nonzero(plateau >= saturation)) / len(plateau)
         stats.background_dn = float(_median(background))
     if predicted is None:
         _check_lit_extent(q, stats.lit_extent)
@@ -457,7 +459,8 @@ def fit_lamp(gray: np.ndarray, blob, *, readout_axis: str = "rows", K: np.ndarra
     else:
         pts_ideal, q_ideal = pts_img, q_image
     centre, axes, angle = conic_to_ellipse(q_ideal)
-    rms = float(np.sqrt(np.mean(sampson_distance(q_ideal, pts_ideal) ** 2)))
+    d = sampson_distance(q_ideal, pts_ideal)
+    rms = math.sqrt(float(d @ d) / len(d))
     flags = set()
     # Clipped plateaus put the half-level too low and blooming widens the lamp: the
     # outline comes out too large (about +0.3 px at 1.5x full scale in simulation).

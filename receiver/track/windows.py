@@ -12,6 +12,7 @@ Pixels: the stored raster, (0, 0) at the centre of the top-left pixel; velocitie
 """
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -21,7 +22,7 @@ from ..camera.profile import CameraProfile
 from ..geometry.conic import conic_to_ellipse, ellipse_to_conic
 from ..image.ellipse import FitError, fit_lamp, row_profile
 from ..image.measure import checked_fit
-from ..image.outline_check import frame_background
+from ..image.outline_check import FRAME_STEP, frame_background
 from ..locate import SIGNAL_OOK, STATUS_OK, Fix, LampReport, focal_input, solve_fix
 from ..signal.decoder import decode_rows
 
@@ -29,6 +30,10 @@ WINDOW_MARGIN = 0.25
 MIN_MARGIN_PX = 12
 CONFIRM_EVERY = 10
 MAX_SIZE_CHANGE = 1.2           # a lamp's outline between two frames (1/30 s) changes less
+# The outline checks' frame background from about this many pixels (each a cache miss on a frame
+# fresh from the camera) on large frames: every 63rd of every 63rd row of 12 MP, where a still
+# photo's check takes every 32nd.
+BACKGROUND_SAMPLES = 3000
 # A tracked lamp's outline from this many of its lit lines: 128 edge points fix it to ~0.01 px
 # (tests/test_detect_ellipse.py), far below what its tilt and survey error do to the pose: the
 # near-level walks' smoothed tracks (seeds 0-2) moved by <= 0.07 cm and 0.03 deg, for 4 % less
@@ -125,7 +130,7 @@ def measure_windows(gray: np.ndarray, expected: dict, t: float, camera: CameraPr
         if rep.fit is None:
             continue
         if background is None:
-            background = frame_background(gray)
+            background = frame_background(gray, step=max(FRAME_STEP, int(math.sqrt(gray.size / BACKGROUND_SAMPLES))))
         rep.fit, rep.outline = checked_fit(gray, rep.fit, readout_axis=camera.readout_axis, gamma=camera.gamma,
                                            frame_background_dn=background)
         if rep.outline is not None and not rep.outline.ok:
