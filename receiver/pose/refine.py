@@ -240,6 +240,10 @@ _NATIVE = load("summary", __file__)
 _NATIVE.conics_from_coordinates.restype = None
 _NATIVE.conics_from_coordinates.argtypes = [ctypes.c_void_p, ctypes.c_long, ctypes.c_void_p]
 _SUMMARISE = _NATIVE.summarise
+_COVARIANCE = load("covariance", __file__).covariance
+_COVARIANCE.restype = None
+_COVARIANCE.argtypes = [ctypes.c_void_p, ctypes.c_long, ctypes.c_long, ctypes.c_double, ctypes.c_void_p,
+                        ctypes.c_void_p]
 _SUMMARISE.restype = ctypes.c_int
 _SUMMARISE.argtypes = [ctypes.c_void_p, ctypes.c_long] + [ctypes.c_void_p] * 5
 
@@ -426,17 +430,15 @@ def covariance(jac: np.ndarray, s2: float) -> np.ndarray:
     level) to half their sigma. numpy's LAPACK only: its symmetric eigensolver (from ~25
     parameters) and scipy's triangular solve go multi-threaded and, with the other core busy,
     waited milliseconds per call. A diagonal of R at rounding level (a column nothing
-    constrains) is floored there."""
+    constrains) is floored there.  In C (covariance.c, Householder): once per solve, where
+    numpy's QR, inverse and their glue were ten calls."""
     n = jac.shape[1]
     if len(jac) < n:                       # fewer residuals than parameters: the rest are free
         jac = np.vstack([jac, np.zeros((n - len(jac), n))])
-    r = np.linalg.qr(jac, mode="r")
-    d = np.abs(np.diagonal(r))
-    floor = 1e-13 * max(d.max(), 1e-300)
-    small = np.flatnonzero(d < floor)
-    r[small, small] = floor
-    r_inv = np.linalg.inv(r)
-    return s2 * (r_inv @ r_inv.T)
+    jac = np.ascontiguousarray(jac, dtype=float)
+    out, work = np.empty((n, n)), np.empty(jac.shape)
+    _COVARIANCE(jac.ctypes.data, len(jac), n, float(s2), out.ctypes.data, work.ctypes.data)
+    return out
 
 
 def last_sigma(jac: np.ndarray):
