@@ -101,10 +101,29 @@ _SAMPSON.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_long, ctypes.c_v
 
 def normalise_conic(q: np.ndarray) -> np.ndarray:
     """``q`` symmetrised, scaled to unit Frobenius norm and signed negative inside."""
-    q = 0.5 * (q + q.T)
-    q = q / np.linalg.norm(q)
-    centre = conic_centre_value(q)
-    return -q if centre is not None and centre[2] > 0 else q
+    return shifted_conic(q, 0.0, 0.0)
+
+
+def shifted_conic(q: np.ndarray, du: float, dv: float, swap: bool = False) -> np.ndarray:
+    """normalise_conic of the curve q in coordinates x' = x - (du, dv) (T^T q T, T the shift by
+    (du, dv)); ``swap``: then with its two coordinates exchanged.  On Python floats: every pass
+    of every outline moves a conic between the image and its region a few times, where the
+    3 x 3 matrix products and the norm's call cost five times the arithmetic."""
+    (a, b, d), (b2, c, e), (d2, e2, f) = np.asarray(q, dtype=float).tolist()
+    b, d, e = 0.5 * (b + b2), 0.5 * (d + d2), 0.5 * (e + e2)
+    if du or dv:
+        # the value at (du, dv) in the full form: stationary at the centre (conic_centre_value)
+        f = a * du * du + 2.0 * b * du * dv + c * dv * dv + 2.0 * (d * du + e * dv) + f
+        d, e = a * du + b * dv + d, b * du + c * dv + e
+    if swap:
+        a, c, d, e = c, a, e, d
+    scale = 1.0 / math.sqrt(a * a + c * c + f * f + 2.0 * (b * b + d * d + e * e))
+    det2 = a * c - b * b
+    if det2 != 0:
+        u, v = (b * e - c * d) / det2, (b * d - a * e) / det2
+        if a * u * u + 2.0 * b * u * v + c * v * v + 2.0 * (d * u + e * v) + f > 0:
+            scale = -scale
+    return scale * np.array([[a, b, d], [b, c, e], [d, e, f]])
 
 
 def sampson_distance(q: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -286,17 +305,14 @@ def _to_image(points_rc: np.ndarray, reg: Region, readout_axis: str) -> np.ndarr
 
 def _conic_from_local(q_local: np.ndarray, reg: Region, readout_axis: str) -> np.ndarray:
     """Conic in region (across, line) index coordinates -> conic in image (u, v)."""
-    t_inv = np.array([[1.0, 0, -reg.c0], [0, 1.0, -reg.l0], [0, 0, 1.0]])
-    q = t_inv.T @ q_local @ t_inv
-    q = q if readout_axis == "rows" else _SWAP @ q @ _SWAP
-    return normalise_conic(q)
+    return shifted_conic(q_local, -reg.c0, -reg.l0, swap=readout_axis != "rows")
 
 
 def _conic_to_local(q_image: np.ndarray, reg: Region, readout_axis: str) -> np.ndarray:
     """Conic in image (u, v) -> conic in region (across, line) index coordinates."""
-    q = q_image if readout_axis == "rows" else _SWAP @ q_image @ _SWAP
-    t = np.array([[1.0, 0, reg.c0], [0, 1.0, reg.l0], [0, 0, 1.0]])
-    return normalise_conic(t.T @ q @ t)
+    if readout_axis == "rows":
+        return shifted_conic(q_image, reg.c0, reg.l0)
+    return shifted_conic(q_image, reg.l0, reg.c0, swap=True)       # (swapped, then shifted by (c0, l0))
 
 
 # A fit this close to the outline that guided its pass needs no further pass (fit_lamp);
@@ -322,8 +338,7 @@ def _recentred(reg: Region, q_local: np.ndarray, min_contrast_dn: float) -> np.n
     both = np.isfinite(guess_l) & np.isfinite(guess_r)
     pts = np.column_stack([np.concatenate([guess_l[both], guess_r[both]]), np.tile(rows[both], 2)])
     found, _, _ = conic_to_ellipse(fit_ellipse_direct(pts))
-    t_inv = np.array([[1.0, 0.0, centre[0] - found[0]], [0.0, 1.0, centre[1] - found[1]], [0.0, 0.0, 1.0]])
-    return normalise_conic(t_inv.T @ q_local @ t_inv)
+    return shifted_conic(q_local, centre[0] - found[0], centre[1] - found[1])
 
 
 def _ellipse_moved_px(qa: np.ndarray, qb: np.ndarray) -> float:

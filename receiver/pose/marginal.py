@@ -203,7 +203,7 @@ class LampAlignment:
             st = self._minimise_f(st, bounds)
         slope, _ = self._profile_derivatives(st)
         # MAP ellipses: each lamp's ellipse moved toward the pose by its share of the innovation.
-        ellipses = self.ellipses - np.einsum("kij,kxj,kx->ki", self.ellipse_covs, st.noise[3], st.s_inv_e)
+        ellipses = self.ellipses - (self.ellipse_covs @ (st.noise[3].swapaxes(1, 2) @ st.s_inv_e[..., None]))[..., 0]
         nis = np.sum(st.r[:5 * self.m].reshape(self.m, 5) ** 2, axis=1)
         return Alignment(R=st.R, position_m=st.t, logf=st.logf, cost=st.cost, nis=nis, jac=st.jac,
                          slope_logf=2.0 * slope, ellipses=ellipses, state=st)
