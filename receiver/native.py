@@ -52,3 +52,14 @@ def load(name: str, beside: str) -> ctypes.CDLL:
             raise NativeBuildError(f"cannot build {source.name} into {library.parent}: {e} "
                                    "(set VLP_CACHE_DIR to a writable directory)") from None
     return ctypes.CDLL(str(library))
+
+
+def address(array) -> int:
+    """The address of a numpy array's first element, for a C kernel: a third of the time of
+    ``array.ctypes.data`` (whose __array_interface__ dict costs ~2 us, and a tracked frame
+    hands its kernels over a hundred arrays).  Read-only or non-contiguous arrays take that
+    slower path."""
+    try:
+        return ctypes.addressof(ctypes.c_char.from_buffer(array))
+    except (TypeError, ValueError, BufferError):
+        return array.ctypes.data

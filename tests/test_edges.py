@@ -160,6 +160,17 @@ def test_the_kernel_is_built_once_per_source_and_a_missing_compiler_says_so(tmp_
         native.load("edges", edges_module.__file__)
 
 
+def test_an_array_address_is_its_first_element_whatever_the_array():
+    frame = np.arange(60, dtype=np.uint8).reshape(6, 10)
+    locked = np.arange(5.0)
+    locked.setflags(write=False)
+    for a in (np.empty(7), frame, frame[2:5, 3:8], frame.T, frame[1:], locked, np.empty(0), np.empty((3, 0))):
+        assert native.address(a) == a.ctypes.data
+    # and a kernel reads what is there: Sampson's (r^2 - 1) / 2r of points off the unit circle
+    from receiver.image.ellipse import sampson_distance
+    assert np.allclose(sampson_distance(np.diag([1.0, 1.0, -1.0]), np.array([[2.0, 0.0], [0.0, 0.5]])), [0.75, -0.75])
+
+
 def test_a_region_reads_the_frame_in_place_along_either_axis_through_its_levels():
     gray = np.random.default_rng(3).integers(0, 256, size=(50, 70)).astype(np.uint8)
     levels = linear_levels(2.2)

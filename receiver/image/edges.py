@@ -22,7 +22,7 @@ import ctypes
 
 import numpy as np
 
-from ..native import load
+from ..native import address, load
 
 _LIB = load("edges", __file__)
 # raw pointers: ndpointer's checks cost more than the kernels (the shapes are set here)
@@ -79,7 +79,7 @@ class Region:
         else:
             self.l0, self.c0, self.nl, self.nc = u0, v0, nu, nv
             strides = (su, sv)
-        self._c = _CRegion(roi.ctypes.data, strides[0], strides[1], self.nl, self.nc, self.levels.ctypes.data)
+        self._c = _CRegion(address(roi), strides[0], strides[1], self.nl, self.nc, address(self.levels))
         self.ref = ctypes.byref(self._c)
 
     def array(self) -> np.ndarray:
@@ -124,8 +124,8 @@ def edge_crossings(region: Region, r, g, inw, st, gr, room, min_contrast_dn: flo
     for k, v in enumerate((g, inw, st, gr, room)):
         edges[k] = v
     out = np.empty((4, n))          # x, plateau, background, contrast
-    status = _C(region.ref, n, r.ctypes.data, edges.ctypes.data, float(min_contrast_dn), int(half_window),
-                out.ctypes.data)
+    status = _C(region.ref, n, address(r), address(edges), float(min_contrast_dn), int(half_window),
+                address(out))
     if status == -2:
         raise IndexError(f"edge lines {r.min()}..{r.max()} outside the region's {region.nl} lines")
     if status != 0:
@@ -152,7 +152,7 @@ def first_pass_chords(region: Region, line_range: tuple[float, float], centre_ac
     out = np.empty((4, nl))
     q = None if blob_q is None else np.ascontiguousarray(blob_q, dtype=float)
     n = _FIRST(region.ref, float(line_range[0]), float(line_range[1]), int(step), float(centre_across),
-               float(min_contrast_dn), None if q is None else q.ctypes.data, rows.ctypes.data, out.ctypes.data)
+               float(min_contrast_dn), None if q is None else address(q), address(rows), address(out))
     if n < 0:
         raise MemoryError("first_pass_chords: out of memory")
     return rows[:n], out[0, :n], out[1, :n], out[2, :n], out[3, :n]
@@ -169,7 +169,7 @@ def predicted_chords(region: Region, q_local: np.ndarray, cap_fraction: float):
     q = np.ascontiguousarray(q_local, dtype=float)
     rows = np.empty(nl, dtype=np.int64)
     out = np.empty((3, nl))
-    n = _PREDICTED(region.ref, q.ctypes.data, float(cap_fraction), rows.ctypes.data, out.ctypes.data)
+    n = _PREDICTED(region.ref, address(q), float(cap_fraction), address(rows), address(out))
     if n < 0:
         raise ValueError("the predicted outline is not an ellipse")
     return rows[:n], out[0, :n], out[1, :n], out[2, :n]
@@ -192,9 +192,9 @@ def edge_lines(region: Region, rows, guess_l, guess_r, interior, q_local: np.nda
     q = None if q_local is None else np.ascontiguousarray(q_local, dtype=float)
     out = np.empty((4, 2 * n))
     counts = np.zeros(1, dtype=np.int64)
-    m = _LINES(region.ref, n, rows.ctypes.data, chords.ctypes.data, None if q is None else q.ctypes.data,
+    m = _LINES(region.ref, n, address(rows), address(chords), None if q is None else address(q),
                float(lit_fraction), float(min_contrast_dn), int(max_lines or 0), int(half_window), int(resample),
-               out.ctypes.data, counts.ctypes.data)
+               address(out), address(counts))
     if m < 0:
         raise MemoryError("edge_lines: out of memory")
     return out[:2, :m].T.copy(), out[2, :m], out[3, :m], int(counts[0])

@@ -40,7 +40,7 @@ import cv2
 import numpy as np
 
 from ..geometry.conic import conic_centre_value, conic_to_ellipse, ellipse_to_conic
-from ..native import load
+from ..native import address, load
 from .edges import Region, edge_lines, first_pass_chords, linear_levels, predicted_chords
 
 _SWAP = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
@@ -68,7 +68,7 @@ def fit_ellipse_direct(points: np.ndarray) -> np.ndarray:
     if len(pts) < 6:
         raise FitError(f"need at least 6 edge points, got {len(pts)}")
     q, aux = np.empty(9), np.empty(21)
-    status = _FIT(pts.ctypes.data, len(pts), q.ctypes.data, aux.ctypes.data)
+    status = _FIT(address(pts), len(pts), address(q), address(aux))
     if status == 1:
         evals, evecs = np.linalg.eig(aux[:9].reshape(3, 3))
         evecs = np.real(evecs)
@@ -76,7 +76,7 @@ def fit_ellipse_direct(points: np.ndarray) -> np.ndarray:
               if 4 * evecs[0, j] * evecs[2, j] - evecs[1, j] ** 2 > 0]
         if ok:
             a1 = np.ascontiguousarray(evecs[:, min(ok)[1]])
-            _FROM_REDUCED(a1.ctypes.data, aux.ctypes.data, q.ctypes.data)
+            _FROM_REDUCED(address(a1), address(aux), address(q))
             status = 0
         else:
             status = -2
@@ -132,7 +132,7 @@ def sampson_distance(q: np.ndarray, points: np.ndarray) -> np.ndarray:
     pts = np.ascontiguousarray(points, dtype=float).reshape(-1, 2)
     q = np.ascontiguousarray(q, dtype=float)
     out = np.empty(len(pts))
-    _SAMPSON(q.ctypes.data, pts.ctypes.data, len(pts), out.ctypes.data)
+    _SAMPSON(address(q), address(pts), len(pts), address(out))
     return out
 
 

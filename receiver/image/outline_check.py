@@ -36,7 +36,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..native import load
+from ..native import address, load
 
 RING_GAP_PX = 3.0            # the blur and the sub-pixel edge stay inside this gap
 RING_WIDTH_FRACTION = 0.15   # of the semi-axes: the outer ring's far edge
@@ -137,10 +137,10 @@ def _ring_levels(gray, lut, lines, d_line, centre_across, m, scales, axis) -> np
     scales = np.ascontiguousarray(scales, dtype=float)
     table = None if lut is None else np.ascontiguousarray(lut, dtype=float)
     out = np.empty((len(lines), len(scales)))
-    _RINGS(gray.ctypes.data, gray.shape[0], gray.shape[1], gray.strides[0], gray.strides[1],
-           None if table is None else table.ctypes.data,
-           len(lines), lines.ctypes.data, d_line.ctypes.data, float(centre_across), m.ctypes.data, len(scales),
-           scales.ctypes.data, int(axis), out.ctypes.data)
+    _RINGS(address(gray), gray.shape[0], gray.shape[1], gray.strides[0], gray.strides[1],
+           None if table is None else address(table),
+           len(lines), address(lines), address(d_line), float(centre_across), address(m), len(scales),
+           address(scales), int(axis), address(out))
     return out
 
 

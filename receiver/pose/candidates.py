@@ -14,7 +14,7 @@ import ctypes
 
 import numpy as np
 
-from receiver.native import load
+from receiver.native import address, load
 
 
 def normal_angle(n1: np.ndarray, n2: np.ndarray) -> np.ndarray:
@@ -37,8 +37,8 @@ def cone_stack(conics_px: np.ndarray, focal_px, cx: float, cy: float, fy_over_fx
     entries O(1) (conditioning of the eigen-decomposition)."""
     c, f = _contiguous(conics_px, focal_px)
     out = np.empty((len(c), len(f), 3, 3))
-    _CONES.cone_stack(c.ctypes.data, len(c), f.ctypes.data, len(f), float(cx), float(cy), float(fy_over_fx),
-                      out.ctypes.data)
+    _CONES.cone_stack(address(c), len(c), address(f), len(f), float(cx), float(cy), float(fy_over_fx),
+                      address(out))
     return out
 
 
@@ -69,8 +69,8 @@ def circle_candidates(conics_px: np.ndarray, focal_px, cx: float, cy: float, rad
     radii = np.ascontiguousarray(radii) if len(radii) == m else np.full(m, radii[0])
     nrm = np.empty((m, n, 2, 3))
     ctr = None if normals_only else np.empty((m, n, 2, 3))
-    _CONES.circle_candidates(c.ctypes.data, m, f.ctypes.data, n, float(cx), float(cy), float(fy_over_fx),
-                             radii.ctypes.data, nrm.ctypes.data, None if ctr is None else ctr.ctypes.data)
+    _CONES.circle_candidates(address(c), m, address(f), n, float(cx), float(cy), float(fy_over_fx),
+                             address(radii), address(nrm), None if ctr is None else address(ctr))
     return nrm, ctr
 
 

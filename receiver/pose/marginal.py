@@ -32,7 +32,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from receiver.native import load
+from receiver.native import address, load
 from receiver.pose.candidates import circle_candidates
 from receiver.pose.refine import CONVERGED_CHI2, conics_from_coordinates, converged_chi2, rotvec_matrices
 
@@ -149,8 +149,8 @@ class LampAlignment:
         cn = np.ascontiguousarray(cn)
         R = np.ascontiguousarray(R, dtype=float)
         E, whiten = np.empty((self.m, 5, 5)), np.empty((2, self.m, 5, 5))
-        if _NATIVE.noise(self.m, cn.ctypes.data, R.ctypes.data, self.h.ctypes.data, self.ellipse_covs.ctypes.data,
-                         self.prior_cov.ctypes.data, E.ctypes.data, whiten.ctypes.data) != 0:
+        if _NATIVE.noise(self.m, address(cn), address(R), address(self.h), address(self.ellipse_covs),
+                         address(self.prior_cov), address(E), address(whiten)) != 0:
             raise np.linalg.LinAlgError("a lamp's innovation covariance is not positive definite")
         self._noise = (logf, whiten[0], whiten[1], E)
 
@@ -165,8 +165,8 @@ class LampAlignment:
         R, t = np.ascontiguousarray(R, dtype=float), np.ascontiguousarray(t, dtype=float)
         whiten = self._noise[1]
         raw, we, s_inv_e = np.empty((self.m, 5, 8)), np.empty((self.m, 5, 8)), np.empty((self.m, 5))
-        _NATIVE.state(self.m, cn.ctypes.data, R.ctypes.data, t.ctypes.data, self.centres_w.ctypes.data,
-                      whiten.ctypes.data, raw.ctypes.data, we.ctypes.data, s_inv_e.ctypes.data)
+        _NATIVE.state(self.m, address(cn), address(R), address(t), address(self.centres_w),
+                      address(whiten), address(raw), address(we), address(s_inv_e))
         r, jac = we[..., 0].reshape(-1), we[..., 1:].reshape(-1, 7)
         if self.focal_prior is not None:
             mean, sigma = self.focal_prior

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from receiver.native import load
+from receiver.native import address, load
 
 # Difference steps: position (m), rotation vector (rad), log f; per lamp dc (m), t (rad).
 _STEPS_POSE = np.array([1e-6, 1e-6, 1e-6, 1e-7, 1e-7, 1e-7, 1e-7])
@@ -208,7 +208,7 @@ def conics_from_coordinates(g: np.ndarray) -> np.ndarray:
     summary.c: a dozen per solve, each twenty numpy calls)."""
     g = np.ascontiguousarray(g, dtype=float)
     out = np.empty(g.shape[:-1] + (3, 3))
-    _NATIVE.conics_from_coordinates(g.ctypes.data, g.size // 5, out.ctypes.data)
+    _NATIVE.conics_from_coordinates(address(g), g.size // 5, address(out))
     return out
 
 
@@ -230,8 +230,8 @@ def summarise_edge_points(points_px: np.ndarray, conic_px: np.ndarray):
     pts = np.ascontiguousarray(points_px, dtype=float).reshape(-1, 2)
     q = np.ascontiguousarray(conic_px, dtype=float)
     g, R, own, jac = np.empty(5), np.empty((5, 5)), np.empty(len(pts)), np.empty((len(pts), 5))
-    if _SUMMARISE(pts.ctypes.data, len(pts), q.ctypes.data, g.ctypes.data, R.ctypes.data, own.ctypes.data,
-                  jac.ctypes.data) != 0:
+    if _SUMMARISE(address(pts), len(pts), address(q), address(g), address(R), address(own),
+                  address(jac)) != 0:
         raise np.linalg.LinAlgError("the edge points' normal matrix is not positive definite")
     return g, R, own
 
@@ -437,7 +437,7 @@ def covariance(jac: np.ndarray, s2: float) -> np.ndarray:
         jac = np.vstack([jac, np.zeros((n - len(jac), n))])
     jac = np.ascontiguousarray(jac, dtype=float)
     out, work = np.empty((n, n)), np.empty(jac.shape)
-    _COVARIANCE(jac.ctypes.data, len(jac), n, float(s2), out.ctypes.data, work.ctypes.data)
+    _COVARIANCE(address(jac), len(jac), n, float(s2), address(out), address(work))
     return out
 
 
