@@ -1,9 +1,10 @@
 """The receiver's C kernels: each ``NAME.c``, beside the module that uses it, compiled once into a
 shared library and loaded with ctypes (the lowest layer: it imports no other receiver module).
 
-The library is cached per source (its SHA-256) in $VLP_CACHE_DIR, else $XDG_CACHE_HOME/vlp or
-~/.cache/vlp, so an edited source is rebuilt and concurrent processes (eval workers) share one
-build: each writes its own temporary file and renames it into place.  Compiler: $CC, else
+The library is cached per source (the SHA-256 of it and of the headers beside it that it
+includes) in $VLP_CACHE_DIR, else $XDG_CACHE_HOME/vlp or ~/.cache/vlp, so an edited source is
+rebuilt and concurrent processes (eval workers) share one build: each writes its own temporary
+file and renames it into place.  Compiler: $CC, else
 ``cc`` (`make setup` installs gcc).
 """
 from __future__ import annotations
@@ -11,6 +12,7 @@ from __future__ import annotations
 import ctypes
 import hashlib
 import os
+import re
 import subprocess
 from pathlib import Path
 
@@ -29,7 +31,11 @@ def load(name: str, beside: str) -> ctypes.CDLL:
     """The shared library built from ``NAME.c`` beside the module file ``beside`` (its
     ``__file__``; built now if it is not in the cache).  NativeBuildError if it cannot be built."""
     source = Path(beside).with_name(f"{name}.c")
-    digest = hashlib.sha256(source.read_bytes()).hexdigest()[:16]
+    text = source.read_bytes()
+    # the source and the headers beside it that it includes (#include "x.h")
+    for header in re.findall(rb'^#include "([^"]+)"', text, flags=re.MULTILINE):
+        text += source.with_name(header.decode()).read_bytes()
+    digest = hashlib.sha256(text).hexdigest()[:16]
     library = cache_dir() / f"{name}-{digest}.so"
     if not library.exists():
         compiler = os.environ.get("CC", "cc")

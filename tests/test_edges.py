@@ -1,6 +1,7 @@
 """The compiled edge passes (receiver/image/edges.c: chords, lit lines, crossings), the conic fit
 (conic_fit.c), the outline check's rings (rings.c) and how they are built (receiver.native)."""
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -158,6 +159,20 @@ def test_the_kernel_is_built_once_per_source_and_a_missing_compiler_says_so(tmp_
     monkeypatch.setenv("VLP_CACHE_DIR", str(tmp_path / "a-file" / "vlp"))      # not a directory
     with pytest.raises(native.NativeBuildError, match="set VLP_CACHE_DIR to a writable directory"):
         native.load("edges", edges_module.__file__)
+
+
+def test_a_kernel_is_built_again_when_a_header_it_includes_changes(tmp_path, monkeypatch):
+    import shutil
+    monkeypatch.setenv("VLP_CACHE_DIR", str(tmp_path / "cache"))
+    src = tmp_path / "src"
+    src.mkdir()
+    for name in ("rings.c", "select.h"):
+        shutil.copy(Path(edges_module.__file__).with_name(name), src / name)
+    native.load("rings", str(src / "outline_check.py"))
+    with open(src / "select.h", "a") as f:
+        f.write("/* edited */\n")
+    native.load("rings", str(src / "outline_check.py"))
+    assert len(list((tmp_path / "cache").glob("rings-*.so"))) == 2
 
 
 def test_an_array_address_is_its_first_element_whatever_the_array():

@@ -115,11 +115,17 @@ def _centred_form(q: np.ndarray):
     return np.array([cu, cv]), np.array([[a, b], [b, c]]) / k
 
 
-_RINGS = load("rings", __file__).ring_levels           # (rings.c; its SAMPLES is SAMPLES_PER_SIDE)
+_RINGS_LIB = load("rings", __file__)
+_RINGS = _RINGS_LIB.ring_levels           # (rings.c; its SAMPLES is SAMPLES_PER_SIDE)
 _RINGS.restype = None
 _RINGS.argtypes = [ctypes.c_void_p] + [ctypes.c_long] * 4 + [ctypes.c_void_p, ctypes.c_long, ctypes.c_void_p,
                    ctypes.c_void_p, ctypes.c_double, ctypes.c_void_p, ctypes.c_long, ctypes.c_void_p, ctypes.c_int,
                    ctypes.c_void_p]
+
+
+_STATISTICS = _RINGS_LIB.ring_statistics
+_STATISTICS.restype = None
+_STATISTICS.argtypes = [ctypes.c_void_p, ctypes.c_long, ctypes.c_void_p, ctypes.c_void_p]
 
 
 def _ring_levels(gray, lut, lines, d_line, centre_across, m, scales, axis) -> np.ndarray:
@@ -142,13 +148,6 @@ def _ring_levels(gray, lut, lines, d_line, centre_across, m, scales, axis) -> np
            len(lines), address(lines), address(d_line), float(centre_across), address(m), len(scales),
            address(scales), int(axis), address(out))
     return out
-
-
-def _median(x: np.ndarray) -> float:
-    """np.median of a non-empty 1-D array, without its generic overhead (a few hundred values)."""
-    h = len(x) // 2
-    part = np.partition(x, [h - 1, h] if len(x) > 1 else [h])
-    return float(part[h] if len(x) % 2 else 0.5 * (part[h - 1] + part[h]))
 
 
 def _beyond_caps_on_level(gray, lut, c_line, centre_across, m, d_near, d_far, far, axis) -> float:
@@ -198,30 +197,27 @@ def check_outline(gray: np.ndarray, conic_image: np.ndarray, *, readout_axis: st
     lut = (255.0 * (np.arange(256) / 255.0) ** gamma) if gamma != 1.0 else None
     levels = _ring_levels(gray, lut, lines, lines - c_line, float(centre[axis]), m,
                           np.array([[2.0 - near, inner_lo], [near, far]]), axis)
-    levels = levels[np.isfinite(levels).all(axis=1)]        # (lines whose rings are in the frame)
-    if len(levels) < MIN_LINES:
-        return OutlineCheck(True, lines=len(levels))
-    inner, outer = levels[:, 0], levels[:, 1]
-    k10, k90 = int(0.1 * (len(inner) - 1)), int(0.9 * (len(inner) - 1))
-    lo, hi = np.partition(inner, [k10, k90])[[k10, k90]]
-    on = inner >= 0.5 * (lo + hi)
-    off = ~on if not on.all() else on
-    out_on, out_off = _median(outer[on]), _median(outer[off])
+    # In C (rings.c): the lines whose rings are in the frame; the inside ring's 10th and 90th
+    # percentiles; the ON lines, inside at least half-way between them: the outside ring's median
+    # on them and on the OFF lines (all of them if none is OFF), the inside ring's median and
+    # 90th percentile on them.
+    stats, work = np.empty(7), np.empty(6 * len(levels))
+    _STATISTICS(address(levels), len(levels), address(work), address(stats))
+    n_lines, _, _, out_on, out_off, inside_on, inside_p90 = stats.tolist()
+    if n_lines < MIN_LINES:
+        return OutlineCheck(True, lines=int(n_lines))
     frame_bg = frame_background(gray) if frame_background_dn is None else frame_background_dn
     frame_bg = min(max(float(frame_bg), 0.0), 255.0)
     bg = min(frame_bg if lut is None else float(255.0 * (frame_bg / 255.0) ** gamma), out_off)
     out_on = max(out_on, _beyond_caps_on_level(gray, lut, c_line, float(centre[axis]), m, extent * near,
                                                extent * far, far, axis))
-    inside_on = _median(inner[on])
-    on_levels = inner[on]
-    k = int(0.9 * (len(on_levels) - 1))
     # clipped: a tenth of the inside ring's ON lines at full scale (its median may not be)
-    saturated = clipped or np.partition(on_levels, k)[k] >= (SATURATED_DN if lut is None else lut[int(SATURATED_DN)])
+    saturated = clipped or inside_p90 >= (SATURATED_DN if lut is None else lut[int(SATURATED_DN)])
     inside = inside_on - bg
     lit = out_on - bg
     share = lit / inside if inside > 0 else math.inf
     stripe = out_on - out_off
-    result = dict(lit_share=share, stripe_dn=stripe, inside_dn=inside, lines=int(len(inner)))
+    result = dict(lit_share=share, stripe_dn=stripe, inside_dn=inside, lines=int(n_lines))
     if lit >= MIN_LIT_DN and share > (MAX_LIT_SHARE_SATURATED if saturated else MAX_LIT_SHARE):
         return OutlineCheck(False, reason=f"lit pixels outside the outline ({lit:.1f} DN over the background, "
                                           f"{share:.0%} of the {inside:.1f} DN inside, stripes {stripe:.1f} DN): "
