@@ -26,15 +26,18 @@ class Step:
 
 
 _EYE3 = np.eye(3)
+# (value, rate) blocks of the 6 x 6 state: F = I + dt U, Q = psd (dt^3/3 B00 + dt^2/2 B01 + dt B11)
+_I6 = np.eye(6)
+_U = np.kron([[0.0, 1.0], [0.0, 0.0]], _EYE3)
+_B00, _B01, _B11 = (np.kron(b, _EYE3) for b in ([[1.0, 0.0], [0.0, 0.0]], [[0.0, 1.0], [1.0, 0.0]],
+                                                [[0.0, 0.0], [0.0, 1.0]]))
 
 
 def transition(dt: float, accel_psd: float) -> tuple[np.ndarray, np.ndarray]:
-    """(F, Q) over dt seconds for the (value, rate) state of three axes."""
-    F = np.eye(6)
-    F[:3, 3:] = dt * _EYE3
-    Q = np.empty((6, 6))
-    for i, j, v in ((0, 0, dt ** 3 / 3), (0, 1, dt ** 2 / 2), (1, 0, dt ** 2 / 2), (1, 1, dt)):
-        Q[3 * i:3 * i + 3, 3 * j:3 * j + 3] = (accel_psd * v) * _EYE3
+    """(F, Q) over dt seconds for the (value, rate) state of three axes (from constant blocks:
+    once per filter and frame, where building them entry by entry cost twice as much)."""
+    F = _I6 + dt * _U
+    Q = (accel_psd * (dt ** 3 / 3)) * _B00 + (accel_psd * (dt ** 2 / 2)) * _B01 + (accel_psd * dt) * _B11
     return F, Q
 
 
@@ -48,6 +51,7 @@ class ConstantVelocity:
         self.t: float | None = None
         self.steps: list[Step] = []
         self._predicted: tuple | None = None    # (t, predict(t)): a frame is gated, then fused
+        self._inverse: tuple | None = None      # ((t, Rz), S^-1), likewise
 
     @property
     def started(self) -> bool:
@@ -59,7 +63,7 @@ class ConstantVelocity:
         self.P[:3, :3] = Rz
         self.P[3:, 3:] = self.rate_sigma ** 2 * np.eye(3)
         self.t = float(t)
-        self._predicted = None
+        self._predicted = self._inverse = None
         self.steps.append(Step(self.t, self.x.copy(), self.P.copy(), self.x.copy(), self.P.copy(), np.eye(6), True))
 
     def predict(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -71,25 +75,32 @@ class ConstantVelocity:
         self._predicted = (t, predicted)
         return predicted
 
+    def _innovation_inverse(self, t: float, Rz: np.ndarray) -> np.ndarray:
+        """S^-1 of a measurement at t with covariance Rz, S = P_pred[:3, :3] + Rz (kept: a frame
+        is gated, then fused, with the same S)."""
+        key = (t, np.asarray(Rz, float).tobytes())
+        if self._inverse is None or self._inverse[0] != key:
+            _, P, _ = self.predict(t)
+            self._inverse = (key, np.linalg.inv(P[:3, :3] + Rz))
+        return self._inverse[1]
+
     def innovation(self, t: float, z: np.ndarray, Rz: np.ndarray) -> tuple[np.ndarray, float]:
         """(z - predicted value, squared Mahalanobis distance) of a measurement at t."""
-        x, P, _ = self.predict(t)
+        x, _, _ = self.predict(t)
         y = z - x[:3]
-        S = P[:3, :3] + Rz
-        return y, float(y @ np.linalg.solve(S, y))
+        return y, float(y @ self._innovation_inverse(t, Rz) @ y)
 
     def step(self, t: float, z: np.ndarray | None = None, Rz: np.ndarray | None = None) -> None:
         """Advance to t; fuse the measurement z (covariance Rz) if given."""
         x_pred, P_pred, F = self.predict(t)
         x, P = x_pred, P_pred
         if z is not None:
-            S = P_pred[:3, :3] + Rz
-            gain = np.linalg.solve(S, P_pred[:3, :]).T             # P H^T S^-1, H = [I 0]
+            gain = (self._innovation_inverse(t, Rz) @ P_pred[:3, :]).T        # P H^T S^-1, H = [I 0]
             x = x_pred + gain @ (z - x_pred[:3])
             P = P_pred - gain @ P_pred[:3, :]
             P = 0.5 * (P + P.T)
         self.x, self.P, self.t = x, P, float(t)
-        self._predicted = None
+        self._predicted = self._inverse = None
         self.steps.append(Step(self.t, x_pred, P_pred, x.copy(), P.copy(), F, z is not None))
 
 
