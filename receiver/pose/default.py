@@ -93,6 +93,7 @@ class ClosedForm:
         self.conics = np.array([l.conic_px for l in lamps], dtype=float)
         self.radii = np.array([l.radius_m for l in lamps], dtype=float)
         self.centres_w = np.array([l.center_world_m for l in lamps], dtype=float)
+        self.distances_w = _pair_distances(self.centres_w)          # the database's, of every lamp pair
         self._candidates, self._poses, self._lamps = {}, {}, {}
 
     def pair_normals(self, f) -> np.ndarray:
@@ -136,22 +137,24 @@ class ClosedForm:
         pair uses ``pairing``; every other lamp the candidate whose normal is closest to the
         pair's. ``f`` a sequence: (len(f), m, 3) each, in one pass.  One f's are cached (the
         checks and the fit ask for them again): not to be modified."""
-        if np.ndim(f):
-            cands = [self.candidates(x) for x in f]
-            normals_all, centres_all = np.array([c[0] for c in cands]), np.array([c[1] for c in cands])
-        else:
+        if not np.ndim(f):
             key = (self._key(f), pairing)
             if key not in self._lamps:
-                self._lamps[key] = tuple(x[0] for x in self.lamps_at([f], pairing))
+                self._lamps[key] = self._pick(*self.candidates(f), pairing)
             return self._lamps[key]
+        cands = [self.candidates(x) for x in f]
+        return self._pick(np.array([c[0] for c in cands]), np.array([c[1] for c in cands]), pairing)
+
+    def _pick(self, normals_all, centres_all, pairing: int):
+        """lamps_at from both candidates (..., m, 2, 3) of every lamp."""
         ia, ib = self.pair
         i, j = _PAIRINGS[pairing]
-        n_pair = normals_all[:, ia, i] + normals_all[:, ib, j]                        # (F, 3)
-        second = np.sum((normals_all[:, :, 1] - normals_all[:, :, 0]) * n_pair[:, None], axis=-1) > 0
-        second[:, ia], second[:, ib] = i == 1, j == 1
+        n_pair = normals_all[..., ia, i, :] + normals_all[..., ib, j, :]                 # (..., 3)
+        second = np.sum((normals_all[..., 1, :] - normals_all[..., 0, :]) * n_pair[..., None, :], axis=-1) > 0
+        second[..., ia], second[..., ib] = i == 1, j == 1
         pick = second[..., None]
-        normals = np.where(pick, normals_all[:, :, 1], normals_all[:, :, 0])
-        centres = np.where(pick, centres_all[:, :, 1], centres_all[:, :, 0])
+        normals = np.where(pick, normals_all[..., 1, :], normals_all[..., 0, :])
+        centres = np.where(pick, centres_all[..., 1, :], centres_all[..., 0, :])
         return normals, centres
 
     def pose(self, f: float, pairing: int | None = None):
@@ -356,8 +359,9 @@ def solve_pose_default(lamps: list[LampObservation], camera: CameraModel, refine
     pinned = False
     if camera.focal_px is not None:
         f_hat = float(camera.focal_px)
-        pairing = int(np.argmin(closed.angles(f_hat)))
-        angle = float(closed.angles(f_hat)[pairing])
+        angles = closed.angles(f_hat)
+        pairing = int(np.argmin(angles))
+        angle = float(angles[pairing])
     else:
         # A decade around the prior (or the image width): fields of view from about 150 to 20 deg
         # without a prior; a rough prior only centres the range, it must not exclude the truth.
@@ -413,7 +417,7 @@ def solve_pose_default(lamps: list[LampObservation], camera: CameraModel, refine
         R, position, centres = closed.pose(f_hat, pairing)
 
     # 3. Database check on the closed-form lamp geometry.
-    dist_err = _max_distance_error(centres, closed.centres_w)
+    dist_err = float(np.max(np.abs(_pair_distances(centres) - closed.distances_w)))
     dist_bad, dist_z = checks.distances(closed, f_hat, pairing)
 
     result = PoseResult(status=STATUS_OK, solver="default", position_m=position, R_world_from_camera=R,
@@ -472,10 +476,6 @@ def _pair_sums(values):
     return values[i] + values[j]
 
 
-def _max_distance_error(centres_c, centres_w) -> float:
-    return float(np.max(np.abs(_pair_distances(centres_c) - _pair_distances(centres_w))))
-
-
 @functools.lru_cache(maxsize=8)
 def _check_quantiles(false_alarm: float) -> tuple[float, float]:
     """(two-sided normal quantile per lamp pair, chi-square (5 dof) quantile per lamp) at
@@ -501,7 +501,7 @@ class _Checks:
         return self._distances[f, pairing]
 
     def _distance_test(self, closed: ClosedForm, f: float, pairing: int):
-        dw = _pair_distances(closed.centres_w)
+        dw = closed.distances_w
         sigma = np.array([self.inst.for_lamp(l) for l in closed.lamps])        # (m, 2): survey, tilt
         var = _pair_sums(sigma[:, 0] ** 2) + (self.sigma_rel * dw) ** 2
         tilt_sigma = np.sqrt(np.sum(sigma[list(closed.pair), 1] ** 2))       # of the pair's difference

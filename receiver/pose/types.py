@@ -10,6 +10,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from receiver.geometry.conic import is_real_ellipse
+
 # Status codes (PoseResult.status).
 STATUS_OK = "ok"
 STATUS_TOO_FEW_LAMPS = "too_few_lamps"                 # fewer than two usable lamps
@@ -142,7 +144,6 @@ def failed_result(status: str, solver: str, message: str, t0: float) -> PoseResu
 def usable_lamps(lamps: list[LampObservation]) -> list[LampObservation]:
     """The lamps whose conic is a real ellipse (a hyperbola, a parabola or an imaginary conic
     cannot be the image of a lamp in front of the camera)."""
-    from receiver.geometry.conic import is_real_ellipse
     out = []
     for lamp in lamps:
         q = np.asarray(lamp.conic_px, dtype=float)
