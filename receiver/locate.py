@@ -54,7 +54,6 @@ import cv2
 import numpy as np
 
 from .camera.profile import READOUT_AUTO, CameraProfile
-from .geometry.conic import conic_to_ellipse
 from .signal.decoder import DecodeResult, decode_rows
 from .image.detect import (Blob, EmptyImageError, ImageLoadError, ImageNotFoundError, TruncatedImageError,
                            UnreadableImageError, detect_blobs, lamp_blobs, load_image)
@@ -179,7 +178,7 @@ class LampReport:
         """(centre (2,), semi-axes (2,), angle rad) of the outline as seen in the raw image
         (the fit's distorted conic), else the blob's moment ellipse."""
         if self.fit is not None:
-            return conic_to_ellipse(self.fit.conic_image)
+            return self.fit.image_ellipse()
         return np.array(self.blob.centre_px), np.array(self.blob.semi_axes_px), self.blob.angle_rad
 
     def to_json(self) -> dict:

@@ -39,7 +39,7 @@ from statistics import NormalDist
 import cv2
 import numpy as np
 
-from ..geometry.conic import conic_centre_value, conic_to_ellipse, ellipse_to_conic
+from ..geometry.conic import conic_to_ellipse, ellipse_to_conic
 from ..native import address, load
 from .edges import Region, edge_lines, first_pass_chords, linear_levels, predicted_chords
 
@@ -277,6 +277,14 @@ class EllipseFit:
     lines_total: int
     saturated: bool
     flags: frozenset = field(default_factory=frozenset)
+    _image_ellipse: tuple | None = field(default=None, init=False, repr=False, compare=False)
+
+    def image_ellipse(self) -> tuple[np.ndarray, np.ndarray, float]:
+        """conic_to_ellipse of ``conic_image`` (raw pixels), computed once: a tracked lamp's
+        window, prediction and image velocity all ask for it (the arrays are not to be modified)."""
+        if self._image_ellipse is None:
+            self._image_ellipse = conic_to_ellipse(self.conic_image)
+        return self._image_ellipse
 
 
 @dataclass

@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..camera.profile import CameraProfile
-from ..geometry.conic import conic_to_ellipse, ellipse_to_conic
+from ..geometry.conic import ellipse_to_conic
 from ..image.ellipse import FitError, fit_lamp, row_profile
 from ..image.measure import checked_fit
 from ..image.outline_check import FRAME_STEP, frame_background
@@ -98,7 +98,7 @@ def _fit_in(gray, win: Window, last: LampReport, predicted: np.ndarray, options:
     if not np.all((ratio > 1 / MAX_SIZE_CHANGE) & (ratio < MAX_SIZE_CHANGE)):
         return None
     u0, v0, u1, v1 = win.bbox
-    c, axes, _ = conic_to_ellipse(fit.conic_image)          # raw pixels, as the window
+    c, axes, _ = fit.image_ellipse()          # raw pixels, as the window
     a = float(max(axes))
     if c[0] - a < u0 + 2 or c[1] - a < v0 + 2 or c[0] + a > u1 - 3 or c[1] + a > v1 - 3:
         return None
