@@ -88,15 +88,14 @@ def conic_to_ellipse(q: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
 
 
 def ellipse_to_conic(centre_px, semi_axes_px, angle_rad: float) -> np.ndarray:
-    """Inverse of ``conic_to_ellipse``, normalised to unit Frobenius norm."""
-    cu, cv = centre_px
-    a, b = semi_axes_px
-    c, s = np.cos(angle_rad), np.sin(angle_rad)
-    r = np.array([[c, -s], [s, c]])
-    a2 = r @ np.diag([1 / a**2, 1 / b**2]) @ r.T
-    ctr = np.array([cu, cv])
-    q = np.zeros((3, 3))
-    q[:2, :2] = a2
-    q[:2, 2] = q[2, :2] = -a2 @ ctr
-    q[2, 2] = ctr @ a2 @ ctr - 1
-    return q / np.linalg.norm(q)
+    """Inverse of ``conic_to_ellipse``, normalised to unit Frobenius norm (on Python floats: a
+    tracked lamp's predicted outline every frame)."""
+    cu, cv = float(centre_px[0]), float(centre_px[1])
+    ia, ib = 1.0 / float(semi_axes_px[0]) ** 2, 1.0 / float(semi_axes_px[1]) ** 2
+    c, s = math.cos(angle_rad), math.sin(angle_rad)
+    # R diag(1/a^2, 1/b^2) R^T, R the turn by the angle
+    a11, a12, a22 = c * c * ia + s * s * ib, c * s * (ia - ib), s * s * ia + c * c * ib
+    b1, b2 = -(a11 * cu + a12 * cv), -(a12 * cu + a22 * cv)
+    f = a11 * cu * cu + 2.0 * a12 * cu * cv + a22 * cv * cv - 1.0
+    scale = 1.0 / math.sqrt(a11 * a11 + a22 * a22 + f * f + 2.0 * (a12 * a12 + b1 * b1 + b2 * b2))
+    return scale * np.array([[a11, a12, b1], [a12, a22, b2], [b1, b2, f]])
