@@ -4,9 +4,9 @@
  * Candidates are laid out as marginal._candidates: per lamp and focal length (or perturbed
  * ellipse) two candidates of 6 (centre, normal; camera frame).
  *
- * state(m, cn (m x 3 x 2 x 6), R (9), t (3), centres_w (m x 3), whiten (m x 25), raw (m x 5 x 8),
- * we (m x 5 x 8), s_inv_e (m x 5)): the residuals and Jacobian before (raw) and after (we)
- * whitening, and S^-1 e.
+ * state(m, cn (m x 3 x 2 x 6: at log f - h, log f, log f + h), h, R (9), t (3), centres_w (m x 3),
+ * whiten (m x 25), raw (m x 5 x 8), we (m x 5 x 8), s_inv_e (m x 5)): the residuals and Jacobian
+ * before (raw) and after (we) whitening, and S^-1 e.
  * noise(m, cn (m x 6 x 2 x 6), R, h (m x 5), covs (m x 25), prior (m x 25), E (m x 25),
  * whiten (2 x m x 25)): E and the whitening of S with and without the installation; 0, or -1
  * if an S is not positive definite.
@@ -48,9 +48,7 @@ static void times(const double *W, const double *in, int cols, int transposed, d
         }
 }
 
-#define LOGF_STEP 1e-5          /* marginal._LOGF_STEP */
-
-void state(long m, const double *cn, const double *R, const double *t, const double *centres_w,
+void state(long m, const double *cn, double logf_step, const double *R, const double *t, const double *centres_w,
            const double *whiten, double *raw, double *we, double *s_inv_e)
 {
     for (long i = 0; i < m; i++) {
@@ -71,7 +69,7 @@ void state(long m, const double *cn, const double *R, const double *t, const dou
         for (int k = 0; k < 3; k++) {
             o[8 * k] = rc[1][k] + t[k] - centres_w[3 * i + k];
             o[8 * k + 1 + k] = 1.0;
-            o[8 * k + 7] = (rc[2][k] - rc[0][k]) / (2.0 * LOGF_STEP);
+            o[8 * k + 7] = (rc[2][k] - rc[0][k]) / (2.0 * logf_step);
         }
         /* d (R c) / d w = -[R c]x for a turn w on the world side */
         double x = rc[1][0], y = rc[1][1], z = rc[1][2];
@@ -82,8 +80,8 @@ void state(long m, const double *cn, const double *R, const double *t, const dou
         double u = -tilt[1][0], v = -tilt[1][1];
         o[24] = tilt[1][0], o[28] = u * v, o[29] = -1.0 - u * u, o[30] = v;
         o[32] = tilt[1][1], o[36] = 1.0 + v * v, o[37] = -u * v, o[38] = -u;
-        o[31] = (tilt[2][0] - tilt[0][0]) / (2.0 * LOGF_STEP);
-        o[39] = (tilt[2][1] - tilt[0][1]) / (2.0 * LOGF_STEP);
+        o[31] = (tilt[2][0] - tilt[0][0]) / (2.0 * logf_step);
+        o[39] = (tilt[2][1] - tilt[0][1]) / (2.0 * logf_step);
         const double *w = whiten + 25 * i;
         double *wo = we + 40 * i, e[5];
         times(w, o, 8, 0, wo);

@@ -165,7 +165,7 @@ class LampAlignment:
         R, t = np.ascontiguousarray(R, dtype=float), np.ascontiguousarray(t, dtype=float)
         whiten = self._noise[1]
         raw, we, s_inv_e = np.empty((self.m, 5, 8)), np.empty((self.m, 5, 8)), np.empty((self.m, 5))
-        _NATIVE.state(self.m, address(cn), address(R), address(t), address(self.centres_w),
+        _NATIVE.state(self.m, address(cn), _LOGF_STEP, address(R), address(t), address(self.centres_w),
                       address(whiten), address(raw), address(we), address(s_inv_e))
         r, jac = we[..., 0].reshape(-1), we[..., 1:].reshape(-1, 7)
         if self.focal_prior is not None:
@@ -290,6 +290,6 @@ def weighted_alignment(centres_c, normals_c, centres_w, w_centre, w_normal):
 
 _NATIVE = load("alignment", __file__)
 _NATIVE.state.restype = None
-_NATIVE.state.argtypes = [ctypes.c_long] + [ctypes.c_void_p] * 8
+_NATIVE.state.argtypes = [ctypes.c_long, ctypes.c_void_p, ctypes.c_double] + [ctypes.c_void_p] * 7
 _NATIVE.noise.restype = ctypes.c_int
 _NATIVE.noise.argtypes = [ctypes.c_long] + [ctypes.c_void_p] * 7
