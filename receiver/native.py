@@ -4,8 +4,7 @@ shared library and loaded with ctypes (the lowest layer: it imports no other rec
 The library is cached per source (the SHA-256 of it and of the headers beside it that it
 includes) in $VLP_CACHE_DIR, else $XDG_CACHE_HOME/vlp or ~/.cache/vlp, so an edited source is
 rebuilt and concurrent processes (eval workers) share one build: each writes its own temporary
-file and renames it into place.  Compiler: $CC, else
-``cc`` (`make setup` installs gcc).
+file and renames it into place.  Compiler: $CC, else ``cc`` (`make setup` installs gcc).
 """
 from __future__ import annotations
 
