@@ -16,7 +16,7 @@ over the offsets leaves, to second order,
 
 a cost in (t, R, log f) alone: 7 parameters instead of 7 + 5 per lamp, with Jacobians in closed
 form except for the closed form's own derivatives in g and log f (finite differences, each set
-in one vectorised eigendecomposition). E is linearised at the first focal length and again only
+in one call of the C candidates, receiver.pose.candidates). E is linearised at the first focal length and again only
 where f moves by more than _NOISE_LOGF_TOL (E Sigma E^T is a few % of P and scales with depth). Same minimum
 and covariance as the full MAP to second order (tests/test_pose_marginal.py compares the two).
 e_k^T S_k^-1 e_k is lamp k's normalised innovation.

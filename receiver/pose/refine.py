@@ -427,11 +427,11 @@ def covariance(jac: np.ndarray, s2: float) -> np.ndarray:
     From the QR factor of J rather than from J^T J: the whitened curvatures span ~1e12 (0.05 px
     edges against degree-sized tilt priors), past what the normal equations resolve, and a
     floor of 1e-12 of the largest eigenvalue had clipped genuine, prior-held directions (f near
-    level) to half their sigma. numpy's LAPACK only: its symmetric eigensolver (from ~25
-    parameters) and scipy's triangular solve go multi-threaded and, with the other core busy,
-    waited milliseconds per call. A diagonal of R at rounding level (a column nothing
+    level) to half their sigma. A diagonal of R at rounding level (a column nothing
     constrains) is floored there.  In C (covariance.c, Householder): once per solve, where
-    numpy's QR, inverse and their glue were ten calls."""
+    numpy's QR, inverse and their glue were ten calls (and no LAPACK call that goes
+    multi-threaded: numpy's symmetric eigensolver from ~25 parameters and scipy's triangular
+    solve had, with the other core busy, waited milliseconds per call)."""
     n = jac.shape[1]
     if len(jac) < n:                       # fewer residuals than parameters: the rest are free
         jac = np.vstack([jac, np.zeros((n - len(jac), n))])
