@@ -31,6 +31,19 @@ def test_true_circle_is_one_of_the_two_candidates(seed):
         assert min(np.linalg.norm(n - n_true) + np.linalg.norm(c - c_true) for n, c in pn) < 1e-9
 
 
+def test_a_circle_seen_head_on_has_its_pose_twice():
+    # Its cone has a repeated eigenvalue (lambda1 = lambda2): any eigenvector pair of that plane
+    # must give the one circle, as both candidates.
+    from receiver.geometry.conic import circle_conic, intrinsic_matrix
+    f, cx, cy = 3000.0, 2016.0, 1512.0
+    for centre in ([0.0, 0.0, 2.0], [0.0, 0.0, 0.7]):
+        conic = circle_conic(np.array(centre), np.array([0.0, 0.0, -1.0]), 0.0875, intrinsic_matrix(f, cx, cy))
+        normals, centres = circle_candidates(conic, f, cx, cy, 0.0875)
+        for j in range(2):
+            assert np.allclose(normals[0, 0, j], [0.0, 0.0, -1.0], atol=1e-7)
+            assert np.allclose(centres[0, 0, j], centre, atol=1e-7)
+
+
 def test_normals_agree_only_at_the_true_focal_length():
     scene = random_scene(np.random.default_rng(42), tilt_range_rad=(0.5, 0.6))
     cam = camera_for(scene)
