@@ -112,7 +112,7 @@ def shifted_conic(q: np.ndarray, du: float, dv: float, swap: bool = False) -> np
     (a, b, d), (b2, c, e), (d2, e2, f) = np.asarray(q, dtype=float).tolist()
     b, d, e = 0.5 * (b + b2), 0.5 * (d + d2), 0.5 * (e + e2)
     if du or dv:
-        # the value at (du, dv) in the full form: stationary at the centre (conic_centre_value)
+        # the new constant term is q's value at (du, dv)
         f = a * du * du + 2.0 * b * du * dv + c * dv * dv + 2.0 * (d * du + e * dv) + f
         d, e = a * du + b * dv + d, b * du + c * dv + e
     if swap:
