@@ -10,6 +10,8 @@
  * noise(m, cn (m x 6 x 2 x 6), R, h (m x 5), covs (m x 25), prior (m x 25), E (m x 25),
  * whiten (2 x m x 25)): E and the whitening of S with and without the installation; 0, or -1
  * if an S is not positive definite.
+ * choose(n, pairs (n x 2 x 6), R (9) or NULL, ref (n x 3), out (n x 6)): of each pair the
+ * candidate facing down under R, or (R NULL) the one closer to its reference normal.
  */
 #include <math.h>
 
@@ -153,25 +155,26 @@ int noise(long m, const double *cn, const double *R, const double *h, const doub
             for (int k = 0; k < 2; k++)
                 Ei[5 * (3 + k) + g] = dt[k][0] * dn[0] + dt[k][1] * dn[1] + dt[k][2] * dn[2];
         }
-        double ec[25], s[25], sp[25];               /* E Sigma, E Sigma E^T (+ the installation) */
-        const double *cov = covs + 25 * i;
+        double et[25], ec[25], s[25], sp[25];       /* E^T, E Sigma, E Sigma E^T (+ the installation) */
         for (int r = 0; r < 5; r++)
-            for (int c = 0; c < 5; c++) {
-                double x = 0.0;
-                for (int k = 0; k < 5; k++)
-                    x += Ei[5 * r + k] * cov[5 * k + c];
-                ec[5 * r + c] = x;
-            }
-        for (int r = 0; r < 5; r++)
-            for (int c = 0; c < 5; c++) {
-                double x = 0.0;
-                for (int k = 0; k < 5; k++)
-                    x += ec[5 * r + k] * Ei[5 * c + k];
-                s[5 * r + c] = x;
-                sp[5 * r + c] = x + prior[25 * i + 5 * r + c];
-            }
+            for (int c = 0; c < 5; c++)
+                et[5 * r + c] = Ei[5 * c + r];
+        times(Ei, covs + 25 * i, 5, 0, ec);
+        times(ec, et, 5, 0, s);
+        for (int k = 0; k < 25; k++)
+            sp[k] = s[k] + prior[25 * i + k];
         if (inverse_cholesky(sp, whiten + 25 * i) != 0 || inverse_cholesky(s, whiten + 25 * (m + i)) != 0)
             return -1;
     }
     return 0;
+}
+
+void choose(long n, const double *pairs, const double *R, const double *ref, double *out)
+{
+    for (long i = 0; i < n; i++) {
+        const double *pair = pairs + 12 * i;
+        const double *c = R ? facing_down(pair, R) : closest(pair, ref + 3 * i);
+        for (int k = 0; k < 6; k++)
+            out[6 * i + k] = c[k];
+    }
 }

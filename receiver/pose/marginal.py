@@ -129,14 +129,18 @@ class LampAlignment:
 
     @staticmethod
     def _chosen(cn, R=None, reference=None):
-        """Of each pair of candidates (..., 2, 6) (_candidates) the one facing down under R, or
-        the one whose normal is closer to ``reference`` (broadcasting against (..., 3)): (..., 6)."""
-        n0, n1 = cn[..., 0, 3:], cn[..., 1, 3:]
+        """Of each pair of candidates (m, 2, 6) (_candidates) the one facing down under R, or
+        the one whose normal is closer to ``reference`` (m, 3): (m, 6).  The rule state() and
+        the noise linearisation apply in C (alignment.c), from the same place."""
+        cn = np.ascontiguousarray(cn, dtype=float)
+        out = np.empty(cn.shape[:-2] + (6,))
         if reference is None:
-            second = n1 @ R[2] < n0 @ R[2]                                 # more toward world -z
+            R = np.ascontiguousarray(R, dtype=float)
+            _NATIVE.choose(len(cn), address(cn), address(R), None, address(out))
         else:
-            second = np.sum((n1 - n0) * reference, axis=-1) > 0
-        return np.where(second[..., None], cn[..., 1, :], cn[..., 0, :])
+            reference = np.ascontiguousarray(np.broadcast_to(reference, cn.shape[:-2] + (3,)), dtype=float)
+            _NATIVE.choose(len(cn), address(cn), None, address(reference), address(out))
+        return out
 
     def _linearise_noise(self, R, logf):
         """E = d e / d g at (R, log f) (forward differences of the closed form) and the whitening
@@ -293,3 +297,5 @@ _NATIVE.state.restype = None
 _NATIVE.state.argtypes = [ctypes.c_long, ctypes.c_void_p, ctypes.c_double] + [ctypes.c_void_p] * 7
 _NATIVE.noise.restype = ctypes.c_int
 _NATIVE.noise.argtypes = [ctypes.c_long] + [ctypes.c_void_p] * 7
+_NATIVE.choose.restype = None
+_NATIVE.choose.argtypes = [ctypes.c_long] + [ctypes.c_void_p] * 4
