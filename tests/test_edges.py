@@ -202,3 +202,30 @@ def test_a_region_reads_the_frame_in_place_along_either_axis_through_its_levels(
         assert np.array_equal(x, y, equal_nan=True)
     with pytest.raises(TypeError, match="uint8"):
         Region(gray.astype(float), box, "rows")
+
+
+def test_the_inliers_of_a_fit_are_those_within_four_robust_sigmas_or_the_floor():
+    rng = np.random.default_rng(11)
+    t = rng.uniform(0, 2 * np.pi, 301)
+    pts = np.column_stack([200 + 80 * np.cos(t), 150 + 50 * np.sin(t)]) + rng.normal(0, 0.2, (301, 2))
+    pts[[7, 90, 250]] += [[6.0, 0.0], [0.0, -4.0], [3.0, 3.0]]           # three points off the rim
+    q = fit_ellipse_direct(pts)
+    r = ellipse.sampson_distance(q, pts)
+    sigma = 1.4826 * np.median(np.abs(r - np.median(r)))
+    for floor in (0.1, 1.0, 10.0):
+        keep = ellipse.inliers(q, pts, floor)
+        assert keep.dtype == bool and np.array_equal(keep, np.abs(r) <= max(floor, 4 * sigma))
+    assert not ellipse.inliers(q, pts, 1.0)[[7, 90, 250]].any()
+    assert ellipse.inliers(q, pts[:2], 1.0).all()                       # an even count: the median of two
+
+
+def test_an_ellipse_s_parameters_as_floats_are_conic_to_ellipse_s():
+    from receiver.geometry.conic import ellipse_parameters
+    q = ellipse_to_conic(np.array([310.5, -42.0]), np.array([120.0, 35.5]), 2.5)
+    (u, v), (major, minor), angle = conic_to_ellipse(q)
+    assert ellipse_parameters(q) == (u, v, major, minor, angle)
+    assert all(type(x) is float for x in ellipse_parameters(q))
+    assert ellipse._line_extent(q) == pytest.approx((v - math.hypot(major * math.sin(angle), minor * math.cos(angle)),
+                                                     v + math.hypot(major * math.sin(angle), minor * math.cos(angle))))
+    with pytest.raises(ellipse.FitError):
+        ellipse._line_extent(np.diag([1.0, -1.0, 1.0]))                   # a hyperbola

@@ -71,6 +71,12 @@ def conic_to_ellipse(q: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
 
     Raises ValueError if ``q`` is not a real ellipse.
     """
+    u, v, major, minor, angle = ellipse_parameters(q)
+    return np.array([u, v]), np.array([major, minor]), angle
+
+
+def ellipse_parameters(q: np.ndarray) -> tuple[float, float, float, float, float]:
+    """conic_to_ellipse as five Python floats: (u, v, major, minor, angle_rad)."""
     (a, b, _), (b2, c, _), _ = np.asarray(q, dtype=float).tolist()
     b = 0.5 * (b + b2)
     det2 = a * c - b * b
@@ -84,7 +90,7 @@ def conic_to_ellipse(q: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
         raise ValueError("conic is imaginary (no real points)")
     # the major axis is the eigenvector of the smaller eigenvalue, a quarter turn from the larger's
     angle = (0.5 * math.atan2(2.0 * r, p - s) + 0.5 * math.pi) % math.pi
-    return np.array([u, v]), np.array([1.0 / math.sqrt(small), 1.0 / math.sqrt(large)]), angle
+    return u, v, 1.0 / math.sqrt(small), 1.0 / math.sqrt(large), angle
 
 
 def ellipse_to_conic(centre_px, semi_axes_px, angle_rad: float) -> np.ndarray:

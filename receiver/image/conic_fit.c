@@ -5,9 +5,12 @@
  * degenerate; -2 if no ellipse fits them; 1 if the reduced 3x3 problem (aux[0..9), row-major)
  * has no three distinct real eigenvalues: the caller solves it with a general eigensolver and
  * hands the eigenvector to conic_from_reduced(a1 (3), aux, q), aux[9..21) being what that
- * needs (t, mean, scale).
+ * needs (t, mean, scale).  inliers(...): which points a robust refit keeps.
  */
 #include <math.h>
+#include <stdlib.h>
+
+#include "select.h"
 
 static int inverse3(const double m[9], double out[9])
 {
@@ -174,4 +177,28 @@ void sampson(const double *q, const double *pts, long n, double *out)
         double q0 = x * q[0] + y * q[3] + q[6], q1 = x * q[1] + y * q[4] + q[7], q2 = x * q[2] + y * q[5] + q[8];
         out[i] = (q0 * x + q1 * y + q2) / (2.0 * hypot(q0, q1));
     }
+}
+
+/* The points (n x 2) to keep after a fit q: keep[i] = 1 where |Sampson distance| <=
+ * max(outlier_px, 4 x 1.4826 x the median absolute deviation of the distances).  Returns how
+ * many are kept, -1 if out of memory. */
+long inliers(const double *q, const double *pts, long n, double outlier_px, unsigned char *keep)
+{
+    double *r = malloc(2 * (size_t)n * sizeof *r), *work = r + n;
+    if (!r)
+        return -1;
+    sampson(q, pts, n, r);
+    for (long i = 0; i < n; i++)
+        work[i] = r[i];
+    double centre = median(work, n);
+    for (long i = 0; i < n; i++)
+        work[i] = fabs(r[i] - centre);
+    double sigma = 1.4826 * median(work, n), limit = 4.0 * sigma > outlier_px ? 4.0 * sigma : outlier_px;
+    long kept = 0;
+    for (long i = 0; i < n; i++) {
+        keep[i] = fabs(r[i]) <= limit;
+        kept += keep[i];
+    }
+    free(r);
+    return kept;
 }

@@ -39,7 +39,7 @@ from statistics import NormalDist
 import cv2
 import numpy as np
 
-from ..geometry.conic import conic_to_ellipse, ellipse_to_conic
+from ..geometry.conic import conic_centre_value, conic_to_ellipse, ellipse_parameters, ellipse_to_conic
 from ..native import address, load
 from .edges import Region, edge_lines, first_pass_chords, linear_levels, predicted_chords
 
@@ -97,6 +97,9 @@ _FROM_REDUCED.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p]
 _SAMPSON = _CONIC_FIT.sampson
 _SAMPSON.restype = None
 _SAMPSON.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_long, ctypes.c_void_p]
+_INLIERS = _CONIC_FIT.inliers
+_INLIERS.restype = ctypes.c_long
+_INLIERS.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_long, ctypes.c_double, ctypes.c_void_p]
 
 
 def normalise_conic(q: np.ndarray) -> np.ndarray:
@@ -136,6 +139,18 @@ def sampson_distance(q: np.ndarray, points: np.ndarray) -> np.ndarray:
     return out
 
 
+def inliers(q: np.ndarray, points: np.ndarray, outlier_px: float) -> np.ndarray:
+    """Mask (N,) of the (N, 2) points within max(``outlier_px``, 4 robust sigma) px of conic
+    q, the sigma being 1.4826 x the median absolute deviation of their Sampson distances (in C,
+    conic_fit.c: one call where it was eight numpy calls, every pass of every outline)."""
+    pts = np.ascontiguousarray(points, dtype=float).reshape(-1, 2)
+    q = np.ascontiguousarray(q, dtype=float)
+    keep = np.empty(len(pts), dtype=np.bool_)
+    if _INLIERS(address(q), address(pts), len(pts), float(outlier_px), address(keep)) < 0:
+        raise MemoryError("inliers: out of memory")
+    return keep
+
+
 def _upper_quartile(x: np.ndarray) -> float:
     """The 75th percentile of a non-empty 1-D array, rounded down to one of its values."""
     k = int(0.75 * (len(x) - 1))
@@ -168,13 +183,8 @@ def _chord(q: np.ndarray, line: np.ndarray):
 
 def _line_extent(q: np.ndarray) -> tuple[float, float]:
     """(min, max) line coordinate of the ellipse q (in (across, line) coordinates)."""
-    return _ellipse_line_extent(*conic_to_ellipse(q))
-
-
-def _ellipse_line_extent(centre, axes, angle: float) -> tuple[float, float]:
-    """_line_extent of an ellipse given as conic_to_ellipse gives it."""
-    half = np.hypot(axes[0] * np.sin(angle), axes[1] * np.cos(angle))
-    return centre[1] - half, centre[1] + half
+    _, v, half = _centre_half_height(q)
+    return v - half, v + half
 
 
 # ---------------------------------------------------------------- edge points
@@ -306,9 +316,9 @@ class RowProfile:
 
 def _to_image(points_rc: np.ndarray, reg: Region, readout_axis: str) -> np.ndarray:
     """(across, line) region indices -> image (u, v)."""
-    across = points_rc[:, 0] + reg.c0
-    line = points_rc[:, 1] + reg.l0
-    return np.column_stack([across, line]) if readout_axis == "rows" else np.column_stack([line, across])
+    if readout_axis == "rows":
+        return points_rc + np.array([reg.c0, reg.l0], dtype=float)
+    return points_rc[:, ::-1] + np.array([reg.l0, reg.c0], dtype=float)
 
 
 def _conic_from_local(q_local: np.ndarray, reg: Region, readout_axis: str) -> np.ndarray:
@@ -340,22 +350,37 @@ def _recentred(reg: Region, q_local: np.ndarray, min_contrast_dn: float) -> np.n
     shape change by a fraction of a px: the first pass over every RECENTRE_STEP-th line finds
     the centre (its guesses lie 1-2 px outside the edge on both sides, so the centre is
     unbiased), and the predicted shape is kept."""
-    centre, axes, angle = conic_to_ellipse(q_local)
-    rows, guess_l, guess_r, _, _ = first_pass_chords(reg, _ellipse_line_extent(centre, axes, angle), centre[0],
-                                                     min_contrast_dn, RECENTRE_STEP, blob_q=q_local)
+    u, v, half = _centre_half_height(q_local)
+    rows, guess_l, guess_r, _, _ = first_pass_chords(reg, (v - half, v + half), u, min_contrast_dn, RECENTRE_STEP,
+                                                     blob_q=q_local)
     both = np.isfinite(guess_l) & np.isfinite(guess_r)
-    pts = np.column_stack([np.concatenate([guess_l[both], guess_r[both]]), np.tile(rows[both], 2)])
-    found, _, _ = conic_to_ellipse(fit_ellipse_direct(pts))
-    return shifted_conic(q_local, centre[0] - found[0], centre[1] - found[1])
+    m = int(np.count_nonzero(both))
+    pts = np.empty((2 * m, 2))
+    pts[:m, 0], pts[m:, 0] = guess_l[both], guess_r[both]
+    pts[:m, 1] = pts[m:, 1] = rows[both]
+    found = conic_centre_value(fit_ellipse_direct(pts))
+    return shifted_conic(q_local, u - found[0], v - found[1])
+
+
+def _centre_half_height(q: np.ndarray) -> tuple[float, float, float]:
+    """(u, v, h): the centre of the ellipse q and its half extent h along v (q's coordinates);
+    FitError if q is not an ellipse."""
+    a, b, c = float(q[0, 0]), 0.5 * float(q[0, 1] + q[1, 0]), float(q[1, 1])
+    det2 = a * c - b * b
+    cv = conic_centre_value(q) if det2 > 0 else None
+    h2 = None if cv is None else -cv[2] * a / det2
+    if not (h2 is not None and h2 > 0):
+        raise FitError("the predicted outline is not an ellipse")
+    return cv[0], cv[1], math.sqrt(h2)
 
 
 def _ellipse_moved_px(qa: np.ndarray, qb: np.ndarray) -> float:
     """About the largest distance (px) between two ellipses' outlines: the change of the
     centre, of either semi-axis, or the turn of the axes times their difference."""
-    ca, aa, ta = conic_to_ellipse(qa)
-    cb, ab, tb = conic_to_ellipse(qb)
-    turn = abs((ta - tb + 0.5 * np.pi) % np.pi - 0.5 * np.pi)
-    return float(max(np.hypot(*(ca - cb)), np.max(np.abs(aa - ab)), turn * abs(aa[0] - aa[1])))
+    ua, va, a0, a1, ta = ellipse_parameters(qa)
+    ub, vb, b0, b1, tb = ellipse_parameters(qb)
+    turn = abs((ta - tb + 0.5 * math.pi) % math.pi - 0.5 * math.pi)
+    return max(math.hypot(ua - ub, va - vb), abs(a0 - b0), abs(a1 - b1), turn * abs(a0 - a1))
 
 
 # The fitted outline may lie at most this far inside where its lines come back near the
@@ -456,9 +481,7 @@ def fit_lamp(gray: np.ndarray, blob, *, readout_axis: str = "rows", K: np.ndarra
         pts = _edge_pass(reg, q, None, None, half_window=PREDICTED_HALF_WINDOW if from_prediction else 3,
                          resample=from_prediction, **opts)
         q = fit_ellipse_direct(pts)
-        r = sampson_distance(q, pts)
-        sigma = 1.4826 * _median(np.abs(r - _median(r)))
-        keep = np.abs(r) <= max(outlier_px, 4 * sigma)
+        keep = inliers(q, pts, outlier_px)
         if not keep.all():              # else the same points: the same fit
             pts = pts[keep]
             q = fit_ellipse_direct(pts)

@@ -226,11 +226,19 @@ class _Segment:
         self.attitude.start(t, a, Ra)
         self.last_fused_t = t
         self.frames: list[int] = []
+        self._last = None
+
+    def _measured(self, t: float, fix: Fix):
+        """_measurement of the fix with its angles unwrapped next to the prediction at t (kept:
+        a frame is gated, then fused)."""
+        if self._last is None or self._last[0] is not fix or self._last[1] != t:
+            p, Rp, a, Ra = _measurement(fix)
+            xa, _, _ = self.attitude.predict(t)
+            self._last = (fix, t, (p, Rp, xa[:3] + wrap_angle(a - xa[:3]), Ra))
+        return self._last[2]
 
     def gate(self, t: float, fix: Fix) -> tuple[float, float]:
-        p, Rp, a, Ra = _measurement(fix)
-        xa, _, _ = self.attitude.predict(t)
-        a = xa[:3] + wrap_angle(a - xa[:3])
+        p, Rp, a, Ra = self._measured(t, fix)
         return self.position.innovation(t, p, Rp)[1], self.attitude.innovation(t, a, Ra)[1]
 
     def fuse(self, t: float, fix: Fix | None) -> None:
@@ -238,10 +246,10 @@ class _Segment:
             self.position.step(t)
             self.attitude.step(t)
             return
-        p, Rp, a, Ra = _measurement(fix)
-        xa, _, _ = self.attitude.predict(t)
+        p, Rp, a, Ra = self._measured(t, fix)
         self.position.step(t, p, Rp)
-        self.attitude.step(t, xa[:3] + wrap_angle(a - xa[:3]), Ra)
+        self.attitude.step(t, a, Ra)
+        self._last = None
         self.last_fused_t = t
 
 
