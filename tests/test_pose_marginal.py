@@ -119,3 +119,48 @@ def test_the_edge_summary_is_the_points_sampson_cost_to_second_order():
         # the rise both ways is the model's (no linear term: g is the minimum)
         assert cost(g + d) - cost(g) == pytest.approx(model, rel=0.05)
         assert cost(g - d) - cost(g) == pytest.approx(model, rel=0.05)
+
+
+def _alignment_cost(R, t, centres_c, normals_c, centres_w, w_centre, w_normal):
+    return float(np.sum(w_centre * np.sum((centres_c @ R.T + t - centres_w) ** 2, axis=1))
+                 + np.sum(w_normal * np.sum((normals_c @ R.T - [0.0, 0.0, -1.0]) ** 2, axis=1)))
+
+
+def test_the_weighted_alignment_is_the_best_rotation_and_exact_on_exact_lamps():
+    from scipy.spatial.transform import Rotation
+    from receiver.pose.marginal import weighted_alignment
+    rng = np.random.default_rng(4)
+    for k in range(200):
+        m = 2 + k % 4
+        R0 = Rotation.random(random_state=k).as_matrix()
+        p0 = rng.normal(0.0, 2.0, 3)
+        centres_w = np.column_stack([rng.normal(0.0, 3.0, (m, 2)), np.full(m, 3.0)])
+        centres_c = (centres_w - p0) @ R0                      # R0^T (C - p0), camera frame
+        normals_c = np.tile(R0.T @ [0.0, 0.0, -1.0], (m, 1))
+        w_centre, w_normal = rng.uniform(0.5, 2.0, m), rng.uniform(0.5, 2.0, m)
+        R, t = weighted_alignment(centres_c, normals_c, centres_w, w_centre, w_normal)
+        assert np.allclose(R, R0, atol=1e-12) and np.allclose(t, p0, atol=1e-11)
+        # with noise: a rotation, and no rotation near it does better
+        noisy_c = centres_c + rng.normal(0.0, 0.3, (m, 3))
+        noisy_n = normals_c + rng.normal(0.0, 0.3, (m, 3))
+        R, t = weighted_alignment(noisy_c, noisy_n, centres_w, w_centre, w_normal)
+        assert np.allclose(R @ R.T, np.eye(3), atol=1e-13) and np.linalg.det(R) == pytest.approx(1.0, abs=1e-13)
+        best = _alignment_cost(R, t, noisy_c, noisy_n, centres_w, w_centre, w_normal)
+        for turn in Rotation.random(20, random_state=1000 + k).as_rotvec() * 0.05:
+            Rt = Rotation.from_rotvec(turn).as_matrix() @ R
+            tt = np.average(centres_w - noisy_c @ Rt.T, axis=0, weights=w_centre)    # its best position
+            assert _alignment_cost(Rt, tt, noisy_c, noisy_n, centres_w, w_centre, w_normal) >= best * (1 - 1e-12)
+
+
+def test_the_weighted_alignment_of_a_mirrored_scene_is_still_a_rotation():
+    # camera-frame lamps that only a reflection maps onto the database: the best rotation, not a mirror
+    from receiver.pose.marginal import weighted_alignment
+    centres_w = np.array([[0.0, 0.0, 3.0], [1.0, 0.0, 3.0], [0.0, 1.0, 3.0], [0.0, 0.0, 4.0]])
+    centres_c = centres_w * [1.0, 1.0, -1.0]
+    R, t = weighted_alignment(centres_c, np.zeros((4, 3)), centres_w, np.ones(4), np.zeros(4))
+    assert np.linalg.det(R) == pytest.approx(1.0, abs=1e-12)
+    best = _alignment_cost(R, t, centres_c, np.zeros((4, 3)), centres_w, np.ones(4), np.zeros(4))
+    mirror_free = [np.diag(d) for d in ([1.0, -1.0, -1.0], [-1.0, 1.0, -1.0], [-1.0, -1.0, 1.0], [1.0, 1.0, 1.0])]
+    for Rt in mirror_free:
+        tt = np.mean(centres_w - centres_c @ Rt.T, axis=0)
+        assert _alignment_cost(Rt, tt, centres_c, np.zeros((4, 3)), centres_w, np.ones(4), np.zeros(4)) >= best - 1e-12

@@ -12,8 +12,12 @@
  * if an S is not positive definite.
  * choose(n, pairs (n x 2 x 6), R (9) or NULL, ref (n x 3), out (n x 6)): of each pair the
  * candidate facing down under R, or (R NULL) the one closer to its reference normal.
+ * weighted_alignment(m, centres_c (m x 3), normals_c (m x 3), centres_w (m x 3), w_centre (m),
+ * w_normal (m), R (9), t (3)): marginal.weighted_alignment.
  */
 #include <math.h>
+
+#include "jacobi.h"
 
 /* Of two candidates (2 x 6) the one whose normal R turns more toward world -z. */
 static const double *facing_down(const double *pair, const double *R)
@@ -177,4 +181,53 @@ void choose(long n, const double *pairs, const double *R, const double *ref, dou
         for (int k = 0; k < 6; k++)
             out[6 * i + k] = c[k];
     }
+}
+
+/* The rotation R (camera to world) maximising trace(R h), h = sum_k b_k a_k^T over pairs of
+ * camera-frame b and world-frame a, is that of the unit quaternion along the eigenvector of the
+ * largest eigenvalue of Horn's symmetric 4x4 matrix of h (Horn 1987): always a rotation, where
+ * h's SVD can give a reflection to be turned back. */
+static void horn_rotation(const double h[3][3], double *R)
+{
+    double n[16] = {
+        h[0][0] + h[1][1] + h[2][2], h[1][2] - h[2][1], h[2][0] - h[0][2], h[0][1] - h[1][0],
+        h[1][2] - h[2][1], h[0][0] - h[1][1] - h[2][2], h[0][1] + h[1][0], h[2][0] + h[0][2],
+        h[2][0] - h[0][2], h[0][1] + h[1][0], -h[0][0] + h[1][1] - h[2][2], h[1][2] + h[2][1],
+        h[0][1] - h[1][0], h[2][0] + h[0][2], h[1][2] + h[2][1], -h[0][0] - h[1][1] + h[2][2]};
+    double e[16];
+    jacobi_eigh(4, n, e);
+    int top = 0;
+    for (int k = 1; k < 4; k++)
+        top = n[5 * k] > n[5 * top] ? k : top;
+    double w = e[top], x = e[4 + top], y = e[8 + top], z = e[12 + top];
+    double norm = w * w + x * x + y * y + z * z;
+    w /= sqrt(norm), x /= sqrt(norm), y /= sqrt(norm), z /= sqrt(norm);
+    R[0] = w * w + x * x - y * y - z * z, R[1] = 2.0 * (x * y - w * z), R[2] = 2.0 * (x * z + w * y);
+    R[3] = 2.0 * (x * y + w * z), R[4] = w * w - x * x + y * y - z * z, R[5] = 2.0 * (y * z - w * x);
+    R[6] = 2.0 * (x * z - w * y), R[7] = 2.0 * (y * z + w * x), R[8] = w * w - x * x - y * y + z * z;
+}
+
+void weighted_alignment(long m, const double *centres_c, const double *normals_c, const double *centres_w,
+                        const double *w_centre, const double *w_normal, double *R, double *t)
+{
+    double total = 0.0, c_bar[3] = {0, 0, 0}, w_bar[3] = {0, 0, 0}, h[3][3] = {{0}};
+    for (long k = 0; k < m; k++)
+        total += w_centre[k];
+    for (long k = 0; k < m; k++)
+        for (int i = 0; i < 3; i++) {
+            c_bar[i] += w_centre[k] / total * centres_c[3 * k + i];
+            w_bar[i] += w_centre[k] / total * centres_w[3 * k + i];
+        }
+    for (long k = 0; k < m; k++)
+        for (int i = 0; i < 3; i++) {
+            double b = w_centre[k] * (centres_c[3 * k + i] - c_bar[i]);
+            for (int j = 0; j < 3; j++)
+                h[i][j] += b * (centres_w[3 * k + j] - w_bar[j]);
+            h[i][2] -= w_normal[k] * normals_c[3 * k + i];      /* the normals' term, against (0, 0, -1) */
+        }
+    horn_rotation(h, R);
+    double rc[3];
+    rotate(R, c_bar, rc);
+    for (int i = 0; i < 3; i++)
+        t[i] = w_bar[i] - rc[i];
 }

@@ -9,6 +9,8 @@
 #include <math.h>
 #include <stddef.h>
 
+#include "jacobi.h"
+
 /* The conic q symmetrised, scaled to unit norm and signed so that its 2x2 block is positive. */
 static void signed_unit(const double *q, double *c)
 {
@@ -49,48 +51,14 @@ void cone_stack(const double *conics, long m, const double *f, long n, double cx
 }
 
 /* Eigenvalues w (ascending) and eigenvectors (the columns of v, row-major) of a symmetric 3x3
- * matrix, by cyclic Jacobi rotations: quadratic convergence, a handful of sweeps to rounding
- * level, and no library call (a focal search asks for thousands of them). */
+ * matrix (jacobi.h). */
 static void eigh3(const double *m, double *w, double *v)
 {
-    double a[3][3], e[3][3] = {{1, 0, 0}, {0, 1, 0}, {0, 0, 1}};
-    double scale = 0.0;
+    double a[3][3], e[3][3];
     for (int r = 0; r < 3; r++)
-        for (int s = 0; s < 3; s++) {
+        for (int s = 0; s < 3; s++)
             a[r][s] = m[3 * r + s];
-            scale += a[r][s] * a[r][s];
-        }
-    static const int P[3] = {0, 0, 1}, Q[3] = {1, 2, 2};
-    for (int sweep = 0; sweep < 32; sweep++) {
-        double off = a[0][1] * a[0][1] + a[0][2] * a[0][2] + a[1][2] * a[1][2];
-        if (!(off > 1e-40 * scale))          /* (also stops on NaN) */
-            break;
-        for (int k = 0; k < 3; k++) {
-            int p = P[k], q = Q[k];
-            if (a[p][q] == 0.0)
-                continue;
-            double theta = (a[q][q] - a[p][p]) / (2.0 * a[p][q]);
-            double t = fabs(theta) > 1e150 ? 0.5 / theta
-                                           : copysign(1.0, theta) / (fabs(theta) + sqrt(theta * theta + 1.0));
-            double c = 1.0 / sqrt(t * t + 1.0), s = t * c;
-            for (int r = 0; r < 3; r++) {        /* a <- a J (columns p, q) */
-                double arp = a[r][p], arq = a[r][q];
-                a[r][p] = c * arp - s * arq;
-                a[r][q] = s * arp + c * arq;
-            }
-            for (int r = 0; r < 3; r++) {        /* a <- J^T a (rows p, q) */
-                double apr = a[p][r], aqr = a[q][r];
-                a[p][r] = c * apr - s * aqr;
-                a[q][r] = s * apr + c * aqr;
-            }
-            a[p][q] = a[q][p] = 0.0;
-            for (int r = 0; r < 3; r++) {        /* e <- e J */
-                double erp = e[r][p], erq = e[r][q];
-                e[r][p] = c * erp - s * erq;
-                e[r][q] = s * erp + c * erq;
-            }
-        }
-    }
+    jacobi_eigh(3, &a[0][0], &e[0][0]);
     int order[3] = {0, 1, 2};
     for (int i = 0; i < 2; i++)
         for (int j = 0; j < 2 - i; j++)

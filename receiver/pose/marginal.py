@@ -278,18 +278,16 @@ class LampAlignment:
 def weighted_alignment(centres_c, normals_c, centres_w, w_centre, w_normal):
     """(R_world_from_camera, position_m (world)) minimising
     sum_k w_centre_k |R c_k + position - C_k|^2 + w_normal_k |R n_k - (0, 0, -1)|^2 for lamp
-    centres c_k and emitting normals n_k (camera frame) and database centres C_k (world)."""
-    wc = w_centre / w_centre.sum()
-    c_bar, w_bar = wc @ centres_c, wc @ centres_w
-    h = ((centres_c - c_bar) * w_centre[:, None]).T @ (centres_w - w_bar)
-    h[:, 2] -= w_normal @ normals_c                   # the normals' term, against (0, 0, -1)
-    u, _, vt = np.linalg.svd(h)
-    R = (u @ vt).T
-    (a, b, c) = R.tolist()
-    if a[0] * (b[1] * c[2] - b[2] * c[1]) - a[1] * (b[0] * c[2] - b[2] * c[0]) + a[2] * (b[0] * c[1] - b[1] * c[0]) < 0:
-        # A reflection: turn the weakest axis back.
-        R = (u[:, :2] @ vt[:2] - np.outer(u[:, 2], vt[2])).T
-    return R, w_bar - R @ c_bar
+    centres c_k and emitting normals n_k (camera frame) and database centres C_k (world), all
+    (m, 3) but the weights (m,).  In C (alignment.c): the rotation is Horn's quaternion, the
+    top eigenvector of a 4x4 (Jacobi, as the cones'), where numpy's SVD and its glue were a
+    tenth of a tracked solve."""
+    arrays = [np.ascontiguousarray(a, dtype=float) for a in (centres_c, normals_c, centres_w, w_centre, w_normal)]
+    R, t = np.empty((3, 3)), np.empty(3)
+    cc, nc, cw, wc, wn = arrays
+    _NATIVE.weighted_alignment(len(wc), address(cc), address(nc), address(cw), address(wc), address(wn),
+                               address(R), address(t))
+    return R, t
 
 
 _NATIVE = load("alignment", __file__)
@@ -299,3 +297,5 @@ _NATIVE.noise.restype = ctypes.c_int
 _NATIVE.noise.argtypes = [ctypes.c_long] + [ctypes.c_void_p] * 7
 _NATIVE.choose.restype = None
 _NATIVE.choose.argtypes = [ctypes.c_long] + [ctypes.c_void_p] * 4
+_NATIVE.weighted_alignment.restype = None
+_NATIVE.weighted_alignment.argtypes = [ctypes.c_long] + [ctypes.c_void_p] * 7
