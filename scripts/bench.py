@@ -2,7 +2,7 @@
 """`make bench`: time the receiver's stages and the two pose solvers on fixed inputs.
 
     .venv/bin/python scripts/bench.py                 # ~2 min: 3 frames x 30 runs, 200 solver calls,
-                                                      # a 16-frame tracked walk 3 times
+                                                      # a 16-frame tracked walk 5 times
     .venv/bin/python scripts/bench.py --quick         # seconds (used by the tests)
 
 Inputs are fixed (seed 0 by default): 12 MP frames rendered with the realism of
@@ -54,7 +54,7 @@ def main(argv=None) -> int:
     scene, frames = latency.make_frames(args.seed, n_frames)
     timing = latency.time_pipeline(scene, frames, runs, progress=False)
     solver_only = latency.time_solvers(scene, frames, calls)
-    tracking = time_tracking(4 if args.quick else 16, args.seed, 1 if args.quick else 3)
+    tracking = time_tracking(4 if args.quick else 16, args.seed, 1 if args.quick else 5)
     elapsed = time.monotonic() - t0
 
     rows = []
@@ -84,10 +84,12 @@ def main(argv=None) -> int:
         print(f"{stage:<14}{p:>14.3f}{o:>14.3f}{ratio:>12.3f}  {target}")
     print("ours, solver phases (median ms): " + ", ".join(f"{p} {t:.3f}" for p, t in result["solver_phases_ms"].items()))
     print("status: " + "; ".join(f"{n}: {d}" for n, d in result["status"].items()))
-    print(f"tracking (a walk's 12 MP frames, same run): full frame {tracking['full_frame']['median_ms']:.2f} ms "
-          f"({tracking['full_frame']['frames']} frame runs), tracked in windows {tracking['tracked']['median_ms']:.2f} ms "
-          f"({tracking['tracked']['frames']} frame runs), ratio {tracking['tracked_over_full_frame']:.3f} (target <= 0.25, "
-          f"<= 3 ms)")
+    full, tracked = tracking["full_frame"], tracking["tracked"]
+    print(f"tracking (a walk's 12 MP frames, same run; median over a walk's frames, best of {tracked['runs']} walks): "
+          f"full frame {full['median_ms']:.2f} ms ({full['frames']} frame runs), tracked in windows "
+          f"{tracked['median_ms']:.2f} ms ({tracked['frames']} frame runs), ratio "
+          f"{tracking['tracked_over_full_frame']:.3f} (target <= 0.25, <= 3 ms); pooled medians "
+          f"{full['pooled_median_ms']:.2f} / {tracked['pooled_median_ms']:.2f} ms")
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=1) + "\n")
@@ -95,13 +97,17 @@ def main(argv=None) -> int:
     return 0
 
 
-def time_tracking(n_frames: int, seed: int, repeats: int = 3) -> dict:
+def time_tracking(n_frames: int, seed: int, repeats: int = 5) -> dict:
     """Per-frame time (ms) of a tracked 12 MP frame in memory (receiver.track: windows around
     the lamps the track expects) against the full-frame pipeline on the same frames, one run
-    each, ``repeats`` times over the same frames (fresh trackers each time: one walk's dozen
-    frames are too few for a steady median on a shared host), medians over all; frames of the
-    paper's walk with the camera moving during the readout and the focal length known (the
-    speed, not the calibration, under test)."""
+    each, ``repeats`` times over the same frames (fresh trackers each time), both on each frame
+    in turn; frames of the paper's walk with the camera moving during the readout and the focal
+    length known (the speed, not the calibration, under test).
+
+    Each walk gives each pipeline its median over its frames; the figure is that of the least
+    disturbed walk (the smallest median, as timeit takes the best of its repeats): on a shared
+    host other work comes in bursts of seconds that slow every stage by up to 2x, and a median
+    pooled over the walks still carries them.  The pooled median is reported beside it."""
     from receiver import walk
     from receiver.camera.profile import default_profile
     from receiver.lampdb import Lamp
@@ -111,17 +117,26 @@ def time_tracking(n_frames: int, seed: int, repeats: int = 3) -> dict:
     db = C.MemoryDB([Lamp(i, np.array(c), LAMP_RADIUS_M) for i, c in walk.TEN_LAMPS])
     frames = list(walk.render_walk(walk.walk_by_name("paper", seed), walk.TEN_LAMPS, profile, 3000.0, 30,
                                    seed=seed, n_frames=n_frames))
-    ms = {"full_frame": [], "tracked": []}
+    walks = {"full_frame": [], "tracked": []}
     for _ in range(repeats):
         trackers = {"full_frame": Tracker(db, profile, windows=False), "tracked": Tracker(db, profile, windows=True)}
+        ms = {name: [] for name in trackers}
         for t, image, _ in frames:          # both on each frame in turn: a load that changes hits both
             for name, tracker in trackers.items():
                 t0 = time.perf_counter()
                 tracked = tracker.update(image, t)
                 if tracked.measured == ("windows" if tracker.windows else "frame"):
                     ms[name].append(1e3 * (time.perf_counter() - t0))
-    out = {name: {"median_ms": float(np.median(v)) if v else float("nan"), "frames": len(v), "runs": repeats}
-           for name, v in ms.items()}
+        for name, v in ms.items():
+            walks[name].append(v)
+    out = {}
+    for name, per_walk in walks.items():
+        medians = [float(np.median(v)) for v in per_walk if v]
+        pooled = [x for v in per_walk for x in v]
+        out[name] = {"median_ms": min(medians) if medians else float("nan"),
+                     "walk_medians_ms": medians,
+                     "pooled_median_ms": float(np.median(pooled)) if pooled else float("nan"),
+                     "frames": len(pooled), "runs": repeats}
     out["tracked_over_full_frame"] = out["tracked"]["median_ms"] / out["full_frame"]["median_ms"]
     return out
 

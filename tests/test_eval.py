@@ -433,6 +433,14 @@ def test_bench_quick(tmp_path):
     phases = data["solver_phases_ms"]
     assert set(phases) == {"search", "refine"} and all(t > 0 for t in phases.values())
     assert sum(phases.values()) <= 1.2 * stages["solver_alone"]["ours_median"]
+    # The tracked frame against the full frame: each a walk's median, the least disturbed walk's.
+    tracking = data["tracking_ms"]
+    for name in ("full_frame", "tracked"):
+        assert tracking[name]["runs"] == 1 and tracking[name]["frames"] >= 1
+        assert tracking[name]["median_ms"] == min(tracking[name]["walk_medians_ms"]) > 0
+    assert tracking["tracked_over_full_frame"] == pytest.approx(tracking["tracked"]["median_ms"]
+                                                                / tracking["full_frame"]["median_ms"])
+    assert tracking["tracked_over_full_frame"] < 0.5
 
 
 # ---------------------------------------------------------------- the pieces
