@@ -1,7 +1,7 @@
 """The receiver's C kernels: each ``NAME.c``, beside the module that uses it, compiled once into a
 shared library and loaded with ctypes (the lowest layer: it imports no other receiver module).
 
-The library is cached per source (the SHA-256 of it and of the headers beside it that it
+The library is cached per source (the SHA-256 of it and of the local headers it
 includes) in $VLP_CACHE_DIR, else $XDG_CACHE_HOME/vlp or ~/.cache/vlp, so an edited source is
 rebuilt and concurrent processes (eval workers) share one build: each writes its own temporary
 file and renames it into place.  Compiler: $CC, else ``cc`` (`make setup` installs gcc).
@@ -31,9 +31,9 @@ def load(name: str, beside: str) -> ctypes.CDLL:
     ``__file__``; built now if it is not in the cache).  NativeBuildError if it cannot be built."""
     source = Path(beside).with_name(f"{name}.c")
     text = source.read_bytes()
-    # the source and the headers beside it that it includes (#include "x.h")
+    # the source and the local headers it includes (#include "x.h", "../geometry/x.h")
     for header in re.findall(rb'^#include "([^"]+)"', text, flags=re.MULTILINE):
-        text += source.with_name(header.decode()).read_bytes()
+        text += (source.parent / header.decode()).read_bytes()
     digest = hashlib.sha256(text).hexdigest()[:16]
     library = cache_dir() / f"{name}-{digest}.so"
     if not library.exists():

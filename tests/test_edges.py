@@ -173,6 +173,18 @@ def test_a_kernel_is_built_again_when_a_header_it_includes_changes(tmp_path, mon
         f.write("/* edited */\n")
     native.load("rings", str(src / "outline_check.py"))
     assert len(list((tmp_path / "cache").glob("rings-*.so"))) == 2
+    # and a header in another package (the outline fit's Sampson distance is geometry's)
+    image, geometry = tmp_path / "receiver" / "image", tmp_path / "receiver" / "geometry"
+    image.mkdir(parents=True)
+    geometry.mkdir()
+    for name in ("conic_fit.c", "select.h"):
+        shutil.copy(Path(edges_module.__file__).with_name(name), image / name)
+    shutil.copy(Path(edges_module.__file__).parent.parent / "geometry" / "sampson.h", geometry / "sampson.h")
+    native.load("conic_fit", str(image / "ellipse.py"))
+    with open(geometry / "sampson.h", "a") as f:
+        f.write("/* edited */\n")
+    native.load("conic_fit", str(image / "ellipse.py"))
+    assert len(list((tmp_path / "cache").glob("conic_fit-*.so"))) == 2
 
 
 def test_an_array_address_is_its_first_element_whatever_the_array():

@@ -4,7 +4,8 @@ import pytest
 
 from receiver.pose.candidates import circle_candidates, cone_stack, normal_angle
 from receiver.pose.paper import _S, paper_candidates
-from receiver.pose.projection import sample_conic_points, sampson_distance_px
+from receiver.geometry.conic import sampson_distance
+from receiver.pose.projection import sample_conic_points
 from receiver.pose.synthetic import camera_for, random_scene
 
 
@@ -90,11 +91,11 @@ def test_sampson_distance_is_the_geometric_offset_for_small_errors():
     scene = random_scene(np.random.default_rng(3))
     q = scene.lamps[0].conic_px
     pts = sample_conic_points(q, 50)
-    assert np.max(np.abs(sampson_distance_px(q, pts))) < 1e-9
+    assert np.max(np.abs(sampson_distance(q, pts))) < 1e-9
     centre = np.linalg.solve(q[:2, :2], -q[:2, 2])
     outward = (pts - centre) / np.linalg.norm(pts - centre, axis=1, keepdims=True)
     # Moving 0.5 px along the radial direction moves about 0.5 px * cos(angle to the normal).
-    d = np.abs(sampson_distance_px(q, pts + 0.5 * outward))
+    d = np.abs(sampson_distance(q, pts + 0.5 * outward))
     assert np.all((d > 0.3) & (d < 0.51))
 
 

@@ -58,7 +58,7 @@ from . import static as static_exp
 from .. import simulate
 from ..geometry.attitude import euler_from_rotation, rotation_from_euler, tilt_from_rotation
 from ..geometry.conic import circle_conic, conic_to_ellipse, intrinsic_matrix
-from ..pose.projection import sampson_distance_px
+from ..geometry.conic import sampson_distance
 
 NAME = "bound"
 THIRD_LAMP = (99, (0.3, 0.6, 2.5))          # m: off the paper's pair's line, in view from every grid pose
@@ -106,7 +106,7 @@ def lamp_residuals_px(theta: np.ndarray, R0: np.ndarray, centre_w: np.ndarray, r
     centre_c = r_cw @ (centre_w + theta[7:10] - theta[:3])
     normal_c = r_cw @ (normal / np.linalg.norm(normal))
     conic = circle_conic(centre_c, normal_c, radius_m, intrinsic_matrix(math.exp(theta[6]), cx, cy))
-    return sampson_distance_px(conic, points_px)
+    return sampson_distance(conic, points_px)
 
 
 def row_crossings(conic_px: np.ndarray, cap_fraction: float = CAP_FRACTION) -> np.ndarray:
@@ -432,13 +432,13 @@ def calibrate_frame(args) -> list[dict]:
         if np.linalg.norm(fit.centre_px - centre_d) > 10:
             continue
         pts = fit.edge_points_px
-        r = sampson_distance_px(fit.conic, pts)
+        r = sampson_distance(fit.conic, pts)
         lag1 = []
         for side in (pts[:, 0] < fit.centre_px[0], pts[:, 0] >= fit.centre_px[0]):
             rs = r[side][np.argsort(pts[side, 1])]
             if len(rs) > 10:
                 lag1.append(float(np.corrcoef(rs[:-1], rs[1:])[0, 1]))
-        to_truth = sampson_distance_px(geo["conic"], simulate.undistort_points(pts, K, prof.dist_coeffs()))
+        to_truth = sampson_distance(geo["conic"], simulate.undistort_points(pts, K, prof.dist_coeffs()))
         out.append({"index": job.index, "lamp": lamp.lamp_id, "n": len(pts), "ssr": float(r @ r),
                     "n_design": len(row_crossings(geo["conic"])), "lag1": float(np.mean(lag1)) if lag1 else float("nan"),
                     "truth_mean_px": float(to_truth.mean()), "truth_rms_px": float(np.sqrt(np.mean(to_truth ** 2))),

@@ -6,9 +6,12 @@ Camera frame: OpenCV's (x right, y down, z along the optical axis), metres.
 """
 from __future__ import annotations
 
+import ctypes
 import math
 
 import numpy as np
+
+from ..native import address, load
 
 
 def intrinsic_matrix(focal_px: float, cx: float, cy: float, fy_over_fx: float = 1.0) -> np.ndarray:
@@ -105,3 +108,20 @@ def ellipse_to_conic(centre_px, semi_axes_px, angle_rad: float) -> np.ndarray:
     f = a11 * cu * cu + 2.0 * a12 * cu * cv + a22 * cv * cv - 1.0
     scale = 1.0 / math.sqrt(a11 * a11 + a22 * a22 + f * f + 2.0 * (a12 * a12 + b1 * b1 + b2 * b2))
     return scale * np.array([[a11, a12, b1], [a12, a22, b2], [b1, b2, f]])
+
+
+def sampson_distance(q: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """First-order geometric distance (pixels, signed: negative inside) of (N, 2) points to the
+    conic q (3, 3), in the points' coordinates: p^T q p / (2 |(q p)_{u,v}|), p = (u, v, 1).  In C
+    (sampson.c, sampson.h, which the outline fit's kernel shares): every pass of every outline
+    and every solve's per-lamp residuals."""
+    pts = np.ascontiguousarray(points, dtype=float).reshape(-1, 2)
+    q = np.ascontiguousarray(q, dtype=float)
+    out = np.empty(len(pts))
+    _SAMPSON(address(q), address(pts), len(pts), address(out))
+    return out
+
+
+_SAMPSON = load("sampson", __file__).sampson
+_SAMPSON.restype = None
+_SAMPSON.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_long, ctypes.c_void_p]

@@ -10,6 +10,7 @@
 #include <math.h>
 #include <stdlib.h>
 
+#include "../geometry/sampson.h"
 #include "select.h"
 
 static int inverse3(const double m[9], double out[9])
@@ -168,17 +169,6 @@ int fit_conic(const double *pts, long n, double *q, double *aux)
     return 0;
 }
 
-/* Signed Sampson distances (px, negative inside) of n points (n x 2) to the conic q (9):
- * p^T q p / (2 |(p^T q)_{0,1}|), p = (x, y, 1). */
-void sampson(const double *q, const double *pts, long n, double *out)
-{
-    for (long i = 0; i < n; i++) {
-        double x = pts[2 * i], y = pts[2 * i + 1];
-        double q0 = x * q[0] + y * q[3] + q[6], q1 = x * q[1] + y * q[4] + q[7], q2 = x * q[2] + y * q[5] + q[8];
-        out[i] = (q0 * x + q1 * y + q2) / (2.0 * hypot(q0, q1));
-    }
-}
-
 /* The points (n x 2) to keep after a fit q: keep[i] = 1 where |Sampson distance| <=
  * max(outlier_px, 4 x 1.4826 x the median absolute deviation of the distances).  Returns how
  * many are kept, -1 if out of memory. */
@@ -187,7 +177,7 @@ long inliers(const double *q, const double *pts, long n, double outlier_px, unsi
     double *r = malloc(2 * (size_t)n * sizeof *r), *work = r + n;
     if (!r)
         return -1;
-    sampson(q, pts, n, r);
+    sampson_distances(q, pts, n, r);
     for (long i = 0; i < n; i++)
         work[i] = r[i];
     double centre = median(work, n);

@@ -39,7 +39,8 @@ from statistics import NormalDist
 import cv2
 import numpy as np
 
-from ..geometry.conic import conic_centre_value, conic_to_ellipse, ellipse_parameters, ellipse_to_conic
+from ..geometry.conic import (conic_centre_value, conic_to_ellipse, ellipse_parameters, ellipse_to_conic,
+                              sampson_distance)
 from ..native import address, load
 from .edges import Region, edge_lines, first_pass_chords, linear_levels, predicted_chords
 
@@ -94,9 +95,6 @@ _FIT.argtypes = [ctypes.c_void_p, ctypes.c_long, ctypes.c_void_p, ctypes.c_void_
 _FROM_REDUCED = _CONIC_FIT.conic_from_reduced
 _FROM_REDUCED.restype = None
 _FROM_REDUCED.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p]
-_SAMPSON = _CONIC_FIT.sampson
-_SAMPSON.restype = None
-_SAMPSON.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_long, ctypes.c_void_p]
 _INLIERS = _CONIC_FIT.inliers
 _INLIERS.restype = ctypes.c_long
 _INLIERS.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_long, ctypes.c_double, ctypes.c_void_p]
@@ -127,16 +125,6 @@ def shifted_conic(q: np.ndarray, du: float, dv: float, swap: bool = False) -> np
         if a * u * u + 2.0 * b * u * v + c * v * v + 2.0 * (d * u + e * v) + f > 0:
             scale = -scale
     return scale * np.array([[a, b, d], [b, c, e], [d, e, f]])
-
-
-def sampson_distance(q: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """First-order geometric distance (pixels, signed: negative inside) of (N, 2) points to conic q
-    (in C, conic_fit.c: every pass of every outline)."""
-    pts = np.ascontiguousarray(points, dtype=float).reshape(-1, 2)
-    q = np.ascontiguousarray(q, dtype=float)
-    out = np.empty(len(pts))
-    _SAMPSON(address(q), address(pts), len(pts), address(out))
-    return out
 
 
 def inliers(q: np.ndarray, points: np.ndarray, outlier_px: float) -> np.ndarray:

@@ -52,6 +52,7 @@ import numpy as np
 from scipy.special import chdtri, ndtri
 
 from receiver.geometry.attitude import euler_from_rotation
+from receiver.geometry.conic import sampson_distance
 from receiver.pose.types import (FOCAL_ESTIMATED, FOCAL_KNOWN, FOCAL_PRIOR, FOCAL_UNOBSERVABLE, STATUS_AMBIGUOUS,
                                  STATUS_FOCAL_UNOBSERVABLE, STATUS_LAMP_DISTANCE_MISMATCH, STATUS_NO_SOLUTION,
                                  STATUS_OK, STATUS_RESIDUAL_TOO_HIGH, STATUS_TOO_FEW_LAMPS, CameraModel,
@@ -60,7 +61,7 @@ from receiver.pose.candidates import circle_candidates, normal_angle
 from receiver.pose.marginal import LampAlignment, weighted_alignment
 from receiver.pose.refine import (N_LAMP, PoseModel, conics_from_coordinates, covariance, last_sigma,
                                   rotvec_from_matrix, summarise_edge_points)
-from receiver.pose.projection import ellipse_perimeter_px, sample_conic_points, sampson_distance_px
+from receiver.pose.projection import ellipse_perimeter_px, sample_conic_points
 
 # Relative sigma of f, marginalised over the installation, above which f is not an estimate
 # at all (the images' own limit is ``focal_unobservable_rel``): with lamps tilted by a fraction
@@ -144,6 +145,14 @@ class ClosedForm:
             return self._lamps[key]
         cands = [self.candidates(x) for x in f]
         return self._pick(np.array([c[0] for c in cands]), np.array([c[1] for c in cands]), pairing)
+
+    def distances(self, f: float, pairing: int) -> np.ndarray:
+        """Distances of all lamp pairs (as _pair_distances, m) of lamps_at(f, pairing), cached
+        (the database check and the result's distance error ask for them)."""
+        key = (self._key(f), pairing, "distances")
+        if key not in self._lamps:
+            self._lamps[key] = _pair_distances(self.lamps_at(f, pairing)[1])
+        return self._lamps[key]
 
     def _pick(self, normals_all, centres_all, pairing: int):
         """lamps_at from both candidates (..., m, 2, 3) of every lamp."""
@@ -411,13 +420,12 @@ def solve_pose_default(lamps: list[LampObservation], camera: CameraModel, refine
     # 2. Closed form at f_hat: centres of all lamps, the normal shared by the pair. (The fit
     # starts from its own alignment: with it the closed form's pose is not needed.)
     if refine:
-        centres = closed.lamps_at(f_hat, pairing)[1]
         R, position = np.full((3, 3), np.nan), np.full(3, np.nan)
     else:
-        R, position, centres = closed.pose(f_hat, pairing)
+        R, position, _ = closed.pose(f_hat, pairing)
 
     # 3. Database check on the closed-form lamp geometry.
-    dist_err = float(np.max(np.abs(_pair_distances(centres) - closed.distances_w)))
+    dist_err = float(np.max(np.abs(closed.distances(f_hat, pairing) - closed.distances_w)))
     dist_bad, dist_z = checks.distances(closed, f_hat, pairing)
 
     result = PoseResult(status=STATUS_OK, solver="default", position_m=position, R_world_from_camera=R,
@@ -506,7 +514,7 @@ class _Checks:
         var = _pair_sums(sigma[:, 0] ** 2) + (self.sigma_rel * dw) ** 2
         tilt_sigma = np.sqrt(np.sum(sigma[list(closed.pair), 1] ** 2))       # of the pair's difference
         if self.focal_known or tilt_sigma <= 0:
-            dc = _pair_distances(closed.lamps_at(f, pairing)[1])
+            dc = closed.distances(f, pairing)
         else:
             # f comes from the angle between the pair's normals: near its minimum the squared
             # angle is a^2 + k^2 (log f - x*)^2, so the lamps' tilts move log f by
@@ -656,7 +664,7 @@ def _refine(result: PoseResult, closed: ClosedForm, pairing: int, max_points, n_
     conics = conics_from_coordinates(sol.ellipses)
     result.lamp_residuals = []
     for k, (l, p, s) in enumerate(zip(lamps, points, sources)):
-        d = sampson_distance_px(conics[k], p)
+        d = sampson_distance(conics[k], p)
         result.lamp_residuals.append(LampResidual(l.lamp_id, float(np.sqrt(d @ d / len(d))), float(np.abs(d).max()),
                                                   len(d), s, nis=float(tested.nis[k])))
 

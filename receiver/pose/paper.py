@@ -32,9 +32,10 @@ import time
 import numpy as np
 
 from receiver.geometry.attitude import euler_from_rotation
+from receiver.geometry.conic import sampson_distance
 from receiver.pose.types import (FOCAL_KNOWN, FOCAL_SEARCH, STATUS_NO_SOLUTION, STATUS_OK, STATUS_TOO_FEW_LAMPS,
                                  CameraModel, LampObservation, LampResidual, PoseResult, failed_result, usable_lamps)
-from receiver.pose.projection import lamp_conic_px, sample_conic_points, sampson_distance_px
+from receiver.pose.projection import lamp_conic_px, sample_conic_points
 
 _S = np.diag([-1.0, -1.0, 1.0])     # paper camera frame <-> OpenCV camera frame
 
@@ -188,7 +189,7 @@ def solve_pose_paper(lamps: list[LampObservation], camera: CameraModel, seed: in
                                                                                               n_conic_points)
         q = lamp_conic_px(R, position, f_hat, camera.cx, camera.cy, camera.fy_over_fx, lamp.center_world_m,
                           lamp.radius_m)
-        dist = np.abs(sampson_distance_px(q, pts))
+        dist = np.abs(sampson_distance(q, pts))
         residuals.append(LampResidual(lamp.lamp_id, float(np.sqrt(np.mean(dist ** 2))), float(dist.max()),
                                       len(pts), "edge_points" if lamp.edge_points_px is not None else "conic"))
     return PoseResult(status=STATUS_OK, solver="paper", position_m=position, R_world_from_camera=R,

@@ -1,7 +1,7 @@
-"""Forward model: the image conic of a world lamp for a camera pose, and edge-point distances.
+"""Forward model: the image conic of a world lamp for a camera pose, and points on a conic.
 
-Used by the least-squares refinement, by the per-lamp residual checks of both solvers, and by
-the synthetic scenes of the tests.
+Used by the least-squares refinement, by the solvers' conic-sampled edge points, and by the
+synthetic scenes of the tests (edge-point distances: geometry.conic.sampson_distance).
 """
 from __future__ import annotations
 
@@ -21,15 +21,6 @@ def lamp_conic_px(R_world_from_camera: np.ndarray, position_m: np.ndarray, focal
     centre_c = r_cw @ (np.asarray(center_world_m, dtype=float) - position_m)
     normal_c = r_cw @ LAMP_NORMAL_WORLD
     return circle_conic(centre_c, normal_c, radius_m, intrinsic_matrix(focal_px, cx, cy, fy_over_fx))
-
-
-def sampson_distance_px(conic_px: np.ndarray, points_px: np.ndarray) -> np.ndarray:
-    """Signed first-order geometric distance (pixels) of points (N, 2) to a symmetric conic
-    (3, 3); N values."""
-    (a, b, d), (_, c, e), (_, _, f) = np.asarray(conic_px, dtype=float).tolist()
-    u, v = points_px[:, 0], points_px[:, 1]
-    gu, gv = a * u + b * v + d, b * u + c * v + e          # half the conic's gradient
-    return (u * gu + v * gv + d * u + e * v + f) / (2.0 * np.hypot(gu, gv))
 
 
 def sample_conic_points(conic_px: np.ndarray, n_points: int, phase_rad: float = 0.0) -> np.ndarray:
