@@ -3,7 +3,7 @@
 Subpackages by stage, lowest first; a module imports only from its own stage or lower ones:
 
     native      builds and loads the C kernels beside the modules that use them (no other receiver module)
-    geometry/   conics, rotations and Euler angles (no other receiver module)
+    geometry/   conics, Sampson distances, rotations and Euler angles  (native)
     camera/     the camera profile and EXIF                     (geometry)
     signal/     OOK protocol, rolling-shutter model, ID decoder, VCD  (nothing above)
     lampdb      the ID-location database (SQLite)               (nothing above)

@@ -6,7 +6,7 @@ RECEIVER = Path(__file__).resolve().parents[1] / "receiver"
 
 BELOW = {
     "native": set(),
-    "geometry": set(),
+    "geometry": {"native"},
     "camera": {"geometry"},
     "signal": set(),
     "lampdb": set(),
