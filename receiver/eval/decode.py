@@ -220,8 +220,8 @@ def run(out: Path, *, quick: bool = False, workers: int = 2, seed: int = 0) -> d
                      f"{100 * v['frame_ci95'][0]:.1f}-{100 * v['frame_ci95'][1]:.1f}", C.fmt(100 * v["lamp_rate"], 2),
                      v["lamps_wrong_id"], ", ".join(f"{k} {n}" for k, n in sorted(v["failures"].items())) or "-"])
     o = summary["overall"]
-    params = {"heights": f"{list(HEIGHTS_M) if not quick else [1.0, 2.5]} m camera-to-ceiling, level",
-              "tilts": f"pitch, roll {list(ANGLES_DEG) if not quick else [-40, 40]} deg at {TILT_HEIGHT_M} m",
+    params = {"heights": f"{[float(h) for h in HEIGHTS_M] if not quick else [1.0, 2.5]} m camera-to-ceiling, level",
+              "tilts": f"pitch, roll {[int(a) for a in ANGLES_DEG] if not quick else [-40, 40]} deg at {TILT_HEIGHT_M} m",
               "frames per point": 2 if quick else IMAGES_PER_POINT,
               "azimuth": "uniform random", "rendering": f"sensor window around the lamps, margin {CROP_MARGIN_PX} px "
                                                         "(see the module docstring), no clutter",
