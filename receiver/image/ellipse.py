@@ -358,7 +358,7 @@ def _centre_half_height(q: np.ndarray) -> tuple[float, float, float]:
     cv = conic_centre_value(q) if det2 > 0 else None
     h2 = None if cv is None else -cv[2] * a / det2
     if not (h2 is not None and h2 > 0):
-        raise FitError("the predicted outline is not an ellipse")
+        raise FitError("the outline is not an ellipse")
     return cv[0], cv[1], math.sqrt(h2)
 
 

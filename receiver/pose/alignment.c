@@ -200,8 +200,8 @@ static void horn_rotation(const double h[3][3], double *R)
     for (int k = 1; k < 4; k++)
         top = n[5 * k] > n[5 * top] ? k : top;
     double w = e[top], x = e[4 + top], y = e[8 + top], z = e[12 + top];
-    double norm = w * w + x * x + y * y + z * z;
-    w /= sqrt(norm), x /= sqrt(norm), y /= sqrt(norm), z /= sqrt(norm);
+    double norm = sqrt(w * w + x * x + y * y + z * z);
+    w /= norm, x /= norm, y /= norm, z /= norm;
     R[0] = w * w + x * x - y * y - z * z, R[1] = 2.0 * (x * y - w * z), R[2] = 2.0 * (x * z + w * y);
     R[3] = 2.0 * (x * y + w * z), R[4] = w * w - x * x + y * y - z * z, R[5] = 2.0 * (y * z - w * x);
     R[6] = 2.0 * (x * z - w * y), R[7] = 2.0 * (y * z + w * x), R[8] = w * w - x * x - y * y + z * z;

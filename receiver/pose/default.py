@@ -95,7 +95,7 @@ class ClosedForm:
         self.radii = np.array([l.radius_m for l in lamps], dtype=float)
         self.centres_w = np.array([l.center_world_m for l in lamps], dtype=float)
         self.distances_w = _pair_distances(self.centres_w)          # the database's, of every lamp pair
-        self._candidates, self._poses, self._lamps = {}, {}, {}
+        self._candidates, self._poses, self._lamps, self._distances = {}, {}, {}, {}
 
     def pair_normals(self, f) -> np.ndarray:
         """Both candidate normals (2 lamps, n, 2, 3) of the pair at focal lengths f (n,)
@@ -149,10 +149,10 @@ class ClosedForm:
     def distances(self, f: float, pairing: int) -> np.ndarray:
         """Distances of all lamp pairs (as _pair_distances, m) of lamps_at(f, pairing), cached
         (the database check and the result's distance error ask for them)."""
-        key = (self._key(f), pairing, "distances")
-        if key not in self._lamps:
-            self._lamps[key] = _pair_distances(self.lamps_at(f, pairing)[1])
-        return self._lamps[key]
+        key = (self._key(f), pairing)
+        if key not in self._distances:
+            self._distances[key] = _pair_distances(self.lamps_at(f, pairing)[1])
+        return self._distances[key]
 
     def _pick(self, normals_all, centres_all, pairing: int):
         """lamps_at from both candidates (..., m, 2, 3) of every lamp."""

@@ -282,9 +282,9 @@ def weighted_alignment(centres_c, normals_c, centres_w, w_centre, w_normal):
     (m, 3) but the weights (m,).  In C (alignment.c): the rotation is Horn's quaternion, the
     top eigenvector of a 4x4 (Jacobi, as the cones'), where numpy's SVD and its glue were a
     tenth of a tracked solve."""
-    arrays = [np.ascontiguousarray(a, dtype=float) for a in (centres_c, normals_c, centres_w, w_centre, w_normal)]
+    cc, nc, cw, wc, wn = (np.ascontiguousarray(a, dtype=float)
+                          for a in (centres_c, normals_c, centres_w, w_centre, w_normal))
     R, t = np.empty((3, 3)), np.empty(3)
-    cc, nc, cw, wc, wn = arrays
     _NATIVE.weighted_alignment(len(wc), address(cc), address(nc), address(cw), address(wc), address(wn),
                                address(R), address(t))
     return R, t
