@@ -229,6 +229,7 @@ def test_the_inliers_of_a_fit_are_those_within_four_robust_sigmas_or_the_floor()
         assert keep.dtype == bool and np.array_equal(keep, np.abs(r) <= max(floor, 4 * sigma))
     assert not ellipse.inliers(q, pts, 1.0)[[7, 90, 250]].any()
     assert ellipse.inliers(q, pts[:2], 1.0).all()                       # an even count: the median of two
+    assert ellipse.inliers(q, np.empty((0, 2)), 1.0).shape == (0,)
 
 
 def test_an_ellipse_s_parameters_as_floats_are_conic_to_ellipse_s():

@@ -174,7 +174,7 @@ int fit_conic(const double *pts, long n, double *q, double *aux)
  * many are kept, -1 if out of memory. */
 long inliers(const double *q, const double *pts, long n, double outlier_px, unsigned char *keep)
 {
-    double *r = malloc(2 * (size_t)n * sizeof *r), *work = r + n;
+    double *r = malloc((2 * (size_t)n + 1) * sizeof *r), *work = r + n;     /* (+1: never malloc(0)) */
     if (!r)
         return -1;
     sampson_distances(q, pts, n, r);
