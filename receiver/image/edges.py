@@ -138,10 +138,10 @@ def first_pass_chords(region: Region, line_range: tuple[float, float], centre_ac
     """(rows, guess_l, guess_r, rim, threshold) without an outline: the lines ceil(lo)..floor(hi)
     of ``line_range`` (every ``step``-th, within the region), each searched outward from column
     round(``centre_across``) for the first pixel that is back near the background (the median of
-    the region's border columns, on every ``step``-th line): within FIRST_PASS_FRACTION of the line's level at the centre, or
-    ``min_contrast_dn`` (ellipse.py, "The first pass's rule", says why).  Not half-way: a luminaire's
-    centre can be several times brighter than its rim, and half its level then lies on the
-    hotspot's edge, not the lamp's.  The guess lands a pixel or two outside the half-level
+    the region's border columns, on every ``step``-th line): within FIRST_PASS_FRACTION of the
+    line's level at the centre, or ``min_contrast_dn`` (ellipse.py, "The first pass's rule",
+    says why).  Not half-way: a luminaire's centre can be several times brighter than its rim,
+    and half its level then lies on the hotspot's edge, not the lamp's.  The guess lands a pixel or two outside the half-level
     edge, which the next passes refine.  A lamp cut by the frame border has only one side on
     some lines: a missing side is NaN.  ``blob_q``: the detected blob's conic in region
     (across, line) coordinates, or None; lines whose lit chord is under MIN_CHORD_SHARE of its

@@ -240,12 +240,12 @@ _NATIVE = load("summary", __file__)
 _NATIVE.conics_from_coordinates.restype = None
 _NATIVE.conics_from_coordinates.argtypes = [ctypes.c_void_p, ctypes.c_long, ctypes.c_void_p]
 _SUMMARISE = _NATIVE.summarise
+_SUMMARISE.restype = ctypes.c_int
+_SUMMARISE.argtypes = [ctypes.c_void_p, ctypes.c_long] + [ctypes.c_void_p] * 5
 _COVARIANCE = load("covariance", __file__).covariance
 _COVARIANCE.restype = None
 _COVARIANCE.argtypes = [ctypes.c_void_p, ctypes.c_long, ctypes.c_long, ctypes.c_double, ctypes.c_void_p,
                         ctypes.c_void_p]
-_SUMMARISE.restype = ctypes.c_int
-_SUMMARISE.argtypes = [ctypes.c_void_p, ctypes.c_long] + [ctypes.c_void_p] * 5
 
 
 class EllipseSummaryModel(PoseModel):
