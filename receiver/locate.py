@@ -24,8 +24,9 @@ whatever the EXIF orientation tag says (docs/conventions.md).
 Lamps used: whole lamps (a lamp cut by the frame border only to make up two, when at least
 MIN_PARTIAL_ARC of its outline is in the frame and that part passes the self-check) whose
 outline passed its self-check (an outline on a luminaire's hotspot or a bulb's core has the
-rest of the lamp lit outside it: note "outline_not_lamp") with an ID that decoded once in the
-frame and is in the database.  The paper solver gets the two nearest the principal point (as
+rest of the lamp lit outside it: note "outline_not_lamp") and is not rough (edge points farther
+off it than their noise: note "outline_rough") with an ID that decoded once in the frame and is
+in the database.  The paper solver gets the two nearest the principal point (as
 the paper does); the default solver gets all of them.
 
 Readout axis: a profile with ``readout_axis: auto`` is resolved once per frame, before
@@ -57,7 +58,7 @@ from .camera.profile import READOUT_AUTO, CameraProfile
 from .signal.decoder import DecodeResult, decode_rows
 from .image.detect import (Blob, EmptyImageError, ImageLoadError, ImageNotFoundError, TruncatedImageError,
                            UnreadableImageError, detect_blobs, lamp_blobs, load_image)
-from .image.ellipse import EllipseFit, FitError, fit_lamp, row_profile
+from .image.ellipse import ROUGH_FLAG, EllipseFit, FitError, fit_lamp, row_profile
 from .image.measure import checked_fit
 from .image.outline_check import FLAG as OUTLINE_FLAG, OutlineCheck, check_outline, frame_background
 from .lampdb import Lamp, LampDB, UnknownLampError
@@ -188,7 +189,8 @@ class LampReport:
         if self.fit is not None:
             d["ellipse"] = {"centre_px": _r(self.fit.centre_px, 3), "semi_axes_px": _r(self.fit.semi_axes_px, 3),
                             "angle_deg": _r(math.degrees(self.fit.angle_rad), 3),
-                            "fit_rms_px": _r(self.fit.rms_px, 3), "edge_points": int(len(self.fit.edge_points_px))}
+                            "fit_rms_px": _r(self.fit.rms_px, 3), "roughness": _r(self.fit.roughness, 2),
+                            "edge_points": int(len(self.fit.edge_points_px))}
         else:
             d["ellipse"] = None
             d["fit_error"] = self.error
@@ -387,13 +389,14 @@ def _no_pose_status(all_reports: list[LampReport]) -> tuple[str, str]:
         return STATUS_PARTLY_OUTSIDE, (f"{len(decoded_partial)} lamp(s) cut by the frame border, "
                                        f"{len(whole)} whole; a fix needs two whole lamps")
     # Decoded lamps only: an undecoded one would not have been used anyway (decode_failed below).
-    suspect = [r for r in whole if r.note == OUTLINE_FLAG]
+    suspect = [r for r in whole if r.note in (OUTLINE_FLAG, ROUGH_FLAG)]
     usable = [r for r in whole if r.known and r.note is None]
     if suspect and len(usable) < 2:
-        ids = ", ".join(f"ID {r.id}" for r in suspect)
-        return STATUS_OUTLINE, (f"{len(suspect)} lamp outline(s) ({ids}) have lit or striped pixels "
-                                f"outside them (a hotspot or a core, not the lamp's rim) and are not "
-                                f"used; {len(usable)} usable lamp(s), a fix needs two")
+        why = {OUTLINE_FLAG: "lit or striped pixels outside it: a hotspot or a core, not the lamp's rim",
+               ROUGH_FLAG: "edge points farther off it than their noise: LED light at the rim"}
+        lamps = "; ".join(f"ID {r.id} ({why[r.note]})" for r in suspect)
+        return STATUS_OUTLINE, (f"{len(suspect)} lamp outline(s) not used: {lamps}; {len(usable)} usable "
+                                f"lamp(s), a fix needs two")
     unknown = sorted({r.id for r in whole if r.known is False})
     if unknown:
         return STATUS_UNKNOWN_IDS, f"lamp ID(s) {', '.join(map(str, unknown))} not in the database"
@@ -615,6 +618,8 @@ def locate(image, db, camera: CameraProfile, *, solver: str = "default", focal_p
             rep.note = "partial"
         elif OUTLINE_FLAG in rep.fit.flags:
             rep.note = OUTLINE_FLAG
+        elif ROUGH_FLAG in rep.fit.flags:
+            rep.note = ROUGH_FLAG
     candidates = [r for r in fix.lamps if r.known and r.note is None]
     if len(candidates) < 2:
         candidates += _partial_stand_ins(gray, fix.lamps, 2 - len(candidates), camera, gamma, background)

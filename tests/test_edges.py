@@ -3,6 +3,7 @@
 import math
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
@@ -10,7 +11,8 @@ from receiver import native
 from receiver.image import edges as edges_module
 from receiver.image import ellipse
 from receiver.geometry.conic import conic_to_ellipse, ellipse_to_conic
-from receiver.image.edges import Region, edge_crossings, edge_lines, first_pass_chords, linear_levels, predicted_chords
+from receiver.image.edges import (Region, edge_crossings, edge_lines, edge_roughness, first_pass_chords, linear_levels,
+                                  predicted_chords)
 from receiver.image.ellipse import fit_ellipse_direct
 from receiver.image.outline_check import _ring_levels
 
@@ -129,6 +131,47 @@ def test_a_blurred_edge_is_found_where_it_is_half_way_up():
     xm, *_ = edge_crossings(_region(np.ascontiguousarray(a[:, ::-1])), r, np.full(n, 79 - 29.0), -np.ones(n), np.ones(n),
                             np.zeros(n), np.full(n, np.nan), 3.0, 3)
     assert np.allclose(79 - xm, x, atol=1e-9)
+
+
+def test_near_rim_takes_the_level_just_past_the_blur_where_light_rises_right_inside():
+    """LED light peaking 9 px inside the rim (2.5x the diffuser's level) lifts the level 3..5 px
+    in, and the half-level lands on its flank: 0.37 px inside.  With near_rim the level comes
+    from 2..3 px in, just past the blur.  On a plain edge both are the same."""
+    a = _disc_lines(30.37, level=60.0).astype(float)
+    x = np.arange(a.shape[1], dtype=float)
+    lit = np.clip(np.round(a + 150.0 * np.exp(-0.5 * ((x - 39.37) / 2.0) ** 2)), 0, 255).astype(np.uint8)
+    n = len(lit)
+    args = (np.arange(n), np.full(n, 29.0), np.ones(n), np.ones(n), np.zeros(n), np.full(n, np.nan), 3.0, 3)
+    usual = edge_crossings(_region(lit), *args)[0]
+    near = edge_crossings(_region(lit), *args, near_rim=True)[0]
+    assert np.all(usual - 30.37 > 0.3) and np.all(np.abs(near - 30.37) < 0.15)
+    plain = _disc_lines(30.37)
+    assert np.array_equal(edge_crossings(_region(plain), *args)[0], edge_crossings(_region(plain), *args, near_rim=True)[0])
+
+
+def test_roughness_is_the_noise_for_noisy_edges_and_far_more_for_points_moved_off():
+    """A blurred disc with pixel noise sd 3 DN: its edge points' offsets, as levels, are about
+    the noise (ratio ~1); a third of them moved 2 px inward (LED light pulling them) make the
+    residual several times the noise.  Distances given (an undistorted fit's) replace the
+    Sampson distances to the region's outline."""
+    rng = np.random.default_rng(3)
+    a = cv2.GaussianBlur(_disc(radius=30.3, centre=(50.2, 45.6), shape=(92, 104)).astype(float), (0, 0), 0.9)
+    a = np.clip(np.round(a + rng.normal(0.0, 3.0, a.shape)), 0, 255).astype(np.uint8)
+    q = ellipse_to_conic(np.array([50.2, 45.6]), np.array([30.3, 30.3]), 0.0)
+    rows, left, right, interior = predicted_chords(_region(a), q, 0.93)
+    pts, *_ = edge_lines(_region(a), rows, left, right, interior, q, lit_fraction=0.5, min_contrast_dn=3.0,
+                         max_lines=None, half_window=3)
+    residual, noise = edge_roughness(_region(a), pts, fit_ellipse_direct(pts))
+    assert noise == pytest.approx(3.0, rel=0.2) and 0.5 < residual / noise < 2.0
+    moved = pts.copy()
+    moved[::3, 0] += np.where(moved[::3, 0] < 50.2, 2.0, -2.0)
+    residual_moved, noise_moved = edge_roughness(_region(a), moved, fit_ellipse_direct(moved))
+    assert residual_moved / noise_moved > 4.0 and noise_moved == pytest.approx(noise, rel=0.1)
+    assert edge_roughness(_region(a), pts, q, np.zeros(len(pts)))[0] == 0.0
+    with pytest.raises(ValueError, match="not an ellipse"):
+        edge_roughness(_region(a), pts, np.diag([1.0, -1.0, -1.0]))
+    with pytest.raises(IndexError, match="outside the region"):
+        edge_roughness(_region(a), pts + [0.0, 200.0], q)
 
 
 def test_no_edge_near_the_guess_is_nan_and_a_line_outside_the_region_is_refused():

@@ -227,3 +227,29 @@ def test_small_bright_lamps_are_not_refused_as_inside_their_light(axis):
                                  options=RenderOptions())
             ratios, refused = fitted_or_refused(gray, truth, axis)
             assert ratios is not None and np.all(np.abs(ratios - 1) < 0.05), (diameter_px, seed, ratios, refused)
+
+
+def test_ring_luminaires_with_led_spots_at_the_rim_are_refitted_or_flagged_rough():
+    """Ring luminaires whose LED spots sit 0.84-0.85 radii in (luminaire eval, seed 0): the
+    level 3..5 px inside the rim is on the spots' flanks on many lines, and the outlines came
+    out 1.1 % (job 276, 139 px) and 6.7 % (job 298, 89 px) small with no flag.  Their edge
+    points lie off the outline by several times their noise (roughness 4.5-4.9): fitted again
+    with the rim's level 2..3 px in, both are within 0.5 % and smooth.  Job 316 (75 px, 16 spots)
+    stays rough and is flagged, so that a pose does not use it."""
+    from receiver.eval import luminaire as L
+    from receiver.image.ellipse import MAX_ROUGHNESS, ROUGH_FLAG
+    jobs = L.make_jobs(0, False)
+    for index, refitted in ((276, True), (298, True), (316, False)):
+        job = jobs[index]
+        profile = L.profile_for(job["axis"], job.get("large", False))
+        gray, truth, fix = L._located(job, profile, True)
+        lamp = next(t for t in truth["lamps"] if "ellipse" in t)
+        e = lamp["ellipse"]
+        rep = L._near(np.asarray(e["centre_px"]), 0.5 * min(e["semi_axes_px"]) + 5, fix.lamps)[0]
+        rec = L.lamp_record(lamp, fix, profile, gray)
+        if refitted:
+            assert rec["axes_rel_err"] < 0.005 and rep.fit.roughness < MAX_ROUGHNESS, (index, rec["axes_rel_err"])
+            assert ROUGH_FLAG not in rep.fit.flags
+        else:
+            assert ROUGH_FLAG in rep.fit.flags and rep.fit.roughness > MAX_ROUGHNESS, index
+            assert rep.to_json()["ellipse"]["roughness"] > MAX_ROUGHNESS

@@ -165,7 +165,7 @@ def test_locate_leaves_out_a_lamp_whose_outline_is_its_hotspot(pair_db, monkeypa
 
     monkeypatch.setattr(loc, "fit_lamp", fit_on_hotspot)
     fix = loc.locate(gray, pair_db, profile, focal_px=3000.0, keep_image=True)
-    assert fix.status == loc.STATUS_OUTLINE and "1 lamp outline(s) (ID 42)" in fix.message
+    assert fix.status == loc.STATUS_OUTLINE and "1 lamp outline(s) not used: ID 42 (lit or striped" in fix.message
     assert "a fix needs two" in fix.message and not np.isfinite(fix.position_m).any()
     bad = next(r for r in fix.lamps if r.id == 42)
     good = next(r for r in fix.lamps if r.id == 17)
@@ -174,6 +174,31 @@ def test_locate_leaves_out_a_lamp_whose_outline_is_its_hotspot(pair_db, monkeypa
     assert FLAG in j["flags"] and j["outline_check"]["ok"] is False and "lit pixels" in j["outline_check"]["reason"]
     assert "outline not the lamp" in _lamp_label(bad)[0]
     assert draw(fix.gray, fix).shape == (*gray.shape, 3)
+
+
+def test_locate_leaves_out_a_lamp_whose_outline_is_rough(pair_db, monkeypatch):
+    """An outline flagged rough (its edge points farther off it than their noise: LED light at
+    the rim) is reported with its note and roughness, is not used, and the frame says why."""
+    import receiver.locate as loc
+    from receiver.image.ellipse import ROUGH_FLAG
+    profile, gray, truth = frame("rows", real_luminaire_options(clutter=False))
+    e = truth["lamps"][1]["ellipse"]
+    real_fit = loc.fit_lamp
+
+    def rough_fit(image, blob, **kw):
+        fit = real_fit(image, blob, **kw)
+        if np.hypot(*(np.array(blob.centre_px) - e["centre_px"])) < 20:
+            fit = dataclasses.replace(fit, flags=fit.flags | {ROUGH_FLAG}, roughness=4.2)
+        return fit
+
+    monkeypatch.setattr(loc, "fit_lamp", rough_fit)
+    fix = loc.locate(gray, pair_db, profile, focal_px=3000.0, keep_image=True)
+    assert fix.status == loc.STATUS_OUTLINE and "ID 42 (edge points farther off it than their noise" in fix.message
+    bad = next(r for r in fix.lamps if r.id == 42)
+    assert bad.note == ROUGH_FLAG and not bad.used and bad.outline.ok
+    j = next(d for d in fix.to_json()["lamps"] if d["id"] == 42)
+    assert ROUGH_FLAG in j["flags"] and j["ellipse"]["roughness"] == 4.2
+    assert "outline rough" in _lamp_label(bad)[0]
 
 
 @pytest.mark.parametrize("axis", AXES)

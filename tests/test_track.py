@@ -295,6 +295,24 @@ def test_a_window_whose_outline_fails_its_self_check_is_not_used(paper_frames):
     assert measure_windows(lit, expected, t, PROFILE, confirm=False) is None
 
 
+def test_a_window_whose_outline_is_rough_is_not_used(paper_frames, monkeypatch):
+    """A tracked lamp whose fit comes out rough (edge points farther off it than their noise)
+    is dropped from the window path like one that fails its self-check."""
+    import dataclasses
+    from receiver.image.ellipse import ROUGH_FLAG
+    from receiver.track import windows
+    tr = Tracker(DB, PROFILE, motion_model=False)
+    for t, image, _ in paper_frames[:3]:
+        tr.update(image, t)
+    t, image, _ = paper_frames[3]
+    expected = dict(tr._expected)
+    assert windows.measure_windows(image, expected, t, PROFILE, confirm=False).ok
+    real_fit = windows.fit_lamp
+    monkeypatch.setattr(windows, "fit_lamp", lambda *a, **kw: dataclasses.replace(
+        real_fit(*a, **kw), flags=frozenset({ROUGH_FLAG}), roughness=5.0))
+    assert windows.measure_windows(image, expected, t, PROFILE, confirm=False) is None
+
+
 def test_the_passes_calibrations_are_pooled_by_their_sigmas():
     from receiver.track.focal import FocalEstimate
     pooled = T._pooled([FocalEstimate(1400.0, 20.0, 8, 5, "stream"), FocalEstimate(1500.0, 10.0, 8, 5, "stream")])

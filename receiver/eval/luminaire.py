@@ -38,6 +38,7 @@ from .. import simulate
 from ..camera.profile import default_profile
 from ..geometry.attitude import rotation_from_euler
 from ..image.detect import detect_blobs, lamp_blobs
+from ..image.ellipse import ROUGH_FLAG
 from ..lampdb import Lamp
 from ..locate import locate
 from ..readout import stripe_axis
@@ -54,6 +55,7 @@ MAX_TILT_RAD = math.radians(8.0)
 LINK_LINES = 160
 BIG_PX = 100.0                       # outline targets hold for discs at least this wide
 SMALL_RATIO = 0.8                    # a fitted semi-axis below this share of the truth: the hotspot or core
+ROUGH_FROM_PX = 50.0                 # unflagged outlines this wide and > 1 % off are counted (smaller: noise)
 PAIR = [(17, (0.0, 0.0, 2.5)), (42, (0.6, 0.0, 2.5))]
 TONE_PERIODS = 4                     # a tone is named from 3 periods on (signal.tone); targets count those with 4+
 # Frames per case and readout axis (full run, quick run).
@@ -183,7 +185,8 @@ def lamp_record(lamp: dict, fix, profile, gray: np.ndarray) -> dict:
         fit_axes = np.sort(np.asarray(r.fit.semi_axes_px))
         rec.update(centre_err_px=float(np.linalg.norm(np.asarray(r.fit.centre_px) - c)),
                    axes_rel_err=float(np.max(np.abs(fit_axes - axes) / axes)),
-                   axes_ratio_min=float(np.min(fit_axes / axes)), fit_semi_axes_px=fit_axes.tolist())
+                   axes_ratio_min=float(np.min(fit_axes / axes)), fit_semi_axes_px=fit_axes.tolist(),
+                   roughness=r.fit.roughness, rough=ROUGH_FLAG in r.fit.flags)
     return rec
 
 
@@ -276,6 +279,8 @@ def summarise(records: list[dict]) -> dict:
     ce = [lamp["centre_err_px"] for lamp in fitted_big]
     ae = [lamp["axes_rel_err"] for lamp in fitted_big]
     on_hotspot = [lamp for lamp in whole if lamp.get("axes_ratio_min", 1.0) < SMALL_RATIO]
+    whole_fitted = [lamp for lamp in whole if lamp.get("centre_err_px") is not None]
+    rough = [lamp for lamp in whole_fitted if lamp["rough"]]
     budget = [lamp for lamp in lamps if lamp["in_budget"]]
     clutter = [c for r in records for c in r["clutter"]]
     out = {
@@ -289,6 +294,9 @@ def summarise(records: list[dict]) -> dict:
         "outline_on_hotspot_or_core": {"count": len(on_hotspot), "of_whole_fitted":
                                        sum(lamp.get("axes_ratio_min") is not None for lamp in whole),
                                        "cases": sorted({lamp["case"] for lamp in on_hotspot})},
+        "outline_rough": {"count": len(rough), "axes_rel_err": sorted(lamp["axes_rel_err"] for lamp in rough),
+                          "unflagged_over_1pct": sum(lamp["axes_rel_err"] > 0.01 and lamp["diameter_px"] >= ROUGH_FROM_PX
+                                                     for lamp in whole_fitted if not lamp["rough"])},
         "ids_in_budget": _share(sum(lamp["decoded_id"] == lamp["true_id"] for lamp in budget), len(budget)),
         "wrong_ids": sum(lamp["decoded_id"] is not None and lamp["decoded_id"] != lamp["true_id"] for lamp in lamps)
         + sum(c["decoded_id"] is not None for c in clutter),
@@ -325,6 +333,7 @@ def summarise(records: list[dict]) -> dict:
             "centre_p95_px": _pct([lamp["centre_err_px"] for lamp in cf], 95),
             "axes_rel_max": _pct([lamp["axes_rel_err"] for lamp in cf], 100),
             "on_hotspot_or_core": sum(lamp.get("axes_ratio_min", 1.0) < SMALL_RATIO for lamp in cw),
+            "rough": sum(bool(lamp.get("rough")) for lamp in cf),
             "in_budget": len(cb), "ids_right_in_budget": sum(lamp["decoded_id"] == lamp["true_id"] for lamp in cb),
             "fit_failures": _count((lamp.get("error") or "not found").split(", got")[0]
                                    for lamp in cw if not lamp["fitted"])}
@@ -436,6 +445,17 @@ def _verdict(ok: bool) -> str:
     return "meets" if ok else "**misses**"
 
 
+def _rough_text(rough: dict) -> str:
+    errs = rough["axes_rel_err"]
+    found = (f"{rough['count']} whole outline(s) were flagged rough (ellipse.ROUGH_FLAG: edge points farther off the "
+             f"outline than their noise) and are not used for a pose; their semi-axes are "
+             f"{C.fmt(100 * errs[0], 2)}-{C.fmt(100 * errs[-1], 2)} % off." if errs else
+             "No whole outline was flagged rough (ellipse.ROUGH_FLAG).")
+    return (f"{found} A rough outline is first fitted again with the rim's level taken 2..3 px in "
+            f"(edges.edge_crossings, near_rim), which recovers ring luminaires whose LED spots reach the rim. "
+            f"Unflagged whole outlines ≥ {ROUGH_FROM_PX:.0f} px more than 1 % off: {rough['unflagged_over_1pct']}.")
+
+
 def report_text(s: dict, seed: int, quick: bool, elapsed: float) -> str:
     ax, ob, hs, ids, pose = s["axis"], s["outline_big"], s["outline_on_hotspot_or_core"], s["ids_in_budget"], s["pose"]
     axis_rate = min(ax["rows"]["rate"], ax["columns"]["rate"])
@@ -482,16 +502,20 @@ def report_text(s: dict, seed: int, quick: bool, elapsed: float) -> str:
         "The semi-axis errors above 0.2 % scatter with the noise: rendered again with 16 noise draws, each of three "
         "such 100-130 px discs (eval jobs 21, 103, 221: hotspots 8x, 4x, none; 5-9 DN rims over a 1 DN background, "
         "about 50 of their 100-118 lines lit) comes out 0.14-0.22 % off on median and 0.24-0.42 % at most, of either "
-        "sign on either axis: one frame's edge noise more than a bias of the outline.", "",
+        "sign on either axis: one frame's edge noise more than a bias of the outline.  The JPEG (quality 90) is about "
+        "half of that noise at such rims: job 103 rendered 30 times, its semi-axes scatter by 0.13 / 0.08 % (sd) "
+        "as a JPEG, 0.05 / 0.07 % without the JPEG step.", "",
+        _rough_text(s["outline_rough"]), "",
         "![outline errors](outline.png)", "",
         "## Per case", "",
         C.md_table(["case", "frames", "axis right (frames; lamps by their own stripes)", "whole lamps (outlined)",
                     "centre median / p95 (px)",
-                    "semi-axis max (%)", "on hotspot/core", "IDs right in budget", "no outline (why)"],
+                    "semi-axis max (%)", "on hotspot/core", "rough (flagged)", "IDs right in budget",
+                    "no outline (why)"],
                    [[case, v["frames"], f"{v['axis_right']}; {v['lamp_axis_right']}/{v['lamps']}",
                      f"{v['whole']} ({v['whole_fitted']})",
                      f"{C.fmt(v['centre_median_px'], 3)} / {C.fmt(v['centre_p95_px'], 3)}",
-                     C.fmt(v["axes_rel_max"], 2, 100), v["on_hotspot_or_core"],
+                     C.fmt(v["axes_rel_max"], 2, 100), v["on_hotspot_or_core"], v["rough"],
                      f"{v['ids_right_in_budget']}/{v['in_budget']}",
                      "; ".join(f"{k[:60]} ×{n}" for k, n in v["fit_failures"].items()) or "-"]
                     for case, v in s["cases"].items()]), "",

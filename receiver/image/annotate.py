@@ -20,6 +20,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from .ellipse import ROUGH_FLAG
 from .outline_check import FLAG as OUTLINE_FLAG
 
 # BGR
@@ -61,6 +62,8 @@ def _lamp_label(rep) -> tuple[str, tuple]:
         return (f"tone {hz / 1e3:.2f} kHz" if math.isfinite(hz) else "steady tone"), ORANGE
     if OUTLINE_FLAG in rep.fit.flags:
         return f"{'no ID' if rep.id is None else f'ID {rep.id}'}: outline not the lamp (lit outside)", RED
+    if ROUGH_FLAG in rep.fit.flags:
+        return f"{'no ID' if rep.id is None else f'ID {rep.id}'}: outline rough (edges off it)", RED
     if rep.id is None:
         reason = rep.decode.reason if rep.decode is not None else "not decoded"
         return f"no ID: {reason}", RED

@@ -6,13 +6,15 @@
  *
  * edge_crossings: per edge i < n: line r[i], and in edges (5 x n): guess g, direction inw
  * (+1 / -1) toward the lamp, stretch st, |grad rho^2| gr, half chord room (NaN: one side cut
- * off).  Out (4 x n): x (NaN where there is no edge), plateau, background, contrast.  Returns
- * 0; -1 if out of memory, -2 if a line is outside the region.
+ * off); near_rim: the edge level for light that rises on right inside the rim (below).  Out
+ * (4 x n): x (NaN where there is no edge), plateau, background, contrast.  Returns 0; -1 if
+ * out of memory, -2 if a line is outside the region.
  */
 #include <math.h>
 #include <stdlib.h>
 #include <string.h>
 
+#include "../geometry/sampson.h"
 #include "select.h"
 
 typedef struct {
@@ -42,8 +44,14 @@ static float at(Line l, long c)
  * and the background are the means of the first 7, their slopes from all 13. */
 #define N_SIDE 13
 #define N_MEAN 7
-/* The level a candidate edge position must reach half of: 3, 4, 5 px further inside. */
+/* The level a candidate edge position must reach half of: 3, 4, 5 px further inside.  With
+ * near_rim, where that is over NEAR_RIM_RATIO times the level 2, 3 px inside (just past the
+ * blur), the latter: LED spots or a ring whose light reaches the rim lift the level 3..5 px in,
+ * and the half-level then lies on their flank, 1-4 px inside the rim (ellipse.py says when a
+ * fit is made again this way). */
 #define N_EDGE 3
+#define N_NEAR 2
+static const double NEAR_RIM_RATIO = 1.25;
 
 /* A small lamp's plateau and edge level are sampled no deeper than this share of its half
  * chord: 3..9 px inside a 10-30 px disc is its centre, and a hotspot there put the half-level
@@ -67,7 +75,7 @@ static double clip(double v, double lo, double hi)
 }
 
 int edge_crossings(const Region *g, long n, const long *r, const double *edges,
-                   double min_contrast, long half_window, double *out)
+                   double min_contrast, long half_window, int near_rim, double *out)
 {
     long nl = g->nl, nc = g->nc;
     const double *guess = edges, *inw = edges + n, *st = edges + 2 * n, *gr = edges + 3 * n, *room = edges + 4 * n;
@@ -151,6 +159,10 @@ int edge_crossings(const Region *g, long n, const long *r, const double *edges,
         lever /= count;
         double bg0 = background[i] - 7.0 * kb * contrast[i];
         double below = lever * k * gr[i] * contrast[i] + bg0;
+        long near[N_NEAR];
+        for (int j = 0; j < N_NEAR; j++)
+            near[j] = lrint(inw[i] * st[i] * (2 + j));
+        double below_near = 0.5 * (2 + 1 + N_NEAR) * k * gr[i] * contrast[i] + bg0;
         long toward = (long)inw[i];
         long first = lrint(guess[i]) - toward * (half_window + 1);
         double h_out = 0.0;
@@ -164,6 +176,16 @@ int edge_crossings(const Region *g, long n, const long *r, const double *edges,
                 level += at(row, c < 0 ? 0 : (c > nc - 1 ? nc - 1 : c)) * (weight[j] / count);
             }
             level -= below;
+            if (near_rim) {
+                double level_near = 0.0;
+                for (int j = 0; j < N_NEAR; j++) {
+                    long c = pos + near[j];
+                    level_near += at(row, c < 0 ? 0 : (c > nc - 1 ? nc - 1 : c)) / N_NEAR;
+                }
+                level_near -= below_near;
+                if (level > NEAR_RIM_RATIO * level_near && level_near > min_contrast)
+                    level = level_near;
+            }
             double h = at(row, pos < 0 ? 0 : (pos > nc - 1 ? nc - 1 : pos)) - bg0 - 0.5 * level;
             int ok = level > min_contrast && pos >= 0 && pos <= nc - 1;
             if (s > 0 && h_out < 0 && h >= 0 && ok_out && ok) {
@@ -357,12 +379,13 @@ static const double MAX_STRETCH = 3.0;
  * capped at LIT_CAP x the upper quartile; in double, so that an exact tie, common with
  * integer DN, is lit whatever the rounding), at most max_lines of them (> 0) spread evenly,
  * both ends of each; with the outline q (9, or NULL in a first pass) the samples are placed
- * along its normal.  Out (4 x 2n): x, line, plateau, background of the edge points found;
+ * along its normal; near_rim: as edge_crossings.  Out (4 x 2n): x, line, plateau, background
+ * of the edge points found;
  * counts[0]: lit lines.  Returns the number of points; -1 if out of memory, -2 if a line is
  * outside the region. */
 long edge_lines(const Region *g, long n, const long *rows, const double *chords,
                 const double *q, double lit_fraction, double min_contrast, long max_lines, long half_window,
-                int resample, double *out, long *counts)
+                int resample, int near_rim, double *out, long *counts)
 {
     const double *gl = chords, *gr = chords + n, *interior = chords + 2 * n;
     long nc = g->nc;
@@ -443,13 +466,13 @@ long edge_lines(const Region *g, long n, const long *rows, const double *chords,
     for (int k = 1; k < 5; k++)          /* close up the rows to e each */
         memmove(edges + k * e, edges + 2 * k * n, sizeof(double) * (size_t)e);
     long status = 0, npts = 0;
-    if ((status = edge_crossings(g, e, r, edges, min_contrast, half_window, res)) != 0)
+    if ((status = edge_crossings(g, e, r, edges, min_contrast, half_window, near_rim, res)) != 0)
         goto done;
     if (resample) {        /* the levels again beside the crossings found, searched within 3 px */
         for (long i = 0; i < e; i++)
             if (isfinite(res[i]))
                 edges[i] = res[i];
-        if ((status = edge_crossings(g, e, r, edges, min_contrast, 3, res)) != 0)
+        if ((status = edge_crossings(g, e, r, edges, min_contrast, 3, near_rim, res)) != 0)
             goto done;
     }
     for (long i = 0; i < e; i++) {
@@ -464,4 +487,50 @@ long edge_lines(const Region *g, long n, const long *rows, const double *chords,
 done:
     free(capped); free(lit); free(r); free(edges); free(res);
     return status < 0 ? status : npts;
+}
+
+/* ------------------------------------------------------------------ roughness */
+
+/* How far n edge points (pts: n x 2 as (across, line)) lie off the outline q (9), both in
+ * region coordinates, in DN: out[0] the rms over the points of their distance off the outline
+ * (dist: n px, or NULL: their Sampson distances to q) times the edge's slope there (DN per px
+ * of normal distance, from the pixels either side along the line, placed as the passes place
+ * their samples); out[1] the pixel noise beside them: the rms of the second differences along
+ * each line 3..9 px inside, over sqrt(6).  Returns 0; -1 if q is not an ellipse, -2 if a
+ * point's line is outside the region. */
+int edge_roughness(const Region *g, long n, const double *pts, const double *q, const double *dist,
+                   double *out)
+{
+    long nc = g->nc, m = 0;
+    double qa = q[0], qb = 0.5 * (q[1] + q[3]), qd = 0.5 * (q[2] + q[6]);
+    if (!(qa * q[4] - qb * qb > 0))
+        return -1;
+    double residual = 0.0, noise = 0.0;
+    for (long i = 0; i < n; i++) {
+        double x = pts[2 * i], y = pts[2 * i + 1], d;
+        long line = lrint(y);
+        if (line < 0 || line >= g->nl)
+            return -2;
+        Line row = line_of(g, line);
+        if (dist)
+            d = dist[i];
+        else
+            sampson_distances(q, pts + 2 * i, 1, &d);
+        double g0 = 2.0 * (x * q[0] + y * q[3] + q[6]), g1 = 2.0 * (x * q[1] + y * q[4] + q[7]);
+        double stretch = fmin(hypot(g0, g1) / fmax(fabs(g0), 1e-300), MAX_STRETCH);
+        double inw = x < -(qb * y + qd) / qa ? 1.0 : -1.0;     /* toward the chord's middle */
+        double slope = 0.5 * (sample(row, nc, x + inw * stretch) - sample(row, nc, x - inw * stretch));
+        residual += d * slope * d * slope;
+        double v[7];
+        for (int j = 0; j < 7; j++)
+            v[j] = sample(row, nc, x + inw * (3 + j));
+        for (int j = 1; j < 6; j++) {
+            double dd = v[j - 1] - 2.0 * v[j] + v[j + 1];
+            noise += dd * dd;
+            m++;
+        }
+    }
+    out[0] = n ? sqrt(residual / (double)n) : NAN;
+    out[1] = m ? sqrt(noise / (6.0 * (double)m)) : NAN;
+    return 0;
 }

@@ -29,7 +29,7 @@ _LIB = load("edges", __file__)
 _P, _L, _D = ctypes.c_void_p, ctypes.c_long, ctypes.c_double
 _C = _LIB.edge_crossings
 _C.restype = ctypes.c_int
-_C.argtypes = [_P, _L, _P, _P, _D, _L, _P]
+_C.argtypes = [_P, _L, _P, _P, _D, _L, ctypes.c_int, _P]
 _FIRST = _LIB.first_pass_chords
 _FIRST.restype = _L
 _FIRST.argtypes = [_P, _D, _D, _L, _D, _D, _P, _P, _P]
@@ -38,7 +38,10 @@ _PREDICTED.restype = _L
 _PREDICTED.argtypes = [_P, _P, _D, _P, _P]
 _LINES = _LIB.edge_lines
 _LINES.restype = _L
-_LINES.argtypes = [_P, _L, _P, _P, _P, _D, _D, _L, _L, ctypes.c_int, _P, _P]
+_LINES.argtypes = [_P, _L, _P, _P, _P, _D, _D, _L, _L, ctypes.c_int, ctypes.c_int, _P, _P]
+_ROUGH = _LIB.edge_roughness
+_ROUGH.restype = ctypes.c_int
+_ROUGH.argtypes = [_P, _L, _P, _P, _P, _P]
 
 
 class _CRegion(ctypes.Structure):
@@ -87,7 +90,8 @@ class Region:
         return self.levels[self._roi.T if self._transposed else self._roi]
 
 
-def edge_crossings(region: Region, r, g, inw, st, gr, room, min_contrast_dn: float, half_window: int):
+def edge_crossings(region: Region, r, g, inw, st, gr, room, min_contrast_dn: float, half_window: int,
+                   near_rim: bool = False):
     """(x, plateau, background, contrast), each (N,) float, of the N edges of ``region`` (see the
     module docstring): the levels beside each guess (DN: the plateau 3..9
     px inside, the background 4..10 px outside) and the sub-pixel across-position x (array
@@ -117,6 +121,12 @@ def edge_crossings(region: Region, r, g, inw, st, gr, room, min_contrast_dn: flo
     with one slope per lamp relative to the contrast (veiling glare is part of the lamp's
     light, so the stripes scale it too); at 5 % glare it otherwise moves the points ~0.01 px
     outward.  Only lines whose long windows stay inside the chord and the region measure them.
+
+    ``near_rim``: where the level 3..5 px in is over 1.25x the level 2..3 px in, the latter
+    (edges.c, NEAR_RIM_RATIO): for a lamp whose LED spots or ring reach its rim, which lift
+    the level 3..5 px in and put the half-level on their flank.  Its shorter lever lies closer
+    to the blur and to noise, so a fit uses it only when the usual level leaves the outline
+    rough (ellipse.fit_lamp).
     """
     r = np.ascontiguousarray(r, dtype=np.int64)
     n = len(r)
@@ -125,7 +135,7 @@ def edge_crossings(region: Region, r, g, inw, st, gr, room, min_contrast_dn: flo
         edges[k] = v
     out = np.empty((4, n))          # x, plateau, background, contrast
     status = _C(region.ref, n, address(r), address(edges), float(min_contrast_dn), int(half_window),
-                address(out))
+                int(near_rim), address(out))
     if status == -2:
         raise IndexError(f"edge lines {r.min()}..{r.max()} outside the region's {region.nl} lines")
     if status != 0:
@@ -176,7 +186,8 @@ def predicted_chords(region: Region, q_local: np.ndarray, cap_fraction: float):
 
 
 def edge_lines(region: Region, rows, guess_l, guess_r, interior, q_local: np.ndarray | None, *, lit_fraction: float,
-               min_contrast_dn: float, max_lines: int | None, half_window: int, resample: bool = False):
+               min_contrast_dn: float, max_lines: int | None, half_window: int, resample: bool = False,
+               near_rim: bool = False):
     """(points (N, 2) as (across, line), plateau (N,), background (N,), lines_lit) of one pass
     over the chords (rows, guess_l, guess_r, interior): the lit lines (``interior`` at least
     ``lit_fraction`` of the brightest within 61 lines, those capped at twice the upper
@@ -184,7 +195,8 @@ def edge_lines(region: Region, rows, guess_l, guess_r, interior, q_local: np.nda
     it), at most ``max_lines`` of them spread evenly, both ends of each through
     ``edge_crossings`` within ``half_window`` px of the guess.  ``q_local``: the outline that
     predicted the chords (samples along its normal) or None (a first pass: along the lines).
-    ``resample``: the levels taken again beside the crossings found and searched within 3 px."""
+    ``resample``: the levels taken again beside the crossings found and searched within 3 px;
+    ``near_rim``: as :func:`edge_crossings`."""
     n = len(rows)
     rows = np.ascontiguousarray(rows, dtype=np.int64)
     chords = np.empty((3, n))
@@ -194,7 +206,30 @@ def edge_lines(region: Region, rows, guess_l, guess_r, interior, q_local: np.nda
     counts = np.zeros(1, dtype=np.int64)
     m = _LINES(region.ref, n, address(rows), address(chords), None if q is None else address(q),
                float(lit_fraction), float(min_contrast_dn), int(max_lines or 0), int(half_window), int(resample),
-               address(out), address(counts))
+               int(near_rim), address(out), address(counts))
     if m < 0:
         raise MemoryError("edge_lines: out of memory")
     return out[:2, :m].T.copy(), out[2, :m], out[3, :m], int(counts[0])
+
+
+def edge_roughness(region: Region, points, q_local: np.ndarray, distances=None) -> tuple[float, float]:
+    """(residual, noise), DN, of edge points (N, 2) as (across, line) fitted by the outline
+    ``q_local`` (both in region coordinates): the rms of each point's distance off the outline
+    (``distances``, px, e.g. from the undistorted fit; default: the Sampson distances to
+    ``q_local``) times the edge's slope there, i.e. its offset as a level, and the pixel noise
+    beside the points (rms second difference along each line 3..9 px inside, over sqrt(6)).
+    Edges that only noise moves have a residual near the noise, whatever the lamp's level or
+    blur; light that the edge model does not expect (LED spots at the rim) moves points by
+    more.  ValueError if q_local is not an ellipse."""
+    pts = np.ascontiguousarray(points, dtype=float).reshape(-1, 2)
+    q = np.ascontiguousarray(q_local, dtype=float)
+    d = None if distances is None else np.ascontiguousarray(distances, dtype=float)
+    if d is not None and d.shape != (len(pts),):
+        raise ValueError(f"edge_roughness: {len(pts)} points but {d.shape} distances")
+    out = np.empty(2)
+    status = _ROUGH(region.ref, len(pts), address(pts), address(q), None if d is None else address(d), address(out))
+    if status == -1:
+        raise ValueError("edge_roughness: the outline is not an ellipse")
+    if status == -2:
+        raise IndexError("edge_roughness: a point's line is outside the region")
+    return float(out[0]), float(out[1])

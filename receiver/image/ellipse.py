@@ -42,7 +42,7 @@ import numpy as np
 from ..geometry.conic import (conic_centre_value, conic_to_ellipse, ellipse_parameters, ellipse_to_conic,
                               sampson_distance)
 from ..native import address, load
-from .edges import Region, edge_lines, first_pass_chords, linear_levels, predicted_chords
+from .edges import Region, edge_lines, edge_roughness, first_pass_chords, linear_levels, predicted_chords
 
 _SWAP = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
 
@@ -212,7 +212,7 @@ class EdgeStats:
 def _edge_pass(reg: Region, q_local: np.ndarray | None, centre_local, blob_lines, *,
                lit_fraction: float, min_contrast_dn: float, cap_fraction: float,
                half_window: int, stats: EdgeStats, resample: bool = False,
-               blob_q: np.ndarray | None = None, max_lines: int | None = None) -> np.ndarray:
+               blob_q: np.ndarray | None = None, max_lines: int | None = None, near_rim: bool = False) -> np.ndarray:
     """Edge points (N, 2) as (across, line) array indices, from one pass over the region.
 
     Without ``q_local`` (first pass) every row is searched outward from ``centre_local``;
@@ -222,7 +222,8 @@ def _edge_pass(reg: Region, q_local: np.ndarray | None, centre_local, blob_lines
     ``resample``: the levels are taken again beside the crossings found (not the guesses)
     and the crossings searched again within 3 px: what a second pass would give, when the
     guesses were a few px off, without predicting the chords again.  ``max_lines``: at most
-    this many of the lit lines, spread evenly over them, are searched.
+    this many of the lit lines, spread evenly over them, are searched.  ``near_rim``: as
+    edges.edge_crossings.
     """
     if q_local is None:
         rows, guess_l, guess_r, interior, threshold = first_pass_chords(reg, blob_lines, centre_local[0],
@@ -242,7 +243,8 @@ def _edge_pass(reg: Region, q_local: np.ndarray | None, centre_local, blob_lines
     # half-level on it and the next passes stay there.
     pts, plateau, background, stats.lines_lit = edge_lines(
         reg, rows, guess_l, guess_r, interior, q_local, lit_fraction=lit_fraction,
-        min_contrast_dn=min_contrast_dn, max_lines=max_lines, half_window=half_window, resample=resample)
+        min_contrast_dn=min_contrast_dn, max_lines=max_lines, half_window=half_window, resample=resample,
+        near_rim=near_rim)
     if len(pts):
         stats.edge_levels = (plateau, background)
     return pts
@@ -259,7 +261,9 @@ class EllipseFit:
     ``edge_points_px``: (N, 2) undistorted points the fit used.  ``rms_px``: RMS Sampson
     distance of those points.  ``conic_image``: the same fit in the raw (distorted) image,
     used to sample the lamp's pixels.  ``saturated``: the plateau next to the edge is
-    clipped, so the half-level and hence the outline are biased outward.
+    clipped, so the half-level and hence the outline are biased outward.  ``roughness``: how
+    far the edge points lie off the outline against their noise (about 1-2 for a rim's edges;
+    over MAX_ROUGHNESS: flagged ROUGH_FLAG, not the rim).
     """
 
     conic: np.ndarray
@@ -275,6 +279,7 @@ class EllipseFit:
     lines_total: int
     saturated: bool
     flags: frozenset = field(default_factory=frozenset)
+    roughness: float = math.nan
     _image_ellipse: tuple | None = field(default=None, init=False, repr=False, compare=False)
 
     def image_ellipse(self) -> tuple[np.ndarray, np.ndarray, float]:
@@ -405,6 +410,79 @@ def _check_lit_extent(q_local: np.ndarray, lit_extent) -> None:
                        f"a hotspot, an LED ring or a core, not the rim")
 
 
+# An outline whose edge points lie farther off it than this many times their noise (as a level:
+# edges.edge_roughness) is not the rim: its edges followed light the edge model does not
+# expect.  Measured: at most 2.4 (median 1.6) on the luminaire eval's other 486 outlines (seed
+# 0: discs, hotspots, cores, bulbs, rings whose LEDs stay clear of the rim), at most 1.7 on
+# the static grid's (default preset), 1.6-1.8 on the real LED disc in ../shared/real_images;
+# 4.6-6.9 on its six ring luminaires with LED spots within a few px of the rim, whose outlines
+# were 1-8 % small.
+MAX_ROUGHNESS = 3.0
+ROUGH_FLAG = "outline_rough"
+# The noise below which a level's steps are the JPEG's own integers (1 DN: sd 1/sqrt(12)).
+MIN_NOISE_DN = 0.3
+
+
+def _roughness(reg: Region, q_local: np.ndarray, pts: np.ndarray, distances: np.ndarray) -> float:
+    """How far the edge points ``pts`` (region coordinates; ``distances`` off their outline,
+    px) lie off it against their noise: edges.edge_roughness's residual over its noise (at
+    least MIN_NOISE_DN)."""
+    residual, noise = edge_roughness(reg, pts, q_local, distances)
+    return residual / max(noise, MIN_NOISE_DN)
+
+
+def _ideal(reg: Region, readout_axis: str, q_local: np.ndarray, pts: np.ndarray, K, dist):
+    """(raw image conic, points, conic, Sampson distances) of the outline ``q_local`` fitted to
+    region points ``pts``: in the raw image, then in ideal pixels (undistorted with ``dist``,
+    the conic fitted again there)."""
+    q_image = _conic_from_local(q_local, reg, readout_axis)
+    pts_img = _to_image(pts, reg, readout_axis)
+    if dist is None:
+        pts_ideal, q_ideal = pts_img, q_image
+    else:
+        crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-10)
+        pts_ideal = cv2.undistortPointsIter(pts_img.reshape(-1, 1, 2), K, np.asarray(dist, float),
+                                            None, K, crit).reshape(-1, 2)
+        q_ideal = fit_ellipse_direct(pts_ideal)
+    return q_image, pts_ideal, q_ideal, sampson_distance(q_ideal, pts_ideal)
+
+
+def _outline(reg: Region, start, *, near_rim: bool, lit_fraction: float, min_contrast_dn: float,
+             cap_fraction: float, max_lines: int | None, outlier_px: float):
+    """(q, points, stats) of fit_lamp's passes, in region coordinates: from a first pass over
+    every line, or from a predicted outline; ``start`` is (predicted q or None, centre, line
+    range, blob q) as fit_lamp sets it up; ``near_rim``: the edge level edges.edge_crossings
+    takes for light that rises right inside the rim.  Raises FitError as fit_lamp does."""
+    predicted, centre_local, blob_lines, blob_q = start
+    stats = EdgeStats()
+    opts = dict(lit_fraction=lit_fraction, min_contrast_dn=min_contrast_dn, cap_fraction=cap_fraction,
+                stats=stats, max_lines=max_lines, near_rim=near_rim)
+    if predicted is None:
+        pts = _edge_pass(reg, None, centre_local, blob_lines, half_window=3, blob_q=blob_q, **opts)
+        pts = pts[np.all(np.isfinite(pts), axis=1)]
+        q = fit_ellipse_direct(pts)
+    else:
+        q = predicted
+    for k in range(2 if predicted is None else 3):      # re-predict the chords from the fit, then clean up
+        guide = q
+        # A predicted shape can be a few px off (a lamp near the frame's edge changes fast):
+        # search farther, then take the levels again beside what was found.
+        from_prediction = predicted is not None and k == 0
+        pts = _edge_pass(reg, q, None, None, half_window=PREDICTED_HALF_WINDOW if from_prediction else 3,
+                         resample=from_prediction, **opts)
+        q = fit_ellipse_direct(pts)
+        keep = inliers(q, pts, outlier_px)
+        if not keep.all():              # else the same points: the same fit
+            pts = pts[keep]
+            q = fit_ellipse_direct(pts)
+        if predicted is not None and _ellipse_moved_px(guide, q) <= (
+                PREDICTED_SHAPE_TOLERANCE_PX if from_prediction else PREDICTION_TOLERANCE_PX):
+            break
+    if predicted is None:
+        _check_lit_extent(q, stats.lit_extent)
+    return q, pts, stats
+
+
 def fit_lamp(gray: np.ndarray, blob, *, readout_axis: str = "rows", K: np.ndarray | None = None,
              dist=None, gamma: float = 1.0, lit_fraction: float = 0.5,
              min_contrast_dn: float = 3.0, cap_fraction: float = 0.93,
@@ -432,7 +510,10 @@ def fit_lamp(gray: np.ndarray, blob, *, readout_axis: str = "rows", K: np.ndarra
     edge points come from at most this many lit lines per pass (None: all of them).
     Raises FitError if too few points remain, or (without ``predicted``) if the outline ends
     well inside where its lines' light does: a hotspot's, an LED ring's or a core's outline
-    (_check_lit_extent), which is worse than none.
+    (_check_lit_extent), which is worse than none.  An outline whose points lie farther off it
+    than their noise allows (``roughness`` over MAX_ROUGHNESS) is fitted again with the rim's
+    level taken nearer the edge (edges.edge_crossings, ``near_rim``), the smoother of the two
+    kept; still rough, it carries ROUGH_FLAG, and a pose does not use it.
     """
     if readout_axis not in ("rows", "columns"):
         raise ValueError(f"readout_axis must be 'rows' or 'columns', got {readout_axis!r}")
@@ -445,57 +526,43 @@ def fit_lamp(gray: np.ndarray, blob, *, readout_axis: str = "rows", K: np.ndarra
     else:
         centre_local = (cv - reg.c0, cu - reg.l0)
     half = max(blob.semi_axes_px) * 1.1
-    stats = EdgeStats()
     # 250 DN in the JPEG, in the linearised units the region is in
     saturation = 255.0 * (250.0 / 255.0) ** gamma
-    opts = dict(lit_fraction=lit_fraction, min_contrast_dn=min_contrast_dn,
-                cap_fraction=cap_fraction, stats=stats, max_lines=max_lines)
+    opts = dict(lit_fraction=lit_fraction, min_contrast_dn=min_contrast_dn, cap_fraction=cap_fraction,
+                max_lines=max_lines, outlier_px=outlier_px)
     if predicted is None:
         blob_q = None
         if hasattr(blob, "semi_axes_px") and np.all(np.isfinite(blob.semi_axes_px)):
             blob_q = _conic_to_local(ellipse_to_conic(np.asarray(blob.centre_px, float), np.asarray(blob.semi_axes_px, float),
                                                       float(getattr(blob, "angle_rad", 0.0))), reg, readout_axis)
-        pts = _edge_pass(reg, None, centre_local, (centre_local[1] - half, centre_local[1] + half),
-                         half_window=3, blob_q=blob_q, **opts)
-        pts = pts[np.all(np.isfinite(pts), axis=1)]
-        q = fit_ellipse_direct(pts)
+        start = (None, centre_local, (centre_local[1] - half, centre_local[1] + half), blob_q)
     else:
-        q = _recentred(reg, _conic_to_local(predicted, reg, readout_axis), min_contrast_dn)
-    for k in range(2 if predicted is None else 3):      # re-predict the chords from the fit, then clean up
-        guide = q
-        # A predicted shape can be a few px off (a lamp near the frame's edge changes fast):
-        # search farther, then take the levels again beside what was found.
-        from_prediction = predicted is not None and k == 0
-        pts = _edge_pass(reg, q, None, None, half_window=PREDICTED_HALF_WINDOW if from_prediction else 3,
-                         resample=from_prediction, **opts)
-        q = fit_ellipse_direct(pts)
-        keep = inliers(q, pts, outlier_px)
-        if not keep.all():              # else the same points: the same fit
-            pts = pts[keep]
-            q = fit_ellipse_direct(pts)
-        if predicted is not None and _ellipse_moved_px(guide, q) <= (
-                PREDICTED_SHAPE_TOLERANCE_PX if from_prediction else PREDICTION_TOLERANCE_PX):
-            break
+        start = (_recentred(reg, _conic_to_local(predicted, reg, readout_axis), min_contrast_dn), None, None, None)
+    q, pts, stats = _outline(reg, start, near_rim=False, **opts)
+    ideal = _ideal(reg, readout_axis, q, pts, K, dist)
+    roughness = _roughness(reg, q, pts, ideal[3])
+    flags = set()
+    if roughness > MAX_ROUGHNESS:
+        # Light the edge model does not expect moved the points (LED spots or a ring reaching
+        # the rim): the rim's own level, 2..3 px in, where it helps; else the outline is flagged.
+        try:
+            q2, pts2, stats2 = _outline(reg, start, near_rim=True, **opts)
+            ideal2 = _ideal(reg, readout_axis, q2, pts2, K, dist)
+            roughness2 = _roughness(reg, q2, pts2, ideal2[3])
+            if roughness2 < roughness:
+                q, pts, stats, ideal, roughness = q2, pts2, stats2, ideal2, roughness2
+        except FitError:
+            pass
+        if roughness > MAX_ROUGHNESS:
+            flags.add(ROUGH_FLAG)
     if stats.edge_levels is not None:
         plateau, background = stats.edge_levels
         stats.plateau_dn = float(_median(plateau))
         stats.saturated_fraction = int(np.count_nonzero(plateau >= saturation)) / len(plateau)
         stats.background_dn = float(_median(background))
-    if predicted is None:
-        _check_lit_extent(q, stats.lit_extent)
-    q_image = _conic_from_local(q, reg, readout_axis)
-    pts_img = _to_image(pts, reg, readout_axis)
-    if dist is not None:
-        crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-10)
-        pts_ideal = cv2.undistortPointsIter(pts_img.reshape(-1, 1, 2), K, np.asarray(dist, float),
-                                            None, K, crit).reshape(-1, 2)
-        q_ideal = fit_ellipse_direct(pts_ideal)
-    else:
-        pts_ideal, q_ideal = pts_img, q_image
+    q_image, pts_ideal, q_ideal, d = ideal
     centre, axes, angle = conic_to_ellipse(q_ideal)
-    d = sampson_distance(q_ideal, pts_ideal)
     rms = math.sqrt(float(d @ d) / len(d))
-    flags = set()
     # Clipped plateaus put the half-level too low and blooming widens the lamp: the
     # outline comes out too large (about +0.3 px at 1.5x full scale in simulation).
     saturated = stats.saturated_fraction > 0.1
@@ -507,7 +574,7 @@ def fit_lamp(gray: np.ndarray, blob, *, readout_axis: str = "rows", K: np.ndarra
                       edge_points_px=pts_ideal, rms_px=rms, conic_image=q_image,
                       plateau_dn=stats.plateau_dn, background_dn=stats.background_dn,
                       lines_lit=stats.lines_lit, lines_total=stats.lines_total,
-                      saturated=saturated, flags=frozenset(flags))
+                      saturated=saturated, flags=frozenset(flags), roughness=roughness)
 
 
 # Pixels at or above this (JPEG DN) are clipped: they hold no stripe.

@@ -20,7 +20,7 @@ import numpy as np
 
 from ..camera.profile import CameraProfile
 from ..geometry.conic import ellipse_to_conic
-from ..image.ellipse import FitError, fit_lamp, row_profile
+from ..image.ellipse import ROUGH_FLAG, FitError, fit_lamp, row_profile
 from ..image.measure import checked_fit
 from ..image.outline_check import FRAME_STEP, frame_background
 from ..locate import SIGNAL_OOK, STATUS_OK, Fix, LampReport, focal_input, solve_fix
@@ -110,7 +110,7 @@ def measure_windows(gray: np.ndarray, expected: dict, t: float, camera: CameraPr
     """A Fix of the frame from the expected lamps' windows, or None if the fast path cannot
     stand in for the full frame (an ID does not confirm, or fewer than two lamps are left once
     those whose window leaves the frame, whose fit fails or whose outline fails its self-check
-    (image.outline_check) are dropped).  ``camera``: a profile with its readout axis resolved
+    (image.outline_check) or is rough (image.ellipse.ROUGH_FLAG) are dropped).  ``camera``: a profile with its readout axis resolved
     (not "auto")."""
     t_start = time.perf_counter()
     fix = Fix(status=STATUS_OK, source=source, image_size=(int(gray.shape[1]), int(gray.shape[0])))
@@ -133,8 +133,8 @@ def measure_windows(gray: np.ndarray, expected: dict, t: float, camera: CameraPr
             background = frame_background(gray, step=max(FRAME_STEP, int(math.sqrt(gray.size / BACKGROUND_SAMPLES))))
         rep.fit, rep.outline = checked_fit(gray, rep.fit, readout_axis=camera.readout_axis, gamma=camera.gamma,
                                            frame_background_dn=background)
-        if rep.outline is not None and not rep.outline.ok:
-            continue            # lit or striped outside it: not this lamp's outline (the full frame decides)
+        if (rep.outline is not None and not rep.outline.ok) or ROUGH_FLAG in rep.fit.flags:
+            continue            # lit or striped outside it, or rough: not this lamp's rim (the full frame decides)
         if confirm:
             rp = row_profile(gray, rep.fit, readout_axis=camera.readout_axis, gamma=camera.gamma)
             rep.decode = decode_rows(camera.in_time_order(rp.profile), camera.row_time_s, camera.exposure_s,
