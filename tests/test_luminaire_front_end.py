@@ -253,3 +253,22 @@ def test_ring_luminaires_with_led_spots_at_the_rim_are_refitted_or_flagged_rough
         else:
             assert ROUGH_FLAG in rep.fit.flags and rep.fit.roughness > MAX_ROUGHNESS, index
             assert rep.to_json()["ellipse"]["roughness"] > MAX_ROUGHNESS
+
+
+def test_outlines_nudged_by_led_spots_at_the_rim_are_refitted_at_the_rim_s_level():
+    """8 LED spots at 0.85 radii of a 140 px ring luminaire, readout along rows: without the
+    refit the outlines came out 1.7-2.1 % small at roughness 2.5-2.8, under the flag; fitted
+    again with the rim's level 2..3 px in they are within 0.7 % at 1.0-1.2."""
+    from receiver.image.ellipse import REFIT_ROUGHNESS
+    from receiver.simulate import ring_luminaire_options
+    for seed in (1, 2, 4):
+        gray, truth = render(LAMP, profile_along("rows"), 2000.0, (0.0, 0.0, 0.0), seed=seed,
+                             options=ring_luminaire_options(clutter=False, ring_leds=8, ring_gain=3.0,
+                                                            ring_radius=0.85))
+        e = truth["lamps"][0]["ellipse"]
+        blobs = lamp_blobs(detect_blobs(gray, readout_axis="rows"))
+        blob = min(blobs, key=lambda b: np.hypot(*(np.asarray(b.centre_px) - e["centre_px"])))
+        fit = fit_lamp(gray, blob, readout_axis="rows")
+        true_axes = np.sort(np.asarray(e["semi_axes_px"]))
+        err = float(np.max(np.abs(np.sort(fit.semi_axes_px) - true_axes) / true_axes))
+        assert err < 0.007 and fit.roughness < REFIT_ROUGHNESS, (seed, err, fit.roughness)

@@ -38,7 +38,7 @@ from .. import simulate
 from ..camera.profile import default_profile
 from ..geometry.attitude import rotation_from_euler
 from ..image.detect import detect_blobs, lamp_blobs
-from ..image.ellipse import ROUGH_FLAG
+from ..image.ellipse import REFIT_ROUGHNESS, ROUGH_FLAG
 from ..lampdb import Lamp
 from ..locate import locate
 from ..readout import stripe_axis
@@ -451,8 +451,9 @@ def _rough_text(rough: dict) -> str:
              f"outline than their noise) and are not used for a pose; their semi-axes are "
              f"{C.fmt(100 * errs[0], 2)}-{C.fmt(100 * errs[-1], 2)} % off." if errs else
              "No whole outline was flagged rough (ellipse.ROUGH_FLAG).")
-    return (f"{found} A rough outline is first fitted again with the rim's level taken 2..3 px in "
-            f"(edges.edge_crossings, near_rim), which recovers ring luminaires whose LED spots reach the rim. "
+    return (f"{found} An outline rougher than {REFIT_ROUGHNESS:g} is first fitted again with the rim's level "
+            f"taken 2..3 px in (edges.edge_crossings, near_rim) and the smoother of the two kept, which recovers "
+            f"most ring luminaires whose LED spots reach the rim. "
             f"Unflagged whole outlines ≥ {ROUGH_FROM_PX:.0f} px more than 1 % off: {rough['unflagged_over_1pct']}.")
 
 

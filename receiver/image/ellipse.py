@@ -418,6 +418,11 @@ def _check_lit_extent(q_local: np.ndarray, lit_extent) -> None:
 # 4.6-6.9 on its six ring luminaires with LED spots within a few px of the rim, whose outlines
 # were 1-8 % small.
 MAX_ROUGHNESS = 3.0
+# Over this, an outline is fitted again with the rim's level 2..3 px in, and the smoother of the
+# two kept: LED spots reaching the rim leave some outlines at 2.5-2.8, 1.7-6 % small, which the
+# refit brings to 1.0-1.4 and 0.5-1.5 % (8 spots at 0.85 radii, 140 px, six frames); a rim's
+# own outline is refitted rarely (8 of the luminaire eval's other 486, none on the static grid).
+REFIT_ROUGHNESS = 2.0
 ROUGH_FLAG = "outline_rough"
 # The noise below which a level's steps are the JPEG's own integers (1 DN: sd 1/sqrt(12)).
 MIN_NOISE_DN = 0.3
@@ -511,9 +516,9 @@ def fit_lamp(gray: np.ndarray, blob, *, readout_axis: str = "rows", K: np.ndarra
     Raises FitError if too few points remain, or (without ``predicted``) if the outline ends
     well inside where its lines' light does: a hotspot's, an LED ring's or a core's outline
     (_check_lit_extent), which is worse than none.  An outline whose points lie farther off it
-    than their noise allows (``roughness`` over MAX_ROUGHNESS) is fitted again with the rim's
-    level taken nearer the edge (edges.edge_crossings, ``near_rim``), the smoother of the two
-    kept; still rough, it carries ROUGH_FLAG, and a pose does not use it.
+    than their noise would put them (``roughness`` over REFIT_ROUGHNESS) is fitted again with
+    the rim's level taken nearer the edge (edges.edge_crossings, ``near_rim``), the smoother of
+    the two kept; over MAX_ROUGHNESS it carries ROUGH_FLAG, and a pose does not use it.
     """
     if readout_axis not in ("rows", "columns"):
         raise ValueError(f"readout_axis must be 'rows' or 'columns', got {readout_axis!r}")
@@ -542,9 +547,10 @@ def fit_lamp(gray: np.ndarray, blob, *, readout_axis: str = "rows", K: np.ndarra
     ideal = _ideal(reg, readout_axis, q, pts, K, dist)
     roughness = _roughness(reg, q, pts, ideal[3])
     flags = set()
-    if roughness > MAX_ROUGHNESS:
-        # Light the edge model does not expect moved the points (LED spots or a ring reaching
-        # the rim): the rim's own level, 2..3 px in, where it helps; else the outline is flagged.
+    if roughness > REFIT_ROUGHNESS:
+        # Light the edge model does not expect may have moved the points (LED spots or a ring
+        # reaching the rim): the rim's own level, 2..3 px in, where it helps; a rough outline
+        # either way is flagged.
         try:
             q2, pts2, stats2 = _outline(reg, start, near_rim=True, **opts)
             ideal2 = _ideal(reg, readout_axis, q2, pts2, K, dist)
