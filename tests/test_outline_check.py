@@ -11,6 +11,7 @@ import pytest
 from receiver.camera.profile import default_profile
 from receiver.geometry.conic import ellipse_to_conic
 from receiver.image.annotate import _lamp_label, draw
+from receiver.image.ellipse import ROUGH_FLAG
 from receiver.image.measure import measure_lamps
 from receiver.image.outline_check import FLAG, check_outline, frame_background, ring_scales
 from receiver.simulate import RenderOptions, SimLamp, real_luminaire_options, render
@@ -42,7 +43,8 @@ def test_real_lamps_pass(axis, options):
     measured = measure_lamps(gray, profile, include_partial=True)
     assert len(measured) >= 2
     for m in measured:
-        assert FLAG not in m.fit.flags
+        # an overexposed lamp's clipped plateau has no noise: its outline is saturated, not rough
+        assert FLAG not in m.fit.flags and ROUGH_FLAG not in m.fit.flags
         if "partial" in m.fit.flags:              # cut by the border: the lamp lies beyond its arc
             assert m.check is None
             continue
@@ -180,7 +182,6 @@ def test_locate_leaves_out_a_lamp_whose_outline_is_rough(pair_db, monkeypatch):
     """An outline flagged rough (its edge points farther off it than their noise: LED light at
     the rim) is reported with its note and roughness, is not used, and the frame says why."""
     import receiver.locate as loc
-    from receiver.image.ellipse import ROUGH_FLAG
     profile, gray, truth = frame("rows", real_luminaire_options(clutter=False))
     e = truth["lamps"][1]["ellipse"]
     real_fit = loc.fit_lamp

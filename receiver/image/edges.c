@@ -162,7 +162,7 @@ int edge_crossings(const Region *g, long n, const long *r, const double *edges,
         long near[N_NEAR];
         for (int j = 0; j < N_NEAR; j++)
             near[j] = lrint(inw[i] * st[i] * (2 + j));
-        double below_near = 0.5 * (2 + 1 + N_NEAR) * k * gr[i] * contrast[i] + bg0;
+        double below_near = 2.5 * k * gr[i] * contrast[i] + bg0;      /* 2.5: their mean depth */
         long toward = (long)inw[i];
         long first = lrint(guess[i]) - toward * (half_window + 1);
         double h_out = 0.0;
@@ -380,9 +380,8 @@ static const double MAX_STRETCH = 3.0;
  * integer DN, is lit whatever the rounding), at most max_lines of them (> 0) spread evenly,
  * both ends of each; with the outline q (9, or NULL in a first pass) the samples are placed
  * along its normal; near_rim: as edge_crossings.  Out (4 x 2n): x, line, plateau, background
- * of the edge points found;
- * counts[0]: lit lines.  Returns the number of points; -1 if out of memory, -2 if a line is
- * outside the region. */
+ * of the edge points found; counts[0]: lit lines.  Returns the number of points; -1 if out of
+ * memory, -2 if a line is outside the region. */
 long edge_lines(const Region *g, long n, const long *rows, const double *chords,
                 const double *q, double lit_fraction, double min_contrast, long max_lines, long half_window,
                 int resample, int near_rim, double *out, long *counts)

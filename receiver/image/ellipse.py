@@ -428,6 +428,18 @@ ROUGH_FLAG = "outline_rough"
 MIN_NOISE_DN = 0.3
 
 
+# An outline with more of its plateau samples clipped than this is flagged saturated.
+MAX_SATURATED_SHARE = 0.1
+
+
+def _saturated_share(stats: EdgeStats, saturation: float) -> float:
+    """The share of the last pass's edge points whose plateau is at or above ``saturation``."""
+    if stats.edge_levels is None:
+        return 0.0
+    plateau = stats.edge_levels[0]
+    return int(np.count_nonzero(plateau >= saturation)) / len(plateau)
+
+
 def _roughness(reg: Region, q_local: np.ndarray, pts: np.ndarray, distances: np.ndarray) -> float:
     """How far the edge points ``pts`` (region coordinates; ``distances`` off their outline,
     px) lie off it against their noise: edges.edge_roughness's residual over its noise (at
@@ -518,7 +530,8 @@ def fit_lamp(gray: np.ndarray, blob, *, readout_axis: str = "rows", K: np.ndarra
     (_check_lit_extent), which is worse than none.  An outline whose points lie farther off it
     than their noise would put them (``roughness`` over REFIT_ROUGHNESS) is fitted again with
     the rim's level taken nearer the edge (edges.edge_crossings, ``near_rim``), the smoother of
-    the two kept; over MAX_ROUGHNESS it carries ROUGH_FLAG, and a pose does not use it.
+    the two kept; over MAX_ROUGHNESS it carries ROUGH_FLAG, and a pose does not use it.  A
+    saturated outline is not judged by its roughness (its clipped plateau has no noise).
     """
     if readout_axis not in ("rows", "columns"):
         raise ValueError(f"readout_axis must be 'rows' or 'columns', got {readout_axis!r}")
@@ -547,7 +560,9 @@ def fit_lamp(gray: np.ndarray, blob, *, readout_axis: str = "rows", K: np.ndarra
     ideal = _ideal(reg, readout_axis, q, pts, K, dist)
     roughness = _roughness(reg, q, pts, ideal[3])
     flags = set()
-    if roughness > REFIT_ROUGHNESS:
+    # A clipped plateau has no noise to compare with, and its steep edge's offsets are large as
+    # levels (roughness 3-45 at 1.2-3x full scale): such an outline is flagged saturated instead.
+    if roughness > REFIT_ROUGHNESS and _saturated_share(stats, saturation) <= MAX_SATURATED_SHARE:
         # Light the edge model does not expect may have moved the points (LED spots or a ring
         # reaching the rim): the rim's own level, 2..3 px in, where it helps; a rough outline
         # either way is flagged.
@@ -564,14 +579,14 @@ def fit_lamp(gray: np.ndarray, blob, *, readout_axis: str = "rows", K: np.ndarra
     if stats.edge_levels is not None:
         plateau, background = stats.edge_levels
         stats.plateau_dn = float(_median(plateau))
-        stats.saturated_fraction = int(np.count_nonzero(plateau >= saturation)) / len(plateau)
+        stats.saturated_fraction = _saturated_share(stats, saturation)
         stats.background_dn = float(_median(background))
     q_image, pts_ideal, q_ideal, d = ideal
     centre, axes, angle = conic_to_ellipse(q_ideal)
     rms = math.sqrt(float(d @ d) / len(d))
     # Clipped plateaus put the half-level too low and blooming widens the lamp: the
     # outline comes out too large (about +0.3 px at 1.5x full scale in simulation).
-    saturated = stats.saturated_fraction > 0.1
+    saturated = stats.saturated_fraction > MAX_SATURATED_SHARE
     if saturated:
         flags.add("saturated")
     if getattr(blob, "partial", False):
