@@ -420,8 +420,9 @@ def _check_lit_extent(q_local: np.ndarray, lit_extent) -> None:
 MAX_ROUGHNESS = 3.0
 # Over this, an outline is fitted again with the rim's level 2..3 px in, and the smoother of the
 # two kept: LED spots reaching the rim leave some outlines at 2.5-2.8, 1.7-6 % small, which the
-# refit brings to 1.0-1.4 and 0.5-1.5 % (8 spots at 0.85 radii, 140 px, six frames); a rim's
-# own outline is refitted rarely (8 of the luminaire eval's other 486, none on the static grid).
+# refit brings to 1.0-1.4 and 0.5-1.5 % (8 spots at 0.85 radii, 140 px: four of six frames
+# along rows); a rim's own outline is refitted rarely (8 of the luminaire eval's other 486, none
+# on the static grid).
 REFIT_ROUGHNESS = 2.0
 ROUGH_FLAG = "outline_rough"
 # The noise below which a level's steps are the JPEG's own integers (1 DN: sd 1/sqrt(12)).
@@ -561,7 +562,7 @@ def fit_lamp(gray: np.ndarray, blob, *, readout_axis: str = "rows", K: np.ndarra
     roughness = _roughness(reg, q, pts, ideal[3])
     flags = set()
     # A clipped plateau has no noise to compare with, and its steep edge's offsets are large as
-    # levels (roughness 3-45 at 1.2-3x full scale): such an outline is flagged saturated instead.
+    # levels (roughness 2.6-47 at 1.2-3x full scale): such an outline is flagged saturated instead.
     if roughness > REFIT_ROUGHNESS and _saturated_share(stats, saturation) <= MAX_SATURATED_SHARE:
         # Light the edge model does not expect may have moved the points (LED spots or a ring
         # reaching the rim): the rim's own level, 2..3 px in, where it helps; a rough outline
