@@ -230,7 +230,7 @@ def test_small_bright_lamps_are_not_refused_as_inside_their_light(axis):
 
 
 def test_ring_luminaires_with_led_spots_at_the_rim_are_refitted_or_flagged_rough():
-    """Ring luminaires whose LED spots sit 0.84-0.85 radii in (luminaire eval, seed 0): the
+    """Ring luminaires whose LED spots sit 0.80-0.85 radii in (luminaire eval, seed 0): the
     level 3..5 px inside the rim is on the spots' flanks on many lines, and the outlines came
     out 1.1 % (job 276, 139 px) and 6.7 % (job 298, 89 px) small with no flag.  Their edge
     points lie off the outline by several times their noise (roughness 4.5-4.9): fitted again
