@@ -159,10 +159,13 @@ int edge_crossings(const Region *g, long n, const long *r, const double *edges,
         lever /= count;
         double bg0 = background[i] - 7.0 * kb * contrast[i];
         double below = lever * k * gr[i] * contrast[i] + bg0;
-        long near[N_NEAR];
-        for (int j = 0; j < N_NEAR; j++)
-            near[j] = lrint(inw[i] * st[i] * (2 + j));
-        double below_near = 2.5 * k * gr[i] * contrast[i] + bg0;      /* 2.5: their mean depth */
+        long near[N_NEAR] = {0};
+        double below_near = 0.0;
+        if (near_rim) {
+            for (int j = 0; j < N_NEAR; j++)
+                near[j] = lrint(inw[i] * st[i] * (2 + j));
+            below_near = 2.5 * k * gr[i] * contrast[i] + bg0;      /* 2.5: their mean depth */
+        }
         long toward = (long)inw[i];
         long first = lrint(guess[i]) - toward * (half_window + 1);
         double h_out = 0.0;
