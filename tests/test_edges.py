@@ -149,6 +149,59 @@ def test_near_rim_takes_the_level_just_past_the_blur_where_light_rises_right_ins
     assert np.array_equal(edge_crossings(_region(plain), *args)[0], edge_crossings(_region(plain), *args, near_rim=True)[0])
 
 
+def test_body_cap_puts_the_edge_on_the_rim_s_step_not_up_an_annulus_ramp():
+    """An LED annulus just inside the rim makes the rim's step (2 -> 10 DN) run on into a ramp
+    (3 DN/px up to 30 DN): the half-level of the level 3..5 px further in lies well up the ramp,
+    ~2 px inside the rim.  Capped at the edge's body level (body_cap x its contrast, the
+    contrast here being the ramp's level 3..9 px in), the crossing is on the step."""
+    x = np.arange(80, dtype=float)
+    step = 0.5 * (1 + np.vectorize(math.erf)((x - 30.37) / (0.9 * math.sqrt(2))))
+    ramp = np.clip(3.0 * (x - 30.37), 0.0, 20.0) * step
+    a = np.tile(np.round(2.0 + 8.0 * step + ramp), (20, 1)).astype(np.uint8)
+    n = len(a)
+    args = (np.arange(n), np.full(n, 29.0), np.ones(n), np.ones(n), np.zeros(n), np.full(n, np.nan), 3.0, 3)
+    usual = edge_crossings(_region(a), *args)
+    contrast = usual[3][0]
+    capped = edge_crossings(_region(a), *args, body_cap=8.0 / contrast)[0]
+    assert np.all(usual[0] - 30.37 > 1.5) and np.all(np.abs(capped - 30.37) < 0.3), (usual[0][0], capped[0])
+    plain = _disc_lines(30.37)                     # a cap above the edge's own level changes nothing
+    assert np.array_equal(edge_crossings(_region(plain), *args)[0], edge_crossings(_region(plain), *args, body_cap=1.5)[0])
+
+
+def _ring_disc(ring: str, radius: float = 40.3, centre=(60.2, 55.6), shape=(112, 124)):
+    """A disc (level 60 over 2) whose light is 2.5x higher on an LED ring at 0.85 radii
+    (Gaussian section, sigma 0.06 radii): an annulus, 8 spots, or none; blurred (sigma 0.9)."""
+    yy, xx = np.mgrid[:shape[0], :shape[1]].astype(float)
+    rho, phi = np.hypot(xx - centre[0], yy - centre[1]) / radius, np.arctan2(yy - centre[1], xx - centre[0])
+    light = np.ones(shape)
+    if ring == "annulus":
+        light += 2.5 * np.exp(-0.5 * ((rho - 0.85) / 0.06) ** 2)
+    elif ring == "spots":
+        dphi = (phi + np.pi / 8) % (np.pi / 4) - np.pi / 8
+        light += 2.5 * np.exp(-0.5 * ((rho * np.cos(dphi) - 0.85) ** 2 + (rho * np.sin(dphi)) ** 2) / 0.06 ** 2)
+    img = cv2.GaussianBlur(2.0 + 58.0 * light * (rho <= 1.0), (0, 0), 0.9)
+    return np.clip(np.round(img), 0, 255).astype(np.uint8)
+
+
+def test_body_ratio_is_under_1_all_around_only_for_an_annulus_just_inside_the_rim():
+    """The body (0.35..0.6 of each half chord out from its middle) over the rim's level
+    (3..9 px inside each end): about 1 on a flat disc; under 0.8 at every end when an annulus
+    lifts the light just inside the rim; with 8 LED spots there only the ends on a spot are
+    (the 90th percentile stays near 1), so only the annulus is fitted again (ellipse.py).  Too
+    few lines: (0, 0)."""
+    q = ellipse_to_conic(np.array([60.2, 55.6]), np.array([40.3, 40.3]), 0.0)
+    ratios = {}
+    for ring in ("none", "annulus", "spots"):
+        a = _ring_disc(ring)
+        rows, left, right, _ = predicted_chords(_region(a), q, 0.93)
+        ratios[ring] = edges_module.body_ratio(_region(a), rows, left, right, 3.0)
+    assert abs(ratios["none"][0] - 1) < 0.05 and abs(ratios["none"][1] - 1) < 0.05, ratios
+    assert ratios["annulus"][1] < 1 / ellipse.BODY_RIM_RATIO, ratios
+    assert ratios["spots"][1] > 1 / ellipse.BODY_RIM_RATIO, ratios
+    rows, left, right, _ = predicted_chords(_region(_ring_disc("none")), q, 0.93)
+    assert edges_module.body_ratio(_region(_ring_disc("none")), rows[:3], left[:3], right[:3], 3.0) == (0.0, 0.0)
+
+
 def test_roughness_is_the_noise_for_noisy_edges_and_far_more_for_points_moved_off():
     """A blurred disc with pixel noise sd 3 DN: its edge points' offsets, as levels, are about
     the noise (ratio ~1); a third of them moved 2 px inward (LED light pulling them) make the

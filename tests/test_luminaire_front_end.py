@@ -272,3 +272,23 @@ def test_outlines_nudged_by_led_spots_at_the_rim_are_refitted_at_the_rim_s_level
         true_axes = np.sort(np.asarray(e["semi_axes_px"]))
         err = float(np.max(np.abs(np.sort(fit.semi_axes_px) - true_axes) / true_axes))
         assert err < 0.007 and fit.roughness < REFIT_ROUGHNESS, (seed, err, fit.roughness)
+
+
+@pytest.mark.parametrize("axis", ["rows", "columns"])
+def test_an_led_annulus_just_inside_the_rim_does_not_pull_the_outline_in(axis):
+    """A continuous LED annulus at 0.82-0.85 radii (2.2-2.8x the diffuser's level): the rim's
+    step runs on into the annulus' flank, and the half-level of the level a few px further in
+    lay up that ramp.  At 60-100 px the outlines came out 5-11 % small with smooth edges and
+    nothing lit outside them, or were refused as ending inside their light.  Fitted again with
+    the edge level capped at the lamp's body level, each is within 1.6 % at 100 px and 4 % at
+    60 px (measured: 1.4 % and 3.5 %)."""
+    from receiver.simulate import ring_luminaire_options
+    for diameter_px, radius, gain, limit in ((100.0, 0.82, 2.8, 0.016), (100.0, 0.85, 2.2, 0.016),
+                                             (60.0, 0.82, 2.8, 0.04)):
+        distance = 2000.0 * 0.175 / diameter_px
+        gray, truth = render(LAMP, profile_along(axis), 2000.0, (0.0, 0.0, 2.5 - distance), seed=2,
+                             options=ring_luminaire_options(clutter=False, ring_leds=0, ring_gain=gain,
+                                                            ring_radius=radius))
+        ratios, refused = fitted_or_refused(gray, truth, axis)
+        assert ratios is not None, (diameter_px, radius, refused)
+        assert np.all(np.abs(ratios - 1) < limit), (diameter_px, radius, ratios)

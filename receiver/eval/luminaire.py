@@ -453,7 +453,9 @@ def _rough_text(rough: dict) -> str:
              "No whole outline was flagged rough (ellipse.ROUGH_FLAG).")
     return (f"{found} An outline rougher than {REFIT_ROUGHNESS:g} is first fitted again with the rim's level "
             f"taken 2..3 px in (edges.edge_crossings, near_rim) and the smoother of the two kept, which recovers "
-            f"most ring luminaires whose LED spots reach the rim. "
+            f"most ring luminaires whose LED spots reach the rim. A lamp brighter just inside its rim than in its "
+            f"body all around (an LED annulus there) is fitted again with its edge level capped at its body's "
+            f"(ellipse._body_refit). "
             f"Unflagged whole outlines ≥ {ROUGH_FROM_PX:.0f} px more than 1 % off: {rough['unflagged_over_1pct']}.")
 
 

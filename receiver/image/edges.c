@@ -6,7 +6,8 @@
  *
  * edge_crossings: per edge i < n: line r[i], and in edges (5 x n): guess g, direction inw
  * (+1 / -1) toward the lamp, stretch st, |grad rho^2| gr, half chord room (NaN: one side cut
- * off); near_rim: the edge level for light that rises on right inside the rim (below).  Out
+ * off); near_rim: the edge level for light that rises on right inside the rim (below);
+ * body_cap (> 0): the edge level at most body_cap x the edge's contrast (edges.py says why).  Out
  * (4 x n): x (NaN where there is no edge), plateau, background, contrast.  Returns 0; -1 if
  * out of memory, -2 if a line is outside the region.
  */
@@ -75,7 +76,7 @@ static double clip(double v, double lo, double hi)
 }
 
 int edge_crossings(const Region *g, long n, const long *r, const double *edges,
-                   double min_contrast, long half_window, int near_rim, double *out)
+                   double min_contrast, long half_window, int near_rim, double body_cap, double *out)
 {
     long nl = g->nl, nc = g->nc;
     const double *guess = edges, *inw = edges + n, *st = edges + 2 * n, *gr = edges + 3 * n, *room = edges + 4 * n;
@@ -189,6 +190,8 @@ int edge_crossings(const Region *g, long n, const long *r, const double *edges,
                 if (level > NEAR_RIM_RATIO * level_near && level_near > min_contrast)
                     level = level_near;
             }
+            if (body_cap > 0 && level > body_cap * contrast[i])
+                level = body_cap * contrast[i];
             double h = at(row, pos < 0 ? 0 : (pos > nc - 1 ? nc - 1 : pos)) - bg0 - 0.5 * level;
             int ok = level > min_contrast && pos >= 0 && pos <= nc - 1;
             if (s > 0 && h_out < 0 && h >= 0 && ok_out && ok) {
@@ -377,6 +380,54 @@ static const double LIT_CAP = 2.0;
 static const long LIT_WINDOW = 61;         /* lines over which the brightest set the lit level */
 static const double MAX_STRETCH = 3.0;
 
+/* A lamp's body level over its rim's, for a lamp whose light rises toward its rim (an LED ring
+ * reaching it): on each of the n lines (rows, chord ends gl, gr) through its middle (chords at
+ * least BODY_CHORD_SHARE of the 90th percentile's), the level 0.35..0.6 of the half chord from
+ * the chord's middle over the level 3..9 px inside each end, both over the background 4..10 px
+ * outside that end (the stripes scale a line, not its shape).  out[0]: the median over those
+ * ends, out[1]: their 90th percentile (under 1 only if the rim is bright all around, not at a
+ * few LED spots); both 0 if fewer than MIN_BODY_LINES ends have a rim contrast over
+ * min_contrast.  Returns 0, -1 if out of memory. */
+static const double BODY_CHORD_SHARE = 0.9;
+static const long MIN_BODY_LINES = 5;
+
+int body_ratio(const Region *g, long n, const long *rows, const double *gl, const double *gr,
+               double min_contrast, double *out)
+{
+    long nc = g->nc, k = 0, q = 0;
+    double *chords = malloc(sizeof(double) * (size_t)(n + 1)), *ratio = malloc(sizeof(double) * (size_t)(2 * n + 1));
+    out[0] = out[1] = 0.0;
+    if (!chords || !ratio) {
+        free(chords); free(ratio);
+        return -1;
+    }
+    for (long i = 0; i < n; i++)
+        if (isfinite(gl[i]) && isfinite(gr[i]))
+            chords[k++] = gr[i] - gl[i];
+    double longest = k ? select_kth(chords, k, (long)(0.9 * (double)(k - 1))) : 0.0;
+    for (long i = 0; i < n; i++) {
+        double lo = gl[i], hi = gr[i];
+        if (!(isfinite(lo) && isfinite(hi)) || hi - lo < BODY_CHORD_SHARE * longest || lo - 10.0 < 0
+            || hi + 10.0 > nc - 1 || rows[i] < 0 || rows[i] >= g->nl)
+            continue;
+        Line row = line_of(g, rows[i]);
+        long l = lrint(lo), h = lrint(hi), mid = lrint(0.5 * (lo + hi));
+        long a0 = lrint(0.175 * (hi - lo)), a1 = lrint(0.3 * (hi - lo));
+        double body = 0.5 * (mean_of(row, nc, mid - a1, mid - a0) + mean_of(row, nc, mid + a0, mid + a1));
+        double rim[2] = {mean_of(row, nc, l + 3, l + 9), mean_of(row, nc, h - 9, h - 3)};
+        double bg[2] = {mean_of(row, nc, l - 10, l - 4), mean_of(row, nc, h + 4, h + 10)};
+        for (int side = 0; side < 2; side++)
+            if (rim[side] - bg[side] > min_contrast)
+                ratio[q++] = (body - bg[side]) / (rim[side] - bg[side]);
+    }
+    if (q >= MIN_BODY_LINES) {
+        out[1] = select_kth(ratio, q, (long)(0.9 * (double)(q - 1)));
+        out[0] = median(ratio, q);
+    }
+    free(chords); free(ratio);
+    return 0;
+}
+
 /* One edge pass over n chords (rows, chords: 3 x n guess left, guess right, interior level):
  * the lit lines (interior >= lit_fraction of the brightest within LIT_WINDOW lines, those
  * capped at LIT_CAP x the upper quartile; in double, so that an exact tie, common with
@@ -387,7 +438,7 @@ static const double MAX_STRETCH = 3.0;
  * memory, -2 if a line is outside the region. */
 long edge_lines(const Region *g, long n, const long *rows, const double *chords,
                 const double *q, double lit_fraction, double min_contrast, long max_lines, long half_window,
-                int resample, int near_rim, double *out, long *counts)
+                int resample, int near_rim, double body_cap, double *out, long *counts)
 {
     const double *gl = chords, *gr = chords + n, *interior = chords + 2 * n;
     long nc = g->nc;
@@ -468,13 +519,13 @@ long edge_lines(const Region *g, long n, const long *rows, const double *chords,
     for (int k = 1; k < 5; k++)          /* close up the rows to e each */
         memmove(edges + k * e, edges + 2 * k * n, sizeof(double) * (size_t)e);
     long status = 0, npts = 0;
-    if ((status = edge_crossings(g, e, r, edges, min_contrast, half_window, near_rim, res)) != 0)
+    if ((status = edge_crossings(g, e, r, edges, min_contrast, half_window, near_rim, body_cap, res)) != 0)
         goto done;
     if (resample) {        /* the levels again beside the crossings found, searched within 3 px */
         for (long i = 0; i < e; i++)
             if (isfinite(res[i]))
                 edges[i] = res[i];
-        if ((status = edge_crossings(g, e, r, edges, min_contrast, 3, near_rim, res)) != 0)
+        if ((status = edge_crossings(g, e, r, edges, min_contrast, 3, near_rim, body_cap, res)) != 0)
             goto done;
     }
     for (long i = 0; i < e; i++) {

@@ -29,7 +29,7 @@ _LIB = load("edges", __file__)
 _P, _L, _D = ctypes.c_void_p, ctypes.c_long, ctypes.c_double
 _C = _LIB.edge_crossings
 _C.restype = ctypes.c_int
-_C.argtypes = [_P, _L, _P, _P, _D, _L, ctypes.c_int, _P]
+_C.argtypes = [_P, _L, _P, _P, _D, _L, ctypes.c_int, _D, _P]
 _FIRST = _LIB.first_pass_chords
 _FIRST.restype = _L
 _FIRST.argtypes = [_P, _D, _D, _L, _D, _D, _P, _P, _P]
@@ -38,7 +38,10 @@ _PREDICTED.restype = _L
 _PREDICTED.argtypes = [_P, _P, _D, _P, _P]
 _LINES = _LIB.edge_lines
 _LINES.restype = _L
-_LINES.argtypes = [_P, _L, _P, _P, _P, _D, _D, _L, _L, ctypes.c_int, ctypes.c_int, _P, _P]
+_LINES.argtypes = [_P, _L, _P, _P, _P, _D, _D, _L, _L, ctypes.c_int, ctypes.c_int, _D, _P, _P]
+_BODY = _LIB.body_ratio
+_BODY.restype = ctypes.c_int
+_BODY.argtypes = [_P, _L, _P, _P, _P, _D, _P]
 _ROUGH = _LIB.edge_roughness
 _ROUGH.restype = ctypes.c_int
 _ROUGH.argtypes = [_P, _L, _P, _P, _P, _P]
@@ -91,7 +94,7 @@ class Region:
 
 
 def edge_crossings(region: Region, r, g, inw, st, gr, room, min_contrast_dn: float, half_window: int,
-                   near_rim: bool = False):
+                   near_rim: bool = False, body_cap: float = 0.0):
     """(x, plateau, background, contrast), each (N,) float, of the N edges of ``region`` (see the
     module docstring): the levels beside each guess (DN: the plateau 3..9
     px inside, the background 4..10 px outside) and the sub-pixel across-position x (array
@@ -127,6 +130,11 @@ def edge_crossings(region: Region, r, g, inw, st, gr, room, min_contrast_dn: flo
     the level 3..5 px in and put the half-level on their flank.  Its shorter lever lies closer
     to the blur and to noise, so a fit uses it only when the usual level leaves the outline
     rough (ellipse.fit_lamp).
+
+    ``body_cap`` (> 0): the level is at most this many times the edge's contrast (its plateau
+    3..9 px in over its background), i.e. :func:`body_ratio` scaled: an LED annulus just inside
+    the rim turns the rim's step into a ramp up to its peak, and on a ramp the half-level of the
+    level a few px further in lies a few px inside the rim, however the level is taken.
     """
     r = np.ascontiguousarray(r, dtype=np.int64)
     n = len(r)
@@ -135,7 +143,7 @@ def edge_crossings(region: Region, r, g, inw, st, gr, room, min_contrast_dn: flo
         edges[k] = v
     out = np.empty((4, n))          # x, plateau, background, contrast
     status = _C(region.ref, n, address(r), address(edges), float(min_contrast_dn), int(half_window),
-                int(near_rim), address(out))
+                int(near_rim), float(body_cap), address(out))
     if status == -2:
         raise IndexError(f"edge lines {r.min()}..{r.max()} outside the region's {region.nl} lines")
     if status != 0:
@@ -187,7 +195,7 @@ def predicted_chords(region: Region, q_local: np.ndarray, cap_fraction: float):
 
 def edge_lines(region: Region, rows, guess_l, guess_r, interior, q_local: np.ndarray | None, *, lit_fraction: float,
                min_contrast_dn: float, max_lines: int | None, half_window: int, resample: bool = False,
-               near_rim: bool = False):
+               near_rim: bool = False, body_cap: float = 0.0):
     """(points (N, 2) as (across, line), plateau (N,), background (N,), lines_lit) of one pass
     over the chords (rows, guess_l, guess_r, interior): the lit lines (``interior`` at least
     ``lit_fraction`` of the brightest within 61 lines, those capped at twice the upper
@@ -196,7 +204,7 @@ def edge_lines(region: Region, rows, guess_l, guess_r, interior, q_local: np.nda
     ``edge_crossings`` within ``half_window`` px of the guess.  ``q_local``: the outline that
     predicted the chords (samples along its normal) or None (a first pass: along the lines).
     ``resample``: the levels taken again beside the crossings found and searched within 3 px;
-    ``near_rim``: as :func:`edge_crossings`."""
+    ``near_rim``, ``body_cap``: as :func:`edge_crossings`."""
     n = len(rows)
     rows = np.ascontiguousarray(rows, dtype=np.int64)
     chords = np.empty((3, n))
@@ -206,10 +214,28 @@ def edge_lines(region: Region, rows, guess_l, guess_r, interior, q_local: np.nda
     counts = np.zeros(1, dtype=np.int64)
     m = _LINES(region.ref, n, address(rows), address(chords), None if q is None else address(q),
                float(lit_fraction), float(min_contrast_dn), int(max_lines or 0), int(half_window), int(resample),
-               int(near_rim), address(out), address(counts))
+               int(near_rim), float(body_cap), address(out), address(counts))
     if m < 0:
         raise MemoryError("edge_lines: out of memory")
     return out[:2, :m].T.copy(), out[2, :m], out[3, :m], int(counts[0])
+
+
+def body_ratio(region: Region, rows, guess_l, guess_r, min_contrast_dn: float) -> tuple[float, float]:
+    """(median, 90th percentile) of a lamp's body level over its rim level, from the chords
+    (rows, guess_l, guess_r) of :func:`predicted_chords`: on the lines through its middle, the
+    level 0.35..0.6 of the half chord from the chord's middle over the level 3..9 px inside each
+    end (both over the background 4..10 px outside that end), over those ends (edges.c).  About
+    1 for a flat disc, 1.1 with a diffuser's falloff, more with a hotspot; under 1 where an LED
+    ring near the rim lifts the light there, and the 90th percentile too only if it does so all
+    around (an annulus, not a few spots).  (0, 0) if fewer than 5 ends have a rim over
+    ``min_contrast_dn``."""
+    rows = np.ascontiguousarray(rows, dtype=np.int64)
+    lo = np.ascontiguousarray(guess_l, dtype=float)
+    hi = np.ascontiguousarray(guess_r, dtype=float)
+    out = np.empty(2)
+    if _BODY(region.ref, len(rows), address(rows), address(lo), address(hi), float(min_contrast_dn), address(out)):
+        raise MemoryError("body_ratio: out of memory")
+    return float(out[0]), float(out[1])
 
 
 def edge_roughness(region: Region, points, q_local: np.ndarray, distances=None) -> tuple[float, float]:

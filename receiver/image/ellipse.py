@@ -42,7 +42,8 @@ import numpy as np
 from ..geometry.conic import (conic_centre_value, conic_to_ellipse, ellipse_parameters, ellipse_to_conic,
                               sampson_distance)
 from ..native import address, load
-from .edges import Region, edge_lines, edge_roughness, first_pass_chords, linear_levels, predicted_chords
+from .edges import (Region, body_ratio, edge_lines, edge_roughness, first_pass_chords, linear_levels,
+                    predicted_chords)
 
 _SWAP = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
 
@@ -196,6 +197,8 @@ class EdgeStats:
     # exposed): where each comes back near the background on either side (NaN: that side is
     # cut off), and how far outside the rim (px) that is expected to be
     lit_extent: tuple | None = None
+    # (rows, left, right) of the last pass's chords, as the outline before it predicted them
+    chords: tuple | None = None
 
 
 # The first pass's rule (its constants are in edges.c): a row's edge guess is where it falls
@@ -212,7 +215,8 @@ class EdgeStats:
 def _edge_pass(reg: Region, q_local: np.ndarray | None, centre_local, blob_lines, *,
                lit_fraction: float, min_contrast_dn: float, cap_fraction: float,
                half_window: int, stats: EdgeStats, resample: bool = False,
-               blob_q: np.ndarray | None = None, max_lines: int | None = None, near_rim: bool = False) -> np.ndarray:
+               blob_q: np.ndarray | None = None, max_lines: int | None = None, near_rim: bool = False,
+               body_cap: float = 0.0) -> np.ndarray:
     """Edge points (N, 2) as (across, line) array indices, from one pass over the region.
 
     Without ``q_local`` (first pass) every row is searched outward from ``centre_local``;
@@ -222,14 +226,15 @@ def _edge_pass(reg: Region, q_local: np.ndarray | None, centre_local, blob_lines
     ``resample``: the levels are taken again beside the crossings found (not the guesses)
     and the crossings searched again within 3 px: what a second pass would give, when the
     guesses were a few px off, without predicting the chords again.  ``max_lines``: at most
-    this many of the lit lines, spread evenly over them, are searched.  ``near_rim``: as
-    edges.edge_crossings.
+    this many of the lit lines, spread evenly over them, are searched.  ``near_rim``,
+    ``body_cap``: as edges.edge_crossings.
     """
     if q_local is None:
         rows, guess_l, guess_r, interior, threshold = first_pass_chords(reg, blob_lines, centre_local[0],
                                                                         min_contrast_dn, blob_q=blob_q)
     else:
         rows, guess_l, guess_r, interior = predicted_chords(reg, q_local, cap_fraction)
+        stats.chords = (rows, guess_l, guess_r)
     stats.lines_total = len(rows)
     if q_local is None and len(rows):
         # how far outside the rim the guesses land: where a blurred edge (PSF ~1 px) has fallen
@@ -244,7 +249,7 @@ def _edge_pass(reg: Region, q_local: np.ndarray | None, centre_local, blob_lines
     pts, plateau, background, stats.lines_lit = edge_lines(
         reg, rows, guess_l, guess_r, interior, q_local, lit_fraction=lit_fraction,
         min_contrast_dn=min_contrast_dn, max_lines=max_lines, half_window=half_window, resample=resample,
-        near_rim=near_rim)
+        near_rim=near_rim, body_cap=body_cap)
     if len(pts):
         stats.edge_levels = (plateau, background)
     return pts
@@ -466,15 +471,16 @@ def _ideal(reg: Region, readout_axis: str, q_local: np.ndarray, pts: np.ndarray,
 
 
 def _outline(reg: Region, start, *, near_rim: bool, lit_fraction: float, min_contrast_dn: float,
-             cap_fraction: float, max_lines: int | None, outlier_px: float):
+             cap_fraction: float, max_lines: int | None, outlier_px: float, body_cap: float = 0.0):
     """(q, points, stats) of fit_lamp's passes, in region coordinates: from a first pass over
     every line, or from a predicted outline; ``start`` is (predicted q or None, centre, line
-    range, blob q) as fit_lamp sets it up; ``near_rim``: the edge level edges.edge_crossings
-    takes for light that rises right inside the rim.  Raises FitError as fit_lamp does."""
+    range, blob q) as fit_lamp sets it up; ``near_rim``, ``body_cap``: the edge level
+    edges.edge_crossings takes for light that rises right inside the rim.  Raises FitError if
+    too few points remain; the lit extent is checked by the caller (_check_lit_extent)."""
     predicted, centre_local, blob_lines, blob_q = start
     stats = EdgeStats()
     opts = dict(lit_fraction=lit_fraction, min_contrast_dn=min_contrast_dn, cap_fraction=cap_fraction,
-                stats=stats, max_lines=max_lines, near_rim=near_rim)
+                stats=stats, max_lines=max_lines, near_rim=near_rim, body_cap=body_cap)
     if predicted is None:
         pts = _edge_pass(reg, None, centre_local, blob_lines, half_window=3, blob_q=blob_q, **opts)
         pts = pts[np.all(np.isfinite(pts), axis=1)]
@@ -496,9 +502,52 @@ def _outline(reg: Region, start, *, near_rim: bool, lit_fraction: float, min_con
         if predicted is not None and _ellipse_moved_px(guide, q) <= (
                 PREDICTED_SHAPE_TOLERANCE_PX if from_prediction else PREDICTION_TOLERANCE_PX):
             break
-    if predicted is None:
-        _check_lit_extent(q, stats.lit_extent)
     return q, pts, stats
+
+
+# A lamp whose light 3..9 px inside its rim is brighter than its body all around (the 90th
+# percentile of edges.body_ratio under 1 / BODY_RIM_RATIO) has an LED annulus just inside the
+# rim.  Its rim's step runs on into the annulus' flank, a ramp on which the half-level of any
+# level taken a few px further in lies a few px inside the rim: outlines 6-9 % small with
+# smooth edges and nothing lit outside them, or refused as ending inside their light.  Such a
+# lamp is fitted again with the edge level capped at BODY_CAP times its body's.  Measured, the
+# 90th percentile: >= 1.09 on the static grid (default preset, 294 outlines), >= 0.88 on the
+# real photos; on the luminaire eval (seed 0) 0.29-0.72 for its seven annulus lamps at 0.69-0.85
+# radii, 0.78 for one bulb (its refit not kept), >= 0.87 for the others (LED spots; discs >= 0.95).
+BODY_RIM_RATIO = 1.25
+# The cap in body levels: the rim's own level is the body's, give or take the diffuser's falloff
+# and the annulus' tail.  Annuli at 0.79-0.85 radii come out within 1.7 % (caps 0.9-1.2: 2.8 %).
+BODY_CAP = 1.0
+# The refit is kept if it is the same ellipse, concentric and a little larger (an outline on the
+# annulus' flank is the rim's, scaled down): centres within this share of the minor semi-axis,
+# axis ratios within this much, and up to this scale; and no rougher than REFIT_ROUGHNESS or
+# the first fit.
+BODY_REFIT_CENTRE_SHARE = 0.05
+BODY_REFIT_RATIO_TOLERANCE = 0.03
+BODY_REFIT_MAX_SCALE = 1.25
+
+
+def _body_refit(reg: Region, q: np.ndarray, stats: EdgeStats, opts: dict):
+    """(q, points, stats, body_cap) of the outline ``q`` (its passes' ``stats``) fitted again
+    from it with the edge level capped at the lamp's body level (edges.edge_crossings
+    ``body_cap``), or None: the lamp's rim is no brighter than its body, or the refit is not
+    ``q`` grown concentrically.  The body is measured on the last pass's chords."""
+    if stats.chords is None:
+        return None
+    ratio, high = body_ratio(reg, *stats.chords, opts["min_contrast_dn"])
+    if not 0 < high < 1.0 / BODY_RIM_RATIO:
+        return None
+    try:
+        q2, pts2, stats2 = _outline(reg, (q, None, None, None), near_rim=False, body_cap=BODY_CAP * ratio, **opts)
+    except FitError:
+        return None
+    (c1, a1, _), (c2, a2, _) = conic_to_ellipse(q), conic_to_ellipse(q2)
+    scale = float(np.mean(np.asarray(a2) / np.asarray(a1)))
+    if (float(np.hypot(*(np.asarray(c2) - c1))) > BODY_REFIT_CENTRE_SHARE * min(a1)
+            or abs(min(a2) / max(a2) - min(a1) / max(a1)) > BODY_REFIT_RATIO_TOLERANCE
+            or not 1.0 <= scale <= BODY_REFIT_MAX_SCALE):
+        return None
+    return q2, pts2, stats2, BODY_CAP * ratio
 
 
 def fit_lamp(gray: np.ndarray, blob, *, readout_axis: str = "rows", K: np.ndarray | None = None,
@@ -528,7 +577,10 @@ def fit_lamp(gray: np.ndarray, blob, *, readout_axis: str = "rows", K: np.ndarra
     edge points come from at most this many lit lines per pass (None: all of them).
     Raises FitError if too few points remain, or (without ``predicted``) if the outline ends
     well inside where its lines' light does: a hotspot's, an LED ring's or a core's outline
-    (_check_lit_extent), which is worse than none.  An outline whose points lie farther off it
+    (_check_lit_extent), which is worse than none.  A lamp brighter just inside its rim than in
+    its body all around (an LED annulus there) is fitted again with its edge level capped at the
+    body's (``_body_refit``; edges.edge_crossings ``body_cap``), and the refit kept if it is the
+    same outline grown concentrically and no rougher.  An outline whose points lie farther off it
     than their noise would put them (``roughness`` over REFIT_ROUGHNESS) is fitted again with
     the rim's level taken nearer the edge (edges.edge_crossings, ``near_rim``), the smoother of
     the two kept; over MAX_ROUGHNESS it carries ROUGH_FLAG, and a pose does not use it.  A
@@ -558,8 +610,19 @@ def fit_lamp(gray: np.ndarray, blob, *, readout_axis: str = "rows", K: np.ndarra
     else:
         start = (_recentred(reg, _conic_to_local(predicted, reg, readout_axis), min_contrast_dn), None, None, None)
     q, pts, stats = _outline(reg, start, near_rim=False, **opts)
+    lit_extent = stats.lit_extent
     ideal = _ideal(reg, readout_axis, q, pts, K, dist)
     roughness = _roughness(reg, q, pts, ideal[3])
+    body_cap = 0.0
+    refit = _body_refit(reg, q, stats, opts)
+    if refit is not None:
+        q2, pts2, stats2, cap = refit
+        ideal2 = _ideal(reg, readout_axis, q2, pts2, K, dist)
+        roughness2 = _roughness(reg, q2, pts2, ideal2[3])
+        if roughness2 <= max(REFIT_ROUGHNESS, roughness):
+            q, pts, stats, ideal, roughness, body_cap = q2, pts2, stats2, ideal2, roughness2, cap
+            start = (q, None, None, None)
+    _check_lit_extent(q, lit_extent)
     flags = set()
     # A clipped plateau has no noise to compare with, and its steep edge's offsets are large as
     # levels (roughness 2.6-47 at 1.2-3x full scale): such an outline is flagged saturated instead.
@@ -568,7 +631,8 @@ def fit_lamp(gray: np.ndarray, blob, *, readout_axis: str = "rows", K: np.ndarra
         # reaching the rim): the rim's own level, 2..3 px in, where it helps; a rough outline
         # either way is flagged.
         try:
-            q2, pts2, stats2 = _outline(reg, start, near_rim=True, **opts)
+            q2, pts2, stats2 = _outline(reg, start, near_rim=True, body_cap=body_cap, **opts)
+            _check_lit_extent(q2, stats2.lit_extent)
             ideal2 = _ideal(reg, readout_axis, q2, pts2, K, dist)
             roughness2 = _roughness(reg, q2, pts2, ideal2[3])
             if roughness2 < roughness:
