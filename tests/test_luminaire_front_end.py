@@ -280,15 +280,30 @@ def test_an_led_annulus_just_inside_the_rim_does_not_pull_the_outline_in(axis):
     step runs on into the annulus' flank, and the half-level of the level a few px further in
     lay up that ramp.  At 60-100 px the outlines came out 5-11 % small with smooth edges and
     nothing lit outside them, or were refused as ending inside their light.  Fitted again with
-    the edge level capped at the lamp's body level, each is within 1.6 % at 100 px and 4 % at
-    60 px (measured: 1.4 % and 3.5 %)."""
+    the edge level capped at the lamp's body level (ellipse.BODY_CAP of it), each is within
+    1.5 % (measured, seeds 1 and 2: 1.1 % at 100 px, 1.4 % at 60 px)."""
     from receiver.simulate import ring_luminaire_options
-    for diameter_px, radius, gain, limit in ((100.0, 0.82, 2.8, 0.016), (100.0, 0.85, 2.2, 0.016),
-                                             (60.0, 0.82, 2.8, 0.04)):
+    for diameter_px, radius, gain in ((100.0, 0.82, 2.8), (100.0, 0.85, 2.2), (60.0, 0.82, 2.8)):
         distance = 2000.0 * 0.175 / diameter_px
         gray, truth = render(LAMP, profile_along(axis), 2000.0, (0.0, 0.0, 2.5 - distance), seed=2,
                              options=ring_luminaire_options(clutter=False, ring_leds=0, ring_gain=gain,
                                                             ring_radius=radius))
         ratios, refused = fitted_or_refused(gray, truth, axis)
         assert ratios is not None, (diameter_px, radius, refused)
-        assert np.all(np.abs(ratios - 1) < limit), (diameter_px, radius, ratios)
+        assert np.all(np.abs(ratios - 1) < 0.015), (diameter_px, radius, ratios)
+
+
+def test_the_luminaire_eval_s_annulus_lamps_at_the_rim_are_outlined_at_the_rim():
+    """The luminaire eval's (seed 0) annulus lamps at 0.82-0.85 radii: job 306 (98 px) came out
+    9.2 % small and job 279 (51 px) 6.2 %, both smooth and unflagged; job 288 (104 px) was
+    refused as ending 8.8 px inside its light.  With the body-capped refit each is within 1 %
+    (measured 0.45, 0.96, 0.58 %)."""
+    from receiver.eval import luminaire as L
+    jobs = L.make_jobs(0, False)
+    for index in (306, 279, 288):
+        job = jobs[index]
+        profile = L.profile_for(job["axis"], job.get("large", False))
+        gray, truth, fix = L._located(job, profile, True)
+        lamp = next(t for t in truth["lamps"] if "ellipse" in t)
+        rec = L.lamp_record(lamp, fix, profile, gray)
+        assert rec["axes_rel_err"] is not None and rec["axes_rel_err"] < 0.01, (index, rec)

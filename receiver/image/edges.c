@@ -7,7 +7,8 @@
  * edge_crossings: per edge i < n: line r[i], and in edges (5 x n): guess g, direction inw
  * (+1 / -1) toward the lamp, stretch st, |grad rho^2| gr, half chord room (NaN: one side cut
  * off); near_rim: the edge level for light that rises on right inside the rim (below);
- * body_cap (> 0): the edge level at most body_cap x the edge's contrast (edges.py says why).  Out
+ * body_cap (> 0): the edge level at most body_cap x the edge's contrast 3..9 px in (edges.py says
+ * why).  Out
  * (4 x n): x (NaN where there is no edge), plateau, background, contrast.  Returns 0; -1 if
  * out of memory, -2 if a line is outside the region.
  */
@@ -158,6 +159,13 @@ int edge_crossings(const Region *g, long n, const long *r, const double *edges,
             depth[j] = lrint(inw[i] * st[i] * (3 + j));
         }
         lever /= count;
+        double cap = INFINITY;
+        if (body_cap > 0) {             /* of the full 3..9 px plateau, as body_ratio measures the rim */
+            double full = 0.0;
+            for (int j = 0; j < N_MEAN; j++)
+                full += inner[i * N_SIDE + j];
+            cap = body_cap * (full / N_MEAN - background[i]);
+        }
         double bg0 = background[i] - 7.0 * kb * contrast[i];
         double below = lever * k * gr[i] * contrast[i] + bg0;
         long near[N_NEAR] = {0};
@@ -190,8 +198,8 @@ int edge_crossings(const Region *g, long n, const long *r, const double *edges,
                 if (level > NEAR_RIM_RATIO * level_near && level_near > min_contrast)
                     level = level_near;
             }
-            if (body_cap > 0 && level > body_cap * contrast[i])
-                level = body_cap * contrast[i];
+            if (level > cap)
+                level = cap;
             double h = at(row, pos < 0 ? 0 : (pos > nc - 1 ? nc - 1 : pos)) - bg0 - 0.5 * level;
             int ok = level > min_contrast && pos >= 0 && pos <= nc - 1;
             if (s > 0 && h_out < 0 && h >= 0 && ok_out && ok) {
@@ -433,7 +441,8 @@ int body_ratio(const Region *g, long n, const long *rows, const double *gl, cons
  * capped at LIT_CAP x the upper quartile; in double, so that an exact tie, common with
  * integer DN, is lit whatever the rounding), at most max_lines of them (> 0) spread evenly,
  * both ends of each; with the outline q (9, or NULL in a first pass) the samples are placed
- * along its normal; near_rim: as edge_crossings.  Out (4 x 2n): x, line, plateau, background
+ * along its normal; near_rim: as edge_crossings; body_cap (> 0): the edge level at most body_cap
+ * times the lamp's body level, body_ratio's median beside these chords.  Out (4 x 2n): x, line, plateau, background
  * of the edge points found; counts[0]: lit lines.  Returns the number of points; -1 if out of
  * memory, -2 if a line is outside the region. */
 long edge_lines(const Region *g, long n, const long *rows, const double *chords,
@@ -519,13 +528,20 @@ long edge_lines(const Region *g, long n, const long *rows, const double *chords,
     for (int k = 1; k < 5; k++)          /* close up the rows to e each */
         memmove(edges + k * e, edges + 2 * k * n, sizeof(double) * (size_t)e);
     long status = 0, npts = 0;
-    if ((status = edge_crossings(g, e, r, edges, min_contrast, half_window, near_rim, body_cap, res)) != 0)
+    double level_cap = 0.0;
+    if (body_cap > 0) {        /* in body levels, measured beside these chords (as the contrasts are) */
+        double body[2];
+        if ((status = body_ratio(g, n, rows, gl, gr, min_contrast, body)) != 0)
+            goto done;
+        level_cap = body_cap * body[0];
+    }
+    if ((status = edge_crossings(g, e, r, edges, min_contrast, half_window, near_rim, level_cap, res)) != 0)
         goto done;
     if (resample) {        /* the levels again beside the crossings found, searched within 3 px */
         for (long i = 0; i < e; i++)
             if (isfinite(res[i]))
                 edges[i] = res[i];
-        if ((status = edge_crossings(g, e, r, edges, min_contrast, 3, near_rim, body_cap, res)) != 0)
+        if ((status = edge_crossings(g, e, r, edges, min_contrast, 3, near_rim, level_cap, res)) != 0)
             goto done;
     }
     for (long i = 0; i < e; i++) {

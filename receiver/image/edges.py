@@ -131,10 +131,11 @@ def edge_crossings(region: Region, r, g, inw, st, gr, room, min_contrast_dn: flo
     to the blur and to noise, so a fit uses it only when the usual level leaves the outline
     rough (ellipse.fit_lamp).
 
-    ``body_cap`` (> 0): the level is at most this many times the edge's contrast (its plateau
-    3..9 px in over its background), i.e. :func:`body_ratio` scaled: an LED annulus just inside
-    the rim turns the rim's step into a ramp up to its peak, and on a ramp the half-level of the
-    level a few px further in lies a few px inside the rim, however the level is taken.
+    ``body_cap`` (> 0): the level is at most this many times the edge's contrast 3..9 px in (its
+    plateau over its background, however small the lamp): :func:`body_ratio` times a factor, for
+    a lamp with an LED annulus just inside its rim.  The rim's step runs on into the annulus'
+    flank, and on that ramp the half-level of the level a few px further in lies a few px inside
+    the rim, however that level is taken; the body's level is the rim's, near enough.
     """
     r = np.ascontiguousarray(r, dtype=np.int64)
     n = len(r)
@@ -204,7 +205,9 @@ def edge_lines(region: Region, rows, guess_l, guess_r, interior, q_local: np.nda
     ``edge_crossings`` within ``half_window`` px of the guess.  ``q_local``: the outline that
     predicted the chords (samples along its normal) or None (a first pass: along the lines).
     ``resample``: the levels taken again beside the crossings found and searched within 3 px;
-    ``near_rim``, ``body_cap``: as :func:`edge_crossings`."""
+    ``near_rim``: as :func:`edge_crossings`; ``body_cap`` (> 0): the edge level at most this many
+    times the lamp's body level (:func:`edge_crossings`' ``body_cap`` is this times the median
+    :func:`body_ratio` beside these chords, measured as the edges' contrasts are)."""
     n = len(rows)
     rows = np.ascontiguousarray(rows, dtype=np.int64)
     chords = np.empty((3, n))

@@ -227,7 +227,7 @@ def _edge_pass(reg: Region, q_local: np.ndarray | None, centre_local, blob_lines
     and the crossings searched again within 3 px: what a second pass would give, when the
     guesses were a few px off, without predicting the chords again.  ``max_lines``: at most
     this many of the lit lines, spread evenly over them, are searched.  ``near_rim``,
-    ``body_cap``: as edges.edge_crossings.
+    ``body_cap``: as edges.edge_lines.
     """
     if q_local is None:
         rows, guess_l, guess_r, interior, threshold = first_pass_chords(reg, blob_lines, centre_local[0],
@@ -475,7 +475,7 @@ def _outline(reg: Region, start, *, near_rim: bool, lit_fraction: float, min_con
     """(q, points, stats) of fit_lamp's passes, in region coordinates: from a first pass over
     every line, or from a predicted outline; ``start`` is (predicted q or None, centre, line
     range, blob q) as fit_lamp sets it up; ``near_rim``, ``body_cap``: the edge level
-    edges.edge_crossings takes for light that rises right inside the rim.  Raises FitError if
+    edges.edge_lines takes for light that rises right inside the rim.  Raises FitError if
     too few points remain; the lit extent is checked by the caller (_check_lit_extent)."""
     predicted, centre_local, blob_lines, blob_q = start
     stats = EdgeStats()
@@ -515,9 +515,10 @@ def _outline(reg: Region, start, *, near_rim: bool, lit_fraction: float, min_con
 # real photos; on the luminaire eval (seed 0) 0.29-0.72 for its seven annulus lamps at 0.69-0.85
 # radii, 0.78 for one bulb (its refit not kept), >= 0.87 for the others (LED spots; discs >= 0.95).
 BODY_RIM_RATIO = 1.25
-# The cap in body levels: the rim's own level is the body's, give or take the diffuser's falloff
-# and the annulus' tail.  Annuli at 0.79-0.85 radii come out within 1.7 % (caps 0.9-1.2: 2.8 %).
-BODY_CAP = 1.0
+# The cap in body levels: a diffuser is dimmer at its rim than in its body (0.76x at the
+# real-luminaire preset's 30 % falloff).  Annuli at 0.79-0.85 radii, rendered at 60-100 px and
+# in the luminaire eval, come out within 1.4 % (caps 0.7, 0.9, 1.0: 1.9, 2.6, 5.0 %).
+BODY_CAP = 0.8
 # The refit is kept if it is the same ellipse, concentric and a little larger (an outline on the
 # annulus' flank is the rim's, scaled down): centres within this share of the minor semi-axis,
 # axis ratios within this much, and up to this scale; and no rougher than REFIT_ROUGHNESS or
@@ -529,16 +530,15 @@ BODY_REFIT_MAX_SCALE = 1.25
 
 def _body_refit(reg: Region, q: np.ndarray, stats: EdgeStats, opts: dict):
     """(q, points, stats, body_cap) of the outline ``q`` (its passes' ``stats``) fitted again
-    from it with the edge level capped at the lamp's body level (edges.edge_crossings
+    from it with the edge level capped at the lamp's body level (edges.edge_lines
     ``body_cap``), or None: the lamp's rim is no brighter than its body, or the refit is not
     ``q`` grown concentrically.  The body is measured on the last pass's chords."""
     if stats.chords is None:
         return None
-    ratio, high = body_ratio(reg, *stats.chords, opts["min_contrast_dn"])
-    if not 0 < high < 1.0 / BODY_RIM_RATIO:
+    if not 0 < body_ratio(reg, *stats.chords, opts["min_contrast_dn"])[1] < 1.0 / BODY_RIM_RATIO:
         return None
     try:
-        q2, pts2, stats2 = _outline(reg, (q, None, None, None), near_rim=False, body_cap=BODY_CAP * ratio, **opts)
+        q2, pts2, stats2 = _outline(reg, (q, None, None, None), near_rim=False, body_cap=BODY_CAP, **opts)
     except FitError:
         return None
     (c1, a1, _), (c2, a2, _) = conic_to_ellipse(q), conic_to_ellipse(q2)
@@ -547,7 +547,7 @@ def _body_refit(reg: Region, q: np.ndarray, stats: EdgeStats, opts: dict):
             or abs(min(a2) / max(a2) - min(a1) / max(a1)) > BODY_REFIT_RATIO_TOLERANCE
             or not 1.0 <= scale <= BODY_REFIT_MAX_SCALE):
         return None
-    return q2, pts2, stats2, BODY_CAP * ratio
+    return q2, pts2, stats2, BODY_CAP
 
 
 def fit_lamp(gray: np.ndarray, blob, *, readout_axis: str = "rows", K: np.ndarray | None = None,
@@ -579,7 +579,7 @@ def fit_lamp(gray: np.ndarray, blob, *, readout_axis: str = "rows", K: np.ndarra
     well inside where its lines' light does: a hotspot's, an LED ring's or a core's outline
     (_check_lit_extent), which is worse than none.  A lamp brighter just inside its rim than in
     its body all around (an LED annulus there) is fitted again with its edge level capped at the
-    body's (``_body_refit``; edges.edge_crossings ``body_cap``), and the refit kept if it is the
+    body's (``_body_refit``; edges.edge_lines ``body_cap``), and the refit kept if it is the
     same outline grown concentrically and no rougher.  An outline whose points lie farther off it
     than their noise would put them (``roughness`` over REFIT_ROUGHNESS) is fitted again with
     the rim's level taken nearer the edge (edges.edge_crossings, ``near_rim``), the smoother of
