@@ -390,14 +390,29 @@ static const double MAX_STRETCH = 3.0;
 
 /* A lamp's body level over its rim's, for a lamp whose light rises toward its rim (an LED ring
  * reaching it): on each of the n lines (rows, chord ends gl, gr) through its middle (chords at
- * least BODY_CHORD_SHARE of the 90th percentile's), the level 0.35..0.6 of the half chord from
+ * least BODY_CHORD_SHARE of the 90th percentile's; at most MAX_BODY_LINES of them, spread
+ * evenly), the level 0.35..0.6 of the half chord from
  * the chord's middle over the level 3..9 px inside each end, both over the background 4..10 px
  * outside that end (the stripes scale a line, not its shape).  out[0]: the median over those
  * ends, out[1]: their 90th percentile (under 1 only if the rim is bright all around, not at a
- * few LED spots); both 0 if fewer than MIN_BODY_LINES ends have a rim contrast over
+ * few LED spots); both 0 if fewer than MIN_BODY_ENDS ends have a rim contrast over
  * min_contrast.  Returns 0, -1 if out of memory. */
 static const double BODY_CHORD_SHARE = 0.9;
-static const long MIN_BODY_LINES = 5;
+static const long MIN_BODY_ENDS = 5;
+#define BODY_SAMPLES 8          /* pixels read on each side of a line's body: its level, not its detail */
+static const long MAX_BODY_LINES = 48;
+
+static double body_mean(Line row, long nc, long lo, long hi)   /* row[lo..hi], at most BODY_SAMPLES of it */
+{
+    if (hi - lo < BODY_SAMPLES)
+        return mean_of(row, nc, lo, hi);
+    double s = 0.0, step = (double)(hi - lo) / (BODY_SAMPLES - 1);
+    for (int j = 0; j < BODY_SAMPLES; j++) {
+        long c = lo + lrint(j * step);
+        s += at(row, c < 0 ? 0 : (c > nc - 1 ? nc - 1 : c));
+    }
+    return s / BODY_SAMPLES;
+}
 
 int body_ratio(const Region *g, long n, const long *rows, const double *gl, const double *gr,
                double min_contrast, double *out)
@@ -413,22 +428,29 @@ int body_ratio(const Region *g, long n, const long *rows, const double *gl, cons
         if (isfinite(gl[i]) && isfinite(gr[i]))
             chords[k++] = gr[i] - gl[i];
     double longest = k ? select_kth(chords, k, (long)(0.9 * (double)(k - 1))) : 0.0;
+    long m = 0;                 /* the lines through the middle: their indices, in chords[] */
     for (long i = 0; i < n; i++) {
         double lo = gl[i], hi = gr[i];
-        if (!(isfinite(lo) && isfinite(hi)) || hi - lo < BODY_CHORD_SHARE * longest || lo - 10.0 < 0
-            || hi + 10.0 > nc - 1 || rows[i] < 0 || rows[i] >= g->nl)
-            continue;
+        if (isfinite(lo) && isfinite(hi) && hi - lo >= BODY_CHORD_SHARE * longest && lo - 10.0 >= 0
+            && hi + 10.0 <= nc - 1 && rows[i] >= 0 && rows[i] < g->nl)
+            chords[m++] = (double)i;
+    }
+    /* at most MAX_BODY_LINES of them, spread evenly (a median needs no more; a large lamp has hundreds) */
+    double stride = m > MAX_BODY_LINES ? (double)(m - 1) / (MAX_BODY_LINES - 1) : 1.0;
+    for (long j = 0; j < (m > MAX_BODY_LINES ? MAX_BODY_LINES : m); j++) {
+        long i = (long)chords[lrint((double)j * stride)];
+        double lo = gl[i], hi = gr[i];
         Line row = line_of(g, rows[i]);
         long l = lrint(lo), h = lrint(hi), mid = lrint(0.5 * (lo + hi));
         long a0 = lrint(0.175 * (hi - lo)), a1 = lrint(0.3 * (hi - lo));
-        double body = 0.5 * (mean_of(row, nc, mid - a1, mid - a0) + mean_of(row, nc, mid + a0, mid + a1));
+        double body = 0.5 * (body_mean(row, nc, mid - a1, mid - a0) + body_mean(row, nc, mid + a0, mid + a1));
         double rim[2] = {mean_of(row, nc, l + 3, l + 9), mean_of(row, nc, h - 9, h - 3)};
         double bg[2] = {mean_of(row, nc, l - 10, l - 4), mean_of(row, nc, h + 4, h + 10)};
         for (int side = 0; side < 2; side++)
             if (rim[side] - bg[side] > min_contrast)
                 ratio[q++] = (body - bg[side]) / (rim[side] - bg[side]);
     }
-    if (q >= MIN_BODY_LINES) {
+    if (q >= MIN_BODY_ENDS) {
         out[1] = select_kth(ratio, q, (long)(0.9 * (double)(q - 1)));
         out[0] = median(ratio, q);
     }

@@ -225,9 +225,10 @@ def edge_lines(region: Region, rows, guess_l, guess_r, interior, q_local: np.nda
 
 def body_ratio(region: Region, rows, guess_l, guess_r, min_contrast_dn: float) -> tuple[float, float]:
     """(median, 90th percentile) of a lamp's body level over its rim level, from the chords
-    (rows, guess_l, guess_r) of :func:`predicted_chords`: on the lines through its middle, the
-    level 0.35..0.6 of the half chord from the chord's middle over the level 3..9 px inside each
-    end (both over the background 4..10 px outside that end), over those ends (edges.c).  About
+    (rows, guess_l, guess_r) of :func:`predicted_chords`: on the lines through its middle (at
+    most 48, spread evenly), the level 0.35..0.6 of the half chord from the chord's middle over
+    the level 3..9 px inside each end (both over the background 4..10 px outside that end), over
+    those ends (edges.c).  About
     1 for a flat disc, 1.1 with a diffuser's falloff, more with a hotspot; under 1 where an LED
     ring near the rim lifts the light there, and the 90th percentile too only if it does so all
     around (an annulus, not a few spots).  (0, 0) if fewer than 5 ends have a rim over
