@@ -190,6 +190,7 @@ class LampReport:
             d["ellipse"] = {"centre_px": _r(self.fit.centre_px, 3), "semi_axes_px": _r(self.fit.semi_axes_px, 3),
                             "angle_deg": _r(math.degrees(self.fit.angle_rad), 3),
                             "fit_rms_px": _r(self.fit.rms_px, 3), "roughness": _r(self.fit.roughness, 2),
+                            "refits": list(self.fit.refits),
                             "edge_points": int(len(self.fit.edge_points_px))}
         else:
             d["ellipse"] = None

@@ -177,6 +177,7 @@ def test_ellipse_matches_exact_conic(frames, name):
         assert np.max(np.abs(fit.semi_axes_px - axes)) < 0.1
         assert fit.rms_px < 0.1 and not fit.saturated
         assert len(fit.edge_points_px) >= 40
+        assert fit.refits == ()             # a plain disc's rim needs its edge level taken only once
         # the whole outline, not just five numbers: exact outline points lie on the fit
         t = np.linspace(0, 2 * np.pi, 90, endpoint=False)
         c, s = np.cos(angle), np.sin(angle)

@@ -249,7 +249,7 @@ def test_ring_luminaires_with_led_spots_at_the_rim_are_refitted_or_flagged_rough
         rec = L.lamp_record(lamp, fix, profile, gray)
         if refitted:
             assert rec["axes_rel_err"] < 0.005 and rep.fit.roughness < MAX_ROUGHNESS, (index, rec["axes_rel_err"])
-            assert ROUGH_FLAG not in rep.fit.flags
+            assert ROUGH_FLAG not in rep.fit.flags and rep.fit.refits == ("near_rim",)
         else:
             assert ROUGH_FLAG in rep.fit.flags and rep.fit.roughness > MAX_ROUGHNESS, index
             assert rep.to_json()["ellipse"]["roughness"] > MAX_ROUGHNESS
@@ -297,7 +297,7 @@ def test_the_luminaire_eval_s_annulus_lamps_at_the_rim_are_outlined_at_the_rim()
     """The luminaire eval's (seed 0) annulus lamps at 0.82-0.85 radii: job 306 (98 px) came out
     9.2 % small and job 279 (51 px) 6.2 %, both smooth and unflagged; job 288 (104 px) was
     refused as ending 8.8 px inside its light.  With the body-capped refit each is within 1 %
-    (measured 0.45, 0.96, 0.58 %)."""
+    (measured 0.45, 0.96, 0.58 %), and its JSON says how it was fitted."""
     from receiver.eval import luminaire as L
     jobs = L.make_jobs(0, False)
     for index in (306, 279, 288):
@@ -307,3 +307,6 @@ def test_the_luminaire_eval_s_annulus_lamps_at_the_rim_are_outlined_at_the_rim()
         lamp = next(t for t in truth["lamps"] if "ellipse" in t)
         rec = L.lamp_record(lamp, fix, profile, gray)
         assert rec["axes_rel_err"] is not None and rec["axes_rel_err"] < 0.01, (index, rec)
+        e = lamp["ellipse"]
+        rep = L._near(np.asarray(e["centre_px"]), 0.5 * min(e["semi_axes_px"]) + 5, fix.lamps)[0]
+        assert rep.fit.refits == ("body_cap",) and rep.to_json()["ellipse"]["refits"] == ["body_cap"], index

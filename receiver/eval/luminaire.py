@@ -186,7 +186,7 @@ def lamp_record(lamp: dict, fix, profile, gray: np.ndarray) -> dict:
         rec.update(centre_err_px=float(np.linalg.norm(np.asarray(r.fit.centre_px) - c)),
                    axes_rel_err=float(np.max(np.abs(fit_axes - axes) / axes)),
                    axes_ratio_min=float(np.min(fit_axes / axes)), fit_semi_axes_px=fit_axes.tolist(),
-                   roughness=r.fit.roughness, rough=ROUGH_FLAG in r.fit.flags)
+                   roughness=r.fit.roughness, rough=ROUGH_FLAG in r.fit.flags, refits=list(r.fit.refits))
     return rec
 
 
@@ -296,7 +296,9 @@ def summarise(records: list[dict]) -> dict:
                                        "cases": sorted({lamp["case"] for lamp in on_hotspot})},
         "outline_rough": {"count": len(rough), "axes_rel_err": sorted(lamp["axes_rel_err"] for lamp in rough),
                           "unflagged_over_1pct": sum(lamp["axes_rel_err"] > 0.01 and lamp["diameter_px"] >= ROUGH_FROM_PX
-                                                     for lamp in whole_fitted if not lamp["rough"])},
+                                                     for lamp in whole_fitted if not lamp["rough"]),
+                          "refitted": {kind: sum(kind in lamp.get("refits", ()) for lamp in whole_fitted)
+                                       for kind in ("near_rim", "body_cap")}},
         "ids_in_budget": _share(sum(lamp["decoded_id"] == lamp["true_id"] for lamp in budget), len(budget)),
         "wrong_ids": sum(lamp["decoded_id"] is not None and lamp["decoded_id"] != lamp["true_id"] for lamp in lamps)
         + sum(c["decoded_id"] is not None for c in clutter),
@@ -451,11 +453,13 @@ def _rough_text(rough: dict) -> str:
              f"outline than their noise) and are not used for a pose; their semi-axes are "
              f"{C.fmt(100 * errs[0], 2)}-{C.fmt(100 * errs[-1], 2)} % off." if errs else
              "No whole outline was flagged rough (ellipse.ROUGH_FLAG).")
+    refitted = rough.get("refitted", {})
     return (f"{found} An outline rougher than {REFIT_ROUGHNESS:g} is first fitted again with the rim's level "
             f"taken 2..3 px in (edges.edge_crossings, near_rim) and the smoother of the two kept, which recovers "
-            f"most ring luminaires whose LED spots reach the rim. A lamp brighter just inside its rim than in its "
-            f"body all around (an LED annulus there) is fitted again with its edge level capped at its body's "
-            f"(ellipse._body_refit). "
+            f"most ring luminaires whose LED spots reach the rim (kept for {refitted.get('near_rim', '-')} whole "
+            f"outlines). A lamp brighter just inside its rim than in its body all around (an LED annulus there) is "
+            f"fitted again with its edge level capped at its body's (ellipse._body_refit; kept for "
+            f"{refitted.get('body_cap', '-')}). "
             f"Unflagged whole outlines ≥ {ROUGH_FROM_PX:.0f} px more than 1 % off: {rough['unflagged_over_1pct']}.")
 
 

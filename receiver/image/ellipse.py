@@ -268,7 +268,9 @@ class EllipseFit:
     used to sample the lamp's pixels.  ``saturated``: the plateau next to the edge is
     clipped, so the half-level and hence the outline are biased outward.  ``roughness``: how
     far the edge points lie off the outline against their noise (about 1-2 for a rim's edges;
-    over MAX_ROUGHNESS: flagged ROUGH_FLAG, not the rim).
+    over MAX_ROUGHNESS: flagged ROUGH_FLAG, not the rim).  ``refits``: how the edge level was
+    taken again, in order ("body_cap": capped at the lamp's body level, "near_rim": 2..3 px in;
+    empty: neither was needed or kept).
     """
 
     conic: np.ndarray
@@ -285,6 +287,7 @@ class EllipseFit:
     saturated: bool
     flags: frozenset = field(default_factory=frozenset)
     roughness: float = math.nan
+    refits: tuple = ()
     _image_ellipse: tuple | None = field(default=None, init=False, repr=False, compare=False)
 
     def image_ellipse(self) -> tuple[np.ndarray, np.ndarray, float]:
@@ -613,7 +616,7 @@ def fit_lamp(gray: np.ndarray, blob, *, readout_axis: str = "rows", K: np.ndarra
     lit_extent = stats.lit_extent
     ideal = _ideal(reg, readout_axis, q, pts, K, dist)
     roughness = _roughness(reg, q, pts, ideal[3])
-    body_cap = 0.0
+    body_cap, refits = 0.0, ()
     refit = _body_refit(reg, q, stats, opts)
     if refit is not None:
         q2, pts2, stats2, cap = refit
@@ -621,7 +624,7 @@ def fit_lamp(gray: np.ndarray, blob, *, readout_axis: str = "rows", K: np.ndarra
         roughness2 = _roughness(reg, q2, pts2, ideal2[3])
         if roughness2 <= max(REFIT_ROUGHNESS, roughness):
             q, pts, stats, ideal, roughness, body_cap = q2, pts2, stats2, ideal2, roughness2, cap
-            start = (q, None, None, None)
+            start, refits = (q, None, None, None), ("body_cap",)
     _check_lit_extent(q, lit_extent)
     flags = set()
     # A clipped plateau has no noise to compare with, and its steep edge's offsets are large as
@@ -637,6 +640,7 @@ def fit_lamp(gray: np.ndarray, blob, *, readout_axis: str = "rows", K: np.ndarra
             roughness2 = _roughness(reg, q2, pts2, ideal2[3])
             if roughness2 < roughness:
                 q, pts, stats, ideal, roughness = q2, pts2, stats2, ideal2, roughness2
+                refits += ("near_rim",)
         except FitError:
             pass
         if roughness > MAX_ROUGHNESS:
@@ -660,7 +664,7 @@ def fit_lamp(gray: np.ndarray, blob, *, readout_axis: str = "rows", K: np.ndarra
                       edge_points_px=pts_ideal, rms_px=rms, conic_image=q_image,
                       plateau_dn=stats.plateau_dn, background_dn=stats.background_dn,
                       lines_lit=stats.lines_lit, lines_total=stats.lines_total,
-                      saturated=saturated, flags=frozenset(flags), roughness=roughness)
+                      saturated=saturated, flags=frozenset(flags), roughness=roughness, refits=refits)
 
 
 # Pixels at or above this (JPEG DN) are clipped: they hold no stripe.
