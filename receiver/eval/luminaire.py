@@ -1,9 +1,10 @@
 """Real luminaires (issue 11): the receiver on the real-luminaire preset of the simulator.
 
 Frames of 2016x1512 (readout along rows) and 1512x2016 (portrait storage, readout along
-columns; twice that each way for lamps over LARGE_FROM_PX), 11 us lines, 83 us exposure, f 2000 px, the camera tilted up to 8 deg; every frame
-has the preset's dim exposure (rims 5-20 DN, background 0-2 DN) and its clutter: a lit window,
-a specular streak, a steady round luminaire and a lamp blinking a 2-5 kHz tone.  Cases:
+columns; twice that each way for lamps over LARGE_FROM_PX), 11 us lines, 83 us exposure, f 2000
+px, the camera tilted up to 8 deg; every frame has the preset's dim exposure (rims 6-9 DN: the
+dim end of real photos' 5-20 DN; background 0-2 DN) and its clutter: a lit window, a specular
+streak, a steady round luminaire and a lamp blinking a 2-5 kHz tone.  Cases:
 
 - **disc**: one lamp 20-1200 px across (log-uniform), a centre hotspot 1-8x the rim, a fifth
   of them cut by the frame border;
@@ -186,7 +187,8 @@ def lamp_record(lamp: dict, fix, profile, gray: np.ndarray) -> dict:
         rec.update(centre_err_px=float(np.linalg.norm(np.asarray(r.fit.centre_px) - c)),
                    axes_rel_err=float(np.max(np.abs(fit_axes - axes) / axes)),
                    axes_ratio_min=float(np.min(fit_axes / axes)), fit_semi_axes_px=fit_axes.tolist(),
-                   roughness=r.fit.roughness, rough=ROUGH_FLAG in r.fit.flags, refits=list(r.fit.refits))
+                   roughness=r.fit.roughness, rough=ROUGH_FLAG in r.fit.flags, refits=list(r.fit.refits),
+                   rim_dn=float(r.fit.plateau_dn - r.fit.background_dn))
     return rec
 
 
@@ -290,7 +292,9 @@ def summarise(records: list[dict]) -> dict:
         "outline_big": {"lamps": len(big), "fitted": len(fitted_big),
                         "centre_median_px": _pct(ce, 50), "centre_p95_px": _pct(ce, 95),
                         "centre_max_px": _pct(ce, 100), "axes_rel_median": _pct(ae, 50),
-                        "axes_rel_p95": _pct(ae, 95), "axes_rel_max": _pct(ae, 100)},
+                        "axes_rel_p95": _pct(ae, 95), "axes_rel_max": _pct(ae, 100),
+                        "rim_dn_p10_p50_p90": [_pct([lamp.get("rim_dn") for lamp in fitted_big], q)
+                                               for q in (10, 50, 90)]},
         "outline_on_hotspot_or_core": {"count": len(on_hotspot), "of_whole_fitted":
                                        sum(lamp.get("axes_ratio_min") is not None for lamp in whole),
                                        "cases": sorted({lamp["case"] for lamp in on_hotspot})},
@@ -463,6 +467,14 @@ def _rough_text(rough: dict) -> str:
             f"Unflagged whole outlines ≥ {ROUGH_FROM_PX:.0f} px more than 1 % off: {rough['unflagged_over_1pct']}.")
 
 
+def _rim_text(rims: list | None) -> str:
+    if not rims:
+        return ""
+    return (f"These discs' rims (the plateau 3..9 px inside their outlines, over the background) are "
+            f"{C.fmt(rims[0], 1)} / {C.fmt(rims[1], 1)} / {C.fmt(rims[2], 1)} DN (10th / 50th / 90th percentile): "
+            f"the dim end of the 5-20 DN of real photos.")
+
+
 def report_text(s: dict, seed: int, quick: bool, elapsed: float) -> str:
     ax, ob, hs, ids, pose = s["axis"], s["outline_big"], s["outline_on_hotspot_or_core"], s["ids_in_budget"], s["pose"]
     axis_rate = min(ax["rows"]["rate"], ax["columns"]["rate"])
@@ -511,7 +523,7 @@ def report_text(s: dict, seed: int, quick: bool, elapsed: float) -> str:
         "about 50 of their 100-118 lines lit) comes out 0.14-0.22 % off on median and 0.24-0.42 % at most, of either "
         "sign on either axis: one frame's edge noise more than a bias of the outline.  The JPEG (quality 90) is about "
         "half of that noise at such rims: job 103 rendered 30 times, its semi-axes scatter by 0.13 / 0.08 % (sd) "
-        "as a JPEG, 0.05 / 0.07 % without the JPEG step.", "",
+        "as a JPEG, 0.05 / 0.07 % without the JPEG step.  " + _rim_text(ob.get("rim_dn_p10_p50_p90")), "",
         _rough_text(s["outline_rough"]), "",
         "![outline errors](outline.png)", "",
         "## Per case", "",
