@@ -310,3 +310,19 @@ def test_the_luminaire_eval_s_annulus_lamps_at_the_rim_are_outlined_at_the_rim()
         e = lamp["ellipse"]
         rep = L._near(np.asarray(e["centre_px"]), 0.5 * min(e["semi_axes_px"]) + 5, fix.lamps)[0]
         assert rep.fit.refits == ("body_cap",) and rep.to_json()["ellipse"]["refits"] == ["body_cap"], index
+
+
+def test_a_bulb_s_glow_curving_up_to_its_core_does_not_inflate_the_outline():
+    """Small bulbs (40-48 px) whose saturated core lights a striped glow: the level rises ever
+    faster away from the rim, and the rim slope over 3..15 px (edges.edge_crossings' k) read
+    that rise, put the half-level too low and the outlines 1.0-2.7 % off.  Taken over 3..9 px
+    where the lamp's level curves so, they are within 1 % (measured 0.6-0.9 %)."""
+    from receiver.simulate import bulb_options
+    for axis, diameter_px, core_radius, seeds in (("rows", 48.0, 0.34, (1, 2, 3)), ("columns", 40.0, 0.3, (2, 3))):
+        distance = 2000.0 * 0.175 / diameter_px
+        for seed in seeds:
+            gray, truth = render(LAMP, profile_along(axis), 2000.0, (0.0, 0.0, 2.5 - distance), seed=seed,
+                                 options=bulb_options(clutter=False, core_level=1.8, core_radius=core_radius))
+            ratios, refused = fitted_or_refused(gray, truth, axis)
+            assert ratios is not None, (axis, seed, refused)
+            assert np.all(np.abs(ratios - 1) < 0.01), (axis, diameter_px, seed, ratios)

@@ -64,6 +64,10 @@ static const double SMALL_PLATEAU_SHARE = 0.3;
 static const double MAX_RIM_SLOPE = 1.0;
 static const double MAX_GLARE_SLOPE = 0.05;
 static const long MIN_SLOPE_LINES = 10;
+/* A hotspot curves a lamp's level upward away from its rim, and the slope over 3..15 px then
+ * overstates the one at the rim: where the lamp's slope 9..15 px in is over CURVED_RIM_RATIO
+ * times its slope 3..9 px in, k is the latter (edges.py says what it changed). */
+static const double CURVED_RIM_RATIO = 2.0;
 
 static float sample(Line row, long nc, double x)
 {
@@ -89,9 +93,10 @@ int edge_crossings(const Region *g, long n, const long *r, const double *edges,
     double *outer = malloc(sizeof(double) * (size_t)(n * N_SIDE + 1));
     double *ks = malloc(sizeof(double) * (size_t)(n + 1));
     double *kbs = malloc(sizeof(double) * (size_t)(n + 1));
+    double *k_near = malloc(sizeof(double) * (size_t)(n + 1)), *k_far = malloc(sizeof(double) * (size_t)(n + 1));
     char *slope_line = malloc((size_t)n + 1);
-    if (!inner || !outer || !ks || !kbs || !slope_line) {
-        free(inner); free(outer); free(ks); free(kbs); free(slope_line);
+    if (!inner || !outer || !ks || !kbs || !k_near || !k_far || !slope_line) {
+        free(inner); free(outer); free(ks); free(kbs); free(k_near); free(k_far); free(slope_line);
         return -1;
     }
     long m = 0;
@@ -140,11 +145,23 @@ int edge_crossings(const Region *g, long n, const long *r, const double *edges,
                 si += inner[i * N_SIDE + j] * t;
                 so += outer[i * N_SIDE + j] * t;
             }
+            double sn = 0.0, sf = 0.0;
+            for (int j = 0; j < 7; j++) {
+                double t = (j - 3.0) / 28.0;           /* over 3..9 and 9..15 px */
+                sn += inner[i * N_SIDE + j] * t;
+                sf += inner[i * N_SIDE + 6 + j] * t;
+            }
             ks[q] = si / (contrast[i] * gr[i]);
             kbs[q] = so / contrast[i];
+            k_near[q] = sn / (contrast[i] * gr[i]);
+            k_far[q] = sf / (contrast[i] * gr[i]);
             q++;
         }
-        k = clip(median(ks, m), -MAX_RIM_SLOPE, MAX_RIM_SLOPE);
+        k = median(ks, m);
+        double kn = median(k_near, m), kf = median(k_far, m);
+        if (kn > 0 && kf > CURVED_RIM_RATIO * kn)
+            k = kn;
+        k = clip(k, -MAX_RIM_SLOPE, MAX_RIM_SLOPE);
         kb = clip(median(kbs, m), -MAX_GLARE_SLOPE, MAX_GLARE_SLOPE);
     }
     for (long i = 0; i < n; i++) {
@@ -210,7 +227,7 @@ int edge_crossings(const Region *g, long n, const long *r, const double *edges,
             ok_out = ok;
         }
     }
-    free(inner); free(outer); free(ks); free(kbs); free(slope_line);
+    free(inner); free(outer); free(ks); free(kbs); free(k_near); free(k_far); free(slope_line);
     return 0;
 }
 

@@ -120,7 +120,13 @@ def edge_crossings(region: Region, r, g, inw, st, gr, room, min_contrast_dn: flo
     ellipse's changing scale around the outline).  k is the median over lines of each line's
     least-squares slope over 3..15 px: the long lever keeps its noise, which moves all of a
     lamp's points together, well below the edge noise (~0.001 px against ~0.003 px for the
-    mean of 200 points).  The background 4..10 px outside is likewise extrapolated to the edge
+    mean of 200 points).  A hotspot's or a bulb's core's light curves the level up away from the
+    rim, and the slope over 3..15 px then overstates the rim's: where the lamp's slope 9..15 px
+    in is over twice its slope 3..9 px in, k is the latter.  Luminaire eval (seed 0): of the 26
+    lamps 20-50 px it changed (21 bulbs), 24 came out closer, median semi-axis error 2.1 -> 1.0 %;
+    50-100 px, 11 of 11 closer, 0.67 -> 0.46 %; over 100 px (41 lamps, the shorter lever's
+    noise) 0.06 -> 0.07 %.  The default preset's lamps read at most 1.12, and none changed.
+    The background 4..10 px outside is likewise extrapolated to the edge
     with one slope per lamp relative to the contrast (veiling glare is part of the lamp's
     light, so the stripes scale it too); at 5 % glare it otherwise moves the points ~0.01 px
     outward.  Only lines whose long windows stay inside the chord and the region measure them.
