@@ -523,7 +523,11 @@ def report_text(s: dict, seed: int, quick: bool, elapsed: float) -> str:
         "about 50 of their 100-118 lines lit) comes out 0.14-0.22 % off on median and 0.24-0.42 % at most, of either "
         "sign on either axis: one frame's edge noise more than a bias of the outline.  The JPEG (quality 90) is about "
         "half of that noise at such rims: job 103 rendered 30 times, its semi-axes scatter by 0.13 / 0.08 % (sd) "
-        "as a JPEG, 0.05 / 0.07 % without the JPEG step.  " + _rim_text(ob.get("rim_dn_p10_p50_p90")), "",
+        "as a JPEG, 0.05 / 0.07 % without the JPEG step.  " + _rim_text(ob.get("rim_dn_p10_p50_p90")) + "  "
+        "Not all of it is noise: the discs, rings and cores ≥ 100 px rendered again 2x and 3x as bright (rims 12.6 and "
+        "18.9 DN median) come out within 0.45 and 0.43 % (p95 0.16, 0.19 %), job 103 within 0.09 % at 3x, but 8x "
+        "hotspots (jobs 21, 115) stay 0.24-0.35 % large on one axis at 1-6x, a bias of the rim slope k (the 3..9 px "
+        "slope halves it), and ring luminaires (jobs 276, 288) 0.3-0.45 %.", "",
         _rough_text(s["outline_rough"]), "",
         "![outline errors](outline.png)", "",
         "## Per case", "",
