@@ -526,8 +526,8 @@ def report_text(s: dict, seed: int, quick: bool, elapsed: float) -> str:
         "as a JPEG, 0.05 / 0.07 % without the JPEG step.  " + _rim_text(ob.get("rim_dn_p10_p50_p90")) + "  "
         "Not all of it is noise: the discs, rings and cores ≥ 100 px rendered again 2x and 3x as bright (rims 12.6 and "
         "18.9 DN median) come out within 0.45 and 0.43 % (p95 0.16, 0.19 %), job 103 within 0.09 % at 3x, but 8x "
-        "hotspots (jobs 21, 115) stay 0.24-0.35 % large on one axis at 1-6x, a bias of the rim slope k (the 3..9 px "
-        "slope halves it), and ring luminaires (jobs 276, 288) 0.3-0.45 %.", "",
+        "hotspots (jobs 21, 115) stay 0.24-0.35 % large on one axis at 1-6x, a bias of the rim slope k (k from 3..9 px "
+        "on every lamp: 0.13-0.21 %), and ring luminaires (jobs 276, 288) 0.30-0.45 %.", "",
         _rough_text(s["outline_rough"]), "",
         "![outline errors](outline.png)", "",
         "## Per case", "",

@@ -7,10 +7,9 @@
  * edge_crossings: per edge i < n: line r[i], and in edges (5 x n): guess g, direction inw
  * (+1 / -1) toward the lamp, stretch st, |grad rho^2| gr, half chord room (NaN: one side cut
  * off); near_rim: the edge level for light that rises on right inside the rim (below);
- * body_cap (> 0): the edge level at most body_cap x the edge's contrast 3..9 px in (edges.py says
- * why).  Out
- * (4 x n): x (NaN where there is no edge), plateau, background, contrast.  Returns 0; -1 if
- * out of memory, -2 if a line is outside the region.
+ * body_cap (> 0): the edge level at most body_cap x the edge's contrast 3..9 px in (edges.py
+ * says why).  Out (4 x n): x (NaN where there is no edge), plateau, background, contrast.
+ * Returns 0; -1 if out of memory, -2 if a line is outside the region.
  */
 #include <math.h>
 #include <stdlib.h>
@@ -408,12 +407,11 @@ static const double MAX_STRETCH = 3.0;
 /* A lamp's body level over its rim's, for a lamp whose light rises toward its rim (an LED ring
  * reaching it): on each of the n lines (rows, chord ends gl, gr) through its middle (chords at
  * least BODY_CHORD_SHARE of the 90th percentile's; at most MAX_BODY_LINES of them, spread
- * evenly), the level 0.35..0.6 of the half chord from
- * the chord's middle over the level 3..9 px inside each end, both over the background 4..10 px
- * outside that end (the stripes scale a line, not its shape).  out[0]: the median over those
- * ends, out[1]: their 90th percentile (under 1 only if the rim is bright all around, not at a
- * few LED spots); both 0 if fewer than MIN_BODY_ENDS ends have a rim contrast over
- * min_contrast.  Returns 0, -1 if out of memory. */
+ * evenly), the level 0.35..0.6 of the half chord from the chord's middle over the level 3..9 px
+ * inside each end, both over the background 4..10 px outside that end (the stripes scale a
+ * line, not its shape).  out[0]: the median over those ends, out[1]: their 90th percentile
+ * (under 1 only if the rim is bright all around, not at a few LED spots); both 0 if fewer than
+ * MIN_BODY_ENDS ends have a rim contrast over min_contrast.  Returns 0, -1 if out of memory. */
 static const double BODY_CHORD_SHARE = 0.9;
 static const long MIN_BODY_ENDS = 5;
 #define BODY_SAMPLES 8          /* pixels read on each side of a line's body: its level, not its detail */
@@ -481,9 +479,9 @@ int body_ratio(const Region *g, long n, const long *rows, const double *gl, cons
  * integer DN, is lit whatever the rounding), at most max_lines of them (> 0) spread evenly,
  * both ends of each; with the outline q (9, or NULL in a first pass) the samples are placed
  * along its normal; near_rim: as edge_crossings; body_cap (> 0): the edge level at most body_cap
- * times the lamp's body level, body_ratio's median beside these chords.  Out (4 x 2n): x, line, plateau, background
- * of the edge points found; counts[0]: lit lines.  Returns the number of points; -1 if out of
- * memory, -2 if a line is outside the region. */
+ * times the lamp's body level (body_ratio's median beside these chords).  Out (4 x 2n): x,
+ * line, plateau, background of the edge points found; counts[0]: lit lines.  Returns the
+ * number of points; -1 if out of memory, -2 if a line is outside the region. */
 long edge_lines(const Region *g, long n, const long *rows, const double *chords,
                 const double *q, double lit_fraction, double min_contrast, long max_lines, long half_window,
                 int resample, int near_rim, double body_cap, double *out, long *counts)

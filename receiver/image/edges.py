@@ -141,7 +141,8 @@ def edge_crossings(region: Region, r, g, inw, st, gr, room, min_contrast_dn: flo
     plateau over its background, however small the lamp): :func:`body_ratio` times a factor, for
     a lamp with an LED annulus just inside its rim.  The rim's step runs on into the annulus'
     flank, and on that ramp the half-level of the level a few px further in lies a few px inside
-    the rim, however that level is taken; the body's level is the rim's, near enough.
+    the rim, however that level is taken; a share of the body's level (ellipse.BODY_CAP) stands
+    for the rim's.
     """
     r = np.ascontiguousarray(r, dtype=np.int64)
     n = len(r)
@@ -234,11 +235,10 @@ def body_ratio(region: Region, rows, guess_l, guess_r, min_contrast_dn: float) -
     (rows, guess_l, guess_r) of :func:`predicted_chords`: on the lines through its middle (at
     most 48, spread evenly), the level 0.35..0.6 of the half chord from the chord's middle over
     the level 3..9 px inside each end (both over the background 4..10 px outside that end), over
-    those ends (edges.c).  About
-    1 for a flat disc, 1.1 with a diffuser's falloff, more with a hotspot; under 1 where an LED
-    ring near the rim lifts the light there, and the 90th percentile too only if it does so all
-    around (an annulus, not a few spots).  (0, 0) if fewer than 5 ends have a rim over
-    ``min_contrast_dn``."""
+    those ends (edges.c).  About 1 for a flat disc, 1.1 with a diffuser's falloff, more with a
+    hotspot; under 1 where an LED ring near the rim lifts the light there, and the 90th
+    percentile too only if it does so all around (an annulus, not a few spots).  (0, 0) if
+    fewer than 5 ends have a rim over ``min_contrast_dn``."""
     rows = np.ascontiguousarray(rows, dtype=np.int64)
     lo = np.ascontiguousarray(guess_l, dtype=float)
     hi = np.ascontiguousarray(guess_r, dtype=float)

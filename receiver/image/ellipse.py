@@ -532,8 +532,8 @@ BODY_REFIT_MAX_SCALE = 1.25
 
 
 def _body_refit(reg: Region, q: np.ndarray, stats: EdgeStats, opts: dict):
-    """(q, points, stats, body_cap) of the outline ``q`` (its passes' ``stats``) fitted again
-    from it with the edge level capped at the lamp's body level (edges.edge_lines
+    """(q, points, stats) of the outline ``q`` (its passes' ``stats``) fitted again from it
+    with the edge level capped at BODY_CAP of the lamp's body level (edges.edge_lines
     ``body_cap``), or None: the lamp's rim is no brighter than its body, or the refit is not
     ``q`` grown concentrically.  The body is measured on the last pass's chords."""
     if stats.chords is None:
@@ -550,7 +550,7 @@ def _body_refit(reg: Region, q: np.ndarray, stats: EdgeStats, opts: dict):
             or abs(min(a2) / max(a2) - min(a1) / max(a1)) > BODY_REFIT_RATIO_TOLERANCE
             or not 1.0 <= scale <= BODY_REFIT_MAX_SCALE):
         return None
-    return q2, pts2, stats2, BODY_CAP
+    return q2, pts2, stats2
 
 
 def fit_lamp(gray: np.ndarray, blob, *, readout_axis: str = "rows", K: np.ndarray | None = None,
@@ -619,11 +619,11 @@ def fit_lamp(gray: np.ndarray, blob, *, readout_axis: str = "rows", K: np.ndarra
     body_cap, refits = 0.0, ()
     refit = _body_refit(reg, q, stats, opts)
     if refit is not None:
-        q2, pts2, stats2, cap = refit
+        q2, pts2, stats2 = refit
         ideal2 = _ideal(reg, readout_axis, q2, pts2, K, dist)
         roughness2 = _roughness(reg, q2, pts2, ideal2[3])
         if roughness2 <= max(REFIT_ROUGHNESS, roughness):
-            q, pts, stats, ideal, roughness, body_cap = q2, pts2, stats2, ideal2, roughness2, cap
+            q, pts, stats, ideal, roughness, body_cap = q2, pts2, stats2, ideal2, roughness2, BODY_CAP
             start, refits = (q, None, None, None), ("body_cap",)
     _check_lit_extent(q, lit_extent)
     flags = set()
