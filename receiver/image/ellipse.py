@@ -457,6 +457,12 @@ def _roughness(reg: Region, q_local: np.ndarray, pts: np.ndarray, distances: np.
     return residual / max(noise, MIN_NOISE_DN)
 
 
+def _scored(reg: Region, readout_axis: str, q_local: np.ndarray, pts: np.ndarray, K, dist):
+    """(_ideal's tuple, roughness) of the outline ``q_local`` fitted to region points ``pts``."""
+    ideal = _ideal(reg, readout_axis, q_local, pts, K, dist)
+    return ideal, _roughness(reg, q_local, pts, ideal[3])
+
+
 def _ideal(reg: Region, readout_axis: str, q_local: np.ndarray, pts: np.ndarray, K, dist):
     """(raw image conic, points, conic, Sampson distances) of the outline ``q_local`` fitted to
     region points ``pts``: in the raw image, then in ideal pixels (undistorted with ``dist``,
@@ -514,9 +520,11 @@ def _outline(reg: Region, start, *, near_rim: bool, lit_fraction: float, min_con
 # level taken a few px further in lies a few px inside the rim: outlines 6-9 % small with
 # smooth edges and nothing lit outside them, or refused as ending inside their light.  Such a
 # lamp is fitted again with the edge level capped at BODY_CAP times its body's.  Measured, the
-# 90th percentile: >= 1.09 on the static grid (default preset, 294 outlines), >= 0.88 on the
-# real photos; on the luminaire eval (seed 0) 0.29-0.72 for its seven annulus lamps at 0.69-0.85
-# radii, 0.78 for one bulb (its refit not kept), >= 0.87 for the others (LED spots; discs >= 0.95).
+# 90th percentile: >= 1.09 on the static grid (default preset, 294 outlines); on the real photos
+# >= 1.05 but for two stripe bands of the PWM-lit poster (no lamp: 0.44, 0.79; their refits not
+# kept, both refused as ending inside their light); on the luminaire eval (seed 0) 0.29-0.72 for
+# its seven annulus lamps at 0.69-0.85 radii, 0.78 for one bulb (its refit not kept), >= 0.87 for
+# the others (LED spots; discs >= 0.95).
 BODY_RIM_RATIO = 1.25
 # The cap in body levels: a diffuser is dimmer at its rim than in its body (0.76x at the
 # real-luminaire preset's 30 % falloff).  Annuli at 0.79-0.85 radii, rendered at 60-100 px and
@@ -614,14 +622,12 @@ def fit_lamp(gray: np.ndarray, blob, *, readout_axis: str = "rows", K: np.ndarra
         start = (_recentred(reg, _conic_to_local(predicted, reg, readout_axis), min_contrast_dn), None, None, None)
     q, pts, stats = _outline(reg, start, near_rim=False, **opts)
     lit_extent = stats.lit_extent
-    ideal = _ideal(reg, readout_axis, q, pts, K, dist)
-    roughness = _roughness(reg, q, pts, ideal[3])
+    ideal, roughness = _scored(reg, readout_axis, q, pts, K, dist)
     body_cap, refits = 0.0, ()
     refit = _body_refit(reg, q, stats, opts)
     if refit is not None:
         q2, pts2, stats2 = refit
-        ideal2 = _ideal(reg, readout_axis, q2, pts2, K, dist)
-        roughness2 = _roughness(reg, q2, pts2, ideal2[3])
+        ideal2, roughness2 = _scored(reg, readout_axis, q2, pts2, K, dist)
         if roughness2 <= max(REFIT_ROUGHNESS, roughness):
             q, pts, stats, ideal, roughness, body_cap = q2, pts2, stats2, ideal2, roughness2, BODY_CAP
             start, refits = (q, None, None, None), ("body_cap",)
@@ -636,8 +642,7 @@ def fit_lamp(gray: np.ndarray, blob, *, readout_axis: str = "rows", K: np.ndarra
         try:
             q2, pts2, stats2 = _outline(reg, start, near_rim=True, body_cap=body_cap, **opts)
             _check_lit_extent(q2, stats2.lit_extent)
-            ideal2 = _ideal(reg, readout_axis, q2, pts2, K, dist)
-            roughness2 = _roughness(reg, q2, pts2, ideal2[3])
+            ideal2, roughness2 = _scored(reg, readout_axis, q2, pts2, K, dist)
             if roughness2 < roughness:
                 q, pts, stats, ideal, roughness = q2, pts2, stats2, ideal2, roughness2
                 refits += ("near_rim",)
