@@ -443,3 +443,23 @@ def test_cli_vcd_with_an_absurd_timestamp(ref_vcd, tmp_path, capsys):
     late.write_text("\n".join(lines + ["#99999999999999999"]) + "\n")
     assert cli.main(["decode-waveform", str(late), *argv]) == 2
     assert "the recording ends at 1e+08 s, beyond the 1e+06 s" in capsys.readouterr().out
+
+
+def test_a_flat_clipped_profile_has_no_frame_period_and_no_0_over_0():
+    """A clipped lamp's row profile is flat at the clip level over long runs (luminaire eval
+    job 133: 13.0 DN exactly): the frame-lag correlation of such an overlap was 0 / 0, a NaN
+    that numpy warned about and argmax could pick.  A flat overlap now scores 0: no period,
+    no warning; a striped profile beside it still gives its period."""
+    import warnings
+
+    from receiver.signal.decoder import _frame_period_chip_rows
+    rng = np.random.default_rng(3)
+    flat = np.full(140, 13.0)                   # clipped at both ends, a little texture between
+    flat[25:115] += rng.normal(0.0, 0.1, 90)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert _frame_period_chip_rows(flat, np.arange(140), 3.7, 4.8) is None
+        chips = np.repeat(rng.integers(0, 2, 30), 4).astype(float)     # one 30-chip frame of 4 rows each
+        striped = np.concatenate([chips, chips, chips[:40]]) * 10.0 + rng.normal(0.0, 0.2, 280)
+        period = _frame_period_chip_rows(striped, np.arange(280), 3.7, 4.8)
+    assert period is not None and abs(period - 4.0) < 0.05

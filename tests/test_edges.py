@@ -74,11 +74,11 @@ def test_a_pass_keeps_at_most_max_lines_spread_over_the_lit_lines_and_ties_count
     interior = np.full(n, 98.0)
     interior[::3] = 49.0                                # exactly half of the brightest: still lit
     interior[1] = 48.9                                  # below half: dark
-    pts, plateau, background, lit = edge_lines(_region(a), rows, left, right, interior, q, lit_fraction=0.5,
-                                               min_contrast_dn=3.0, max_lines=None, half_window=3)
+    pts, plateau, background, lit, _ = edge_lines(_region(a), rows, left, right, interior, q, lit_fraction=0.5,
+                                                  min_contrast_dn=3.0, max_lines=None, half_window=3)
     assert lit == n - 1 and rows[1] not in pts[:, 1]
-    pts, *_, lit = edge_lines(_region(a), rows, left, right, interior, q, lit_fraction=0.5, min_contrast_dn=3.0,
-                              max_lines=10, half_window=3)
+    pts, *_, lit, _ = edge_lines(_region(a), rows, left, right, interior, q, lit_fraction=0.5, min_contrast_dn=3.0,
+                                 max_lines=10, half_window=3)
     lines = np.unique(pts[:, 1])
     assert lit == n - 1 and len(lines) == 10 and lines[0] == rows[0] and lines[-1] == rows[-1]
     # both ends of each line, on the disc's edge

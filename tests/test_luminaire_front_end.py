@@ -326,3 +326,27 @@ def test_a_bulb_s_glow_curving_up_to_its_core_does_not_inflate_the_outline():
             ratios, refused = fitted_or_refused(gray, truth, axis)
             assert ratios is not None, (axis, seed, refused)
             assert np.all(np.abs(ratios - 1) < 0.01), (axis, diameter_px, seed, ratios)
+
+
+@pytest.mark.parametrize("axis", ["rows", "columns"])
+def test_a_hotspot_s_gentle_curve_toward_the_rim_does_not_inflate_the_outline(axis):
+    """8x hotspots on 80 and 120 px discs, rendered noise-free at 3x the preset's brightness so
+    that only the edge model's bias is left: a line fitted to the level 3..15 px in (edges.c's
+    k) overstates its slope at the rim, where the hotspot still curves the level up, and the
+    outlines came out 0.15-0.36 % large.  Taken to the rim along the parabola fitted there
+    (a lamp whose body is over 1.8x its rim: edges.edge_crossings' ``curved``), they are
+    within 0.06 % at 120 px and 0.16 % at 80 px (measured; asserted: the largest error under
+    0.08 % at 120 px, the two seeds' mean under 0.13 % at 80 px)."""
+    from receiver.simulate import real_luminaire_options
+    options = real_luminaire_options(clutter=False, hotspot_gain=8.0, lamp_level=0.15, full_well_e=1e12,
+                                     read_noise_e=0.0)
+    for diameter_px, tolerance in ((80.0, 0.0013), (120.0, 0.0008)):
+        distance = 2000.0 * 0.175 / diameter_px
+        errors = []
+        for seed in (1, 2):
+            gray, truth = render(LAMP, profile_along(axis), 2000.0, (0.0, 0.0, 2.5 - distance), seed=seed,
+                                 options=options)
+            ratios, refused = fitted_or_refused(gray, truth, axis)
+            assert ratios is not None, (diameter_px, seed, refused)
+            errors.append(np.max(np.abs(ratios - 1)))
+        assert (np.mean(errors) if diameter_px < 100 else np.max(errors)) < tolerance, (diameter_px, errors)

@@ -7,8 +7,9 @@
  * edge_crossings: per edge i < n: line r[i], and in edges (5 x n): guess g, direction inw
  * (+1 / -1) toward the lamp, stretch st, |grad rho^2| gr, half chord room (NaN: one side cut
  * off); near_rim: the edge level for light that rises on right inside the rim (below);
- * body_cap (> 0): the edge level at most body_cap x the edge's contrast 3..9 px in (edges.py
- * says why).  Out (4 x n): x (NaN where there is no edge), plateau, background, contrast.
+ * body_cap (> 0): the edge level at most body_cap x the edge's contrast 3..9 px in; curved: the
+ * level extrapolated to the rim along a parabola, not a line (edges.py says why for both).
+ * Out (4 x n): x (NaN where there is no edge), plateau, background, contrast.
  * Returns 0; -1 if out of memory, -2 if a line is outside the region.
  */
 #include <math.h>
@@ -67,6 +68,13 @@ static const long MIN_SLOPE_LINES = 10;
  * overstates the one at the rim: where the lamp's slope 9..15 px in is over CURVED_RIM_RATIO
  * times its slope 3..9 px in, k is the latter (edges.py says what it changed). */
 static const double CURVED_RIM_RATIO = 2.0;
+/* A lamp with a hotspot (body_ratio's median over HOTSPOT_BODY_RATIO: edge_lines' curved) curves
+ * up all the way in, however gently: its level is taken to the rim along the parabola fitted over
+ * the same span (3..15 px, or 3..9 px where k is taken there), with one curvature per lamp (the
+ * median over lines, per unit rho^2 squared, relative to the contrast; clipped at MAX_RIM_BEND).
+ * edges.py says what it changed. */
+static const double HOTSPOT_BODY_RATIO = 1.8;
+static const double MAX_RIM_BEND = 1.0;
 
 static float sample(Line row, long nc, double x)
 {
@@ -80,7 +88,8 @@ static double clip(double v, double lo, double hi)
 }
 
 int edge_crossings(const Region *g, long n, const long *r, const double *edges,
-                   double min_contrast, long half_window, int near_rim, double body_cap, double *out)
+                   double min_contrast, long half_window, int near_rim, double body_cap, int curved,
+                   double *out)
 {
     long nl = g->nl, nc = g->nc;
     const double *guess = edges, *inw = edges + n, *st = edges + 2 * n, *gr = edges + 3 * n, *room = edges + 4 * n;
@@ -93,9 +102,11 @@ int edge_crossings(const Region *g, long n, const long *r, const double *edges,
     double *ks = malloc(sizeof(double) * (size_t)(n + 1));
     double *kbs = malloc(sizeof(double) * (size_t)(n + 1));
     double *k_near = malloc(sizeof(double) * (size_t)(n + 1)), *k_far = malloc(sizeof(double) * (size_t)(n + 1));
+    double *k_bend = malloc(sizeof(double) * (size_t)(n + 1)), *k_bend_near = malloc(sizeof(double) * (size_t)(n + 1));
     char *slope_line = malloc((size_t)n + 1);
-    if (!inner || !outer || !ks || !kbs || !k_near || !k_far || !slope_line) {
-        free(inner); free(outer); free(ks); free(kbs); free(k_near); free(k_far); free(slope_line);
+    if (!inner || !outer || !ks || !kbs || !k_near || !k_far || !k_bend || !k_bend_near || !slope_line) {
+        free(inner); free(outer); free(ks); free(kbs); free(k_near); free(k_far); free(k_bend); free(k_bend_near);
+        free(slope_line);
         return -1;
     }
     long m = 0;
@@ -132,49 +143,62 @@ int edge_crossings(const Region *g, long n, const long *r, const double *edges,
                         && contrast[i] > min_contrast && gr[i] > 0;
         m += slope_line[i];
     }
-    double k = 0.0, kb = 0.0;
+    double k = 0.0, kb = 0.0, bend = 0.0, bend_centre = 9.0;
     if (m >= MIN_SLOPE_LINES) {
         long q = 0;
         for (long i = 0; i < n; i++) {
             if (!slope_line[i])
                 continue;
-            double si = 0.0, so = 0.0;
+            double si = 0.0, so = 0.0, sb = 0.0;
             for (int j = 0; j < N_SIDE; j++) {
                 double t = (j - 6.0) / 182.0;          /* least-squares slope weights */
                 si += inner[i * N_SIDE + j] * t;
                 so += outer[i * N_SIDE + j] * t;
+                /* and curvature: the orthogonal quadratic (j - 6)^2 - 14, sum of squares 2002 */
+                sb += inner[i * N_SIDE + j] * ((j - 6.0) * (j - 6.0) - 14.0) / 2002.0;
             }
-            double sn = 0.0, sf = 0.0;
+            double sn = 0.0, sf = 0.0, sbn = 0.0;
             for (int j = 0; j < 7; j++) {
-                double t = (j - 3.0) / 28.0;           /* over 3..9 and 9..15 px */
+                double t = (j - 3.0) / 28.0;           /* over 3..9 and 9..15 px; 3..9's curvature */
                 sn += inner[i * N_SIDE + j] * t;
                 sf += inner[i * N_SIDE + 6 + j] * t;
+                sbn += inner[i * N_SIDE + j] * ((j - 3.0) * (j - 3.0) - 4.0) / 84.0;
             }
             ks[q] = si / (contrast[i] * gr[i]);
             kbs[q] = so / contrast[i];
             k_near[q] = sn / (contrast[i] * gr[i]);
             k_far[q] = sf / (contrast[i] * gr[i]);
+            k_bend[q] = sb / (contrast[i] * gr[i] * gr[i]);
+            k_bend_near[q] = sbn / (contrast[i] * gr[i] * gr[i]);
             q++;
         }
         k = median(ks, m);
         double kn = median(k_near, m), kf = median(k_far, m);
-        if (kn > 0 && kf > CURVED_RIM_RATIO * kn)
+        int sharp = kn > 0 && kf > CURVED_RIM_RATIO * kn;
+        if (sharp)
             k = kn;
+        if (curved) {
+            bend = clip(median(sharp ? k_bend_near : k_bend, m), -MAX_RIM_BEND, MAX_RIM_BEND);
+            bend_centre = sharp ? 6.0 : 9.0;
+        }
         k = clip(k, -MAX_RIM_SLOPE, MAX_RIM_SLOPE);
         kb = clip(median(kbs, m), -MAX_GLARE_SLOPE, MAX_GLARE_SLOPE);
     }
     for (long i = 0; i < n; i++) {
         Line row = line_of(g, r[i]);
         double deepest = isnan(room[i]) ? INFINITY : fmax(SMALL_PLATEAU_SHARE * room[i], 3.0);
-        double weight[N_EDGE], count = 0.0, lever = 0.0;
+        double weight[N_EDGE], count = 0.0, lever = 0.0, lever_bend = 0.0;
         long depth[N_EDGE];
         for (int j = 0; j < N_EDGE; j++) {
-            weight[j] = 3 + j <= deepest ? 1.0 : 0.0;
+            double d = 3 + j;
+            weight[j] = d <= deepest ? 1.0 : 0.0;
             count += weight[j];
-            lever += (3 + j) * weight[j];
-            depth[j] = lrint(inw[i] * st[i] * (3 + j));
+            lever += d * weight[j];
+            lever_bend += (d * d - 2.0 * bend_centre * d) * weight[j];   /* the parabola's rise from the rim */
+            depth[j] = lrint(inw[i] * st[i] * d);
         }
         lever /= count;
+        lever_bend /= count;
         double cap = INFINITY;
         if (body_cap > 0) {             /* of the full 3..9 px plateau, as body_ratio measures the rim */
             double full = 0.0;
@@ -183,7 +207,7 @@ int edge_crossings(const Region *g, long n, const long *r, const double *edges,
             cap = body_cap * (full / N_MEAN - background[i]);
         }
         double bg0 = background[i] - 7.0 * kb * contrast[i];
-        double below = lever * k * gr[i] * contrast[i] + bg0;
+        double below = (lever * k + lever_bend * bend * gr[i]) * gr[i] * contrast[i] + bg0;
         long near[N_NEAR] = {0};
         double below_near = 0.0;
         if (near_rim) {
@@ -226,7 +250,8 @@ int edge_crossings(const Region *g, long n, const long *r, const double *edges,
             ok_out = ok;
         }
     }
-    free(inner); free(outer); free(ks); free(kbs); free(k_near); free(k_far); free(slope_line);
+    free(inner); free(outer); free(ks); free(kbs); free(k_near); free(k_far); free(k_bend); free(k_bend_near);
+    free(slope_line);
     return 0;
 }
 
@@ -479,16 +504,19 @@ int body_ratio(const Region *g, long n, const long *rows, const double *gl, cons
  * integer DN, is lit whatever the rounding), at most max_lines of them (> 0) spread evenly,
  * both ends of each; with the outline q (9, or NULL in a first pass) the samples are placed
  * along its normal; near_rim: as edge_crossings; body_cap (> 0): the edge level at most body_cap
- * times the lamp's body level (body_ratio's median beside these chords).  Out (4 x 2n): x,
- * line, plateau, background of the edge points found; counts[0]: lit lines.  Returns the
- * number of points; -1 if out of memory, -2 if a line is outside the region. */
+ * times the lamp's body level (body_ratio's median beside these chords; over
+ * HOTSPOT_BODY_RATIO, the level is taken to the rim along a parabola: edge_crossings' curved).
+ * Out (4 x 2n): x, line, plateau, background of the edge points found; counts[0]: lit lines;
+ * body (2): body_ratio beside these chords.  Returns the number of points; -1 if out of
+ * memory, -2 if a line is outside the region. */
 long edge_lines(const Region *g, long n, const long *rows, const double *chords,
                 const double *q, double lit_fraction, double min_contrast, long max_lines, long half_window,
-                int resample, int near_rim, double body_cap, double *out, long *counts)
+                int resample, int near_rim, double body_cap, double *out, long *counts, double *body)
 {
     const double *gl = chords, *gr = chords + n, *interior = chords + 2 * n;
     long nc = g->nc;
     counts[0] = 0;
+    body[0] = body[1] = 0.0;
     if (n == 0)
         return 0;
     double *capped = malloc(sizeof(double) * (size_t)n);
@@ -565,20 +593,18 @@ long edge_lines(const Region *g, long n, const long *rows, const double *chords,
     for (int k = 1; k < 5; k++)          /* close up the rows to e each */
         memmove(edges + k * e, edges + 2 * k * n, sizeof(double) * (size_t)e);
     long status = 0, npts = 0;
-    double level_cap = 0.0;
-    if (body_cap > 0) {        /* in body levels, measured beside these chords (as the contrasts are) */
-        double body[2];
-        if ((status = body_ratio(g, n, rows, gl, gr, min_contrast, body)) != 0)
-            goto done;
-        level_cap = body_cap * body[0];
-    }
-    if ((status = edge_crossings(g, e, r, edges, min_contrast, half_window, near_rim, level_cap, res)) != 0)
+    /* in body levels, measured beside these chords (as the contrasts are) */
+    if ((status = body_ratio(g, n, rows, gl, gr, min_contrast, body)) != 0)
+        goto done;
+    double level_cap = body_cap > 0 ? body_cap * body[0] : 0.0;
+    int curved = body[0] >= HOTSPOT_BODY_RATIO;
+    if ((status = edge_crossings(g, e, r, edges, min_contrast, half_window, near_rim, level_cap, curved, res)) != 0)
         goto done;
     if (resample) {        /* the levels again beside the crossings found, searched within 3 px */
         for (long i = 0; i < e; i++)
             if (isfinite(res[i]))
                 edges[i] = res[i];
-        if ((status = edge_crossings(g, e, r, edges, min_contrast, 3, near_rim, level_cap, res)) != 0)
+        if ((status = edge_crossings(g, e, r, edges, min_contrast, 3, near_rim, level_cap, curved, res)) != 0)
             goto done;
     }
     for (long i = 0; i < e; i++) {

@@ -29,7 +29,7 @@ _LIB = load("edges", __file__)
 _P, _L, _D = ctypes.c_void_p, ctypes.c_long, ctypes.c_double
 _C = _LIB.edge_crossings
 _C.restype = ctypes.c_int
-_C.argtypes = [_P, _L, _P, _P, _D, _L, ctypes.c_int, _D, _P]
+_C.argtypes = [_P, _L, _P, _P, _D, _L, ctypes.c_int, _D, ctypes.c_int, _P]
 _FIRST = _LIB.first_pass_chords
 _FIRST.restype = _L
 _FIRST.argtypes = [_P, _D, _D, _L, _D, _D, _P, _P, _P]
@@ -38,7 +38,7 @@ _PREDICTED.restype = _L
 _PREDICTED.argtypes = [_P, _P, _D, _P, _P]
 _LINES = _LIB.edge_lines
 _LINES.restype = _L
-_LINES.argtypes = [_P, _L, _P, _P, _P, _D, _D, _L, _L, ctypes.c_int, ctypes.c_int, _D, _P, _P]
+_LINES.argtypes = [_P, _L, _P, _P, _P, _D, _D, _L, _L, ctypes.c_int, ctypes.c_int, _D, _P, _P, _P]
 _BODY = _LIB.body_ratio
 _BODY.restype = ctypes.c_int
 _BODY.argtypes = [_P, _L, _P, _P, _P, _D, _P]
@@ -94,7 +94,7 @@ class Region:
 
 
 def edge_crossings(region: Region, r, g, inw, st, gr, room, min_contrast_dn: float, half_window: int,
-                   near_rim: bool = False, body_cap: float = 0.0):
+                   near_rim: bool = False, body_cap: float = 0.0, curved: bool = False):
     """(x, plateau, background, contrast), each (N,) float, of the N edges of ``region`` (see the
     module docstring): the levels beside each guess (DN: the plateau 3..9
     px inside, the background 4..10 px outside) and the sub-pixel across-position x (array
@@ -126,6 +126,18 @@ def edge_crossings(region: Region, r, g, inw, st, gr, room, min_contrast_dn: flo
     lamps 20-50 px it changed (21 bulbs), 24 came out closer, median semi-axis error 2.1 -> 1.0 %;
     50-100 px, 11 of 11 closer, 0.67 -> 0.46 %; over 100 px (41 lamps, the shorter lever's
     noise) 0.06 -> 0.07 %.  The default preset's lamps read at most 1.12, and none changed.
+    ``curved``: the level is taken to the rim along the parabola fitted over the same span (3..15
+    px, or 3..9 px where k is taken there), with one curvature per lamp as k is: a hotspot curves
+    the level up all the way in, however gently, and a line put the half-level low.
+    :func:`edge_lines` sets it where the lamp's body is over 1.8x its rim (edges.c,
+    HOTSPOT_BODY_RATIO, on :func:`body_ratio`'s median: 1.2-1.3 for the luminaire preset's flat
+    discs, 2-3.6 with its 4-8x hotspots, at most 1.17 on the default preset's static grid, which
+    it never changes).  8x hotspots rendered noise-free at 3x the preset's brightness: 120 px
+    across, 0.15-0.19 % large -> within 0.06 %; 80 px, 0.16-0.36 % -> within 0.16 %.  Luminaire
+    eval (seed 0): of the 18 lamps 50-100 px it changed (17 discs), 15 came out closer, median
+    semi-axis error 0.50 -> 0.23 %; pose ratio 1.139 -> 1.120.  Not on every lamp: an LED annulus
+    0.77-0.8 radii into a 170-225 px ring luminaire (body ~1.2) begins just past 15 px in, and a
+    parabola through its flank put those outlines 0.4-1.5 % small.
     The background 4..10 px outside is likewise extrapolated to the edge
     with one slope per lamp relative to the contrast (veiling glare is part of the lamp's
     light, so the stripes scale it too); at 5 % glare it otherwise moves the points ~0.01 px
@@ -151,7 +163,7 @@ def edge_crossings(region: Region, r, g, inw, st, gr, room, min_contrast_dn: flo
         edges[k] = v
     out = np.empty((4, n))          # x, plateau, background, contrast
     status = _C(region.ref, n, address(r), address(edges), float(min_contrast_dn), int(half_window),
-                int(near_rim), float(body_cap), address(out))
+                int(near_rim), float(body_cap), int(curved), address(out))
     if status == -2:
         raise IndexError(f"edge lines {r.min()}..{r.max()} outside the region's {region.nl} lines")
     if status != 0:
@@ -204,7 +216,7 @@ def predicted_chords(region: Region, q_local: np.ndarray, cap_fraction: float):
 def edge_lines(region: Region, rows, guess_l, guess_r, interior, q_local: np.ndarray | None, *, lit_fraction: float,
                min_contrast_dn: float, max_lines: int | None, half_window: int, resample: bool = False,
                near_rim: bool = False, body_cap: float = 0.0):
-    """(points (N, 2) as (across, line), plateau (N,), background (N,), lines_lit) of one pass
+    """(points (N, 2) as (across, line), plateau (N,), background (N,), lines_lit, body) of one pass
     over the chords (rows, guess_l, guess_r, interior): the lit lines (``interior`` at least
     ``lit_fraction`` of the brightest within 61 lines, those capped at twice the upper
     quartile, so that a line ending at a saturated core does not darken the rim's lines beside
@@ -214,7 +226,9 @@ def edge_lines(region: Region, rows, guess_l, guess_r, interior, q_local: np.nda
     ``resample``: the levels taken again beside the crossings found and searched within 3 px;
     ``near_rim``: as :func:`edge_crossings`; ``body_cap`` (> 0): the edge level at most this many
     times the lamp's body level (:func:`edge_crossings`' ``body_cap`` is this times the median
-    :func:`body_ratio` beside these chords, measured as the edges' contrasts are)."""
+    :func:`body_ratio` beside these chords, measured as the edges' contrasts are).  Also returned:
+    that :func:`body_ratio` (median, 90th percentile), which sets :func:`edge_crossings`'
+    ``curved``."""
     n = len(rows)
     rows = np.ascontiguousarray(rows, dtype=np.int64)
     chords = np.empty((3, n))
@@ -222,12 +236,13 @@ def edge_lines(region: Region, rows, guess_l, guess_r, interior, q_local: np.nda
     q = None if q_local is None else np.ascontiguousarray(q_local, dtype=float)
     out = np.empty((4, 2 * n))
     counts = np.zeros(1, dtype=np.int64)
+    body = np.zeros(2)
     m = _LINES(region.ref, n, address(rows), address(chords), None if q is None else address(q),
                float(lit_fraction), float(min_contrast_dn), int(max_lines or 0), int(half_window), int(resample),
-               int(near_rim), float(body_cap), address(out), address(counts))
+               int(near_rim), float(body_cap), address(out), address(counts), address(body))
     if m < 0:
         raise MemoryError("edge_lines: out of memory")
-    return out[:2, :m].T.copy(), out[2, :m], out[3, :m], int(counts[0])
+    return out[:2, :m].T.copy(), out[2, :m], out[3, :m], int(counts[0]), (float(body[0]), float(body[1]))
 
 
 def body_ratio(region: Region, rows, guess_l, guess_r, min_contrast_dn: float) -> tuple[float, float]:

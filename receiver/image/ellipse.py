@@ -42,7 +42,7 @@ import numpy as np
 from ..geometry.conic import (conic_centre_value, conic_to_ellipse, ellipse_parameters, ellipse_to_conic,
                               sampson_distance)
 from ..native import address, load
-from .edges import (Region, body_ratio, edge_lines, edge_roughness, first_pass_chords, linear_levels,
+from .edges import (Region, edge_lines, edge_roughness, first_pass_chords, linear_levels,
                     predicted_chords)
 
 _SWAP = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
@@ -197,8 +197,8 @@ class EdgeStats:
     # exposed): where each comes back near the background on either side (NaN: that side is
     # cut off), and how far outside the rim (px) that is expected to be
     lit_extent: tuple | None = None
-    # (rows, left, right) of the last pass's chords, as the outline before it predicted them
-    chords: tuple | None = None
+    # (median, 90th percentile) of edges.body_ratio beside the last pass's chords
+    body: tuple = (0.0, 0.0)
 
 
 # The first pass's rule (its constants are in edges.c): a row's edge guess is where it falls
@@ -234,7 +234,6 @@ def _edge_pass(reg: Region, q_local: np.ndarray | None, centre_local, blob_lines
                                                                         min_contrast_dn, blob_q=blob_q)
     else:
         rows, guess_l, guess_r, interior = predicted_chords(reg, q_local, cap_fraction)
-        stats.chords = (rows, guess_l, guess_r)
     stats.lines_total = len(rows)
     if q_local is None and len(rows):
         # how far outside the rim the guesses land: where a blurred edge (PSF ~1 px) has fallen
@@ -246,7 +245,7 @@ def _edge_pass(reg: Region, q_local: np.ndarray | None, centre_local, blob_lines
     # diffuser falloff and the short chords near the caps).  Half the chord bounds how deep a
     # small lamp's plateau is sampled, in the first pass too: else a hotspot 3..9 px in puts the
     # half-level on it and the next passes stay there.
-    pts, plateau, background, stats.lines_lit = edge_lines(
+    pts, plateau, background, stats.lines_lit, stats.body = edge_lines(
         reg, rows, guess_l, guess_r, interior, q_local, lit_fraction=lit_fraction,
         min_contrast_dn=min_contrast_dn, max_lines=max_lines, half_window=half_window, resample=resample,
         near_rim=near_rim, body_cap=body_cap)
@@ -544,9 +543,7 @@ def _body_refit(reg: Region, q: np.ndarray, stats: EdgeStats, opts: dict):
     with the edge level capped at BODY_CAP of the lamp's body level (edges.edge_lines
     ``body_cap``), or None: the lamp's rim is no brighter than its body, or the refit is not
     ``q`` grown concentrically.  The body is measured on the last pass's chords."""
-    if stats.chords is None:
-        return None
-    if not 0 < body_ratio(reg, *stats.chords, opts["min_contrast_dn"])[1] < 1.0 / BODY_RIM_RATIO:
+    if not 0 < stats.body[1] < 1.0 / BODY_RIM_RATIO:
         return None
     try:
         q2, pts2, stats2 = _outline(reg, (q, None, None, None), near_rim=False, body_cap=BODY_CAP, **opts)

@@ -391,10 +391,13 @@ def _frame_period_chip_rows(y, rows, c_min, c_max, min_overlap_chips=4.0):
     cs2 = np.concatenate(([0.0], np.cumsum(y * y)))
     m = n - lags                                        # overlap: y[:m] against y[lag:]
     sa, sb = cs[m], cs[n] - cs[lags]
-    var_a = np.maximum(cs2[m] - sa * sa / m, 1e-300)
-    var_b = np.maximum(cs2[n] - cs2[lags] - sb * sb / m, 1e-300)
+    var_a = cs2[m] - sa * sa / m
+    var_b = cs2[n] - cs2[lags] - sb * sb / m
     cross = np.correlate(y, y, "full")[n - 1 + lags]    # sum_i y[i] y[i + lag]
-    corr = (cross - sa * sb / m) / np.sqrt(var_a * var_b)
+    # An overlap with no variance (a clipped lamp's flat profile) matches nothing: 0, not 0 / 0.
+    varied = (var_a > 1e-12 * cs2[n]) & (var_b > 1e-12 * cs2[n])
+    corr = np.zeros(len(lags))
+    corr[varied] = (cross - sa * sb / m)[varied] / np.sqrt(var_a[varied] * var_b[varied])
     k = int(np.flatnonzero(frame)[np.argmax(corr[frame])])
     decorrelated = np.flatnonzero(corr < 0)
     inside = 0 < k < len(lags) - 1 and frame[k - 1]     # a peak, not the range's end
