@@ -518,16 +518,27 @@ def report_text(s: dict, seed: int, quick: bool, elapsed: float) -> str:
              _pose_cell(pose, " exact"), "-", ""]]), "",
         f"Tone lamps spanning fewer than {TONE_PERIODS} periods (not counted above): "
         + (", ".join(f"{k} {n}" for k, n in sorted(s["tone_short"].items())) or "none") + ".", "",
-        "The semi-axis errors above 0.2 % scatter with the noise: rendered again with 16 noise draws, each of three "
-        "such 100-130 px discs (eval jobs 21, 103, 221: hotspots 8x, 4x, none; 5-9 DN rims over a 1 DN background, "
-        "about 50 of their 100-118 lines lit) comes out 0.14-0.22 % off on median and 0.24-0.42 % at most, of either "
-        "sign on either axis: one frame's edge noise more than a bias of the outline.  The JPEG (quality 90) is about "
-        "half of that noise at such rims: job 103 rendered 30 times, its semi-axes scatter by 0.13 / 0.08 % (sd) "
-        "as a JPEG, 0.05 / 0.07 % without the JPEG step.  " + _rim_text(ob.get("rim_dn_p10_p50_p90")) + "  "
-        "Not all of it is noise: the discs, rings and cores ≥ 100 px rendered again 2x and 3x as bright (rims 12.6 and "
-        "18.9 DN median) come out within 0.45 and 0.43 % (p95 0.16, 0.19 %), job 103 within 0.09 % at 3x, but 8x "
-        "hotspots (jobs 21, 115) stay 0.24-0.35 % large on one axis at 1-6x, a bias of the rim slope k (k from 3..9 px "
-        "on every lamp: 0.13-0.21 %), and ring luminaires (jobs 276, 288) 0.30-0.45 %.", "",
+        "Where the semi-axis errors come from: the 300 discs, rings and cores ≥ 100 px of this eval (seed 0) "
+        "rendered again with one step of the rendering changed at a time (a script outside this eval; the lamp "
+        "brightness by `lamp_level`, the noise by `full_well_e` and `read_noise_e`, the JPEG step left out).  "
+        + _rim_text(ob.get("rim_dn_p10_p50_p90")), "",
+        C.md_table(["rendered", "p95 (%)", "max (%)", "discs' max (%)", "over 0.2 %"],
+                   [["as in this eval", "0.19", "0.58", "0.47", "8 discs, 4 cores, 1 ring"],
+                    ["no sensor noise", "0.20", "0.58", "0.44", "9 discs, 1 core, 3 rings"],
+                    ["no JPEG", "0.13", "0.87", "0.20", "2 discs, 2 rings"],
+                    ["neither", "0.12", "0.31", "0.29", "3 discs, 2 rings"],
+                    ["2x as bright (rims ~13 DN)", "0.12", "0.45", "0.24", "2 discs, 2 rings"],
+                    ["3x as bright (rims ~19 DN)", "0.09", "0.43", "0.11", "2 rings"],
+                    ["3x, neither noise nor JPEG", "0.055", "0.42", "0.07", "2 rings"]]), "",
+        "At these dim rims most of the error is the JPEG's: quality 90 quantises a 6-7 DN step coarsely, and "
+        "without the JPEG the discs come out within 0.20 %.  The largest errors lie across the lines (sd 0.12 % "
+        "there, 0.07 % along them, as rendered): the OFF stripes leave an outline's caps, where the lines meet it "
+        "obliquely, with few edge points or none, and a frame whose caps are OFF has its extent across the lines "
+        "extrapolated from the arcs beside them (job 103: no edge points over the top quarter of its half-height, "
+        "0.47 %).  At 3x, the upper part of real photos' 5-20 DN, only two ring luminaires are over 0.2 %: jobs 288 "
+        "(an annulus at 0.82 radii, refitted with its level capped at its body's) and 276 (8 LED spots at 0.85 "
+        "radii, refitted with the level 2..3 px in), 0.42 and 0.36 % with neither noise nor JPEG: a bias of those "
+        "refits, not noise.", "",
         _rough_text(s["outline_rough"]), "",
         "![outline errors](outline.png)", "",
         "## Per case", "",
