@@ -332,8 +332,8 @@ def summarise_setting(F_data, infos, poses, setting: Setting, z3, z1, sd_f_image
     frame_e3d = expected_norm(cov[:, :3, :3], z3)
     tilt = np.array([i["tilt_rad"] for i in infos])
     out = {"frames_refused": int((~keep).sum()), "frame_e3d_m": C.stats(frame_e3d[keep]),
-           "mean_abs_deg": {k: float(np.degrees(math.sqrt(2 / math.pi) * sd_e[keep, j].mean()))
-                            for j, k in enumerate(("pitch", "roll", "azimuth"))},
+           "mean_abs_deg": {k: float(np.degrees(math.sqrt(2 / math.pi) * sd_e[keep, j].mean())) if keep.any()
+                            else float("nan") for j, k in enumerate(("pitch", "roll", "azimuth"))},
            "median_abs_f_tilt_gt_10": mixture_median_abs(sd_f[keep & (tilt > FOCAL_MIN_TILT_RAD)], z1),
            "cov": cov, "keep": keep, "sd_euler_rad": sd_e}
     points = np.array([p.point for p in poses])
@@ -762,7 +762,8 @@ def _posture_means(poses, keep: np.ndarray, abs_err: np.ndarray) -> dict:
 def _abs_mean_normal(mu: np.ndarray, sd: np.ndarray) -> np.ndarray:
     """E|X| for X ~ N(mu, sd^2), elementwise."""
     sd = np.maximum(sd, 1e-300)
-    return sd * math.sqrt(2 / math.pi) * np.exp(-0.5 * (mu / sd) ** 2) + mu * (1 - 2 * ndtr(-mu / sd))
+    ratio = np.clip(mu / sd, -40.0, 40.0)           # exp(-800) is 0 already: no overflow to get there
+    return sd * math.sqrt(2 / math.pi) * np.exp(-0.5 * ratio ** 2) + mu * (1 - 2 * ndtr(-ratio))
 
 
 def _efficient_moments(F_data, g, cov, setting: Setting, theta: np.ndarray):
