@@ -130,9 +130,9 @@ def edge_crossings(region: Region, r, g, inw, st, gr, room, min_contrast_dn: flo
     px, or 3..9 px where k is taken there), with one curvature per lamp as k is: a hotspot curves
     the level up all the way in, however gently, and a line put the half-level low.
     :func:`edge_lines` sets it where the lamp's body is over 1.8x its rim (edges.c,
-    HOTSPOT_BODY_RATIO, on :func:`body_ratio`'s median: 1.2-1.3 for the luminaire preset's flat
-    discs, 2-3.6 with its 4-8x hotspots, at most 1.17 on the default preset's static grid, which
-    it never changes).  8x hotspots rendered noise-free at 3x the preset's brightness: 120 px
+    HOTSPOT_BODY_RATIO, on :func:`body_ratio`'s median: 1.0-1.3 for the luminaire preset's flat
+    discs, 1.9-3.6 with its 4-8x hotspots 50 px and over, at most 1.17 on the default preset's
+    static grid, which it never changes).  8x hotspots rendered noise-free at 3x the preset's brightness: 120 px
     across, 0.15-0.19 % large -> within 0.06 %; 80 px, 0.16-0.36 % -> within 0.16 %.  Luminaire
     eval (seed 0): of the 18 lamps 50-100 px it changed (17 discs), 15 came out closer, median
     semi-axis error 0.50 -> 0.23 %; pose ratio 1.139 -> 1.120.  Not on every lamp: an LED annulus
