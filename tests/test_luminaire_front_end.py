@@ -255,23 +255,28 @@ def test_ring_luminaires_with_led_spots_at_the_rim_are_refitted_or_flagged_rough
             assert rep.to_json()["ellipse"]["roughness"] > MAX_ROUGHNESS
 
 
-def test_outlines_nudged_by_led_spots_at_the_rim_are_refitted_at_the_rim_s_level():
-    """8 LED spots at 0.85 radii of a 140 px ring luminaire, readout along rows: without the
+@pytest.mark.parametrize("axis", ["rows", "columns"])
+def test_outlines_nudged_by_led_spots_at_the_rim_stay_within_1_percent(axis):
+    """8 LED spots at 0.85 radii of a 140 px ring luminaire.  Along rows, without the near_rim
     refit the outlines came out 1.7-2.1 % small at roughness 2.5-2.8, under the flag; fitted
-    again with the rim's level 2..3 px in they are within 0.7 % at 1.0-1.2."""
+    again with the rim's level 2..3 px in they were within 0.7 % at 1.0-1.2.  The spots also
+    lift their lines' interior level 2-3x, and the lit test dropped the ON lines between them
+    (33 of 128 lit), leaving the caps without points: 0.8-2.2 % small (along columns) and up to
+    1.45 % (rows), unflagged.  Judged by the lower of their interior and body levels
+    (edges.c, SPOT_BODY_RATIO), the 12 frames (seeds 1-6) are within 0.83 % (measured)."""
     from receiver.image.ellipse import REFIT_ROUGHNESS
     from receiver.simulate import ring_luminaire_options
-    for seed in (1, 2, 4):
-        gray, truth = render(LAMP, profile_along("rows"), 2000.0, (0.0, 0.0, 0.0), seed=seed,
+    for seed in range(1, 7):
+        gray, truth = render(LAMP, profile_along(axis), 2000.0, (0.0, 0.0, 0.0), seed=seed,
                              options=ring_luminaire_options(clutter=False, ring_leds=8, ring_gain=3.0,
                                                             ring_radius=0.85))
         e = truth["lamps"][0]["ellipse"]
-        blobs = lamp_blobs(detect_blobs(gray, readout_axis="rows"))
+        blobs = lamp_blobs(detect_blobs(gray, readout_axis=axis))
         blob = min(blobs, key=lambda b: np.hypot(*(np.asarray(b.centre_px) - e["centre_px"])))
-        fit = fit_lamp(gray, blob, readout_axis="rows")
+        fit = fit_lamp(gray, blob, readout_axis=axis)
         true_axes = np.sort(np.asarray(e["semi_axes_px"]))
         err = float(np.max(np.abs(np.sort(fit.semi_axes_px) - true_axes) / true_axes))
-        assert err < 0.007 and fit.roughness < REFIT_ROUGHNESS, (seed, err, fit.roughness)
+        assert err < 0.01 and fit.roughness < REFIT_ROUGHNESS, (seed, err, fit.roughness)
 
 
 @pytest.mark.parametrize("axis", ["rows", "columns"])

@@ -435,8 +435,9 @@ static const double MAX_STRETCH = 3.0;
  * evenly), the level 0.35..0.6 of the half chord from the chord's middle over the level 3..9 px
  * inside each end, both over the background 4..10 px outside that end (the stripes scale a
  * line, not its shape).  out[0]: the median over those ends, out[1]: their 90th percentile
- * (under 1 only if the rim is bright all around, not at a few LED spots); both 0 if fewer than
- * MIN_BODY_ENDS ends have a rim contrast over min_contrast.  Returns 0, -1 if out of memory. */
+ * (under 1 only if the rim is bright all around, not at a few LED spots), out[2]: their 10th
+ * percentile (under 1 where spots light some ends); all 0 if fewer than MIN_BODY_ENDS ends have
+ * a rim contrast over min_contrast.  Returns 0, -1 if out of memory. */
 static const double BODY_CHORD_SHARE = 0.9;
 static const long MIN_BODY_ENDS = 5;
 #define BODY_SAMPLES 8          /* pixels read on each side of a line's body: its level, not its detail */
@@ -459,7 +460,7 @@ int body_ratio(const Region *g, long n, const long *rows, const double *gl, cons
 {
     long nc = g->nc, k = 0, q = 0;
     double *chords = malloc(sizeof(double) * (size_t)(n + 1)), *ratio = malloc(sizeof(double) * (size_t)(2 * n + 1));
-    out[0] = out[1] = 0.0;
+    out[0] = out[1] = out[2] = 0.0;
     if (!chords || !ratio) {
         free(chords); free(ratio);
         return -1;
@@ -492,22 +493,36 @@ int body_ratio(const Region *g, long n, const long *rows, const double *gl, cons
     }
     if (q >= MIN_BODY_ENDS) {
         out[1] = select_kth(ratio, q, (long)(0.9 * (double)(q - 1)));
+        out[2] = select_kth(ratio, q, (long)(0.1 * (double)(q - 1)));
         out[0] = median(ratio, q);
     }
     free(chords); free(ratio);
     return 0;
 }
 
+/* LED spots that light a lamp's rim at some of its ends only (body_ratio's 10th percentile under
+ * SPOT_BODY_RATIO, its 90th not: spots, not an annulus) lift those lines' interior level 2-3x,
+ * and the lit test dropped the ON lines between them: a 140 px ring of 8 spots at 0.85 radii
+ * had 33 of its 128 lines lit, none near its caps, and came out 1.4-2.2 % small on one axis.
+ * On such a lamp at least SPOT_MIN_WIDTH px wide, a line through its middle (its chord at least
+ * SPOT_CHORD_SHARE of the widest) is judged by the lower of its interior and its body level
+ * (0.35..0.6 of the half chord from the middle): within 0.83 % on those frames.  Smaller lamps
+ * are left alone: there it turned refusals into outlines 2.6-15 % off (a 51 px ring, a 24 px
+ * bulb of the luminaire eval), and their body lies too near their rim to tell. */
+static const double SPOT_BODY_RATIO = 0.8;
+static const double SPOT_MIN_WIDTH = 100.0;
+static const double SPOT_CHORD_SHARE = 0.7;
+
 /* One edge pass over n chords (rows, chords: 3 x n guess left, guess right, interior level):
  * the lit lines (interior >= lit_fraction of the brightest within LIT_WINDOW lines, those
  * capped at LIT_CAP x the upper quartile; in double, so that an exact tie, common with
- * integer DN, is lit whatever the rounding), at most max_lines of them (> 0) spread evenly,
+ * integer DN, is lit whatever the rounding; LED spots: above), at most max_lines of them (> 0) spread evenly,
  * both ends of each; with the outline q (9, or NULL in a first pass) the samples are placed
  * along its normal; near_rim: as edge_crossings; body_cap (> 0): the edge level at most body_cap
  * times the lamp's body level (body_ratio's median beside these chords; over
  * HOTSPOT_BODY_RATIO, the level is taken to the rim along a parabola: edge_crossings' curved).
  * Out (4 x 2n): x, line, plateau, background of the edge points found; counts[0]: lit lines;
- * body (2): body_ratio beside these chords.  Returns the number of points; -1 if out of
+ * body (3): body_ratio beside these chords.  Returns the number of points; -1 if out of
  * memory, -2 if a line is outside the region. */
 long edge_lines(const Region *g, long n, const long *rows, const double *chords,
                 const double *q, double lit_fraction, double min_contrast, long max_lines, long half_window,
@@ -516,7 +531,7 @@ long edge_lines(const Region *g, long n, const long *rows, const double *chords,
     const double *gl = chords, *gr = chords + n, *interior = chords + 2 * n;
     long nc = g->nc;
     counts[0] = 0;
-    body[0] = body[1] = 0.0;
+    body[0] = body[1] = body[2] = 0.0;
     if (n == 0)
         return 0;
     double *capped = malloc(sizeof(double) * (size_t)n);
@@ -525,15 +540,39 @@ long edge_lines(const Region *g, long n, const long *rows, const double *chords,
     /* the edges, as edge_crossings takes them: rows of one (5 x e) buffer, e <= 2 n */
     double *edges = malloc(sizeof(double) * (size_t)(10 * n));
     double *res = malloc(sizeof(double) * (size_t)(8 * n));
-    if (!capped || !lit || !r || !edges || !res) {
-        free(capped); free(lit); free(r); free(edges); free(res);
+    double *level = malloc(sizeof(double) * (size_t)n);     /* what the lit test compares */
+    if (!capped || !lit || !r || !edges || !res || !level) {
+        free(capped); free(lit); free(r); free(edges); free(res); free(level);
         return -1;
     }
+    long status = 0, npts = 0;
+    if ((status = body_ratio(g, n, rows, gl, gr, min_contrast, body)) != 0)
+        goto done;
     for (long i = 0; i < n; i++)
-        capped[i] = interior[i];
+        level[i] = interior[i];
+    double widest = 0.0;
+    for (long i = 0; i < n; i++)
+        if (isfinite(gl[i]) && isfinite(gr[i]) && gr[i] - gl[i] > widest)
+            widest = gr[i] - gl[i];
+    if (widest >= SPOT_MIN_WIDTH && body[2] > 0 && body[2] < SPOT_BODY_RATIO && body[1] >= SPOT_BODY_RATIO) {
+        for (long i = 0; i < n; i++) {
+            double lo = gl[i], hi = gr[i];
+            if (!(isfinite(lo) && isfinite(hi) && hi - lo >= SPOT_CHORD_SHARE * widest))
+                continue;
+            Line row = line_of(g, rows[i]);
+            long l = lrint(lo), h = lrint(hi), mid = lrint(0.5 * (lo + hi));
+            long a0 = lrint(0.175 * (hi - lo)), a1 = lrint(0.3 * (hi - lo));
+            double b = 0.5 * (body_mean(row, nc, mid - a1, mid - a0) + body_mean(row, nc, mid + a0, mid + a1))
+                       - 0.5 * (mean_of(row, nc, l - 10, l - 4) + mean_of(row, nc, h + 4, h + 10));
+            if (b < level[i])
+                level[i] = b;
+        }
+    }
+    for (long i = 0; i < n; i++)
+        capped[i] = level[i];
     double cap = LIT_CAP * select_kth(capped, n, (long)(0.75 * (double)(n - 1)));   /* the upper quartile */
     for (long i = 0; i < n; i++)
-        capped[i] = fmin(interior[i], cap);
+        capped[i] = fmin(level[i], cap);
     long m = 0;
     for (long i = 0; i < n; i++) {
         /* the window's maximum (the ends repeated: the window clipped), compared inline: a
@@ -543,7 +582,7 @@ long edge_lines(const Region *g, long n, const long *rows, const double *chords,
         double env = capped[lo];
         for (long j = lo + 1; j <= hi; j++)
             env = capped[j] > env ? capped[j] : env;
-        if (interior[i] >= lit_fraction * env)
+        if (level[i] >= lit_fraction * env)
             lit[m++] = i;
     }
     counts[0] = m;
@@ -592,10 +631,7 @@ long edge_lines(const Region *g, long n, const long *rows, const double *chords,
         }
     for (int k = 1; k < 5; k++)          /* close up the rows to e each */
         memmove(edges + k * e, edges + 2 * k * n, sizeof(double) * (size_t)e);
-    long status = 0, npts = 0;
     /* in body levels, measured beside these chords (as the contrasts are) */
-    if ((status = body_ratio(g, n, rows, gl, gr, min_contrast, body)) != 0)
-        goto done;
     double level_cap = body_cap > 0 ? body_cap * body[0] : 0.0;
     int curved = body[0] >= HOTSPOT_BODY_RATIO;
     if ((status = edge_crossings(g, e, r, edges, min_contrast, half_window, near_rim, level_cap, curved, res)) != 0)
@@ -617,7 +653,7 @@ long edge_lines(const Region *g, long n, const long *rows, const double *chords,
         npts++;
     }
 done:
-    free(capped); free(lit); free(r); free(edges); free(res);
+    free(capped); free(lit); free(r); free(edges); free(res); free(level);
     return status < 0 ? status : npts;
 }
 

@@ -236,7 +236,7 @@ def edge_lines(region: Region, rows, guess_l, guess_r, interior, q_local: np.nda
     q = None if q_local is None else np.ascontiguousarray(q_local, dtype=float)
     out = np.empty((4, 2 * n))
     counts = np.zeros(1, dtype=np.int64)
-    body = np.zeros(2)
+    body = np.zeros(3)
     m = _LINES(region.ref, n, address(rows), address(chords), None if q is None else address(q),
                float(lit_fraction), float(min_contrast_dn), int(max_lines or 0), int(half_window), int(resample),
                int(near_rim), float(body_cap), address(out), address(counts), address(body))
@@ -257,7 +257,7 @@ def body_ratio(region: Region, rows, guess_l, guess_r, min_contrast_dn: float) -
     rows = np.ascontiguousarray(rows, dtype=np.int64)
     lo = np.ascontiguousarray(guess_l, dtype=float)
     hi = np.ascontiguousarray(guess_r, dtype=float)
-    out = np.empty(2)
+    out = np.empty(3)
     if _BODY(region.ref, len(rows), address(rows), address(lo), address(hi), float(min_contrast_dn), address(out)):
         raise MemoryError("body_ratio: out of memory")
     return float(out[0]), float(out[1])
