@@ -261,7 +261,7 @@ def test_outlines_nudged_by_led_spots_at_the_rim_stay_within_1_percent(axis):
     refit the outlines came out 1.7-2.1 % small at roughness 2.5-2.8, under the flag; fitted
     again with the rim's level 2..3 px in they were within 0.7 % at 1.0-1.2.  The spots also
     lift their lines' interior level 2-3x, and the lit test dropped the ON lines between them
-    (33 of 128 lit), leaving the caps without points: 0.8-2.2 % small (along columns) and up to
+    (33 of 128 lit), leaving the caps without points: 0.4-2.2 % small (along columns) and up to
     1.45 % (rows), unflagged.  Judged by the lower of their interior and body levels
     (edges.c, SPOT_BODY_RATIO), the 12 frames (seeds 1-6) are within 0.83 % (measured)."""
     from receiver.image.ellipse import REFIT_ROUGHNESS

@@ -503,12 +503,12 @@ int body_ratio(const Region *g, long n, const long *rows, const double *gl, cons
 /* LED spots that light a lamp's rim at some of its ends only (body_ratio's 10th percentile under
  * SPOT_BODY_RATIO, its 90th not: spots, not an annulus) lift those lines' interior level 2-3x,
  * and the lit test dropped the ON lines between them: a 140 px ring of 8 spots at 0.85 radii
- * had 33 of its 128 lines lit, none near its caps, and came out 1.4-2.2 % small on one axis.
+ * had 33 of its 128 lines lit, none near its caps, and came out up to 2.2 % small on one axis.
  * On such a lamp at least SPOT_MIN_WIDTH px wide, a line through its middle (its chord at least
  * SPOT_CHORD_SHARE of the widest) is judged by the lower of its interior and its body level
  * (0.35..0.6 of the half chord from the middle): within 0.83 % on those frames.  Smaller lamps
  * are left alone: there it turned refusals into outlines 2.6-15 % off (a 51 px ring, a 24 px
- * bulb of the luminaire eval), and their body lies too near their rim to tell. */
+ * bulb of the luminaire eval). */
 static const double SPOT_BODY_RATIO = 0.8;
 static const double SPOT_MIN_WIDTH = 100.0;
 static const double SPOT_CHORD_SHARE = 0.7;

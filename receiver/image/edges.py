@@ -220,7 +220,9 @@ def edge_lines(region: Region, rows, guess_l, guess_r, interior, q_local: np.nda
     over the chords (rows, guess_l, guess_r, interior): the lit lines (``interior`` at least
     ``lit_fraction`` of the brightest within 61 lines, those capped at twice the upper
     quartile, so that a line ending at a saturated core does not darken the rim's lines beside
-    it), at most ``max_lines`` of them spread evenly, both ends of each through
+    it; on a lamp 100 px and over whose LED spots light some of its ends, a middle line's body
+    level where that is lower: edges.c, SPOT_BODY_RATIO), at most ``max_lines`` of them spread
+    evenly, both ends of each through
     ``edge_crossings`` within ``half_window`` px of the guess.  ``q_local``: the outline that
     predicted the chords (samples along its normal) or None (a first pass: along the lines).
     ``resample``: the levels taken again beside the crossings found and searched within 3 px;
