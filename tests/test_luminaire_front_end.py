@@ -302,16 +302,18 @@ def test_the_luminaire_eval_s_annulus_lamps_at_the_rim_are_outlined_at_the_rim()
     """The luminaire eval's (seed 0) annulus lamps at 0.82-0.85 radii: job 306 (98 px) came out
     9.2 % small and job 279 (51 px) 6.2 %, both smooth and unflagged; job 288 (104 px) was
     refused as ending 8.8 px inside its light.  With the body-capped refit each is within 1 %
-    (measured 0.45, 0.96, 0.58 %), and its JSON says how it was fitted."""
+    (measured 0.48, 0.96, 0.21 %), and its JSON says how it was fitted.  Job 288's cap plateau,
+    sampled by the stretch, lay too shallow near its caps (0.58 %); sampled at its true depth
+    (edges.c, TRUE_DEPTH_MIN_RADIUS) it is within 0.3 %."""
     from receiver.eval import luminaire as L
     jobs = L.make_jobs(0, False)
-    for index in (306, 279, 288):
+    for index, tolerance in ((306, 0.01), (279, 0.01), (288, 0.003)):
         job = jobs[index]
         profile = L.profile_for(job["axis"], job.get("large", False))
         gray, truth, fix = L._located(job, profile, True)
         lamp = next(t for t in truth["lamps"] if "ellipse" in t)
         rec = L.lamp_record(lamp, fix, profile, gray)
-        assert rec["axes_rel_err"] is not None and rec["axes_rel_err"] < 0.01, (index, rec)
+        assert rec["axes_rel_err"] is not None and rec["axes_rel_err"] < tolerance, (index, rec)
         e = lamp["ellipse"]
         rep = L._near(np.asarray(e["centre_px"]), 0.5 * min(e["semi_axes_px"]) + 5, fix.lamps)[0]
         assert rep.fit.refits == ("body_cap",) and rep.to_json()["ellipse"]["refits"] == ["body_cap"], index

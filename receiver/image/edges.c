@@ -54,6 +54,14 @@ static float at(Line l, long c)
 #define N_EDGE 3
 #define N_NEAR 2
 static const double NEAR_RIM_RATIO = 1.25;
+/* body_cap's plateau is sampled at its true depth, on the circle of the outline's local radius
+ * (2 / |grad rho^2|) through the line, where that radius is at least this (px): on an oblique
+ * line the stretch put "3..9 px in" at 2.8-7.4 px (0.7 of the half-height), on an annulus' ramp
+ * that plateau was low, and the points near the caps landed up to 0.3 px outside (luminaire eval
+ * job 288, 104 px: 0.58 -> 0.21 %; annulus renders at 80 and 100 px, worst 1.48 and 1.15 % ->
+ * 1.08 and 0.90 %).  On smaller lamps it was no better (60 px renders: the same; job 279, 51 px:
+ * 0.96 -> 1.22 %). */
+static const double TRUE_DEPTH_MIN_RADIUS = 40.0;
 
 /* A small lamp's plateau and edge level are sampled no deeper than this share of its half
  * chord: 3..9 px inside a 10-30 px disc is its centre, and a hotspot there put the half-level
@@ -201,9 +209,14 @@ int edge_crossings(const Region *g, long n, const long *r, const double *edges,
         lever_bend /= count;
         double cap = INFINITY;
         if (body_cap > 0) {             /* of the full 3..9 px plateau, as body_ratio measures the rim */
-            double full = 0.0;
-            for (int j = 0; j < N_MEAN; j++)
-                full += inner[i * N_SIDE + j];
+            double full = 0.0, rad = gr[i] > 0 ? 2.0 / gr[i] : 0.0, h = rad / st[i];
+            for (int j = 0; j < N_MEAN; j++) {
+                double d = 3.0 + j, disc = h * h - 2.0 * rad * d + d * d;
+                if (rad >= TRUE_DEPTH_MIN_RADIUS)       /* d px deep on the circle, else the chord's middle */
+                    full += sample(row, nc, guess[i] + inw[i] * (disc > 0 ? h - sqrt(disc) : h));
+                else
+                    full += inner[i * N_SIDE + j];
+            }
             cap = body_cap * (full / N_MEAN - background[i]);
         }
         double bg0 = background[i] - 7.0 * kb * contrast[i];
