@@ -523,21 +523,20 @@ def report_text(s: dict, seed: int, quick: bool, elapsed: float) -> str:
         "brightness by `lamp_level`, the noise by `full_well_e` and `read_noise_e`, the JPEG step left out).  "
         + _rim_text(ob.get("rim_dn_p10_p50_p90")), "",
         C.md_table(["rendered", "p95 (%)", "max (%)", "discs' max (%)", "over 0.2 %"],
-                   [["as in this eval", "0.19", "0.58", "0.47", "8 discs, 4 cores, 1 ring"],
-                    ["no sensor noise", "0.20", "0.58", "0.44", "9 discs, 1 core, 2 rings"],
-                    ["no JPEG", "0.13", "0.52", "0.20", "2 discs, 2 rings"],
-                    ["neither", "0.12", "0.29", "0.29", "3 discs, 1 ring"],
-                    ["2x as bright (rims ~13 DN)", "0.12", "0.40", "0.24", "2 discs, 1 ring"],
-                    ["3x as bright (rims ~19 DN)", "0.09", "0.43", "0.11", "1 ring"],
-                    ["3x, neither noise nor JPEG", "0.055", "0.42", "0.07", "1 ring"]]), "",
+                   [["as in this eval", "0.19", "0.47", "0.47", "8 discs, 4 cores, 1 ring"],
+                    ["no sensor noise", "0.19", "0.53", "0.44", "9 discs, 1 core, 1 ring"],
+                    ["no JPEG", "0.13", "0.28", "0.20", "2 discs, 1 ring"],
+                    ["neither", "0.12", "0.29", "0.29", "3 discs"],
+                    ["2x as bright (rims ~13 DN)", "0.11", "0.24", "0.24", "2 discs"],
+                    ["3x as bright (rims ~19 DN)", "0.09", "0.198", "0.11", "none"],
+                    ["3x, neither noise nor JPEG", "0.054", "0.17", "0.07", "none"]]), "",
         "At these dim rims most of the error is the JPEG's: quality 90 quantises a 6-7 DN step coarsely, and "
-        "without the JPEG the discs come out within 0.20 %.  The largest errors lie across the lines (sd 0.12 % "
+        "without the JPEG the discs come out within 0.20 %.  The largest errors lie across the lines (sd 0.10 % "
         "there, 0.06 % along them, as rendered): the OFF stripes leave an outline's caps, where the lines meet it "
         "obliquely, with few edge points or none, and a frame whose caps are OFF has its extent across the lines "
         "extrapolated from the arcs beside them (job 103: no edge points over the top quarter of its half-height, "
-        "0.47 %).  At 3x, the upper part of real photos' 5-20 DN, only one lamp is over 0.2 %: job 288, a ring "
-        "luminaire whose LED annulus lies at 0.82 radii, refitted with its edge level capped at its body's; 0.42 % "
-        "with neither noise nor JPEG, a bias of that refit, not noise.", "",
+        "0.47 %).  At 3x, the upper part of real photos' 5-20 DN, no lamp is over 0.2 % (the largest 0.198 %, a lamp "
+        "with a saturated core; 0.17 % with neither noise nor JPEG).", "",
         _rough_text(s["outline_rough"]), "",
         "![outline errors](outline.png)", "",
         "## Per case", "",
