@@ -56,11 +56,11 @@ static float at(Line l, long c)
 static const double NEAR_RIM_RATIO = 1.25;
 /* body_cap's plateau is sampled at its true depth, on the circle of the outline's local radius
  * (2 / |grad rho^2|) through the line, where that radius is at least this (px): on an oblique
- * line the stretch put "3..9 px in" at 2.8-7.4 px (0.7 of the half-height), on an annulus' ramp
- * that plateau was low, and the points near the caps landed up to 0.3 px outside (luminaire eval
- * job 288, 104 px: 0.58 -> 0.21 %; annulus renders at 80 and 100 px, worst 1.48 and 1.15 % ->
- * 1.08 and 0.90 %).  On smaller lamps it was no better (60 px renders: the same; job 279, 51 px:
- * 0.96 -> 1.22 %). */
+ * line the stretch put "3..9 px in" at 2.8-7.4 px (computed: a 104 px disc, 0.7 of its
+ * half-height), on an annulus' ramp that plateau was low, and the points near the caps landed
+ * up to 0.3 px outside (luminaire eval job 288, 104 px: 0.58 -> 0.21 %; annulus renders at 80
+ * and 100 px, worst 1.48 and 1.15 % -> 1.08 and 0.90 %).  On smaller lamps it was no better (60
+ * px renders: the same; job 279, 51 px: 0.96 -> 1.22 %). */
 static const double TRUE_DEPTH_MIN_RADIUS = 40.0;
 
 /* A small lamp's plateau and edge level are sampled no deeper than this share of its half
@@ -468,6 +468,13 @@ static double body_mean(Line row, long nc, long lo, long hi)   /* row[lo..hi], a
     return s / BODY_SAMPLES;
 }
 
+/* A line's body level: 0.35..0.6 of its half chord (lo..hi) from its middle, on both sides. */
+static double line_body(Line row, long nc, double lo, double hi)
+{
+    long mid = lrint(0.5 * (lo + hi)), a0 = lrint(0.175 * (hi - lo)), a1 = lrint(0.3 * (hi - lo));
+    return 0.5 * (body_mean(row, nc, mid - a1, mid - a0) + body_mean(row, nc, mid + a0, mid + a1));
+}
+
 int body_ratio(const Region *g, long n, const long *rows, const double *gl, const double *gr,
                double min_contrast, double *out)
 {
@@ -495,9 +502,8 @@ int body_ratio(const Region *g, long n, const long *rows, const double *gl, cons
         long i = (long)chords[lrint((double)j * stride)];
         double lo = gl[i], hi = gr[i];
         Line row = line_of(g, rows[i]);
-        long l = lrint(lo), h = lrint(hi), mid = lrint(0.5 * (lo + hi));
-        long a0 = lrint(0.175 * (hi - lo)), a1 = lrint(0.3 * (hi - lo));
-        double body = 0.5 * (body_mean(row, nc, mid - a1, mid - a0) + body_mean(row, nc, mid + a0, mid + a1));
+        long l = lrint(lo), h = lrint(hi);
+        double body = line_body(row, nc, lo, hi);
         double rim[2] = {mean_of(row, nc, l + 3, l + 9), mean_of(row, nc, h - 9, h - 3)};
         double bg[2] = {mean_of(row, nc, l - 10, l - 4), mean_of(row, nc, h + 4, h + 10)};
         for (int side = 0; side < 2; side++)
@@ -564,19 +570,18 @@ long edge_lines(const Region *g, long n, const long *rows, const double *chords,
     for (long i = 0; i < n; i++)
         level[i] = interior[i];
     double widest = 0.0;
-    for (long i = 0; i < n; i++)
-        if (isfinite(gl[i]) && isfinite(gr[i]) && gr[i] - gl[i] > widest)
-            widest = gr[i] - gl[i];
-    if (widest >= SPOT_MIN_WIDTH && body[2] > 0 && body[2] < SPOT_BODY_RATIO && body[1] >= SPOT_BODY_RATIO) {
+    if (body[2] > 0 && body[2] < SPOT_BODY_RATIO && body[1] >= SPOT_BODY_RATIO)
+        for (long i = 0; i < n; i++)
+            if (isfinite(gl[i]) && isfinite(gr[i]) && gr[i] - gl[i] > widest)
+                widest = gr[i] - gl[i];
+    if (widest >= SPOT_MIN_WIDTH) {
         for (long i = 0; i < n; i++) {
             double lo = gl[i], hi = gr[i];
             if (!(isfinite(lo) && isfinite(hi) && hi - lo >= SPOT_CHORD_SHARE * widest))
                 continue;
             Line row = line_of(g, rows[i]);
-            long l = lrint(lo), h = lrint(hi), mid = lrint(0.5 * (lo + hi));
-            long a0 = lrint(0.175 * (hi - lo)), a1 = lrint(0.3 * (hi - lo));
-            double b = 0.5 * (body_mean(row, nc, mid - a1, mid - a0) + body_mean(row, nc, mid + a0, mid + a1))
-                       - 0.5 * (mean_of(row, nc, l - 10, l - 4) + mean_of(row, nc, h + 4, h + 10));
+            long l = lrint(lo), h = lrint(hi);
+            double b = line_body(row, nc, lo, hi) - 0.5 * (mean_of(row, nc, l - 10, l - 4) + mean_of(row, nc, h + 4, h + 10));
             if (b < level[i])
                 level[i] = b;
         }
